@@ -1,0 +1,37 @@
+"""Types shared by the L-GBND core library, the planning service and the client SDK (numpy only)."""
+
+from lgbnd_types.terrain import (
+    Heightmap,
+    ParticleCloud,
+    TerrainError,
+    cloud_heightmap,
+    heightmap_to_particles,
+    particles_to_heightmap,
+)
+from lgbnd_types.trajectory import (
+    DUMP_PARAMS,
+    FAMILIES,
+    PDS_PARAMS,
+    ParamSpec,
+    Pose,
+    TrajectoryError,
+    TrajectoryParams,
+    param_bounds,
+)
+
+__all__ = [
+    "DUMP_PARAMS",
+    "FAMILIES",
+    "PDS_PARAMS",
+    "Heightmap",
+    "ParamSpec",
+    "ParticleCloud",
+    "Pose",
+    "TerrainError",
+    "TrajectoryError",
+    "TrajectoryParams",
+    "cloud_heightmap",
+    "heightmap_to_particles",
+    "param_bounds",
+    "particles_to_heightmap",
+]

@@ -1,0 +1,172 @@
+"""Terrain representations shared by the core library, the service and the client.
+
+Only numpy is needed here, so the client SDK can use these types without torch.
+
+Conventions (SI units, z up, right-handed):
+
+* ``Heightmap.data[iy, ix]`` is the highest surface point in the cell
+  ``x in [ox + ix*res, ox + (ix+1)*res)``, ``y in [oy + iy*res, oy + (iy+1)*res)``,
+  where ``(ox, oy) = origin`` is the grid's *corner* (minimum x, minimum y), not its
+  centre (ROS grid_map uses the centre; convert at the boundary). Rows run along y,
+  columns along x. NaN marks an unknown or empty cell.
+* ``ParticleCloud.positions`` is ``(N, 3)`` metres in ``frame_id``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+class TerrainError(ValueError):
+    """Raised for malformed terrain input; the message names the offending field."""
+
+
+@dataclass(frozen=True)
+class Heightmap:
+    data: np.ndarray  # (ny, nx) float32, NaN = unknown
+    resolution: float  # metres per cell
+    origin: tuple[float, float] = (0.0, 0.0)  # corner (min x, min y)
+    frame_id: str = "world"
+
+    def __post_init__(self) -> None:
+        data = np.asarray(self.data, dtype=np.float32)
+        if data.ndim != 2 or data.shape[0] == 0 or data.shape[1] == 0:
+            raise TerrainError(f"heightmap.data must be a non-empty 2-D array, got shape {data.shape}")
+        if np.isinf(data).any():
+            raise TerrainError("heightmap.data contains inf (use NaN for unknown cells)")
+        if not (np.isfinite(self.resolution) and self.resolution > 0):
+            raise TerrainError(f"heightmap.resolution must be a positive number, got {self.resolution}")
+        origin = tuple(float(v) for v in self.origin)
+        if len(origin) != 2 or not all(np.isfinite(origin)):
+            raise TerrainError(f"heightmap.origin must be two finite numbers, got {self.origin}")
+        object.__setattr__(self, "data", data)
+        object.__setattr__(self, "resolution", float(self.resolution))
+        object.__setattr__(self, "origin", origin)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.data.shape  # type: ignore[return-value]
+
+    @property
+    def extent(self) -> tuple[float, float, float, float]:
+        """(x_min, x_max, y_min, y_max) of the grid in metres."""
+        ny, nx = self.shape
+        ox, oy = self.origin
+        return ox, ox + nx * self.resolution, oy, oy + ny * self.resolution
+
+    def cell_centers(self) -> tuple[np.ndarray, np.ndarray]:
+        """x of each column centre and y of each row centre."""
+        ny, nx = self.shape
+        ox, oy = self.origin
+        return ox + (np.arange(nx) + 0.5) * self.resolution, oy + (np.arange(ny) + 0.5) * self.resolution
+
+    def cell_index(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(ix, iy, inside) of the cells containing points (x, y)."""
+        ox, oy = self.origin
+        ix = np.floor((np.asarray(x) - ox) / self.resolution).astype(np.int64)
+        iy = np.floor((np.asarray(y) - oy) / self.resolution).astype(np.int64)
+        ny, nx = self.shape
+        inside = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
+        return ix, iy, inside
+
+    def height_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Cell height at points (x, y); NaN outside the grid or in unknown cells."""
+        ix, iy, inside = self.cell_index(x, y)
+        out = np.full(np.shape(ix), np.nan, dtype=np.float32)
+        out[inside] = self.data[iy[inside], ix[inside]]
+        return out
+
+
+@dataclass(frozen=True)
+class ParticleCloud:
+    positions: np.ndarray  # (N, 3)
+    frame_id: str = "world"
+
+    def __post_init__(self) -> None:
+        pos = np.asarray(self.positions)
+        if pos.ndim != 2 or pos.shape[1] != 3:
+            raise TerrainError(f"cloud.positions must have shape (N, 3), got {pos.shape}")
+        if pos.shape[0] == 0:
+            raise TerrainError("cloud.positions is empty")
+        if not np.isfinite(pos).all():
+            raise TerrainError("cloud.positions contains NaN or inf")
+        if pos.dtype not in (np.float32, np.float64):
+            pos = pos.astype(np.float64)
+        object.__setattr__(self, "positions", pos)
+
+    def __len__(self) -> int:
+        return int(self.positions.shape[0])
+
+
+def particles_to_heightmap(
+    positions: np.ndarray,
+    resolution: float,
+    origin: tuple[float, float],
+    shape: tuple[int, int],
+    frame_id: str = "world",
+) -> Heightmap:
+    """Max-z projection of particles onto a grid; cells without particles are NaN."""
+    pos = np.asarray(positions)
+    ny, nx = shape
+    grid = Heightmap(np.full((ny, nx), np.nan, np.float32), resolution, origin, frame_id)
+    ix, iy, inside = grid.cell_index(pos[:, 0], pos[:, 1])
+    flat = np.full(ny * nx, -np.inf)
+    np.maximum.at(flat, iy[inside] * nx + ix[inside], pos[inside, 2])
+    flat[np.isneginf(flat)] = np.nan
+    return Heightmap(flat.reshape(ny, nx).astype(np.float32), resolution, origin, frame_id)
+
+
+def cloud_heightmap(cloud: ParticleCloud, resolution: float, margin: float = 0.0) -> Heightmap:
+    """Max-z heightmap covering the cloud's x-y bounding box (plus ``margin``)."""
+    lo = cloud.positions[:, :2].min(0) - margin
+    hi = cloud.positions[:, :2].max(0) + margin
+    shape = tuple(int(v) for v in np.maximum(np.ceil((hi - lo) / resolution), 1).astype(int)[::-1])
+    return particles_to_heightmap(cloud.positions, resolution, (float(lo[0]), float(lo[1])), shape, cloud.frame_id)
+
+
+def heightmap_to_particles(
+    heightmap: Heightmap,
+    depth: float,
+    density: float,
+    jitter: float = 0.25,
+    seed: int = 0,
+) -> ParticleCloud:
+    """Fill every known cell volumetrically from its surface down to ``depth`` below it.
+
+    Particles sit on a lattice with the requested ``density`` (particles per m^3):
+    ``n`` x ``n`` columns per cell (``n`` chosen so the column spacing is closest to the
+    isotropic spacing ``density**(-1/3)``) and layers spaced to keep the density exact.
+    The top layer lies on the surface; each particle is jittered by up to ``jitter``
+    times the spacing horizontally and downwards only, so the max-z projection
+    recovers the surface within one layer spacing. Deterministic for a given ``seed``.
+    """
+    if not (depth > 0 and np.isfinite(depth)):
+        raise TerrainError(f"depth must be a positive number of metres, got {depth}")
+    if not (density > 0 and np.isfinite(density)):
+        raise TerrainError(f"density must be a positive number of particles per m^3, got {density}")
+    if not 0 <= jitter < 0.5:
+        raise TerrainError(f"jitter must be in [0, 0.5), got {jitter}")
+    res = heightmap.resolution
+    spacing = density ** (-1.0 / 3.0)
+    n = max(1, int(round(res / spacing)))
+    dxy = res / n
+    dz = n * n / (density * res * res)
+    layers = max(1, int(np.floor(depth / dz)) + 1)
+    iy, ix = np.nonzero(np.isfinite(heightmap.data))
+    if iy.size == 0:
+        raise TerrainError("heightmap has no known cells to fill")
+    top = heightmap.data[iy, ix].astype(np.float64)
+    ox, oy = heightmap.origin
+    sub = (np.arange(n) + 0.5) * dxy
+    sx, sy, sz = np.meshgrid(sub, sub, np.arange(layers) * dz, indexing="ij")
+    sx, sy, sz = sx.ravel(), sy.ravel(), sz.ravel()
+    x = (ox + ix * res)[:, None] + sx[None, :]
+    y = (oy + iy * res)[:, None] + sy[None, :]
+    z = top[:, None] - sz[None, :]
+    pos = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
+    rng = np.random.default_rng(seed)
+    noise = rng.uniform(-jitter, jitter, size=pos.shape) * np.array([dxy, dxy, dz])
+    noise[:, 2] = -np.abs(noise[:, 2])  # never above the surface
+    return ParticleCloud(pos + noise, heightmap.frame_id)

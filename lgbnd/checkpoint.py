@@ -1,0 +1,97 @@
+"""Checkpoints: safetensors weights + a JSON config (never pickle).
+
+A checkpoint is a directory with ``model.safetensors`` and ``config.json``; the config
+holds the format version, model/feature/RoI settings, tool geometry and normalisation
+statistics. Loading checks the version and every tensor's name and shape.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from lgbnd.dynamics import LGBND
+from lgbnd.features import Normalizer
+from lgbnd.gnn import GNNConfig
+from lgbnd.roi import RoIConfig
+from lgbnd.tool import ScoopGeometry
+
+FORMAT = "lgbnd-checkpoint"
+VERSION = 1
+WEIGHTS, CONFIG = "model.safetensors", "config.json"
+
+
+class CheckpointError(ValueError):
+    pass
+
+
+def save_checkpoint(model: LGBND, directory: str | Path, extra: dict | None = None) -> Path:
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    config = {
+        "format": FORMAT,
+        "version": VERSION,
+        "gnn": model.gnn_config.to_dict(),
+        "roi": model.roi_config.to_dict(),
+        "scoop": model.scoop.to_dict(),
+        "normalization": {k: v.to_dict() for k, v in model.normalizers.items()},
+        "extra": extra or {},
+    }
+    tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    save_file(tensors, str(directory / WEIGHTS))
+    (directory / CONFIG).write_text(json.dumps(config, indent=2))
+    return directory
+
+
+def read_config(directory: str | Path) -> dict:
+    path = Path(directory) / CONFIG
+    if not path.is_file():
+        raise CheckpointError(f"{directory}: not a checkpoint (missing {CONFIG})")
+    try:
+        config = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise CheckpointError(f"{path}: invalid JSON ({e})") from None
+    if config.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: format is {config.get('format')!r}, expected {FORMAT!r}")
+    if config.get("version") != VERSION:
+        raise CheckpointError(
+            f"{path}: checkpoint version {config.get('version')!r} is not supported (this lgbnd reads version {VERSION})"
+        )
+    return config
+
+
+def load_checkpoint(directory: str | Path, device: str | torch.device = "cpu") -> LGBND:
+    directory = Path(directory)
+    config = read_config(directory)
+    try:
+        model = LGBND(
+            GNNConfig(**config["gnn"]),
+            RoIConfig(**config["roi"]),
+            ScoopGeometry(**config["scoop"]),
+            {k: Normalizer.from_dict(v) for k, v in config["normalization"].items()},
+        )
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{directory / CONFIG}: invalid settings ({e})") from None
+    weights_path = directory / WEIGHTS
+    if not weights_path.is_file():
+        raise CheckpointError(f"{directory}: missing {WEIGHTS}")
+    weights = load_file(str(weights_path))
+    expected = model.state_dict()
+    missing, unexpected = sorted(set(expected) - set(weights)), sorted(set(weights) - set(expected))
+    if missing or unexpected:
+        raise CheckpointError(f"{weights_path}: tensors missing {missing[:5]}, unexpected {unexpected[:5]}")
+    for name, tensor in expected.items():
+        if weights[name].shape != tensor.shape:
+            raise CheckpointError(
+                f"{weights_path}: tensor {name!r} has shape {tuple(weights[name].shape)}, "
+                f"config implies {tuple(tensor.shape)}"
+            )
+    for name, norm in model.normalizers.items():
+        dim = {"node": model.gnn_config.node_in, "edge": model.gnn_config.edge_in, "target": 3}.get(name)
+        if dim is not None and (norm.mean.shape != (dim,) or norm.std.shape != (dim,)):
+            raise CheckpointError(f"{directory / CONFIG}: normalization {name!r} must have {dim} entries")
+    model.load_state_dict(weights)
+    return model.to(device).eval()

@@ -1,0 +1,172 @@
+"""One localized L-GBND step over a batch of samples packed into one graph (paper Alg. 1).
+
+For every sample: express its particles in the tool frame at time t, ask the RoI
+proposer which terrain particles may move, build the k-NN subgraph of those particles
+and the tool, predict their displacements with the GNN and write them back. Particles
+outside the RoI are not touched at all (bit-identical). Samples with different RoI
+sizes are concatenated, never padded.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from lgbnd.features import Normalizer, edge_features, estimate_normals, node_features
+from lgbnd.frames import to_local, vectors_to_local, vectors_to_world
+from lgbnd.gnn import TERRAIN, TOOL, GNNConfig, ParticleGNN
+from lgbnd.graph import knn_graph
+from lgbnd.roi import CONTROL_DIM, RoIConfig, StepView, build_proposer
+from lgbnd.tool import ScoopGeometry, tool_particles
+
+
+@dataclass
+class PackedState:
+    """Terrain particles of B samples, concatenated and grouped by sample."""
+
+    pos: torch.Tensor  # (N, 3) float64 world positions
+    hist: torch.Tensor  # (N, H, 3) float32 world per-step displacements, oldest first
+    sample: torch.Tensor  # (N,) long, non-decreasing
+    num_samples: int
+
+
+@dataclass
+class GraphInputs:
+    """Everything the GNN needs for one step, plus where its output goes."""
+
+    node_x: torch.Tensor  # normalised node features (n_terrain + n_tool, F)
+    node_class: torch.Tensor
+    edge_x: torch.Tensor  # normalised edge features
+    senders: torch.Tensor
+    receivers: torch.Tensor
+    active: torch.Tensor  # (n_terrain,) row indices into the PackedState
+    yaw: torch.Tensor  # (n_terrain,) tool yaw of each active particle's sample
+
+
+@dataclass
+class StepOutput:
+    state: PackedState
+    active: torch.Tensor  # row indices that were in the RoI
+    active_per_sample: torch.Tensor  # (B,) long
+
+
+def control_vector(pose_t: torch.Tensor, pose_next: torch.Tensor) -> torch.Tensor:
+    """(B, 6) poses at t and t+1 -> (B, CONTROL_DIM) tool motion in the tool frame at t."""
+    dpos = vectors_to_local((pose_next[:, :3] - pose_t[:, :3]).float(), pose_t[:, 3])
+    d = (pose_next[:, 3:] - pose_t[:, 3:]).float()
+    ctrl = torch.stack(
+        [dpos[:, 0], dpos[:, 1], dpos[:, 2], d[:, 0], pose_t[:, 4].float(), d[:, 1], pose_t[:, 5].float(), d[:, 2]],
+        dim=1,
+    )
+    assert ctrl.shape[1] == CONTROL_DIM
+    return ctrl
+
+
+class LGBND(nn.Module):
+    """RoI proposer + particle GNN + tool geometry + normalisation statistics."""
+
+    def __init__(
+        self,
+        gnn: GNNConfig | None = None,
+        roi: RoIConfig | None = None,
+        scoop: ScoopGeometry | None = None,
+        normalizers: dict[str, Normalizer] | None = None,
+    ):
+        super().__init__()
+        self.gnn_config = gnn or GNNConfig()
+        self.roi_config = roi or RoIConfig()
+        self.scoop = scoop or ScoopGeometry()
+        self.gnn = ParticleGNN(self.gnn_config)
+        self.proposer = build_proposer(self.roi_config)
+        self.normalizers = normalizers or {
+            "node": Normalizer.identity(self.gnn_config.node_in),
+            "edge": Normalizer.identity(self.gnn_config.edge_in),
+            "target": Normalizer(torch.zeros(3), torch.full((3,), 0.005)),  # ~0.5 cm per step
+        }
+        self.register_buffer("tool_local", torch.from_numpy(self.scoop.surface_points()), persistent=False)
+
+    @property
+    def history(self) -> int:
+        return self.gnn_config.history
+
+    @property
+    def device(self) -> torch.device:
+        return self.tool_local.device
+
+    def with_proposer(self, roi: RoIConfig) -> "LGBND":
+        """The same dynamics with another RoI proposer (for Geo-X / full-graph comparisons)."""
+        other = LGBND(self.gnn_config, roi, self.scoop, self.normalizers).to(self.device)
+        other.gnn.load_state_dict(self.gnn.state_dict())
+        if roi.kind == "learned" and self.roi_config.kind == "learned":
+            other.proposer.load_state_dict(self.proposer.state_dict())
+        return other
+
+    # -- the step ------------------------------------------------------------------
+    def prepare(self, state: PackedState, tool_poses: torch.Tensor) -> GraphInputs:
+        """Propose the RoI and build the normalised graph of one step.
+
+        ``tool_poses`` is (B, H+2, 6) float64: poses at t-H .. t and the pose at t+1.
+        """
+        cfg = self.gnn_config
+        h = cfg.history
+        b = state.num_samples
+        if tool_poses.shape != (b, h + 2, 6):
+            raise ValueError(f"tool_poses must have shape ({b}, {h + 2}, 6), got {tuple(tool_poses.shape)}")
+        origin, yaw = tool_poses[:, h, :3], tool_poses[:, h, 3]
+        tool_world = tool_particles(self.tool_local, tool_poses)  # (B, H+2, M, 3)
+        tool_loc = to_local(tool_world, origin[:, None, None], yaw[:, None, None])
+        local = to_local(state.pos, origin[state.sample], yaw[state.sample])
+        view = StepView(local, state.sample, b, control_vector(tool_poses[:, h], tool_poses[:, h + 1]))
+        active = self.proposer(view).nonzero().squeeze(1)
+
+        t_sample = state.sample[active]
+        t_yaw = yaw[t_sample]
+        t_vel = vectors_to_local(state.hist[active], t_yaw[:, None])  # (n, H, 3)
+        t_now = local[active]
+        behind = torch.flip(torch.cumsum(torch.flip(t_vel, [1]), 1), [1])  # sum of displacements since t-H+k
+        t_pos_hist = torch.cat([t_now[:, None] - behind, t_now[:, None]], dim=1)  # (n, H+1, 3)
+
+        m = tool_loc.shape[2]
+        k_pos_hist = tool_loc[:, : h + 1].transpose(1, 2).reshape(b * m, h + 1, 3)
+        k_vel = k_pos_hist[:, 1:] - k_pos_hist[:, :-1]
+        k_impulse = (tool_loc[:, h + 1] - tool_loc[:, h]).reshape(b * m, 3)
+        k_sample = torch.arange(b, device=local.device).repeat_interleave(m)
+
+        n = active.shape[0]
+        pos_hist = torch.cat([t_pos_hist, k_pos_hist])
+        node_batch = torch.cat([t_sample, k_sample])
+        node_class = torch.cat(
+            [torch.full((n,), TERRAIN, device=local.device), torch.full((b * m,), TOOL, device=local.device)]
+        ).long()
+        is_tool = node_class == TOOL
+        senders, receivers = knn_graph(pos_hist[:, -1], node_batch, cfg.radius, cfg.k, is_tool)
+
+        normals = z = None
+        if cfg.node_features == "normals":
+            t_normals = estimate_normals(t_now, t_sample, cfg.normal_k, cfg.normal_radius)
+            normals = torch.cat([t_normals, torch.zeros(b * m, 3, device=local.device)])
+        elif cfg.node_features == "z":
+            z = torch.cat([state.pos[active, 2], tool_world[:, h, :, 2].reshape(-1)]).float()
+        velocities = torch.cat([t_vel, k_vel])
+        impulse = torch.cat([torch.zeros(n, 3, device=local.device), k_impulse])
+        node_x = self.normalizers["node"].normalize(node_features(velocities, impulse, cfg.node_features, normals, z))
+        edge_x = self.normalizers["edge"].normalize(edge_features(pos_hist, senders, receivers))
+        return GraphInputs(node_x, node_class, edge_x, senders, receivers, active, t_yaw)
+
+    def predict_displacement(self, g: GraphInputs) -> torch.Tensor:
+        """Tool-frame displacement (n_terrain, 3) of each active terrain particle."""
+        out = self.gnn(g.node_x, g.node_class, g.edge_x, g.senders, g.receivers)[: g.active.shape[0]]
+        return self.normalizers["target"].denormalize(out)
+
+    @torch.no_grad()
+    def step(self, state: PackedState, tool_poses: torch.Tensor) -> StepOutput:
+        g = self.prepare(state, tool_poses)
+        disp = vectors_to_world(self.predict_displacement(g).double(), g.yaw.double())
+        pos = state.pos.clone()
+        pos[g.active] += disp
+        hist = torch.cat([state.hist[:, 1:], torch.zeros_like(state.hist[:, :1])], dim=1)
+        hist[g.active, -1] = disp.float()
+        counts = torch.bincount(state.sample[g.active], minlength=state.num_samples)
+        return StepOutput(PackedState(pos, hist, state.sample, state.num_samples), g.active, counts)

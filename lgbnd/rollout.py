@@ -1,0 +1,118 @@
+"""Rollouts of tool trajectories through a terrain store with the localized model.
+
+``rollout`` predicts many trajectories at once without touching the store: each sample
+works on its own copy of the store's particles near its tool path (the proposer's reach
+around every tip position; the whole terrain for the full-graph proposer). ``step_store``
+and ``execute`` advance the store itself, e.g. to commit an executed plan.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from lgbnd.dynamics import LGBND, PackedState
+from lgbnd.terrain import TerrainStore
+from lgbnd_types import Heightmap, particles_to_heightmap
+
+
+def pose_window(path: np.ndarray, t: int, history: int) -> np.ndarray:
+    """Poses t-H .. t+1 of a path (T+1, 6); poses before the start repeat the first one."""
+    idx = np.clip(np.arange(t - history, t + 2), 0, len(path) - 1)
+    return path[idx]
+
+
+def working_set(store: TerrainStore, path: np.ndarray, reach: float | None) -> np.ndarray:
+    """Store ids that the proposer can ever select along ``path``."""
+    if reach is None:
+        return np.arange(len(store))
+    margin = reach + 1e-6
+    return store.crop(path[:, :2].min(0) - margin, path[:, :2].max(0) + margin)
+
+
+@dataclass
+class RolloutResult:
+    ids: list[np.ndarray]  # per sample: store ids of its working set
+    positions: list[np.ndarray]  # per sample: final world positions of those ids
+    active_counts: np.ndarray  # (B, T_max) RoI size per step, -1 after a path ended
+
+    def heightmap(self, store: TerrainStore, b: int, resolution: float, origin, shape) -> Heightmap:
+        """Heightmap of the store with sample ``b``'s predicted particles in place."""
+        ny, nx = shape
+        lo = np.asarray(origin, np.float64)
+        region = store.crop(lo, lo + np.array([nx, ny]) * resolution)
+        untouched = np.setdiff1d(region, self.ids[b], assume_unique=True)
+        pts = np.concatenate([store.positions[untouched], self.positions[b]])
+        return particles_to_heightmap(pts, resolution, tuple(origin), shape, store.frame_id)
+
+
+def _pack(store: TerrainStore, id_sets: list[np.ndarray], device) -> PackedState:
+    counts = [len(ids) for ids in id_sets]
+    ids = np.concatenate(id_sets)
+    return PackedState(
+        pos=torch.from_numpy(store.positions[ids]).to(device),
+        hist=torch.from_numpy(store.history(ids)).to(device),
+        sample=torch.repeat_interleave(torch.arange(len(id_sets)), torch.tensor(counts)).to(device),
+        num_samples=len(id_sets),
+    )
+
+
+def _subset(state: PackedState, live: torch.Tensor) -> tuple[PackedState, torch.Tensor]:
+    """Rows of the live samples, with sample indices renumbered 0..L-1."""
+    rows = live[state.sample].nonzero().squeeze(1)
+    renumber = torch.cumsum(live.long(), 0) - 1
+    sub = PackedState(state.pos[rows], state.hist[rows], renumber[state.sample[rows]], int(live.sum()))
+    return sub, rows
+
+
+@torch.no_grad()
+def rollout(model: LGBND, store: TerrainStore, paths: list[np.ndarray]) -> RolloutResult:
+    """Predict the terrain after each tool path (list of (T_b+1, 6) pose arrays), batched."""
+    if not paths:
+        raise ValueError("rollout needs at least one tool path")
+    paths = [np.asarray(p, np.float64) for p in paths]
+    for i, p in enumerate(paths):
+        if p.ndim != 2 or p.shape[1] != 6 or len(p) < 2 or not np.isfinite(p).all():
+            raise ValueError(f"paths[{i}] must be a finite (T+1, 6) pose array with T >= 1, got {p.shape}")
+    device = model.device
+    id_sets = [working_set(store, p, model.proposer.reach) for p in paths]
+    state = _pack(store, id_sets, device)
+    steps = np.array([len(p) - 1 for p in paths])
+    counts = np.full((len(paths), steps.max()), -1, np.int64)
+    for t in range(int(steps.max())):
+        live_np = steps > t
+        window = torch.from_numpy(np.stack([pose_window(paths[b], t, model.history) for b in np.flatnonzero(live_np)]))
+        window = window.to(device)
+        if live_np.all():
+            out = model.step(state, window)
+            state = out.state
+        else:
+            sub, rows = _subset(state, torch.from_numpy(live_np).to(device))
+            out = model.step(sub, window)
+            state.pos[rows] = out.state.pos
+            state.hist[rows] = out.state.hist
+        counts[live_np, t] = out.active_per_sample.cpu().numpy()
+    bounds = np.cumsum([0] + [len(ids) for ids in id_sets])
+    pos = state.pos.cpu().numpy()
+    return RolloutResult(id_sets, [pos[a:b] for a, b in zip(bounds[:-1], bounds[1:])], counts)
+
+
+@torch.no_grad()
+def step_store(model: LGBND, store: TerrainStore, window: np.ndarray) -> int:
+    """Advance the store by one step for the pose window t-H .. t+1; returns the RoI size."""
+    window = np.asarray(window, np.float64)
+    ids = working_set(store, window[-2:], model.proposer.reach)
+    if ids.size == 0:
+        store.apply(ids, np.empty((0, 3)))
+        return 0
+    out = model.step(_pack(store, [ids], model.device), torch.from_numpy(window[None]).to(model.device))
+    moved = out.active.cpu().numpy()
+    store.apply(ids[moved], out.state.pos[out.active].cpu().numpy())
+    return int(moved.size)
+
+
+def execute(model: LGBND, store: TerrainStore, path: np.ndarray) -> list[int]:
+    """Run a whole tool path on the store in place; returns the RoI size of every step."""
+    return [step_store(model, store, pose_window(path, t, model.history)) for t in range(len(path) - 1)]

@@ -1,0 +1,136 @@
+"""The terrain store: millions of particles, cropped in O(crop) and updated in place.
+
+Particles are bucketed by x-y cell (CSR layout: ids sorted by cell plus cell offsets),
+so cropping a box touches only the cells it covers. Particles that leave their bucket
+cell are kept in a small overflow set that every crop also checks; the buckets are
+rebuilt only when that set grows large. Velocity history (the last H per-step
+displacements) is kept only for particles that moved within the last H steps: every
+other particle is static and its history is zero by definition.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lgbnd_types import Heightmap, ParticleCloud, TerrainError, heightmap_to_particles, particles_to_heightmap
+
+MOVE_EPS = 1e-6  # m per step; smaller displacements count as "not moving"
+
+
+class TerrainStore:
+    def __init__(self, positions: np.ndarray, history: int = 3, bucket_size: float = 0.05, frame_id: str = "world"):
+        cloud = ParticleCloud(positions, frame_id)  # validates shape / finiteness
+        if history < 1:
+            raise TerrainError(f"history must be >= 1 step, got {history}")
+        self.positions = np.array(cloud.positions, dtype=np.float64)
+        self.history_length = int(history)
+        self.frame_id = frame_id
+        self.bucket_size = float(bucket_size)
+        self._moved_ids = np.empty(0, np.int64)
+        self._moved_disp = np.empty((0, self.history_length, 3), np.float32)
+        self._rebuild_buckets()
+
+    @classmethod
+    def from_heightmap(
+        cls, heightmap: Heightmap, depth: float, density: float, history: int = 3, seed: int = 0, jitter: float = 0.25
+    ) -> "TerrainStore":
+        cloud = heightmap_to_particles(heightmap, depth, density, jitter=jitter, seed=seed)
+        return cls(cloud.positions, history=history, frame_id=heightmap.frame_id)
+
+    def __len__(self) -> int:
+        return int(self.positions.shape[0])
+
+    # -- spatial index -------------------------------------------------------------
+    def _cells(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        c = np.floor((xy - self._grid_origin) / self.bucket_size).astype(np.int64)
+        return c[:, 0], c[:, 1]
+
+    def _rebuild_buckets(self) -> None:
+        xy = self.positions[:, :2]
+        self._grid_origin = xy.min(axis=0)
+        cx, cy = self._cells(xy)
+        self._nx, self._ny = int(cx.max()) + 1, int(cy.max()) + 1
+        key = cy * self._nx + cx
+        self._bucket_key = key
+        self._order = np.argsort(key, kind="stable")
+        self._cell_start = np.searchsorted(key[self._order], np.arange(self._nx * self._ny + 1))
+        self._overflow = np.empty(0, np.int64)
+
+    def crop(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """Sorted ids of particles with lo <= (x, y) <= hi."""
+        lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+        (cx0, cx1), (cy0, cy1) = self._cells(np.stack([lo, hi]))
+        cx0, cy0 = max(cx0, 0), max(cy0, 0)
+        cx1, cy1 = min(cx1, self._nx - 1), min(cy1, self._ny - 1)
+        parts = [self._overflow]
+        for cy in range(cy0, cy1 + 1):
+            if cx0 > cx1:
+                break
+            a, b = self._cell_start[cy * self._nx + cx0], self._cell_start[cy * self._nx + cx1 + 1]
+            parts.append(self._order[a:b])
+        ids = np.unique(np.concatenate(parts))
+        xy = self.positions[ids, :2]
+        inside = np.all((xy >= lo) & (xy <= hi), axis=1)
+        return ids[inside]
+
+    # -- history -------------------------------------------------------------------
+    def history(self, ids: np.ndarray) -> np.ndarray:
+        """(n, H, 3) last H per-step displacements of ``ids`` (oldest first); zero if static."""
+        out = np.zeros((len(ids), self.history_length, 3), np.float32)
+        if self._moved_ids.size:
+            pos = np.searchsorted(self._moved_ids, ids)
+            pos = np.minimum(pos, self._moved_ids.size - 1)
+            hit = self._moved_ids[pos] == ids
+            out[hit] = self._moved_disp[pos[hit]]
+        return out
+
+    @property
+    def tracked_count(self) -> int:
+        """How many particles currently carry a (non-zero) velocity history."""
+        return int(self._moved_ids.size)
+
+    # -- update --------------------------------------------------------------------
+    def apply(self, ids: np.ndarray, new_positions: np.ndarray) -> None:
+        """Advance one step: particles ``ids`` move to ``new_positions``, all others stay."""
+        ids = np.asarray(ids, np.int64)
+        new_positions = np.asarray(new_positions, np.float64)
+        if new_positions.shape != (ids.size, 3) or not np.isfinite(new_positions).all():
+            raise TerrainError("apply: new_positions must be finite with shape (len(ids), 3)")
+        disp = (new_positions - self.positions[ids]).astype(np.float32)
+        self.positions[ids] = new_positions
+        moving = np.abs(disp).max(axis=1) > MOVE_EPS
+        tracked = np.union1d(self._moved_ids, ids[moving])
+        hist = np.zeros((tracked.size, self.history_length, 3), np.float32)
+        if self._moved_ids.size:
+            hist[np.searchsorted(tracked, self._moved_ids), :-1] = self._moved_disp[:, 1:]
+        in_tracked = np.searchsorted(tracked, ids)
+        hit = (in_tracked < tracked.size) & (tracked[np.minimum(in_tracked, tracked.size - 1)] == ids)
+        hist[in_tracked[hit], -1] = disp[hit]
+        still_moving = np.abs(hist).max(axis=(1, 2)) > MOVE_EPS
+        self._moved_ids, self._moved_disp = tracked[still_moving], hist[still_moving]
+        cx, cy = self._cells(new_positions[:, :2])
+        inside = (cx >= 0) & (cx < self._nx) & (cy >= 0) & (cy < self._ny)
+        left = ~inside | (cy * self._nx + cx != self._bucket_key[ids])
+        if left.any():
+            self._overflow = np.union1d(self._overflow, ids[left])
+            if self._overflow.size > max(10_000, len(self) // 10):
+                self._rebuild_buckets()
+
+    # -- views ---------------------------------------------------------------------
+    def heightmap(self, resolution: float, origin: tuple[float, float], shape: tuple[int, int]) -> Heightmap:
+        ox, oy = origin
+        ny, nx = shape
+        ids = self.crop(np.array([ox, oy]), np.array([ox + nx * resolution, oy + ny * resolution]))
+        return particles_to_heightmap(self.positions[ids], resolution, origin, shape, self.frame_id)
+
+    def surface_height(self, x: float, y: float, radius: float = 0.03) -> float:
+        """Highest particle within ``radius`` (x-y) of a point; NaN where there is none."""
+        ids = self.crop(np.array([x - radius, y - radius]), np.array([x + radius, y + radius]))
+        if ids.size == 0:
+            return float("nan")
+        p = self.positions[ids]
+        near = np.hypot(p[:, 0] - x, p[:, 1] - y) <= radius
+        return float(p[near, 2].max()) if near.any() else float("nan")
+
+    def cloud(self) -> ParticleCloud:
+        return ParticleCloud(self.positions.copy(), self.frame_id)

@@ -1,0 +1,84 @@
+"""The scoop: its geometry as surface particles, rigid poses, and per-step controls.
+
+Tool frame: origin at the scoop tip (the middle of the bottom plate's front edge),
++x forward (the opening), +y left, +z up through the bottom plate. The bucket extends
+backwards from the tip: bottom plate x in [-length, 0], side walls at y = +-width/2,
+back wall at x = -length, walls rising to ``wall_height``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+
+
+@dataclass(frozen=True)
+class ScoopGeometry:
+    width: float = 0.08  # m, across the opening (tool y)
+    length: float = 0.08  # m, tip to back wall (tool x)
+    wall_height: float = 0.04  # m
+    spacing: float = 0.0125  # m, distance between sampled surface particles
+
+    def __post_init__(self) -> None:
+        for name in ("width", "length", "wall_height", "spacing"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"scoop {name} must be a positive number of metres, got {v}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def surface_points(self) -> np.ndarray:
+        """(M, 3) particles on the bottom plate, side walls and back wall, in the tool frame."""
+
+        def axis(lo: float, hi: float) -> np.ndarray:
+            n = max(2, int(round((hi - lo) / self.spacing)) + 1)
+            return np.linspace(lo, hi, n)
+
+        xs = axis(-self.length, 0.0)
+        ys = axis(-self.width / 2, self.width / 2)
+        zs = axis(0.0, self.wall_height)[1:]  # the z=0 row belongs to the bottom plate
+        bottom = np.array([(x, y, 0.0) for x in xs for y in ys])
+        back = np.array([(-self.length, y, z) for y in ys for z in zs])
+        sides = np.array([(x, s * self.width / 2, z) for s in (-1, 1) for x in xs[1:] for z in zs])
+        return np.concatenate([bottom, back, sides]).astype(np.float64)
+
+    def box_half_extent(self) -> float:
+        """Radius of a vertical cylinder around the tip that contains the whole scoop."""
+        return float(np.hypot(self.length, self.width / 2) + self.wall_height)
+
+
+def rotation_matrices(yaw, pitch, roll):
+    """R = Rz(yaw) Ry(pitch) Rx(roll), shape (..., 3, 3); positive pitch turns +x downwards.
+
+    Works on numpy arrays and on torch tensors alike.
+    """
+    lib = torch if isinstance(yaw, torch.Tensor) else np
+    cy, sy = lib.cos(yaw), lib.sin(yaw)
+    cp, sp = lib.cos(pitch), lib.sin(pitch)
+    cr, sr = lib.cos(roll), lib.sin(roll)
+    rows = [
+        cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr,
+        sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr,
+        -sp, cp * sr, cp * cr,
+    ]  # fmt: skip
+    return lib.stack(rows, -1).reshape(tuple(yaw.shape) + (3, 3))
+
+
+def tool_particles(local_points, poses):
+    """World positions of tool particles at each pose: (..., 6) poses -> (..., M, 3).
+
+    numpy in, numpy out; torch in, torch out (same dtype as ``poses``).
+    """
+    if not isinstance(poses, torch.Tensor):
+        poses = np.asarray(poses, dtype=np.float64)
+    rot = rotation_matrices(poses[..., 3], poses[..., 4], poses[..., 5])
+    return (rot[..., None, :, :] @ local_points[..., None]).squeeze(-1) + poses[..., None, :3]
+
+
+def controls(local_points: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """Per-step control: displacement of every tool particle, (T-1, M, 3) for T poses."""
+    pts = tool_particles(local_points, poses)
+    return pts[1:] - pts[:-1]

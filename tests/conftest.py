@@ -1,0 +1,41 @@
+import numpy as np
+import pytest
+import torch
+
+from lgbnd.dynamics import LGBND
+from lgbnd.gnn import GNNConfig
+from lgbnd.roi import RoIConfig
+from lgbnd.terrain import TerrainStore
+from lgbnd_types import Heightmap
+
+torch.set_num_threads(1)
+
+
+def bumpy_heightmap(n: int = 16, res: float = 0.025, seed: int = 0) -> Heightmap:
+    rng = np.random.default_rng(seed)
+    x = np.linspace(0, 1, n)
+    data = 0.05 + 0.01 * np.sin(6 * x)[None, :] * np.cos(4 * x)[:, None] + rng.uniform(0, 0.002, (n, n))
+    return Heightmap(data.astype(np.float32), res, (0.0, 0.0))
+
+
+@pytest.fixture
+def store() -> TerrainStore:
+    return TerrainStore.from_heightmap(bumpy_heightmap(), depth=0.04, density=5e5, seed=1)
+
+
+def random_model(kind: str = "learned", node_features: str = "normals", seed: int = 0, **roi) -> LGBND:
+    torch.manual_seed(seed)
+    model = LGBND(GNNConfig(node_features=node_features), RoIConfig(kind=kind, **roi)).eval()
+    # a random (untrained) model: perturb the RoI head so the learned RoI is not just its prior
+    if kind == "learned":
+        with torch.no_grad():
+            torch.nn.init.normal_(model.proposer.unet.head.weight, std=0.01)
+    return model
+
+
+def scoop_path(x: float = 0.2, y: float = 0.2, yaw: float = 0.3, steps: int = 6, z: float = 0.05) -> np.ndarray:
+    """A short straight drag through the bed, pitched slightly."""
+    t = np.arange(steps + 1)[:, None]
+    start = np.array([x, y, z - 0.02, yaw, 0.3, 0.0])
+    step = np.array([0.01 * np.cos(yaw), 0.01 * np.sin(yaw), -0.002, 0.0, 0.0, 0.0])
+    return start + t * step

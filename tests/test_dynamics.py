@@ -1,0 +1,132 @@
+"""Invariances and locality of the localized step, batching, and rollouts."""
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import random_model, scoop_path
+from lgbnd.rollout import execute, rollout
+from lgbnd.terrain import TerrainStore
+
+
+def _shifted_store(store: TerrainStore, shift: np.ndarray) -> TerrainStore:
+    return TerrainStore(store.positions + shift, history=store.history_length)
+
+
+def _rotate(points: np.ndarray, angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    return points @ rot.T
+
+
+@pytest.mark.parametrize("kind", ["learned", "geo", "full"])
+@pytest.mark.parametrize("shift", [(0.0, 0.0, 100.0), (0.0, 0.0, -100.0), (3.7, -12.25, 0.4)])
+def test_translation_invariance(store, kind, shift):
+    model = random_model(kind)
+    shift = np.array(shift)
+    path = scoop_path()
+    base = rollout(model, store, [path])
+    moved = rollout(model, _shifted_store(store, shift), [path + np.r_[shift, 0, 0, 0]])
+    assert base.active_counts.min() > 0
+    np.testing.assert_array_equal(base.active_counts, moved.active_counts)
+    np.testing.assert_array_equal(base.ids[0], moved.ids[0])
+    np.testing.assert_allclose(moved.positions[0] - shift, base.positions[0], atol=2e-6)
+    # the prediction actually moved particles: the test is not vacuous
+    assert np.abs(base.positions[0] - store.positions[base.ids[0]]).max() > 1e-4
+
+
+@pytest.mark.parametrize("kind", ["learned", "full"])
+def test_yaw_rotation_invariance(store, kind):
+    model = random_model(kind)
+    angle = 0.9
+    path = scoop_path()
+    rotated_path = path.copy()
+    rotated_path[:, :3] = _rotate(path[:, :3], angle)
+    rotated_path[:, 3] += angle
+    base = rollout(model, store, [path])
+    rot = rollout(model, TerrainStore(_rotate(store.positions, angle)), [rotated_path])
+    np.testing.assert_array_equal(base.active_counts, rot.active_counts)
+    b = dict(zip(base.ids[0].tolist(), _rotate(base.positions[0], angle)))
+    r = dict(zip(rot.ids[0].tolist(), rot.positions[0]))
+    common = sorted(set(b) & set(r))
+    # ids are the same particles (same order in both stores); crops differ only at the box edge
+    assert len(common) > 0.9 * len(b)
+    np.testing.assert_allclose(np.array([r[i] for i in common]), np.array([b[i] for i in common]), atol=2e-6)
+
+
+def test_z_feature_ablation_is_not_translation_invariant(store):
+    model = random_model("learned", node_features="z")
+    path = scoop_path()
+    base = rollout(model, store, [path])
+    shift = np.array([0.0, 0.0, 100.0])
+    moved = rollout(model, _shifted_store(store, shift), [path + np.r_[shift, 0, 0, 0]])
+    assert np.abs((moved.positions[0] - shift) - base.positions[0]).max() > 1e-4
+
+
+def test_particles_outside_roi_are_bit_identical(store):
+    model = random_model("learned")
+    before = store.positions.copy()
+    counts = execute(model, store, scoop_path(steps=4))
+    changed = np.flatnonzero((store.positions != before).any(axis=1))
+    assert 0 < changed.size <= sum(counts)
+    assert changed.size < 0.5 * len(store)
+    # every particle that changed was within the proposer's reach of a tip position
+    tips = scoop_path(steps=4)[:, :2]
+    dist = np.linalg.norm(before[changed, None, :2] - tips[None], axis=-1).min(axis=1)
+    assert dist.max() <= model.proposer.reach
+
+
+@pytest.mark.parametrize("kind", ["learned", "geo", "full"])
+def test_batched_equals_one_by_one(store, kind):
+    model = random_model(kind, diameter=0.12)
+    paths = [scoop_path(0.15, 0.2, 0.1, steps=3), scoop_path(0.25, 0.15, 2.0, steps=6), scoop_path(0.2, 0.25, -1.0, 5)]
+    batched = rollout(model, store, paths)
+    sizes = set()
+    for b, path in enumerate(paths):
+        single = rollout(model, store, [path])
+        np.testing.assert_array_equal(single.ids[0], batched.ids[b])
+        n = len(path) - 1
+        np.testing.assert_array_equal(single.active_counts[0, :n], batched.active_counts[b, :n])
+        np.testing.assert_allclose(single.positions[0], batched.positions[b], atol=1e-6)
+        sizes.add(int(batched.active_counts[b, 0]))
+        assert (batched.active_counts[b, n:] == -1).all()
+    if kind != "full":
+        assert len(sizes) > 1  # different RoI sizes were packed together
+
+
+def test_store_history_follows_steps(store):
+    model = random_model("geo", diameter=0.08)
+    path = scoop_path(steps=3)
+    execute(model, store, path)
+    assert 0 < store.tracked_count < len(store)
+    # after H more steps without motion nothing carries history any more
+    for _ in range(model.history):
+        store.apply(np.empty(0, np.int64), np.empty((0, 3)))
+    assert store.tracked_count == 0
+
+
+def test_rollout_rejects_bad_paths(store):
+    model = random_model("geo")
+    with pytest.raises(ValueError, match="paths\\[0\\]"):
+        rollout(model, store, [np.zeros((1, 6))])
+    with pytest.raises(ValueError, match="at least one"):
+        rollout(model, store, [])
+
+
+def test_rollout_heightmap_shows_the_change(store):
+    model = random_model("learned")
+    result = rollout(model, store, [scoop_path(steps=6)])
+    before = store.heightmap(0.025, (0.0, 0.0), (16, 16))
+    after = result.heightmap(store, 0, 0.025, (0.0, 0.0), (16, 16))
+    diff = np.nan_to_num(after.data - before.data)
+    assert np.abs(diff).max() > 1e-4
+    assert (np.isnan(after.data) == np.isnan(before.data)).mean() > 0.9
+
+
+def test_step_on_cuda_matches_cpu(store):
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA device")
+    model = random_model("learned")
+    cpu = rollout(model, store, [scoop_path()])
+    gpu = rollout(model.to("cuda"), store, [scoop_path()])
+    np.testing.assert_allclose(cpu.positions[0], gpu.positions[0], atol=1e-5)

@@ -1,0 +1,116 @@
+"""Graph builders, normals, the terrain store and checkpoints."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import bumpy_heightmap, random_model, scoop_path
+from lgbnd.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from lgbnd.features import estimate_normals
+from lgbnd.graph import knn_graph
+from lgbnd.rollout import rollout
+from lgbnd.terrain import TerrainStore
+
+
+def _cloud(n, seed, scale=0.1):
+    rng = np.random.default_rng(seed)
+    return torch.from_numpy(rng.random((n, 3)) * scale).float()
+
+
+def test_torch_and_kdtree_graphs_agree_and_respect_rules():
+    pos = torch.cat([_cloud(400, 0), _cloud(250, 1)])
+    batch = torch.cat([torch.zeros(400), torch.ones(250)]).long()
+    is_tool = torch.zeros(650, dtype=torch.bool)
+    is_tool[380:400] = True
+    is_tool[600:] = True
+    s1, r1 = knn_graph(pos, batch, 0.02, 6, is_tool, method="torch")
+    s2, r2 = knn_graph(pos, batch, 0.02, 6, is_tool, method="kdtree")
+    e1, e2 = set(zip(s1.tolist(), r1.tolist())), set(zip(s2.tolist(), r2.tolist()))
+    assert e1 == e2 and len(e1) > 1000
+    assert not (is_tool[s1] & is_tool[r1]).any()
+    assert (batch[s1] == batch[r1]).all()
+    assert ((pos[s1] - pos[r1]).norm(dim=1) <= 0.02 + 1e-7).all()
+    assert torch.bincount(r1, minlength=650).max() <= 6
+    assert (s1 != r1).all()
+    # the kept neighbours are the nearest: brute force check for one receiver
+    i = 17
+    d = (pos[:400] - pos[i]).norm(dim=1)
+    d[i] = np.inf
+    nearest = set(torch.argsort(d)[:6].tolist()) if (d < 0.02).sum() >= 6 else set((d < 0.02).nonzero().flatten().tolist())
+    assert set(s1[r1 == i].tolist()) == nearest
+
+
+def _slab(nx=12, ny=12, nz=5, spacing=0.0125, seed=0):
+    rng = np.random.default_rng(seed)
+    g = np.stack(np.meshgrid(np.arange(nx), np.arange(ny), np.arange(nz), indexing="ij"), -1).reshape(-1, 3)
+    pts = g * spacing + rng.uniform(-0.1, 0.1, g.shape) * spacing
+    return torch.from_numpy(pts).float(), g
+
+
+def test_normals_of_a_flat_slab_point_out_of_its_faces():
+    pos, g = _slab()
+    normals = estimate_normals(pos, torch.zeros(len(pos), dtype=torch.long), k=12, radius=0.03)
+    interior_xy = (g[:, 0] >= 2) & (g[:, 0] <= 9) & (g[:, 1] >= 2) & (g[:, 1] <= 9)
+    top = interior_xy & (g[:, 2] == 4)
+    bottom = interior_xy & (g[:, 2] == 0)
+    assert (normals[top, 2] > 0.9).all()
+    assert (normals[bottom, 2] < -0.9).all()
+    assert torch.allclose(normals.norm(dim=1)[top], torch.ones(int(top.sum())), atol=1e-5)
+    # translation of the whole slab changes nothing
+    shifted = estimate_normals(pos + torch.tensor([5.0, -3.0, 100.0]), torch.zeros(len(pos), dtype=torch.long), 12, 0.03)
+    assert torch.allclose(shifted[top], normals[top], atol=2e-2)
+
+
+def test_store_crop_matches_brute_force_before_and_after_moves(store):
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        lo = rng.uniform(-0.05, 0.3, 2)
+        hi = lo + rng.uniform(0.0, 0.2, 2)
+        p = store.positions
+        truth = np.flatnonzero(np.all((p[:, :2] >= lo) & (p[:, :2] <= hi), axis=1))
+        assert np.array_equal(store.crop(lo, hi), truth)
+        ids = rng.choice(len(store), 200, replace=False)
+        store.apply(ids, store.positions[ids] + rng.normal(0, 0.03, (200, 3)))
+    assert store.tracked_count > 0
+
+
+def test_store_rebuckets_after_large_moves():
+    s = TerrainStore(np.random.default_rng(0).random((20_000, 3)))
+    ids = np.arange(15_000)
+    s.apply(ids, s.positions[ids] + [0.5, 0.5, 0.0])  # many leave their bucket -> rebuild
+    lo, hi = np.array([0.6, 0.6]), np.array([1.2, 1.2])
+    truth = np.flatnonzero(np.all((s.positions[:, :2] >= lo) & (s.positions[:, :2] <= hi), axis=1))
+    assert np.array_equal(s.crop(lo, hi), truth)
+
+
+def test_checkpoint_round_trip_gives_identical_predictions(store, tmp_path):
+    model = random_model("learned")
+    before = rollout(model, store, [scoop_path()])
+    save_checkpoint(model, tmp_path / "ckpt")
+    loaded = load_checkpoint(tmp_path / "ckpt")
+    after = rollout(loaded, store, [scoop_path()])
+    assert np.array_equal(before.positions[0], after.positions[0])
+
+
+def test_checkpoint_rejects_bad_files(tmp_path):
+    model = random_model("geo")
+    path = save_checkpoint(model, tmp_path / "ckpt")
+    cfg = json.loads((path / "config.json").read_text())
+    with pytest.raises(CheckpointError, match="missing config.json"):
+        load_checkpoint(tmp_path / "nothing")
+    cfg_v = dict(cfg, version=99)
+    (path / "config.json").write_text(json.dumps(cfg_v))
+    with pytest.raises(CheckpointError, match="version 99 is not supported"):
+        load_checkpoint(path)
+    cfg_s = json.loads(json.dumps(cfg))
+    cfg_s["gnn"]["hidden"] = 32
+    (path / "config.json").write_text(json.dumps(cfg_s))
+    with pytest.raises(CheckpointError, match="shape"):
+        load_checkpoint(path)
+    cfg_b = json.loads(json.dumps(cfg))
+    cfg_b["gnn"]["node_features"] = "colour"
+    (path / "config.json").write_text(json.dumps(cfg_b))
+    with pytest.raises(CheckpointError, match="node_features"):
+        load_checkpoint(path)

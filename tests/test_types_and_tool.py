@@ -1,0 +1,134 @@
+"""Shared terrain types, conversions, the tool and the trajectory families."""
+
+import math
+
+import numpy as np
+import pytest
+
+from lgbnd.tool import ScoopGeometry, controls, tool_particles
+from lgbnd.trajectory import STEP_SECONDS, TRANSLATION_SPEED, sample_params, trajectory_poses
+from lgbnd_types import (
+    DUMP_PARAMS,
+    PDS_PARAMS,
+    Heightmap,
+    ParticleCloud,
+    TerrainError,
+    TrajectoryError,
+    TrajectoryParams,
+    heightmap_to_particles,
+    particles_to_heightmap,
+)
+
+
+def test_heightmap_particles_round_trip_keeps_surface_and_nan():
+    rng = np.random.default_rng(3)
+    data = (0.05 + 0.02 * rng.random((12, 10))).astype(np.float32)
+    data[2, 3] = data[7, 0] = np.nan
+    hm = Heightmap(data, 0.025, (1.0, -2.0))
+    density = 5e5
+    cloud = heightmap_to_particles(hm, depth=0.05, density=density, seed=0)
+    back = particles_to_heightmap(cloud.positions, hm.resolution, hm.origin, hm.shape)
+    assert np.array_equal(np.isnan(back.data), np.isnan(data))
+    known = np.isfinite(data)
+    err = data[known] - back.data[known]
+    layer = 4 / (density * 0.025**2)  # n*n / (density * res^2) with n = 2 columns per axis
+    assert err.min() >= -1e-6  # never above the surface
+    assert err.max() <= layer
+    # density is exact: particles per filled volume
+    vol = known.sum() * 0.025**2 * 0.05
+    assert abs(len(cloud) / vol / density - 1) < 0.25
+
+
+def test_fill_is_deterministic_per_seed():
+    hm = Heightmap(np.zeros((4, 4), np.float32), 0.05)
+    a = heightmap_to_particles(hm, 0.05, 2e5, seed=7).positions
+    b = heightmap_to_particles(hm, 0.05, 2e5, seed=7).positions
+    c = heightmap_to_particles(hm, 0.05, 2e5, seed=8).positions
+    assert np.array_equal(a, b) and not np.array_equal(a, c)
+
+
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [
+        (dict(data=np.zeros((0, 3)), resolution=0.1), "heightmap.data"),
+        (dict(data=np.full((2, 2), np.inf), resolution=0.1), "inf"),
+        (dict(data=np.zeros((2, 2)), resolution=-1.0), "resolution"),
+        (dict(data=np.zeros((2, 2)), resolution=0.1, origin=(0.0, np.nan)), "origin"),
+    ],
+)
+def test_heightmap_validation_names_the_field(kwargs, field):
+    with pytest.raises(TerrainError, match=field):
+        Heightmap(**kwargs)
+
+
+def test_cloud_validation():
+    with pytest.raises(TerrainError, match="empty"):
+        ParticleCloud(np.zeros((0, 3)))
+    with pytest.raises(TerrainError, match="shape"):
+        ParticleCloud(np.zeros((5, 2)))
+    with pytest.raises(TerrainError, match="NaN"):
+        ParticleCloud(np.array([[0.0, np.nan, 0.0]]))
+
+
+@pytest.mark.parametrize("family, specs", [("pds", PDS_PARAMS), ("dump", DUMP_PARAMS)])
+def test_out_of_range_parameters_are_rejected_by_name(family, specs):
+    rng = np.random.default_rng(0)
+    good = sample_params(family, rng, (0, 0), (1, 1))
+    for i, spec in enumerate(specs):
+        if spec.name in ("x", "y"):
+            bad_value = 1e9
+        else:
+            bad_value = spec.high + 0.5 * (spec.high - spec.low) + 0.01
+        values = list(good.values)
+        values[i] = bad_value
+        with pytest.raises(TrajectoryError, match=f"'{spec.name}'"):
+            TrajectoryParams(family, values)
+        values[i] = float("nan")
+        with pytest.raises(TrajectoryError, match=f"'{spec.name}'.*finite"):
+            TrajectoryParams(family, values)
+    with pytest.raises(TrajectoryError, match="takes"):
+        TrajectoryParams(family, good.values[:-1])
+    with pytest.raises(TrajectoryError, match="unknown trajectory family"):
+        TrajectoryParams("shovel", good.values)
+    with pytest.raises(TrajectoryError, match="missing"):
+        TrajectoryParams.from_dict(family, {"x": 0.0})
+
+
+def test_pds_trajectory_shape_and_speeds():
+    p = TrajectoryParams.from_dict(
+        "pds",
+        dict(x=0.1, y=0.2, yaw=0.5, depth=0.03, attack=0.3, drag_length=0.2, drag_dz=0.01, curl=1.0, lift=0.05),
+    )
+    poses = trajectory_poses(p, surface_z=10.0)
+    assert poses[0, 2] == pytest.approx(10.01)
+    assert poses[:, 2].min() == pytest.approx(10.0 - 0.03 - 0.01, abs=1e-9)
+    assert poses[-1, 4] == pytest.approx(0.3 - 1.0)
+    assert np.all(poses[:, 5] == 0)  # zero roll
+    step = np.linalg.norm(np.diff(poses[:, :3], axis=0), axis=1)
+    assert step.max() <= TRANSLATION_SPEED * STEP_SECONDS * 1.5 + 1e-9
+    # drag follows the heading
+    heading = poses[-1, :2] - poses[0, :2]
+    assert math.atan2(heading[1], heading[0]) == pytest.approx(0.5, abs=1e-6)
+
+
+def test_dump_trajectory_rotates_from_pre_to_post_pitch():
+    p = TrajectoryParams.from_dict("dump", dict(x=0, y=0, height=0.1, yaw=0, pre_pitch=-1.0, post_pitch=1.0))
+    poses = trajectory_poses(p, surface_z=0.0)
+    assert poses[0, 4] == -1.0 and poses[-1, 4] == 1.0
+    assert np.allclose(poses[:, :3], [0, 0, 0.1])
+
+
+def test_scoop_geometry_and_controls():
+    geo = ScoopGeometry(width=0.1, length=0.08, wall_height=0.04, spacing=0.01)
+    pts = geo.surface_points()
+    assert pts[:, 0].min() == pytest.approx(-0.08) and pts[:, 0].max() == pytest.approx(0.0)
+    assert pts[:, 1].min() == pytest.approx(-0.05) and pts[:, 2].max() == pytest.approx(0.04)
+    assert len(np.unique(pts.round(9), axis=0)) == len(pts)
+    poses = np.array([[0, 0, 0, 0, 0, 0], [0.01, 0, 0, 0, 0, 0]], dtype=float)
+    u = controls(pts, poses)
+    assert np.allclose(u, [0.01, 0, 0])
+    # pitch turns the tip side downward: a point ahead of the origin goes down
+    world = tool_particles(np.array([[0.1, 0, 0]]), np.array([[0, 0, 0, 0, 0.5, 0]]))
+    assert world[0, 0, 2] < 0
+    with pytest.raises(ValueError, match="width"):
+        ScoopGeometry(width=0)
