@@ -18,6 +18,7 @@ import torch
 from scipy.spatial import cKDTree
 
 KDTREE_MIN_NODES = 200_000  # "auto" switches to the KD-tree on CPU above this many nodes
+_CANDIDATES_PER_CHUNK = 4_000_000  # candidate pairs expanded at once (bounds memory)
 
 _OFFSETS = torch.tensor(list(itertools.product((-1, 0, 1), repeat=3)), dtype=torch.long)
 
@@ -56,26 +57,36 @@ def _knn_voxel_hash(pos, batch, radius, k, is_tool):
     def key_of(c: torch.Tensor) -> torch.Tensor:
         return ((batch * dims[0] + c[:, 0]) * dims[1] + c[:, 1]) * dims[2] + c[:, 2]
 
-    order = torch.argsort(key_of(cell))
-    sorted_keys = key_of(cell)[order]
+    keys = key_of(cell)
+    order = torch.argsort(keys)
+    sorted_keys = keys[order]
     r2 = radius * radius
-    node_ids = torch.arange(n, device=device)
+    # every (node, neighbouring cell) query at once: start and length of that cell's run
+    offsets = _OFFSETS.to(device)
+    query_keys = torch.stack([key_of(cell + o) for o in offsets], dim=1).reshape(-1)  # (N*27,)
+    query_node = torch.arange(n, device=device).repeat_interleave(len(offsets))
+    start = torch.searchsorted(sorted_keys, query_keys, right=False)
+    count = torch.searchsorted(sorted_keys, query_keys, right=True) - start
+    hit = count > 0
+    query_node, start, count = query_node[hit], start[hit], count[hit]
+    # expand the runs into candidate pairs in chunks that bound the memory
+    cum = torch.cumsum(count, 0)
     recv_parts, send_parts, dist_parts = [], [], []
-    for offset in _OFFSETS.to(device):
-        nkey = key_of(cell + offset)
-        start = torch.searchsorted(sorted_keys, nkey, right=False)
-        count = torch.searchsorted(sorted_keys, nkey, right=True) - start
-        total = int(count.sum())
-        if total == 0:
-            continue
-        recv = torch.repeat_interleave(node_ids, count)
-        first = torch.repeat_interleave(torch.cumsum(count, 0) - count, count)
-        send = order[torch.repeat_interleave(start, count) + torch.arange(total, device=device) - first]
+    lo = 0
+    while lo < count.shape[0]:
+        budget = (cum[lo] - count[lo]) + _CANDIDATES_PER_CHUNK
+        hi = max(int(torch.searchsorted(cum, budget, right=True)), lo + 1)
+        c = count[lo:hi]
+        total = int(c.sum())
+        recv = torch.repeat_interleave(query_node[lo:hi], c)
+        first = torch.repeat_interleave(torch.cumsum(c, 0) - c, c)
+        send = order[torch.repeat_interleave(start[lo:hi], c) + torch.arange(total, device=device) - first]
         d2 = ((pos[recv] - pos[send]) ** 2).sum(-1)
         keep = (d2 <= r2) & (recv != send) & ~(is_tool[recv] & is_tool[send])
         recv_parts.append(recv[keep])
         send_parts.append(send[keep])
         dist_parts.append(d2[keep])
+        lo = hi
     if not recv_parts:
         return empty, empty
     recv, send, d2 = torch.cat(recv_parts), torch.cat(send_parts), torch.cat(dist_parts)

@@ -1,0 +1,42 @@
+"""Reading and writing terrains as files (.npz heightmaps, .npy / .ply / .pcd clouds)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from lgbnd_types import Heightmap, ParticleCloud, TerrainError
+
+
+def save_heightmap(hm: Heightmap, path: str | Path) -> None:
+    np.savez_compressed(
+        path, data=hm.data, resolution=hm.resolution, origin=np.array(hm.origin), frame_id=np.array(hm.frame_id)
+    )
+
+
+def load_heightmap(path: str | Path) -> Heightmap:
+    path = Path(path)
+    if not path.is_file():
+        raise TerrainError(f"{path}: no such heightmap file")
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            return Heightmap(f["data"], float(f["resolution"]), tuple(f["origin"]), str(f["frame_id"]))
+    except (KeyError, ValueError, OSError) as e:
+        raise TerrainError(f"{path}: not a heightmap .npz (needs data, resolution, origin, frame_id): {e}") from None
+
+
+def load_cloud(path: str | Path) -> ParticleCloud:
+    """(N, 3) cloud from .npy, or .ply / .pcd through open3d (optional dependency)."""
+    path = Path(path)
+    if not path.is_file():
+        raise TerrainError(f"{path}: no such point-cloud file")
+    if path.suffix == ".npy":
+        return ParticleCloud(np.load(path, allow_pickle=False))
+    if path.suffix in (".ply", ".pcd"):
+        try:
+            import open3d as o3d
+        except ImportError:
+            raise TerrainError(f"{path}: reading {path.suffix} needs open3d (pip install open3d-cpu)") from None
+        return ParticleCloud(np.asarray(o3d.io.read_point_cloud(str(path)).points))
+    raise TerrainError(f"{path}: unsupported cloud format {path.suffix!r} (use .npy, .ply or .pcd)")

@@ -1,0 +1,11 @@
+"""Training-data generation with the SAPIEN simulator (optional extra ``lgbnd[sim]``).
+
+* ``terrain_gen``: seeded diamond-square heightmaps.
+* ``episode``: the SAPIEN bed (pour, settle), the kinematic scoop, episodes, quality filters.
+* ``dataset``: shard writer, manifest, and ``WindowReader`` yielding training windows lazily.
+* ``cli_simulate``: the ``lgbnd simulate`` subcommand.
+"""
+
+from lgbnd.sim.dataset import WindowReader, build_manifest, default_data_dir
+
+__all__ = ["WindowReader", "build_manifest", "default_data_dir"]

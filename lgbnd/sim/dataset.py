@@ -1,0 +1,232 @@
+"""On-disk format of the simulated dataset: shards, sidecars, manifest, and a lazy window reader.
+
+Layout of a dataset directory (one per split, e.g. ``$LGBND_DATA_DIR/train``)::
+
+    dataset.json              split, seed offset and the full SimConfig (fixed for the directory)
+    shards/bed_0000042.npz    one bed = ``episodes_per_bed`` episodes, np.savez_compressed
+    shards/bed_0000042.json   sidecar: provenance and per-episode stats; written last, so its
+                              presence marks the shard as finished (resume skips it)
+    manifest.json             all sidecars merged, plus totals and quality-filter counts
+
+Arrays of episode ``k`` inside a shard (T+1 frames at 0.1 s, N tracked cubes):
+
+    e{k}_positions   (T+1, N, 3) float32  tracked cube centres (m, world frame, floor z = 0)
+    e{k}_tool_poses  (T+1, 6)   float64   scoop tip pose [x, y, z, yaw, pitch, roll]
+    e{k}_params      (P,)       float64   trajectory parameters in family order
+    e{k}_tracked_idx (N,)       int32     which cubes are tracked (farthest-point sampling)
+    e{k}_heightmaps  (T+1, ny, nx) float32  max-z of cube centres per cell (NaN = empty), optional
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections import Counter
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+FORMAT = "lgbnd-sim-dataset/1"
+HELDOUT_SEED_OFFSET = 1_000_000  # training beds use seeds below this, held-out beds at or above it
+
+
+def default_data_dir() -> Path:
+    """``$LGBND_DATA_DIR`` if set, else the user's cache dir (``$XDG_CACHE_HOME`` or ``~/.cache``)/lgbnd/data."""
+    env = os.environ.get("LGBND_DATA_DIR")
+    if env:
+        return Path(env).expanduser()
+    cache = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(cache) / "lgbnd" / "data"
+
+
+def shard_stem(seed: int) -> str:
+    return f"bed_{int(seed):07d}"
+
+
+def episode_id(split: str, seed: int, k: int) -> str:
+    return f"{split}-{int(seed):07d}-{k}"
+
+
+def _atomic_write_bytes(path: Path, writer) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            writer(f)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_json(path: Path, obj) -> None:
+    _atomic_write_bytes(Path(path), lambda f: f.write(json.dumps(obj, indent=1, sort_keys=True).encode()))
+
+
+def shard_done(out_dir: Path, seed: int) -> bool:
+    d = Path(out_dir) / "shards"
+    return (d / f"{shard_stem(seed)}.json").exists() and (d / f"{shard_stem(seed)}.npz").exists()
+
+
+def write_shard(out_dir: Path, split: str, bed_info: dict, episodes: list[dict]) -> dict:
+    """Write one bed's shard and sidecar; returns the sidecar dict."""
+    out_dir = Path(out_dir)
+    seed = bed_info["seed"]
+    stem = shard_stem(seed)
+    arrays: dict[str, np.ndarray] = {}
+    ep_meta = []
+    for e in episodes:
+        k = e["index"]
+        arrays[f"e{k}_positions"] = e["positions"]
+        arrays[f"e{k}_tool_poses"] = e["tool_poses"]
+        arrays[f"e{k}_params"] = e["params_values"]
+        arrays[f"e{k}_tracked_idx"] = e["tracked_idx"]
+        if e.get("heightmaps") is not None:
+            arrays[f"e{k}_heightmaps"] = e["heightmaps"]
+        ep_meta.append({
+            "id": episode_id(split, seed, k),
+            "index": k,
+            "mode": e["mode"],
+            "family": e["family"],
+            "params": e["params"],
+            "surface_z": e["surface_z"],
+            "n_frames": int(e["positions"].shape[0]),
+            "n_tracked": int(e["positions"].shape[1]),
+            "has_heightmaps": e.get("heightmaps") is not None,
+            **e["stats"],
+        })
+    npz_path = out_dir / "shards" / f"{stem}.npz"
+    _atomic_write_bytes(npz_path, lambda f: np.savez_compressed(f, **arrays))
+    sidecar = {
+        "format": FORMAT,
+        "file": f"shards/{stem}.npz",
+        "bytes": npz_path.stat().st_size,
+        "split": split,
+        "bed": bed_info,
+        "episodes": ep_meta,
+    }
+    write_json(out_dir / "shards" / f"{stem}.json", sidecar)
+    return sidecar
+
+
+def read_sidecars(out_dir: Path) -> list[dict]:
+    d = Path(out_dir) / "shards"
+    out = []
+    for p in sorted(d.glob("bed_*.json")):
+        if (d / (p.stem + ".npz")).exists():
+            out.append(json.loads(p.read_text()))
+    return out
+
+
+def quality_counts(sidecars: list[dict]) -> dict:
+    eps = [e for s in sidecars for e in s["episodes"]]
+    reasons = Counter(r for e in eps for r in e["reasons"])
+    return {
+        "beds": len(sidecars),
+        "episodes": len(eps),
+        "ok": sum(e["ok"] for e in eps),
+        "flagged": len(eps) - sum(e["ok"] for e in eps),
+        "flagged_flung": reasons.get("flung", 0),
+        "flagged_lost": reasons.get("lost", 0),
+        "flagged_creep": reasons.get("creep", 0),
+        "beds_creeping": sum(bool(s["bed"]["rest"]["creep"]) for s in sidecars),
+        "by_mode": dict(sorted(Counter(e["mode"] for e in eps).items())),
+        "frames": sum(e["n_frames"] for e in eps),
+        "bytes": sum(s["bytes"] for s in sidecars),
+        "mean_wall_s_per_episode": (sum(s["bed"]["wall_s"] for s in sidecars) / len(eps)) if eps else None,
+    }
+
+
+def build_manifest(out_dir: Path) -> dict:
+    """Merge every finished shard's sidecar into ``manifest.json`` (idempotent)."""
+    out_dir = Path(out_dir)
+    ds_path = out_dir / "dataset.json"
+    ds = json.loads(ds_path.read_text()) if ds_path.exists() else {}
+    sidecars = read_sidecars(out_dir)
+    manifest = {
+        "format": FORMAT,
+        "split": ds.get("split"),
+        "seed_offset": ds.get("seed_offset"),
+        "config": ds.get("config"),
+        "simulator": sidecars[0]["bed"]["simulator"] if sidecars else None,
+        "totals": quality_counts(sidecars),
+        "shards": [
+            {"file": s["file"], "bytes": s["bytes"], "bed": s["bed"], "episodes": s["episodes"]} for s in sidecars
+        ],
+    }
+    write_json(out_dir / "manifest.json", manifest)
+    return manifest
+
+
+class WindowReader:
+    """Yields training windows of H history + n future frames, one shard in memory at a time.
+
+    Each window is a dict: ``positions`` (H+n, N, 3) float32, ``tool_poses`` (H+n, 6)
+    float64, ``heightmaps`` (H+n, ny, nx) when present and requested, ``history`` H,
+    ``episode`` id, ``start`` frame index, ``family`` and ``mode``. Flagged episodes
+    (flung / lost / creep) are skipped unless ``include_flagged``.
+    """
+
+    def __init__(self, data_dir: str | os.PathLike, history: int = 3, future: int = 1, stride: int = 1,
+                 include_flagged: bool = False, heightmaps: bool = False, shuffle: bool = False, seed: int = 0):
+        if history < 1 or future < 1 or stride < 1:
+            raise ValueError(f"history, future and stride must be >= 1, got {history}, {future}, {stride}")
+        self.data_dir = Path(data_dir)
+        mpath = self.data_dir / "manifest.json"
+        if not mpath.exists():
+            raise FileNotFoundError(f"no manifest.json in {self.data_dir} (run `lgbnd simulate --out {self.data_dir}` first)")
+        self.manifest = json.loads(mpath.read_text())
+        self.history, self.future, self.stride = history, future, stride
+        self.include_flagged, self.heightmaps = include_flagged, heightmaps
+        self.shuffle, self.seed = shuffle, seed
+        self._epoch = 0
+
+    def _episodes(self, shard: dict) -> list[dict]:
+        return [e for e in shard["episodes"] if self.include_flagged or e["ok"]]
+
+    def _starts(self, n_frames: int) -> range:
+        return range(0, n_frames - (self.history + self.future) + 1, self.stride)
+
+    def __len__(self) -> int:
+        return sum(len(self._starts(e["n_frames"])) for s in self.manifest["shards"] for e in self._episodes(s))
+
+    def episodes(self) -> Iterator[tuple[dict, dict[str, np.ndarray]]]:
+        """(episode metadata, arrays) for every kept episode, shard by shard."""
+        shards = list(self.manifest["shards"])
+        rng = np.random.default_rng([self.seed, self._epoch])
+        if self.shuffle:
+            shards = [shards[i] for i in rng.permutation(len(shards))]
+            self._epoch += 1
+        for shard in shards:
+            eps = self._episodes(shard)
+            if not eps:
+                continue
+            with np.load(self.data_dir / shard["file"]) as z:
+                for e in eps:
+                    k = e["index"]
+                    arrays = {"positions": z[f"e{k}_positions"], "tool_poses": z[f"e{k}_tool_poses"]}
+                    if self.heightmaps and f"e{k}_heightmaps" in z.files:
+                        arrays["heightmaps"] = z[f"e{k}_heightmaps"]
+                    yield e, arrays
+
+    def __iter__(self) -> Iterator[dict]:
+        w = self.history + self.future
+        for e, a in self.episodes():
+            starts = list(self._starts(e["n_frames"]))
+            for s in starts:
+                out = {
+                    "positions": a["positions"][s:s + w],
+                    "tool_poses": a["tool_poses"][s:s + w],
+                    "history": self.history,
+                    "episode": e["id"],
+                    "start": s,
+                    "family": e["family"],
+                    "mode": e["mode"],
+                }
+                if "heightmaps" in a:
+                    out["heightmaps"] = a["heightmaps"][s:s + w]
+                yield out

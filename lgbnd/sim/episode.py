@@ -1,0 +1,585 @@
+"""One simulated terrain bed in SAPIEN (PhysX CPU) and the episodes run on it.
+
+A *bed* is the unit of work and of determinism: everything in it derives from one
+integer seed. ``run_bed(seed, config)``
+
+1. generates a diamond-square surface (``terrain_gen``) with roughness and amplitude
+   drawn from the configured ranges,
+2. pours ``n_cubes`` randomly oriented cubes loosely (jittered columns whose heights
+   follow the surface) into a walled square bed and lets them settle until the whole
+   pile falls asleep,
+3. checks the settled bed for creep at rest,
+4. runs ``episodes_per_bed`` episodes in sequence with a kinematic scoop (exactly
+   ``lgbnd.tool.ScoopGeometry`` built as thin boxes) following trajectories from
+   ``lgbnd.trajectory.trajectory_poses``: scoops and pushes (family ``pds``) and dumps
+   (family ``dump``), a dump only directly after a scoop that holds material (the
+   scoop carries its load to another place, unrecorded, and the dump is recorded).
+
+Physics steps at ``dt`` (0.01 s); the tool follows ``set_kinematic_target`` every
+step, linearly interpolated between the 0.1 s poses; particles are recorded every
+0.1 s (one frame per trajectory pose). Rebuilding a bed from its seed replays it
+bit-identically (SAPIEN CPU, single thread).
+
+SAPIEN is imported lazily so this module can be imported without it.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from lgbnd.sim.terrain_gen import TerrainParams, sample_surface
+from lgbnd.tool import ScoopGeometry, rotation_matrices, tool_particles
+from lgbnd.trajectory import STEP_SECONDS, TrajectoryParams, trajectory_poses
+from lgbnd_types import particles_to_heightmap
+
+GENERATOR_VERSION = "lgbnd-sim/1"
+FAR_FROM_TOOL = 0.15  # m: cubes this far (in x-y) from everywhere the tool went should not move
+
+
+class SimConfigError(ValueError):
+    """Bad simulation setting; the message names the option."""
+
+
+def _check(cond: bool, msg: str) -> None:
+    if not cond:
+        raise SimConfigError(msg)
+
+
+@dataclass(frozen=True)
+class Material:
+    """The granular material: equal cubes."""
+
+    cube_size: float = 0.0125  # m, edge length
+    density: float = 1500.0  # kg/m^3 of a cube
+    static_friction: float = 0.9
+    dynamic_friction: float = 0.8
+    restitution: float = 0.0
+
+    def validate(self) -> None:
+        _check(0.002 <= self.cube_size <= 0.1, f"cube size must be in [0.002, 0.1] m, got {self.cube_size}")
+        _check(10.0 <= self.density <= 20000.0, f"cube density must be in [10, 20000] kg/m^3, got {self.density}")
+        _check(0.0 <= self.static_friction <= 3.0, f"static friction must be in [0, 3], got {self.static_friction}")
+        _check(0.0 <= self.dynamic_friction <= 3.0, f"dynamic friction must be in [0, 3], got {self.dynamic_friction}")
+        _check(0.0 <= self.restitution <= 1.0, f"restitution must be in [0, 1], got {self.restitution}")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    material: Material = field(default_factory=Material)
+    scoop: ScoopGeometry = field(default_factory=ScoopGeometry)
+    # bed: a square of side ``bed_side`` centred on the origin, walls around it, floor z = 0
+    n_cubes: int = 3200
+    bed_side: float = 0.40
+    bed_wall_height: float = 0.20
+    packing: float = 0.55  # bulk packing fraction assumed when allocating cubes to columns
+    roughness_range: tuple[float, float] = (0.35, 0.65)
+    amplitude_range: tuple[float, float] = (0.005, 0.025)  # m, half of the peak-to-peak relief
+    # physics
+    dt: float = 0.01
+    position_iterations: int = 4
+    velocity_iterations: int = 1
+    contact_offset: float = 0.002
+    sleep_threshold: float = 0.005
+    plate_thickness: float = 0.004  # m, tool boxes lie this far below/outside the surface points
+    settle_max_seconds: float = 4.0
+    rest_check_seconds: float = 0.3
+    settle_rounds: int = 3  # wake-and-watch rounds of the creep check
+    # episodes
+    episodes_per_bed: int = 4
+    max_steps: int = 32  # trajectory steps (0.1 s each) per episode at most
+    wall_margin: float = 0.03  # m, every tool point stays this far inside the walls
+    floor_clearance: float = 0.012  # m, every tool point stays this far above the floor
+    n_tracked: int = 3000  # farthest-point-sampled cube centres recorded
+    heightmap_resolution: float = 0.01  # m; 0 disables per-frame heightmaps
+    p_scoop: float = 0.6  # when not dumping: scoop with this probability, else push
+    min_held: int = 8  # cubes in the scoop needed before a dump
+    # quality filters
+    flung_speed: float = 3.0  # m/s, any cube faster than this between frames
+    flung_up_speed: float = 0.8  # m/s upward between frames (falling from a dump is fast but downward)
+    creep_disp: float = 0.001  # m, 99th percentile cube displacement over the rest check
+
+    def validate(self) -> None:
+        self.material.validate()
+        _check(20 <= self.n_cubes <= 100000, f"--cubes must be in [20, 100000], got {self.n_cubes}")
+        _check(0.15 <= self.bed_side <= 5.0, f"--bed-side must be in [0.15, 5] m, got {self.bed_side}")
+        lo, hi = self.roughness_range
+        _check(0 < lo <= hi <= 1, f"roughness range must satisfy 0 < low <= high <= 1, got {lo}, {hi}")
+        lo, hi = self.amplitude_range
+        _check(0 <= lo <= hi <= 0.2, f"amplitude range must satisfy 0 <= low <= high <= 0.2 m, got {lo}, {hi}")
+        _check(1e-4 <= self.dt <= 0.05 and abs(round(STEP_SECONDS / self.dt) * self.dt - STEP_SECONDS) < 1e-9,
+               f"--dt must divide {STEP_SECONDS} s and be in [1e-4, 0.05], got {self.dt}")
+        _check(1 <= self.position_iterations <= 64, f"position iterations must be in [1, 64], got {self.position_iterations}")
+        _check(1 <= self.episodes_per_bed <= 100, f"--episodes-per-bed must be in [1, 100], got {self.episodes_per_bed}")
+        _check(8 <= self.max_steps <= 200, f"--max-steps must be in [8, 200], got {self.max_steps}")
+        _check(1 <= self.n_tracked, f"--tracked must be positive, got {self.n_tracked}")
+        _check(0 <= self.p_scoop <= 1, f"p_scoop must be in [0, 1], got {self.p_scoop}")
+        _check(self.heightmap_resolution >= 0, f"heightmap resolution must be >= 0, got {self.heightmap_resolution}")
+        need = 2 * (self.wall_margin + self.scoop.length + 0.02)
+        _check(self.bed_side >= need, f"--bed-side {self.bed_side} m is too small for the scoop (needs >= {need:.2f} m)")
+
+    @property
+    def substeps(self) -> int:
+        return int(round(STEP_SECONDS / self.dt))
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "SimConfig":
+        d = dict(d)
+        d["material"] = Material(**d["material"])
+        d["scoop"] = ScoopGeometry(**d["scoop"])
+        for k in ("roughness_range", "amplitude_range"):
+            d[k] = tuple(d[k])
+        return cls(**d)
+
+
+# ----------------------------------------------------------------------------- geometry
+
+
+def euler_to_quat(yaw: float, pitch: float, roll: float) -> np.ndarray:
+    """Quaternion (w, x, y, z) of R = Rz(yaw) Ry(pitch) Rx(roll)."""
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    return np.array([
+        cy * cp * cr + sy * sp * sr,
+        cy * cp * sr - sy * sp * cr,
+        cy * sp * cr + sy * cp * sr,
+        sy * cp * cr - cy * sp * sr,
+    ])
+
+
+def scoop_boxes(scoop: ScoopGeometry, t: float) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(centre, half size) in the tool frame of the bottom plate, back wall and two side walls.
+
+    The surface points of ``ScoopGeometry`` lie on the inner faces; the boxes extend ``t``
+    below the plate and outside the walls.
+    """
+    L, W, H = scoop.length, scoop.width, scoop.wall_height
+    return [
+        (np.array([-L / 2, 0.0, -t / 2]), np.array([L / 2, W / 2 + t, t / 2])),  # bottom
+        (np.array([-L - t / 2, 0.0, H / 2]), np.array([t / 2, W / 2 + t, H / 2 + t / 2])),  # back
+        (np.array([-L / 2, W / 2 + t / 2, H / 2]), np.array([L / 2, t / 2, H / 2 + t / 2])),  # left
+        (np.array([-L / 2, -W / 2 - t / 2, H / 2]), np.array([L / 2, t / 2, H / 2 + t / 2])),  # right
+    ]
+
+
+def scoop_hull_points(scoop: ScoopGeometry, t: float) -> np.ndarray:
+    """Corners of all scoop boxes (tool frame): the extreme points of the rigid tool."""
+    pts = []
+    for c, h in scoop_boxes(scoop, t):
+        for sx in (-1, 1):
+            for sy in (-1, 1):
+                for sz in (-1, 1):
+                    pts.append(c + h * np.array([sx, sy, sz]))
+    return np.array(pts)
+
+
+def inside_scoop(points: np.ndarray, pose: np.ndarray, scoop: ScoopGeometry) -> np.ndarray:
+    """Mask of world points inside the scoop's bucket volume at ``pose``."""
+    rot = rotation_matrices(pose[3], pose[4], pose[5])
+    local = (points - pose[:3]) @ rot  # world -> tool: R^T (p - o)
+    return (
+        (local[:, 0] > -scoop.length) & (local[:, 0] < 0.0)
+        & (np.abs(local[:, 1]) < scoop.width / 2)
+        & (local[:, 2] > 0.0) & (local[:, 2] < scoop.wall_height + 0.02)
+    )
+
+
+def farthest_point_indices(points: np.ndarray, k: int) -> np.ndarray:
+    """Deterministic farthest-point sampling (starting at index 0); sorted indices."""
+    n = len(points)
+    if k >= n:
+        return np.arange(n)
+    chosen = np.empty(k, dtype=np.int64)
+    chosen[0] = 0
+    d = np.sum((points - points[0]) ** 2, axis=1)
+    for i in range(1, k):
+        j = int(np.argmax(d))
+        chosen[i] = j
+        d = np.minimum(d, np.sum((points - points[j]) ** 2, axis=1))
+    return np.sort(chosen)
+
+
+# ----------------------------------------------------------------------------- the scene
+
+
+class Bed:
+    """A SAPIEN scene: floor, walls, cubes poured from a diamond-square surface, the scoop."""
+
+    def __init__(self, seed: int, cfg: SimConfig):
+        import sapien
+        import sapien.physx as px
+
+        self.sapien = sapien
+        self.cfg = cfg
+        self.seed = int(seed)
+        rng = np.random.default_rng([self.seed, 0xB3D])
+        self.rng_episodes = np.random.default_rng([self.seed, 0xE915])
+        self.terrain = TerrainParams(
+            seed=self.seed,
+            roughness=float(rng.uniform(*cfg.roughness_range)),
+            amplitude=float(rng.uniform(*cfg.amplitude_range)),
+        )
+        px.set_scene_config(
+            gravity=np.array([0.0, 0.0, -9.81], dtype=np.float32), bounce_threshold=2.0, enable_pcm=True,
+            enable_tgs=True, enable_ccd=False, enable_enhanced_determinism=False,
+            enable_friction_every_iteration=True, cpu_workers=0,
+        )
+        px.set_shape_config(contact_offset=cfg.contact_offset, rest_offset=0.0)
+        px.set_body_config(
+            solver_position_iterations=cfg.position_iterations,
+            solver_velocity_iterations=cfg.velocity_iterations,
+            sleep_threshold=cfg.sleep_threshold,
+        )
+        scene = sapien.Scene([px.PhysxCpuSystem()])
+        scene.set_timestep(cfg.dt)
+        scene.add_ground(0.0, render=False)
+        self.scene = scene
+        m = cfg.material
+        mat = px.PhysxMaterial(m.static_friction, m.dynamic_friction, m.restitution)
+        self.physx_material = mat
+
+        # walls: static boxes just outside the bed square
+        half, wt, wh = cfg.bed_side / 2, 0.02, cfg.bed_wall_height
+        self.walls = []
+        for c, h in (
+            ((half + wt / 2, 0, wh / 2), (wt / 2, half + wt, wh / 2)),
+            ((-half - wt / 2, 0, wh / 2), (wt / 2, half + wt, wh / 2)),
+            ((0, half + wt / 2, wh / 2), (half + wt, wt / 2, wh / 2)),
+            ((0, -half - wt / 2, wh / 2), (half + wt, wt / 2, wh / 2)),
+        ):
+            b = scene.create_actor_builder()
+            b.add_box_collision(half_size=list(h), material=mat)
+            b.set_physx_body_type("static")
+            b.set_initial_pose(sapien.Pose(list(c)))
+            b.build(name="wall")
+            self.walls.append({"centre": list(c), "half_size": list(h)})
+
+        # cubes: loose jittered columns whose heights follow the surface
+        s = m.cube_size
+        ncell = max(4, int(round(cfg.bed_side / (2.0 * s))))
+        cell = cfg.bed_side / ncell
+        surf = sample_surface(self.terrain, cfg.bed_side, ncell)  # [iy, ix], zero mean
+        area = cfg.bed_side ** 2
+        mean_depth = cfg.n_cubes * s ** 3 / (cfg.packing * area)
+        self.mean_depth = float(mean_depth)
+        depth = np.clip(mean_depth + surf, 0.25 * mean_depth, None)
+        share = depth.ravel() / depth.sum() * cfg.n_cubes
+        counts = np.floor(share).astype(int)
+        rest = cfg.n_cubes - counts.sum()
+        counts[np.argsort(-(share - counts), kind="stable")[:rest]] += 1
+        pos = []
+        spacing_z = 1.5 * s
+        for flat, cnt in enumerate(counts):
+            iy, ix = divmod(flat, ncell)
+            x0 = -half + (ix + 0.5) * cell
+            y0 = -half + (iy + 0.5) * cell
+            for k in range(cnt):
+                pos.append((x0, y0, 0.8 * s + k * spacing_z))
+        pos = np.array(pos)
+        jit = 0.5 * (cell - 1.75 * s)
+        pos[:, :2] += rng.uniform(-jit, jit, size=(len(pos), 2)) if jit > 0 else 0.0
+        pos[:, 2] += rng.uniform(0.0, 0.2 * s, size=len(pos))
+        quats = rng.normal(size=(len(pos), 4))
+        quats /= np.linalg.norm(quats, axis=1, keepdims=True)
+        self.cubes = []
+        for p, q in zip(pos, quats):
+            b = scene.create_actor_builder()
+            b.add_box_collision(half_size=[s / 2] * 3, material=mat, density=m.density)
+            b.set_physx_body_type("dynamic")
+            b.set_initial_pose(sapien.Pose(p.tolist(), q.tolist()))
+            a = b.build(name="cube")
+            self.cubes.append(a.find_component_by_type(px.PhysxRigidDynamicComponent))
+
+        # the scoop, kinematic, parked high above the bed
+        b = scene.create_actor_builder()
+        for c, h in scoop_boxes(cfg.scoop, cfg.plate_thickness):
+            b.add_box_collision(pose=sapien.Pose(c.tolist()), half_size=h.tolist(), material=mat)
+        b.set_physx_body_type("kinematic")
+        self.park = np.array([0.0, 0.0, cfg.bed_wall_height + 0.3, 0.0, 0.0, 0.0])
+        b.set_initial_pose(self._pose(self.park))
+        self.tool = b.build(name="scoop").find_component_by_type(px.PhysxRigidDynamicComponent)
+        self.tool_pose = self.park.copy()
+        self.hull = scoop_hull_points(cfg.scoop, cfg.plate_thickness)
+        self.sim_seconds = 0.0
+
+    # -- low level
+    def _pose(self, p: np.ndarray):
+        return self.sapien.Pose(np.asarray(p[:3], dtype=np.float64).tolist(), euler_to_quat(*p[3:6]).tolist())
+
+    def positions(self) -> np.ndarray:
+        return np.array([c.entity_pose.p for c in self.cubes], dtype=np.float32)
+
+    def step_to(self, target: np.ndarray) -> None:
+        """One 0.1 s frame: tool moves linearly from its current pose to ``target``."""
+        start = self.tool_pose
+        n = self.cfg.substeps
+        for j in range(1, n + 1):
+            self.tool.set_kinematic_target(self._pose(start + (target - start) * (j / n)))
+            self.scene.step()
+        self.tool_pose = np.array(target, dtype=np.float64)
+        self.sim_seconds += STEP_SECONDS
+
+    def hold(self, frames: int) -> None:
+        for _ in range(frames):
+            self.step_to(self.tool_pose)
+
+    # -- pour and settle
+    def settle(self) -> dict:
+        """Step until every cube sleeps (or ``settle_max_seconds``), then measure creep at rest."""
+        frames = 0
+        max_frames = int(round(self.cfg.settle_max_seconds / STEP_SECONDS))
+        while frames < max_frames:
+            self.hold(1)
+            frames += 1
+            if frames >= 5 and all(c.is_sleeping for c in self.cubes):
+                break
+        settled_asleep = all(c.is_sleeping for c in self.cubes)
+        # sleeping bodies cannot creep: wake them all and watch; a pile that fell asleep before it
+        # had fully relaxed moves a little, so let it settle again (up to ``settle_rounds`` times)
+        check = max(1, int(round(self.cfg.rest_check_seconds / STEP_SECONDS)))
+        for rnd in range(self.cfg.settle_rounds):
+            for c in self.cubes:
+                c.wake_up()
+            p0 = self.positions().astype(np.float64)
+            self.hold(check)
+            p1 = self.positions().astype(np.float64)
+            disp = np.linalg.norm(p1 - p0, axis=1)
+            if np.percentile(disp, 99) <= self.cfg.creep_disp or rnd == self.cfg.settle_rounds - 1:
+                break
+            for _ in range(max_frames):
+                self.hold(1)
+                frames += 1
+                if all(c.is_sleeping for c in self.cubes):
+                    break
+        return {
+            "settle_seconds": round(frames * STEP_SECONDS, 3),
+            "asleep": bool(settled_asleep),
+            "settle_rounds": rnd + 1,
+            "creep_p99_m": float(np.percentile(disp, 99)),
+            "creep_max_m": float(disp.max()),
+            "creep": bool(np.percentile(disp, 99) > self.cfg.creep_disp),
+            "bed_top_m": float(p1[:, 2].max() + self.cfg.material.cube_size / 2),
+            "bed_mean_height_m": float(np.mean(p1[:, 2])),
+        }
+
+    # -- terrain queries
+    def surface_z(self, pos: np.ndarray, x: float, y: float, radius: float = 0.02) -> float:
+        d2 = (pos[:, 0] - x) ** 2 + (pos[:, 1] - y) ** 2
+        near = d2 < radius ** 2
+        if not near.any():
+            return 0.0
+        return float(pos[near, 2].max() + self.cfg.material.cube_size / 2)
+
+    def tool_extremes(self, poses: np.ndarray) -> np.ndarray:
+        return tool_particles(self.hull, poses).reshape(-1, 3)
+
+    def trajectory_ok(self, poses: np.ndarray) -> bool:
+        pts = self.tool_extremes(poses)
+        lim = self.cfg.bed_side / 2 - self.cfg.wall_margin
+        return bool(
+            len(poses) - 1 <= self.cfg.max_steps
+            and np.all(np.abs(pts[:, :2]) <= lim)
+            and np.all(pts[:, 2] >= self.cfg.floor_clearance)
+        )
+
+    # -- unrecorded motion between episodes
+    def transit(self, target: np.ndarray, pos: np.ndarray, speed: float = 0.25, rot_speed: float = 1.0) -> None:
+        """Rise, travel above the pile, descend onto ``target`` (not recorded)."""
+        top = float(pos[:, 2].max()) + self.cfg.material.cube_size
+
+        def clear_z(pose: np.ndarray) -> float:
+            low = self.tool_extremes(pose[None])[:, 2].min() - pose[2]
+            return top + 0.03 - low
+
+        cur = self.tool_pose.copy()
+        up = cur.copy()
+        up[2] = max(cur[2], clear_z(cur))
+        across = np.array(target, dtype=np.float64)
+        across[2] = max(up[2], clear_z(across))
+        up[2] = across[2] = max(up[2], across[2])
+        for a, b in ((cur, up), (up, across), (across, np.asarray(target, dtype=np.float64))):
+            dist = float(np.linalg.norm(b[:3] - a[:3]))
+            ang = float(np.max(np.abs(b[3:] - a[3:])))
+            n = max(1, int(math.ceil(max(dist / (speed * STEP_SECONDS), ang / (rot_speed * STEP_SECONDS)))))
+            for j in range(1, n + 1):
+                self.step_to(a + (b - a) * (j / n))
+
+    def record(self, poses: np.ndarray, tracked: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Follow ``poses`` (first = current pose); return tracked positions (T+1, N, 3) and all-cube final positions."""
+        frames = [self.positions()]
+        for p in poses[1:]:
+            self.step_to(p)
+            frames.append(self.positions())
+        allpos = np.stack(frames)
+        return allpos[:, tracked], allpos
+
+
+# ----------------------------------------------------------------------------- sampling
+
+
+def _uniform(rng: np.random.Generator, lo: float, hi: float) -> float:
+    return float(rng.uniform(lo, hi))
+
+
+def propose(mode: str, rng: np.random.Generator, bed: Bed, pos: np.ndarray, carry_pitch: float = 0.0,
+            avoid_xy: np.ndarray | None = None, tries: int = 200) -> tuple[TrajectoryParams, np.ndarray, float] | None:
+    """Sample parameters for ``mode`` (scoop / push / dump) whose whole motion stays in the bed.
+
+    Returns (params, poses, surface_z) or None when no valid sample was found.
+    """
+    cfg = bed.cfg
+    lim = cfg.bed_side / 2 - cfg.wall_margin
+    for _ in range(tries):
+        x, y = 0.0, 0.0  # placed below, once the footprint of the motion is known
+        yaw = _uniform(rng, -math.pi, math.pi)
+        if mode == "dump":
+            pre = float(np.clip(carry_pitch, -1.6, 0.0))
+            post_hi = min(1.6, pre + (cfg.max_steps - 6) * 0.04)
+            values = dict(x=x, y=y, height=_uniform(rng, 0.05, 0.12), yaw=yaw, pre_pitch=pre,
+                          post_pitch=_uniform(rng, min(0.6, post_hi), post_hi))
+            params = TrajectoryParams.from_dict("dump", values)
+        else:
+            if mode == "scoop":
+                attack = _uniform(rng, 0.1, 0.5)
+                values = dict(x=x, y=y, yaw=yaw, depth=_uniform(rng, 0.02, 0.045), attack=attack,
+                              drag_length=_uniform(rng, 0.04, 0.11), drag_dz=_uniform(rng, -0.01, 0.01),
+                              curl=_uniform(rng, attack + 0.25, attack + 0.6), lift=_uniform(rng, 0.02, 0.04))
+            else:  # push
+                values = dict(x=x, y=y, yaw=yaw, depth=_uniform(rng, 0.008, 0.03), attack=_uniform(rng, 0.0, 0.3),
+                              drag_length=_uniform(rng, 0.06, 0.20), drag_dz=_uniform(rng, -0.01, 0.01),
+                              curl=0.0, lift=_uniform(rng, 0.0, 0.03))
+            params = TrajectoryParams.from_dict("pds", values)
+        # footprint of the whole motion relative to the entry point, then an entry point that keeps it in the bed
+        foot = bed.tool_extremes(trajectory_poses(params, 0.0))[:, :2]
+        lo, hi = -lim - foot.min(axis=0), lim - foot.max(axis=0)
+        if np.any(lo > hi):
+            continue
+        x, y = (float(v) for v in rng.uniform(lo, hi))
+        if mode == "dump" and avoid_xy is not None and math.hypot(x - avoid_xy[0], y - avoid_xy[1]) < 0.10:
+            continue
+        values["x"], values["y"] = x, y
+        params = TrajectoryParams.from_dict(params.family, values)
+        sz = bed.surface_z(pos, x, y)
+        poses = trajectory_poses(params, sz)
+        if bed.trajectory_ok(poses):
+            return params, poses, sz
+    return None
+
+
+# ----------------------------------------------------------------------------- one bed
+
+
+def _episode_quality(frames_all: np.ndarray, cfg: SimConfig, swept: np.ndarray | None = None) -> dict:
+    vel = np.diff(frames_all.astype(np.float64), axis=0) / STEP_SECONDS
+    speed = np.linalg.norm(vel, axis=2)
+    up = vel[..., 2]
+    last = frames_all[-1]
+    half = cfg.bed_side / 2 + cfg.material.cube_size
+    lost = (np.abs(last[:, 0]) > half) | (np.abs(last[:, 1]) > half) | (last[:, 2] < -cfg.material.cube_size)
+    lost |= ~np.isfinite(last).all(axis=1)
+    n_flung = int(np.sum(((speed > cfg.flung_speed) | (up > cfg.flung_up_speed)).any(axis=0)))
+    disp = np.linalg.norm(frames_all[-1].astype(np.float64) - frames_all[0], axis=1)
+    far_moved, n_far = 0, 0
+    if swept is not None:
+        from scipy.spatial import cKDTree
+
+        dist, _ = cKDTree(swept[:, :2]).query(frames_all[0][:, :2].astype(np.float64))
+        far = dist > FAR_FROM_TOOL
+        n_far = int(far.sum())
+        far_moved = int(np.sum(disp[far] > 0.005))
+    return {
+        "n_far_from_tool": n_far,
+        "n_far_moved_5mm": far_moved,
+        "max_speed": float(speed.max()) if speed.size else 0.0,
+        "max_up_speed": float(up.max()) if up.size else 0.0,
+        "n_flung": n_flung,
+        "n_lost": int(lost.sum()),
+        "n_moved_1cm": int(np.sum(disp > 0.01)),
+    }
+
+
+def run_bed(seed: int, cfg: SimConfig) -> tuple[dict, list[dict]]:
+    """Simulate one bed. Returns (bed_info, episodes); each episode dict holds arrays and stats."""
+    cfg.validate()
+    t_start = time.perf_counter()
+    bed = Bed(seed, cfg)
+    rest = bed.settle()
+    t_settled = time.perf_counter()
+    import sapien
+
+    bed_info = {
+        "seed": int(seed),
+        "terrain": bed.terrain.to_dict(),
+        "mean_depth_target_m": bed.mean_depth,
+        "walls": bed.walls,
+        "rest": rest,
+        "n_cubes": cfg.n_cubes,
+        "simulator": {"sapien": sapien.__version__, "generator": GENERATOR_VERSION, "physx_system": "cpu"},
+        "settle_wall_s": round(t_settled - t_start, 3),
+    }
+    rng = bed.rng_episodes
+    episodes: list[dict] = []
+    held = 0
+    carry_pitch = 0.0
+    last_xy = None
+    for k in range(cfg.episodes_per_bed):
+        t0 = time.perf_counter()
+        pos = bed.positions()
+        if held >= cfg.min_held:
+            mode = "dump"
+        else:
+            mode = "scoop" if rng.uniform() < cfg.p_scoop else "push"
+        prop = propose(mode, rng, bed, pos, carry_pitch=carry_pitch, avoid_xy=last_xy)
+        if prop is None and mode != "push":  # e.g. a shallow spot: fall back to a push
+            mode = "push"
+            prop = propose(mode, rng, bed, pos)
+        if prop is None:
+            raise RuntimeError(f"bed {seed}: no valid {mode} trajectory found (bed too small for the scoop?)")
+        params, poses, sz = prop
+        bed.transit(poses[0], pos)
+        bed.hold(3)  # let carried or disturbed material come to rest before recording
+        start_all = bed.positions()
+        tracked = farthest_point_indices(start_all.astype(np.float64), min(cfg.n_tracked, cfg.n_cubes))
+        traj_pos, frames_all = bed.record(poses, tracked)
+        swept = np.concatenate([bed.tool_extremes(poses), tool_particles(cfg.scoop.surface_points(), poses).reshape(-1, 3)])
+        q = _episode_quality(frames_all, cfg, swept)
+        held = int(inside_scoop(frames_all[-1].astype(np.float64), poses[-1], cfg.scoop).sum())
+        carry_pitch = float(poses[-1][4])
+        last_xy = poses[-1][:2].copy()
+        hm = None
+        if cfg.heightmap_resolution > 0:
+            res = cfg.heightmap_resolution
+            nx = int(round(cfg.bed_side / res))
+            o = (-cfg.bed_side / 2, -cfg.bed_side / 2)
+            hm = np.stack([particles_to_heightmap(f, res, o, (nx, nx)).data for f in frames_all])
+        reasons = []
+        if q["n_flung"]:
+            reasons.append("flung")
+        if q["n_lost"]:
+            reasons.append("lost")
+        if rest["creep"] or q["n_far_moved_5mm"] > max(2, 0.01 * q["n_far_from_tool"]):
+            reasons.append("creep")
+        episodes.append({
+            "index": k,
+            "mode": mode,
+            "family": params.family,
+            "params": params.as_dict(),
+            "params_values": np.array(params.values, dtype=np.float64),
+            "surface_z": sz,
+            "positions": traj_pos.astype(np.float32),
+            "tool_poses": poses.astype(np.float64),
+            "tracked_idx": tracked.astype(np.int32),
+            "heightmaps": hm,
+            "stats": {**q, "held_after": held, "n_frames": int(len(poses)), "wall_s": round(time.perf_counter() - t0, 3),
+                      "ok": not reasons, "reasons": reasons},
+        })
+    bed_info["wall_s"] = round(time.perf_counter() - t_start, 3)
+    bed_info["sim_seconds"] = round(bed.sim_seconds, 3)
+    return bed_info, episodes
