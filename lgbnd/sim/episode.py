@@ -87,9 +87,9 @@ class SimConfig:
     plate_thickness: float = 0.004  # m, tool boxes lie this far below/outside the surface points
     settle_max_seconds: float = 4.0
     rest_check_seconds: float = 0.3
-    settle_rounds: int = 3  # wake-and-watch rounds of the creep check
+    settle_rounds: int = 1  # wake-and-watch rounds of the creep check
     # episodes
-    episodes_per_bed: int = 4
+    episodes_per_bed: int = 6
     max_steps: int = 32  # trajectory steps (0.1 s each) per episode at most
     wall_margin: float = 0.03  # m, every tool point stays this far inside the walls
     floor_clearance: float = 0.012  # m, every tool point stays this far above the floor
@@ -100,7 +100,7 @@ class SimConfig:
     # quality filters
     flung_speed: float = 3.0  # m/s, any cube faster than this between frames
     flung_up_speed: float = 0.8  # m/s upward between frames (falling from a dump is fast but downward)
-    creep_disp: float = 0.001  # m, 99th percentile cube displacement over the rest check
+    creep_disp: float = 0.005  # m, 99th percentile cube displacement over the rest check (bed woken)
 
     def validate(self) -> None:
         self.material.validate()
@@ -453,7 +453,7 @@ def propose(mode: str, rng: np.random.Generator, bed: Bed, pos: np.ndarray, carr
                               curl=_uniform(rng, attack + 0.25, attack + 0.6), lift=_uniform(rng, 0.02, 0.04))
             else:  # push
                 values = dict(x=x, y=y, yaw=yaw, depth=_uniform(rng, 0.008, 0.03), attack=_uniform(rng, 0.0, 0.3),
-                              drag_length=_uniform(rng, 0.06, 0.20), drag_dz=_uniform(rng, -0.01, 0.01),
+                              drag_length=_uniform(rng, 0.04, 0.20), drag_dz=_uniform(rng, -0.01, 0.01),
                               curl=0.0, lift=_uniform(rng, 0.0, 0.03))
             params = TrajectoryParams.from_dict("pds", values)
         # footprint of the whole motion relative to the entry point, then an entry point that keeps it in the bed

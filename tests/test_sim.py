@@ -1,0 +1,146 @@
+"""The SAPIEN data generator: terrain, a tiny episode, determinism, the dataset format, the CLI."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from lgbnd.sim.terrain_gen import TerrainGenError, TerrainParams, diamond_square, sample_surface
+
+pytest.importorskip("sapien")
+
+from lgbnd.sim import cli_simulate  # noqa: E402
+from lgbnd.sim.dataset import WindowReader, build_manifest, write_shard  # noqa: E402
+from lgbnd.sim.episode import SimConfig, SimConfigError, euler_to_quat, run_bed, scoop_boxes  # noqa: E402
+from lgbnd.tool import ScoopGeometry, rotation_matrices  # noqa: E402
+
+TINY = dict(n_cubes=500, bed_side=0.26, episodes_per_bed=2, max_steps=10, n_tracked=400, p_scoop=0.0)
+
+
+def test_diamond_square_deterministic_and_scaled():
+    a = diamond_square(5, 0.5, 0.02, seed=3)
+    assert a.shape == (33, 33)
+    assert np.array_equal(a, diamond_square(5, 0.5, 0.02, seed=3))
+    assert not np.array_equal(a, diamond_square(5, 0.5, 0.02, seed=4))
+    assert abs(a.mean()) < 1e-12 and np.isclose(a.max() - a.min(), 0.04)
+    # rougher surfaces have more high-frequency content (mean neighbour difference relative to range)
+    smooth = np.mean([np.abs(np.diff(diamond_square(6, 0.3, 1.0, s), axis=0)).mean() for s in range(5)])
+    rough = np.mean([np.abs(np.diff(diamond_square(6, 0.9, 1.0, s), axis=0)).mean() for s in range(5)])
+    assert rough > 2 * smooth
+    assert np.all(diamond_square(4, 0.5, 0.0, 1) == 0)
+    s = sample_surface(TerrainParams(seed=3, amplitude=0.02), 0.4, 16)
+    assert s.shape == (16, 16) and np.abs(s).max() <= 0.02 + 1e-9
+
+
+@pytest.mark.parametrize("kw", [dict(roughness=0.0), dict(roughness=1.5), dict(amplitude=-0.1),
+                                dict(seed=-1), dict(size_exp=0)])
+def test_terrain_validation(kw):
+    args = dict(size_exp=5, roughness=0.5, amplitude=0.02, seed=0) | kw
+    with pytest.raises(TerrainGenError):
+        diamond_square(**args)
+
+
+@pytest.mark.parametrize("kw,word", [(dict(n_cubes=5), "cubes"), (dict(bed_side=0.1), "bed-side"),
+                                     (dict(dt=0.03), "dt"), (dict(amplitude_range=(0.02, 0.01)), "amplitude")])
+def test_config_validation(kw, word):
+    with pytest.raises(SimConfigError, match=word):
+        SimConfig(**kw).validate()
+
+
+def test_scoop_boxes_match_geometry_and_quaternion():
+    g = ScoopGeometry()
+    pts = g.surface_points()
+    boxes = scoop_boxes(g, 0.004)
+    # every surface point lies on the surface of some box (within the plate thickness), none inside the bucket
+    lo = np.array([c - h for c, h in boxes])
+    hi = np.array([c + h for c, h in boxes])
+    on = ((pts[:, None] >= lo[None] - 1e-9) & (pts[:, None] <= hi[None] + 1e-9)).all(-1).any(-1)
+    assert on.all()
+    import sapien
+
+    for ypr in [(0.3, 0.5, 0.1), (-2.0, 1.2, 0.0), (3.0, -0.7, -0.4)]:
+        m = sapien.Pose([0, 0, 0], euler_to_quat(*ypr).tolist()).to_transformation_matrix()[:3, :3]
+        assert np.allclose(m, rotation_matrices(*map(np.array, ypr)), atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def tiny_bed():
+    cfg = SimConfig(**TINY)
+    return cfg, run_bed(11, cfg)
+
+
+def test_tiny_episode_moves_material_and_loses_nothing(tiny_bed):
+    cfg, (info, eps) = tiny_bed
+    assert info["simulator"]["sapien"] == "3.0.3" and info["rest"]["asleep"]
+    assert len(eps) == 2
+    moved_any = False
+    for e in eps:
+        pos, poses = e["positions"], e["tool_poses"]
+        assert pos.dtype == np.float32 and pos.shape == (len(poses), 400, 3)
+        assert poses.shape[1] == 6 and len(poses) <= cfg.max_steps + 1
+        assert e["stats"]["n_lost"] == 0 and e["stats"]["n_flung"] == 0
+        disp = np.linalg.norm(pos[-1] - pos[0], axis=1)
+        # distance of each tracked cube (start) from the tool tip path in x-y
+        d = np.linalg.norm(pos[0][:, None, :2] - poses[None, :, :2], axis=-1).min(1)
+        far = d > 0.15
+        assert far.sum() > 20 and np.mean(disp[far] < 0.003) > 0.95  # far from the tool: (almost) nothing moves
+        if e["family"] == "pds":
+            assert (disp > 0.01).sum() >= 5  # the scoop moves material
+            moved_any = True
+        # everything inside the walls, above the floor
+        assert np.all(np.abs(pos[..., :2]) <= cfg.bed_side / 2 + 1e-3) and np.all(pos[..., 2] > 0)
+    assert moved_any
+
+
+def test_same_seed_is_bit_identical(tiny_bed):
+    cfg, (info, eps) = tiny_bed
+    info2, eps2 = run_bed(11, cfg)
+    for a, b in zip(eps, eps2):
+        assert np.array_equal(a["positions"], b["positions"])
+        assert np.array_equal(a["tool_poses"], b["tool_poses"])
+        assert a["params"] == b["params"]
+    assert info["terrain"] == info2["terrain"]
+
+
+def test_manifest_and_reader_agree(tiny_bed, tmp_path):
+    cfg, (info, eps) = tiny_bed
+    write_shard(tmp_path, "train", info, eps)
+    m = build_manifest(tmp_path)
+    assert m["totals"]["episodes"] == 2 and m["totals"]["beds"] == 1
+    assert [e["n_frames"] for e in m["shards"][0]["episodes"]] == [len(e["tool_poses"]) for e in eps]
+    r = WindowReader(tmp_path, history=2, future=3, include_flagged=True)
+    wins = list(r)
+    assert len(wins) == len(r) == sum(len(e["tool_poses"]) - 4 for e in eps)
+    w = wins[1]
+    e0 = eps[0]
+    assert w["positions"].shape == (5, 400, 3) and w["tool_poses"].shape == (5, 6)
+    assert np.array_equal(w["positions"], e0["positions"][1:6])
+    assert np.array_equal(w["tool_poses"], e0["tool_poses"][1:6])
+    assert w["episode"] == "train-0000011-0"
+
+
+def test_cli_runs_resumes_and_rejects_bad_options(tmp_path, capsys):
+    out = tmp_path / "ds"
+    common = ["--out", str(out), "--cubes", "350", "--bed-side", "0.26", "--episodes-per-bed", "1",
+              "--max-steps", "10", "--tracked", "200", "--no-progress", "--no-heightmaps"]
+    assert cli_simulate.main(["--episodes", "1"] + common) == 0
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["totals"]["episodes"] == 1 and m["seed_offset"] == 0
+    capsys.readouterr()
+    assert cli_simulate.main(["--episodes", "1"] + common) == 0  # resume: nothing left to do
+    assert "1 already done, 0 to run" in capsys.readouterr().err
+    assert cli_simulate.main(["--episodes", "0"] + common) == 2
+    assert cli_simulate.main(["--episodes", "1"] + common + ["--cubes", "351"]) == 2
+    assert "different settings" in capsys.readouterr().err
+    assert cli_simulate.main(["--episodes", "1", "--split", "heldout", "--seed-offset", "5"] + common) == 2
+    assert cli_simulate.main(["--episodes", "1", "--shard-index", "3", "--num-shards", "2"] + common) == 2
+    err = capsys.readouterr().err
+    assert "held-out" in err and "--shard-index" in err and "Traceback" not in err
+    # the module entry point parses its own options and fails cleanly
+    p = subprocess.run([sys.executable, "-m", "lgbnd.sim.cli_simulate", "--bed-side", "0.1", "--out", str(tmp_path / "x")],
+                       capture_output=True, text=True)
+    assert p.returncode == 2 and "bed-side" in p.stderr and "Traceback" not in p.stderr
