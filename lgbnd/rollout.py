@@ -15,6 +15,7 @@ import torch
 
 from lgbnd.dynamics import LGBND, PackedState
 from lgbnd.terrain import TerrainStore
+from lgbnd.tool import ScoopGeometry, carry, in_scoop
 from lgbnd_types import Heightmap, particles_to_heightmap
 
 
@@ -116,3 +117,17 @@ def step_store(model: LGBND, store: TerrainStore, window: np.ndarray) -> int:
 def execute(model: LGBND, store: TerrainStore, path: np.ndarray) -> list[int]:
     """Run a whole tool path on the store in place; returns the RoI size of every step."""
     return [step_store(model, store, pose_window(path, t, model.history)) for t in range(len(path) - 1)]
+
+
+def held_ids(store: TerrainStore, pose: np.ndarray, scoop: ScoopGeometry) -> np.ndarray:
+    """Ids of the particles the scoop holds at ``pose``."""
+    reach = scoop.box_half_extent()
+    ids = store.crop(np.asarray(pose[:2]) - reach, np.asarray(pose[:2]) + reach)
+    return ids[in_scoop(store.positions[ids], pose, scoop)]
+
+
+def transport(store: TerrainStore, from_pose: np.ndarray, to_pose: np.ndarray, scoop: ScoopGeometry) -> np.ndarray:
+    """Carry what the scoop holds from the end of one motion to the start of the next."""
+    ids = held_ids(store, from_pose, scoop)
+    store.apply(ids, carry(store.positions[ids], from_pose, to_pose))
+    return ids

@@ -82,3 +82,25 @@ def controls(local_points: np.ndarray, poses: np.ndarray) -> np.ndarray:
     """Per-step control: displacement of every tool particle, (T-1, M, 3) for T poses."""
     pts = tool_particles(local_points, poses)
     return pts[1:] - pts[:-1]
+
+
+def in_scoop(points: np.ndarray, pose: np.ndarray, geometry: ScoopGeometry, margin: float = 0.005) -> np.ndarray:
+    """Mask of world points inside the bucket (between its plates, below the wall tops)."""
+    pose = np.asarray(pose, dtype=np.float64)
+    rot = rotation_matrices(pose[3], pose[4], pose[5])
+    local = (np.asarray(points, np.float64) - pose[:3]) @ rot  # row-vector form of R^T (p - t)
+    return (
+        (local[:, 0] >= -geometry.length - margin)
+        & (local[:, 0] <= margin)
+        & (np.abs(local[:, 1]) <= geometry.width / 2 + margin)
+        & (local[:, 2] >= -margin)
+        & (local[:, 2] <= geometry.wall_height + margin)
+    )
+
+
+def carry(points: np.ndarray, from_pose: np.ndarray, to_pose: np.ndarray) -> np.ndarray:
+    """Move points rigidly with the tool from one pose to another (transit between motions)."""
+    a, b = np.asarray(from_pose, np.float64), np.asarray(to_pose, np.float64)
+    ra, rb = rotation_matrices(a[3], a[4], a[5]), rotation_matrices(b[3], b[4], b[5])
+    local = (np.asarray(points, np.float64) - a[:3]) @ ra
+    return local @ rb.T + b[:3]

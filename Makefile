@@ -1,0 +1,31 @@
+# Single entry point. `make demo` = the main job, `make test` = the test suite.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: setup demo test bench clean
+
+$(STAMP): pyproject.toml client/pyproject.toml
+	@ldconfig -p | grep -q libusb-1.0 || (apt-get install -y libusb-1.0-0 >/dev/null 2>&1 || \
+		(apt-get update >/dev/null && apt-get install -y libusb-1.0-0 >/dev/null)) || \
+		echo "warning: could not install libusb-1.0-0 (open3d's .ply/.pcd reading needs it)"
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q torch==2.13.0
+	$(PY) -m pip install -q -e ./client -e '.[sim,pointcloud,test]'
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+demo: $(STAMP)
+	$(VENV)/bin/lgbnd predict --out demo_heightmap.npz
+
+test: $(STAMP)
+	$(PY) -m pytest
+
+bench: $(STAMP)
+	$(PY) bench/bench_step.py --threads 1
+
+clean:
+	rm -rf $(VENV) demo_heightmap.npz
