@@ -358,6 +358,12 @@ class Bed:
                 frames += 1
                 if all(c.is_sleeping for c in self.cubes):
                     break
+        # the check woke the pile: let it fall asleep again so the first episode starts at rest
+        for _ in range(max_frames):
+            if all(c.is_sleeping for c in self.cubes):
+                break
+            self.hold(1)
+            frames += 1
         return {
             "settle_seconds": round(frames * STEP_SECONDS, 3),
             "asleep": bool(settled_asleep),
