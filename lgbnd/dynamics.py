@@ -104,10 +104,20 @@ class LGBND(nn.Module):
         return other
 
     # -- the step ------------------------------------------------------------------
-    def prepare(self, state: PackedState, tool_poses: torch.Tensor) -> GraphInputs:
+    def view(self, state: PackedState, tool_poses: torch.Tensor) -> StepView:
+        """The step as the RoI proposer sees it: particles in the tool frame at t, control."""
+        h = self.history
+        origin, yaw = tool_poses[:, h, :3], tool_poses[:, h, 3]
+        local = to_local(state.pos, origin[state.sample], yaw[state.sample])
+        return StepView(local, state.sample, state.num_samples, control_vector(tool_poses[:, h], tool_poses[:, h + 1]))
+
+    def prepare(
+        self, state: PackedState, tool_poses: torch.Tensor, active_mask: torch.Tensor | None = None
+    ) -> GraphInputs:
         """Propose the RoI and build the normalised graph of one step.
 
         ``tool_poses`` is (B, H+2, 6) float64: poses at t-H .. t and the pose at t+1.
+        ``active_mask`` (N,) replaces the proposer (training uses the observed moving set).
         """
         cfg = self.gnn_config
         h = cfg.history
@@ -117,9 +127,9 @@ class LGBND(nn.Module):
         origin, yaw = tool_poses[:, h, :3], tool_poses[:, h, 3]
         tool_world = tool_particles(self.tool_local, tool_poses)  # (B, H+2, M, 3)
         tool_loc = to_local(tool_world, origin[:, None, None], yaw[:, None, None])
-        local = to_local(state.pos, origin[state.sample], yaw[state.sample])
-        view = StepView(local, state.sample, b, control_vector(tool_poses[:, h], tool_poses[:, h + 1]))
-        active = self.proposer(view).nonzero().squeeze(1)
+        view = self.view(state, tool_poses)
+        local = view.local_pos
+        active = (self.proposer(view) if active_mask is None else active_mask).nonzero().squeeze(1)
 
         t_sample = state.sample[active]
         t_yaw = yaw[t_sample]

@@ -1,0 +1,306 @@
+"""Training the dynamics GNN and the RoI proposer on simulated episodes.
+
+Choices (the paper leaves them open):
+
+* Dynamics RoI during training = the observed moving set (displacement over the step
+  above ``moving_threshold``) dilated by ``margin``. The margin puts static particles
+  on the RoI boundary into every graph, so the network learns that boundary particles
+  with outward normals stay put; it also decouples GNN training from proposer errors.
+* Drift: Gaussian noise (``noise`` m) on the history displacements of the input, as in
+  learned particle simulators; cheaper than a multi-step rollout loss, and it makes the
+  model robust to its own imperfect velocities during rollouts.
+* Normalisation statistics are measured on the first ``stats_batches`` batches and stored
+  in the checkpoint.
+* Resume: weights and the step counter come from the latest checkpoint in ``out``; the
+  optimiser restarts (Adam moments are not stored, to keep checkpoints pickle-free).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import random
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+import torch
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from tqdm import tqdm
+
+from lgbnd.checkpoint import load_checkpoint, read_config, save_checkpoint
+from lgbnd.dynamics import LGBND, PackedState
+from lgbnd.features import Normalizer
+from lgbnd.frames import vectors_to_local
+from lgbnd.gnn import GNNConfig
+from lgbnd.graph import knn_graph
+from lgbnd.roi import LearnedRoI, RoIConfig
+from lgbnd.sim.dataset import WindowReader
+
+
+@dataclass
+class TrainConfig:
+    data: str
+    out: str
+    steps: int = 2000
+    batch: int = 4
+    lr: float = 1e-3
+    lr_final: float = 1e-4
+    seed: int = 0
+    noise: float = 2e-4  # m, std of the noise on input displacements
+    moving_threshold: float = 1e-3  # m per 0.1 s step
+    margin: float = 0.02  # m, static neighbourhood added around moving particles
+    min_component: int = 3  # RoI labels: moving clusters smaller than this are noise
+    stats_batches: int = 20
+    checkpoint_every: int = 250
+    shuffle_buffer: int = 256
+    device: str = "cpu"
+    gnn: dict = field(default_factory=dict)  # GNNConfig overrides
+    roi: dict = field(default_factory=dict)  # RoIConfig overrides
+
+
+# -- data ---------------------------------------------------------------------------
+def shuffled_windows(reader: WindowReader, buffer: int, seed: int) -> Iterator[dict]:
+    """Endless stream of windows, shuffled through a buffer (episodes are read in order)."""
+    rng = random.Random(seed)
+    pool: list[dict] = []
+    while True:
+        seen = 0
+        for w in reader:
+            seen += 1
+            pool.append(w)
+            if len(pool) >= buffer:
+                yield pool.pop(rng.randrange(len(pool)))
+        if seen == 0:
+            raise ValueError(f"{reader.data_dir}: no training windows (all episodes flagged or too short)")
+        if len(pool) < buffer:  # fewer windows than the buffer: serve the epoch shuffled
+            rng.shuffle(pool)
+            while pool:
+                yield pool.pop()
+
+
+def window_batch(windows: list[dict], history: int, device) -> tuple[PackedState, torch.Tensor, torch.Tensor]:
+    """Windows of H+1 (+future) frames -> state at t, tool poses t-H..t+1, positions at t+1."""
+    pos, hist, nxt, sample, poses = [], [], [], [], []
+    for b, w in enumerate(windows):
+        p = w["positions"].astype(np.float64)
+        pos.append(p[history])
+        hist.append((p[1 : history + 1] - p[:history]).transpose(1, 0, 2))
+        nxt.append(p[history + 1])
+        sample.append(np.full(p.shape[1], b))
+        poses.append(w["tool_poses"][: history + 2])
+    state = PackedState(
+        torch.from_numpy(np.concatenate(pos)).to(device),
+        torch.from_numpy(np.concatenate(hist).astype(np.float32)).to(device),
+        torch.from_numpy(np.concatenate(sample)).to(device),
+        len(windows),
+    )
+    return state, torch.from_numpy(np.stack(poses)).to(device), torch.from_numpy(np.concatenate(nxt)).to(device)
+
+
+def moving_mask(state: PackedState, next_pos: torch.Tensor, threshold: float) -> torch.Tensor:
+    return (next_pos - state.pos).abs().amax(dim=1) > threshold
+
+
+def dilate(state: PackedState, mask: torch.Tensor, margin: float) -> torch.Tensor:
+    """mask plus every particle within ``margin`` of a masked one (same sample)."""
+    senders, receivers = knn_graph(state.pos.float(), state.sample, margin, 32)
+    out = mask.clone()
+    out[receivers[mask[senders]]] = True
+    return out
+
+
+def filter_components(state: PackedState, mask: torch.Tensor, radius: float, min_size: int) -> torch.Tensor:
+    """Drop connected clusters of masked particles smaller than ``min_size`` (noise)."""
+    idx = mask.nonzero().squeeze(1)
+    if idx.numel() == 0:
+        return mask
+    s, r = knn_graph(state.pos[idx].float(), state.sample[idx], radius, 16)
+    n = idx.numel()
+    graph = coo_matrix((np.ones(s.numel()), (s.cpu().numpy(), r.cpu().numpy())), shape=(n, n))
+    _, labels = connected_components(graph, directed=False)
+    sizes = np.bincount(labels)
+    keep = torch.from_numpy(sizes[labels] >= min_size).to(mask.device)
+    out = torch.zeros_like(mask)
+    out[idx[keep]] = True
+    return out
+
+
+# -- dynamics -------------------------------------------------------------------------
+def dynamics_targets(model: LGBND, state, poses, next_pos, cfg: TrainConfig, noise: float = 0.0):
+    active = dilate(state, moving_mask(state, next_pos, cfg.moving_threshold), cfg.margin)
+    if noise > 0:
+        state = PackedState(state.pos, state.hist + noise * torch.randn_like(state.hist), state.sample, state.num_samples)
+    g = model.prepare(state, poses, active_mask=active)
+    target = vectors_to_local((next_pos[g.active] - state.pos[g.active]).float(), g.yaw)
+    return g, target
+
+
+@torch.no_grad()
+def measure_normalizers(model: LGBND, batches: list, cfg: TrainConfig) -> dict[str, Normalizer]:
+    nodes, edges, targets = [], [], []
+    for state, poses, nxt in batches:
+        g, target = dynamics_targets(model, state, poses, nxt, cfg)
+        nodes.append(model.normalizers["node"].denormalize(g.node_x))
+        edges.append(model.normalizers["edge"].denormalize(g.edge_x))
+        targets.append(target)
+    return {
+        "node": Normalizer.from_samples(torch.cat(nodes).cpu()),
+        "edge": Normalizer.from_samples(torch.cat(edges).cpu()),
+        "target": Normalizer.from_samples(torch.cat(targets).cpu()),
+    }
+
+
+def _latest(out: Path) -> tuple[Path | None, int]:
+    ckpts = sorted(out.glob("step_*"), key=lambda p: int(p.name.split("_")[1]))
+    ckpts = [c for c in ckpts if (c / "config.json").is_file() and (c / "model.safetensors").is_file()]
+    return (ckpts[-1], int(ckpts[-1].name.split("_")[1])) if ckpts else (None, 0)
+
+
+def _log_row(path: Path, row: dict) -> None:
+    new = not path.exists()
+    with path.open("a", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(row))
+        if new:
+            w.writeheader()
+        w.writerow(row)
+
+
+def _lr(cfg: TrainConfig, step: int) -> float:
+    return cfg.lr * (cfg.lr_final / cfg.lr) ** (step / max(cfg.steps, 1))
+
+
+def train_dynamics(cfg: TrainConfig, base: str | None = None, progress: bool = True) -> Path:
+    """Train (or resume) the GNN; returns the final checkpoint folder ``out/final``."""
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    reader = WindowReader(cfg.data, history=GNNConfig(**cfg.gnn).history + 1, future=1, shuffle=True, seed=cfg.seed)
+    stream = shuffled_windows(reader, cfg.shuffle_buffer, cfg.seed)
+    resume, start = _latest(out)
+    if resume is not None:
+        model = load_checkpoint(resume, cfg.device).train()
+    elif base is not None:
+        model = load_checkpoint(base, cfg.device).train()
+    else:
+        model = LGBND(GNNConfig(**cfg.gnn), RoIConfig(**cfg.roi)).to(cfg.device).train()
+    h = model.history
+    if resume is None:
+        batches = [window_batch([next(stream) for _ in range(cfg.batch)], h, cfg.device) for _ in range(cfg.stats_batches)]
+        model.normalizers = measure_normalizers(model, batches, cfg)
+    opt = torch.optim.Adam(model.gnn.parameters(), lr=_lr(cfg, start))
+    log = out / "train_log.csv"
+    t0 = time.time()
+    bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps, desc="train dynamics", disable=not progress)
+    running = None
+    for step in bar:
+        state, poses, nxt = window_batch([next(stream) for _ in range(cfg.batch)], h, cfg.device)
+        g, target = dynamics_targets(model, state, poses, nxt, cfg, noise=cfg.noise)
+        pred = model.gnn(g.node_x, g.node_class, g.edge_x, g.senders, g.receivers)[: g.active.shape[0]]
+        loss = torch.nn.functional.mse_loss(pred, model.normalizers["target"].normalize(target))
+        for group in opt.param_groups:
+            group["lr"] = _lr(cfg, step)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        running = loss.item() if running is None else 0.98 * running + 0.02 * loss.item()
+        bar.set_postfix(loss=f"{running:.4f}", roi=int(g.active.shape[0] / cfg.batch))
+        done = step + 1
+        if done % 10 == 0 or done == cfg.steps:
+            _log_row(log, {"step": done, "loss": loss.item(), "loss_ema": running, "lr": _lr(cfg, step),
+                           "active_per_sample": g.active.shape[0] / cfg.batch, "elapsed_s": time.time() - t0})  # fmt: skip
+        if done % cfg.checkpoint_every == 0 or done == cfg.steps:
+            save_checkpoint(model, out / f"step_{done}", extra={"train": asdict(cfg), "steps": done})
+    final = save_checkpoint(model.eval(), out / "final", extra={"train": asdict(cfg), "steps": cfg.steps})
+    return final
+
+
+# -- RoI proposer -----------------------------------------------------------------------
+def roi_labels(proposer: LearnedRoI, view, moving: torch.Tensor):
+    """Per-cell target depth map, its cell class, from moving / static particles (Sec. III-C).
+
+    Cells holding moving particles: just below the lowest moving particle. Cells with only
+    static particles: just above the highest static one (so none is selected). Returns
+    (target (B,S,S), nonempty (B,S,S) bool).
+    """
+    cfg = proposer.config
+    s = cfg.out_cells
+    cell = torch.floor((view.local_pos[:, :2] + cfg.crop / 2) / (cfg.crop / s)).long()
+    inside = ((cell >= 0) & (cell < s)).all(dim=1)
+    flat = (view.sample * s + cell[:, 1].clamp(0, s - 1)) * s + cell[:, 0].clamp(0, s - 1)
+    z = view.local_pos[:, 2]
+    size = view.num_samples * s * s
+    low_moving = torch.full((size,), float("inf"), device=z.device)
+    sel = inside & moving
+    low_moving = low_moving.scatter_reduce(0, flat[sel], z[sel], reduce="amin")
+    high_static = torch.full((size,), float("-inf"), device=z.device)
+    sel = inside & ~moving
+    high_static = high_static.scatter_reduce(0, flat[sel], z[sel], reduce="amax")
+    has_moving, has_static = torch.isfinite(low_moving), torch.isfinite(high_static)
+    target = torch.where(has_moving, low_moving - 0.002, high_static + 0.005)
+    target = torch.where(has_moving | has_static, target, torch.zeros_like(target))
+    shape = (view.num_samples, s, s)
+    return target.reshape(shape), (has_moving | has_static).reshape(shape)
+
+
+EMPTY_HINGE = 0.5  # m: empty cells are pushed to g~ >= 0.5 m above the tip
+
+
+def roi_loss(depth: torch.Tensor, target: torch.Tensor, nonempty: torch.Tensor) -> torch.Tensor:
+    l1 = (depth - target).abs()[nonempty]
+    hinge = torch.relu(EMPTY_HINGE - depth)[~nonempty]
+    return torch.cat([l1, hinge]).mean()
+
+
+def train_roi(cfg: TrainConfig, base: str | None, progress: bool = True) -> Path:
+    """Train the learned proposer of ``base`` (a dynamics checkpoint, or a fresh model)."""
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    resume, start = _latest(out)
+    if resume is not None:
+        model = load_checkpoint(resume, cfg.device)
+    elif base is not None:
+        model = load_checkpoint(base, cfg.device)
+    else:
+        model = LGBND(GNNConfig(**cfg.gnn), RoIConfig(**cfg.roi)).to(cfg.device)
+    if not isinstance(model.proposer, LearnedRoI):
+        raise ValueError(f"train roi needs a learned proposer, the checkpoint has {model.roi_config.kind!r}")
+    model.proposer.train()
+    reader = WindowReader(cfg.data, history=model.history + 1, future=1, shuffle=True, seed=cfg.seed)
+    stream = shuffled_windows(reader, cfg.shuffle_buffer, cfg.seed)
+    opt = torch.optim.Adam(model.proposer.parameters(), lr=_lr(cfg, start))
+    log = out / "train_log.csv"
+    t0 = time.time()
+    bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps, desc="train roi", disable=not progress)
+    for step in bar:
+        state, poses, nxt = window_batch([next(stream) for _ in range(cfg.batch)], model.history, cfg.device)
+        moving = filter_components(state, moving_mask(state, nxt, cfg.moving_threshold), cfg.margin, cfg.min_component)
+        view = model.view(state, poses)
+        target, nonempty = roi_labels(model.proposer, view, moving)
+        depth = model.proposer.depth_map(view)
+        loss = roi_loss(depth, target, nonempty)
+        for group in opt.param_groups:
+            group["lr"] = _lr(cfg, step)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        with torch.no_grad():
+            active = model.proposer.lookup(depth, view)
+            recall = float((active & moving).sum() / moving.sum().clamp_min(1))
+            size = float(active.sum()) / cfg.batch
+        bar.set_postfix(loss=f"{loss.item():.4f}", recall=f"{recall:.2f}", roi=int(size))
+        done = step + 1
+        if done % 10 == 0 or done == cfg.steps:
+            _log_row(log, {"step": done, "loss": loss.item(), "recall": recall, "roi_size": size,
+                           "moving_per_sample": float(moving.sum()) / cfg.batch, "elapsed_s": time.time() - t0})  # fmt: skip
+        if done % cfg.checkpoint_every == 0 or done == cfg.steps:
+            save_checkpoint(model, out / f"step_{done}", extra={"train_roi": asdict(cfg), "steps": done})
+    return save_checkpoint(model.eval(), out / "final", extra={"train_roi": asdict(cfg), "steps": cfg.steps})
+
+
+def describe(path: str | Path) -> str:
+    return json.dumps(read_config(path).get("extra", {}), indent=1)
