@@ -161,6 +161,11 @@ def build_parser() -> argparse.ArgumentParser:
         register_simulate = None
     if register_simulate is not None:
         register_simulate(sub)
+    from lgbnd.train_cli import register as register_train
+
+    register_train(sub)
+    from lgbnd.plan_cli import register as register_plan
+    register_plan(sub)
     return parser
 
 

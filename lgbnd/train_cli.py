@@ -1,0 +1,103 @@
+"""``lgbnd train dynamics|roi`` and ``lgbnd eval``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from lgbnd.sim.dataset import default_data_dir
+
+
+def _gnn_overrides(args) -> dict:
+    out = {}
+    for name in ("hidden", "rounds", "history", "k"):
+        v = getattr(args, name, None)
+        if v is not None:
+            out[name] = v
+    if getattr(args, "node_features", None):
+        out["node_features"] = args.node_features
+    return out
+
+
+def cmd_train(args) -> None:
+    import torch
+
+    from lgbnd.training import TrainConfig, train_dynamics, train_roi
+
+    torch.set_num_threads(args.threads)
+    data = args.data or str(default_data_dir() / "train")
+    cfg = TrainConfig(
+        data=data, out=args.out, steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed,
+        device=args.device, checkpoint_every=args.checkpoint_every, gnn=_gnn_overrides(args),
+    )  # fmt: skip
+    final = train_dynamics(cfg, base=args.base) if args.what == "dynamics" else train_roi(cfg, base=args.base)
+    print(f"wrote {final}")
+
+
+def cmd_eval(args) -> None:
+    import torch
+
+    from lgbnd.checkpoint import load_checkpoint
+    from lgbnd.evaluation import evaluate, load_windows, markdown_table, shift_windows
+    from lgbnd.roi import RoIConfig
+
+    torch.set_num_threads(args.threads)
+    data = args.data or str(default_data_dir() / "heldout")
+    results = []
+    checkpoints = args.checkpoint or []
+    if not checkpoints:
+        raise ValueError("lgbnd eval needs at least one --checkpoint")
+    first = load_checkpoint(checkpoints[0], args.device)
+    windows = load_windows(data, first.history, args.horizon, args.max_windows, args.stride)
+    for path in checkpoints:
+        model = load_checkpoint(path, args.device)
+        proposers = [p.strip() for p in args.compare.split(",")] if args.compare else [model.roi_config.kind]
+        for spec in proposers:
+            kind, _, diameter = spec.partition(":")
+            roi = RoIConfig(kind=kind, diameter=float(diameter) / 100 if diameter else 0.12)
+            m = model.with_proposer(roi) if roi != model.roi_config else model
+            label = f"{Path(path).name} {roi.name}"
+            results.append(evaluate(m, windows, label, batch=args.batch, progress=True))
+            if args.z_shift:
+                shifted = shift_windows(windows, -args.z_shift, args.z_shift, seed=0)
+                results.append(evaluate(m, shifted, f"{label} z±{args.z_shift:g} m", batch=args.batch, progress=True))
+    table = markdown_table(results, args.horizon)
+    print(table)
+    if args.json:
+        Path(args.json).write_text(json.dumps([r.to_dict() for r in results], indent=1))
+
+
+def register(sub) -> None:
+    train = sub.add_parser("train", help="train the dynamics GNN or the RoI proposer on simulated data")
+    train.add_argument("what", choices=["dynamics", "roi"])
+    train.add_argument("--data", help="dataset folder (default: $LGBND_DATA_DIR or ~/.cache/lgbnd/data, /train)")
+    train.add_argument("--out", required=True, help="run folder: checkpoints step_N/, final/, train_log.csv")
+    train.add_argument("--base", help="start from this checkpoint (roi: the dynamics checkpoint to extend)")
+    train.add_argument("--steps", type=int, default=2000)
+    train.add_argument("--batch", type=int, default=4, help="windows per step")
+    train.add_argument("--lr", type=float, default=1e-3)
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--device", default="cpu")
+    train.add_argument("--threads", type=int, default=1)
+    train.add_argument("--checkpoint-every", type=int, default=250)
+    train.add_argument("--hidden", type=int)
+    train.add_argument("--rounds", type=int)
+    train.add_argument("--history", type=int)
+    train.add_argument("--k", type=int)
+    train.add_argument("--node-features", choices=["normals", "none", "z"])
+    train.set_defaults(func=cmd_train)
+
+    ev = sub.add_parser("eval", help="held-out rollout errors, heightmap L1 and time per sample")
+    ev.add_argument("--checkpoint", action="append", help="checkpoint folder (repeat to compare)")
+    ev.add_argument("--data", help="held-out dataset folder (default: .../data/heldout)")
+    ev.add_argument("--compare", help="proposers to compare, e.g. learned,full,geo:6,geo:12,geo:18")
+    ev.add_argument("--horizon", type=int, default=10)
+    ev.add_argument("--max-windows", type=int, default=200)
+    ev.add_argument("--stride", type=int, default=5, help="frames between window starts")
+    ev.add_argument("--batch", type=int, default=8)
+    ev.add_argument("--z-shift", type=float, default=0.0, help="also evaluate with the scene shifted in z by U(-s, s)")
+    ev.add_argument("--device", default="cpu")
+    ev.add_argument("--threads", type=int, default=1)
+    ev.add_argument("--json", help="also write the results as JSON")
+    ev.set_defaults(func=cmd_eval)
