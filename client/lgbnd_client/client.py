@@ -1,0 +1,413 @@
+"""Sync and async SDK for the L-GBND planning service (httpx + pydantic + numpy only)."""
+
+from __future__ import annotations
+
+import asyncio
+import random
+import time
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import httpx
+import numpy as np
+
+from lgbnd_client.wire import (
+    ArrayMsg,
+    Box2,
+    CloudMsg,
+    GridSpec,
+    HeightmapMsg,
+    OutputSpec,
+    PlanJob,
+    PlanRequest,
+    PlanResult,
+    Point2,
+    PoseMsg,
+    PredictRequest,
+    PredictResponse,
+    TerrainMsg,
+    TrajectoryMsg,
+)
+from lgbnd_types import Heightmap, ParticleCloud, Pose, TrajectoryParams
+
+
+# -- errors -------------------------------------------------------------------------
+class LGBNDError(Exception):
+    """Any error answer of the service: ``status``, ``error`` code, ``message``, offending ``field``."""
+
+    def __init__(self, status: int, error: str, message: str, field: str | None = None, body: Any = None):
+        super().__init__(f"{status} {error}: {message}")
+        self.status, self.error, self.message, self.field, self.body = status, error, message, field, body
+
+
+class BadRequest(LGBNDError):
+    """4xx: the request is malformed or out of range (``field`` names the culprit)."""
+
+
+class AuthError(LGBNDError):
+    """401: missing or wrong API key."""
+
+
+class NotFound(LGBNDError):
+    """404: unknown model or job."""
+
+
+class PayloadTooLarge(BadRequest):
+    """413: the body exceeds the server's limit."""
+
+
+class ServiceUnavailable(LGBNDError):
+    """503: queue full or not ready (after the client's retries); ``retry_after`` seconds."""
+
+    def __init__(self, *a, retry_after: float | None = None, **kw):
+        super().__init__(*a, **kw)
+        self.retry_after = retry_after
+
+
+class Timeout(LGBNDError):
+    """504: the server gave up on the request."""
+
+
+class ServerError(LGBNDError):
+    """5xx other than 503 / 504."""
+
+
+def _raise_for(resp: httpx.Response) -> None:
+    if resp.status_code < 400:
+        return
+    try:
+        body = resp.json()
+    except ValueError:
+        body = {"error": "http_error", "message": resp.text[:500]}
+    if not isinstance(body, dict):
+        body = {"message": str(body)}
+    s = resp.status_code
+    args = (s, str(body.get("error", "http_error")), str(body.get("message", body.get("detail", ""))), body.get("field"))
+    if s == 401:
+        raise AuthError(*args, body=body)
+    if s == 404:
+        raise NotFound(*args, body=body)
+    if s == 413:
+        raise PayloadTooLarge(*args, body=body)
+    if s == 503:
+        ra = resp.headers.get("Retry-After")
+        raise ServiceUnavailable(*args, body=body, retry_after=float(ra) if ra and ra.replace(".", "").isdigit() else None)
+    if s == 504:
+        raise Timeout(*args, body=body)
+    if s >= 500:
+        raise ServerError(*args, body=body)
+    raise BadRequest(*args, body=body)
+
+
+# -- results --------------------------------------------------------------------------
+@dataclass
+class Prediction:
+    model: str
+    heightmap: Heightmap | None
+    cloud: ParticleCloud | None
+    steps: list[tuple[Heightmap | None, ParticleCloud | None]] | None
+    poses: np.ndarray  # (T+1, 6) x, y, z, yaw, pitch, roll
+    roi_sizes: np.ndarray  # (T,)
+    num_particles: int
+    timing: dict
+    raw: PredictResponse = field(repr=False)
+
+
+@dataclass
+class Plan:
+    model: str
+    params: TrajectoryParams
+    poses: np.ndarray  # (T+1, 6)
+    predicted: Heightmap | None
+    score: float  # NaN when nothing was evaluated
+    current_score: float
+    rollouts: int
+    iterations: int
+    time_s: float
+    score_history: list[float]
+    stopped_by: str
+    state_after: str
+    raw: PlanResult = field(repr=False)
+
+
+def _hm(msg: HeightmapMsg | None) -> Heightmap | None:
+    return None if msg is None else msg.to_heightmap()
+
+
+def _cl(msg: CloudMsg | None) -> ParticleCloud | None:
+    return None if msg is None else msg.to_cloud()
+
+
+def _poses(ps: list[PoseMsg]) -> np.ndarray:
+    return np.array([[p.x, p.y, p.z, p.yaw, p.pitch, p.roll] for p in ps], np.float64).reshape(-1, 6)
+
+
+def to_prediction(r: PredictResponse) -> Prediction:
+    steps = None if r.steps is None else [(_hm(s.heightmap), _cl(s.cloud)) for s in r.steps]
+    return Prediction(
+        r.model, _hm(r.heightmap), _cl(r.cloud), steps, _poses(r.poses), np.asarray(r.roi_sizes, np.int64),
+        r.num_particles, r.timing.model_dump(), r,
+    )  # fmt: skip
+
+
+def to_plan(r: PlanResult) -> Plan:
+    nan = float("nan")
+    return Plan(
+        r.model,
+        TrajectoryParams.from_dict(r.trajectory.family, r.trajectory.params),
+        _poses(r.poses),
+        _hm(r.predicted),
+        nan if r.score is None else r.score,
+        r.current_score,
+        r.rollouts,
+        r.iterations,
+        r.time_s,
+        [nan if v is None else v for v in r.score_history],
+        r.stopped_by,
+        r.state_after,
+        r,
+    )
+
+
+# -- request building -------------------------------------------------------------------
+def terrain_msg(terrain, encoding: str = "base64", fill_depth: float = 0.05, density: float = 5e5, seed: int = 0):
+    """A Heightmap, a ParticleCloud or an (N, 3) array as a TerrainMsg."""
+    if isinstance(terrain, Heightmap):
+        return TerrainMsg(heightmap=HeightmapMsg.from_heightmap(terrain, encoding), fill_depth=fill_depth, density=density, seed=seed)
+    if isinstance(terrain, np.ndarray):
+        terrain = ParticleCloud(terrain)
+    if isinstance(terrain, ParticleCloud):
+        return TerrainMsg(cloud=CloudMsg.from_cloud(terrain, encoding), fill_depth=fill_depth, density=density, seed=seed)
+    raise TypeError(f"terrain must be a Heightmap, a ParticleCloud or an (N, 3) array, got {type(terrain).__name__}")
+
+
+def _pose_msgs(poses) -> list[PoseMsg]:
+    out = []
+    for p in poses:
+        if isinstance(p, Pose):
+            out.append(PoseMsg(x=p.x, y=p.y, z=p.z, yaw=p.yaw, pitch=p.pitch, roll=p.roll))
+        else:
+            out.append(PoseMsg.from_array(p))
+    return out
+
+
+def predict_request(
+    terrain,
+    trajectory: TrajectoryParams | None = None,
+    poses: np.ndarray | Sequence[Pose] | None = None,
+    *,
+    heightmap: bool = True,
+    cloud: bool = False,
+    per_step: bool = False,
+    grid: tuple[float, tuple[float, float], tuple[int, int]] | None = None,
+    model: str | None = None,
+    encoding: str = "base64",
+    fill_depth: float = 0.05,
+    density: float = 5e5,
+    seed: int = 0,
+    timeout_s: float | None = None,
+) -> PredictRequest:
+    traj = None
+    if trajectory is not None:
+        traj = TrajectoryMsg(family=trajectory.family, params=trajectory.as_dict())
+    spec = None
+    if grid is not None:
+        res, (ox, oy), (ny, nx) = grid
+        spec = GridSpec(resolution=res, origin=Point2(x=ox, y=oy), shape=[ny, nx])
+    return PredictRequest(
+        model=model,
+        terrain=terrain_msg(terrain, encoding, fill_depth, density, seed),
+        trajectory=traj,
+        poses=None if poses is None else _pose_msgs(poses),
+        output=OutputSpec(heightmap=heightmap, cloud=cloud, per_step=per_step, grid=spec, encoding=encoding),
+        timeout_s=timeout_s,
+    )
+
+
+def plan_request(
+    terrain,
+    target: Heightmap,
+    mask: np.ndarray | None = None,
+    *,
+    scoop: str = "empty",
+    tool_pose: Pose | np.ndarray | None = None,
+    budget: float = 1.0,
+    batch_size: int = 64,
+    iterations: int | None = None,
+    seed: int = 0,
+    workspace: tuple[float, float, float, float] | None = None,
+    model: str | None = None,
+    encoding: str = "base64",
+    fill_depth: float = 0.05,
+    density: float = 5e5,
+) -> PlanRequest:
+    return PlanRequest(
+        model=model,
+        terrain=terrain_msg(terrain, encoding, fill_depth, density),
+        target=HeightmapMsg.from_heightmap(target, encoding),
+        mask=None if mask is None else ArrayMsg.from_numpy(np.asarray(mask, np.uint8), encoding, dtype="uint8"),
+        scoop=scoop,
+        tool_pose=None if tool_pose is None else _pose_msgs([tool_pose])[0],
+        budget_s=budget,
+        batch_size=batch_size,
+        iterations=iterations,
+        seed=seed,
+        workspace=None if workspace is None else Box2(x_min=workspace[0], x_max=workspace[1], y_min=workspace[2], y_max=workspace[3]),
+        encoding=encoding,
+    )
+
+
+# -- clients ----------------------------------------------------------------------------
+class _Base:
+    def __init__(self, url: str, api_key: str | None, retries: int, backoff: float, max_backoff: float):
+        self.url = url.rstrip("/")
+        self.api_key = api_key
+        self.retries = int(retries)
+        self.backoff = float(backoff)
+        self.max_backoff = float(max_backoff)
+
+    def _headers(self) -> dict:
+        h = {"Content-Type": "application/json"}
+        if self.api_key:
+            h["X-API-Key"] = self.api_key
+        return h
+
+    def _delay(self, attempt: int, err: ServiceUnavailable) -> float:
+        d = min(self.max_backoff, self.backoff * 2**attempt) * (0.5 + random.random() / 2)
+        return max(d, err.retry_after or 0.0) if err.retry_after is not None else d
+
+
+class Client(_Base):
+    """``Client("http://127.0.0.1:8000", api_key=...)``; retries 503 with exponential backoff."""
+
+    def __init__(self, url: str, api_key: str | None = None, *, timeout: float = 120.0, retries: int = 4,
+                 backoff: float = 0.25, max_backoff: float = 8.0, transport: httpx.BaseTransport | None = None):  # fmt: skip
+        super().__init__(url, api_key, retries, backoff, max_backoff)
+        self._http = httpx.Client(timeout=timeout, transport=transport)
+
+    def close(self) -> None:
+        self._http.close()
+
+    def __enter__(self) -> "Client":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def request(self, method: str, path: str, body: bytes | None = None, timeout: float | None = None) -> Any:
+        for attempt in range(self.retries + 1):
+            kw = {} if timeout is None else {"timeout": timeout}
+            resp = self._http.request(method, self.url + path, content=body, headers=self._headers(), **kw)
+            try:
+                _raise_for(resp)
+            except ServiceUnavailable as e:
+                if attempt >= self.retries:
+                    raise
+                time.sleep(self._delay(attempt, e))
+                continue
+            return resp.json() if resp.content else None
+        raise AssertionError("unreachable")
+
+    def predict(self, terrain, trajectory: TrajectoryParams | None = None, poses=None, **kw) -> Prediction:
+        """Predicted terrain after ``trajectory`` (or explicit ``poses``); see ``predict_request``."""
+        req = predict_request(terrain, trajectory, poses, **kw)
+        return to_prediction(PredictResponse.model_validate(self.request("POST", "/v1/predict", _dump(req))))
+
+    def plan(self, terrain, target: Heightmap, mask=None, **kw) -> Plan:
+        """Plan the next trajectory and wait; see ``plan_request``."""
+        req = plan_request(terrain, target, mask, **kw)
+        return to_plan(PlanResult.model_validate(self.request("POST", "/v1/plan", _dump(req))))
+
+    def start_plan(self, terrain, target: Heightmap, mask=None, **kw) -> PlanJob:
+        req = plan_request(terrain, target, mask, **kw)
+        return PlanJob.model_validate(self.request("POST", "/v1/plan/jobs", _dump(req)))
+
+    def plan_job(self, job_id: str) -> PlanJob:
+        return PlanJob.model_validate(self.request("GET", f"/v1/plan/jobs/{job_id}"))
+
+    def cancel_plan(self, job_id: str) -> PlanJob:
+        return PlanJob.model_validate(self.request("DELETE", f"/v1/plan/jobs/{job_id}"))
+
+    def wait_plan(self, job_id: str, poll: float = 0.2, timeout: float = 600.0) -> Plan:
+        end = time.monotonic() + timeout
+        while True:
+            job = self.plan_job(job_id)
+            if job.state == "done":
+                return to_plan(job.result)
+            if job.state in ("failed", "cancelled"):
+                raise LGBNDError(409, job.state, job.error or job.state)
+            if time.monotonic() > end:
+                raise TimeoutError(f"plan job {job_id} still {job.state} after {timeout} s")
+            time.sleep(poll)
+
+    def models(self) -> list[dict]:
+        return self.request("GET", "/v1/models")["models"]
+
+    def health(self) -> dict:
+        return self.request("GET", "/healthz")
+
+    def ready(self) -> dict:
+        return self.request("GET", "/readyz")
+
+
+class AsyncClient(_Base):
+    """The async twin of ``Client`` (``await client.predict(...)``)."""
+
+    def __init__(self, url: str, api_key: str | None = None, *, timeout: float = 120.0, retries: int = 4,
+                 backoff: float = 0.25, max_backoff: float = 8.0, transport: httpx.AsyncBaseTransport | None = None):  # fmt: skip
+        super().__init__(url, api_key, retries, backoff, max_backoff)
+        self._http = httpx.AsyncClient(timeout=timeout, transport=transport, limits=httpx.Limits(max_connections=256))
+
+    async def aclose(self) -> None:
+        await self._http.aclose()
+
+    async def __aenter__(self) -> "AsyncClient":
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.aclose()
+
+    async def request(self, method: str, path: str, body: bytes | None = None, timeout: float | None = None) -> Any:
+        for attempt in range(self.retries + 1):
+            kw = {} if timeout is None else {"timeout": timeout}
+            resp = await self._http.request(method, self.url + path, content=body, headers=self._headers(), **kw)
+            try:
+                _raise_for(resp)
+            except ServiceUnavailable as e:
+                if attempt >= self.retries:
+                    raise
+                await asyncio.sleep(self._delay(attempt, e))
+                continue
+            return resp.json() if resp.content else None
+        raise AssertionError("unreachable")
+
+    async def predict(self, terrain, trajectory: TrajectoryParams | None = None, poses=None, **kw) -> Prediction:
+        req = predict_request(terrain, trajectory, poses, **kw)
+        return to_prediction(PredictResponse.model_validate(await self.request("POST", "/v1/predict", _dump(req))))
+
+    async def plan(self, terrain, target: Heightmap, mask=None, **kw) -> Plan:
+        req = plan_request(terrain, target, mask, **kw)
+        return to_plan(PlanResult.model_validate(await self.request("POST", "/v1/plan", _dump(req))))
+
+    async def start_plan(self, terrain, target: Heightmap, mask=None, **kw) -> PlanJob:
+        req = plan_request(terrain, target, mask, **kw)
+        return PlanJob.model_validate(await self.request("POST", "/v1/plan/jobs", _dump(req)))
+
+    async def plan_job(self, job_id: str) -> PlanJob:
+        return PlanJob.model_validate(await self.request("GET", f"/v1/plan/jobs/{job_id}"))
+
+    async def cancel_plan(self, job_id: str) -> PlanJob:
+        return PlanJob.model_validate(await self.request("DELETE", f"/v1/plan/jobs/{job_id}"))
+
+    async def models(self) -> list[dict]:
+        return (await self.request("GET", "/v1/models"))["models"]
+
+    async def health(self) -> dict:
+        return await self.request("GET", "/healthz")
+
+    async def ready(self) -> dict:
+        return await self.request("GET", "/readyz")
+
+
+def _dump(req) -> bytes:
+    return req.model_dump_json(exclude_none=True).encode()

@@ -1,0 +1,362 @@
+"""Wire format of the L-GBND planning service (API version 1), shared by server and SDK.
+
+Conventions (the same as ``lgbnd_types``):
+
+* SI units (metres, seconds, radians), right-handed, z up; every terrain names its ``frame_id``.
+  Tool poses and targets are in the terrain's frame.
+* Arrays (``ArrayMsg``) travel either as ``b64``: base64 of the raw little-endian bytes in C
+  (row-major) order, with ``shape`` and ``dtype`` (compact; use it for anything big), or as
+  ``values``: a plain JSON list (nested rows for 2-D arrays; ``null`` = NaN) for small inputs.
+* A heightmap's ``data[iy][ix]`` is the highest surface point of the cell whose *corner* is
+  ``origin + (ix, iy) * resolution``: ``origin`` is the grid's minimum-x, minimum-y corner (ROS
+  grid_map gives the centre instead: convert at the boundary). Rows run along y, columns
+  along x; NaN = unknown / empty cell.
+* A pose is the scoop tip position plus yaw / pitch / roll with named fields, applied as
+  R = Rz(yaw) Ry(pitch) Rx(roll); positive pitch turns the tip down. Model steps are 0.1 s.
+
+Only pydantic, numpy and the shared types are imported here, so the SDK stays torch-free.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import math
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from lgbnd_types import Heightmap, ParticleCloud, Pose
+
+API_VERSION = "v1"
+NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"  # model names: no '/', no '..' prefix
+FRAME_PATTERN = r"^[A-Za-z0-9_./-]{1,64}$"
+
+_DTYPES = {"float32": np.dtype("<f4"), "float64": np.dtype("<f8"), "uint8": np.dtype("u1")}
+
+
+class WireError(ValueError):
+    """A malformed array or terrain on the wire; ``field`` is the dotted path of the culprit."""
+
+    def __init__(self, field: str, message: str):
+        super().__init__(f"{field}: {message}")
+        self.field = field
+        self.message = message
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+# -- arrays -------------------------------------------------------------------------
+class ArrayMsg(_Model):
+    """An n-d numeric array: exactly one of ``b64`` (with ``shape``) or ``values``."""
+
+    shape: list[int] | None = Field(
+        None, max_length=4, description="dimensions, C order; required with b64, checked against values"
+    )
+    dtype: Literal["float32", "float64", "uint8"] = Field("float32", description="element type of b64 (little-endian)")
+    b64: str | None = Field(None, description="base64 of the raw little-endian bytes, C order")
+    values: list[float | None] | list[list[float | None]] | None = Field(
+        None, description="plain JSON numbers (1-D or nested 2-D); null = NaN"
+    )
+
+    @model_validator(mode="after")
+    def _one_encoding(self) -> "ArrayMsg":
+        if (self.b64 is None) == (self.values is None):
+            raise ValueError("give exactly one of 'b64' or 'values'")
+        if self.b64 is not None and self.shape is None:
+            raise ValueError("'shape' is required with 'b64'")
+        if self.shape is not None and any(d < 0 for d in self.shape):
+            raise ValueError("'shape' entries must be >= 0")
+        return self
+
+    @classmethod
+    def from_numpy(cls, a: np.ndarray, encoding: str = "base64", dtype: str = "float32") -> "ArrayMsg":
+        a = np.ascontiguousarray(np.asarray(a), dtype=_DTYPES[dtype])
+        if encoding == "list":
+            vals = np.where(np.isnan(a), None, a).tolist() if a.dtype.kind == "f" else a.tolist()
+            if a.ndim > 2:
+                raise ValueError("list encoding supports 1-D and 2-D arrays only")
+            return cls(shape=list(a.shape), dtype=dtype, values=vals)
+        return cls(shape=list(a.shape), dtype=dtype, b64=base64.b64encode(a.tobytes()).decode("ascii"))
+
+    def to_numpy(self, field: str = "array", max_elements: int | None = None) -> np.ndarray:
+        """Decode to a native-endian numpy array; ``WireError`` names ``field`` on any problem."""
+        if self.b64 is not None:
+            dt = _DTYPES[self.dtype]
+            n = math.prod(self.shape or [])
+            if max_elements is not None and n > max_elements:
+                raise WireError(field, f"has {n} elements, more than the limit {max_elements}")
+            try:
+                raw = base64.b64decode(self.b64, validate=True)
+            except (binascii.Error, ValueError):
+                raise WireError(field + ".b64", "is not valid base64") from None
+            if len(raw) != n * dt.itemsize:
+                raise WireError(
+                    field + ".b64",
+                    f"holds {len(raw)} bytes but shape {self.shape} of {self.dtype} needs {n * dt.itemsize}",
+                )
+            return np.frombuffer(raw, dtype=dt).reshape(self.shape).astype(dt.newbyteorder("="))
+        vals = self.values
+        try:
+            a = np.array([[np.nan if v is None else v for v in row] for row in vals]) if vals and isinstance(
+                vals[0], list
+            ) else np.array([np.nan if v is None else v for v in vals], dtype=np.float64)
+        except ValueError:
+            raise WireError(field + ".values", "rows of a 2-D list must all have the same length") from None
+        if a.dtype == object:
+            raise WireError(field + ".values", "rows of a 2-D list must all have the same length")
+        if max_elements is not None and a.size > max_elements:
+            raise WireError(field, f"has {a.size} elements, more than the limit {max_elements}")
+        if self.shape is not None:
+            if math.prod(self.shape) != a.size:
+                raise WireError(field + ".shape", f"{self.shape} does not match the {a.size} values given")
+            a = a.reshape(self.shape)
+        return a.astype(_DTYPES[self.dtype].newbyteorder("="))
+
+
+# -- geometry -------------------------------------------------------------------------
+class Point2(_Model):
+    x: float = Field(0.0, allow_inf_nan=False)
+    y: float = Field(0.0, allow_inf_nan=False)
+
+
+class PoseMsg(_Model):
+    """Scoop tip pose (m, rad) in the terrain's frame; R = Rz(yaw) Ry(pitch) Rx(roll)."""
+
+    x: float = Field(allow_inf_nan=False)
+    y: float = Field(allow_inf_nan=False)
+    z: float = Field(allow_inf_nan=False)
+    yaw: float = Field(0.0, allow_inf_nan=False)
+    pitch: float = Field(0.0, allow_inf_nan=False)
+    roll: float = Field(0.0, allow_inf_nan=False)
+
+    def to_pose(self, frame_id: str = "world") -> Pose:
+        return Pose(self.x, self.y, self.z, self.yaw, self.pitch, self.roll, frame_id)
+
+    @classmethod
+    def from_array(cls, a) -> "PoseMsg":
+        x, y, z, yaw, pitch, roll = (float(v) for v in np.asarray(a, np.float64))
+        return cls(x=x, y=y, z=z, yaw=yaw, pitch=pitch, roll=roll)
+
+
+class HeightmapMsg(_Model):
+    """Heightmap: ``data`` (ny, nx) float32, rows along y; ``origin`` = min-x, min-y corner."""
+
+    data: ArrayMsg
+    resolution: float = Field(gt=0, le=10.0, allow_inf_nan=False, description="metres per cell")
+    origin: Point2 = Field(default_factory=Point2, description="grid corner (min x, min y), metres")
+    frame_id: str = Field("world", pattern=FRAME_PATTERN)
+
+    def to_heightmap(self, field: str = "heightmap", max_cells: int | None = None) -> Heightmap:
+        data = self.data.to_numpy(field + ".data", max_cells)
+        if data.ndim != 2 or 0 in data.shape:
+            raise WireError(field + ".data", f"must be a non-empty 2-D array (ny, nx), got shape {list(data.shape)}")
+        if np.isinf(data).any():
+            raise WireError(field + ".data", "contains inf (use NaN / null for unknown cells)")
+        return Heightmap(data.astype(np.float32), self.resolution, (self.origin.x, self.origin.y), self.frame_id)
+
+    @classmethod
+    def from_heightmap(cls, hm: Heightmap, encoding: str = "base64") -> "HeightmapMsg":
+        return cls(
+            data=ArrayMsg.from_numpy(hm.data, encoding),
+            resolution=hm.resolution,
+            origin=Point2(x=hm.origin[0], y=hm.origin[1]),
+            frame_id=hm.frame_id,
+        )
+
+
+class CloudMsg(_Model):
+    """Particle cloud: ``positions`` (N, 3) metres in ``frame_id``."""
+
+    positions: ArrayMsg
+    frame_id: str = Field("world", pattern=FRAME_PATTERN)
+
+    def to_cloud(self, field: str = "cloud", max_points: int | None = None) -> ParticleCloud:
+        pos = self.positions.to_numpy(field + ".positions", None if max_points is None else 3 * max_points)
+        if pos.ndim != 2 or pos.shape[1] != 3:
+            raise WireError(field + ".positions", f"must have shape (N, 3), got {list(pos.shape)}")
+        if pos.shape[0] == 0:
+            raise WireError(field + ".positions", "is empty (a cloud needs at least one particle)")
+        if not np.isfinite(pos).all():
+            raise WireError(field + ".positions", "contains NaN or inf")
+        return ParticleCloud(pos.astype(np.float64), self.frame_id)
+
+    @classmethod
+    def from_cloud(cls, cloud: ParticleCloud, encoding: str = "base64") -> "CloudMsg":
+        return cls(positions=ArrayMsg.from_numpy(cloud.positions, encoding), frame_id=cloud.frame_id)
+
+
+class TerrainMsg(_Model):
+    """The current terrain: exactly one of ``heightmap`` or ``cloud``.
+
+    A heightmap is turned into particles by filling each known cell from its surface down to
+    ``fill_depth`` at ``density`` particles per m^3 (jittered lattice, ``seed``).
+    """
+
+    heightmap: HeightmapMsg | None = None
+    cloud: CloudMsg | None = None
+    fill_depth: float = Field(0.05, gt=0, le=1.0, allow_inf_nan=False, description="m below the surface")
+    density: float = Field(5e5, gt=0, le=1e7, allow_inf_nan=False, description="particles per m^3")
+    seed: int = Field(0, ge=0, le=2**31 - 1)
+
+    @model_validator(mode="after")
+    def _one_terrain(self) -> "TerrainMsg":
+        if (self.heightmap is None) == (self.cloud is None):
+            raise ValueError("give exactly one of 'heightmap' or 'cloud'")
+        return self
+
+
+class TrajectoryMsg(_Model):
+    """A point of a trajectory family (see ``GET /v1/families`` / ``lgbnd families``)."""
+
+    family: Literal["pds", "dump"]
+    params: dict[str, float] = Field(description="parameter name -> value, all parameters of the family")
+
+
+class GridSpec(_Model):
+    """Where to render output heightmaps (default: the input heightmap's grid, or the cloud's bounding box)."""
+
+    resolution: float = Field(gt=0, le=10.0, allow_inf_nan=False)
+    origin: Point2 = Field(default_factory=Point2)
+    shape: list[int] = Field(min_length=2, max_length=2, description="[ny, nx]")
+
+    @model_validator(mode="after")
+    def _positive(self) -> "GridSpec":
+        if any(d < 1 for d in self.shape):
+            raise ValueError("'shape' entries must be >= 1")
+        return self
+
+
+class OutputSpec(_Model):
+    heightmap: bool = True
+    cloud: bool = False
+    per_step: bool = Field(False, description="also return the terrain after every 0.1 s step")
+    grid: GridSpec | None = None
+    encoding: Literal["base64", "list"] = "base64"
+
+
+# -- predict --------------------------------------------------------------------------
+class PredictRequest(_Model):
+    model: str | None = Field(None, pattern=NAME_PATTERN, description="model name (GET /v1/models); default model if unset")
+    terrain: TerrainMsg
+    trajectory: TrajectoryMsg | None = None
+    poses: list[PoseMsg] | None = Field(None, min_length=2, max_length=2000, description="explicit tool poses, one per step")
+    output: OutputSpec = Field(default_factory=OutputSpec)
+    timeout_s: float | None = Field(None, gt=0, le=600, allow_inf_nan=False, description="drop the request after this long")
+
+    @model_validator(mode="after")
+    def _one_motion(self) -> "PredictRequest":
+        if (self.trajectory is None) == (self.poses is None):
+            raise ValueError("give exactly one of 'trajectory' or 'poses'")
+        return self
+
+
+class StepTerrain(_Model):
+    step: int
+    heightmap: HeightmapMsg | None = None
+    cloud: CloudMsg | None = None
+
+
+class Timing(_Model):
+    queue_ms: float = Field(description="time waiting for a batch")
+    model_ms: float = Field(description="time of the batched model call this request was part of")
+    total_ms: float = Field(description="server-side time from arrival to response")
+    batch_size: int = Field(description="requests merged into that model call")
+    batch_particles: int = Field(description="particles in reach of the tool, summed over the batch")
+
+
+class PredictResponse(_Model):
+    model: str
+    heightmap: HeightmapMsg | None = None
+    cloud: CloudMsg | None = None
+    steps: list[StepTerrain] | None = None
+    poses: list[PoseMsg] = Field(description="the tool poses that were executed (T+1)")
+    roi_sizes: list[int] = Field(description="active (RoI) particles per step")
+    num_particles: int
+    timing: Timing
+
+
+# -- plan -----------------------------------------------------------------------------
+class Box2(_Model):
+    x_min: float = Field(allow_inf_nan=False)
+    x_max: float = Field(allow_inf_nan=False)
+    y_min: float = Field(allow_inf_nan=False)
+    y_max: float = Field(allow_inf_nan=False)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> "Box2":
+        if not (self.x_min < self.x_max and self.y_min < self.y_max):
+            raise ValueError("need x_min < x_max and y_min < y_max")
+        return self
+
+
+class PlanRequest(_Model):
+    model: str | None = Field(None, pattern=NAME_PATTERN)
+    terrain: TerrainMsg
+    target: HeightmapMsg = Field(description="desired heightmap; its grid is the scoring grid (NaN = don't care)")
+    mask: ArrayMsg | None = Field(None, description="(ny, nx) like target; non-zero = the cell counts in the score")
+    scoop: Literal["empty", "holding"] = Field("empty", description="empty: scoop/push (pds); holding: dump")
+    tool_pose: PoseMsg | None = Field(None, description="where the scoop is now (with 'holding': what it carries)")
+    budget_s: float = Field(1.0, gt=0, le=600, allow_inf_nan=False, description="planning time budget, s")
+    batch_size: int = Field(64, ge=1, le=4096, description="trajectories rolled out per MPPI iteration")
+    iterations: int | None = Field(None, ge=1, le=10000, description="stop after this many iterations (default: budget)")
+    seed: int = Field(0, ge=0, le=2**31 - 1)
+    workspace: Box2 | None = Field(None, description="x-y box for entry / dump points (default: target extent)")
+    encoding: Literal["base64", "list"] = "base64"
+
+
+class PlanProgress(_Model):
+    iterations: int = 0
+    rollouts: int = 0
+    best_score: float | None = Field(None, description="best masked L1 so far, m")
+    elapsed_s: float = 0.0
+
+
+class PlanResult(_Model):
+    model: str
+    planner: str
+    trajectory: TrajectoryMsg
+    poses: list[PoseMsg] = Field(description="tool poses of the best trajectory, one per 0.1 s step")
+    predicted: HeightmapMsg | None = Field(None, description="predicted terrain on the target grid (None: not evaluated)")
+    score: float | None = Field(None, description="predicted masked mean |terrain - target|, m (None: not evaluated)")
+    current_score: float = Field(description="the same score of the terrain before the trajectory, m")
+    rollouts: int
+    iterations: int
+    time_s: float
+    score_history: list[float | None] = Field(description="best score of each iteration (None: nothing finished)")
+    stopped_by: str
+    state_after: str = Field(description="predicted scoop state after the trajectory")
+    seed: int | None = None
+
+
+class PlanJob(_Model):
+    id: str
+    state: Literal["queued", "running", "done", "failed", "cancelled"]
+    progress: PlanProgress
+    result: PlanResult | None = None
+    error: str | None = None
+    created_at: float
+    finished_at: float | None = None
+
+
+# -- misc -----------------------------------------------------------------------------
+class ModelInfo(_Model):
+    name: str
+    default: bool
+    loaded: bool
+    source: str = Field(description="'checkpoint' or 'random-init'")
+    config: dict = Field(default_factory=dict)
+    card: str | None = Field(None, description="model card text (model_card.md / README.md in the checkpoint folder)")
+
+
+class ModelsResponse(_Model):
+    models: list[ModelInfo]
+
+
+class ErrorBody(BaseModel):
+    error: str
+    message: str
+    field: str | None = None

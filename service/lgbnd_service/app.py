@@ -1,0 +1,361 @@
+"""The FastAPI app: ``create_app(settings)``.
+
+Endpoints (OpenAPI at ``/openapi.json``, docs at ``/docs``):
+
+* ``POST /v1/predict`` terrain + trajectory (or explicit poses) -> predicted terrain
+* ``POST /v1/plan`` plan and wait; ``POST /v1/plan/jobs`` start a plan job,
+  ``GET /v1/plan/jobs/{id}`` progress / result, ``DELETE /v1/plan/jobs/{id}`` cancel
+* ``GET /v1/models``, ``GET /v1/families``, ``GET /healthz``, ``GET /readyz``, ``GET /metrics``
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import json
+import time
+from contextlib import asynccontextmanager
+
+import anyio
+from fastapi import Depends, FastAPI, HTTPException, Path, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, PlainTextResponse, Response
+from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from lgbnd_client.wire import (
+    ErrorBody,
+    ModelInfo,
+    ModelsResponse,
+    PlanJob,
+    PlanRequest,
+    PlanResult,
+    PredictRequest,
+    PredictResponse,
+)
+from lgbnd_service.batching import BatchBackend, InProcessBatcher, QueueFull
+from lgbnd_service.config import Settings
+from lgbnd_service.engine import RequestError, predict_response, prepare_predict, run_predict_batch
+from lgbnd_service.metrics import Metrics
+from lgbnd_service.models import ModelRegistry, UnknownModel
+from lgbnd_service.plans import PlanManager, prepare_plan
+from lgbnd_types import FAMILIES
+
+ERRORS = {
+    401: {"model": ErrorBody, "description": "missing or wrong API key"},
+    404: {"model": ErrorBody, "description": "unknown model or job"},
+    413: {"model": ErrorBody, "description": "request body too large"},
+    503: {"model": ErrorBody, "description": "queue full (see Retry-After) or not ready"},
+    504: {"model": ErrorBody, "description": "timed out"},
+}
+DISCONNECT_POLL_S = 0.05
+
+
+def _err(status: int, error: str, message: str, field: str | None = None, headers=None, **extra) -> JSONResponse:
+    body = {"error": error, "message": message, "field": field, **extra}
+    return JSONResponse(body, status_code=status, headers=headers)
+
+
+class _BodyLimit:
+    """ASGI middleware: refuse bodies over ``max_bytes`` (by Content-Length or while streaming)."""
+
+    def __init__(self, app, max_bytes: int):
+        self.app = app
+        self.max_bytes = max_bytes
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        for k, v in scope.get("headers", []):
+            if k == b"content-length":
+                try:
+                    n = int(v)
+                except ValueError:
+                    n = -1
+                if n > self.max_bytes or n < 0:
+                    msg = f"request body of {n} bytes exceeds the limit of {self.max_bytes}" if n >= 0 else "bad Content-Length"
+                    return await _err(413 if n >= 0 else 400, "body_too_large" if n >= 0 else "bad_request", msg, "body")(
+                        scope, receive, send
+                    )
+        seen = 0
+        limit = self.max_bytes
+
+        async def limited():
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > limit:
+                    raise HTTPException(413, f"body: request body exceeds the limit of {limit} bytes")
+            return message
+
+        await self.app(scope, limited, send)
+
+
+class _Metrics:
+    """ASGI middleware: request counts and latencies by route template."""
+
+    def __init__(self, app, metrics: Metrics):
+        self.app = app
+        self.metrics = metrics
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        t0 = time.perf_counter()
+        status = {"code": 500}
+
+        async def send_wrapper(message):
+            if message["type"] == "http.response.start":
+                status["code"] = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_wrapper)
+        finally:
+            route = scope.get("route")
+            name = getattr(route, "path", None) or "unmatched"
+            self.metrics.requests.labels(name, scope.get("method", ""), str(status["code"])).inc()
+            self.metrics.latency.labels(name).observe(time.perf_counter() - t0)
+
+
+class Service:
+    """Everything an app instance holds: settings, models, batcher, plan jobs, metrics."""
+
+    def __init__(self, settings: Settings, backend: BatchBackend | None = None):
+        self.settings = settings
+        self.metrics = Metrics()
+        self.registry = ModelRegistry(settings.models_dir, settings.default_model, settings.allow_random_init)
+        batch = settings.max_batch_size if settings.batching else 1
+        self.backend = backend or InProcessBatcher(
+            self._run_batch,
+            max_batch_size=batch,
+            max_wait_ms=settings.max_wait_ms,
+            max_batch_particles=settings.max_batch_particles,
+            queue_size=settings.queue_size,
+            retry_after_s=settings.retry_after_s,
+            hooks=self.metrics,
+        )
+        self.plans = PlanManager(self.registry, settings, self.metrics)
+        self.keys = tuple(k.encode() for k in settings.api_keys)
+
+    def _run_batch(self, model_name: str, jobs: list) -> list:
+        return run_predict_batch(self.registry.get(model_name), jobs)
+
+    def check_key(self, given: str | None) -> bool:
+        if not self.keys:
+            return True
+        if not given:
+            return False
+        g = given.encode()
+        ok = False
+        for k in self.keys:  # compare with every key: no early exit
+            ok |= hmac.compare_digest(k, g)
+        return ok
+
+
+_api_key = APIKeyHeader(name="X-API-Key", auto_error=False, description="API key (when the server has keys)")
+_bearer = HTTPBearer(auto_error=False, description="API key as a bearer token")
+
+
+def _field(loc) -> str:
+    parts = [str(p) for p in loc if p not in ("body",)]
+    return ".".join(parts) or "body"
+
+
+def create_app(settings: Settings | None = None, backend: BatchBackend | None = None) -> FastAPI:
+    settings = settings or Settings.from_env()
+    svc = Service(settings, backend)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        import torch
+
+        torch.set_num_threads(max(1, settings.torch_threads))
+        await svc.backend.start()
+        try:  # load the default model now so /readyz means "ready to predict"
+            await anyio.to_thread.run_sync(svc.registry.get, None)
+        except Exception as e:  # noqa: BLE001 - reported by /readyz
+            svc.load_error = str(e)
+        yield
+        await svc.backend.stop()
+        svc.plans.shutdown()
+
+    svc.load_error = None
+    app = FastAPI(
+        title="L-GBND planning service",
+        version="1.0.0",
+        description=(
+            "Terrain prediction and excavation planning with Localized Graph-Based Neural Dynamics. "
+            "SI units, z up, right-handed; every terrain names its frame_id. Arrays travel as base64 of "
+            "little-endian bytes (C order) with shape and dtype, or as plain JSON lists (null = NaN). "
+            "Heightmap data[iy][ix], rows along y; origin = the grid's min-x, min-y corner."
+        ),
+        lifespan=lifespan,
+    )
+    app.state.service = svc
+
+    async def auth(
+        request: Request,
+        key: str | None = Depends(_api_key),
+        bearer: HTTPAuthorizationCredentials | None = Depends(_bearer),
+    ) -> None:
+        given = key or (bearer.credentials if bearer is not None else None)
+        if not svc.check_key(given):
+            raise HTTPException(401, "authorization: missing or invalid API key", headers={"WWW-Authenticate": "Bearer"})
+
+    # -- errors ------------------------------------------------------------------
+    @app.exception_handler(RequestValidationError)
+    async def _validation(request: Request, exc: RequestValidationError):
+        errors = [{"loc": [str(p) for p in e.get("loc", ())], "msg": str(e.get("msg")), "type": str(e.get("type"))} for e in exc.errors()]
+        first = exc.errors()[0] if exc.errors() else {}
+        field = _field(first.get("loc", ()))
+        return _err(422, "validation_error", f"{field}: {first.get('msg', 'invalid request')}", field, detail=errors)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException):
+        detail = str(exc.detail)
+        field = detail.split(":", 1)[0] if ":" in detail else None
+        codes = {401: "unauthorized", 404: "not_found", 405: "method_not_allowed", 413: "body_too_large"}
+        return _err(exc.status_code, codes.get(exc.status_code, "http_error"), detail, field, headers=exc.headers)
+
+    @app.exception_handler(RequestError)
+    async def _request_error(request: Request, exc: RequestError):
+        return _err(exc.status, "invalid_request", str(exc), exc.field)
+
+    @app.exception_handler(UnknownModel)
+    async def _unknown_model(request: Request, exc: UnknownModel):
+        return _err(404, "unknown_model", str(exc), "model")
+
+    @app.exception_handler(QueueFull)
+    async def _queue_full(request: Request, exc: QueueFull):
+        return _err(503, "queue_full", str(exc), None, headers={"Retry-After": str(exc.retry_after)})
+
+    @app.exception_handler(Exception)
+    async def _internal(request: Request, exc: Exception):
+        return _err(500, "internal_error", f"internal error: {type(exc).__name__}: {exc}")
+
+    # -- health / metrics ------------------------------------------------------------
+    @app.get("/healthz", tags=["ops"])
+    async def healthz() -> dict:
+        return {"status": "ok"}
+
+    @app.get("/readyz", tags=["ops"], responses={503: {"model": ErrorBody}})
+    async def readyz():
+        if svc.load_error is not None:
+            return _err(503, "not_ready", f"default model failed to load: {svc.load_error}")
+        if not svc.backend.ready:
+            return _err(503, "not_ready", "the batcher is not running")
+        return {"status": "ready", "model": svc.registry.default, "queue_depth": svc.backend.depth()}
+
+    @app.get("/metrics", tags=["ops"], response_class=PlainTextResponse)
+    async def metrics():
+        svc.metrics.queue_depth.set(svc.backend.depth())
+        svc.metrics.plans_active.set(svc.plans.active())
+        return Response(generate_latest(svc.metrics.registry), media_type=CONTENT_TYPE_LATEST)
+
+    # -- v1 ----------------------------------------------------------------------
+    v1 = dict(dependencies=[Depends(auth)], responses=ERRORS)
+
+    @app.get("/v1/models", response_model=ModelsResponse, tags=["models"], **v1)
+    async def models():
+        infos = [await anyio.to_thread.run_sync(svc.registry.info, n) for n in svc.registry.names()]
+        return ModelsResponse(models=[ModelInfo(**i) for i in infos])
+
+    @app.get("/v1/families", tags=["models"], **v1)
+    async def families() -> dict:
+        return {
+            f: [{"name": s.name, "unit": s.unit, "low": s.low, "high": s.high, "doc": s.doc} for s in specs]
+            for f, specs in FAMILIES.items()
+        }
+
+    async def _wait(request: Request, ticket, timeout: float):
+        end = time.monotonic() + timeout
+        while True:
+            done, _ = await asyncio.wait({ticket.future}, timeout=DISCONNECT_POLL_S)
+            if done:
+                return ticket.future.result()
+            if await request.is_disconnected():
+                ticket.cancel()
+                raise HTTPException(499, "client disconnected")
+            if time.monotonic() > end:
+                ticket.cancel()
+                svc.metrics.dropped("timeout")
+                raise HTTPException(504, f"timeout_s: the prediction did not finish within {timeout:g} s")
+
+    @app.post("/v1/predict", response_model=PredictResponse, tags=["predict"], **v1)
+    async def predict(req: PredictRequest, request: Request):
+        """Predict the terrain after a trajectory (family + parameters) or an explicit pose sequence."""
+        name = svc.registry.resolve(req.model)
+        model = await anyio.to_thread.run_sync(svc.registry.get, name)
+        job = await anyio.to_thread.run_sync(prepare_predict, req, name, model.proposer.reach, settings)
+        timeout = min(req.timeout_s or settings.request_timeout_s, settings.request_timeout_s)
+        ticket = svc.backend.submit(name, job, job.cost, timeout)
+        try:
+            outcome = await _wait(request, ticket, timeout)
+        except TimeoutError:
+            raise HTTPException(504, "timeout_s: the request timed out in the queue") from None
+        except (RequestError, HTTPException):
+            raise
+        except ValueError as e:
+            raise RequestError("body", str(e)) from None
+
+        def render() -> bytes:
+            return predict_response(job, outcome, time.perf_counter()).model_dump_json().encode()
+
+        return Response(await anyio.to_thread.run_sync(render), media_type="application/json")
+
+    async def _start_plan(req: PlanRequest):
+        name = svc.registry.resolve(req.model)
+        await anyio.to_thread.run_sync(svc.registry.get, name)
+        spec = await anyio.to_thread.run_sync(prepare_plan, req, name, settings)
+        return svc.plans.submit(spec)
+
+    @app.post("/v1/plan", response_model=PlanResult, tags=["plan"], **v1)
+    async def plan(req: PlanRequest, request: Request):
+        """Plan the next trajectory (MPPI within ``budget_s``) and wait for the result."""
+        job = await _start_plan(req)
+        waiter = asyncio.ensure_future(svc.plans.wait(job))
+        try:
+            while not waiter.done():
+                await asyncio.wait({waiter}, timeout=DISCONNECT_POLL_S * 4)
+                if not waiter.done() and await request.is_disconnected():
+                    svc.plans.cancel(job.id)
+                    raise HTTPException(499, "client disconnected")
+        finally:
+            if not waiter.done():
+                waiter.cancel()
+        if job.state == "done":
+            return Response(job.result.model_dump_json().encode(), media_type="application/json")
+        if job.state == "cancelled":
+            return _err(409, "cancelled", job.error or "the plan was cancelled")
+        return _err(job.error_status, "plan_failed", job.error or "plan failed")
+
+    @app.post("/v1/plan/jobs", response_model=PlanJob, status_code=202, tags=["plan"], **v1)
+    async def plan_job(req: PlanRequest):
+        """Start a plan job; poll ``GET /v1/plan/jobs/{id}`` for progress and the result."""
+        job = await _start_plan(req)
+        return JSONResponse(json.loads(job.view().model_dump_json()), status_code=202)
+
+    job_id_path = Path(pattern=r"^[0-9a-f]{32}$", description="job id from POST /v1/plan/jobs")
+
+    @app.get("/v1/plan/jobs/{job_id}", response_model=PlanJob, tags=["plan"], **v1)
+    async def get_plan_job(job_id: str = job_id_path):
+        job = svc.plans.get(job_id)
+        if job is None:
+            raise HTTPException(404, f"job_id: no plan job {job_id!r}")
+        if job.state == "running":
+            job.progress.elapsed_s = time.time() - job.started_at
+        return Response(job.view().model_dump_json().encode(), media_type="application/json")
+
+    @app.delete("/v1/plan/jobs/{job_id}", response_model=PlanJob, tags=["plan"], **v1)
+    async def cancel_plan_job(job_id: str = job_id_path):
+        job = svc.plans.cancel(job_id)
+        if job is None:
+            raise HTTPException(404, f"job_id: no plan job {job_id!r}")
+        return Response(job.view().model_dump_json().encode(), media_type="application/json")
+
+    app.add_middleware(_BodyLimit, max_bytes=settings.max_body_bytes)
+    app.add_middleware(_Metrics, metrics=svc.metrics)
+    return app

@@ -1,0 +1,346 @@
+"""Wire -> core conversion (once, at the boundary) and batched model execution.
+
+``prepare_predict`` validates a request and turns it into a ``PredictJob`` (numpy only).
+``run_predict_batch`` runs many jobs as *one* ``lgbnd.rollout.rollout`` call: every job's
+terrain is translated to its own strip of one merged ``TerrainStore`` (the model works in
+the tool frame, so it is translation invariant), far enough apart that no tool can reach a
+neighbour's particles; results are translated back. Jobs that ask for per-step terrains use
+a recording variant of the same batched loop.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from lgbnd_client.wire import (
+    CloudMsg,
+    GridSpec,
+    HeightmapMsg,
+    PoseMsg,
+    PredictRequest,
+    PredictResponse,
+    StepTerrain,
+    Timing,
+    WireError,
+)
+from lgbnd_service.config import Settings
+from lgbnd_types import (
+    Heightmap,
+    ParticleCloud,
+    TerrainError,
+    TrajectoryError,
+    TrajectoryParams,
+    heightmap_to_particles,
+    particles_to_heightmap,
+)
+
+CLOUD_GRID_RESOLUTION = 0.025  # m, output grid for cloud terrains when no grid is given
+SURFACE_RADIUS = 0.03  # m, search radius for the surface height under an entry point
+STRIP_GAP = 1.0  # m between the translated terrains of a merged batch
+
+
+class RequestError(ValueError):
+    """A request that is well-formed JSON but cannot be served; ``field`` names the culprit."""
+
+    def __init__(self, field: str, message: str, status: int = 422):
+        super().__init__(f"{field}: {message}")
+        self.field = field
+        self.message = message
+        self.status = status
+
+
+@dataclass
+class Grid:
+    resolution: float
+    origin: tuple[float, float]
+    shape: tuple[int, int]
+
+
+@dataclass
+class PredictJob:
+    model: str
+    positions: np.ndarray  # (N, 3) float64, terrain frame
+    frame_id: str
+    path: np.ndarray  # (T+1, 6)
+    grid: Grid
+    want_heightmap: bool = True
+    want_cloud: bool = False
+    per_step: bool = False
+    encoding: str = "base64"
+    cost: int = 0  # particles in reach of the tool (what the batch bound counts)
+    arrived: float = field(default_factory=time.perf_counter)
+
+
+@dataclass
+class PredictOutcome:
+    final: np.ndarray  # (N, 3) positions after the path
+    steps: list[np.ndarray] | None  # per step (N, 3), if asked
+    roi_sizes: list[int]
+    model_ms: float = 0.0
+    batch_size: int = 1
+    batch_particles: int = 0
+    started: float = 0.0
+
+
+# -- boundary conversion ---------------------------------------------------------------
+def terrain_cloud(msg, settings: Settings, field: str = "terrain") -> tuple[ParticleCloud, Grid | None]:
+    """A TerrainMsg as particles (+ the heightmap's grid, if it came as one)."""
+    try:
+        if msg.heightmap is not None:
+            hm = msg.heightmap.to_heightmap(field + ".heightmap", settings.max_heightmap_cells)
+            known = int(np.isfinite(hm.data).sum())
+            if known == 0:
+                raise RequestError(field + ".heightmap.data", "has no known (non-NaN) cells")
+            expected = known * hm.resolution**2 * msg.fill_depth * msg.density
+            if expected > settings.max_particles:
+                raise RequestError(
+                    field + ".density",
+                    f"filling {known} cells {msg.fill_depth:g} m deep at {msg.density:g}/m^3 gives ~{expected:.3g} "
+                    f"particles, more than the limit {settings.max_particles}",
+                )
+            cloud = heightmap_to_particles(hm, msg.fill_depth, msg.density, seed=msg.seed)
+            if len(cloud) > settings.max_particles:
+                raise RequestError(field + ".density", f"gives {len(cloud)} particles, limit {settings.max_particles}")
+            return cloud, Grid(hm.resolution, hm.origin, hm.shape)
+        cloud = msg.cloud.to_cloud(field + ".cloud", settings.max_particles)
+        return cloud, None
+    except WireError as e:
+        raise RequestError(e.field, e.message) from None
+    except TerrainError as e:
+        raise RequestError(field, str(e)) from None
+
+
+def surface_height(positions: np.ndarray, x: float, y: float, radius: float = SURFACE_RADIUS) -> float:
+    d2 = (positions[:, 0] - x) ** 2 + (positions[:, 1] - y) ** 2
+    near = d2 <= radius * radius
+    return float(positions[near, 2].max()) if near.any() else float("nan")
+
+
+def output_grid(spec: GridSpec | None, fallback: Grid | None, cloud: ParticleCloud, settings: Settings) -> Grid:
+    if spec is not None:
+        grid = Grid(spec.resolution, (spec.origin.x, spec.origin.y), (spec.shape[0], spec.shape[1]))
+        where = "output.grid.shape"
+    elif fallback is not None:
+        return fallback
+    else:
+        lo = cloud.positions[:, :2].min(0)
+        hi = cloud.positions[:, :2].max(0)
+        nx, ny = (int(v) for v in np.maximum(np.ceil((hi - lo) / CLOUD_GRID_RESOLUTION), 1))
+        grid = Grid(CLOUD_GRID_RESOLUTION, (float(lo[0]), float(lo[1])), (ny, nx))
+        where = "terrain.cloud.positions"
+    cells = grid.shape[0] * grid.shape[1]
+    if cells > settings.max_heightmap_cells:
+        raise RequestError(where, f"output grid of {cells} cells exceeds the limit {settings.max_heightmap_cells}")
+    return grid
+
+
+def trajectory_path(req, positions: np.ndarray, settings: Settings) -> np.ndarray:
+    from lgbnd.trajectory import trajectory_poses
+
+    if req.poses is not None:
+        if len(req.poses) - 1 > settings.max_steps:
+            raise RequestError("poses", f"{len(req.poses) - 1} steps exceed the limit {settings.max_steps}")
+        return np.array([[p.x, p.y, p.z, p.yaw, p.pitch, p.roll] for p in req.poses], np.float64)
+    t = req.trajectory
+    try:
+        params = TrajectoryParams.from_dict(t.family, t.params)
+    except TrajectoryError as e:
+        raise RequestError("trajectory.params", str(e)) from None
+    p = params.as_dict()
+    z = surface_height(positions, p["x"], p["y"])
+    if not np.isfinite(z):
+        raise RequestError(
+            "trajectory.params", f"no terrain within {SURFACE_RADIUS} m of the entry point ({p['x']:g}, {p['y']:g})"
+        )
+    path = trajectory_poses(params, z)
+    if len(path) - 1 > settings.max_steps:
+        raise RequestError("trajectory.params", f"{len(path) - 1} steps exceed the limit {settings.max_steps}")
+    return path
+
+
+def reach_cost(positions: np.ndarray, path: np.ndarray, reach: float | None) -> int:
+    if reach is None:
+        return len(positions)
+    lo = path[:, :2].min(0) - reach
+    hi = path[:, :2].max(0) + reach
+    xy = positions[:, :2]
+    return int(np.all((xy >= lo) & (xy <= hi), axis=1).sum())
+
+
+def prepare_predict(req: PredictRequest, model_name: str, reach: float | None, settings: Settings) -> PredictJob:
+    cloud, grid = terrain_cloud(req.terrain, settings)
+    path = trajectory_path(req, cloud.positions, settings)
+    out = req.output
+    grid = output_grid(out.grid, grid, cloud, settings)
+    return PredictJob(
+        model=model_name,
+        positions=np.asarray(cloud.positions, np.float64),
+        frame_id=cloud.frame_id,
+        path=path,
+        grid=grid,
+        want_heightmap=out.heightmap,
+        want_cloud=out.cloud,
+        per_step=out.per_step,
+        encoding=out.encoding,
+        cost=reach_cost(cloud.positions, path, reach),
+    )
+
+
+def predict_response(job: PredictJob, outcome: PredictOutcome, finished: float) -> PredictResponse:
+    g = job.grid
+
+    def hm(pos):
+        return HeightmapMsg.from_heightmap(
+            particles_to_heightmap(pos, g.resolution, g.origin, g.shape, job.frame_id), job.encoding
+        )
+
+    def cl(pos):
+        return CloudMsg.from_cloud(ParticleCloud(pos, job.frame_id), job.encoding)
+
+    steps = None
+    if outcome.steps is not None:
+        steps = [
+            StepTerrain(
+                step=i + 1,
+                heightmap=hm(p) if job.want_heightmap else None,
+                cloud=cl(p) if job.want_cloud else None,
+            )
+            for i, p in enumerate(outcome.steps)
+        ]
+    return PredictResponse(
+        model=job.model,
+        heightmap=hm(outcome.final) if job.want_heightmap else None,
+        cloud=cl(outcome.final) if job.want_cloud else None,
+        steps=steps,
+        poses=[PoseMsg.from_array(p) for p in job.path],
+        roi_sizes=outcome.roi_sizes,
+        num_particles=len(job.positions),
+        timing=Timing(
+            queue_ms=(outcome.started - job.arrived) * 1e3,
+            model_ms=outcome.model_ms,
+            total_ms=(finished - job.arrived) * 1e3,
+            batch_size=outcome.batch_size,
+            batch_particles=outcome.batch_particles,
+        ),
+    )
+
+
+# -- batched execution ------------------------------------------------------------------
+def _rollout_recorded(model, store, paths: list[np.ndarray], record: list[bool]):
+    """``lgbnd.rollout.rollout`` that also keeps every step's positions of the ``record`` samples."""
+    import torch
+
+    from lgbnd.dynamics import PackedState
+    from lgbnd.rollout import RolloutResult, pose_window, working_set
+
+    device = model.device
+    id_sets = [working_set(store, p, model.proposer.reach) for p in paths]
+    ids = np.concatenate(id_sets)
+    counts_per = [len(s) for s in id_sets]
+    state = PackedState(
+        pos=torch.from_numpy(store.positions[ids]).to(device),
+        hist=torch.from_numpy(store.history(ids)).to(device),
+        sample=torch.repeat_interleave(torch.arange(len(paths)), torch.tensor(counts_per)).to(device),
+        num_samples=len(paths),
+    )
+    bounds = np.cumsum([0] + counts_per)
+    steps = np.array([len(p) - 1 for p in paths])
+    counts = np.full((len(paths), steps.max()), -1, np.int64)
+    snaps: list[list[np.ndarray]] = [[] for _ in paths]
+    with torch.no_grad():
+        for t in range(int(steps.max())):
+            live_np = steps > t
+            live_idx = np.flatnonzero(live_np)
+            window = torch.from_numpy(np.stack([pose_window(paths[b], t, model.history) for b in live_idx])).to(device)
+            live = torch.from_numpy(live_np).to(device)
+            rows = live[state.sample].nonzero().squeeze(1)
+            renumber = torch.cumsum(live.long(), 0) - 1
+            sub = PackedState(state.pos[rows], state.hist[rows], renumber[state.sample[rows]], int(live_np.sum()))
+            out = model.step(sub, window)
+            state.pos[rows] = out.state.pos
+            state.hist[rows] = out.state.hist
+            counts[live_np, t] = out.active_per_sample.cpu().numpy()
+            if any(record[b] for b in live_idx):
+                pos = state.pos.cpu().numpy()
+                for b in live_idx:
+                    if record[b]:
+                        snaps[b].append(pos[bounds[b] : bounds[b + 1]].copy())
+    pos = state.pos.cpu().numpy()
+    result = RolloutResult(id_sets, [pos[a:b] for a, b in zip(bounds[:-1], bounds[1:])], counts)
+    return result, snaps
+
+
+def _run_group(model, jobs: list[PredictJob]) -> list[PredictOutcome]:
+    from lgbnd.rollout import rollout
+    from lgbnd.terrain import TerrainStore
+
+    reach = model.proposer.reach
+    margin = (reach or 0.0) + 0.5
+    shifted, paths, shifts, bases = [], [], [], []
+    cursor, base = 0.0, 0
+    for j in jobs:
+        lo = np.minimum(j.positions[:, :2].min(0), j.path[:, :2].min(0)) - margin
+        hi = np.maximum(j.positions[:, :2].max(0), j.path[:, :2].max(0)) + margin
+        shift = np.array([cursor - lo[0], -lo[1], 0.0])
+        cursor += (hi[0] - lo[0]) + STRIP_GAP
+        shifted.append(j.positions + shift)
+        p = j.path.copy()
+        p[:, :3] += shift
+        paths.append(p)
+        shifts.append(shift)
+        bases.append(base)
+        base += len(j.positions)
+    store = TerrainStore(np.concatenate(shifted), history=model.history, frame_id=jobs[0].frame_id)
+    record = [j.per_step for j in jobs]
+    t0 = time.perf_counter()
+    if any(record):
+        result, snaps = _rollout_recorded(model, store, paths, record)
+    else:
+        result, snaps = rollout(model, store, paths), [[] for _ in jobs]
+    ms = (time.perf_counter() - t0) * 1e3
+    outcomes = []
+    for b, j in enumerate(jobs):
+        local = result.ids[b] - bases[b]
+        final = j.positions.copy()
+        final[local] = result.positions[b] - shifts[b]
+        steps = None
+        if j.per_step:
+            steps = []
+            for snap in snaps[b]:
+                s = j.positions.copy()
+                s[local] = snap - shifts[b]
+                steps.append(s)
+        n_steps = len(j.path) - 1
+        outcomes.append(
+            PredictOutcome(final, steps, [int(c) for c in result.active_counts[b][:n_steps]], model_ms=ms, started=t0)
+        )
+    return outcomes
+
+
+def run_predict_batch(model, jobs: list[PredictJob]) -> list[PredictOutcome | BaseException]:
+    """One batched model call for all ``jobs`` (a full-graph model runs them one by one).
+
+    If the batched call fails, every job is retried alone so that only the culprit fails.
+    """
+    groups = [jobs] if model.proposer.reach is not None else [[j] for j in jobs]
+    results: list[PredictOutcome | BaseException] = []
+    total = sum(j.cost for j in jobs)
+    for group in groups:
+        try:
+            outs: list = _run_group(model, group)
+        except Exception:
+            outs = []
+            for j in group:
+                try:
+                    outs.extend(_run_group(model, [j]))
+                except Exception as e:  # noqa: BLE001 - reported to that request only
+                    outs.append(e)
+        for o in outs:
+            if isinstance(o, PredictOutcome):
+                o.batch_size = len(jobs)
+                o.batch_particles = total
+        results.extend(outs)
+    return results

@@ -1,0 +1,45 @@
+"""Run the app under uvicorn in a background thread (tests, benchmarks, the demo)."""
+
+from __future__ import annotations
+
+import contextlib
+import socket
+import threading
+import time
+from typing import Iterator
+
+from lgbnd_service.app import create_app
+from lgbnd_service.config import Settings
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+@contextlib.contextmanager
+def running_server(settings: Settings, host: str = "127.0.0.1", port: int | None = None,
+                   log_level: str = "warning", startup_timeout: float = 60.0) -> Iterator[str]:  # fmt: skip
+    """Serve ``create_app(settings)`` on ``host:port`` (a free port by default); yields the base URL."""
+    import uvicorn
+
+    port = port or free_port(host)
+    app = create_app(settings)
+    config = uvicorn.Config(app, host=host, port=port, log_level=log_level, lifespan="on", timeout_graceful_shutdown=2)
+    server = uvicorn.Server(config)
+    thread = threading.Thread(target=server.run, name="lgbnd-uvicorn", daemon=True)
+    thread.start()
+    end = time.monotonic() + startup_timeout
+    while not server.started:
+        if not thread.is_alive():
+            raise RuntimeError("the server failed to start (see its log)")
+        if time.monotonic() > end:
+            server.should_exit = True
+            raise RuntimeError(f"the server did not start within {startup_timeout} s")
+        time.sleep(0.02)
+    try:
+        yield f"http://{host}:{port}"
+    finally:
+        server.should_exit = True
+        thread.join(timeout=10)
