@@ -1,0 +1,107 @@
+"""Planning benchmark: the paper's Table III shape (rollouts and L1 within a fixed budget vs batch size).
+
+For each batch size, one MPPI plan (``lgbnd.planner.plan_mppi`` with the L-GBND model) on
+a small terrain towards a "dig a pit" target, with a fixed time budget; prints the number
+of rollouts that finished and the best predicted L1 to the target, as a markdown table,
+plus a line describing the machine. Timing does not depend on training; the L1 of a
+randomly initialised model (the default until a checkpoint ships) is not meaningful.
+
+    python bench/bench_plan.py [--budget 1] [--max-batch 256] [--side 0.3] [--threads 1] [--device cpu|cuda]
+                               [--checkpoint DIR] [--repeats 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+
+import numpy as np
+import torch
+
+from lgbnd.dynamics import LGBND
+from lgbnd.planner import ModelDynamics, plan_mppi
+from lgbnd.terrain import TerrainStore
+from lgbnd_types import Heightmap
+
+RES = 0.025
+
+
+def task(side: float, density: float, seed: int = 0) -> tuple[TerrainStore, Heightmap, np.ndarray]:
+    """A gently bumpy bed ~5 cm deep and the target: the same bed with a 3 cm pit in the middle."""
+    n = max(4, int(round(side / RES)))
+    rng = np.random.default_rng(seed)
+    x = np.arange(n) * RES
+    data = (0.05 + 0.005 * np.sin(x * 12)[None] * np.cos(x * 9)[:, None] + rng.uniform(0, 0.002, (n, n))).astype(
+        np.float32
+    )
+    store = TerrainStore.from_heightmap(Heightmap(data, RES), depth=0.05, density=density, seed=seed)
+    target = data.copy()
+    c, r = n // 2, max(1, n // 6)
+    target[c - r : c + r, c - r : c + r] -= 0.03
+    mask = np.zeros((n, n), bool)
+    mask[max(0, c - 2 * r) : c + 2 * r, max(0, c - 2 * r) : c + 2 * r] = True
+    return store, Heightmap(target, RES), mask
+
+
+def machine(device: str) -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    gpu = f", GPU {torch.cuda.get_device_name()}" if device == "cuda" else ""
+    return (f"machine: {cpu}, {os.cpu_count()} logical CPUs, torch {torch.__version__} with "
+            f"{torch.get_num_threads()} thread(s), device {device}{gpu}, Python {platform.python_version()}")  # fmt: skip
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--budget", type=float, default=1.0, help="seconds per plan")
+    ap.add_argument("--max-batch", type=int, default=256)
+    ap.add_argument("--side", type=float, default=0.3, help="terrain side, m")
+    ap.add_argument("--density", type=float, default=5e5, help="particles per m^3")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--checkpoint", help="checkpoint folder (default: a random-init model)")
+    ap.add_argument("--repeats", type=int, default=1, help="plans per batch size (seeds 0..R-1), averaged")
+    ap.add_argument("--warmup", type=int, default=1, help="untimed warm-up plans")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    if args.checkpoint:
+        from lgbnd.checkpoint import load_checkpoint
+
+        model, label = load_checkpoint(args.checkpoint), args.checkpoint
+    else:
+        torch.manual_seed(0)
+        model, label = LGBND(), "random init"
+    model = model.to(args.device).eval()
+    dyn = ModelDynamics(model)
+    store, target, mask = task(args.side, args.density)
+    batches = [2**i for i in range(args.max_batch.bit_length()) if 2**i <= args.max_batch]
+    for _ in range(args.warmup):
+        plan_mppi(dyn, store, target, mask=mask, budget=None, iterations=1, batch_size=2, seed=0)
+    rollouts, l1 = [], []
+    for b in batches:
+        runs = [plan_mppi(dyn, store, target, mask=mask, budget=args.budget, batch_size=b, seed=s)
+                for s in range(args.repeats)]  # fmt: skip
+        rollouts.append(np.mean([r.rollouts for r in runs]))
+        scores = [r.score for r in runs if np.isfinite(r.score)]
+        l1.append(np.mean(scores) if scores else float("nan"))
+        print(f"  batch {b}: {rollouts[-1]:.0f} rollouts, L1 {l1[-1] * 1e3:.2f}e-3 m", file=sys.stderr)
+    now = runs[0].current_score
+    print(f"Planning with a {args.budget:g} s budget, L-GBND ({label}), {len(store)} particles, "
+          f"{target.shape[1]}x{target.shape[0]} target, L1 now {now * 1e3:.2f}e-3 m\n")  # fmt: skip
+    print("| Batch | " + " | ".join(str(b) for b in batches) + " |")
+    print("|---|" + "---|" * len(batches))
+    print("| # rollouts | " + " | ".join(f"{r:.0f}" for r in rollouts) + " |")
+    print("| L1 (1e-3 m) | " + " | ".join("-" if not np.isfinite(v) else f"{v * 1e3:.2f}" for v in l1) + " |")
+    print()
+    print(machine(args.device))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

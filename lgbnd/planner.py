@@ -1,0 +1,656 @@
+"""Terrain manipulation planning: MPPI over trajectory-family parameters (paper Sec. III-E, Alg. 2).
+
+The planner searches the 9-D penetrate-drag-scoop family (``pds``) when the scoop is
+empty and the 6-D ``dump`` family when it holds material. Each iteration samples a
+batch of parameter vectors, turns each into a tool path, predicts the terrain after
+every path with a :class:`Dynamics` (one batched call), scores each prediction against
+the target heightmap and updates the sampling distribution with MPPI weights. It stops
+when the time budget is spent or a fixed number of iterations is done, and returns the
+best trajectory seen.
+
+Sampling happens in a normalised space ``u in [0, 1]^D`` that maps linearly onto each
+parameter's valid range (x and y onto the workspace box). Iteration 0 samples ``u``
+uniformly; later iterations sample ``N(mean, std)`` and clip to [0, 1], except yaw,
+which wraps around (it is periodic). After each iteration, with costs ``c_i``::
+
+    w_i  = exp(-(c_i - min c) / lambda) / sum_j exp(-(c_j - min c) / lambda)
+    mean = sum_i w_i u_i                   (circular mean for yaw)
+    std  = sqrt(sum_i w_i (u_i - mean)^2)  clipped to [min_std, max_std]
+
+``lambda`` (``temperature``) is in the units of the cost, metres of mean L1. By default
+(``temperature=None``) it is set per iteration from the batch itself,
+``lambda = (median c - min c) / 5`` (so a median sample weighs e^-5 of the best one),
+which keeps the update meaningful whatever the scale of the task's L1.
+
+Score (:func:`heightmap_l1`): mean absolute height difference, in metres, between the
+predicted heightmap and the target over the *scored cells*: cells where the mask is
+true (all cells when no mask is given) and the target is known (target NaN = "don't
+care"). A predicted NaN cell has no material at all, so it counts as lying at
+``empty_height``, the floor of the material: by default the lowest particle of the
+terrain store the plan starts from (everything above it was dug away).
+
+Deadlines: the L-GBND adapter checks the deadline before every model step. A sample
+whose path has not finished when the deadline passes is dropped (its cost is +inf and
+it does not count as a rollout), so a plan returns within about one batched model step
+of its budget. If nothing finished, the result carries the mean of the sampling
+distribution, unevaluated (``rollouts == 0``, ``score`` NaN, no predicted heightmap).
+
+Multi-step tasks (:func:`run_task`) plan, execute through an :class:`Executor` (the
+model itself: :class:`ModelExecutor`; the SAPIEN simulator will implement the same
+interface), observe and replan, recording the L1 to the target after each trajectory.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Protocol, Sequence
+
+import numpy as np
+import torch
+
+from lgbnd.dynamics import LGBND, PackedState
+from lgbnd.rollout import _subset, execute, held_ids, pose_window, transport, working_set
+from lgbnd.terrain import TerrainStore
+from lgbnd.tool import ScoopGeometry, carry, in_scoop
+from lgbnd.trajectory import trajectory_poses
+from lgbnd_types import FAMILIES, Heightmap, TrajectoryParams, particles_to_heightmap
+
+STATES = ("empty", "holding")
+STATE_FAMILY = {"empty": "pds", "holding": "dump"}
+DEFAULT_DEPTH = 0.05  # m, fill depth when a Heightmap is turned into a TerrainStore
+DEFAULT_DENSITY = 5e5  # particles per m^3 (paper: 0.5 per cm^3)
+
+
+class PlanningError(ValueError):
+    """Raised for invalid planning input; the message names the offending argument."""
+
+
+# -- grids and scores -------------------------------------------------------------------
+@dataclass(frozen=True)
+class Grid:
+    """Where predicted heightmaps are rendered: the target's grid."""
+
+    resolution: float
+    origin: tuple[float, float]
+    shape: tuple[int, int]
+    frame_id: str = "world"
+
+    @classmethod
+    def of(cls, hm: Heightmap) -> "Grid":
+        return cls(hm.resolution, hm.origin, hm.shape, hm.frame_id)
+
+    def heightmap(self, data: np.ndarray) -> Heightmap:
+        return Heightmap(data, self.resolution, self.origin, self.frame_id)
+
+    def render(self, points: np.ndarray) -> np.ndarray:
+        """Max-z heightmap data (ny, nx) of points; NaN where a cell holds none."""
+        return particles_to_heightmap(points, self.resolution, self.origin, self.shape).data
+
+    @property
+    def lo(self) -> np.ndarray:
+        return np.asarray(self.origin, np.float64)
+
+    @property
+    def hi(self) -> np.ndarray:
+        ny, nx = self.shape
+        return self.lo + np.array([nx, ny]) * self.resolution
+
+
+def scored_cells(target: Heightmap, mask: np.ndarray | None = None) -> np.ndarray:
+    """Boolean (ny, nx): cells that count in the score (mask true and target known)."""
+    cells = np.isfinite(target.data)
+    if mask is not None:
+        mask = np.asarray(mask)
+        if mask.shape != target.shape:
+            raise PlanningError(f"mask has shape {mask.shape}, the target {target.shape}")
+        cells &= mask.astype(bool)
+    if not cells.any():
+        raise PlanningError("no scored cells: the mask selects no cell with a known target height")
+    return cells
+
+
+def heightmap_l1(predicted: np.ndarray, target: np.ndarray, cells: np.ndarray, empty_height: float) -> np.ndarray:
+    """Mean |predicted - target| (m) over ``cells`` for one (ny, nx) or a batch (B, ny, nx).
+
+    Predicted NaN cells (no material) count as ``empty_height``.
+    """
+    pred = np.asarray(predicted, np.float64)
+    pred = np.where(np.isnan(pred), empty_height, pred)
+    diff = np.abs(pred[..., cells] - np.asarray(target, np.float64)[cells])
+    return diff.mean(axis=-1)
+
+
+# -- dynamics ---------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Carried:
+    """Particles held in the scoop (store ids) and the tool pose they are held at."""
+
+    ids: np.ndarray
+    pose: np.ndarray  # (6,)
+
+
+@dataclass
+class Prediction:
+    heightmaps: np.ndarray  # (B, ny, nx) float32 on the requested grid, NaN = no material
+    holding: np.ndarray  # (B,) bool: the scoop holds material at the end of the path
+    done: np.ndarray  # (B,) bool: finished before the deadline (rows of unfinished samples are meaningless)
+
+
+class Dynamics(Protocol):
+    """Predicts the terrain after each of a batch of tool paths; must not change ``store``.
+
+    ``carried``, when given, are particles held in the scoop at ``carried.pose``; each
+    path starts by moving them rigidly to its first pose (transit between motions).
+    ``deadline`` is a ``time.perf_counter()`` value; samples not finished by then are
+    reported with ``done`` false.
+    """
+
+    scoop: ScoopGeometry
+
+    def predict(
+        self,
+        store: TerrainStore,
+        paths: Sequence[np.ndarray],
+        grid: Grid,
+        *,
+        carried: Carried | None = None,
+        deadline: float | None = None,
+    ) -> Prediction: ...
+
+
+class ModelDynamics:
+    """The L-GBND model as planner dynamics: batched localized rollouts with a deadline.
+
+    This is ``lgbnd.rollout.rollout`` (same packing and per-step batching, so the same
+    predictions) plus a deadline check before each step and per-sample carried
+    particles. The scoop holds material at the end of a path when at least
+    ``hold_threshold`` particles lie inside it at the final pose.
+    """
+
+    def __init__(self, model: LGBND, hold_threshold: int = 3):
+        self.model = model
+        self.scoop = model.scoop
+        self.hold_threshold = int(hold_threshold)
+
+    @torch.no_grad()
+    def predict(self, store, paths, grid, *, carried=None, deadline=None) -> Prediction:
+        model = self.model
+        paths = [np.asarray(p, np.float64) for p in paths]
+        if not paths:
+            raise PlanningError("predict needs at least one tool path")
+        held = np.empty(0, np.int64) if carried is None else np.asarray(carried.ids, np.int64)
+        id_sets, pos_sets, hist_sets = [], [], []
+        for p in paths:
+            ids = working_set(store, p, model.proposer.reach)
+            if held.size:
+                ids = np.setdiff1d(ids, held, assume_unique=True)
+            pos = store.positions[ids]
+            hist = store.history(ids)
+            if held.size:
+                pos = np.concatenate([pos, carry(store.positions[held], carried.pose, p[0])])
+                hist = np.concatenate([hist, np.zeros((held.size, model.history, 3), np.float32)])
+            id_sets.append(ids)
+            pos_sets.append(pos)
+            hist_sets.append(hist)
+        counts = [len(p) for p in pos_sets]
+        device = model.device
+        state = PackedState(
+            pos=torch.from_numpy(np.concatenate(pos_sets)).to(device),
+            hist=torch.from_numpy(np.concatenate(hist_sets)).to(device),
+            sample=torch.repeat_interleave(torch.arange(len(paths)), torch.tensor(counts)).to(device),
+            num_samples=len(paths),
+        )
+        steps = np.array([len(p) - 1 for p in paths])
+        reached = 0
+        for t in range(int(steps.max())):
+            if deadline is not None and time.perf_counter() >= deadline:
+                break
+            live = steps > t
+            window = np.stack([pose_window(paths[b], t, model.history) for b in np.flatnonzero(live)])
+            window = torch.from_numpy(window).to(device)
+            if live.all():
+                state = model.step(state, window).state
+            else:
+                sub, rows = _subset(state, torch.from_numpy(live).to(device))
+                out = model.step(sub, window)
+                state.pos[rows] = out.state.pos
+                state.hist[rows] = out.state.hist
+            reached = t + 1
+        done = steps <= reached
+        bounds = np.cumsum([0] + counts)
+        final = state.pos.cpu().numpy()
+        region = store.crop(grid.lo, grid.hi)
+        if held.size:
+            region = np.setdiff1d(region, held, assume_unique=True)
+        ny, nx = grid.shape
+        maps = np.full((len(paths), ny, nx), np.nan, np.float32)
+        holding = np.zeros(len(paths), bool)
+        reach = self.scoop.box_half_extent()
+        for b in np.flatnonzero(done):
+            pts = final[bounds[b] : bounds[b + 1]]
+            untouched = store.positions[np.setdiff1d(region, id_sets[b], assume_unique=True)]
+            maps[b] = grid.render(np.concatenate([untouched, pts]))
+            end = paths[b][-1]
+            near = store.crop(end[:2] - reach, end[:2] + reach)
+            near = np.setdiff1d(np.setdiff1d(near, id_sets[b], assume_unique=True), held, assume_unique=True)
+            cand = np.concatenate([pts, store.positions[near]])
+            holding[b] = int(in_scoop(cand, end, self.scoop).sum()) >= self.hold_threshold
+        return Prediction(maps, holding, done)
+
+
+# -- the sampling space -----------------------------------------------------------------
+@dataclass(frozen=True)
+class Workspace:
+    """x-y box for entry (pds) and dump points, metres."""
+
+    x_min: float
+    x_max: float
+    y_min: float
+    y_max: float
+
+    def __post_init__(self) -> None:
+        vals = (self.x_min, self.x_max, self.y_min, self.y_max)
+        if not all(math.isfinite(v) for v in vals) or self.x_min > self.x_max or self.y_min > self.y_max:
+            raise PlanningError(f"workspace must be finite with x_min <= x_max and y_min <= y_max, got {vals}")
+
+    @classmethod
+    def of(cls, hm: Heightmap) -> "Workspace":
+        return cls(*hm.extent)
+
+
+class ParamSpace:
+    """Affine map between normalised u in [0, 1]^D and a family's parameters."""
+
+    def __init__(self, family: str, workspace: Workspace):
+        if family not in FAMILIES:
+            raise PlanningError(f"unknown trajectory family {family!r}; expected one of {sorted(FAMILIES)}")
+        specs = FAMILIES[family]
+        self.family = family
+        self.names = [s.name for s in specs]
+        self.low = np.array([s.low for s in specs], np.float64)
+        self.high = np.array([s.high for s in specs], np.float64)
+        self.low[:2] = workspace.x_min, workspace.y_min
+        self.high[:2] = workspace.x_max, workspace.y_max
+        self.periodic = np.array([n == "yaw" for n in self.names])
+
+    @property
+    def dim(self) -> int:
+        return len(self.names)
+
+    def clamp(self, u: np.ndarray) -> np.ndarray:
+        u = np.asarray(u, np.float64)
+        return np.where(self.periodic, np.mod(u, 1.0), np.clip(u, 0.0, 1.0))
+
+    def to_values(self, u: np.ndarray) -> np.ndarray:
+        v = self.low + self.clamp(u) * (self.high - self.low)
+        return np.clip(v, self.low, self.high)  # guard against rounding past a bound
+
+    def to_params(self, u: np.ndarray) -> TrajectoryParams:
+        return TrajectoryParams(self.family, tuple(self.to_values(u)))
+
+
+def mppi_update(
+    u: np.ndarray, costs: np.ndarray, temperature: float | None, periodic: np.ndarray, min_std: float, max_std: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """New (mean, std) of the sampling distribution from samples u (B, D) and their costs (inf: skipped)."""
+    ok = np.isfinite(costs)
+    u, costs = u[ok], costs[ok]
+    if temperature is None:
+        temperature = max(float(np.median(costs) - costs.min()) / 5.0, 1e-12)
+    w = np.exp(-(costs - costs.min()) / temperature)
+    w /= w.sum()
+    mean = w @ u
+    if periodic.any():
+        ang = 2 * np.pi * u[:, periodic]
+        mean[periodic] = np.mod(np.arctan2(w @ np.sin(ang), w @ np.cos(ang)) / (2 * np.pi), 1.0)
+    d = u - mean
+    d[:, periodic] = (d[:, periodic] + 0.5) % 1.0 - 0.5  # shortest way round
+    std = np.sqrt(w @ (d * d))
+    return mean, np.clip(std, min_std, max_std)
+
+
+# -- results ----------------------------------------------------------------------------
+@dataclass
+class PlanResult:
+    planner: str  # "mppi" | "heuristic"
+    family: str  # "pds" | "dump"
+    params: TrajectoryParams
+    poses: np.ndarray  # (T+1, 6) tool poses, one per 0.1 s step
+    predicted: Heightmap | None  # predicted terrain after the trajectory, on the target's grid
+    score: float  # predicted L1 to the target (m); NaN if nothing was evaluated
+    current_score: float  # L1 of the terrain before the trajectory (m)
+    rollouts: int  # trajectories evaluated (predictions that finished)
+    iterations: int  # sampling iterations started
+    elapsed: float  # seconds
+    history: list[float] = field(default_factory=list)  # best score found in each iteration (NaN: none finished)
+    stopped_by: str = "iterations"  # "budget" | "iterations"
+    truncated_batch: bool = False  # the last batch was cut mid-rollout by the deadline
+    state_after: str = "empty"  # predicted scoop state after the trajectory
+    seed: int | None = None
+
+    @property
+    def budget_exhausted(self) -> bool:
+        """The time budget ended the search (before a requested iteration count was reached)."""
+        return self.stopped_by == "budget"
+
+    @property
+    def evaluated(self) -> bool:
+        return self.rollouts > 0
+
+
+# -- helpers shared by the planners -----------------------------------------------------
+def as_store(terrain: TerrainStore | Heightmap, depth: float = DEFAULT_DEPTH, density: float = DEFAULT_DENSITY,
+             history: int = 3, seed: int = 0) -> TerrainStore:  # fmt: skip
+    if isinstance(terrain, TerrainStore):
+        return terrain
+    if isinstance(terrain, Heightmap):
+        return TerrainStore.from_heightmap(terrain, depth, density, history=history, seed=seed)
+    raise PlanningError(f"terrain must be a TerrainStore or a Heightmap, got {type(terrain).__name__}")
+
+
+def check_state(state: str) -> str:
+    if state not in STATES:
+        raise PlanningError(f"scoop state must be one of {STATES}, got {state!r}")
+    return state
+
+
+def carried_particles(store: TerrainStore, state: str, tool_pose, scoop: ScoopGeometry) -> Carried | None:
+    """What the scoop holds now: the particles inside it at ``tool_pose`` (holding state only)."""
+    if state != "holding" or tool_pose is None:
+        return None
+    pose = np.asarray(tool_pose, np.float64)
+    if pose.shape != (6,) or not np.isfinite(pose).all():
+        raise PlanningError(f"tool_pose must be 6 finite numbers (x, y, z, yaw, pitch, roll), got {tool_pose}")
+    return Carried(held_ids(store, pose, scoop), pose)
+
+
+def current_heightmap(store: TerrainStore, grid: Grid, carried: Carried | None = None) -> np.ndarray:
+    """The store's heightmap on ``grid``, ignoring particles held in the scoop."""
+    ids = store.crop(grid.lo, grid.hi)
+    if carried is not None and carried.ids.size:
+        ids = np.setdiff1d(ids, carried.ids, assume_unique=True)
+    return grid.render(store.positions[ids]) if ids.size else np.full(grid.shape, np.nan, np.float32)
+
+
+def entry_surface(store: TerrainStore, x: float, y: float, fallback: float, carried: Carried | None = None,
+                  radius: float = 0.03) -> float:  # fmt: skip
+    """Terrain height under an entry / dump point (held particles excluded); ``fallback`` where none."""
+    ids = store.crop(np.array([x - radius, y - radius]), np.array([x + radius, y + radius]))
+    if carried is not None and carried.ids.size:
+        ids = np.setdiff1d(ids, carried.ids, assume_unique=True)
+    if ids.size:
+        p = store.positions[ids]
+        near = np.hypot(p[:, 0] - x, p[:, 1] - y) <= radius
+        if near.any():
+            return float(p[near, 2].max())
+    return float(fallback)
+
+
+# -- MPPI -------------------------------------------------------------------------------
+def plan_mppi(
+    dynamics: Dynamics,
+    terrain: TerrainStore | Heightmap,
+    target: Heightmap,
+    *,
+    mask: np.ndarray | None = None,
+    state: str = "empty",
+    budget: float | None = 1.0,
+    batch_size: int = 64,
+    seed: int | None = None,
+    iterations: int | None = None,
+    workspace: Workspace | None = None,
+    temperature: float | None = None,
+    init_std: float = 0.15,
+    min_std: float = 0.02,
+    max_std: float = 0.5,
+    tool_pose: np.ndarray | None = None,
+    empty_height: float | None = None,
+    depth: float = DEFAULT_DEPTH,
+    density: float = DEFAULT_DENSITY,
+) -> PlanResult:
+    """Plan the next trajectory with MPPI (paper Alg. 2); see the module docstring.
+
+    ``budget`` seconds (None: no limit, then ``iterations`` is required) bounds the
+    whole call; ``iterations`` (None: until the budget) fixes the number of sampling
+    iterations. With a seed and ``iterations`` the result is deterministic as long as
+    the budget does not cut it short. ``tool_pose`` is where the scoop is now; with
+    ``state="holding"`` the particles inside it are carried to each dump's start.
+    ``depth``/``density`` are used only when ``terrain`` is a Heightmap.
+    """
+    t0 = time.perf_counter()
+    state = check_state(state)
+    if budget is None and iterations is None:
+        raise PlanningError("give a time budget, an iteration count, or both")
+    if budget is not None and not (math.isfinite(budget) and budget >= 0):
+        raise PlanningError(f"budget must be a non-negative number of seconds, got {budget}")
+    if iterations is not None and int(iterations) < 1:
+        raise PlanningError(f"iterations must be >= 1, got {iterations}")
+    if int(batch_size) < 1:
+        raise PlanningError(f"batch size must be >= 1, got {batch_size}")
+    if temperature is not None and not (math.isfinite(temperature) and temperature > 0):
+        raise PlanningError(f"temperature (lambda) must be positive, got {temperature}")
+    batch_size = int(batch_size)
+    deadline = None if budget is None else t0 + budget
+    store = as_store(terrain, depth, density, history=getattr(getattr(dynamics, "model", None), "history", 3))
+    grid = Grid.of(target)
+    cells = scored_cells(target, mask)
+    space = ParamSpace(STATE_FAMILY[state], workspace or Workspace.of(target))
+    carried = carried_particles(store, state, tool_pose, dynamics.scoop)
+    floor = float(store.positions[:, 2].min()) if empty_height is None else float(empty_height)
+    now = current_heightmap(store, grid, carried)
+    current_score = float(heightmap_l1(now, target.data, cells, floor))
+    fallback_z = float(np.nanmedian(now)) if np.isfinite(now).any() else floor
+
+    if seed is None:
+        seed = int(np.random.SeedSequence().entropy % (2**63))
+    rng = np.random.default_rng(seed)
+    mean = np.full(space.dim, 0.5)
+    std = np.full(space.dim, init_std)
+    best: tuple[float, np.ndarray, np.ndarray, np.ndarray, bool] | None = None  # cost, u, poses, map, holding
+    history: list[float] = []
+    rollouts = iteration = 0
+    stopped_by, truncated = "iterations", False
+    while True:
+        if iterations is not None and iteration >= iterations:
+            break
+        if deadline is not None and time.perf_counter() >= deadline:
+            stopped_by = "budget"
+            break
+        if iteration == 0:
+            u = rng.uniform(0.0, 1.0, (batch_size, space.dim))
+        else:
+            u = space.clamp(mean + std * rng.standard_normal((batch_size, space.dim)))
+        iteration += 1
+        paths = []
+        for ui in u:
+            params = space.to_params(ui)
+            z = entry_surface(store, params.values[0], params.values[1], fallback_z, carried)
+            paths.append(trajectory_poses(params, z))
+        pred = dynamics.predict(store, paths, grid, carried=carried, deadline=deadline)
+        costs = np.full(batch_size, np.inf)
+        if pred.done.any():
+            costs[pred.done] = heightmap_l1(pred.heightmaps[pred.done], target.data, cells, floor)
+        rollouts += int(pred.done.sum())
+        if not pred.done.all():
+            truncated, stopped_by = True, "budget"
+        finite = np.isfinite(costs)
+        history.append(float(costs[finite].min()) if finite.any() else float("nan"))
+        if finite.any():
+            i = int(np.argmin(costs))
+            if best is None or costs[i] < best[0]:
+                best = (float(costs[i]), u[i].copy(), paths[i], pred.heightmaps[i].copy(), bool(pred.holding[i]))
+            mean, std = mppi_update(u, costs, temperature, space.periodic, min_std, max_std)
+        if truncated:
+            break
+
+    if best is None:  # nothing finished within the budget: the distribution mean, unevaluated
+        params = space.to_params(mean)
+        z = entry_surface(store, params.values[0], params.values[1], fallback_z, carried)
+        poses, predicted, score = trajectory_poses(params, z), None, float("nan")
+        state_after = "holding" if state == "empty" else "empty"  # what the motion is meant to do
+    else:
+        score, u_best, poses, hm, holding = best
+        params = space.to_params(u_best)
+        predicted = grid.heightmap(hm)
+        state_after = "holding" if holding else "empty"
+    return PlanResult(
+        planner="mppi",
+        family=space.family,
+        params=params,
+        poses=poses,
+        predicted=predicted,
+        score=score,
+        current_score=current_score,
+        rollouts=rollouts,
+        iterations=iteration,
+        elapsed=time.perf_counter() - t0,
+        history=history,
+        stopped_by=stopped_by,
+        truncated_batch=truncated,
+        state_after=state_after,
+        seed=seed,
+    )
+
+
+# -- execution and multi-step tasks -----------------------------------------------------
+@dataclass
+class Observation:
+    """What an executor reports after a motion: the terrain, the scoop state, the tool pose."""
+
+    terrain: TerrainStore | Heightmap
+    holding: bool
+    tool_pose: np.ndarray | None = None
+
+
+class Executor(Protocol):
+    """Runs a planned tool path on the world (model, simulator or robot) and observes the result.
+
+    ``execute`` must carry what the scoop holds from the current tool pose to the
+    path's first pose before running it (the transit between motions).
+    """
+
+    def observe(self) -> Observation: ...
+
+    def execute(self, poses: np.ndarray, family: str) -> Observation: ...
+
+
+class ModelExecutor:
+    """Executes paths with the L-GBND model itself, in place on ``store`` (open-loop "world")."""
+
+    def __init__(self, model: LGBND, store: TerrainStore, tool_pose: np.ndarray | None = None,
+                 holding: bool = False, hold_threshold: int = 3):  # fmt: skip
+        self.model = model
+        self.store = store
+        self.tool_pose = None if tool_pose is None else np.asarray(tool_pose, np.float64)
+        self.holding = bool(holding)
+        self.hold_threshold = int(hold_threshold)
+
+    def observe(self) -> Observation:
+        return Observation(self.store, self.holding, self.tool_pose)
+
+    def execute(self, poses: np.ndarray, family: str) -> Observation:
+        poses = np.asarray(poses, np.float64)
+        if self.tool_pose is not None:
+            transport(self.store, self.tool_pose, poses[0], self.model.scoop)
+        execute(self.model, self.store, poses)
+        self.tool_pose = poses[-1].copy()
+        self.holding = held_ids(self.store, self.tool_pose, self.model.scoop).size >= self.hold_threshold
+        return self.observe()
+
+
+Planner = Callable[[TerrainStore, str, "np.ndarray | None"], PlanResult]
+
+
+@dataclass
+class TaskResult:
+    plans: list[PlanResult]
+    l1: list[float]  # observed L1 to the target: before the first trajectory, then after each
+    states: list[str]  # scoop state before the first trajectory, then after each
+    final: Observation
+
+
+def run_task(
+    executor: Executor,
+    target: Heightmap,
+    planner: Planner,
+    *,
+    mask: np.ndarray | None = None,
+    max_trajectories: int = 10,
+    stop_l1: float | None = None,
+    scoop: ScoopGeometry | None = None,
+    empty_height: float | None = None,
+    depth: float = DEFAULT_DEPTH,
+    density: float = DEFAULT_DENSITY,
+) -> TaskResult:
+    """Plan, execute, observe, replan until ``max_trajectories`` or the L1 drops to ``stop_l1``.
+
+    ``planner(store, state, tool_pose)`` returns the next plan, e.g.
+    ``lambda s, st, pose: plan_mppi(dyn, s, target, state=st, tool_pose=pose, budget=1)``.
+    The observed L1 ignores particles held in the scoop; its ``empty_height`` defaults
+    to the floor of the terrain observed first, and stays fixed over the task.
+    """
+    scoop = scoop or ScoopGeometry()
+    grid = Grid.of(target)
+    cells = scored_cells(target, mask)
+    obs = executor.observe()
+
+    def measure(o: Observation) -> tuple[TerrainStore, str, float]:
+        store = as_store(o.terrain, depth, density)
+        st = "holding" if o.holding else "empty"
+        now = current_heightmap(store, grid, carried_particles(store, st, o.tool_pose, scoop))
+        return store, st, float(heightmap_l1(now, target.data, cells, floor))
+
+    first = as_store(obs.terrain, depth, density)
+    floor = float(first.positions[:, 2].min()) if empty_height is None else float(empty_height)
+    store, st, l1 = measure(obs)
+    plans, l1s, states = [], [l1], [st]
+    for _ in range(int(max_trajectories)):
+        if stop_l1 is not None and l1 <= stop_l1:
+            break
+        plan = planner(store, st, obs.tool_pose)
+        obs = executor.execute(plan.poses, plan.family)
+        store, st, l1 = measure(obs)
+        plans.append(plan)
+        l1s.append(l1)
+        states.append(st)
+    return TaskResult(plans, l1s, states, obs)
+
+
+def describe(plan: PlanResult) -> list[str]:
+    """Human-readable lines: family, parameters with units, score, rollouts, time."""
+    specs = {s.name: s for s in FAMILIES[plan.family]}
+    lines = [f"planner: {plan.planner}   trajectory: {plan.family} ({len(plan.poses) - 1} steps, "
+             f"{(len(plan.poses) - 1) * 0.1:.1f} s of motion)"]  # fmt: skip
+    for name, value in plan.params.as_dict().items():
+        lines.append(f"  {name:<12} {value:>9.4f} {specs[name].unit:<4} {specs[name].doc}")
+    score = "not evaluated (budget too small)" if not np.isfinite(plan.score) else f"{plan.score * 1e3:.3f} mm"
+    lines.append(f"predicted L1 to target: {score} (now {plan.current_score * 1e3:.3f} mm)")
+    lines.append(f"rollouts: {plan.rollouts} in {plan.iterations} iteration(s), {plan.elapsed:.2f} s "
+                 f"(stopped by {plan.stopped_by}{', last batch cut short' if plan.truncated_batch else ''})")  # fmt: skip
+    lines.append(f"scoop after: {plan.state_after}")
+    return lines
+
+
+__all__ = [
+    "Carried",
+    "Dynamics",
+    "Executor",
+    "Grid",
+    "ModelDynamics",
+    "ModelExecutor",
+    "Observation",
+    "ParamSpace",
+    "PlanResult",
+    "PlanningError",
+    "TaskResult",
+    "Workspace",
+    "current_heightmap",
+    "describe",
+    "heightmap_l1",
+    "mppi_update",
+    "plan_mppi",
+    "run_task",
+    "scored_cells",
+]

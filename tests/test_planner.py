@@ -1,0 +1,322 @@
+"""MPPI planner, heuristic baseline, task loop and the `lgbnd plan` CLI (fast)."""
+
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import random_model
+from lgbnd.cli import main
+from lgbnd.heuristic import YAWS, plan_heuristic
+from lgbnd.io import save_heightmap
+from lgbnd.planner import (
+    Grid,
+    ModelDynamics,
+    ModelExecutor,
+    Observation,
+    ParamSpace,
+    Prediction,
+    Workspace,
+    current_heightmap,
+    heightmap_l1,
+    mppi_update,
+    plan_mppi,
+    run_task,
+    scored_cells,
+)
+from lgbnd.rollout import rollout
+from lgbnd.terrain import TerrainStore
+from lgbnd.tool import ScoopGeometry
+from lgbnd_types import FAMILIES, Heightmap, TrajectoryParams
+
+torch.set_num_threads(1)
+RES = 0.025
+N = 20
+MOUND = (slice(8, 11), slice(4, 9))  # rows y 0.200..0.275 m, columns x 0.100..0.225 m
+
+
+def toy_terrain(mound: float = 0.02) -> Heightmap:
+    data = np.full((N, N), 0.05, np.float32)
+    data[MOUND] += mound
+    return Heightmap(data, RES)
+
+
+def flat_target() -> Heightmap:
+    return Heightmap(np.full((N, N), 0.05, np.float32), RES)
+
+
+def toy_store(hm: Heightmap) -> TerrainStore:
+    return TerrainStore.from_heightmap(hm, depth=0.03, density=2e5, seed=1, jitter=0.0)
+
+
+def sweep(heights: np.ndarray, grid: Grid, path: np.ndarray, width: float = 0.08) -> np.ndarray:
+    """The toy truth: the scoop's front edge cuts every cell it passes below, down to the tip."""
+    ny, nx = grid.shape
+    cx = grid.origin[0] + (np.arange(nx) + 0.5) * grid.resolution
+    cy = grid.origin[1] + (np.arange(ny) + 0.5) * grid.resolution
+    X, Y = np.meshgrid(cx, cy)
+    dx = X[None] - path[:, 0, None, None]
+    dy = Y[None] - path[:, 1, None, None]
+    c, s = np.cos(path[:, 3])[:, None, None], np.sin(path[:, 3])[:, None, None]
+    fwd, side = dx * c + dy * s, -dx * s + dy * c
+    hit = (np.abs(fwd) <= grid.resolution / 2) & (np.abs(side) <= width / 2)
+    cut = np.where(hit, path[:, 2, None, None], np.inf).min(0)
+    return np.minimum(heights, cut)
+
+
+class SweepDynamics:
+    """Scripted dynamics, an exact stand-in for the toy truth; records what it was asked."""
+
+    def __init__(self):
+        self.scoop = ScoopGeometry()
+        self.calls = []
+
+    def predict(self, store, paths, grid, *, carried=None, deadline=None):
+        self.calls.append((list(paths), carried))
+        now = current_heightmap(store, grid, carried)
+        maps = np.stack([sweep(now, grid, p) for p in paths]).astype(np.float32)
+        removed = np.nansum(np.maximum(now[None] - maps, 0), axis=(1, 2)) > 0
+        return Prediction(maps, removed, np.ones(len(paths), bool))
+
+
+class SweepExecutor:
+    """The toy world: a heightmap changed by the toy truth (dumps change nothing)."""
+
+    def __init__(self, hm: Heightmap):
+        self.hm, self.holding = hm, False
+
+    def observe(self):
+        return Observation(toy_store(self.hm), self.holding, None)
+
+    def execute(self, poses, family):
+        if family == "pds":
+            after = sweep(self.hm.data, Grid.of(self.hm), poses)
+            self.holding = bool((self.hm.data - after).sum() > 0)
+            self.hm = Heightmap(after.astype(np.float32), self.hm.resolution, self.hm.origin)
+        else:
+            self.holding = False
+        return self.observe()
+
+
+# -- sampling space and scores ---------------------------------------------------------------
+@pytest.mark.parametrize("family", sorted(FAMILIES))
+def test_sampled_params_always_in_range(family):
+    ws = Workspace(0.1, 0.4, -0.2, 0.3)
+    space = ParamSpace(family, ws)
+    rng = np.random.default_rng(0)
+    u = np.concatenate([rng.uniform(0, 1, (2000, space.dim)), rng.normal(0.5, 3.0, (2000, space.dim)),
+                        np.zeros((1, space.dim)), np.ones((1, space.dim))])  # fmt: skip
+    for ui in u:
+        p = space.to_params(ui)  # TrajectoryParams validates every range
+        assert ws.x_min <= p.values[0] <= ws.x_max and ws.y_min <= p.values[1] <= ws.y_max
+    costs = rng.uniform(0, 1, len(u))
+    mean, std = mppi_update(space.clamp(u), costs, 0.1, space.periodic, 0.02, 0.5)
+    assert np.all((mean >= 0) & (mean <= 1)) and np.all((std >= 0.02) & (std <= 0.5))
+
+
+def test_mppi_update_weights_favour_low_cost():
+    u = np.array([[0.1], [0.9]])
+    mean, _ = mppi_update(u, np.array([0.0, 1.0]), 0.01, np.array([False]), 0.01, 1.0)
+    assert mean[0] == pytest.approx(0.1, abs=1e-6)
+    mean, _ = mppi_update(np.array([[0.02], [0.98]]), np.array([0.0, 0.0]), 1.0, np.array([True]), 0.01, 1.0)
+    assert min(mean[0], 1 - mean[0]) < 0.01  # circular mean of yaw across the seam
+
+
+def test_score_nan_and_mask():
+    target = flat_target()
+    pred = np.full((N, N), 0.06, np.float32)
+    pred[0, 0] = np.nan  # no material: counts as the floor
+    cells = scored_cells(target)
+    l1 = heightmap_l1(pred, target.data, cells, empty_height=0.0)
+    assert l1 == pytest.approx((0.01 * (N * N - 1) + 0.05) / (N * N), rel=1e-5)
+    mask = np.zeros((N, N), bool)
+    mask[0, 0] = True
+    assert heightmap_l1(pred, target.data, scored_cells(target, mask), 0.0) == pytest.approx(0.05)
+    tgt = target.data.copy()
+    tgt[0, 0] = np.nan  # target NaN: not scored
+    assert heightmap_l1(pred, tgt, scored_cells(Heightmap(tgt, RES)), 0.0) == pytest.approx(0.01, rel=1e-5)
+    with pytest.raises(ValueError, match="no scored cells"):
+        scored_cells(Heightmap(tgt, RES), mask)
+
+
+# -- MPPI with the scripted truth --------------------------------------------------------------
+def test_mppi_finds_the_dig_where_the_excess_is():
+    store = toy_store(toy_terrain())
+    dyn = SweepDynamics()
+    res = plan_mppi(dyn, store, flat_target(), budget=None, iterations=12, batch_size=96, seed=0)
+    assert res.family == "pds" and res.rollouts == 12 * 96 and res.stopped_by == "iterations"
+    assert res.current_score == pytest.approx(15 * 0.02 / (N * N), rel=1e-3)
+    assert res.score < 0.35 * res.current_score
+    removed = toy_terrain().data - res.predicted.data
+    assert removed[MOUND].sum() > 0.6 * 15 * 0.02  # most of the mound goes
+    assert removed[~np.isin(np.arange(N * N).reshape(N, N), np.arange(N * N).reshape(N, N)[MOUND])].max() < 0.006
+    assert np.all(np.diff(np.minimum.accumulate(res.history)) <= 0) and len(res.history) == 12
+    assert res.state_after == "holding"
+    # the plan's prediction is the truth: executing it gives the same terrain
+    truth = sweep(toy_terrain().data, Grid.of(flat_target()), res.poses)
+    np.testing.assert_allclose(truth, res.predicted.data, atol=1e-6)
+
+
+def test_mppi_deterministic_for_seed_and_iterations():
+    store = toy_store(toy_terrain())
+    a = plan_mppi(SweepDynamics(), store, flat_target(), budget=None, iterations=3, batch_size=16, seed=7)
+    b = plan_mppi(SweepDynamics(), store, flat_target(), budget=100.0, iterations=3, batch_size=16, seed=7)
+    c = plan_mppi(SweepDynamics(), store, flat_target(), budget=None, iterations=3, batch_size=16, seed=8)
+    assert a.params == b.params and a.history == b.history
+    np.testing.assert_array_equal(a.poses, b.poses)
+    assert c.params != a.params
+
+
+def test_scoop_state_rules():
+    store = toy_store(toy_terrain())
+    dyn = SweepDynamics()
+    res = plan_mppi(dyn, store, flat_target(), state="empty", budget=None, iterations=2, batch_size=8, seed=1)
+    assert res.family == "pds" and res.params.family == "pds"
+    for paths, _ in dyn.calls:
+        assert len(paths) == 8
+        for p in paths:  # pds: penetrates (tip goes down) at the attack pitch, zero roll
+            assert p[1, 2] < p[0, 2] and 0 <= p[0, 4] <= 0.8 and np.all(p[:, 5] == 0)
+    dyn = SweepDynamics()
+    pose = np.array([0.15, 0.24, 0.09, 0.0, -0.6, 0.0])
+    res = plan_mppi(dyn, store, flat_target(), state="holding", budget=None, iterations=2, batch_size=8, seed=1,
+                    tool_pose=pose)  # fmt: skip
+    assert res.family == "dump" and res.params.family == "dump"
+    for paths, carried in dyn.calls:
+        assert carried is not None and np.array_equal(carried.pose, pose)
+        for p in paths:  # dump: stays at its x-y location and pitches from pre to post
+            assert np.ptp(p[:, :2], axis=0).max() == 0 and p[0, 4] <= 0 <= p[-1, 4]
+    with pytest.raises(ValueError, match="scoop state"):
+        plan_mppi(dyn, store, flat_target(), state="full", iterations=1)
+
+
+# -- MPPI with the real (random-init) L-GBND model -----------------------------------------------
+@pytest.fixture(scope="module")
+def model():
+    return random_model()
+
+
+@pytest.fixture(scope="module")
+def small():
+    hm = Heightmap(np.full((8, 8), 0.05, np.float32) + np.eye(8, dtype=np.float32) * 0.01, RES)
+    return TerrainStore.from_heightmap(hm, depth=0.02, density=2e5, seed=1), Heightmap(np.full((8, 8), 0.05, np.float32), RES)
+
+
+def test_budget_is_respected_with_the_model(model, small):
+    store, target = small
+    t0 = time.perf_counter()
+    res = plan_mppi(ModelDynamics(model), store, target, budget=0.1, batch_size=4, seed=0)
+    elapsed = time.perf_counter() - t0
+    assert elapsed < 0.5 and res.elapsed < 0.5
+    assert res.stopped_by == "budget" and res.params.family == "pds"
+    TrajectoryParams(res.family, res.params.values)  # a valid trajectory even if nothing finished
+
+
+def test_model_dynamics_matches_rollout_and_is_deterministic(model, small):
+    store, target = small
+    kw = dict(budget=None, iterations=1, batch_size=2, seed=3)
+    a = plan_mppi(ModelDynamics(model), store, target, **kw)
+    b = plan_mppi(ModelDynamics(model), store, target, **kw)
+    assert a.rollouts == 2 and a.params == b.params and a.score == b.score
+    np.testing.assert_array_equal(a.predicted.data, b.predicted.data)
+    ref = rollout(model, store, [a.poses]).heightmap(store, 0, target.resolution, target.origin, target.shape)
+    np.testing.assert_array_equal(ref.data, a.predicted.data)
+
+
+# -- heuristic ---------------------------------------------------------------------------------
+@pytest.mark.parametrize("turn", range(4))
+def test_heuristic_removes_the_excess(turn):
+    data = np.rot90(toy_terrain().data, turn).copy()  # the mound along x or along y, four places
+    terrain = Heightmap(data, RES)
+    res = plan_heuristic(toy_store(terrain), flat_target())
+    assert res.planner == "heuristic" and res.family == "pds" and res.state_after == "holding"
+    assert any(np.isclose(res.params["yaw"], y) for y in YAWS)
+    removed = data - res.predicted.data
+    mound = data > 0.06
+    assert removed[mound].sum() > 0.8 * 15 * 0.02 and removed.min() > -1e-6
+    assert res.score < 0.3 * res.current_score
+    # its trajectory does under the toy truth what it predicts
+    truth = sweep(data, Grid.of(flat_target()), res.poses)
+    assert heightmap_l1(truth, flat_target().data, scored_cells(flat_target()), 0.0) < 0.35 * res.current_score
+
+
+def test_heuristic_dumps_into_the_hole():
+    hm = toy_terrain(mound=-0.02)  # a pit where the mound was
+    res = plan_heuristic(toy_store(hm), flat_target(), state="holding")
+    assert res.family == "dump" and res.state_after == "empty"
+    assert 0.1 <= res.params["x"] <= 0.225 and 0.2 <= res.params["y"] <= 0.275
+    assert res.score < res.current_score
+
+
+# -- multi-step tasks ----------------------------------------------------------------------------
+def test_run_task_replans_and_records_l1():
+    target = flat_target()
+    ex = SweepExecutor(toy_terrain())
+
+    def planner(store, state, pose):
+        return plan_mppi(SweepDynamics(), store, target, state=state, tool_pose=pose, budget=None, iterations=10,
+                         batch_size=96, seed=0)  # fmt: skip
+
+    task = run_task(ex, target, planner, max_trajectories=3, depth=0.03, density=2e5)
+    assert [p.family for p in task.plans] == ["pds", "dump", "pds"]
+    assert task.states[:3] == ["empty", "holding", "empty"]
+    assert len(task.l1) == 4 and task.l1[1] < 0.5 * task.l1[0] and task.l1[3] <= task.l1[2] + 1e-9
+
+
+def test_run_task_with_the_model_executor(model, small):
+    store, target = small
+    store = TerrainStore(store.positions.copy())
+    task = run_task(ModelExecutor(model, store), target, lambda s, st, pose: plan_heuristic(s, target, state=st),
+                    max_trajectories=1)  # fmt: skip
+    assert len(task.plans) == 1 and len(task.l1) == 2 and all(np.isfinite(task.l1))
+    assert task.final.tool_pose is not None
+
+
+# -- CLI -----------------------------------------------------------------------------------------
+def test_cli_plan_end_to_end(tmp_path, capsys):
+    terrain, target = tmp_path / "terrain.npz", tmp_path / "target.npz"
+    data = np.full((8, 8), 0.05, np.float32)
+    data[3:5, 2:5] += 0.02
+    save_heightmap(Heightmap(data, RES), terrain)
+    save_heightmap(Heightmap(np.full((8, 8), 0.05, np.float32), RES), target)
+    mask = tmp_path / "mask.npy"
+    np.save(mask, np.ones((8, 8), bool))
+    common = ["plan", "--terrain", str(terrain), "--target", str(target), "--density", "2e5", "--depth", "0.02"]
+    out = tmp_path / "h.png"
+    assert main(common + ["--planner", "heuristic", "--budget", "1", "--mask", str(mask), "--out", str(out)]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    text = capsys.readouterr().out
+    assert "trajectory: pds" in text and "drag_length" in text and " m " in text and "predicted L1" in text
+    out = tmp_path / "m.png"
+    assert main(common + ["--budget", "60", "--iterations", "1", "--batch", "1", "--out", str(out)]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "rollouts: 1 in 1 iteration" in capsys.readouterr().out
+    np.save(tmp_path / "bad.npy", np.ones((3, 3), bool))
+    assert main(common + ["--budget", "1", "--mask", str(tmp_path / "bad.npy")]) == 2
+    assert main(["plan", "--terrain", str(tmp_path / "nope.npz"), "--target", str(target), "--budget", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "does not match" in err and "no such heightmap file" in err
+
+
+def test_model_dynamics_carries_held_material_to_the_dump(model, small):
+    from lgbnd.planner import carried_particles
+    from lgbnd.tool import tool_particles
+    from lgbnd.trajectory import trajectory_poses
+
+    store, target = small
+    pose = np.array([0.05, 0.05, 0.12, 0.0, -0.3, 0.0])
+    g = np.meshgrid(np.linspace(-0.06, -0.02, 3), np.linspace(-0.02, 0.02, 3), [0.01], indexing="ij")
+    held = tool_particles(np.stack([a.ravel() for a in g], 1), pose)
+    store = TerrainStore(np.concatenate([store.positions, held]))
+    carried = carried_particles(store, "holding", pose, model.scoop)
+    assert carried.ids.size == 9
+    grid = Grid.of(target)
+    assert np.nanmax(current_heightmap(store, grid, carried)) < 0.07  # held material is not terrain
+    dump = TrajectoryParams.from_dict("dump", dict(x=0.15, y=0.15, height=0.05, yaw=0.0, pre_pitch=-0.3, post_pitch=0.1))
+    path = trajectory_poses(dump, 0.05)
+    pred = ModelDynamics(model).predict(store, [path], grid, carried=carried)
+    hm = Heightmap(pred.heightmaps[0], RES)
+    assert pred.done.all()
+    assert np.nanmax(hm.height_at(np.array([0.05]), np.array([0.05]))) < 0.07  # gone from where it was held
+    near = hm.data[4:8, 4:8]  # around the dump point
+    assert np.nanmax(near) > 0.08  # carried over, above the bed (an untrained model barely moves it)
