@@ -95,3 +95,36 @@ def load_checkpoint(directory: str | Path, device: str | torch.device = "cpu") -
             raise CheckpointError(f"{directory / CONFIG}: normalization {name!r} must have {dim} entries")
     model.load_state_dict(weights)
     return model.to(device).eval()
+
+
+CNN_FORMAT = "lgbnd-heightmap-cnn"
+
+
+def save_cnn(model, directory: str | Path, extra: dict | None = None) -> Path:
+    """The 2-D CNN baseline, in the same safetensors + JSON layout."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    save_file({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}, str(directory / WEIGHTS))
+    config = {"format": CNN_FORMAT, "version": VERSION, "cnn": model.config.to_dict(), "extra": extra or {}}
+    (directory / CONFIG).write_text(json.dumps(config, indent=2))
+    return directory
+
+
+def load_cnn(directory: str | Path):
+    from lgbnd.heightmap_cnn import CNNConfig, HeightmapCNN
+
+    directory = Path(directory)
+    path = directory / CONFIG
+    if not path.is_file():
+        raise CheckpointError(f"{directory}: not a checkpoint (missing {CONFIG})")
+    config = json.loads(path.read_text())
+    if config.get("format") != CNN_FORMAT or config.get("version") != VERSION:
+        raise CheckpointError(f"{path}: not a version-{VERSION} {CNN_FORMAT} checkpoint")
+    model = HeightmapCNN(CNNConfig(**config["cnn"]))
+    weights = load_file(str(directory / WEIGHTS))
+    expected = model.state_dict()
+    bad = [k for k in expected if k not in weights or weights[k].shape != expected[k].shape]
+    if bad or set(weights) - set(expected):
+        raise CheckpointError(f"{directory / WEIGHTS}: tensors do not match the config ({bad[:3]})")
+    model.load_state_dict(weights)
+    return model.eval()

@@ -4,8 +4,9 @@ Errors are Euclidean distances between predicted and simulated particle position
 reported over all particles ("all": includes jitter of particles that should stay still)
 and over the particles that really moved in the simulator over the compared interval
 ("moving", displacement above 1 mm). Heightmap L1 (mm) compares max-z projections of the
-predicted and simulated particles on a 1 cm grid over the bed, on cells the simulator
-fills (a cell the prediction leaves empty counts at the bed floor, z = 0).
+predicted and simulated particles on a 1.25 cm grid over the bed, on cells the simulator
+fills (a cell the prediction leaves empty counts at the bed floor, z = 0). The 2-D CNN
+baseline is scored on the same grid (1.25 cm cells, world-aligned).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from tqdm import tqdm
 
 from lgbnd.dynamics import LGBND, PackedState
 from lgbnd.sim.dataset import WindowReader
-from lgbnd_types import particles_to_heightmap
+from lgbnd.heightmap_cnn import Grid, HeightmapCNN, apply_change, step_inputs
 
 MOVING = 1e-3  # m
 
@@ -66,13 +67,10 @@ def shift_windows(windows: list[dict], low: float, high: float, seed: int) -> li
     return out
 
 
-def _heightmap_l1(pred: np.ndarray, truth: np.ndarray, dz: float, res: float = 0.01) -> float:
-    lo = truth[:, :2].min(0)
-    shape = tuple(int(v) for v in np.ceil((truth[:, :2].max(0) - lo) / res).astype(int)[::-1] + 1)
-    a = particles_to_heightmap(pred - [0, 0, dz], res, tuple(lo), shape).data
-    b = particles_to_heightmap(truth - [0, 0, dz], res, tuple(lo), shape).data
-    known = np.isfinite(b)
-    return float(np.abs(np.nan_to_num(a, nan=0.0)[known] - b[known]).mean())
+def heightmap_l1(pred: np.ndarray, truth: np.ndarray, floor_z: float = 0.0) -> float:
+    """Mean |difference| over cells the truth fills; empty predicted cells count at the floor."""
+    known = np.isfinite(truth)
+    return float(np.abs(np.nan_to_num(pred, nan=floor_z)[known] - truth[known]).mean())
 
 
 @torch.no_grad()
@@ -111,7 +109,9 @@ def evaluate(model: LGBND, windows: list[dict], name: str, batch: int = 8, progr
         pred = state.pos.cpu().numpy()
         bounds = np.cumsum([0] + n)
         for b, w in enumerate(group):
-            l1.append(_heightmap_l1(pred[bounds[b] : bounds[b + 1]], p[b][-1], w.get("dz", 0.0)) * 1000)
+            grid = Grid.around(p[b][0])
+            truth_map = grid.project(p[b][-1])
+            l1.append(heightmap_l1(grid.project(pred[bounds[b] : bounds[b + 1]]), truth_map, w.get("dz", 0.0)) * 1000)
     cat = {k: np.concatenate(v) if v else np.zeros(1) for k, v in errs.items()}
     return EvalResult(
         name=name,
@@ -139,3 +139,26 @@ def markdown_table(results: list[EvalResult], horizon: int) -> str:
             f"{r.rollout_moving_median_mm:.2f} | {r.heightmap_l1_mm:.3f} | {r.ms_per_sample_step:.2f} | {r.mean_roi:.0f} |"
         )
     return "\n".join(rows)
+
+
+@torch.no_grad()
+def evaluate_cnn(model: HeightmapCNN, windows: list[dict], name: str = "2-D CNN") -> dict:
+    """Autoregressive heightmap rollout of the CNN baseline; heightmap L1 (mm) after the horizon."""
+    h = model.config.history
+    l1_one, l1_roll = [], []
+    for w in windows:
+        p = w["positions"].astype(np.float64)
+        poses = w["tool_poses"]
+        dz = w.get("dz", 0.0)
+        grid = Grid.around(p[0])
+        maps = [grid.project(x) for x in p[: h + 1]]
+        horizon = len(p) - h - 1
+        for k in range(horizon):
+            crops, ctrl, corner = step_inputs(np.stack(maps[-(h + 1) :]), poses[k : k + h + 2], grid, h)
+            delta = model(torch.from_numpy(crops)[None], ctrl[None])[0].numpy()
+            maps.append(apply_change(maps[-1], delta, corner))
+            if k == 0:
+                l1_one.append(heightmap_l1(maps[-1], grid.project(p[h + 1]), dz) * 1000)
+        l1_roll.append(heightmap_l1(maps[-1], grid.project(p[-1]), dz) * 1000)
+    return {"name": name, "windows": len(windows), "one_step_heightmap_l1_mm": float(np.mean(l1_one)),
+            "heightmap_l1_mm": float(np.mean(l1_roll))}  # fmt: skip

@@ -23,7 +23,7 @@ def _gnn_overrides(args) -> dict:
 def cmd_train(args) -> None:
     import torch
 
-    from lgbnd.training import TrainConfig, train_dynamics, train_roi
+    from lgbnd.training import TrainConfig, train_cnn, train_dynamics, train_roi
 
     torch.set_num_threads(args.threads)
     data = args.data or str(default_data_dir() / "train")
@@ -31,15 +31,20 @@ def cmd_train(args) -> None:
         data=data, out=args.out, steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed,
         device=args.device, checkpoint_every=args.checkpoint_every, gnn=_gnn_overrides(args),
     )  # fmt: skip
-    final = train_dynamics(cfg, base=args.base) if args.what == "dynamics" else train_roi(cfg, base=args.base)
+    if args.what == "dynamics":
+        final = train_dynamics(cfg, base=args.base)
+    elif args.what == "roi":
+        final = train_roi(cfg, base=args.base)
+    else:
+        final = train_cnn(cfg)
     print(f"wrote {final}")
 
 
 def cmd_eval(args) -> None:
     import torch
 
-    from lgbnd.checkpoint import load_checkpoint
-    from lgbnd.evaluation import evaluate, load_windows, markdown_table, shift_windows
+    from lgbnd.checkpoint import load_checkpoint, load_cnn
+    from lgbnd.evaluation import evaluate, evaluate_cnn, load_windows, markdown_table, shift_windows
     from lgbnd.roi import RoIConfig
 
     torch.set_num_threads(args.threads)
@@ -62,15 +67,23 @@ def cmd_eval(args) -> None:
             if args.z_shift:
                 shifted = shift_windows(windows, -args.z_shift, args.z_shift, seed=0)
                 results.append(evaluate(m, shifted, f"{label} z±{args.z_shift:g} m", batch=args.batch, progress=True))
-    table = markdown_table(results, args.horizon)
-    print(table)
+    print(markdown_table(results, args.horizon))
+    rows = [r.to_dict() for r in results]
+    if args.cnn:
+        cnn = load_cnn(args.cnn)
+        rows.append(evaluate_cnn(cnn, windows))
+        if args.z_shift:
+            rows.append(evaluate_cnn(cnn, shift_windows(windows, -args.z_shift, args.z_shift, 0), f"2-D CNN z±{args.z_shift:g} m"))
+        for r in rows[len(results) :]:
+            print(f"| {r['name']} | {r['windows']} | heightmap L1 {args.horizon}-step {r['heightmap_l1_mm']:.3f} mm "
+                  f"(1-step {r['one_step_heightmap_l1_mm']:.3f} mm) |")  # fmt: skip
     if args.json:
-        Path(args.json).write_text(json.dumps([r.to_dict() for r in results], indent=1))
+        Path(args.json).write_text(json.dumps(rows, indent=1))
 
 
 def register(sub) -> None:
-    train = sub.add_parser("train", help="train the dynamics GNN or the RoI proposer on simulated data")
-    train.add_argument("what", choices=["dynamics", "roi"])
+    train = sub.add_parser("train", help="train the dynamics GNN, the RoI proposer or the 2-D CNN baseline")
+    train.add_argument("what", choices=["dynamics", "roi", "cnn"])
     train.add_argument("--data", help="dataset folder (default: $LGBND_DATA_DIR or ~/.cache/lgbnd/data, /train)")
     train.add_argument("--out", required=True, help="run folder: checkpoints step_N/, final/, train_log.csv")
     train.add_argument("--base", help="start from this checkpoint (roi: the dynamics checkpoint to extend)")
@@ -92,6 +105,7 @@ def register(sub) -> None:
     ev.add_argument("--checkpoint", action="append", help="checkpoint folder (repeat to compare)")
     ev.add_argument("--data", help="held-out dataset folder (default: .../data/heldout)")
     ev.add_argument("--compare", help="proposers to compare, e.g. learned,full,geo:6,geo:12,geo:18")
+    ev.add_argument("--cnn", help="also score this 2-D CNN baseline checkpoint (lgbnd train cnn)")
     ev.add_argument("--horizon", type=int, default=10)
     ev.add_argument("--max-windows", type=int, default=200)
     ev.add_argument("--stride", type=int, default=5, help="frames between window starts")

@@ -31,12 +31,13 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from tqdm import tqdm
 
-from lgbnd.checkpoint import load_checkpoint, read_config, save_checkpoint
+from lgbnd.checkpoint import load_checkpoint, load_cnn, read_config, save_checkpoint, save_cnn
 from lgbnd.dynamics import LGBND, PackedState
 from lgbnd.features import Normalizer
 from lgbnd.frames import vectors_to_local
 from lgbnd.gnn import GNNConfig
 from lgbnd.graph import knn_graph
+from lgbnd.heightmap_cnn import CNNConfig, Grid, HeightmapCNN, _crop, step_inputs
 from lgbnd.roi import LearnedRoI, RoIConfig
 from lgbnd.sim.dataset import WindowReader
 
@@ -304,3 +305,63 @@ def train_roi(cfg: TrainConfig, base: str | None, progress: bool = True) -> Path
 
 def describe(path: str | Path) -> str:
     return json.dumps(read_config(path).get("extra", {}), indent=1)
+
+
+# -- 2-D CNN baseline -------------------------------------------------------------------
+def cnn_batch(windows: list[dict], history: int):
+    """Windows of H+2 frames -> crops (B, H+1, S, S), controls (B, 8), target change, mask."""
+    crops, ctrls, targets = [], [], []
+    for w in windows:
+        p = w["positions"].astype(np.float64)
+        grid = Grid.around(p[0])
+        maps = np.stack([grid.project(x) for x in p[: history + 2]])
+        c, ctrl, corner = step_inputs(maps[: history + 1], w["tool_poses"][: history + 2], grid, history)
+        before, after = (_crop(maps[i], corner) for i in (history, history + 1))
+        crops.append(c)
+        ctrls.append(ctrl)
+        targets.append((after - before).astype(np.float32))
+    target = torch.from_numpy(np.stack(targets))
+    return torch.from_numpy(np.stack(crops)), torch.stack(ctrls), torch.nan_to_num(target), torch.isfinite(target)
+
+
+def train_cnn(cfg: TrainConfig, progress: bool = True) -> Path:
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    resume, start = _latest(out)
+    model = load_cnn(resume).train() if resume is not None else HeightmapCNN(CNNConfig()).train()
+    h = model.config.history
+    stream = shuffled_windows(WindowReader(cfg.data, history=h + 1, future=1, shuffle=True, seed=cfg.seed),
+                              cfg.shuffle_buffer, cfg.seed)  # fmt: skip
+    opt = torch.optim.Adam(model.parameters(), lr=_lr(cfg, start))
+    log = out / "train_log.csv"
+    t0 = time.time()
+    bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps, desc="train cnn", disable=not progress)
+    for step in bar:
+        crops, ctrl, target, known = cnn_batch([next(stream) for _ in range(cfg.batch)], h)
+        pred = model(crops, ctrl)
+        loss = (pred - target).abs()[known].mean()
+        for group in opt.param_groups:
+            group["lr"] = _lr(cfg, step)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        bar.set_postfix(l1_mm=f"{loss.item() * 1000:.3f}")
+        done = step + 1
+        if done % 10 == 0 or done == cfg.steps:
+            _log_row(log, {"step": done, "l1": loss.item(), "elapsed_s": time.time() - t0})
+        if done % cfg.checkpoint_every == 0 or done == cfg.steps:
+            save_cnn(model, out / f"step_{done}", extra={"train_cnn": asdict(cfg), "steps": done})
+    return save_cnn(model.eval(), out / "final", extra={"train_cnn": asdict(cfg), "steps": cfg.steps})
+
+
+@torch.no_grad()
+def dynamics_loss(model: LGBND, windows: list[dict], cfg: TrainConfig) -> float:
+    """Mean normalised MSE of the GNN on ``windows`` (no noise), as in training."""
+    losses = []
+    for lo in range(0, len(windows), cfg.batch):
+        state, poses, nxt = window_batch(windows[lo : lo + cfg.batch], model.history, model.device)
+        g, target = dynamics_targets(model, state, poses, nxt, cfg)
+        pred = model.gnn(g.node_x, g.node_class, g.edge_x, g.senders, g.receivers)[: g.active.shape[0]]
+        losses.append(torch.nn.functional.mse_loss(pred, model.normalizers["target"].normalize(target)).item())
+    return float(np.mean(losses))

@@ -1,0 +1,136 @@
+"""The 2-D baseline of paper Sec. V-B: heightmap dynamics with the RoI proposer's U-Net.
+
+The terrain is a world-aligned heightmap (``CELL`` m cells). Each step the model reads a
+0.4 m crop centred on the scoop tip (snapped to the grid): the last H+1 heightmaps
+relative to the tip height plus an occupancy channel, each pixel concatenated with the
+16-D control embedding, and predicts the height change of every crop cell. Cells
+outside the crop do not change (the same locality the particle model gets from its RoI).
+Trained with L1 on cells known before and after the step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from lgbnd.dynamics import control_vector
+from lgbnd.roi import CONTROL_DIM, _conv_block
+
+CELL = 0.0125  # m
+CROP = 32  # cells (0.4 m)
+
+
+@dataclass(frozen=True)
+class CNNConfig:
+    history: int = 3
+    channels: int = 16
+    control_embedding: int = 16
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class HeightmapUNet(nn.Module):
+    """Three pooling levels with skip connections, output at the input resolution."""
+
+    def __init__(self, c_in: int, c: int):
+        super().__init__()
+        self.enc0, self.enc1 = _conv_block(c_in, c), _conv_block(c, 2 * c)
+        self.enc2, self.bottom = _conv_block(2 * c, 4 * c), _conv_block(4 * c, 4 * c)
+        self.up2, self.up1 = _conv_block(8 * c, 2 * c), _conv_block(4 * c, c)
+        self.up0 = _conv_block(2 * c, c)
+        self.head = nn.Conv2d(c, 1, 1)
+        nn.init.zeros_(self.head.weight)
+        nn.init.zeros_(self.head.bias)
+
+    def forward(self, x):
+        s0 = self.enc0(x)
+        s1 = self.enc1(F.max_pool2d(s0, 2))
+        s2 = self.enc2(F.max_pool2d(s1, 2))
+        b = self.bottom(F.max_pool2d(s2, 2))
+        u = self.up2(torch.cat([F.interpolate(b, scale_factor=2.0), s2], 1))
+        u = self.up1(torch.cat([F.interpolate(u, scale_factor=2.0), s1], 1))
+        u = self.up0(torch.cat([F.interpolate(u, scale_factor=2.0), s0], 1))
+        return self.head(u)[:, 0]
+
+
+class HeightmapCNN(nn.Module):
+    def __init__(self, config: CNNConfig | None = None):
+        super().__init__()
+        self.config = config or CNNConfig()
+        c = self.config
+        self.control_encoder = nn.Sequential(nn.Linear(CONTROL_DIM, 32), nn.ReLU(), nn.Linear(32, c.control_embedding))
+        self.unet = HeightmapUNet(c.history + 2 + c.control_embedding, c.channels)
+
+    def forward(self, crops: torch.Tensor, control: torch.Tensor) -> torch.Tensor:
+        """crops (B, H+1, S, S) heights relative to the tip, NaN = empty -> (B, S, S) change."""
+        occupied = torch.isfinite(crops[:, -1:]).float()
+        x = torch.nan_to_num(crops, nan=0.0)
+        emb = self.control_encoder(control)[:, :, None, None].expand(-1, -1, crops.shape[2], crops.shape[3])
+        return self.unet(torch.cat([x, occupied, emb], dim=1))
+
+
+@dataclass
+class Grid:
+    """World-aligned grid over a bed: origin corner and shape (ny, nx)."""
+
+    origin: np.ndarray
+    shape: tuple[int, int]
+
+    @classmethod
+    def around(cls, positions: np.ndarray, margin: float = 0.25) -> "Grid":
+        lo = np.floor((positions[:, :2].min(0) - margin) / CELL) * CELL
+        hi = positions[:, :2].max(0) + margin
+        nx, ny = (np.ceil((hi - lo) / CELL)).astype(int)
+        return cls(lo, (int(ny), int(nx)))
+
+    def project(self, positions: np.ndarray) -> np.ndarray:
+        """Max-z heightmap (ny, nx), NaN where empty."""
+        ix = np.floor((positions[:, 0] - self.origin[0]) / CELL).astype(int)
+        iy = np.floor((positions[:, 1] - self.origin[1]) / CELL).astype(int)
+        ny, nx = self.shape
+        ok = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
+        flat = np.full(ny * nx, -np.inf)
+        np.maximum.at(flat, iy[ok] * nx + ix[ok], positions[ok, 2])
+        flat[np.isneginf(flat)] = np.nan
+        return flat.reshape(ny, nx)
+
+    def crop_corner(self, tip_xy: np.ndarray) -> tuple[int, int]:
+        """(row, col) of the crop's corner cell for a tip position (crop centred on the tip)."""
+        c = np.floor((tip_xy - self.origin) / CELL).astype(int) - CROP // 2
+        return int(c[1]), int(c[0])
+
+
+def _crop(maps: np.ndarray, corner: tuple[int, int]) -> np.ndarray:
+    """(..., ny, nx) -> (..., CROP, CROP) with NaN outside the grid."""
+    r, c = corner
+    out = np.full(maps.shape[:-2] + (CROP, CROP), np.nan)
+    ny, nx = maps.shape[-2:]
+    r0, c0, r1, c1 = max(r, 0), max(c, 0), min(r + CROP, ny), min(c + CROP, nx)
+    if r1 > r0 and c1 > c0:
+        out[..., r0 - r : r1 - r, c0 - c : c1 - c] = maps[..., r0:r1, c0:c1]
+    return out
+
+
+def step_inputs(maps: np.ndarray, poses: np.ndarray, grid: Grid, history: int):
+    """Heightmaps t-H..t (H+1, ny, nx) and poses t-H..t+1 -> crops relative to the tip, control, corner."""
+    tip = poses[history]
+    corner = grid.crop_corner(tip[:2])
+    crops = _crop(maps, corner) - tip[2]
+    ctrl = control_vector(torch.from_numpy(poses[history][None]), torch.from_numpy(poses[history + 1][None]))[0]
+    return crops.astype(np.float32), ctrl, corner
+
+
+def apply_change(current: np.ndarray, delta: np.ndarray, corner: tuple[int, int]) -> np.ndarray:
+    """Add a crop's predicted change to the known cells of the full heightmap."""
+    out = current.copy()
+    r, c = corner
+    ny, nx = out.shape
+    r0, c0, r1, c1 = max(r, 0), max(c, 0), min(r + CROP, ny), min(c + CROP, nx)
+    if r1 > r0 and c1 > c0:
+        out[r0:r1, c0:c1] += delta[r0 - r : r1 - r, c0 - c : c1 - c]
+    return out

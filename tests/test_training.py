@@ -1,0 +1,82 @@
+"""Training and evaluation on the committed CI fixture (a tiny SAPIEN dataset)."""
+
+import csv
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lgbnd.checkpoint import load_checkpoint
+from lgbnd.cli import main
+from lgbnd.evaluation import load_windows
+from lgbnd.training import TrainConfig, dynamics_loss, train_dynamics, train_roi
+
+FIXTURE = Path(__file__).parent / "fixtures" / "tiny_sim"
+
+
+def _cfg(tmp_path, name, steps, **kw):
+    return TrainConfig(data=str(FIXTURE), out=str(tmp_path / name), steps=steps, batch=2, stats_batches=3,
+                       shuffle_buffer=16, checkpoint_every=10, **kw)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def windows():
+    return load_windows(FIXTURE, history=3, horizon=1, max_windows=12, stride=2)
+
+
+def test_dynamics_training_lowers_the_loss_and_reloads_identically(tmp_path, windows):
+    start = load_checkpoint(train_dynamics(_cfg(tmp_path, "a", 1), progress=False))
+    trained_path = train_dynamics(_cfg(tmp_path, "b", 100, lr=3e-3), progress=False)
+    trained = load_checkpoint(trained_path)
+    cfg = _cfg(tmp_path, "x", 1)
+    before, after = dynamics_loss(start, windows, cfg), dynamics_loss(trained, windows, cfg)
+    assert after < 0.9 * before, (before, after)
+    again = load_checkpoint(trained_path)
+    assert dynamics_loss(again, windows, cfg) == after
+    stats = trained.normalizers["target"]
+    assert (stats.std > 0).all() and not np.allclose(stats.std.numpy(), 0.005)  # measured, not the default
+
+
+def test_training_resumes_from_its_last_checkpoint(tmp_path):
+    cfg = _cfg(tmp_path, "r", 20)
+    train_dynamics(cfg, progress=False)
+    cfg.steps = 30
+    train_dynamics(cfg, progress=False)
+    with open(Path(cfg.out) / "train_log.csv") as f:
+        steps = [int(row["step"]) for row in csv.DictReader(f)]
+    assert steps == [10, 20, 30]
+    assert (Path(cfg.out) / "step_30" / "config.json").is_file()
+
+
+def test_roi_training_improves_recall_or_loss(tmp_path):
+    base = train_dynamics(_cfg(tmp_path, "d", 1), progress=False)
+    out = train_roi(_cfg(tmp_path, "roi", 40, lr=3e-3), base=str(base), progress=False)
+    with open(Path(out).parent / "train_log.csv") as f:
+        rows = list(csv.DictReader(f))
+    first, last = float(rows[0]["loss"]), np.mean([float(r["loss"]) for r in rows[-2:]])
+    assert last < first, (first, last)
+    assert load_checkpoint(out).roi_config.kind == "learned"
+
+
+def test_eval_and_cnn_commands_run_end_to_end(tmp_path, capsys):
+    ckpt = train_dynamics(_cfg(tmp_path, "e", 2), progress=False)
+    assert main(["train", "cnn", "--data", str(FIXTURE), "--out", str(tmp_path / "cnn"), "--steps", "3", "--batch", "2"]) == 0
+    code = main(["eval", "--checkpoint", str(ckpt), "--data", str(FIXTURE), "--compare", "learned,geo:12,full",
+                 "--horizon", "3", "--max-windows", "4", "--z-shift", "100", "--cnn", str(tmp_path / "cnn" / "final"),
+                 "--json", str(tmp_path / "r.json")])  # fmt: skip
+    assert code == 0
+    out = capsys.readouterr().out
+    for label in ("L-GBND", "Geo-12", "GBND", "z±100 m", "2-D CNN"):
+        assert label in out
+    import json
+
+    rows = json.loads((tmp_path / "r.json").read_text())
+    by_name = {r["name"]: r for r in rows}
+    # normals-based features are translation invariant: z-shifted scores equal the originals
+    base, shifted = by_name["final L-GBND"], by_name["final L-GBND z±100 m"]
+    assert shifted["rollout_all_mm"] == pytest.approx(base["rollout_all_mm"], rel=1e-4)
+
+
+def test_train_rejects_a_missing_dataset(tmp_path, capsys):
+    assert main(["train", "dynamics", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "o"), "--steps", "1"]) == 2
+    assert "manifest.json" in capsys.readouterr().err
