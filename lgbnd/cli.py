@@ -161,11 +161,13 @@ def build_parser() -> argparse.ArgumentParser:
         register_simulate = None
     if register_simulate is not None:
         register_simulate(sub)
+    from lgbnd.worker_cli import register as register_worker; register_worker(sub)  # noqa: E702
     from lgbnd.train_cli import register as register_train
 
     register_train(sub)
     from lgbnd.plan_cli import register as register_plan
     register_plan(sub)
+    __import__("lgbnd.serve_cli", fromlist=["register"]).register(sub)
     return parser
 
 

@@ -86,6 +86,15 @@ class PredictOutcome:
 
 
 # -- boundary conversion ---------------------------------------------------------------
+def fill_count(known_cells: int, resolution: float, depth: float, density: float) -> int:
+    """How many particles ``heightmap_to_particles`` makes (its lattice, computed before allocating)."""
+    spacing = density ** (-1.0 / 3.0)
+    n = max(1, int(round(resolution / spacing)))
+    dz = n * n / (density * resolution * resolution)
+    layers = max(1, int(np.floor(depth / dz)) + 1)
+    return int(known_cells) * n * n * layers
+
+
 def terrain_cloud(msg, settings: Settings, field: str = "terrain") -> tuple[ParticleCloud, Grid | None]:
     """A TerrainMsg as particles (+ the heightmap's grid, if it came as one)."""
     try:
@@ -94,11 +103,11 @@ def terrain_cloud(msg, settings: Settings, field: str = "terrain") -> tuple[Part
             known = int(np.isfinite(hm.data).sum())
             if known == 0:
                 raise RequestError(field + ".heightmap.data", "has no known (non-NaN) cells")
-            expected = known * hm.resolution**2 * msg.fill_depth * msg.density
+            expected = fill_count(known, hm.resolution, msg.fill_depth, msg.density)
             if expected > settings.max_particles:
                 raise RequestError(
                     field + ".density",
-                    f"filling {known} cells {msg.fill_depth:g} m deep at {msg.density:g}/m^3 gives ~{expected:.3g} "
+                    f"filling {known} cells {msg.fill_depth:g} m deep at {msg.density:g}/m^3 gives {expected} "
                     f"particles, more than the limit {settings.max_particles}",
                 )
             cloud = heightmap_to_particles(hm, msg.fill_depth, msg.density, seed=msg.seed)

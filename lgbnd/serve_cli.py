@@ -1,0 +1,59 @@
+"""``lgbnd serve`` (the planning service under uvicorn) and ``lgbnd demo`` (plan a hole through the SDK)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def cmd_serve(args) -> None:
+    from lgbnd_service import Settings, serve
+
+    overrides = {"torch_threads": args.threads}
+    if args.models_dir:
+        overrides["models_dir"] = Path(args.models_dir)
+    if args.model:
+        overrides["default_model"] = args.model
+    if args.no_batching:
+        overrides["batching"] = False
+    if args.max_batch_size is not None:
+        overrides["max_batch_size"] = args.max_batch_size
+    if args.max_wait_ms is not None:
+        overrides["max_wait_ms"] = args.max_wait_ms
+    settings = Settings.from_env(**overrides)
+    auth = f"on ({len(settings.api_keys)} key(s))" if settings.api_keys else "off (set LGBND_API_KEYS or LGBND_API_KEYS_FILE)"
+    print(f"lgbnd serve: http://{args.host}:{args.port}  docs /docs  models from {settings.models_dir}  auth {auth}")
+    serve(settings, host=args.host, port=args.port, log_level=args.log_level)
+
+
+def cmd_demo(args) -> None:
+    from lgbnd_service.demo import main as demo_main
+
+    demo_main(["--out", args.out, "--budget", str(args.budget), "--batch-size", str(args.batch_size)])
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("serve", help="run the planning service (HTTP API, see /docs)")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--models-dir", help="folder of checkpoint folders (default: the repository's models/)")
+    p.add_argument("--model", help="default model name (a folder in the models dir)")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    p.add_argument("--no-batching", action="store_true", help="one model call per request")
+    p.add_argument("--max-batch-size", type=int)
+    p.add_argument("--max-wait-ms", type=float)
+    p.add_argument("--log-level", default="info")
+    p.set_defaults(func=cmd_serve)
+
+    d = subparsers.add_parser("demo", help="start the service, plan a hole in a synthetic bed through the SDK, write a PNG")
+    d.add_argument("--out", default="demo_plan.png")
+    d.add_argument("--budget", type=float, default=5.0, help="planning budget, s")
+    d.add_argument("--batch-size", type=int, default=8)
+    d.set_defaults(func=cmd_demo)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    parser = argparse.ArgumentParser(prog="lgbnd")
+    register(parser.add_subparsers(dest="command", required=True))
+    a = parser.parse_args()
+    a.func(a)

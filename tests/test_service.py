@@ -1,0 +1,355 @@
+"""The planning service end to end: real app under uvicorn on 127.0.0.1, called through the SDK."""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import json
+import time
+
+import httpx
+import numpy as np
+import pytest
+import torch
+
+from lgbnd.checkpoint import save_checkpoint
+from lgbnd.dynamics import LGBND
+from lgbnd.rollout import rollout
+from lgbnd.terrain import TerrainStore
+from lgbnd_client import AsyncClient, AuthError, BadRequest, Client, NotFound, ServiceUnavailable
+from lgbnd_client.client import plan_request, predict_request
+from lgbnd_service.config import Settings
+from lgbnd_service.server import running_server
+from lgbnd_types import Heightmap, ParticleCloud, TrajectoryParams, heightmap_to_particles
+
+RES = 0.025
+
+
+def bed(n: int = 10, seed: int = 0) -> Heightmap:
+    rng = np.random.default_rng(seed)
+    x = np.linspace(0, 1, n)
+    data = 0.05 + 0.005 * np.sin(5 * x)[None, :] * np.cos(3 * x)[:, None] + rng.uniform(0, 0.001, (n, n))
+    return Heightmap(data.astype(np.float32), RES, (0.0, 0.0))
+
+
+def drag(x=0.08, y=0.12, steps=3, z=0.035) -> np.ndarray:
+    t = np.arange(steps + 1)[:, None]
+    return np.array([x, y, z, 0.0, 0.3, 0.0]) + t * np.array([0.01, 0.0, -0.002, 0, 0, 0])
+
+
+def settings(tmp_path, **kw) -> Settings:
+    base = dict(
+        models_dir=tmp_path,
+        max_wait_ms=150.0,
+        max_batch_size=8,
+        max_particles=20_000,
+        max_heightmap_cells=4096,
+        max_steps=60,
+        max_body_bytes=1_000_000,
+        max_plan_budget_s=5.0,
+        max_plan_batch=16,
+        queue_size=64,
+        request_timeout_s=60.0,
+    )
+    base.update(kw)
+    return Settings(**base)
+
+
+@pytest.fixture(scope="module")
+def models_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("models")
+    torch.manual_seed(0)
+    save_checkpoint(LGBND(), d / "tiny")
+    (d / "tiny" / "model_card.md").write_text("# tiny\nrandom weights for tests\n")
+    return d
+
+
+@pytest.fixture(scope="module")
+def url(models_dir):
+    with running_server(settings(models_dir)) as u:
+        yield u
+
+
+@pytest.fixture(scope="module")
+def client(url):
+    with Client(url) as c:
+        yield c
+
+
+def metric(url: str, name: str, **labels) -> float:
+    total = 0.0
+    for line in httpx.get(url + "/metrics").text.splitlines():
+        if line.startswith(name) and not line.startswith("#"):
+            key, _, val = line.rpartition(" ")
+            if all(f'{k}="{v}"' in key for k, v in labels.items()) and (key == name or key.startswith(name + "{")):
+                total += float(val)
+    return total
+
+
+def direct(models_dir, hm: Heightmap, path: np.ndarray) -> np.ndarray:
+    """The library's own answer for the same terrain and path."""
+    from lgbnd.checkpoint import load_checkpoint
+
+    model = load_checkpoint(models_dir / "tiny")
+    store = TerrainStore(heightmap_to_particles(hm, 0.05, 5e5, seed=0).positions, history=model.history)
+    res = rollout(model, store, [path])
+    return res.heightmap(store, 0, hm.resolution, hm.origin, hm.shape).data
+
+
+# -- round trips -------------------------------------------------------------------------
+def test_health_ready_models(client):
+    assert client.health() == {"status": "ok"}
+    assert client.ready()["model"] == "tiny"
+    (m,) = client.models()
+    assert m["name"] == "tiny" and m["default"] and m["source"] == "checkpoint"
+    assert "gnn" in m["config"] and m["card"].startswith("# tiny")
+
+
+def test_predict_round_trip_matches_library(client, models_dir):
+    hm, path = bed(), drag()
+    pred = client.predict(hm, poses=path, cloud=True, per_step=True)
+    assert pred.model == "tiny"
+    assert pred.heightmap.shape == hm.shape and pred.heightmap.origin == hm.origin
+    assert len(pred.roi_sizes) == 3 and (pred.roi_sizes > 0).all()
+    assert len(pred.steps) == 3 and pred.steps[-1][0].shape == hm.shape
+    np.testing.assert_allclose(pred.steps[-1][0].data, pred.heightmap.data, equal_nan=True)
+    assert len(pred.cloud) == pred.num_particles
+    np.testing.assert_allclose(pred.poses, path)
+    assert pred.timing["model_ms"] > 0 and pred.timing["batch_size"] >= 1
+    np.testing.assert_allclose(pred.heightmap.data, direct(models_dir, hm, path), atol=1e-5, equal_nan=True)
+
+
+def test_predict_trajectory_cloud_list_encoding(client):
+    hm = bed()
+    cloud = heightmap_to_particles(hm, 0.04, 5e5, seed=3)
+    params = TrajectoryParams.from_dict(
+        "pds", dict(x=0.1, y=0.12, yaw=0.2, depth=0.01, attack=0.3, drag_length=0.02, drag_dz=0.0, curl=0.0, lift=0.0)
+    )
+    pred = client.predict(cloud, params, encoding="list", grid=(0.05, (0.0, 0.0), (5, 5)), cloud=True)
+    assert pred.heightmap.shape == (5, 5) and pred.heightmap.resolution == 0.05
+    assert isinstance(pred.cloud, ParticleCloud) and len(pred.cloud) == len(cloud)
+    assert len(pred.roi_sizes) == len(pred.poses) - 1
+
+
+def test_concurrent_predicts_are_batched(url, models_dir):
+    hm = bed()
+    paths = [drag(y=0.06 + 0.03 * i) for i in range(4)]
+    before = metric(url, "lgbnd_batch_size_sum")
+    calls = metric(url, "lgbnd_batch_size_count")
+
+    async def go():
+        async with AsyncClient(url) as c:
+            return await asyncio.gather(*(c.predict(hm, poses=p) for p in paths))
+
+    preds = asyncio.run(go())
+    sizes = [p.timing["batch_size"] for p in preds]
+    assert max(sizes) > 1, sizes
+    assert metric(url, "lgbnd_batch_size_sum") - before == 4
+    assert metric(url, "lgbnd_batch_size_count") - calls < 4
+    # merging does not change the answers
+    np.testing.assert_allclose(preds[2].heightmap.data, direct(models_dir, hm, paths[2]), atol=1e-5, equal_nan=True)
+
+
+def test_plan_round_trip_and_job(client, url):
+    hm = bed()
+    target = Heightmap(hm.data - 0.01, RES)
+    mask = np.zeros(hm.shape, bool)
+    mask[3:7, 3:7] = True
+    plan = client.plan(hm, target, mask, budget=5.0, batch_size=2, iterations=1, seed=1, workspace=(0.08, 0.16, 0.08, 0.16))
+    assert plan.params.family == "pds" and plan.iterations == 1
+    assert plan.poses.shape[1] == 6 and len(plan.score_history) == 1
+    if plan.rollouts:
+        assert plan.predicted.shape == hm.shape and np.isfinite(plan.score)
+    job = client.start_plan(hm, target, mask, budget=5.0, batch_size=2, iterations=1, seed=1,
+                            workspace=(0.08, 0.16, 0.08, 0.16))  # fmt: skip
+    assert job.state in ("queued", "running")
+    result = client.wait_plan(job.id, poll=0.1)
+    assert result.params == plan.params  # same seed, same answer
+    final = client.plan_job(job.id)
+    assert final.state == "done" and final.progress.iterations == 1
+    with pytest.raises(NotFound):
+        client.plan_job("0" * 32)
+    assert metric(url, "lgbnd_plan_jobs_total", state="done") >= 2
+
+
+def test_disconnected_request_is_dropped_unrun(url):
+    hm = bed()
+    before = metric(url, "lgbnd_dropped_total", reason="cancelled")
+    calls = metric(url, "lgbnd_batch_size_sum")
+
+    async def go():
+        async with AsyncClient(url) as c:
+            slow = asyncio.create_task(c.predict(hm, poses=drag(steps=25)))
+            await asyncio.sleep(0.4)  # the slow one is running now
+            with pytest.raises(httpx.TimeoutException):
+                await c.request("POST", "/v1/predict", _body(hm, drag(steps=2)), timeout=0.3)
+            await slow
+            await c.predict(hm, poses=drag(steps=1))  # the queue moves on
+
+    asyncio.run(go())
+    assert metric(url, "lgbnd_dropped_total", reason="cancelled") == before + 1
+    assert metric(url, "lgbnd_batch_size_sum") - calls == 2  # the dropped request never reached the model
+
+
+def _body(hm, path, **kw) -> bytes:
+    return predict_request(hm, poses=path, **kw).model_dump_json(exclude_none=True).encode()
+
+
+# -- bad input ---------------------------------------------------------------------------
+def _predict_dict(**kw) -> dict:
+    return json.loads(_body(bed(), drag(), **kw))
+
+
+def _plan_dict() -> dict:
+    hm = bed()
+    return json.loads(plan_request(hm, hm, budget=1.0, batch_size=2).model_dump_json(exclude_none=True))
+
+
+def _b64(a) -> str:
+    return base64.b64encode(np.asarray(a, "<f4").tobytes()).decode()
+
+
+def _cloud(points) -> dict:
+    p = np.asarray(points, np.float32)
+    return {"cloud": {"positions": {"shape": list(p.shape), "b64": _b64(p)}}}
+
+
+def _set(d: dict, path: str, value) -> dict:
+    keys = path.split(".")
+    node = d
+    for k in keys[:-1]:
+        node = node[int(k)] if isinstance(node, list) else node[k]
+    node[keys[-1]] = value
+    return d
+
+
+BAD_PREDICT = {
+    "wrong shape (1-D heightmap)": (lambda d: _set(d, "terrain.heightmap.data", {"shape": [4], "b64": _b64(np.zeros(4))}), 422, "terrain.heightmap.data"),
+    "b64 size mismatch": (lambda d: _set(d, "terrain.heightmap.data", {"shape": [10, 10], "b64": _b64(np.zeros(5))}), 422, "terrain.heightmap.data.b64"),
+    "not base64": (lambda d: _set(d, "terrain.heightmap.data", {"shape": [2, 2], "b64": "@@@@"}), 422, "terrain.heightmap.data.b64"),
+    "inf in heightmap": (lambda d: _set(d, "terrain.heightmap.data", {"shape": [2, 2], "b64": _b64([1, np.inf, 0, 0])}), 422, "terrain.heightmap.data"),
+    "all-NaN heightmap": (lambda d: _set(d, "terrain.heightmap.data", {"values": [[None, None], [None, None]]}), 422, "terrain.heightmap.data"),
+    "ragged list": (lambda d: _set(d, "terrain.heightmap.data", {"values": [[1.0, 2.0], [1.0]]}), 422, "terrain.heightmap.data.values"),
+    "heightmap over the cell limit": (lambda d: _set(d, "terrain.heightmap.data", {"shape": [100, 100], "b64": _b64(np.zeros((100, 100)))}), 422, "terrain.heightmap.data"),
+    "too many particles from density": (lambda d: _set(d, "terrain.density", 9e6), 422, "terrain.density"),
+    "NaN in cloud": (lambda d: {**d, "terrain": _cloud([[0, 0, 0], [np.nan, 0, 0]])}, 422, "terrain.cloud.positions"),
+    "empty cloud": (lambda d: {**d, "terrain": _cloud(np.zeros((0, 3)))}, 422, "terrain.cloud.positions"),
+    "cloud of wrong width": (lambda d: {**d, "terrain": _cloud(np.zeros((5, 2)))}, 422, "terrain.cloud.positions"),
+    "cloud over the particle limit": (lambda d: {**d, "terrain": _cloud(np.zeros((20_001, 3)))}, 422, "terrain.cloud.positions"),
+    "both heightmap and cloud": (lambda d: _set(d, "terrain.cloud", _cloud([[0, 0, 0]])["cloud"]), 422, "terrain"),
+    "negative resolution": (lambda d: _set(d, "terrain.heightmap.resolution", -1), 422, "terrain.heightmap.resolution"),
+    "unknown model": (lambda d: _set(d, "model", "nope"), 404, "model"),
+    "model path traversal": (lambda d: _set(d, "model", "../tiny"), 422, "model"),
+    "trajectory param out of range": (lambda d: {**{k: v for k, v in d.items() if k != "poses"}, "trajectory": {"family": "pds", "params": dict(x=0.1, y=0.1, yaw=0, depth=0.5, attack=0.3, drag_length=0.1, drag_dz=0, curl=0, lift=0)}}, 422, "trajectory.params"),
+    "trajectory param missing": (lambda d: {**{k: v for k, v in d.items() if k != "poses"}, "trajectory": {"family": "pds", "params": {"x": 0.1}}}, 422, "trajectory.params"),
+    "unknown family": (lambda d: {**{k: v for k, v in d.items() if k != "poses"}, "trajectory": {"family": "push", "params": {}}}, 422, "trajectory.family"),
+    "both trajectory and poses": (lambda d: {**d, "trajectory": {"family": "dump", "params": {}}}, 422, "body"),
+    "one pose only": (lambda d: _set(d, "poses", d["poses"][:1]), 422, "poses"),
+    "too many steps": (lambda d: _set(d, "poses", d["poses"][:1] * 62), 422, "poses"),
+    "unknown field": (lambda d: {**d, "bogus": 1}, 422, "bogus"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_PREDICT))
+def test_bad_predict_input(url, case):
+    mutate, status, field = BAD_PREDICT[case]
+    r = httpx.post(url + "/v1/predict", json=mutate(_predict_dict()))
+    assert r.status_code == status, r.text
+    body = r.json()
+    assert body["field"] is not None and body["field"].startswith(field), body
+    assert field.split(".")[-1] in body["message"] or body["field"] in body["message"]
+
+
+def test_nan_pose_and_malformed_json(url):
+    d = _predict_dict()
+    text = json.dumps(d).replace('"x": 0.08', '"x": NaN', 1)
+    r = httpx.post(url + "/v1/predict", content=text, headers={"content-type": "application/json"})
+    assert r.status_code == 422 and r.json()["field"].startswith("poses.0.x"), r.text
+    r = httpx.post(url + "/v1/predict", content=b"{not json", headers={"content-type": "application/json"})
+    assert r.status_code == 422
+
+
+def test_body_size_cap(url):
+    r = httpx.post(url + "/v1/predict", content=b"x" * 1_000_001, headers={"content-type": "application/json"})
+    assert r.status_code == 413 and "limit" in r.json()["message"]
+
+    def chunks():
+        for _ in range(11):
+            yield b" " * 100_000
+
+    r = httpx.post(url + "/v1/predict", content=chunks(), headers={"content-type": "application/json"})
+    assert r.status_code == 413
+
+
+BAD_PLAN = {
+    "budget zero": (lambda d: _set(d, "budget_s", 0), "budget_s"),
+    "budget over the limit": (lambda d: _set(d, "budget_s", 10), "budget_s"),
+    "batch size zero": (lambda d: _set(d, "batch_size", 0), "batch_size"),
+    "batch size over the limit": (lambda d: _set(d, "batch_size", 17), "batch_size"),
+    "mask of wrong shape": (lambda d: _set(d, "mask", {"values": [[1, 0], [0, 1]]}), "mask"),
+    "mask selects nothing": (lambda d: _set(d, "mask", {"shape": [10, 10], "b64": _b64(np.zeros((10, 10)))}), "mask"),
+    "unknown scoop state": (lambda d: _set(d, "scoop", "full"), "scoop"),
+    "target frame differs": (lambda d: _set(d, "target.frame_id", "map"), "target.frame_id"),
+    "bad workspace": (lambda d: _set(d, "workspace", {"x_min": 1, "x_max": 0, "y_min": 0, "y_max": 1}), "workspace"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_PLAN))
+def test_bad_plan_input(url, case):
+    mutate, field = BAD_PLAN[case]
+    for path in ("/v1/plan", "/v1/plan/jobs"):
+        r = httpx.post(url + path, json=mutate(_plan_dict()))
+        assert r.status_code == 422, r.text
+        assert r.json()["field"].startswith(field), r.json()
+
+
+def test_sdk_raises_typed_errors(client):
+    with pytest.raises(NotFound) as e:
+        client.predict(bed(), poses=drag(), model="missing")
+    assert e.value.field == "model"
+    with pytest.raises(BadRequest) as e:
+        client.predict(bed(), poses=drag(), grid=(0.001, (0.0, 0.0), (100, 100)))
+    assert e.value.status == 422 and e.value.field.startswith("output.grid")
+
+
+# -- auth and back-pressure -----------------------------------------------------------------
+def test_auth_and_queue_full(models_dir, tmp_path):
+    s = settings(models_dir, api_keys=("s3cret", "other"), queue_size=1, max_batch_size=1, max_wait_ms=0.0)
+    with running_server(s) as u:
+        assert httpx.get(u + "/healthz").status_code == 200  # probes stay open
+        with Client(u) as anon:
+            with pytest.raises(AuthError):
+                anon.models()
+        with Client(u, api_key="wrong") as bad:
+            with pytest.raises(AuthError):
+                bad.predict(bed(), poses=drag())
+        r = httpx.get(u + "/v1/models", headers={"Authorization": "Bearer other"})
+        assert r.status_code == 200
+        with Client(u, api_key="s3cret") as ok:
+            assert ok.models()[0]["name"] == "tiny"
+
+        async def flood():
+            async with AsyncClient(u, api_key="s3cret", retries=0) as c:
+                return await asyncio.gather(*(c.predict(bed(), poses=drag(steps=4)) for _ in range(6)),
+                                            return_exceptions=True)  # fmt: skip
+
+        results = asyncio.run(flood())
+        full = [r for r in results if isinstance(r, ServiceUnavailable)]
+        assert full and all(r.retry_after == 1 for r in full), results
+        assert all(not isinstance(r, Exception) or isinstance(r, ServiceUnavailable) for r in results)
+
+        async def patient():  # with retries and backoff the same flood gets through
+            async with AsyncClient(u, api_key="s3cret", retries=8, backoff=0.05) as c:
+                return await asyncio.gather(*(c.predict(bed(), poses=drag(steps=2)) for _ in range(4)))
+
+        assert len(asyncio.run(patient())) == 4
+
+
+def test_tool_far_from_terrain_moves_nothing(client):
+    hm = bed()
+    pred = client.predict(hm, poses=drag(x=5.0))
+    assert (pred.roi_sizes == 0).all()
+
+
+def test_no_keys_means_auth_off(client):
+    assert client.models()  # the module server has no keys configured
