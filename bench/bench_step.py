@@ -95,7 +95,7 @@ def table2(batch_sizes, device, min_seconds, node_budget):
             if nodes > node_budget:
                 cells.append("mem")  # the packed crops alone would exceed the memory budget
                 continue
-            state = _pack(store, ids, device)
+            state = _pack([store.positions[i] for i in ids], [store.history(i) for i in ids], device)
             win = torch.from_numpy(windows[:b]).to(device)
             try:
                 sec = time_call(lambda: model.step(state, win), min_seconds)
@@ -135,13 +135,13 @@ def scale_one(n_target: int, device: str, steps: int) -> dict:
             "roi": float(np.mean(sizes)), "peak_rss_mib": rss}  # fmt: skip
 
 
-def scale_table(sizes, device, steps):
+def scale_table(sizes, device, steps, threads):
     print("\n## One localized step (learned RoI) vs terrain size\n")
     print("| particles | terrain | build (s) | step (ms, median) | RoI size | peak RSS (MiB) |")
     print("|---|---|---|---|---|---|")
     results = []
     for n in sizes:
-        cmd = [sys.executable, __file__, "--scale-one", str(n), "--device", device, "--steps", str(steps)]
+        cmd = [sys.executable, __file__, "--scale-one", str(n), "--device", device, "--steps", str(steps), "--threads", str(threads)]
         out = subprocess.run(cmd, capture_output=True, text=True, env=os.environ)
         if out.returncode != 0:
             print(f"| {n} | failed: {out.stderr.strip().splitlines()[-1]} |")
@@ -184,7 +184,7 @@ def main() -> None:
     print(f"machine: {describe_machine(args.device)}")
     batches = [1, 2, 4, 16] if args.quick else [1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024]
     table2(batches, args.device, 0.2 if args.quick else args.min_seconds, args.node_budget)
-    scale_table([3_000, 100_000] if args.quick else [3_000, 100_000, 1_000_000, 10_000_000], args.device, args.steps)
+    scale_table([3_000, 100_000] if args.quick else [3_000, 100_000, 1_000_000, 10_000_000], args.device, args.steps, args.threads)
 
 
 if __name__ == "__main__":

@@ -48,12 +48,11 @@ from dataclasses import dataclass, field
 from typing import Callable, Protocol, Sequence
 
 import numpy as np
-import torch
 
-from lgbnd.dynamics import LGBND, PackedState
-from lgbnd.rollout import _subset, execute, held_ids, pose_window, transport, working_set
+from lgbnd.dynamics import LGBND
+from lgbnd.rollout import execute, held_ids, rollout, transport
 from lgbnd.terrain import TerrainStore
-from lgbnd.tool import ScoopGeometry, carry, in_scoop
+from lgbnd.tool import ScoopGeometry, in_scoop
 from lgbnd.trajectory import trajectory_poses
 from lgbnd_types import FAMILIES, Heightmap, TrajectoryParams, particles_to_heightmap
 
@@ -163,9 +162,8 @@ class Dynamics(Protocol):
 class ModelDynamics:
     """The L-GBND model as planner dynamics: batched localized rollouts with a deadline.
 
-    This is ``lgbnd.rollout.rollout`` (same packing and per-step batching, so the same
-    predictions) plus a deadline check before each step and per-sample carried
-    particles. The scoop holds material at the end of a path when at least
+    A thin layer over ``lgbnd.rollout.rollout`` (which carries held material and checks
+    the deadline before every step) that renders heightmaps on the target grid. The scoop holds material at the end of a path when at least
     ``hold_threshold`` particles lie inside it at the final pose.
     """
 
@@ -174,70 +172,22 @@ class ModelDynamics:
         self.scoop = model.scoop
         self.hold_threshold = int(hold_threshold)
 
-    @torch.no_grad()
     def predict(self, store, paths, grid, *, carried=None, deadline=None) -> Prediction:
-        model = self.model
-        paths = [np.asarray(p, np.float64) for p in paths]
         if not paths:
             raise PlanningError("predict needs at least one tool path")
-        held = np.empty(0, np.int64) if carried is None else np.asarray(carried.ids, np.int64)
-        id_sets, pos_sets, hist_sets = [], [], []
-        for p in paths:
-            ids = working_set(store, p, model.proposer.reach)
-            if held.size:
-                ids = np.setdiff1d(ids, held, assume_unique=True)
-            pos = store.positions[ids]
-            hist = store.history(ids)
-            if held.size:
-                pos = np.concatenate([pos, carry(store.positions[held], carried.pose, p[0])])
-                hist = np.concatenate([hist, np.zeros((held.size, model.history, 3), np.float32)])
-            id_sets.append(ids)
-            pos_sets.append(pos)
-            hist_sets.append(hist)
-        counts = [len(p) for p in pos_sets]
-        device = model.device
-        state = PackedState(
-            pos=torch.from_numpy(np.concatenate(pos_sets)).to(device),
-            hist=torch.from_numpy(np.concatenate(hist_sets)).to(device),
-            sample=torch.repeat_interleave(torch.arange(len(paths)), torch.tensor(counts)).to(device),
-            num_samples=len(paths),
-        )
-        steps = np.array([len(p) - 1 for p in paths])
-        reached = 0
-        for t in range(int(steps.max())):
-            if deadline is not None and time.perf_counter() >= deadline:
-                break
-            live = steps > t
-            window = np.stack([pose_window(paths[b], t, model.history) for b in np.flatnonzero(live)])
-            window = torch.from_numpy(window).to(device)
-            if live.all():
-                state = model.step(state, window).state
-            else:
-                sub, rows = _subset(state, torch.from_numpy(live).to(device))
-                out = model.step(sub, window)
-                state.pos[rows] = out.state.pos
-                state.hist[rows] = out.state.hist
-            reached = t + 1
-        done = steps <= reached
-        bounds = np.cumsum([0] + counts)
-        final = state.pos.cpu().numpy()
-        region = store.crop(grid.lo, grid.hi)
-        if held.size:
-            region = np.setdiff1d(region, held, assume_unique=True)
+        held = None if carried is None else (np.asarray(carried.ids, np.int64), carried.pose)
+        result = rollout(self.model, store, list(paths), carried=held, deadline=deadline)
         ny, nx = grid.shape
         maps = np.full((len(paths), ny, nx), np.nan, np.float32)
         holding = np.zeros(len(paths), bool)
         reach = self.scoop.box_half_extent()
-        for b in np.flatnonzero(done):
-            pts = final[bounds[b] : bounds[b + 1]]
-            untouched = store.positions[np.setdiff1d(region, id_sets[b], assume_unique=True)]
-            maps[b] = grid.render(np.concatenate([untouched, pts]))
-            end = paths[b][-1]
-            near = store.crop(end[:2] - reach, end[:2] + reach)
-            near = np.setdiff1d(np.setdiff1d(near, id_sets[b], assume_unique=True), held, assume_unique=True)
-            cand = np.concatenate([pts, store.positions[near]])
+        for b in np.flatnonzero(result.done):
+            maps[b] = result.heightmap(store, b, grid.resolution, grid.origin, grid.shape).data
+            end = np.asarray(paths[b], np.float64)[-1]
+            near = np.setdiff1d(store.crop(end[:2] - reach, end[:2] + reach), result.ids[b], assume_unique=True)
+            cand = np.concatenate([result.positions[b], store.positions[near]])
             holding[b] = int(in_scoop(cand, end, self.scoop).sum()) >= self.hold_threshold
-        return Prediction(maps, holding, done)
+        return Prediction(maps, holding, result.done)
 
 
 # -- the sampling space -----------------------------------------------------------------

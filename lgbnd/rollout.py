@@ -8,6 +8,7 @@ and ``execute`` advance the store itself, e.g. to commit an executed plan.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,9 +36,10 @@ def working_set(store: TerrainStore, path: np.ndarray, reach: float | None) -> n
 
 @dataclass
 class RolloutResult:
-    ids: list[np.ndarray]  # per sample: store ids of its working set
+    ids: list[np.ndarray]  # per sample: store ids of its working set (carried particles last)
     positions: list[np.ndarray]  # per sample: final world positions of those ids
-    active_counts: np.ndarray  # (B, T_max) RoI size per step, -1 after a path ended
+    active_counts: np.ndarray  # (B, T_max) RoI size per step, -1 after a path ended (or was cut)
+    done: np.ndarray  # (B,) bool: the path finished before the deadline
 
     def heightmap(self, store: TerrainStore, b: int, resolution: float, origin, shape) -> Heightmap:
         """Heightmap of the store with sample ``b``'s predicted particles in place."""
@@ -49,14 +51,13 @@ class RolloutResult:
         return particles_to_heightmap(pts, resolution, tuple(origin), shape, store.frame_id)
 
 
-def _pack(store: TerrainStore, id_sets: list[np.ndarray], device) -> PackedState:
-    counts = [len(ids) for ids in id_sets]
-    ids = np.concatenate(id_sets)
+def _pack(positions: list[np.ndarray], history: list[np.ndarray], device) -> PackedState:
+    counts = torch.tensor([len(p) for p in positions])
     return PackedState(
-        pos=torch.from_numpy(store.positions[ids]).to(device),
-        hist=torch.from_numpy(store.history(ids)).to(device),
-        sample=torch.repeat_interleave(torch.arange(len(id_sets)), torch.tensor(counts)).to(device),
-        num_samples=len(id_sets),
+        pos=torch.from_numpy(np.concatenate(positions)).to(device),
+        hist=torch.from_numpy(np.concatenate(history)).to(device),
+        sample=torch.repeat_interleave(torch.arange(len(positions)), counts).to(device),
+        num_samples=len(positions),
     )
 
 
@@ -69,20 +70,42 @@ def _subset(state: PackedState, live: torch.Tensor) -> tuple[PackedState, torch.
 
 
 @torch.no_grad()
-def rollout(model: LGBND, store: TerrainStore, paths: list[np.ndarray]) -> RolloutResult:
-    """Predict the terrain after each tool path (list of (T_b+1, 6) pose arrays), batched."""
+def rollout(
+    model: LGBND,
+    store: TerrainStore,
+    paths: list[np.ndarray],
+    carried: tuple[np.ndarray, np.ndarray] | None = None,
+    deadline: float | None = None,
+) -> RolloutResult:
+    """Predict the terrain after each tool path (list of (T_b+1, 6) pose arrays), batched.
+
+    ``carried = (ids, pose)``: store particles held in the scoop at ``pose``; each path
+    first carries them rigidly to its start pose (the transit between motions).
+    ``deadline`` (a ``time.perf_counter()`` value) is checked before every step; paths
+    not finished by then are reported with ``done`` false.
+    """
     if not paths:
         raise ValueError("rollout needs at least one tool path")
     paths = [np.asarray(p, np.float64) for p in paths]
     for i, p in enumerate(paths):
         if p.ndim != 2 or p.shape[1] != 6 or len(p) < 2 or not np.isfinite(p).all():
             raise ValueError(f"paths[{i}] must be a finite (T+1, 6) pose array with T >= 1, got {p.shape}")
+    held = np.empty(0, np.int64) if carried is None else np.asarray(carried[0], np.int64)
+    id_sets, pos_sets, hist_sets = [], [], []
+    for p in paths:
+        ids = np.setdiff1d(working_set(store, p, model.proposer.reach), held, assume_unique=True)
+        pos_sets.append(np.concatenate([store.positions[ids], carry(store.positions[held], carried[1], p[0])])
+                        if held.size else store.positions[ids])  # fmt: skip
+        hist_sets.append(np.concatenate([store.history(ids), np.zeros((held.size, model.history, 3), np.float32)]))
+        id_sets.append(np.concatenate([ids, held]))
     device = model.device
-    id_sets = [working_set(store, p, model.proposer.reach) for p in paths]
-    state = _pack(store, id_sets, device)
+    state = _pack(pos_sets, hist_sets, device)
     steps = np.array([len(p) - 1 for p in paths])
     counts = np.full((len(paths), steps.max()), -1, np.int64)
+    reached = 0
     for t in range(int(steps.max())):
+        if deadline is not None and time.perf_counter() >= deadline:
+            break
         live_np = steps > t
         window = torch.from_numpy(np.stack([pose_window(paths[b], t, model.history) for b in np.flatnonzero(live_np)]))
         window = window.to(device)
@@ -95,9 +118,10 @@ def rollout(model: LGBND, store: TerrainStore, paths: list[np.ndarray]) -> Rollo
             state.pos[rows] = out.state.pos
             state.hist[rows] = out.state.hist
         counts[live_np, t] = out.active_per_sample.cpu().numpy()
+        reached = t + 1
     bounds = np.cumsum([0] + [len(ids) for ids in id_sets])
     pos = state.pos.cpu().numpy()
-    return RolloutResult(id_sets, [pos[a:b] for a, b in zip(bounds[:-1], bounds[1:])], counts)
+    return RolloutResult(id_sets, [pos[a:b] for a, b in zip(bounds[:-1], bounds[1:])], counts, steps <= reached)
 
 
 @torch.no_grad()
@@ -108,7 +132,8 @@ def step_store(model: LGBND, store: TerrainStore, window: np.ndarray) -> int:
     if ids.size == 0:
         store.apply(ids, np.empty((0, 3)))
         return 0
-    out = model.step(_pack(store, [ids], model.device), torch.from_numpy(window[None]).to(model.device))
+    state = _pack([store.positions[ids]], [store.history(ids)], model.device)
+    out = model.step(state, torch.from_numpy(window[None]).to(model.device))
     moved = out.active.cpu().numpy()
     store.apply(ids[moved], out.state.pos[out.active].cpu().numpy())
     return int(moved.size)
