@@ -207,14 +207,25 @@ def farthest_point_indices(points: np.ndarray, k: int) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- the scene
+def import_sapien():
+    """SAPIEN, imported lazily (an optional extra) and without its GPU-renderer warning:
+    we build physics-only scenes, so the missing system libvulkan does not matter."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Failed to find system libvulkan")
+        import sapien
+        import sapien.physx  # noqa: F401
+    return sapien
+
 
 
 class Bed:
     """A SAPIEN scene: floor, walls, cubes poured from a diamond-square surface, the scoop."""
 
     def __init__(self, seed: int, cfg: SimConfig):
-        import sapien
-        import sapien.physx as px
+        sapien = import_sapien()
+        px = sapien.physx
 
         self.sapien = sapien
         self.cfg = cfg
@@ -518,7 +529,7 @@ def run_bed(seed: int, cfg: SimConfig) -> tuple[dict, list[dict]]:
     bed = Bed(seed, cfg)
     rest = bed.settle()
     t_settled = time.perf_counter()
-    import sapien
+    sapien = import_sapien()
 
     bed_info = {
         "seed": int(seed),
