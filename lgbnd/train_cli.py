@@ -35,9 +35,28 @@ def cmd_train(args) -> None:
         final = train_dynamics(cfg, base=args.base)
     elif args.what == "roi":
         final = train_roi(cfg, base=args.base)
-    else:
+    elif args.what == "cnn":
         final = train_cnn(cfg)
+    else:
+        final = _finetune(cfg, args)
     print(f"wrote {final}")
+
+
+def _finetune(cfg, args):
+    from lgbnd.checkpoint import load_checkpoint
+    from lgbnd.evaluation import load_windows
+    from lgbnd.finetune import cloud_error, finetune
+
+    if not args.base:
+        raise ValueError("train finetune needs --base, the pretrained checkpoint")
+    final = finetune(cfg, args.base, horizon=args.horizon)
+    base = load_checkpoint(args.base)
+    windows = load_windows(args.eval_data or cfg.data, base.history, args.horizon, args.max_windows, stride=5)
+    before, after = cloud_error(base, windows, args.horizon), cloud_error(load_checkpoint(final), windows, args.horizon)
+    print(f"{args.horizon}-step error on {before['windows']} observed windows: "
+          f"Chamfer {before['chamfer_mm']:.2f} -> {after['chamfer_mm']:.2f} mm, "
+          f"EMD {before['emd_mm']:.2f} -> {after['emd_mm']:.2f} mm")  # fmt: skip
+    return final
 
 
 def cmd_eval(args) -> None:
@@ -83,7 +102,8 @@ def cmd_eval(args) -> None:
 
 def register(sub) -> None:
     train = sub.add_parser("train", help="train the dynamics GNN, the RoI proposer or the 2-D CNN baseline")
-    train.add_argument("what", choices=["dynamics", "roi", "cnn"])
+    train.add_argument("what", choices=["dynamics", "roi", "cnn", "finetune"],
+                       help="finetune: Chamfer + EMD on observed clouds without correspondences")
     train.add_argument("--data", help="dataset folder (default: $LGBND_DATA_DIR or ~/.cache/lgbnd/data, /train)")
     train.add_argument("--out", required=True, help="run folder: checkpoints step_N/, final/, train_log.csv")
     train.add_argument("--base", help="start from this checkpoint (roi: the dynamics checkpoint to extend)")
@@ -99,6 +119,9 @@ def register(sub) -> None:
     train.add_argument("--history", type=int)
     train.add_argument("--k", type=int)
     train.add_argument("--node-features", choices=["normals", "none", "z"])
+    train.add_argument("--horizon", type=int, default=3, help="finetune: rollout steps per window")
+    train.add_argument("--eval-data", help="finetune: dataset for the before/after error (default: --data)")
+    train.add_argument("--max-windows", type=int, default=40, help="finetune: windows in the before/after error")
     train.set_defaults(func=cmd_train)
 
     ev = sub.add_parser("eval", help="held-out rollout errors, heightmap L1 and time per sample")

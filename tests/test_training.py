@@ -80,3 +80,25 @@ def test_eval_and_cnn_commands_run_end_to_end(tmp_path, capsys):
 def test_train_rejects_a_missing_dataset(tmp_path, capsys):
     assert main(["train", "dynamics", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "o"), "--steps", "1"]) == 2
     assert "manifest.json" in capsys.readouterr().err
+
+
+def test_finetune_runs_and_reports_before_after(tmp_path, capsys):
+    base = train_dynamics(_cfg(tmp_path, "base", 2), progress=False)
+    code = main(["train", "finetune", "--base", str(base), "--data", str(FIXTURE), "--out", str(tmp_path / "ft"),
+                 "--steps", "3", "--batch", "2", "--horizon", "2", "--max-windows", "4"])  # fmt: skip
+    assert code == 0
+    out = capsys.readouterr().out
+    assert "Chamfer" in out and "EMD" in out
+    assert load_checkpoint(tmp_path / "ft" / "final").gnn_config == load_checkpoint(base).gnn_config
+
+
+def test_chamfer_and_emd_are_zero_only_for_identical_clouds():
+    import torch
+
+    from lgbnd.finetune import chamfer, emd
+
+    a = torch.rand(50, 3, dtype=torch.float64)
+    assert abs(float(chamfer(a, a))) < 1e-12 and abs(float(emd(a, a))) < 1e-12
+    b = a + torch.tensor([0.01, 0.0, 0.0], dtype=torch.float64)
+    assert float(emd(b, a, squared=False)) == pytest.approx(0.01, rel=1e-6)
+    assert float(chamfer(b, a)) > 0
