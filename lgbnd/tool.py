@@ -84,8 +84,11 @@ def controls(local_points: np.ndarray, poses: np.ndarray) -> np.ndarray:
     return pts[1:] - pts[:-1]
 
 
-def in_scoop(points: np.ndarray, pose: np.ndarray, geometry: ScoopGeometry, margin: float = 0.005) -> np.ndarray:
-    """Mask of world points inside the bucket (between its plates, below the wall tops)."""
+def in_scoop(
+    points: np.ndarray, pose: np.ndarray, geometry: ScoopGeometry, margin: float = 0.005, top_margin: float | None = None
+) -> np.ndarray:
+    """Mask of world points inside the bucket (between its plates, up to ``top_margin`` above the walls)."""
+    top_margin = margin if top_margin is None else top_margin
     pose = np.asarray(pose, dtype=np.float64)
     rot = rotation_matrices(pose[3], pose[4], pose[5])
     local = (np.asarray(points, np.float64) - pose[:3]) @ rot  # row-vector form of R^T (p - t)
@@ -94,7 +97,7 @@ def in_scoop(points: np.ndarray, pose: np.ndarray, geometry: ScoopGeometry, marg
         & (local[:, 0] <= margin)
         & (np.abs(local[:, 1]) <= geometry.width / 2 + margin)
         & (local[:, 2] >= -margin)
-        & (local[:, 2] <= geometry.wall_height + margin)
+        & (local[:, 2] <= geometry.wall_height + top_margin)
     )
 
 

@@ -32,7 +32,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from lgbnd.sim.terrain_gen import TerrainParams, sample_surface
-from lgbnd.tool import ScoopGeometry, rotation_matrices, tool_particles
+from lgbnd.tool import ScoopGeometry, in_scoop, tool_particles
 from lgbnd.trajectory import STEP_SECONDS, TrajectoryParams, trajectory_poses
 from lgbnd_types import particles_to_heightmap
 
@@ -181,14 +181,8 @@ def scoop_hull_points(scoop: ScoopGeometry, t: float) -> np.ndarray:
 
 
 def inside_scoop(points: np.ndarray, pose: np.ndarray, scoop: ScoopGeometry) -> np.ndarray:
-    """Mask of world points inside the scoop's bucket volume at ``pose``."""
-    rot = rotation_matrices(pose[3], pose[4], pose[5])
-    local = (points - pose[:3]) @ rot  # world -> tool: R^T (p - o)
-    return (
-        (local[:, 0] > -scoop.length) & (local[:, 0] < 0.0)
-        & (np.abs(local[:, 1]) < scoop.width / 2)
-        & (local[:, 2] > 0.0) & (local[:, 2] < scoop.wall_height + 0.02)
-    )
+    """Mask of world points inside the scoop's bucket volume at ``pose`` (up to 2 cm above the walls)."""
+    return in_scoop(points, pose, scoop, margin=0.0, top_margin=0.02)
 
 
 def farthest_point_indices(points: np.ndarray, k: int) -> np.ndarray:
