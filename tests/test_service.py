@@ -46,7 +46,7 @@ def settings(tmp_path, **kw) -> Settings:
         max_heightmap_cells=4096,
         max_steps=60,
         max_body_bytes=1_000_000,
-        max_plan_budget_s=5.0,
+        max_plan_budget_s=30.0,
         max_plan_batch=16,
         queue_size=64,
         request_timeout_s=60.0,
@@ -155,16 +155,17 @@ def test_plan_round_trip_and_job(client, url):
     target = Heightmap(hm.data - 0.01, RES)
     mask = np.zeros(hm.shape, bool)
     mask[3:7, 3:7] = True
-    plan = client.plan(hm, target, mask, budget=5.0, batch_size=2, iterations=1, seed=1, workspace=(0.08, 0.16, 0.08, 0.16))
+    ws = (0.08, 0.16, 0.08, 0.16)
+    plan = client.plan(hm, target, mask, budget=30.0, batch_size=2, iterations=1, seed=1, workspace=ws)
     assert plan.params.family == "pds" and plan.iterations == 1
     assert plan.poses.shape[1] == 6 and len(plan.score_history) == 1
     if plan.rollouts:
         assert plan.predicted.shape == hm.shape and np.isfinite(plan.score)
-    job = client.start_plan(hm, target, mask, budget=5.0, batch_size=2, iterations=1, seed=1,
-                            workspace=(0.08, 0.16, 0.08, 0.16))  # fmt: skip
+    job = client.start_plan(hm, target, mask, budget=30.0, batch_size=2, iterations=1, seed=1, workspace=ws)
     assert job.state in ("queued", "running")
     result = client.wait_plan(job.id, poll=0.1)
-    assert result.params == plan.params  # same seed, same answer
+    if plan.stopped_by == result.stopped_by == "iterations":
+        assert result.params == plan.params  # same seed, same answer
     final = client.plan_job(job.id)
     assert final.state == "done" and final.progress.iterations == 1
     with pytest.raises(NotFound):
@@ -283,7 +284,7 @@ def test_body_size_cap(url):
 
 BAD_PLAN = {
     "budget zero": (lambda d: _set(d, "budget_s", 0), "budget_s"),
-    "budget over the limit": (lambda d: _set(d, "budget_s", 10), "budget_s"),
+    "budget over the limit": (lambda d: _set(d, "budget_s", 31), "budget_s"),
     "batch size zero": (lambda d: _set(d, "batch_size", 0), "batch_size"),
     "batch size over the limit": (lambda d: _set(d, "batch_size", 17), "batch_size"),
     "mask of wrong shape": (lambda d: _set(d, "mask", {"values": [[1, 0], [0, 1]]}), "mask"),

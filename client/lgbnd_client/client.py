@@ -65,7 +65,7 @@ class ServiceUnavailable(LGBNDError):
 
 
 class Timeout(LGBNDError):
-    """504: the server gave up on the request."""
+    """408 (the request's own ``timeout_s`` expired) or 504 (the server's limit expired)."""
 
 
 class ServerError(LGBNDError):
@@ -92,7 +92,7 @@ def _raise_for(resp: httpx.Response) -> None:
     if s == 503:
         ra = resp.headers.get("Retry-After")
         raise ServiceUnavailable(*args, body=body, retry_after=float(ra) if ra and ra.replace(".", "").isdigit() else None)
-    if s == 504:
+    if s in (408, 504):
         raise Timeout(*args, body=body)
     if s >= 500:
         raise ServerError(*args, body=body)

@@ -238,8 +238,36 @@ class OutputSpec(_Model):
     encoding: Literal["base64", "list"] = "base64"
 
 
+_EXAMPLE_HM = {
+    "data": {"values": [[0.05, 0.05, 0.051, 0.05], [0.05, 0.049, 0.05, 0.05], [0.05, 0.05, 0.05, 0.052], [0.05, 0.05, 0.05, 0.05]]},
+    "resolution": 0.025,
+    "origin": {"x": 0.0, "y": 0.0},
+    "frame_id": "world",
+}
+_EXAMPLE_PREDICT = {
+    "terrain": {"heightmap": _EXAMPLE_HM, "fill_depth": 0.03, "density": 500000.0},
+    "poses": [
+        {"x": 0.03, "y": 0.05, "z": 0.045, "yaw": 0.0, "pitch": 0.3, "roll": 0.0},
+        {"x": 0.04, "y": 0.05, "z": 0.043, "yaw": 0.0, "pitch": 0.3, "roll": 0.0},
+    ],
+    "output": {"heightmap": True, "cloud": False, "per_step": False, "encoding": "list"},
+}
+_EXAMPLE_PLAN = {
+    "terrain": {"heightmap": _EXAMPLE_HM, "fill_depth": 0.03},
+    "target": {**_EXAMPLE_HM, "data": {"values": [[0.05, 0.05, 0.05, 0.05], [0.05, 0.03, 0.03, 0.05], [0.05, 0.03, 0.03, 0.05], [0.05, 0.05, 0.05, 0.05]]}},
+    "scoop": "empty",
+    "budget_s": 0.2,
+    "batch_size": 2,
+    "iterations": 1,
+    "seed": 0,
+    "encoding": "list",
+}
+
+
 # -- predict --------------------------------------------------------------------------
 class PredictRequest(_Model):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [_EXAMPLE_PREDICT]})
+
     model: str | None = Field(None, pattern=NAME_PATTERN, description="model name (GET /v1/models); default model if unset")
     terrain: TerrainMsg
     trajectory: TrajectoryMsg | None = None
@@ -294,6 +322,8 @@ class Box2(_Model):
 
 
 class PlanRequest(_Model):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [_EXAMPLE_PLAN]})
+
     model: str | None = Field(None, pattern=NAME_PATTERN)
     terrain: TerrainMsg
     target: HeightmapMsg = Field(description="desired heightmap; its grid is the scoring grid (NaN = don't care)")

@@ -47,7 +47,8 @@ ERRORS = {
     404: {"model": ErrorBody, "description": "unknown model or job"},
     413: {"model": ErrorBody, "description": "request body too large"},
     503: {"model": ErrorBody, "description": "queue full (see Retry-After) or not ready"},
-    504: {"model": ErrorBody, "description": "timed out"},
+    408: {"model": ErrorBody, "description": "the request's own timeout_s expired"},
+    504: {"model": ErrorBody, "description": "the server's request timeout expired"},
 }
 DISCONNECT_POLL_S = 0.05
 
@@ -217,7 +218,8 @@ def create_app(settings: Settings | None = None, backend: BatchBackend | None = 
     async def _http(request: Request, exc: StarletteHTTPException):
         detail = str(exc.detail)
         field = detail.split(":", 1)[0] if ":" in detail else None
-        codes = {401: "unauthorized", 404: "not_found", 405: "method_not_allowed", 413: "body_too_large"}
+        codes = {401: "unauthorized", 404: "not_found", 405: "method_not_allowed", 408: "timeout", 413: "body_too_large",
+                 504: "timeout"}
         return _err(exc.status_code, codes.get(exc.status_code, "http_error"), detail, field, headers=exc.headers)
 
     @app.exception_handler(RequestError)
@@ -270,7 +272,7 @@ def create_app(settings: Settings | None = None, backend: BatchBackend | None = 
             for f, specs in FAMILIES.items()
         }
 
-    async def _wait(request: Request, ticket, timeout: float):
+    async def _wait(request: Request, ticket, timeout: float, status: int):
         end = time.monotonic() + timeout
         while True:
             done, _ = await asyncio.wait({ticket.future}, timeout=DISCONNECT_POLL_S)
@@ -282,7 +284,7 @@ def create_app(settings: Settings | None = None, backend: BatchBackend | None = 
             if time.monotonic() > end:
                 ticket.cancel()
                 svc.metrics.dropped("timeout")
-                raise HTTPException(504, f"timeout_s: the prediction did not finish within {timeout:g} s")
+                raise HTTPException(status, f"timeout_s: the prediction did not finish within {timeout:g} s")
 
     @app.post("/v1/predict", response_model=PredictResponse, tags=["predict"], **v1)
     async def predict(req: PredictRequest, request: Request):
@@ -291,11 +293,13 @@ def create_app(settings: Settings | None = None, backend: BatchBackend | None = 
         model = await anyio.to_thread.run_sync(svc.registry.get, name)
         job = await anyio.to_thread.run_sync(prepare_predict, req, name, model.proposer.reach, settings)
         timeout = min(req.timeout_s or settings.request_timeout_s, settings.request_timeout_s)
+        # the caller's own deadline expiring is a 408; the server's limit expiring is a 504
+        status = 408 if req.timeout_s is not None and req.timeout_s <= settings.request_timeout_s else 504
         ticket = svc.backend.submit(name, job, job.cost, timeout)
         try:
-            outcome = await _wait(request, ticket, timeout)
+            outcome = await _wait(request, ticket, timeout, status)
         except TimeoutError:
-            raise HTTPException(504, "timeout_s: the request timed out in the queue") from None
+            raise HTTPException(status, "timeout_s: the request timed out in the queue") from None
         except (RequestError, HTTPException):
             raise
         except ValueError as e:

@@ -238,12 +238,21 @@ def predict_response(job: PredictJob, outcome: PredictOutcome, finished: float) 
 
 
 # -- batched execution ------------------------------------------------------------------
+@dataclass
+class _Recorded:
+    """The parts of ``lgbnd.rollout.RolloutResult`` the service reads."""
+
+    ids: list[np.ndarray]
+    positions: list[np.ndarray]
+    active_counts: np.ndarray
+
+
 def _rollout_recorded(model, store, paths: list[np.ndarray], record: list[bool]):
     """``lgbnd.rollout.rollout`` that also keeps every step's positions of the ``record`` samples."""
     import torch
 
     from lgbnd.dynamics import PackedState
-    from lgbnd.rollout import RolloutResult, pose_window, working_set
+    from lgbnd.rollout import pose_window, working_set
 
     device = model.device
     id_sets = [working_set(store, p, model.proposer.reach) for p in paths]
@@ -278,7 +287,7 @@ def _rollout_recorded(model, store, paths: list[np.ndarray], record: list[bool])
                     if record[b]:
                         snaps[b].append(pos[bounds[b] : bounds[b + 1]].copy())
     pos = state.pos.cpu().numpy()
-    result = RolloutResult(id_sets, [pos[a:b] for a, b in zip(bounds[:-1], bounds[1:])], counts)
+    result = _Recorded(id_sets, [pos[a:b] for a, b in zip(bounds[:-1], bounds[1:])], counts)
     return result, snaps
 
 
