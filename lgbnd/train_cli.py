@@ -60,6 +60,8 @@ def _finetune(cfg, args):
 
 
 def cmd_eval(args) -> None:
+    if args.what == "plan":
+        return cmd_eval_plan(args)
     import torch
 
     from lgbnd.checkpoint import load_checkpoint, load_cnn
@@ -100,6 +102,32 @@ def cmd_eval(args) -> None:
         Path(args.json).write_text(json.dumps(rows, indent=1))
 
 
+def cmd_eval_plan(args) -> None:
+    import torch
+
+    from lgbnd.checkpoint import load_checkpoint
+    from lgbnd.cli import default_checkpoint
+    from lgbnd.plan_eval import TrialSettings, batch_sweep, run_trials, write_report
+
+    torch.set_num_threads(args.threads)
+    path = (args.checkpoint or [None])[0] or default_checkpoint()
+    if path is None:
+        raise ValueError("lgbnd eval plan needs --checkpoint (no shipped checkpoint in models/)")
+    model = load_checkpoint(path, args.device)
+    settings = TrialSettings(trials=args.trials, trajectories=args.trajectories, budget=args.budget,
+                             batch=args.batch_size, cubes=args.cubes)  # fmt: skip
+    results = {
+        task: {planner: run_trials(model, task, planner, settings) for planner in args.planners.split(",")}
+        for task in args.tasks.split(",")
+    }
+    sweep = batch_sweep(model, [int(b) for b in args.batches.split(",")], 1.0, settings) if args.batches else []
+    import platform
+
+    machine = f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads, device {args.device}"
+    report = write_report(results, sweep, Path(args.out), machine)
+    print(report.read_text())
+
+
 def register(sub) -> None:
     train = sub.add_parser("train", help="train the dynamics GNN, the RoI proposer or the 2-D CNN baseline")
     train.add_argument("what", choices=["dynamics", "roi", "cnn", "finetune"],
@@ -124,7 +152,8 @@ def register(sub) -> None:
     train.add_argument("--max-windows", type=int, default=40, help="finetune: windows in the before/after error")
     train.set_defaults(func=cmd_train)
 
-    ev = sub.add_parser("eval", help="held-out rollout errors, heightmap L1 and time per sample")
+    ev = sub.add_parser("eval", help="dynamics: held-out rollout errors; plan: closed-loop tasks in SAPIEN")
+    ev.add_argument("what", nargs="?", choices=["dynamics", "plan"], default="dynamics")
     ev.add_argument("--checkpoint", action="append", help="checkpoint folder (repeat to compare)")
     ev.add_argument("--data", help="held-out dataset folder (default: .../data/heldout)")
     ev.add_argument("--compare", help="proposers to compare, e.g. learned,full,geo:6,geo:12,geo:18")
@@ -137,4 +166,14 @@ def register(sub) -> None:
     ev.add_argument("--device", default="cpu")
     ev.add_argument("--threads", type=int, default=1)
     ev.add_argument("--json", help="also write the results as JSON")
+    plan = ev.add_argument_group("eval plan")
+    plan.add_argument("--tasks", default="hole,moat")
+    plan.add_argument("--planners", default="mppi,heuristic")
+    plan.add_argument("--trials", type=int, default=10)
+    plan.add_argument("--trajectories", type=int, default=6, help="trajectories per trial")
+    plan.add_argument("--budget", type=float, default=2.0, help="planning seconds per trajectory")
+    plan.add_argument("--batch-size", type=int, default=16, help="MPPI batch size")
+    plan.add_argument("--batches", default="", help="batch sizes for the 1 s budget sweep, e.g. 1,2,4,8,16")
+    plan.add_argument("--cubes", type=int, default=3200, help="cubes per bed")
+    plan.add_argument("--out", default="bench", help="folder for PLANNING.md, planning.json, planning_l1.png")
     ev.set_defaults(func=cmd_eval)

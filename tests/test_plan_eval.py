@@ -1,0 +1,38 @@
+"""Closed-loop planning evaluation in SAPIEN, on a tiny bed."""
+
+import json
+
+import numpy as np
+
+from lgbnd.checkpoint import save_checkpoint
+from lgbnd.cli import main
+from lgbnd.dynamics import LGBND
+from lgbnd.plan_eval import task_target
+
+
+def test_task_targets_cut_the_right_shapes():
+    hole = task_target("hole", 0.05, 0.2)
+    moat = task_target("moat", 0.05, 0.2)
+    assert np.isclose(hole.data.min(), 0.02) and np.isclose(hole.data.max(), 0.05)
+    x, y = hole.cell_centers()
+    centre = hole.data[np.argmin(np.abs(y)), np.argmin(np.abs(x))]
+    assert np.isclose(centre, 0.02)  # the hole is dug at the centre
+    assert np.isclose(moat.data[np.argmin(np.abs(y)), np.argmin(np.abs(x))], 0.05)  # the moat's island stays
+
+
+def test_eval_plan_runs_both_planners_from_the_same_bed(tmp_path, capsys):
+    import torch
+
+    torch.manual_seed(0)
+    ckpt = save_checkpoint(LGBND(), tmp_path / "m")
+    code = main(["eval", "plan", "--checkpoint", str(ckpt), "--tasks", "hole", "--trials", "1", "--trajectories", "1",
+                 "--budget", "0.3", "--batch-size", "2", "--cubes", "500", "--out", str(tmp_path / "out")])  # fmt: skip
+    assert code == 0
+    data = json.loads((tmp_path / "out" / "planning.json").read_text())
+    curves = data["tasks"]["hole"]
+    assert set(curves) == {"mppi", "heuristic"}
+    # both planners start from the identical bed rebuilt from its seed
+    assert curves["mppi"][0][0] == curves["heuristic"][0][0] > 0
+    assert all(np.isfinite(c[0]).all() and len(c[0]) == 2 for c in curves.values())
+    assert (tmp_path / "out" / "planning_l1.png").stat().st_size > 1000
+    assert "hole" in capsys.readouterr().out
