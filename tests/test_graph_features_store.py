@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import bumpy_heightmap, random_model, scoop_path
+from conftest import random_model, scoop_path
 from lgbnd.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from lgbnd.features import estimate_normals
 from lgbnd.graph import knn_graph

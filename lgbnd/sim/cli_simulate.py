@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -24,8 +23,6 @@ from lgbnd.sim.dataset import (
     HELDOUT_SEED_OFFSET,
     build_manifest,
     default_data_dir,
-    quality_counts,
-    read_sidecars,
     shard_done,
     write_json,
     write_shard,
