@@ -40,6 +40,7 @@ class RolloutResult:
     positions: list[np.ndarray]  # per sample: final world positions of those ids
     active_counts: np.ndarray  # (B, T_max) RoI size per step, -1 after a path ended (or was cut)
     done: np.ndarray  # (B,) bool: the path finished before the deadline
+    steps: list[list[np.ndarray]] | None = None  # per sample asked to ``record``: positions after every step
 
     def heightmap(self, store: TerrainStore, b: int, resolution: float, origin, shape) -> Heightmap:
         """Heightmap of the store with sample ``b``'s predicted particles in place."""
@@ -76,13 +77,15 @@ def rollout(
     paths: list[np.ndarray],
     carried: tuple[np.ndarray, np.ndarray] | None = None,
     deadline: float | None = None,
+    record: list[bool] | None = None,
 ) -> RolloutResult:
     """Predict the terrain after each tool path (list of (T_b+1, 6) pose arrays), batched.
 
     ``carried = (ids, pose)``: store particles held in the scoop at ``pose``; each path
     first carries them rigidly to its start pose (the transit between motions).
     ``deadline`` (a ``time.perf_counter()`` value) is checked before every step; paths
-    not finished by then are reported with ``done`` false.
+    not finished by then are reported with ``done`` false. ``record[b]`` keeps sample b's
+    positions after every step in ``result.steps[b]``.
     """
     if not paths:
         raise ValueError("rollout needs at least one tool path")
@@ -102,6 +105,8 @@ def rollout(
     state = _pack(pos_sets, hist_sets, device)
     steps = np.array([len(p) - 1 for p in paths])
     counts = np.full((len(paths), steps.max()), -1, np.int64)
+    bounds = np.cumsum([0] + [len(ids) for ids in id_sets])
+    snapshots: list[list[np.ndarray]] = [[] for _ in paths]
     reached = 0
     for t in range(int(steps.max())):
         if deadline is not None and time.perf_counter() >= deadline:
@@ -119,9 +124,16 @@ def rollout(
             state.hist[rows] = out.state.hist
         counts[live_np, t] = out.active_per_sample.cpu().numpy()
         reached = t + 1
-    bounds = np.cumsum([0] + [len(ids) for ids in id_sets])
+        if record is not None and any(record[b] for b in np.flatnonzero(live_np)):
+            now = state.pos.cpu().numpy()
+            for b in np.flatnonzero(live_np):
+                if record[b]:
+                    snapshots[b].append(now[bounds[b] : bounds[b + 1]].copy())
     pos = state.pos.cpu().numpy()
-    return RolloutResult(id_sets, [pos[a:b] for a, b in zip(bounds[:-1], bounds[1:])], counts, steps <= reached)
+    return RolloutResult(
+        id_sets, [pos[a:b] for a, b in zip(bounds[:-1], bounds[1:])], counts, steps <= reached,
+        snapshots if record is not None else None,
+    )  # fmt: skip
 
 
 @torch.no_grad()

@@ -130,3 +130,28 @@ def test_step_on_cuda_matches_cpu(store):
     cpu = rollout(model, store, [scoop_path()])
     gpu = rollout(model.to("cuda"), store, [scoop_path()])
     np.testing.assert_allclose(cpu.positions[0], gpu.positions[0], atol=1e-5)
+
+
+def test_rollout_records_steps_only_when_asked(store):
+    model = random_model("geo", diameter=0.1)
+    paths = [scoop_path(steps=3), scoop_path(0.25, 0.2, 1.0, steps=5)]
+    res = rollout(model, store, paths, record=[False, True])
+    assert res.steps[0] == [] and len(res.steps[1]) == 5
+    np.testing.assert_array_equal(res.steps[1][-1], res.positions[1])
+    plain = rollout(model, store, paths)
+    assert plain.steps is None
+    np.testing.assert_array_equal(plain.positions[1], res.positions[1])
+
+
+def test_rollout_carries_held_particles_and_stops_at_the_deadline(store):
+    import time
+
+    model = random_model("geo", diameter=0.1)
+    path = scoop_path(steps=4)
+    held = store.crop(np.array([0.1, 0.1]), np.array([0.12, 0.12]))[:5]
+    res = rollout(model, store, [path], carried=(held, np.r_[0.11, 0.11, 0.2, 0, 0, 0]))
+    assert np.array_equal(res.ids[0][-5:], held)
+    # carried particles start at the path's first pose, not where they were
+    assert np.linalg.norm(res.positions[0][-5:, :2] - path[0, :2], axis=1).max() < 0.2
+    late = rollout(model, store, [path], deadline=time.perf_counter() - 1)
+    assert not late.done[0] and (late.active_counts == -1).all()
