@@ -15,19 +15,17 @@ noise, resampled independently every frame.
 
 from __future__ import annotations
 
-import time
 from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
-from lgbnd.checkpoint import load_checkpoint, save_checkpoint
+from lgbnd.checkpoint import load_checkpoint, read_config, save_checkpoint
 from lgbnd.dynamics import LGBND, PackedState
 from lgbnd.frames import vectors_to_world
 from lgbnd.sim.dataset import WindowReader
-from lgbnd.training import TrainConfig, _latest, _log_row, _lr, shuffled_windows
+from lgbnd.training import TrainConfig, _latest, run_loop, shuffled_windows
 
 
 def observe(positions: np.ndarray, rng: np.random.Generator, keep: float = 0.8, noise: float = 0.002) -> np.ndarray:
@@ -111,30 +109,22 @@ def finetune(cfg: TrainConfig, base: str, horizon: int = 3, radius: float = 0.12
     rng = np.random.default_rng(cfg.seed)
     resume, start = _latest(out)
     model = load_checkpoint(resume or base, cfg.device).train()
+    base_extra = read_config(base)["extra"]
     reader = WindowReader(cfg.data, history=model.history + 1, future=horizon, shuffle=True, seed=cfg.seed)
     stream = shuffled_windows(reader, cfg.shuffle_buffer, cfg.seed)
-    opt = torch.optim.Adam(model.gnn.parameters(), lr=_lr(cfg, start))
-    log = out / "train_log.csv"
-    t0 = time.time()
-    bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps, desc="finetune", disable=not progress)
-    for step in bar:
+
+    def loss_fn():
         state, poses, observed = observed_batch([next(stream) for _ in range(cfg.batch)], model.history, rng, cfg.device)
         pairs = cloud_losses(model, state, poses, observed, horizon, radius)
         if not pairs:
-            continue
-        loss = torch.stack([c + e for c, e in pairs]).mean()
-        for group in opt.param_groups:
-            group["lr"] = _lr(cfg, step)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        bar.set_postfix(loss_mm2=f"{loss.item() * 1e6:.3f}")
-        done = step + 1
-        if done % 10 == 0 or done == cfg.steps:
-            _log_row(log, {"step": done, "loss": loss.item(), "elapsed_s": time.time() - t0})
-        if done % cfg.checkpoint_every == 0 or done == cfg.steps:
-            save_checkpoint(model, out / f"step_{done}", extra={"finetune": asdict(cfg), "base": str(base), "steps": done})
-    return save_checkpoint(model.eval(), out / "final", extra={"finetune": asdict(cfg), "base": str(base), "steps": cfg.steps})
+            return None, {}
+        return torch.stack([c + e for c, e in pairs]).mean(), {}
+
+    def save(folder, steps):
+        extra = {**base_extra, "finetune": asdict(cfg), "finetune_base": str(base), "steps_finetune": steps}
+        return save_checkpoint(model, folder, extra=extra)
+
+    return run_loop(cfg, start, model.gnn.parameters(), loss_fn, save, "finetune", progress)
 
 
 def cloud_error(model: LGBND, windows: list[dict], horizon: int, radius: float = 0.12, seed: int = 0) -> dict:

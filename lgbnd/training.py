@@ -174,6 +174,35 @@ def _lr(cfg: TrainConfig, step: int) -> float:
     return cfg.lr * (cfg.lr_final / cfg.lr) ** (step / max(cfg.steps, 1))
 
 
+def run_loop(cfg: TrainConfig, start: int, params, loss_fn, save, desc: str, progress: bool) -> Path:
+    """The loop every trainer shares: Adam with exponential LR decay, CSV log, periodic checkpoints.
+
+    ``loss_fn()`` returns ``(loss, metrics)`` for one batch (``loss`` None skips the step);
+    ``save(folder, steps)`` writes a checkpoint. Returns the final checkpoint ``out/final``.
+    """
+    out = Path(cfg.out)
+    opt = torch.optim.Adam(params, lr=_lr(cfg, start))
+    t0 = time.time()
+    bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps, desc=desc, disable=not progress)
+    for step in bar:
+        loss, metrics = loss_fn()
+        if loss is None:
+            continue
+        for group in opt.param_groups:
+            group["lr"] = _lr(cfg, step)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        bar.set_postfix({k: f"{v:.4g}" for k, v in metrics.items()}, refresh=False)
+        done = step + 1
+        if done % 10 == 0 or done == cfg.steps:
+            _log_row(out / "train_log.csv", {"step": done, "loss": loss.item(), **metrics, "lr": _lr(cfg, step),
+                                             "elapsed_s": time.time() - t0})  # fmt: skip
+        if done % cfg.checkpoint_every == 0 or done == cfg.steps:
+            save(out / f"step_{done}", done)
+    return save(out / "final", cfg.steps)
+
+
 def train_dynamics(cfg: TrainConfig, base: str | None = None, progress: bool = True) -> Path:
     """Train (or resume) the GNN; returns the final checkpoint folder ``out/final``."""
     out = Path(cfg.out)
@@ -192,31 +221,18 @@ def train_dynamics(cfg: TrainConfig, base: str | None = None, progress: bool = T
     if resume is None:
         batches = [window_batch([next(stream) for _ in range(cfg.batch)], h, cfg.device) for _ in range(cfg.stats_batches)]
         model.normalizers = measure_normalizers(model, batches, cfg)
-    opt = torch.optim.Adam(model.gnn.parameters(), lr=_lr(cfg, start))
-    log = out / "train_log.csv"
-    t0 = time.time()
-    bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps, desc="train dynamics", disable=not progress)
-    running = None
-    for step in bar:
+
+    def loss_fn():
         state, poses, nxt = window_batch([next(stream) for _ in range(cfg.batch)], h, cfg.device)
         g, target = dynamics_targets(model, state, poses, nxt, cfg, noise=cfg.noise)
         pred = model.gnn(g.node_x, g.node_class, g.edge_x, g.senders, g.receivers)[: g.active.shape[0]]
         loss = torch.nn.functional.mse_loss(pred, model.normalizers["target"].normalize(target))
-        for group in opt.param_groups:
-            group["lr"] = _lr(cfg, step)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        running = loss.item() if running is None else 0.98 * running + 0.02 * loss.item()
-        bar.set_postfix(loss=f"{running:.4f}", roi=int(g.active.shape[0] / cfg.batch))
-        done = step + 1
-        if done % 10 == 0 or done == cfg.steps:
-            _log_row(log, {"step": done, "loss": loss.item(), "loss_ema": running, "lr": _lr(cfg, step),
-                           "active_per_sample": g.active.shape[0] / cfg.batch, "elapsed_s": time.time() - t0})  # fmt: skip
-        if done % cfg.checkpoint_every == 0 or done == cfg.steps:
-            save_checkpoint(model, out / f"step_{done}", extra={"train": asdict(cfg), "steps": done})
-    final = save_checkpoint(model.eval(), out / "final", extra={"train": asdict(cfg), "steps": cfg.steps})
-    return final
+        return loss, {"active_per_sample": g.active.shape[0] / cfg.batch}
+
+    def save(folder, steps):
+        return save_checkpoint(model, folder, extra={"train": asdict(cfg), "steps": steps})
+
+    return run_loop(cfg, start, model.gnn.parameters(), loss_fn, save, "train dynamics", progress)
 
 
 # -- RoI proposer -----------------------------------------------------------------------
@@ -271,36 +287,28 @@ def train_roi(cfg: TrainConfig, base: str | None, progress: bool = True) -> Path
     if not isinstance(model.proposer, LearnedRoI):
         raise ValueError(f"train roi needs a learned proposer, the checkpoint has {model.roi_config.kind!r}")
     model.proposer.train()
+    base_extra = read_config(resume or base)["extra"] if (resume or base) else {}
     reader = WindowReader(cfg.data, history=model.history + 1, future=1, shuffle=True, seed=cfg.seed)
     stream = shuffled_windows(reader, cfg.shuffle_buffer, cfg.seed)
-    opt = torch.optim.Adam(model.proposer.parameters(), lr=_lr(cfg, start))
-    log = out / "train_log.csv"
-    t0 = time.time()
-    bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps, desc="train roi", disable=not progress)
-    for step in bar:
+
+    def loss_fn():
         state, poses, nxt = window_batch([next(stream) for _ in range(cfg.batch)], model.history, cfg.device)
         moving = filter_components(state, moving_mask(state, nxt, cfg.moving_threshold), cfg.margin, cfg.min_component)
         view = model.view(state, poses)
         target, nonempty = roi_labels(model.proposer, view, moving)
         depth = model.proposer.depth_map(view)
-        loss = roi_loss(depth, target, nonempty)
-        for group in opt.param_groups:
-            group["lr"] = _lr(cfg, step)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
         with torch.no_grad():
             active = model.proposer.lookup(depth, view)
-            recall = float((active & moving).sum() / moving.sum().clamp_min(1))
-            size = float(active.sum()) / cfg.batch
-        bar.set_postfix(loss=f"{loss.item():.4f}", recall=f"{recall:.2f}", roi=int(size))
-        done = step + 1
-        if done % 10 == 0 or done == cfg.steps:
-            _log_row(log, {"step": done, "loss": loss.item(), "recall": recall, "roi_size": size,
-                           "moving_per_sample": float(moving.sum()) / cfg.batch, "elapsed_s": time.time() - t0})  # fmt: skip
-        if done % cfg.checkpoint_every == 0 or done == cfg.steps:
-            save_checkpoint(model, out / f"step_{done}", extra={"train_roi": asdict(cfg), "steps": done})
-    return save_checkpoint(model.eval(), out / "final", extra={"train_roi": asdict(cfg), "steps": cfg.steps})
+        return roi_loss(depth, target, nonempty), {
+            "recall": float((active & moving).sum() / moving.sum().clamp_min(1)),
+            "roi_size": float(active.sum()) / cfg.batch,
+            "moving_per_sample": float(moving.sum()) / cfg.batch,
+        }
+
+    def save(folder, steps):
+        return save_checkpoint(model, folder, extra={**base_extra, "train_roi": asdict(cfg), "steps_roi": steps})
+
+    return run_loop(cfg, start, model.proposer.parameters(), loss_fn, save, "train roi", progress)
 
 
 def describe(path: str | Path) -> str:
@@ -333,26 +341,15 @@ def train_cnn(cfg: TrainConfig, progress: bool = True) -> Path:
     h = model.config.history
     stream = shuffled_windows(WindowReader(cfg.data, history=h + 1, future=1, shuffle=True, seed=cfg.seed),
                               cfg.shuffle_buffer, cfg.seed)  # fmt: skip
-    opt = torch.optim.Adam(model.parameters(), lr=_lr(cfg, start))
-    log = out / "train_log.csv"
-    t0 = time.time()
-    bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps, desc="train cnn", disable=not progress)
-    for step in bar:
+
+    def loss_fn():
         crops, ctrl, target, known = cnn_batch([next(stream) for _ in range(cfg.batch)], h)
-        pred = model(crops, ctrl)
-        loss = (pred - target).abs()[known].mean()
-        for group in opt.param_groups:
-            group["lr"] = _lr(cfg, step)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        bar.set_postfix(l1_mm=f"{loss.item() * 1000:.3f}")
-        done = step + 1
-        if done % 10 == 0 or done == cfg.steps:
-            _log_row(log, {"step": done, "l1": loss.item(), "elapsed_s": time.time() - t0})
-        if done % cfg.checkpoint_every == 0 or done == cfg.steps:
-            save_cnn(model, out / f"step_{done}", extra={"train_cnn": asdict(cfg), "steps": done})
-    return save_cnn(model.eval(), out / "final", extra={"train_cnn": asdict(cfg), "steps": cfg.steps})
+        return (model(crops, ctrl) - target).abs()[known].mean(), {}
+
+    def save(folder, steps):
+        return save_cnn(model, folder, extra={"train_cnn": asdict(cfg), "steps": steps})
+
+    return run_loop(cfg, start, model.parameters(), loss_fn, save, "train cnn", progress)
 
 
 @torch.no_grad()
