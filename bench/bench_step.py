@@ -64,9 +64,10 @@ def mid_drag_windows(store: TerrainStore, count: int, history: int, rng: np.rand
 
 
 def time_call(fn, min_seconds: float, max_repeats: int = 50) -> float:
+    """Median wall time of ``fn`` after one warm-up call, repeated for at least ``min_seconds``."""
     fn()  # warm-up
     times, start = [], time.perf_counter()
-    while len(times) < max_repeats and (time.perf_counter() - start < min_seconds or len(times) < 2):
+    while not times or (len(times) < max_repeats and time.perf_counter() - start < min_seconds):
         t0 = time.perf_counter()
         fn()
         if torch.cuda.is_available():
@@ -91,9 +92,8 @@ def table2(batch_sizes, device, min_seconds, node_budget):
         cells = []
         for m, model in zip(METHODS, models):
             ids = [working_set(store, w[-2:], model.proposer.reach) for w in windows[:b]]
-            nodes = sum(len(i) for i in ids)
-            if nodes > node_budget:
-                cells.append("mem")  # the packed crops alone would exceed the memory budget
+            if model.proposer.reach is None and sum(len(i) for i in ids) > node_budget:
+                cells.append("mem")  # the full graph of this batch would exceed the node budget
                 continue
             state = _pack([store.positions[i] for i in ids], [store.history(i) for i in ids], device)
             win = torch.from_numpy(windows[:b]).to(device)
@@ -174,7 +174,7 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="small sizes only (a smoke run)")
     ap.add_argument("--steps", type=int, default=5, help="timed steps per terrain size")
     ap.add_argument("--min-seconds", type=float, default=1.0, help="time per table cell")
-    ap.add_argument("--node-budget", type=int, default=1_600_000, help="skip cells with more packed particles")
+    ap.add_argument("--node-budget", type=int, default=1_600_000, help="skip full-graph cells with more nodes")
     ap.add_argument("--scale-one", type=int, help=argparse.SUPPRESS)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
