@@ -50,6 +50,7 @@ def settings(tmp_path, **kw) -> Settings:
         max_plan_batch=16,
         queue_size=64,
         request_timeout_s=60.0,
+        max_output_values=100_000,
     )
     base.update(kw)
     return Settings(**base)
@@ -180,8 +181,8 @@ def test_disconnected_request_is_dropped_unrun(url):
 
     async def go():
         async with AsyncClient(url) as c:
-            slow = asyncio.create_task(c.predict(hm, poses=drag(steps=25)))
-            await asyncio.sleep(0.4)  # the slow one is running now
+            slow = asyncio.create_task(c.predict(hm, poses=drag(steps=40)))
+            await asyncio.sleep(0.3)  # the slow one is running now
             with pytest.raises(httpx.TimeoutException):
                 await c.request("POST", "/v1/predict", _body(hm, drag(steps=2)), timeout=0.3)
             await slow
@@ -247,6 +248,7 @@ BAD_PREDICT = {
     "both trajectory and poses": (lambda d: {**d, "trajectory": {"family": "dump", "params": {}}}, 422, "body"),
     "one pose only": (lambda d: _set(d, "poses", d["poses"][:1]), 422, "poses"),
     "too many steps": (lambda d: _set(d, "poses", d["poses"][:1] * 62), 422, "poses"),
+    "per-step output too large": (lambda d: _set(_set(d, "output", {"per_step": True, "cloud": True}), "poses", d["poses"][:1] * 31), 422, "output.per_step"),
     "unknown field": (lambda d: {**d, "bogus": 1}, 422, "bogus"),
 }
 

@@ -29,6 +29,7 @@ class Settings:
     max_heightmap_cells: int = 1_000_000
     max_particles: int = 2_000_000
     max_steps: int = 2000
+    max_output_values: int = 50_000_000  # numbers in one response (per-step outputs multiply)
     request_timeout_s: float = 120.0
     # planning
     max_plan_budget_s: float = 60.0

@@ -99,7 +99,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"terrain: {bed.shape[1]}x{bed.shape[0]} heightmap at {bed.resolution * 100:g} cm; target: a bowl "
                   f"{(bed.data - target.data).max() * 100:.1f} cm deep; {int(mask.sum())} scored cells")  # fmt: skip
             t0 = time.perf_counter()
-            plan = c.plan(bed, target, mask, budget=args.budget, batch_size=args.batch_size, seed=0)
+            x0, x1, y0, y1 = bed.extent  # entry points around the hole
+            ws = (x0 + 0.25 * (x1 - x0), x1 - 0.25 * (x1 - x0), y0 + 0.25 * (y1 - y0), y1 - 0.25 * (y1 - y0))
+            plan = c.plan(bed, target, mask, budget=args.budget, batch_size=args.batch_size, seed=0, workspace=ws)
             print(f"plan: {plan.params.family} in {time.perf_counter() - t0:.2f} s round trip "
                   f"({plan.rollouts} rollouts, {plan.iterations} iteration(s), stopped by {plan.stopped_by})")  # fmt: skip
             for k, v in plan.params.as_dict().items():

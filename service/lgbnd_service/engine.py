@@ -184,6 +184,14 @@ def prepare_predict(req: PredictRequest, model_name: str, reach: float | None, s
     path = trajectory_path(req, cloud.positions, settings)
     out = req.output
     grid = output_grid(out.grid, grid, cloud, settings)
+    frames = (len(path) - 1 if out.per_step else 0) + 1
+    values = frames * ((grid.shape[0] * grid.shape[1] if out.heightmap else 0) + (3 * len(cloud) if out.cloud else 0))
+    if values > settings.max_output_values:
+        raise RequestError(
+            "output.per_step" if out.per_step else "output",
+            f"the response would hold {values} numbers ({frames} terrain(s)), more than the limit "
+            f"{settings.max_output_values}; ask for fewer steps, no per-step output or no cloud",
+        )
     return PredictJob(
         model=model_name,
         positions=np.asarray(cloud.positions, np.float64),
