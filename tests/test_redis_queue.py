@@ -1,0 +1,317 @@
+"""Redis Streams backend + workers against a real Redis (127.0.0.1:6379, or one started here).
+
+Without Redis these tests skip, except under CI=true where they fail.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import uuid
+
+import numpy as np
+import pytest
+
+redis = pytest.importorskip("redis")
+
+from lgbnd_service import jobcodec  # noqa: E402
+from lgbnd_service.redis_queue import (  # noqa: E402
+    BackendUnavailable,
+    JobFailed,
+    Keys,
+    RedisStreamsBackend,
+    Worker,
+    WorkerConfig,
+)
+
+URL = os.environ.get("LGBND_TEST_REDIS_URL", "redis://127.0.0.1:6379/0")
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _need_redis(url: str = URL):
+    try:
+        redis.Redis.from_url(url, socket_connect_timeout=1).ping()
+    except Exception as e:  # noqa: BLE001
+        msg = f"Redis is not reachable at {url}: {e}"
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(msg)
+        pytest.skip(msg)
+
+
+@pytest.fixture
+def prefix():
+    _need_redis()
+    p = f"lgbnd-test-{uuid.uuid4().hex[:10]}"
+    yield p
+    r = redis.Redis.from_url(URL)
+    keys = list(r.scan_iter(match=p + ":*", count=1000))
+    if keys:
+        r.delete(*keys)
+
+
+def start_worker(url, prefix, worker_id, *extra, claim_idle=1.0, max_batch=4):
+    cmd = [sys.executable, "-m", "lgbnd.worker_cli", "--redis", url, "--prefix", prefix, "--runner", "synthetic",
+           "--model", "m", "--worker-id", worker_id, "--heartbeat-s", "0.2", "--claim-idle-s", str(claim_idle),
+           "--max-batch-size", str(max_batch), "--batch-window-ms", "20", *extra]  # fmt: skip
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+
+
+def stop(proc):
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+async def wait_for(cond, timeout=20.0, what="condition"):
+    t0 = time.monotonic()
+    while not cond():
+        if time.monotonic() - t0 > timeout:
+            raise AssertionError(f"timed out waiting for {what}")
+        await asyncio.sleep(0.05)
+
+
+def make_backend(url, prefix, **kw):
+    return RedisStreamsBackend(url, prefix=prefix, required_models=("m",), refresh_s=0.1, **kw)
+
+
+# -- codec ------------------------------------------------------------------------------
+def test_codec_roundtrip_engine_types_and_errors():
+    from lgbnd_service.engine import Grid, PredictJob, RequestError
+
+    pos = np.random.default_rng(0).normal(size=(50, 3))
+    job = PredictJob("m", pos, "world", np.zeros((4, 6)), Grid(0.025, (0.0, -1.5), (8, 9)), per_step=True, cost=7)
+    out = jobcodec.decode(jobcodec.encode({"job": job, "nan": float("nan"), "b": b"\x00\x01", "$k": (1, None)}))
+    j = out["job"]
+    assert isinstance(j, PredictJob) and j.grid == job.grid and j.cost == 7 and j.per_step
+    assert j.positions.dtype == np.float64 and np.array_equal(j.positions, pos)
+    assert np.isnan(out["nan"]) and out["b"] == b"\x00\x01" and out["$k"] == (1, None)
+    e = jobcodec.decode(jobcodec.encode(RequestError("terrain.heightmap", "bad", 413)))
+    assert isinstance(e, RequestError) and (e.field, e.message, e.status) == ("terrain.heightmap", "bad", 413)
+    blob = jobcodec.encode([1])
+    with pytest.raises(jobcodec.CodecError):
+        jobcodec.decode(blob[:3] + bytes([9]) + blob[4:])  # unknown version
+    with pytest.raises(jobcodec.CodecError):
+        jobcodec.encode(object())
+
+
+# -- two workers in separate processes share the load -------------------------------------
+def test_two_workers_share_load(prefix):
+    procs = [start_worker(URL, prefix, f"w{i}") for i in range(2)]
+
+    async def main():
+        b = make_backend(URL, prefix)
+        await b.start()
+        try:
+            await wait_for(lambda: b.held_models().get("m") == 2, what="two workers")
+            assert b.ready
+            tickets = [b.submit("m", {"x": i, "sleep": 0.05}, 1, 30) for i in range(40)]
+            return await asyncio.gather(*(t.future for t in tickets))
+        finally:
+            await b.stop()
+
+    try:
+        results = asyncio.run(main())
+    finally:
+        for p in procs:
+            stop(p)
+    assert [r["y"] for r in results] == [2 * i for i in range(40)]
+    by_worker = {}
+    for r in results:
+        by_worker[r["worker"]] = by_worker.get(r["worker"], 0) + 1
+    assert len(by_worker) == 2 and min(by_worker.values()) >= 4, by_worker
+    assert max(r["batch"] for r in results) > 1  # jobs were batched
+
+
+# -- SIGKILL in the middle of a batch: no job lost -------------------------------------------
+def test_killed_worker_loses_no_job(prefix):
+    keys = Keys(prefix)
+    r = redis.Redis.from_url(URL)
+    slow = start_worker(URL, prefix, "doomed", max_batch=4)
+    other = None
+
+    async def main():
+        nonlocal other
+        b = make_backend(URL, prefix)
+        await b.start()
+        try:
+            await wait_for(lambda: b.ready, what="worker")
+            tickets = [b.submit("m", {"x": i, "sleep": 1.0}, 1, 60) for i in range(8)]
+
+            def doomed_busy():
+                try:
+                    return any(c["name"] == b"doomed" and c["pending"] > 0 for c in r.xinfo_consumers(keys.jobs("m"), "workers"))
+                except redis.ResponseError:
+                    return False
+
+            await wait_for(doomed_busy, what="the doomed worker to start a batch")
+            slow.send_signal(signal.SIGKILL)  # mid-batch: its entries stay pending
+            slow.wait()
+            other = start_worker(URL, prefix, "rescuer", max_batch=8, claim_idle=1.0)
+            results = await asyncio.wait_for(asyncio.gather(*(t.future for t in tickets)), 60)
+            # acknowledged entries are trimmed away, unprocessed ones never are
+            await wait_for(lambda: r.xlen(keys.jobs("m")) <= 1, what="stream trim")
+            return results
+        finally:
+            await b.stop()
+
+    try:
+        results = asyncio.run(main())
+    finally:
+        stop(slow)
+        if other is not None:
+            stop(other)
+    assert sorted(x["y"] for x in results) == [2 * i for i in range(8)]
+    assert all(x["worker"] == other.pid for x in results)  # the dead worker answered none
+
+
+# -- poison job: dead letter + error, batch mates unharmed -------------------------------------
+def test_poison_job_goes_to_dead_letter(prefix):
+    keys = Keys(prefix)
+    cfg = WorkerConfig(URL, prefix, ("m",), max_batch_size=8, batch_window_ms=50, heartbeat_s=0.1,
+                       claim_idle_s=0.5, reclaim_every_s=0.2, max_deliveries=3)  # fmt: skip
+    from lgbnd_service.redis_queue import synthetic_runner
+
+    worker = Worker(synthetic_runner, cfg)
+    th = threading.Thread(target=worker.run_forever, daemon=True)
+    th.start()
+
+    async def main():
+        b = make_backend(URL, prefix)
+        await b.start()
+        try:
+            await wait_for(lambda: b.ready, what="worker")
+            good = [b.submit("m", {"x": i}, 1, 30) for i in range(3)]
+            bad = b.submit("m", {"x": 99, "poison": True}, 1, 30)
+            good_results = await asyncio.gather(*(t.future for t in good))
+            with pytest.raises(JobFailed) as info:
+                await asyncio.wait_for(bad.future, 20)
+            return good_results, info.value
+        finally:
+            await b.stop()
+
+    try:
+        good_results, err = asyncio.run(main())
+    finally:
+        worker.stop()
+        th.join(10)
+    assert [g["y"] for g in good_results] == [0, 2, 4]
+    assert err.deliveries == 3 and "dead-letter" in str(err)
+    r = redis.Redis.from_url(URL)
+    dead = r.xrange(keys.dead("m"))
+    assert len(dead) == 1 and jobcodec.decode(dead[0][1][b"p"])["x"] == 99
+    assert r.xpending(keys.jobs("m"), "workers")["pending"] == 0
+
+
+# -- deadline: a timed-out job never reaches the model ------------------------------------------
+def test_expired_jobs_are_dropped_unrun(prefix):
+    seen = []
+
+    def runner(model, payloads):
+        seen.extend(p["x"] for p in payloads)
+        time.sleep(max(p.get("sleep", 0) for p in payloads))
+        return [{"y": p["x"]} for p in payloads]
+
+    cfg = WorkerConfig(URL, prefix, ("m",), max_batch_size=1, batch_window_ms=0, heartbeat_s=0.1, block_ms=100)
+    worker = Worker(runner, cfg)
+    th = threading.Thread(target=worker.run_forever, daemon=True)
+    th.start()
+
+    async def main():
+        b = make_backend(URL, prefix)
+        await b.start()
+        try:
+            await wait_for(lambda: b.ready, what="worker")
+            first = b.submit("m", {"x": 1, "sleep": 1.0}, 1, 30)
+            late = [b.submit("m", {"x": 10 + i}, 1, 0.3) for i in range(3)]
+            for t in late:
+                with pytest.raises(TimeoutError):
+                    await t.future
+            await first.future
+            after = b.submit("m", {"x": 2}, 1, 30)
+            assert (await after.future)["y"] == 2
+        finally:
+            await b.stop()
+
+    try:
+        asyncio.run(main())
+    finally:
+        worker.stop()
+        th.join(10)
+    assert seen == [1, 2] and worker.stats["dropped"] == 3
+
+
+# -- Redis restart ----------------------------------------------------------------------------
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _start_redis(port):
+    exe = shutil.which("redis-server")
+    if exe is None:
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail("redis-server is not installed")
+        pytest.skip("redis-server is not installed")
+    p = subprocess.Popen([exe, "--port", str(port), "--bind", "127.0.0.1", "--save", "", "--appendonly", "no"],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 10:
+        try:
+            redis.Redis(port=port, socket_connect_timeout=0.2).ping()
+            return p
+        except Exception:  # noqa: BLE001
+            time.sleep(0.05)
+    p.kill()
+    raise AssertionError("redis-server did not start")
+
+
+def test_redis_restart_is_tolerated():
+    port = _free_port()
+    url = f"redis://127.0.0.1:{port}/0"
+    prefix = "lgbnd-restart"
+    server = _start_redis(port)
+    worker = start_worker(url, prefix, "w", claim_idle=1.0)
+
+    async def main():
+        nonlocal server
+        b = make_backend(url, prefix)
+        await b.start()
+        try:
+            await wait_for(lambda: b.ready, what="worker")
+            assert (await b.submit("m", {"x": 1}, 1, 30).future)["y"] == 2
+            inflight = [b.submit("m", {"x": 10 + i, "sleep": 0.5}, 1, 60) for i in range(4)]
+            await asyncio.sleep(0.2)
+            server.send_signal(signal.SIGTERM)  # nothing kept on disk: the restarted Redis is empty
+            server.wait(10)
+            await wait_for(lambda: not b.ready, what="backend to notice")
+            with pytest.raises(BackendUnavailable) as info:
+                b.submit("m", {"x": 2}, 1, 30)
+            assert "unavailable" in str(info.value) and info.value.retry_after >= 1
+            await asyncio.sleep(0.5)
+            server = _start_redis(port)
+            await wait_for(lambda: b.ready, timeout=30, what="recovery")
+            assert (await b.submit("m", {"x": 3}, 1, 30).future)["y"] == 6
+            res = await asyncio.wait_for(asyncio.gather(*(t.future for t in inflight)), 30)
+            assert [x["y"] for x in res] == [20, 22, 24, 26]  # accepted jobs survived the restart
+        finally:
+            await b.stop()
+
+    try:
+        asyncio.run(main())
+    finally:
+        stop(worker)
+        server.kill()
+        server.wait()
