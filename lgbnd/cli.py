@@ -162,6 +162,7 @@ def build_parser() -> argparse.ArgumentParser:
     if register_simulate is not None:
         register_simulate(sub)
     from lgbnd.worker_cli import register as register_worker; register_worker(sub)  # noqa: E702
+    from lgbnd.log_cli import register as register_log; register_log(sub)  # noqa: E702
     from lgbnd.train_cli import register as register_train
 
     register_train(sub)

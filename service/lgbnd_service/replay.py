@@ -1,0 +1,164 @@
+"""Replay a session log: re-run every logged predict request and compare with the logged response.
+
+The log holds the decoded request body, so replay needs only the library (wire types, engine
+conversion, the model), not a running service. With the same checkpoint on the CPU the
+re-run outputs are identical to a request that ran alone (batched requests can differ in the
+last float bits, since a batch translates each terrain to its own strip).
+"""
+
+from __future__ import annotations
+
+import base64
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from lgbnd_service.session_log import read_messages
+
+
+@dataclass
+class ReplayItem:
+    request_id: str
+    status: str  # "compared" | "error" | "no-response" | "logged-error"
+    model: str | None = None
+    heightmap_max_abs: float | None = None  # metres, NaN cells must match
+    cloud_max_abs: float | None = None
+    steps_max_abs: float | None = None
+    roi_sizes_equal: bool | None = None
+    poses_max_abs: float | None = None
+    identical: bool = False
+    error: str | None = None
+
+
+@dataclass
+class ReplayReport:
+    path: str
+    items: list[ReplayItem] = field(default_factory=list)
+
+    @property
+    def identical(self) -> bool:
+        return all(i.identical for i in self.items if i.status == "compared")
+
+    def to_dict(self) -> dict:
+        return {"path": self.path, "identical": self.identical, "items": [asdict(i) for i in self.items]}
+
+
+def _array(msg: dict | None) -> np.ndarray | None:
+    if not isinstance(msg, dict):
+        return None
+    if msg.get("b64") is not None:
+        dt = {"float32": "<f4", "float64": "<f8", "uint8": "u1"}[msg.get("dtype", "float32")]
+        return np.frombuffer(base64.b64decode(msg["b64"]), dt).reshape(msg["shape"]).astype(np.float64)
+    return np.array([[np.nan if v is None else v for v in row] if isinstance(row, list) else (np.nan if row is None else row)
+                     for row in msg["values"]], np.float64)  # fmt: skip
+
+
+def _diff(a: np.ndarray | None, b: np.ndarray | None) -> float | None:
+    if a is None and b is None:
+        return None
+    if a is None or b is None or a.shape != b.shape:
+        return float("inf")
+    na, nb = np.isnan(a), np.isnan(b)
+    if (na != nb).any():
+        return float("inf")
+    return float(np.abs(a[~na] - b[~nb]).max()) if (~na).any() else 0.0
+
+
+def _terrain_arrays(body: dict) -> tuple[np.ndarray | None, np.ndarray | None]:
+    hm = body.get("heightmap")
+    cl = body.get("cloud")
+    return (_array(hm["data"]) if hm else None), (_array(cl["positions"]) if cl else None)
+
+
+def compare(logged: dict, fresh: dict, item: ReplayItem) -> ReplayItem:
+    h0, c0 = _terrain_arrays(logged)
+    h1, c1 = _terrain_arrays(fresh)
+    item.heightmap_max_abs = _diff(h0, h1)
+    item.cloud_max_abs = _diff(c0, c1)
+    s0, s1 = logged.get("steps") or [], fresh.get("steps") or []
+    if s0 or s1:
+        if len(s0) != len(s1):
+            item.steps_max_abs = float("inf")
+        else:
+            ds = [d for a, b in zip(s0, s1) for d in (_diff(*_pair(a, b, 0)), _diff(*_pair(a, b, 1))) if d is not None]
+            item.steps_max_abs = max(ds) if ds else 0.0
+    item.roi_sizes_equal = logged.get("roi_sizes") == fresh.get("roi_sizes")
+    p0 = np.array([[p[k] for k in ("x", "y", "z", "yaw", "pitch", "roll")] for p in logged.get("poses", [])])
+    p1 = np.array([[p[k] for k in ("x", "y", "z", "yaw", "pitch", "roll")] for p in fresh.get("poses", [])])
+    item.poses_max_abs = _diff(p0, p1) if len(p0) or len(p1) else None
+    diffs = [d for d in (item.heightmap_max_abs, item.cloud_max_abs, item.steps_max_abs, item.poses_max_abs) if d is not None]
+    item.identical = bool(item.roi_sizes_equal) and all(d == 0.0 for d in diffs)
+    return item
+
+
+def _pair(a: dict, b: dict, k: int):
+    return _terrain_arrays(a)[k], _terrain_arrays(b)[k]
+
+
+class _Models:
+    """The model to replay against: one checkpoint for every request, or the service's registry."""
+
+    def __init__(self, checkpoint: str | Path | None, settings, model=None):
+        self.model = model
+        self.registry = None
+        if model is None and checkpoint is not None:
+            from lgbnd.checkpoint import load_checkpoint
+
+            self.model = load_checkpoint(checkpoint).eval()
+        elif model is None:
+            from lgbnd_service.models import ModelRegistry
+
+            self.registry = ModelRegistry(settings.models_dir, allow_random_init=settings.allow_random_init)
+
+    def get(self, name: str | None):
+        return self.model if self.model is not None else self.registry.get(name)
+
+
+def replay(path: str | Path, checkpoint: str | Path | None = None, model=None, settings=None, endpoint: str = "predict") -> ReplayReport:
+    """Re-run every ``/lgbnd/<endpoint>/request`` in ``path`` and compare with its response."""
+    import time
+
+    import torch
+
+    from lgbnd_client.wire import PredictRequest
+    from lgbnd_service.config import Settings
+    from lgbnd_service.engine import predict_response, prepare_predict, run_predict_batch
+
+    settings = settings or Settings()
+    torch.set_num_threads(settings.torch_threads)
+    models = _Models(checkpoint, settings, model)
+    req_topic, resp_topic = f"/lgbnd/{endpoint}/request", f"/lgbnd/{endpoint}/response"
+    requests: dict[str, dict] = {}
+    responses: dict[str, dict] = {}
+    order: list[str] = []
+    for topic, _, msg in read_messages(path, topics=[req_topic, resp_topic]):
+        if topic == req_topic:
+            requests[msg["request_id"]] = msg
+            order.append(msg["request_id"])
+        else:
+            responses[msg["request_id"]] = msg
+    report = ReplayReport(str(path))
+    for rid in order:
+        logged = responses.get(rid)
+        item = ReplayItem(rid, "compared")
+        if logged is None:
+            item.status = "no-response"
+        elif int(logged.get("status", 200)) >= 400:
+            item.status = "logged-error"
+        else:
+            try:
+                req = PredictRequest.model_validate(requests[rid]["body"])
+                name = logged["body"].get("model") or req.model
+                item.model = name
+                m = models.get(name)
+                job = prepare_predict(req, name, m.proposer.reach, settings)
+                out = run_predict_batch(m, [job])[0]
+                if isinstance(out, BaseException):
+                    raise out
+                fresh = predict_response(job, out, time.perf_counter()).model_dump(mode="json")
+                compare(logged["body"], fresh, item)
+            except Exception as e:  # noqa: BLE001 - reported per request
+                item.status, item.error = "error", f"{type(e).__name__}: {e}"
+        report.items.append(item)
+    return report
