@@ -1,0 +1,50 @@
+# One image for the API (`lgbnd serve`, the default command) and the model workers (`lgbnd worker`).
+# Build from the repository root:
+#   docker build -f deploy/Dockerfile -t lgbnd:0.1.0 .                         # CPU (default)
+#   docker build -f deploy/Dockerfile -t lgbnd:0.1.0-cuda \
+#     --build-arg BASE_IMAGE=nvidia/cuda:12.6.3-cudnn-runtime-ubuntu24.04 \
+#     --build-arg TORCH_SPEC="torch==2.13.0" --build-arg TORCH_INDEX_URL=<your CUDA wheel index> .
+ARG BASE_IMAGE=python:3.11-slim
+FROM ${BASE_IMAGE}
+
+# torch: the CPU default installs the pinned CPU wheel; for a CUDA image give the wheel index
+ARG TORCH_SPEC="torch==2.13.0"
+ARG TORCH_INDEX_URL=""
+ARG EXTRAS=""
+
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    VIRTUAL_ENV=/opt/venv \
+    PATH=/opt/venv/bin:$PATH \
+    OMP_NUM_THREADS=1 \
+    LGBND_MODELS_DIR=/app/models
+
+# CUDA base images come without Python: add it (python:* images already have it)
+RUN if ! command -v python3 >/dev/null 2>&1 || ! python3 -c "import venv, ensurepip" >/dev/null 2>&1; then \
+        apt-get update && apt-get install -y --no-install-recommends python3 python3-venv python3-pip ca-certificates \
+        && rm -rf /var/lib/apt/lists/*; \
+    fi \
+    && python3 -m venv /opt/venv \
+    && pip install --upgrade pip
+
+RUN if [ -n "$TORCH_INDEX_URL" ]; then pip install "$TORCH_SPEC" --index-url "$TORCH_INDEX_URL"; \
+    else pip install "$TORCH_SPEC"; fi
+
+WORKDIR /app
+# dependencies first (cached while only the code changes)
+COPY client/pyproject.toml client/pyproject.toml
+COPY pyproject.toml README.md ./
+COPY client/lgbnd_types client/lgbnd_types
+COPY client/lgbnd_client client/lgbnd_client
+COPY lgbnd lgbnd
+COPY service service
+COPY models models
+RUN pip install ./client && pip install ".${EXTRAS}" && lgbnd --help >/dev/null
+
+RUN useradd --create-home --uid 10001 lgbnd && mkdir -p /var/lib/lgbnd/sessions && chown -R lgbnd /var/lib/lgbnd
+USER lgbnd
+ENV LGBND_SESSION_LOG_DIR=/var/lib/lgbnd/sessions
+EXPOSE 8000
+# the worker runs the same image with: lgbnd worker --redis $LGBND_REDIS_URL
+CMD ["lgbnd", "serve", "--host", "0.0.0.0", "--port", "8000"]

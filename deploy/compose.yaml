@@ -1,0 +1,57 @@
+# API + Redis + N model workers on one host:
+#   docker compose -f deploy/compose.yaml up --build --scale worker=3
+# The API enqueues predict jobs on Redis Streams; each worker holds the models and runs batches.
+name: lgbnd
+x-lgbnd-env: &lgbnd-env
+  LGBND_QUEUE_BACKEND: redis
+  LGBND_REDIS_URL: redis://redis:6379/0
+  LGBND_REDIS_PREFIX: lgbnd
+  LGBND_MODELS_DIR: /app/models
+  LGBND_TORCH_THREADS: "1"
+  OMP_NUM_THREADS: "1"
+
+services:
+  redis:
+    image: redis:7.2-alpine
+    command: ["redis-server", "--save", "", "--appendonly", "no", "--maxmemory-policy", "noeviction"]
+    healthcheck:
+      test: ["CMD", "redis-cli", "ping"]
+      interval: 5s
+      timeout: 2s
+      retries: 10
+
+  api:
+    build:
+      context: ..
+      dockerfile: deploy/Dockerfile
+      args:
+        BASE_IMAGE: ${LGBND_BASE_IMAGE:-python:3.11-slim}
+    image: lgbnd:0.1.0
+    environment:
+      <<: *lgbnd-env
+      LGBND_SESSION_LOG_DIR: /var/lib/lgbnd/sessions
+    ports: ["8000:8000"]
+    volumes:
+      - sessions:/var/lib/lgbnd/sessions
+    depends_on:
+      redis: {condition: service_healthy}
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=2)"]
+      interval: 10s
+      timeout: 3s
+      retries: 5
+    stop_grace_period: 20s   # finish the session logs on SIGTERM
+
+  worker:
+    image: lgbnd:0.1.0
+    command: ["lgbnd", "worker", "--redis", "redis://redis:6379/0", "--models-dir", "/app/models", "--claim-idle-s", "10"]
+    environment: *lgbnd-env
+    depends_on:
+      redis: {condition: service_healthy}
+      api: {condition: service_started}   # builds the image
+    deploy:
+      replicas: ${LGBND_WORKERS:-2}
+    stop_grace_period: 30s   # the batch in progress finishes and is acknowledged
+
+volumes:
+  sessions:

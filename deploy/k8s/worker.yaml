@@ -1,0 +1,41 @@
+# GPU model workers: each consumes the job streams of its models (consumer group "workers"),
+# runs batches on its GPU and answers through Redis. Scale with `kubectl scale` or an HPA on
+# the stream lag. A killed pod's jobs are reclaimed by the others after --claim-idle-s.
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: lgbnd-worker
+  labels: {app: lgbnd, component: worker}
+spec:
+  replicas: 2
+  selector:
+    matchLabels: {app: lgbnd, component: worker}
+  strategy:
+    type: RollingUpdate
+    rollingUpdate: {maxUnavailable: 0, maxSurge: 1}
+  template:
+    metadata:
+      labels: {app: lgbnd, component: worker}
+    spec:
+      terminationGracePeriodSeconds: 60   # SIGTERM: finish and acknowledge the batch in progress
+      securityContext: {runAsNonRoot: true, runAsUser: 10001}
+      containers:
+        - name: worker
+          image: ghcr.io/lgbnd/lgbnd:0.1.0-cuda   # built with --build-arg BASE_IMAGE=<a CUDA runtime image>
+          command: ["/bin/sh", "-c"]
+          args:
+            - exec lgbnd worker --redis "$LGBND_REDIS_URL" --prefix "$LGBND_REDIS_PREFIX" --models-dir "$LGBND_MODELS_DIR" --claim-idle-s 10 --max-deliveries 3
+          envFrom:
+            - configMapRef: {name: lgbnd-config}
+            - secretRef: {name: lgbnd-secrets}
+          livenessProbe:   # the worker's heartbeat key must exist in Redis
+            exec:
+              command: ["python", "-m", "lgbnd_service.worker_probe"]
+            initialDelaySeconds: 60
+            periodSeconds: 20
+            failureThreshold: 3
+          resources:
+            requests: {cpu: "2", memory: 8Gi, nvidia.com/gpu: "1"}
+            limits: {memory: 16Gi, nvidia.com/gpu: "1"}
+      tolerations:
+        - {key: nvidia.com/gpu, operator: Exists, effect: NoSchedule}

@@ -1,0 +1,167 @@
+"""Static validation of deploy/: Kubernetes manifests (the official client's typed models),
+the compose file and the Dockerfile (no cluster and no Docker daemon needed)."""
+
+from __future__ import annotations
+
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+
+yaml = pytest.importorskip("yaml")
+k8s = pytest.importorskip("kubernetes.client")
+
+ROOT = Path(__file__).resolve().parents[1]
+DEPLOY = ROOT / "deploy"
+KINDS = {
+    ("apps/v1", "Deployment"): "V1Deployment",
+    ("v1", "Service"): "V1Service",
+    ("v1", "ConfigMap"): "V1ConfigMap",
+    ("v1", "Secret"): "V1Secret",
+    ("v1", "PersistentVolumeClaim"): "V1PersistentVolumeClaim",
+    ("batch/v1", "Job"): "V1Job",
+}
+
+
+def manifests() -> list[tuple[str, dict]]:
+    docs = []
+    for path in sorted((DEPLOY / "k8s").glob("*.yaml")):
+        for doc in yaml.safe_load_all(path.read_text()):
+            if doc:
+                docs.append((path.name, doc))
+    return docs
+
+
+def unknown_keys(original, sanitized, where="") -> list[str]:
+    """Keys of the manifest that the typed model did not keep (misspelled / misplaced fields)."""
+    out = []
+    if isinstance(original, dict):
+        if not isinstance(sanitized, dict):
+            return [where or "/"]
+        for k, v in original.items():
+            if k not in sanitized:
+                out.append(f"{where}/{k}")
+            else:
+                out += unknown_keys(v, sanitized[k], f"{where}/{k}")
+    elif isinstance(original, list):
+        for i, (a, b) in enumerate(zip(original, sanitized)):
+            out += unknown_keys(a, b, f"{where}[{i}]")
+    return out
+
+
+def typed(doc: dict):
+    cls = getattr(k8s, KINDS[(doc["apiVersion"], doc["kind"])])
+    return cls.from_dict(doc)
+
+
+def test_every_manifest_deserialises_into_its_typed_model():
+    docs = manifests()
+    assert any(name == "simulate-indexed-job.yaml" for name, _ in docs)
+    api = k8s.ApiClient()
+    for name, doc in docs:
+        assert (doc.get("apiVersion"), doc.get("kind")) in KINDS, f"{name}: unexpected kind {doc.get('kind')}"
+        obj = typed(doc)  # raises on a missing required field or a wrong type
+        assert obj.metadata.name and re.fullmatch(r"[a-z0-9]([-a-z0-9]*[a-z0-9])?", obj.metadata.name)
+        extra = unknown_keys(doc, api.sanitize_for_serialization(obj))
+        assert not extra, f"{name} {doc['kind']}/{obj.metadata.name}: unknown fields {extra}"
+
+
+def _objects():
+    out: dict[str, dict] = {}
+    for _, doc in manifests():
+        out.setdefault(doc["kind"], {})[doc["metadata"]["name"]] = typed(doc)
+    return out
+
+
+def test_deployments_services_config_fit_together():
+    objs = _objects()
+    deps, svcs = objs["Deployment"], objs["Service"]
+    assert {"lgbnd-api", "lgbnd-worker", "lgbnd-redis"} <= set(deps)
+    for name, d in deps.items():
+        labels = d.spec.template.metadata.labels
+        assert all(labels.get(k) == v for k, v in d.spec.selector.match_labels.items()), name
+        for c in d.spec.template.spec.containers:
+            for src in c.env_from or []:
+                if src.config_map_ref:
+                    assert src.config_map_ref.name in objs["ConfigMap"]
+                if src.secret_ref:
+                    assert src.secret_ref.name in objs["Secret"]
+            for e in c.env or []:
+                if e.value_from and e.value_from.secret_key_ref:
+                    ref = e.value_from.secret_key_ref
+                    assert ref.key in objs["Secret"][ref.name].string_data
+            for v in d.spec.template.spec.volumes or []:
+                if v.persistent_volume_claim:
+                    assert v.persistent_volume_claim.claim_name in objs.get("PersistentVolumeClaim", {}), name
+    for name, s in svcs.items():  # every Service selects some Deployment's pods, on a named port it has
+        targets = [d for d in deps.values() if all(d.spec.template.metadata.labels.get(k) == v for k, v in s.spec.selector.items())]
+        assert targets, name
+        ports = {p.name for c in targets[0].spec.template.spec.containers for p in c.ports or []}
+        assert all(p.target_port in ports or isinstance(p.target_port, int) for p in s.spec.ports), name
+    api = deps["lgbnd-api"].spec.template.spec.containers[0]
+    assert api.readiness_probe.http_get.path == "/readyz" and api.liveness_probe.http_get.path == "/healthz"
+    worker = deps["lgbnd-worker"].spec.template.spec.containers[0]
+    assert worker.resources.requests["nvidia.com/gpu"] == "1" and worker.resources.limits["nvidia.com/gpu"] == "1"
+    assert "lgbnd worker" in " ".join(worker.args)
+    cfg = objs["ConfigMap"]["lgbnd-config"].data
+    assert cfg["LGBND_QUEUE_BACKEND"] == "redis" and "LGBND_REDIS_URL" in objs["Secret"]["lgbnd-secrets"].string_data
+
+
+def _parse_cli(argv: list[str]):
+    from lgbnd.cli import build_parser
+
+    return build_parser().parse_args(argv)
+
+
+def _dockerfile():
+    text = (DEPLOY / "Dockerfile").read_text()
+    text = re.sub(r"\\\n", " ", text)
+    return [line.strip() for line in text.splitlines() if line.strip() and not line.strip().startswith("#")]
+
+
+def test_dockerfile_static():
+    import json
+
+    lines = _dockerfile()
+    assert lines[0].startswith("ARG BASE_IMAGE=") and lines[1] == "FROM ${BASE_IMAGE}"
+    copies = [shlex.split(line)[1:] for line in lines if line.startswith("COPY ")]
+    assert copies
+    for args in copies:
+        for src in [a for a in args if not a.startswith("--")][:-1]:
+            assert (ROOT / src).exists(), f"COPY source {src} missing from the build context"
+    copied = {a for args in copies for a in args[:-1]}
+    for needed in ("pyproject.toml", "lgbnd", "service", "client/lgbnd_client", "client/lgbnd_types"):
+        assert needed in copied
+    cmd = json.loads(next(line for line in lines if line.startswith("CMD "))[4:])
+    assert cmd[0] == "lgbnd" and 'lgbnd = "lgbnd.cli:main"' in (ROOT / "pyproject.toml").read_text()
+    args = _parse_cli(cmd[1:])
+    assert args.command == "serve" and args.host == "0.0.0.0"
+
+
+def test_compose_file():
+    compose = yaml.safe_load((DEPLOY / "compose.yaml").read_text())
+    services = compose["services"]
+    assert {"api", "redis", "worker"} <= set(services)
+    assert (ROOT / services["api"]["build"]["context"].replace("..", ".") / services["api"]["build"]["dockerfile"]).is_file()
+    worker_cmd = services["worker"]["command"]
+    args = _parse_cli(worker_cmd[1:])
+    assert args.command == "worker" and args.redis.startswith("redis://redis:")
+    assert services["worker"]["image"] == services["api"]["image"]
+    assert "--save" in services["redis"]["command"]
+    env = services["api"]["environment"]
+    assert env["LGBND_REDIS_URL"].startswith("redis://redis:")
+
+
+def test_k8s_worker_and_api_commands_parse():
+    objs = _objects()
+    api = objs["Deployment"]["lgbnd-api"].spec.template.spec.containers[0]
+    assert _parse_cli(api.command[1:]).command == "serve"
+    worker = objs["Deployment"]["lgbnd-worker"].spec.template.spec.containers[0]
+    line = worker.args[0].replace("exec ", "", 1)
+    argv = [a if not a.startswith("$") else "x" for a in shlex.split(line.replace('"', ""))]
+    assert _parse_cli(argv[1:]).command == "worker"
+    probe = worker.liveness_probe._exec.command
+    import importlib
+
+    assert probe[:2] == ["python", "-m"] and importlib.util.find_spec(probe[2]) is not None
