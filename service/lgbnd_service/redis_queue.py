@@ -584,17 +584,18 @@ class Worker:
         key = key.decode() if isinstance(key, bytes) else key
         model = key[len(self.keys.jobs("")) :]
         jobs = [_Job(model, _s(eid), f) for eid, f in entries]
+        # the batching window: poll without BLOCK (Redis times blocked reads out only at its
+        # cron resolution, ~100 ms at hz 10, far coarser than a few-ms window)
         deadline = time.monotonic() + self.cfg.batch_window_ms / 1e3
         while len(jobs) < self.cfg.max_batch_size:
-            left_ms = int((deadline - time.monotonic()) * 1e3)
-            if left_ms <= 0:
+            more = self.r.xreadgroup(GROUP, self.cfg.worker_id, {key: ">"}, count=self.cfg.max_batch_size - len(jobs))
+            if more and more[0][1]:
+                jobs += [_Job(model, _s(eid), f) for eid, f in more[0][1]]
+                continue
+            left = deadline - time.monotonic()
+            if left <= 0:
                 break
-            more = self.r.xreadgroup(
-                GROUP, self.cfg.worker_id, {key: ">"}, count=self.cfg.max_batch_size - len(jobs), block=left_ms
-            )
-            if not more:
-                break
-            jobs += [_Job(model, _s(eid), f) for eid, f in more[0][1]]
+            time.sleep(min(left, 0.001))
         return jobs
 
     def _process(self, jobs: list[_Job]) -> None:
@@ -758,13 +759,17 @@ def synthetic_runner(model: str, payloads: list) -> list:
     """A cheap deterministic runner for tests and benchmarks (no torch).
 
     Each payload is a dict: ``x`` (number), optional ``poison`` (the whole batch raises),
-    ``sleep`` (seconds per batch; the max over the batch) and ``sleep_per_job``.
-    Returns ``{"y": 2 * x, "model": model, "worker": pid, "batch": n}`` per job.
+    ``sleep`` (seconds per batch; the max over the batch), ``sleep_per_job`` and ``blob`` (an
+    array, echoed back). Returns ``{"y": 2 * x, "model": model, "worker": pid, "batch": n}`` per job.
     """
     if any(p.get("poison") for p in payloads):
         raise RuntimeError("poison job")
     time.sleep(max(p.get("sleep", 0.0) for p in payloads) + sum(p.get("sleep_per_job", 0.0) for p in payloads))
-    return [{"y": 2 * p["x"], "model": model, "worker": os.getpid(), "batch": len(payloads)} for p in payloads]
+    out = [{"y": 2 * p["x"], "model": model, "worker": os.getpid(), "batch": len(payloads)} for p in payloads]
+    for o, p in zip(out, payloads):
+        if "blob" in p:  # echo an array back: a result as big as a predicted heightmap / cloud
+            o["blob"] = p["blob"]
+    return out
 
 
 def predict_runner(models_dir, default: str | None = None, allow_random_init: bool = True, threads: int = 1) -> tuple[Runner, list[str]]:
