@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml client/pyproject.toml
 setup: $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/lgbnd predict --out demo_heightmap.npz
+	$(VENV)/bin/lgbnd demo
 
 test: $(STAMP)
 	$(PY) -m pytest
@@ -28,4 +28,4 @@ bench: $(STAMP)
 	$(PY) bench/bench_step.py --threads 1
 
 clean:
-	rm -rf $(VENV) demo_heightmap.npz
+	rm -rf $(VENV) demo_plan.png sessions
