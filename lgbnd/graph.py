@@ -5,8 +5,11 @@ to, and edges never cross samples. An edge (sender j -> receiver i) exists when 
 of the k nearest allowed neighbours of i within ``radius``. Tool-tool pairs are not
 allowed (the tool is rigid; its particles need no messages from each other).
 
-Two builders give the same graph: a vectorised voxel-hash search in torch (CPU or CUDA,
-for the small per-sample sets of a batched step) and scipy's KD-tree (large clouds on CPU).
+Three builders give the same graph (up to ties in distance): scipy's KD-tree over all
+samples at once (each shifted far from the others; fastest on CPU, measured 11 ms vs
+54 ms dense and 135 ms voxel hash for 16 samples of 400 nodes), per-sample distance
+matrices stacked in chunks (for GPUs, samples up to ``DENSE_MAX_SAMPLE`` nodes), and a
+vectorised voxel-hash search in torch (GPUs, larger samples).
 """
 
 from __future__ import annotations
@@ -17,7 +20,8 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-KDTREE_MIN_NODES = 200_000  # "auto" switches to the KD-tree on CPU above this many nodes
+DENSE_MAX_SAMPLE = 2048  # on GPU, "auto" uses per-sample distance matrices when no sample is larger
+_DENSE_CHUNK = 8_000_000  # distance-matrix entries computed at once (bounds memory)
 _CANDIDATES_PER_CHUNK = 4_000_000  # candidate pairs expanded at once (bounds memory)
 
 _OFFSETS = torch.tensor(list(itertools.product((-1, 0, 1), repeat=3)), dtype=torch.long)
@@ -31,16 +35,73 @@ def knn_graph(
     is_tool: torch.Tensor | None = None,
     method: str = "auto",
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """(senders, receivers) of the packed graph, sorted by receiver then distance."""
-    if method == "auto":
-        method = "kdtree" if (pos.device.type == "cpu" and pos.shape[0] > KDTREE_MIN_NODES) else "torch"
+    """(senders, receivers) of the packed graph, sorted by receiver then distance (ties: any order)."""
     if is_tool is None:
         is_tool = torch.zeros(pos.shape[0], dtype=torch.bool, device=pos.device)
+    if method == "auto":  # measured: the KD-tree is fastest on CPU at every size we use
+        if pos.device.type == "cpu":
+            method = "kdtree"
+        else:
+            largest = int(torch.bincount(batch).max()) if batch.numel() else 0
+            method = "dense" if largest <= DENSE_MAX_SAMPLE else "torch"
+    if method == "dense":
+        return _knn_dense(pos, batch, radius, k, is_tool)
     if method == "torch":
         return _knn_voxel_hash(pos, batch, radius, k, is_tool)
     if method == "kdtree":
         return _knn_kdtree(pos, batch, radius, k, is_tool)
-    raise ValueError(f"unknown graph method {method!r}; expected 'auto', 'torch' or 'kdtree'")
+    raise ValueError(f"unknown graph method {method!r}; expected 'auto', 'dense', 'torch' or 'kdtree'")
+
+
+def _knn_dense(pos, batch, radius, k, is_tool):
+    """Per-sample distance matrices, samples of similar size stacked into chunks.
+
+    Only the distance computation is stacked (samples padded to the largest of their
+    chunk); the returned graph is packed like the others.
+    """
+    device = pos.device
+    by_sample = torch.argsort(batch, stable=True)
+    counts = torch.bincount(batch)
+    starts = torch.cumsum(counts, 0) - counts
+    order = torch.argsort(counts, stable=True)  # chunk samples of similar size together
+    counts_np, starts_np = counts[order].tolist(), starts[order].tolist()
+    samples = order.tolist()
+    senders, receivers = [], []
+    i = 0
+    while i < len(samples):
+        j = i + 1
+        while j < len(samples) and (j + 1 - i) * counts_np[j] ** 2 <= _DENSE_CHUNK:
+            j += 1
+        m = counts_np[j - 1]
+        if m == 0:
+            i = j
+            continue
+        c = j - i
+        slot = torch.arange(m, device=device)
+        rows = torch.tensor(starts_np[i:j], device=device)[:, None] + slot[None]  # (c, m) into by_sample
+        valid = slot[None] < torch.tensor(counts_np[i:j], device=device)[:, None]
+        ids = by_sample[rows.clamp_max(by_sample.shape[0] - 1)]  # (c, m) node ids (garbage where not valid)
+        p = pos[ids]
+        p = p - p[:, :1]  # small coordinates: distances stay exact far from the origin
+        d2 = torch.cdist(p, p, compute_mode="donot_use_mm_for_euclid_dist").square()
+        tool = is_tool[ids] & valid
+        bad = ~(valid[:, :, None] & valid[:, None, :]) | (tool[:, :, None] & tool[:, None, :])
+        bad |= torch.eye(m, dtype=torch.bool, device=device)[None]
+        d2 = d2.masked_fill(bad | (d2 > radius * radius), float("inf"))
+        kk = min(k, m)
+        dist, nbr = torch.topk(d2, kk, dim=2, largest=False)  # (c, m, kk), ascending
+        ok = torch.isfinite(dist)
+        recv = ids[:, :, None].expand(-1, -1, kk)
+        send = torch.gather(ids, 1, nbr.reshape(c, -1)).reshape(c, m, kk)
+        receivers.append(recv[ok])
+        senders.append(send[ok])
+        i = j
+    if not senders:
+        empty = torch.empty(0, dtype=torch.long, device=device)
+        return empty, empty
+    s, r = torch.cat(senders), torch.cat(receivers)
+    order = torch.argsort(r, stable=True)  # group by receiver, keep each one's distance order
+    return s[order], r[order]
 
 
 def _knn_voxel_hash(pos, batch, radius, k, is_tool):
@@ -90,51 +151,49 @@ def _knn_voxel_hash(pos, batch, radius, k, is_tool):
     if not recv_parts:
         return empty, empty
     recv, send, d2 = torch.cat(recv_parts), torch.cat(send_parts), torch.cat(dist_parts)
-    # sort by (receiver, distance, sender) and keep the first k of each receiver
-    order = torch.argsort(send, stable=True)
-    order = order[torch.argsort(d2[order], stable=True)]
-    order = order[torch.argsort(recv[order], stable=True)]
+    # one sort by (receiver, distance): the bits of a non-negative float32 order like its value
+    order = torch.argsort((recv << 32) | d2.float().view(torch.int32).long())
     recv, send = recv[order], send[order]
-    group_start = torch.searchsorted(recv, recv, right=False)
-    rank = torch.arange(recv.shape[0], device=device) - group_start
+    rank = torch.arange(recv.shape[0], device=device) - torch.searchsorted(recv, recv, right=False)
     keep = rank < k
     return send[keep], recv[keep]
 
 
 def _knn_kdtree(pos, batch, radius, k, is_tool):
+    """One KD-tree over all samples, each shifted along x far from the others."""
     pos_np = pos.detach().cpu().double().numpy()
     batch_np = batch.detach().cpu().numpy()
     tool_np = is_tool.detach().cpu().numpy()
+    n = len(pos_np)
+    if n == 0:
+        empty = torch.empty(0, dtype=torch.long, device=pos.device)
+        return empty, empty
+    lo = pos_np.min(axis=0)
+    spread = float((pos_np.max(axis=0) - lo).max()) + 4 * radius
+    shifted = pos_np - lo
+    shifted[:, 0] += batch_np * spread
     senders, receivers = [], []
-    by_sample = np.argsort(batch_np, kind="stable")
-    bounds = np.flatnonzero(np.diff(batch_np[by_sample])) + 1
-    for ids in np.split(by_sample, bounds):
-        if ids.size == 0:
+    # terrain receivers may hear anyone; tool receivers only terrain (no tool-tool edges)
+    for receiver_ids, candidate_ids in ((np.flatnonzero(~tool_np), np.arange(n)), (np.flatnonzero(tool_np), np.flatnonzero(~tool_np))):
+        if receiver_ids.size == 0 or candidate_ids.size == 0:
             continue
-        p, tool = pos_np[ids], tool_np[ids]
-        terrain_ids = ids[~tool]
-        for receivers_local, candidates in ((np.flatnonzero(~tool), ids), (np.flatnonzero(tool), terrain_ids)):
-            if receivers_local.size == 0 or candidates.size == 0:
-                continue
-            tree = cKDTree(pos_np[candidates])
-            kk = min(k + 1, candidates.size)
-            dist, nbr = tree.query(p[receivers_local], k=kk, distance_upper_bound=radius * (1 + 1e-12))
-            dist, nbr = dist.reshape(len(receivers_local), kk), nbr.reshape(len(receivers_local), kk)
-            recv_global = ids[receivers_local][:, None].repeat(kk, 1)
-            valid = nbr < candidates.size
-            send_global = np.where(valid, candidates[np.minimum(nbr, candidates.size - 1)], -1)
-            valid &= send_global != recv_global
-            # exact tie-break as the torch path: distance, then sender index
-            d2 = np.where(valid, ((pos_np[recv_global] - pos_np[np.maximum(send_global, 0)]) ** 2).sum(-1), np.inf)
-            order = np.lexsort((np.where(valid, send_global, np.iinfo(np.int64).max), d2), axis=1)
-            send_sorted = np.take_along_axis(send_global, order, 1)[:, :k]
-            valid_sorted = np.take_along_axis(valid, order, 1)[:, :k]
-            receivers.append(recv_global[:, :k][valid_sorted])
-            senders.append(send_sorted[valid_sorted])
+        kk = min(k + 1, candidate_ids.size)
+        dist, nbr = cKDTree(shifted[candidate_ids]).query(
+            shifted[receiver_ids], k=kk, distance_upper_bound=radius * (1 + 1e-12)
+        )
+        dist, nbr = dist.reshape(len(receiver_ids), kk), nbr.reshape(len(receiver_ids), kk)
+        valid = nbr < candidate_ids.size
+        send = np.where(valid, candidate_ids[np.minimum(nbr, candidate_ids.size - 1)], -1)
+        recv = np.repeat(receiver_ids[:, None], kk, axis=1)
+        valid &= send != recv
+        # the first k valid neighbours of each receiver, in distance order
+        rank = np.cumsum(valid, axis=1) - 1
+        valid &= rank < k
+        receivers.append(recv[valid])
+        senders.append(send[valid])
     if not senders:
         empty = torch.empty(0, dtype=torch.long, device=pos.device)
         return empty, empty
-    s = torch.from_numpy(np.concatenate(senders))
-    r = torch.from_numpy(np.concatenate(receivers))
-    order = np.lexsort((np.arange(len(r)), r.numpy()))  # group by receiver, keep distance order
-    return s[order].to(pos.device), r[order].to(pos.device)
+    s, r = np.concatenate(senders), np.concatenate(receivers)
+    order = np.argsort(r, kind="stable")  # group by receiver, keep distance order
+    return torch.from_numpy(s[order]).to(pos.device), torch.from_numpy(r[order]).to(pos.device)

@@ -26,9 +26,12 @@ def test_torch_and_kdtree_graphs_agree_and_respect_rules():
     is_tool[380:400] = True
     is_tool[600:] = True
     s1, r1 = knn_graph(pos, batch, 0.02, 6, is_tool, method="torch")
-    s2, r2 = knn_graph(pos, batch, 0.02, 6, is_tool, method="kdtree")
-    e1, e2 = set(zip(s1.tolist(), r1.tolist())), set(zip(s2.tolist(), r2.tolist()))
-    assert e1 == e2 and len(e1) > 1000
+    e1 = set(zip(s1.tolist(), r1.tolist()))
+    assert len(e1) > 1000
+    for method in ("kdtree", "dense"):
+        s2, r2 = knn_graph(pos, batch, 0.02, 6, is_tool, method=method)
+        assert set(zip(s2.tolist(), r2.tolist())) == e1, method
+        assert torch.equal(r2, torch.sort(r2).values)  # grouped by receiver
     assert not (is_tool[s1] & is_tool[r1]).any()
     assert (batch[s1] == batch[r1]).all()
     assert ((pos[s1] - pos[r1]).norm(dim=1) <= 0.02 + 1e-7).all()
