@@ -4,8 +4,8 @@
 ``run_predict_batch`` runs many jobs as *one* ``lgbnd.rollout.rollout`` call: every job's
 terrain is translated to its own strip of one merged ``TerrainStore`` (the model works in
 the tool frame, so it is translation invariant), far enough apart that no tool can reach a
-neighbour's particles; results are translated back. Jobs that ask for per-step terrains use
-a recording variant of the same batched loop.
+neighbour's particles; results are translated back. Jobs that ask for per-step terrains are
+recorded by the same call (``rollout(..., record=[...])``).
 """
 
 from __future__ import annotations
@@ -246,59 +246,6 @@ def predict_response(job: PredictJob, outcome: PredictOutcome, finished: float) 
 
 
 # -- batched execution ------------------------------------------------------------------
-@dataclass
-class _Recorded:
-    """The parts of ``lgbnd.rollout.RolloutResult`` the service reads."""
-
-    ids: list[np.ndarray]
-    positions: list[np.ndarray]
-    active_counts: np.ndarray
-
-
-def _rollout_recorded(model, store, paths: list[np.ndarray], record: list[bool]):
-    """``lgbnd.rollout.rollout`` that also keeps every step's positions of the ``record`` samples."""
-    import torch
-
-    from lgbnd.dynamics import PackedState
-    from lgbnd.rollout import pose_window, working_set
-
-    device = model.device
-    id_sets = [working_set(store, p, model.proposer.reach) for p in paths]
-    ids = np.concatenate(id_sets)
-    counts_per = [len(s) for s in id_sets]
-    state = PackedState(
-        pos=torch.from_numpy(store.positions[ids]).to(device),
-        hist=torch.from_numpy(store.history(ids)).to(device),
-        sample=torch.repeat_interleave(torch.arange(len(paths)), torch.tensor(counts_per)).to(device),
-        num_samples=len(paths),
-    )
-    bounds = np.cumsum([0] + counts_per)
-    steps = np.array([len(p) - 1 for p in paths])
-    counts = np.full((len(paths), steps.max()), -1, np.int64)
-    snaps: list[list[np.ndarray]] = [[] for _ in paths]
-    with torch.no_grad():
-        for t in range(int(steps.max())):
-            live_np = steps > t
-            live_idx = np.flatnonzero(live_np)
-            window = torch.from_numpy(np.stack([pose_window(paths[b], t, model.history) for b in live_idx])).to(device)
-            live = torch.from_numpy(live_np).to(device)
-            rows = live[state.sample].nonzero().squeeze(1)
-            renumber = torch.cumsum(live.long(), 0) - 1
-            sub = PackedState(state.pos[rows], state.hist[rows], renumber[state.sample[rows]], int(live_np.sum()))
-            out = model.step(sub, window)
-            state.pos[rows] = out.state.pos
-            state.hist[rows] = out.state.hist
-            counts[live_np, t] = out.active_per_sample.cpu().numpy()
-            if any(record[b] for b in live_idx):
-                pos = state.pos.cpu().numpy()
-                for b in live_idx:
-                    if record[b]:
-                        snaps[b].append(pos[bounds[b] : bounds[b + 1]].copy())
-    pos = state.pos.cpu().numpy()
-    result = _Recorded(id_sets, [pos[a:b] for a, b in zip(bounds[:-1], bounds[1:])], counts)
-    return result, snaps
-
-
 def _run_group(model, jobs: list[PredictJob]) -> list[PredictOutcome]:
     from lgbnd.rollout import rollout
     from lgbnd.terrain import TerrainStore
@@ -322,10 +269,8 @@ def _run_group(model, jobs: list[PredictJob]) -> list[PredictOutcome]:
     store = TerrainStore(np.concatenate(shifted), history=model.history, frame_id=jobs[0].frame_id)
     record = [j.per_step for j in jobs]
     t0 = time.perf_counter()
-    if any(record):
-        result, snaps = _rollout_recorded(model, store, paths, record)
-    else:
-        result, snaps = rollout(model, store, paths), [[] for _ in jobs]
+    result = rollout(model, store, paths, record=record if any(record) else None)
+    snaps = result.steps if result.steps is not None else [[] for _ in jobs]
     ms = (time.perf_counter() - t0) * 1e3
     outcomes = []
     for b, j in enumerate(jobs):
