@@ -269,7 +269,7 @@ def _run_group(model, jobs: list[PredictJob]) -> list[PredictOutcome]:
     store = TerrainStore(np.concatenate(shifted), history=model.history, frame_id=jobs[0].frame_id)
     record = [j.per_step for j in jobs]
     t0 = time.perf_counter()
-    result = rollout(model, store, paths, record=record if any(record) else None)
+    result = rollout(model, store, paths, record=record) if any(record) else rollout(model, store, paths)
     snaps = result.steps if result.steps is not None else [[] for _ in jobs]
     ms = (time.perf_counter() - t0) * 1e3
     outcomes = []
