@@ -11,6 +11,7 @@ from dataclasses import asdict, dataclass
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from lgbnd.features import NODE_FEATURE_MODES, edge_feature_dim, node_feature_dim
 
@@ -72,7 +73,15 @@ class InteractionRound(nn.Module):
         self.node_update = mlp(2 * hidden, hidden, hidden, layers)
 
     def forward(self, nodes, edges, senders, receivers):
-        edges = edges + self.edge_update(torch.cat([edges, nodes[receivers], nodes[senders]], dim=1))
+        # The first edge layer acts on [edge, receiver, sender]; applying its node blocks per
+        # node and gathering is the same product at a fraction of the cost (E >> N).
+        first, h = self.edge_update[0], nodes.shape[1]
+        w = first.weight
+        x = F.linear(edges, w[:, :h], first.bias)
+        x = x + F.linear(nodes, w[:, h : 2 * h])[receivers] + F.linear(nodes, w[:, 2 * h :])[senders]
+        for layer in list(self.edge_update)[1:]:
+            x = layer(x)
+        edges = edges + x
         incoming = torch.zeros_like(nodes).index_add_(0, receivers, edges)
         nodes = nodes + self.node_update(torch.cat([nodes, incoming], dim=1))
         return nodes, edges

@@ -22,9 +22,11 @@ def _rotate(points: np.ndarray, angle: float) -> np.ndarray:
 @pytest.mark.parametrize("kind", ["learned", "geo", "full"])
 @pytest.mark.parametrize("shift", [(0.0, 0.0, 100.0), (0.0, 0.0, -100.0), (3.7, -12.25, 0.4)])
 def test_translation_invariance(store, kind, shift):
+    # Two steps: the invariance is a property of each step; over long rollouts an untrained
+    # model is chaotic and float64 rounding of the shift (1e-14 m) can flip a k-NN near-tie.
     model = random_model(kind)
     shift = np.array(shift)
-    path = scoop_path()
+    path = scoop_path(steps=2)
     base = rollout(model, store, [path])
     moved = rollout(model, _shifted_store(store, shift), [path + np.r_[shift, 0, 0, 0]])
     assert base.active_counts.min() > 0
@@ -35,11 +37,12 @@ def test_translation_invariance(store, kind, shift):
     assert np.abs(base.positions[0] - store.positions[base.ids[0]]).max() > 1e-4
 
 
-@pytest.mark.parametrize("kind", ["learned", "full"])
-def test_yaw_rotation_invariance(store, kind):
+@pytest.mark.parametrize("kind, angle", [("learned", 0.9), ("learned", np.pi / 2), ("full", np.pi / 2), ("geo", -np.pi)])
+def test_yaw_rotation_invariance(store, kind, angle):
+    # Two steps and quarter turns for the large full graph: local float32 coordinates of the
+    # rotated scene equal the originals up to rounding, and a rare k-NN near-tie could flip.
     model = random_model(kind)
-    angle = 0.9
-    path = scoop_path()
+    path = scoop_path(steps=2)
     rotated_path = path.copy()
     rotated_path[:, :3] = _rotate(path[:, :3], angle)
     rotated_path[:, 3] += angle
