@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
 import time
@@ -13,6 +14,15 @@ import numpy as np
 from lgbnd_types import FAMILIES, TerrainError, TrajectoryError, TrajectoryParams
 
 REPO_MODELS = Path(__file__).resolve().parent.parent / "models"
+SUBCOMMAND_MODULES = (
+    "lgbnd.sim.cli_simulate",  # simulate
+    "lgbnd.train_cli",  # train, eval
+    "lgbnd.plan_cli",  # plan
+    "lgbnd.serve_cli",  # serve, demo
+    "lgbnd.worker_cli",  # worker
+    "lgbnd.log_cli",  # replay, log
+    "lgbnd.ship_cli",  # ship
+)
 
 
 class CLIError(Exception):
@@ -155,20 +165,8 @@ def build_parser() -> argparse.ArgumentParser:
     pred.add_argument("--out", help="write the predicted heightmap (.npz)")
     pred.set_defaults(func=cmd_predict)
 
-    try:
-        from lgbnd.sim.cli_simulate import register as register_simulate
-    except ImportError:  # the simulator extra is optional
-        register_simulate = None
-    if register_simulate is not None:
-        register_simulate(sub)
-    from lgbnd.worker_cli import register as register_worker; register_worker(sub)  # noqa: E702
-    from lgbnd.log_cli import register as register_log; register_log(sub)  # noqa: E702
-    from lgbnd.train_cli import register as register_train
-
-    register_train(sub)
-    from lgbnd.plan_cli import register as register_plan
-    register_plan(sub)
-    __import__("lgbnd.serve_cli", fromlist=["register"]).register(sub)
+    for module in SUBCOMMAND_MODULES:  # each adds its own subcommands; imports stay lazy inside them
+        importlib.import_module(module).register(sub)
     return parser
 
 
