@@ -20,10 +20,16 @@ def load_heightmap(path: str | Path) -> Heightmap:
     if not path.is_file():
         raise TerrainError(f"{path}: no such heightmap file")
     try:
-        with np.load(path, allow_pickle=False) as f:
+        f = np.load(path, allow_pickle=False)
+    except (ValueError, OSError) as e:
+        raise TerrainError(f"{path}: unreadable ({e})") from None
+    if not isinstance(f, np.lib.npyio.NpzFile):
+        raise TerrainError(f"{path}: not a heightmap .npz (save one with lgbnd.io.save_heightmap)")
+    with f:
+        try:
             return Heightmap(f["data"], float(f["resolution"]), tuple(f["origin"]), str(f["frame_id"]))
-    except (KeyError, ValueError, OSError) as e:
-        raise TerrainError(f"{path}: not a heightmap .npz (needs data, resolution, origin, frame_id): {e}") from None
+        except (KeyError, ValueError, TypeError) as e:
+            raise TerrainError(f"{path}: not a heightmap .npz (needs data, resolution, origin, frame_id): {e}") from None
 
 
 def load_cloud(path: str | Path) -> ParticleCloud:

@@ -132,3 +132,20 @@ def test_scoop_geometry_and_controls():
     assert world[0, 0, 2] < 0
     with pytest.raises(ValueError, match="width"):
         ScoopGeometry(width=0)
+
+
+def test_heightmap_files_round_trip_and_bad_files_are_named(tmp_path):
+    from lgbnd.io import load_heightmap, save_heightmap
+
+    hm = Heightmap(np.array([[0.1, np.nan], [0.2, 0.3]], np.float32), 0.05, (1.0, 2.0), "site")
+    save_heightmap(hm, tmp_path / "hm.npz")
+    back = load_heightmap(tmp_path / "hm.npz")
+    assert np.array_equal(back.data, hm.data, equal_nan=True) and back.origin == hm.origin and back.frame_id == "site"
+    np.save(tmp_path / "a.npy", np.zeros((2, 2)))
+    with pytest.raises(TerrainError, match="not a heightmap"):
+        load_heightmap(tmp_path / "a.npy")
+    np.savez(tmp_path / "b.npz", x=np.zeros(2))
+    with pytest.raises(TerrainError, match="needs data"):
+        load_heightmap(tmp_path / "b.npz")
+    with pytest.raises(TerrainError, match="no such"):
+        load_heightmap(tmp_path / "missing.npz")
