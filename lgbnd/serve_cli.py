@@ -20,10 +20,29 @@ def cmd_serve(args) -> None:
         overrides["max_batch_size"] = args.max_batch_size
     if args.max_wait_ms is not None:
         overrides["max_wait_ms"] = args.max_wait_ms
-    settings = Settings.from_env(**overrides)
+    if args.queue is not None:
+        overrides["queue_backend"] = args.queue
+    if args.redis is not None:
+        overrides["redis_url"] = args.redis
+    if args.redis_prefix is not None:
+        overrides["redis_prefix"] = args.redis_prefix
+    if args.session_log_dir is not None:
+        from lgbnd_service.config import session_log_dir_from
+
+        overrides["session_log_dir"] = session_log_dir_from(args.session_log_dir)
+    settings = Settings.from_env(embedded=True, **overrides)
     auth = f"on ({len(settings.api_keys)} key(s))" if settings.api_keys else "off (set LGBND_API_KEYS or LGBND_API_KEYS_FILE)"
     print(f"lgbnd serve: http://{args.host}:{args.port}  docs /docs  models from {settings.models_dir}  auth {auth}")
+    queue = "in-process batcher" if settings.queue_backend == "inprocess" else (
+        f"Redis {settings.redis_prefix}@{_safe(settings.redis_url)} (run `lgbnd worker`)")  # fmt: skip
+    logs = settings.session_log_dir.resolve() if settings.session_log_dir else "off"
+    print(f"lgbnd serve: queue {queue}  session logs {logs}")
     serve(settings, host=args.host, port=args.port, log_level=args.log_level)
+
+
+def _safe(url: str) -> str:
+    head, at, tail = url.rpartition("@")
+    return ("redis://***@" + tail) if at else url
 
 
 def cmd_demo(args) -> None:
@@ -42,6 +61,11 @@ def register(subparsers) -> None:
     p.add_argument("--no-batching", action="store_true", help="one model call per request")
     p.add_argument("--max-batch-size", type=int)
     p.add_argument("--max-wait-ms", type=float)
+    p.add_argument("--queue", choices=["inprocess", "redis"], help="queue backend (env LGBND_QUEUE_BACKEND; default inprocess)")
+    p.add_argument("--redis", metavar="URL", help="Redis URL for --queue redis (env LGBND_REDIS_URL)")
+    p.add_argument("--redis-prefix", metavar="PREFIX", help="Redis key prefix, as the workers' --prefix (env LGBND_REDIS_PREFIX)")
+    p.add_argument("--session-log-dir", metavar="DIR",
+                   help="MCAP session logs (env LGBND_SESSION_LOG_DIR; default ./sessions; '' or 'off' disables)")  # fmt: skip
     p.add_argument("--log-level", default="info")
     p.set_defaults(func=cmd_serve)
 

@@ -258,19 +258,31 @@ def plan_request(
 
 
 # -- clients ----------------------------------------------------------------------------
+SESSION_HEADER = "X-Session-Id"
+
+
 class _Base:
-    def __init__(self, url: str, api_key: str | None, retries: int, backoff: float, max_backoff: float):
+    def __init__(self, url: str, api_key: str | None, retries: int, backoff: float, max_backoff: float,
+                 session_id: str | None = None):  # fmt: skip
         self.url = url.rstrip("/")
         self.api_key = api_key
         self.retries = int(retries)
         self.backoff = float(backoff)
         self.max_backoff = float(max_backoff)
+        self.session_id = session_id
 
     def _headers(self) -> dict:
         h = {"Content-Type": "application/json"}
         if self.api_key:
             h["X-API-Key"] = self.api_key
+        if self.session_id:
+            h[SESSION_HEADER] = self.session_id
         return h
+
+    def _adopt_session(self, resp: httpx.Response) -> None:
+        """Without a session id of its own, the client keeps the one the server started for it."""
+        if self.session_id is None and resp.status_code < 400 and resp.headers.get(SESSION_HEADER):
+            self.session_id = resp.headers[SESSION_HEADER]
 
     def _delay(self, attempt: int, err: ServiceUnavailable) -> float:
         d = min(self.max_backoff, self.backoff * 2**attempt) * (0.5 + random.random() / 2)
@@ -278,11 +290,17 @@ class _Base:
 
 
 class Client(_Base):
-    """``Client("http://127.0.0.1:8000", api_key=...)``; retries 503 with exponential backoff."""
+    """``Client("http://127.0.0.1:8000", api_key=...)``; retries 503 with exponential backoff.
+
+    ``session_id``: sent as ``X-Session-Id``, so the server logs this client's predict / plan
+    exchanges to that session's MCAP file. Without one the client keeps the id the server
+    assigns in its first successful answer (``client.session_id``).
+    """
 
     def __init__(self, url: str, api_key: str | None = None, *, timeout: float = 120.0, retries: int = 4,
-                 backoff: float = 0.25, max_backoff: float = 8.0, transport: httpx.BaseTransport | None = None):  # fmt: skip
-        super().__init__(url, api_key, retries, backoff, max_backoff)
+                 backoff: float = 0.25, max_backoff: float = 8.0, transport: httpx.BaseTransport | None = None,
+                 session_id: str | None = None):  # fmt: skip
+        super().__init__(url, api_key, retries, backoff, max_backoff, session_id)
         self._http = httpx.Client(timeout=timeout, transport=transport)
 
     def close(self) -> None:
@@ -298,6 +316,7 @@ class Client(_Base):
         for attempt in range(self.retries + 1):
             kw = {} if timeout is None else {"timeout": timeout}
             resp = self._http.request(method, self.url + path, content=body, headers=self._headers(), **kw)
+            self._adopt_session(resp)
             try:
                 _raise_for(resp)
             except ServiceUnavailable as e:
@@ -354,8 +373,9 @@ class AsyncClient(_Base):
     """The async twin of ``Client`` (``await client.predict(...)``)."""
 
     def __init__(self, url: str, api_key: str | None = None, *, timeout: float = 120.0, retries: int = 4,
-                 backoff: float = 0.25, max_backoff: float = 8.0, transport: httpx.AsyncBaseTransport | None = None):  # fmt: skip
-        super().__init__(url, api_key, retries, backoff, max_backoff)
+                 backoff: float = 0.25, max_backoff: float = 8.0, transport: httpx.AsyncBaseTransport | None = None,
+                 session_id: str | None = None):  # fmt: skip
+        super().__init__(url, api_key, retries, backoff, max_backoff, session_id)
         self._http = httpx.AsyncClient(timeout=timeout, transport=transport, limits=httpx.Limits(max_connections=256))
 
     async def aclose(self) -> None:
@@ -371,6 +391,7 @@ class AsyncClient(_Base):
         for attempt in range(self.retries + 1):
             kw = {} if timeout is None else {"timeout": timeout}
             resp = await self._http.request(method, self.url + path, content=body, headers=self._headers(), **kw)
+            self._adopt_session(resp)
             try:
                 _raise_for(resp)
             except ServiceUnavailable as e:

@@ -6,6 +6,12 @@ Endpoints (OpenAPI at ``/openapi.json``, docs at ``/docs``):
 * ``POST /v1/plan`` plan and wait; ``POST /v1/plan/jobs`` start a plan job,
   ``GET /v1/plan/jobs/{id}`` progress / result, ``DELETE /v1/plan/jobs/{id}`` cancel
 * ``GET /v1/models``, ``GET /v1/families``, ``GET /healthz``, ``GET /readyz``, ``GET /metrics``
+
+Predict jobs go to a ``BatchBackend``: the in-process batcher (default) or, with
+``queue_backend="redis"``, the Redis Streams queue served by ``lgbnd worker`` processes. With
+``session_log_dir`` set, every predict / plan exchange (errors included) is written to the MCAP
+file of its session: the client's ``X-Session-Id`` header, or a generated id, echoed back in
+the response's ``X-Session-Id``.
 """
 
 from __future__ import annotations
@@ -13,11 +19,12 @@ from __future__ import annotations
 import asyncio
 import hmac
 import json
+import logging
 import time
 from contextlib import asynccontextmanager
 
 import anyio
-from fastapi import Depends, FastAPI, HTTPException, Path, Request
+from fastapi import Depends, FastAPI, Header, HTTPException, Path, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
@@ -40,6 +47,8 @@ from lgbnd_service.engine import RequestError, predict_response, prepare_predict
 from lgbnd_service.metrics import Metrics
 from lgbnd_service.models import ModelRegistry, UnknownModel
 from lgbnd_service.plans import PlanManager, prepare_plan
+from lgbnd_service.redis_queue import BackendUnavailable, RedisStreamsBackend
+from lgbnd_service.session_log import SessionLogError, SessionLogManager, check_session_id, new_session_id
 from lgbnd_types import FAMILIES
 
 ERRORS = {
@@ -51,6 +60,10 @@ ERRORS = {
     504: {"model": ErrorBody, "description": "the server's request timeout expired"},
 }
 DISCONNECT_POLL_S = 0.05
+SESSION_HEADER = "X-Session-Id"
+# routes whose exchanges go to the session log -> the endpoint name in the log's topics
+LOGGED_ROUTES = {("POST", "/v1/predict"): "predict", ("POST", "/v1/plan"): "plan", ("POST", "/v1/plan/jobs"): "plan_job"}
+log = logging.getLogger("lgbnd.service")
 
 
 def _err(status: int, error: str, message: str, field: str | None = None, headers=None, **extra) -> JSONResponse:
@@ -128,18 +141,78 @@ class Service:
         self.settings = settings
         self.metrics = Metrics()
         self.registry = ModelRegistry(settings.models_dir, settings.default_model, settings.allow_random_init)
-        batch = settings.max_batch_size if settings.batching else 1
-        self.backend = backend or InProcessBatcher(
+        self.backend = backend or self._make_backend(settings)
+        self.plans = PlanManager(self.registry, settings, self.metrics)
+        self.keys = tuple(k.encode() for k in settings.api_keys)
+        self.sessions: SessionLogManager | None = None  # opened in the lifespan when session_log_dir is set
+        self.background: set[asyncio.Task] = set()  # plan jobs waiting to log their final result
+
+    def _make_backend(self, settings: Settings) -> BatchBackend:
+        if settings.queue_backend == "redis":  # lgbnd worker processes run the batches
+            return RedisStreamsBackend(
+                settings.redis_url,
+                prefix=settings.redis_prefix,
+                required_models=(self.registry.default,),
+                queue_size=settings.queue_size,
+                retry_after_s=settings.retry_after_s,
+                hooks=self.metrics,
+            )
+        return InProcessBatcher(
             self._run_batch,
-            max_batch_size=batch,
+            max_batch_size=settings.max_batch_size if settings.batching else 1,
             max_wait_ms=settings.max_wait_ms,
             max_batch_particles=settings.max_batch_particles,
             queue_size=settings.queue_size,
             retry_after_s=settings.retry_after_s,
             hooks=self.metrics,
         )
-        self.plans = PlanManager(self.registry, settings, self.metrics)
-        self.keys = tuple(k.encode() for k in settings.api_keys)
+
+    # -- session logs --------------------------------------------------------------------
+    def session_id(self, request: Request) -> str:
+        """The request's session: its valid ``X-Session-Id``, or a new id (kept on the request)."""
+        sid = getattr(request.state, "session_id", None)
+        if sid is None:
+            given = request.headers.get(SESSION_HEADER)
+            try:
+                sid = check_session_id(given) if given else new_session_id()
+            except SessionLogError as e:
+                raise RequestError(SESSION_HEADER, str(e)) from None
+            request.state.session_id = sid
+            if getattr(request.state, "raw_body", None) is None:  # for handlers that get a fresh Request
+                request.state.raw_body = getattr(request, "_body", None)
+        return sid
+
+    async def log_exchange(self, request: Request, endpoint: str, response, status: int, request_id: str | None = None,
+                           body: bytes | None = None) -> None:  # fmt: skip
+        """Write one request / response pair to the session's MCAP file (off the event loop).
+        ``response``: the JSON bytes sent, or a decoded body. A failing log never fails the request."""
+        if self.sessions is None:
+            return
+        sid = getattr(request.state, "session_id", None)
+        if sid is None:
+            return
+        raw = body if body is not None else _raw_body(request)
+        sessions = self.sessions
+
+        def write() -> None:
+            resp = json.loads(response) if isinstance(response, (bytes, bytearray, str)) else response
+            sessions.get(sid).log_exchange(endpoint, _decode_body(raw), resp, status, request_id=request_id)
+
+        try:
+            await anyio.to_thread.run_sync(write)
+        except Exception as e:  # noqa: BLE001 - logged and counted, the answer still goes out
+            self.metrics.session_log_errors.inc()
+            log.warning("session log %s: could not log a %s exchange: %s: %s", sid, endpoint, type(e).__name__, e)
+
+    async def close_idle_sessions(self) -> None:
+        every = max(0.5, min(30.0, self.settings.session_idle_close_s / 4))
+        while True:
+            await asyncio.sleep(every)
+            if self.sessions is not None:
+                try:
+                    await anyio.to_thread.run_sync(self.sessions.close_idle)
+                except Exception as e:  # noqa: BLE001
+                    log.warning("session logs: close_idle failed: %s", e)
 
     def _run_batch(self, model_name: str, jobs: list) -> list:
         return run_predict_batch(self.registry.get(model_name), jobs)
@@ -160,6 +233,41 @@ _api_key = APIKeyHeader(name="X-API-Key", auto_error=False, description="API key
 _bearer = HTTPBearer(auto_error=False, description="API key as a bearer token")
 
 
+def _raw_body(request: Request) -> bytes | None:
+    """The request body if it was read (the endpoint's parse caches it)."""
+    raw = getattr(request.state, "raw_body", None)
+    return raw if raw is not None else getattr(request, "_body", None)
+
+
+def _given_key(request: Request) -> str | None:
+    key = request.headers.get("X-API-Key")
+    if key:
+        return key
+    scheme, _, token = request.headers.get("Authorization", "").partition(" ")
+    return token.strip() if scheme.lower() == "bearer" and token.strip() else None
+
+
+def _decode_body(raw: bytes | None) -> dict:
+    if raw is None:
+        return {}
+    try:
+        body = json.loads(raw)
+    except (ValueError, UnicodeDecodeError):
+        return {"unparsed_body": raw[:4096].decode("utf-8", "replace")}
+    return body if isinstance(body, dict) else {"unparsed_body": body}
+
+
+def _session_header(
+    x_session_id: str | None = Header(
+        None,
+        alias=SESSION_HEADER,
+        description="session to log this exchange to (MCAP file per session); letters, digits, '.', '_', '-'; "
+        "at most 128 characters. Without it the server starts a new session; the id is returned in X-Session-Id",
+    ),
+) -> str | None:
+    return x_session_id
+
+
 def _field(loc) -> str:
     parts = [str(p) for p in loc if p not in ("body",)]
     return ".".join(parts) or "body"
@@ -174,14 +282,27 @@ def create_app(settings: Settings | None = None, backend: BatchBackend | None = 
         import torch
 
         torch.set_num_threads(max(1, settings.torch_threads))
+        if settings.session_log_dir is not None:
+            svc.sessions = SessionLogManager(settings.session_log_dir, idle_close_s=settings.session_idle_close_s)
         await svc.backend.start()
         try:  # load the default model now so /readyz means "ready to predict"
             await anyio.to_thread.run_sync(svc.registry.get, None)
         except Exception as e:  # noqa: BLE001 - reported by /readyz
             svc.load_error = str(e)
-        yield
-        await svc.backend.stop()
-        svc.plans.shutdown()
+        idle = asyncio.create_task(svc.close_idle_sessions(), name="lgbnd-session-idle") if svc.sessions else None
+        try:
+            yield
+        finally:
+            await svc.backend.stop()
+            svc.plans.shutdown()
+            if idle is not None:
+                idle.cancel()
+            if svc.background:  # plan jobs finishing now still get their result logged
+                _, pending = await asyncio.wait(set(svc.background), timeout=2)
+                for t in pending:
+                    t.cancel()
+            if svc.sessions is not None:
+                await anyio.to_thread.run_sync(svc.sessions.close_all)
 
     svc.load_error = None
     app = FastAPI(
@@ -207,12 +328,28 @@ def create_app(settings: Settings | None = None, backend: BatchBackend | None = 
             raise HTTPException(401, "authorization: missing or invalid API key", headers={"WWW-Authenticate": "Bearer"})
 
     # -- errors ------------------------------------------------------------------
+    async def _logged(request: Request, resp: JSONResponse) -> JSONResponse:
+        """Error answers of the logged routes go to the session log too (not 401s: no unauthenticated
+        writes to disk) and carry the session id, unless the session id itself is the error."""
+        path = getattr(request.scope.get("route"), "path", None) or request.url.path
+        endpoint = LOGGED_ROUTES.get((request.method, path))
+        if endpoint is None or resp.status_code == 401 or not svc.check_key(_given_key(request)):
+            return resp  # (a malformed body fails before the auth dependency runs: check the key here)
+        try:
+            sid = svc.session_id(request)
+        except RequestError:
+            return resp
+        resp.headers[SESSION_HEADER] = sid
+        await svc.log_exchange(request, endpoint, resp.body, resp.status_code)
+        return resp
+
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError):
         errors = [{"loc": [str(p) for p in e.get("loc", ())], "msg": str(e.get("msg")), "type": str(e.get("type"))} for e in exc.errors()]
         first = exc.errors()[0] if exc.errors() else {}
         field = _field(first.get("loc", ()))
-        return _err(422, "validation_error", f"{field}: {first.get('msg', 'invalid request')}", field, detail=errors)
+        return await _logged(request, _err(422, "validation_error", f"{field}: {first.get('msg', 'invalid request')}", field,
+                                           detail=errors))  # fmt: skip
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException):
@@ -220,23 +357,25 @@ def create_app(settings: Settings | None = None, backend: BatchBackend | None = 
         field = detail.split(":", 1)[0] if ":" in detail else None
         codes = {401: "unauthorized", 404: "not_found", 405: "method_not_allowed", 408: "timeout", 413: "body_too_large",
                  504: "timeout"}
-        return _err(exc.status_code, codes.get(exc.status_code, "http_error"), detail, field, headers=exc.headers)
+        return await _logged(request, _err(exc.status_code, codes.get(exc.status_code, "http_error"), detail, field,
+                                           headers=exc.headers))  # fmt: skip
 
     @app.exception_handler(RequestError)
     async def _request_error(request: Request, exc: RequestError):
-        return _err(exc.status, "invalid_request", str(exc), exc.field)
+        return await _logged(request, _err(exc.status, "invalid_request", str(exc), exc.field))
 
     @app.exception_handler(UnknownModel)
     async def _unknown_model(request: Request, exc: UnknownModel):
-        return _err(404, "unknown_model", str(exc), "model")
+        return await _logged(request, _err(404, "unknown_model", str(exc), "model"))
 
     @app.exception_handler(QueueFull)
     async def _queue_full(request: Request, exc: QueueFull):
-        return _err(503, "queue_full", str(exc), None, headers={"Retry-After": str(exc.retry_after)})
+        code = "unavailable" if isinstance(exc, BackendUnavailable) else "queue_full"
+        return await _logged(request, _err(503, code, str(exc), None, headers={"Retry-After": str(exc.retry_after)}))
 
     @app.exception_handler(Exception)
     async def _internal(request: Request, exc: Exception):
-        return _err(500, "internal_error", f"internal error: {type(exc).__name__}: {exc}")
+        return await _logged(request, _err(500, "internal_error", f"internal error: {type(exc).__name__}: {exc}"))
 
     # -- health / metrics ------------------------------------------------------------
     @app.get("/healthz", tags=["ops"])
@@ -248,8 +387,10 @@ def create_app(settings: Settings | None = None, backend: BatchBackend | None = 
         if svc.load_error is not None:
             return _err(503, "not_ready", f"default model failed to load: {svc.load_error}")
         if not svc.backend.ready:
-            return _err(503, "not_ready", "the batcher is not running")
-        return {"status": "ready", "model": svc.registry.default, "queue_depth": svc.backend.depth()}
+            return _err(503, "not_ready", svc.backend.not_ready_reason(), headers={"Retry-After": str(settings.retry_after_s)},
+                        queue_backend=svc.backend.name, **svc.backend.describe())  # fmt: skip
+        return {"status": "ready", "model": svc.registry.default, "queue_depth": svc.backend.depth(),
+                "queue_backend": svc.backend.name, **svc.backend.describe()}  # fmt: skip
 
     @app.get("/metrics", tags=["ops"], response_class=PlainTextResponse)
     async def metrics():
@@ -287,8 +428,9 @@ def create_app(settings: Settings | None = None, backend: BatchBackend | None = 
                 raise HTTPException(status, f"timeout_s: the prediction did not finish within {timeout:g} s")
 
     @app.post("/v1/predict", response_model=PredictResponse, tags=["predict"], **v1)
-    async def predict(req: PredictRequest, request: Request):
+    async def predict(req: PredictRequest, request: Request, _sid: str | None = Depends(_session_header)):
         """Predict the terrain after a trajectory (family + parameters) or an explicit pose sequence."""
+        sid = svc.session_id(request)
         name = svc.registry.resolve(req.model)
         model = await anyio.to_thread.run_sync(svc.registry.get, name)
         job = await anyio.to_thread.run_sync(prepare_predict, req, name, model.proposer.reach, settings)
@@ -308,7 +450,9 @@ def create_app(settings: Settings | None = None, backend: BatchBackend | None = 
         def render() -> bytes:
             return predict_response(job, outcome, time.perf_counter()).model_dump_json().encode()
 
-        return Response(await anyio.to_thread.run_sync(render), media_type="application/json")
+        data = await anyio.to_thread.run_sync(render)
+        await svc.log_exchange(request, "predict", data, 200)
+        return Response(data, media_type="application/json", headers={SESSION_HEADER: sid})
 
     async def _start_plan(req: PlanRequest):
         name = svc.registry.resolve(req.model)
@@ -316,9 +460,17 @@ def create_app(settings: Settings | None = None, backend: BatchBackend | None = 
         spec = await anyio.to_thread.run_sync(prepare_plan, req, name, settings)
         return svc.plans.submit(spec)
 
+    def _plan_answer(job) -> tuple[bytes, int]:
+        if job.state == "done":
+            return job.result.model_dump_json().encode(), 200
+        if job.state == "cancelled":
+            return _err(409, "cancelled", job.error or "the plan was cancelled").body, 409
+        return _err(job.error_status, "plan_failed", job.error or "plan failed").body, job.error_status
+
     @app.post("/v1/plan", response_model=PlanResult, tags=["plan"], **v1)
-    async def plan(req: PlanRequest, request: Request):
+    async def plan(req: PlanRequest, request: Request, _sid: str | None = Depends(_session_header)):
         """Plan the next trajectory (MPPI within ``budget_s``) and wait for the result."""
+        sid = svc.session_id(request)
         job = await _start_plan(req)
         waiter = asyncio.ensure_future(svc.plans.wait(job))
         try:
@@ -330,17 +482,29 @@ def create_app(settings: Settings | None = None, backend: BatchBackend | None = 
         finally:
             if not waiter.done():
                 waiter.cancel()
-        if job.state == "done":
-            return Response(job.result.model_dump_json().encode(), media_type="application/json")
-        if job.state == "cancelled":
-            return _err(409, "cancelled", job.error or "the plan was cancelled")
-        return _err(job.error_status, "plan_failed", job.error or "plan failed")
+        data, status = _plan_answer(job)
+        await svc.log_exchange(request, "plan", data, status, request_id=job.id)
+        return Response(data, status_code=status, media_type="application/json", headers={SESSION_HEADER: sid})
 
     @app.post("/v1/plan/jobs", response_model=PlanJob, status_code=202, tags=["plan"], **v1)
-    async def plan_job(req: PlanRequest):
-        """Start a plan job; poll ``GET /v1/plan/jobs/{id}`` for progress and the result."""
+    async def plan_job(req: PlanRequest, request: Request, _sid: str | None = Depends(_session_header)):
+        """Start a plan job; poll ``GET /v1/plan/jobs/{id}`` for progress and the result.
+
+        The session log gets the job's final answer (result or error), logged when it finishes."""
+        sid = svc.session_id(request)
         job = await _start_plan(req)
-        return JSONResponse(json.loads(job.view().model_dump_json()), status_code=202)
+        if svc.sessions is not None:
+            body = _raw_body(request)
+
+            async def log_when_finished() -> None:
+                await svc.plans.wait(job)
+                data, status = _plan_answer(job)
+                await svc.log_exchange(request, "plan_job", data, status, request_id=job.id, body=body)
+
+            task = asyncio.create_task(log_when_finished(), name=f"lgbnd-plan-log-{job.id}")
+            svc.background.add(task)
+            task.add_done_callback(svc.background.discard)
+        return JSONResponse(json.loads(job.view().model_dump_json()), status_code=202, headers={SESSION_HEADER: sid})
 
     job_id_path = Path(pattern=r"^[0-9a-f]{32}$", description="job id from POST /v1/plan/jobs")
 

@@ -62,6 +62,16 @@ class BatchBackend(abc.ABC):
     @abc.abstractmethod
     def ready(self) -> bool: ...
 
+    name = "inprocess"
+
+    def not_ready_reason(self) -> str:
+        """Why ``ready`` is False (for ``/readyz``)."""
+        return "the batcher is not running"
+
+    def describe(self) -> dict:
+        """Extra facts for ``/readyz`` (e.g. the workers of a queue backend)."""
+        return {}
+
 
 class Hooks:
     """Metric callbacks (no-ops by default)."""

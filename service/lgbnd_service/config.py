@@ -7,8 +7,20 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 
+QUEUE_BACKENDS = ("inprocess", "redis")
+DEFAULT_SESSION_LOG_DIR = Path("sessions")  # relative to the working directory (`lgbnd serve` / `lgbnd demo`)
+SESSION_LOG_OFF = ("", "off", "none", "0", "false", "no")
+
+
 def _repo_models() -> Path:
     return Path(__file__).resolve().parents[2] / "models"
+
+
+def session_log_dir_from(raw: str | None) -> Path | None:
+    """A session log folder from ``LGBND_SESSION_LOG_DIR`` / ``--session-log-dir`` ("" or "off": None)."""
+    if raw is None or raw.strip().lower() in SESSION_LOG_OFF:
+        return None
+    return Path(raw)
 
 
 @dataclass
@@ -38,10 +50,28 @@ class Settings:
     plan_jobs_kept: int = 256
     # auth: keys from LGBND_API_KEYS (comma separated) and/or the file LGBND_API_KEYS_FILE (one per line)
     api_keys: tuple[str, ...] = ()
+    # queue backend: "inprocess" (the API runs the model) | "redis" (lgbnd worker processes do)
+    queue_backend: str = "inprocess"
+    redis_url: str = "redis://127.0.0.1:6379/0"
+    redis_prefix: str = "lgbnd"
+    # MCAP session logs (one file per X-Session-Id); None: off. `lgbnd serve` / `lgbnd demo` default to
+    # DEFAULT_SESSION_LOG_DIR; LGBND_SESSION_LOG_DIR="" (or "off") turns them off there too
+    session_log_dir: Path | None = None
+    session_idle_close_s: float = 300.0  # finish a session's file after this long without a request
+
+    def __post_init__(self) -> None:
+        if self.queue_backend not in QUEUE_BACKENDS:
+            raise ValueError(f"queue_backend must be one of {QUEUE_BACKENDS}, got {self.queue_backend!r}")
+        if self.session_log_dir is not None and not isinstance(self.session_log_dir, Path):
+            self.session_log_dir = Path(self.session_log_dir)
 
     @classmethod
-    def from_env(cls, env: dict[str, str] | None = None, **overrides) -> "Settings":
+    def from_env(cls, env: dict[str, str] | None = None, embedded: bool = False, **overrides) -> "Settings":
+        """Settings from ``LGBND_*`` variables, then ``overrides``. ``embedded`` (``lgbnd serve`` /
+        ``lgbnd demo``): session logs default to ``DEFAULT_SESSION_LOG_DIR`` instead of off."""
         env = dict(os.environ if env is None else env)
+        if embedded and "LGBND_SESSION_LOG_DIR" not in env:
+            env["LGBND_SESSION_LOG_DIR"] = str(DEFAULT_SESSION_LOG_DIR)
         kwargs: dict = {}
         for f in fields(cls):
             key = "LGBND_" + f.name.upper()
@@ -51,6 +81,8 @@ class Settings:
             kind = type(getattr(cls(), f.name))
             if f.name == "models_dir":
                 kwargs[f.name] = Path(raw)
+            elif f.name == "session_log_dir":
+                kwargs[f.name] = session_log_dir_from(raw)
             elif f.name == "default_model":
                 kwargs[f.name] = raw or None
             elif kind is bool:

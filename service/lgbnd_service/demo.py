@@ -123,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
         from lgbnd_service import Settings
         from lgbnd_service.server import running_server
 
-        with running_server(Settings.from_env(max_plan_budget_s=max(60.0, args.budget))) as url:
+        with running_server(Settings.from_env(embedded=True, max_plan_budget_s=max(60.0, args.budget))) as url:
             run(url)
     return 0
 

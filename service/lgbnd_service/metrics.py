@@ -32,6 +32,7 @@ class Metrics(Hooks):
         self.plan_jobs = Counter("lgbnd_plan_jobs", "finished plan jobs", ["state"], registry=r)
         self.plan_seconds = Histogram("lgbnd_plan_seconds", "plan job duration", buckets=LATENCY_BUCKETS, registry=r)
         self.plans_active = Gauge("lgbnd_plans_active", "plan jobs queued or running", registry=r)
+        self.session_log_errors = Counter("lgbnd_session_log_errors", "exchanges the session log could not write", registry=r)
 
     # batcher hooks
     def batch(self, size: int, cost: int, seconds: float) -> None:

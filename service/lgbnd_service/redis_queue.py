@@ -229,6 +229,19 @@ class RedisStreamsBackend(BatchBackend):
     def depth(self) -> int:
         return len(self._jobs)
 
+    name = "redis"
+
+    def not_ready_reason(self) -> str:
+        if not self._connected:
+            return f"the job queue (Redis at {self._safe_url()}) is unavailable: {self.last_error or 'not connected yet'}"
+        missing = [m for m in self.required_models if self._models.get(m, 0) == 0]
+        if missing:
+            return f"no live worker holds model(s) {missing} (start `lgbnd worker --prefix {self.keys.prefix}`)"
+        return "no live worker" if not self._models else "ready"
+
+    def describe(self) -> dict:
+        return {"workers": self.held_models(), "prefix": self.keys.prefix}
+
     def held_models(self) -> dict[str, int]:
         """Models held by live workers -> number of such workers (as of the last refresh)."""
         return dict(self._models)

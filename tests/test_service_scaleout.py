@@ -1,0 +1,327 @@
+"""The service wired to its scale-out parts, with real processes and a real Redis (no mocks).
+
+* MCAP session logs written by the API (in-process backend), read back with the official
+  ``mcap`` reader, and replayed by ``lgbnd replay``;
+* ``queue_backend="redis"`` with two ``lgbnd worker`` processes (own key prefix per test):
+  ``/readyz`` before / after the workers announce themselves, predict through the SDK;
+* Redis going away and coming back (a private ``redis-server`` on a free port).
+
+Without Redis (or ``redis-server``) the Redis tests skip, except under CI=true where they fail.
+"""
+
+from __future__ import annotations
+
+import ast
+import asyncio
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import uuid
+
+import httpx
+import numpy as np
+import pytest
+import torch
+
+from lgbnd.checkpoint import save_checkpoint
+from lgbnd.dynamics import LGBND
+from lgbnd_client import AsyncClient, BadRequest, Client, ServiceUnavailable
+from lgbnd_client.wire import PlanResult, PredictResponse
+from lgbnd_service.server import free_port, running_server
+from lgbnd_types import Heightmap, TrajectoryParams
+from test_service import RES, bed, direct, drag, settings
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+REDIS_URL = os.environ.get("LGBND_TEST_REDIS_URL", "redis://127.0.0.1:6379/0")
+CI = os.environ.get("CI", "").lower() == "true"
+PDS = dict(x=0.1, y=0.12, yaw=0.2, depth=0.01, attack=0.3, drag_length=0.02, drag_dz=0.0, curl=0.0, lift=0.0)
+
+
+def _missing(msg: str):
+    if CI:
+        pytest.fail(msg)
+    pytest.skip(msg)
+
+
+@pytest.fixture(scope="module")
+def models_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("models")
+    torch.manual_seed(0)
+    save_checkpoint(LGBND(), d / "tiny")
+    return d
+
+
+@pytest.fixture
+def prefix():
+    """A key prefix of its own on the shared Redis; its keys are deleted afterwards."""
+    try:
+        import redis
+    except ImportError:
+        _missing("the redis package is not installed")
+    try:
+        redis.Redis.from_url(REDIS_URL, socket_connect_timeout=1).ping()
+    except Exception as e:  # noqa: BLE001
+        _missing(f"Redis is not reachable at {REDIS_URL}: {e}")
+    p = f"lgbnd-scaleout-{uuid.uuid4().hex[:10]}"
+    yield p
+    r = redis.Redis.from_url(REDIS_URL)
+    keys = list(r.scan_iter(match=p + ":*", count=1000))
+    if keys:
+        r.delete(*keys)
+
+
+def start_worker(url: str, prefix: str, models_dir, worker_id: str) -> subprocess.Popen:
+    """``lgbnd worker`` (its module entry point) holding every checkpoint of ``models_dir``."""
+    cmd = [sys.executable, "-m", "lgbnd.worker_cli", "--redis", url, "--prefix", prefix, "--models-dir", str(models_dir),
+           "--worker-id", worker_id, "--heartbeat-s", "0.2", "--batch-window-ms", "20", "--max-batch-size", "2"]  # fmt: skip
+    env = dict(os.environ, PYTHONUNBUFFERED="1", LGBND_TORCH_THREADS="1")
+    return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def stop_worker(proc: subprocess.Popen) -> dict:
+    """SIGTERM, wait, and return the stats the worker prints on the way out."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    try:
+        _, err = proc.communicate(timeout=15)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        _, err = proc.communicate()
+    m = re.search(r"stopped \((\{.*\})\)", err or "")
+    return ast.literal_eval(m.group(1)) if m else {"stderr": err}
+
+
+def wait_for(cond, timeout: float, what: str, procs=()):
+    end = time.monotonic() + timeout
+    while True:
+        v = cond()
+        if v:
+            return v
+        for p in procs:
+            if p.poll() is not None:
+                raise AssertionError(f"worker exited with {p.returncode}: {p.stderr.read()}")
+        if time.monotonic() > end:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.1)
+
+
+def readyz(url: str) -> httpx.Response:
+    return httpx.get(url + "/readyz", timeout=10)
+
+
+def ready_with(url: str, workers: int):
+    r = readyz(url)
+    return r.status_code == 200 and r.json().get("workers", {}).get("tiny") == workers and r.json()
+
+
+# -- session logs through the API ------------------------------------------------------------------
+def test_session_log_through_the_api_and_replay(models_dir, tmp_path):
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    logs = tmp_path / "sessions"
+    hm, path = bed(), drag()
+    target = Heightmap(hm.data - 0.01, RES)
+    mask = np.zeros(hm.shape, bool)
+    mask[3:7, 3:7] = True
+    plan_kw = dict(budget=30.0, batch_size=2, iterations=1, seed=1, workspace=(0.08, 0.16, 0.08, 0.16))
+    with running_server(settings(models_dir, session_log_dir=logs)) as url:
+        with Client(url, session_id="site-7") as c:
+            p1 = c.predict(hm, poses=path)
+            p2 = c.predict(hm, TrajectoryParams.from_dict("pds", PDS), cloud=True, per_step=True)
+            with pytest.raises(BadRequest) as bad:
+                c.predict(hm, poses=drag(steps=61))  # over max_steps: a 422, logged with its status
+            assert bad.value.status == 422 and bad.value.field == "poses"
+            plan = c.plan(hm, target, mask, **plan_kw)
+            job = c.start_plan(hm, target, mask, **plan_kw)
+            c.wait_plan(job.id, poll=0.1)
+        # the header comes back; without one the server starts a session and says which
+        body = json.loads(p1.raw.model_dump_json())
+        r = httpx.post(url + "/v1/predict", json={"terrain": body_terrain(hm), "poses": body["poses"]}, timeout=60)
+        assert r.status_code == 200
+        generated = r.headers["X-Session-Id"]
+        assert re.fullmatch(r"[0-9]{8}T[0-9]{6}-[0-9a-f]{8}", generated), generated
+        for evil in ("../escape", "a/b", "..", ".hidden", "x" * 200, "sp ace"):
+            r = httpx.post(url + "/v1/predict", json={"terrain": body_terrain(hm), "poses": body["poses"]},
+                           headers={"X-Session-Id": evil}, timeout=60)  # fmt: skip
+            assert r.status_code == 422 and r.json()["field"] == "X-Session-Id", (evil, r.text)
+            assert "X-Session-Id" not in r.headers
+    # the server finished every file on shutdown; nothing was written outside the folder
+    assert sorted(os.listdir(logs)) == sorted(["site-7.mcap", f"{generated}.mcap"])
+    assert not any(p.suffix == ".mcap" for p in tmp_path.iterdir())
+    log = logs / "site-7.mcap"
+
+    counts: dict[str, int] = {}
+    msgs: dict[str, list] = {}
+    with open(log, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None  # finished: summary + index
+        schemas = {ch.topic: summary.schemas[ch.schema_id].name for ch in summary.channels.values()}
+        protobuf = DecoderFactory()
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            if channel.message_encoding == "json":
+                decoded = json.loads(message.data)
+            else:
+                decoded = protobuf.decoder_for(channel.message_encoding, schema)(message.data)
+            msgs.setdefault(channel.topic, []).append(decoded)
+    assert counts == {
+        "/lgbnd/predict/request": 3, "/lgbnd/predict/response": 3,
+        "/lgbnd/plan/request": 1, "/lgbnd/plan/response": 1,
+        "/lgbnd/plan_job/request": 1, "/lgbnd/plan_job/response": 1,
+        "/terrain/before/grid": 5, "/terrain/before/points": 5,  # every request's terrain
+        "/terrain/target/grid": 2, "/terrain/target/points": 2,  # the plan targets
+        "/terrain/after/grid": 2, "/terrain/after/points": 3,  # the 200 predicts (+ p2's cloud)
+        "/tool/path": 6,  # poses of p1 and the bad request; of p1's, p2's and the plans' answers
+        "/tf": 12,  # both ends of every path
+    }, counts  # fmt: skip
+    assert schemas["/lgbnd/predict/request"] == "lgbnd.Request" and schemas["/terrain/after/grid"] == "foxglove.Grid"
+    assert schemas["/tool/path"] == "foxglove.PosesInFrame" and schemas["/tf"] == "foxglove.FrameTransform"
+    reqs, resps = msgs["/lgbnd/predict/request"], msgs["/lgbnd/predict/response"]
+    assert {m["session_id"] for m in reqs} == {"site-7"}
+    assert [m["request_id"] for m in reqs] == [m["request_id"] for m in resps]
+    assert [m["status"] for m in resps] == [200, 200, 422]
+    assert resps[2]["body"]["field"] == "poses" and len(reqs[2]["body"]["poses"]) == 62
+    # the logged answers are exactly what the client received
+    assert PredictResponse.model_validate(resps[0]["body"]) == p1.raw
+    assert PredictResponse.model_validate(resps[1]["body"]) == p2.raw
+    assert PlanResult.model_validate(msgs["/lgbnd/plan/response"][0]["body"]) == plan.raw
+    assert msgs["/lgbnd/plan_job/response"][0]["request_id"] == job.id
+    grid = msgs["/terrain/after/grid"][0]
+    after = np.frombuffer(grid.data, "<f4").reshape(-1, grid.column_count)
+    np.testing.assert_array_equal(after, p1.heightmap.data.astype("<f4"))
+
+    # `lgbnd replay` re-runs the logged predicts and reproduces the logged answers exactly
+    out = subprocess.run(
+        [sys.executable, "-m", "lgbnd.cli", "replay", str(log), "--checkpoint", str(models_dir / "tiny"), "--json", "--strict"],
+        cwd=ROOT, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stdout + out.stderr
+    report = json.loads(out.stdout)
+    assert [i["status"] for i in report["items"]] == ["compared", "compared", "logged-error"]
+    assert report["identical"] and all(i["identical"] for i in report["items"][:2])
+
+
+def body_terrain(hm: Heightmap) -> dict:
+    from lgbnd_client.client import terrain_msg
+
+    return json.loads(terrain_msg(hm).model_dump_json(exclude_none=True))
+
+
+# -- Redis backend + two `lgbnd worker` processes ------------------------------------------------
+def test_redis_backend_two_workers_through_the_sdk(models_dir, prefix, tmp_path):
+    hm = bed()
+    paths = [drag(y=0.06 + 0.02 * i) for i in range(6)]
+    s = settings(models_dir, queue_backend="redis", redis_url=REDIS_URL, redis_prefix=prefix)
+    with running_server(s) as url:
+        # no worker yet: not ready, and predicts are refused with 503 + Retry-After
+        r = wait_for(lambda: (lambda r: r.status_code == 503 and "no live worker" in r.json()["message"] and r)(readyz(url)),
+                     10, "/readyz to say there is no worker")  # fmt: skip
+        assert r.json()["queue_backend"] == "redis" and r.json()["workers"] == {} and int(r.headers["Retry-After"]) >= 1
+        with Client(url, retries=0) as c, pytest.raises(ServiceUnavailable) as e:
+            c.predict(hm, poses=paths[0])
+        assert e.value.error == "unavailable" and e.value.retry_after >= 1 and "no live worker" in e.value.message
+
+        workers = [start_worker(REDIS_URL, prefix, models_dir, f"{prefix}-w{i}") for i in range(2)]
+        stats = []
+        try:
+            info = wait_for(lambda: ready_with(url, 2), 60, "two workers to announce themselves", workers)
+            assert info["status"] == "ready" and info["model"] == "tiny"
+
+            async def go():
+                async with AsyncClient(url) as c:
+                    preds = await asyncio.gather(*(c.predict(hm, poses=p) for p in paths))
+                    stepped = await c.predict(hm, poses=paths[0], per_step=True, cloud=True)
+                    return preds, stepped
+
+            preds, stepped = asyncio.run(go())
+        finally:
+            stats = [stop_worker(w) for w in workers]
+        # workers deregister on SIGTERM: not ready again
+        wait_for(lambda: readyz(url).status_code == 503, 10, "/readyz to notice the workers left")
+    for p, path in zip(preds, paths):
+        assert p.model == "tiny" and len(p.roi_sizes) == len(path) - 1
+        np.testing.assert_allclose(p.heightmap.data, direct(models_dir, hm, path), atol=1e-5, equal_nan=True)
+    assert len(stepped.steps) == len(paths[0]) - 1 and len(stepped.cloud) == stepped.num_particles
+    np.testing.assert_allclose(stepped.steps[-1][0].data, preds[0].heightmap.data, atol=1e-5, equal_nan=True)
+    assert stepped.timing["queue_ms"] >= 0 and stepped.timing["total_ms"] >= stepped.timing["model_ms"]
+    assert sum(st.get("jobs", 0) for st in stats) == len(paths) + 1, stats  # every job ran once, on the workers
+
+
+# -- Redis goes away and comes back -------------------------------------------------------------
+def _start_redis(port: int) -> subprocess.Popen:
+    import redis
+
+    exe = shutil.which("redis-server")
+    if exe is None:
+        _missing("redis-server is not installed")
+    proc = subprocess.Popen([exe, "--port", str(port), "--bind", "127.0.0.1", "--save", "", "--appendonly", "no"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    end = time.monotonic() + 10
+    while time.monotonic() < end:
+        try:
+            redis.Redis(port=port, socket_connect_timeout=0.2).ping()
+            return proc
+        except Exception:  # noqa: BLE001
+            time.sleep(0.05)
+    proc.kill()
+    raise AssertionError("redis-server did not start")
+
+
+def _stop_redis(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def test_redis_outage_is_503_and_recovers(models_dir):
+    try:
+        import redis  # noqa: F401
+    except ImportError:
+        _missing("the redis package is not installed")
+    if shutil.which("redis-server") is None:
+        _missing("redis-server is not installed")
+    port = free_port()
+    url_r = f"redis://127.0.0.1:{port}/0"
+    hm, path = bed(), drag()
+    s = settings(models_dir, queue_backend="redis", redis_url=url_r, redis_prefix="lgbnd-outage")
+    server = worker = None
+    with running_server(s) as url, Client(url, retries=0) as c:
+        try:
+            # Redis is not there: not ready, 503 + Retry-After
+            r = readyz(url)
+            assert r.status_code == 503 and "unavailable" in r.json()["message"] and "Retry-After" in r.headers
+            with pytest.raises(ServiceUnavailable) as e:
+                c.predict(hm, poses=path)
+            assert e.value.error == "unavailable" and e.value.retry_after >= 1
+            # Redis and a worker arrive: ready, predicts work
+            server = _start_redis(port)
+            worker = start_worker(url_r, "lgbnd-outage", models_dir, "outage-w0")
+            wait_for(lambda: ready_with(url, 1), 60, "the API to reconnect and see the worker", [worker])
+            first = c.predict(hm, poses=path)
+            # Redis dies: 503 again (not a 500, not a hang)
+            _stop_redis(server)
+            wait_for(lambda: readyz(url).status_code == 503, 10, "/readyz to notice Redis is gone")
+            with pytest.raises(ServiceUnavailable) as e:
+                c.predict(hm, poses=path)
+            assert e.value.error == "unavailable" and e.value.retry_after >= 1
+            # ... and comes back empty: the worker re-creates its group, the API reconnects
+            server = _start_redis(port)
+            wait_for(lambda: ready_with(url, 1), 30, "recovery after the Redis restart", [worker])
+            again = c.predict(hm, poses=path)
+        finally:
+            if worker is not None:
+                stop_worker(worker)
+            if server is not None:
+                _stop_redis(server)
+    np.testing.assert_array_equal(first.heightmap.data, again.heightmap.data)
