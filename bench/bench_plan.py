@@ -13,14 +13,13 @@ randomly initialised model (the default until a checkpoint ships) is not meaning
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import sys
 
 import numpy as np
 import torch
 
 from lgbnd.dynamics import LGBND
+from lgbnd.machine import describe_machine
 from lgbnd.planner import ModelDynamics, plan_mppi
 from lgbnd.terrain import TerrainStore
 from lgbnd_types import Heightmap
@@ -43,18 +42,6 @@ def task(side: float, density: float, seed: int = 0) -> tuple[TerrainStore, Heig
     mask = np.zeros((n, n), bool)
     mask[max(0, c - 2 * r) : c + 2 * r, max(0, c - 2 * r) : c + 2 * r] = True
     return store, Heightmap(target, RES), mask
-
-
-def machine(device: str) -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    gpu = f", GPU {torch.cuda.get_device_name()}" if device == "cuda" else ""
-    return (f"machine: {cpu}, {os.cpu_count()} logical CPUs, torch {torch.__version__} with "
-            f"{torch.get_num_threads()} thread(s), device {device}{gpu}, Python {platform.python_version()}")  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -99,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     print("| # rollouts | " + " | ".join(f"{r:.0f}" for r in rollouts) + " |")
     print("| L1 (1e-3 m) | " + " | ".join("-" if not np.isfinite(v) else f"{v * 1e3:.2f}" for v in l1) + " |")
     print()
-    print(machine(args.device))
+    print("machine: " + describe_machine(args.device))
     return 0
 
 

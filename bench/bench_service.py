@@ -14,13 +14,14 @@ from __future__ import annotations
 import argparse
 import asyncio
 import os
-import platform
 import subprocess
 import sys
 import tempfile
 import time
 
 import numpy as np
+
+from lgbnd.machine import describe_machine
 
 
 def bed(n: int = 14, res: float = 0.025):
@@ -144,7 +145,7 @@ def main() -> None:
     from lgbnd_service.server import free_port
 
     hm = bed()
-    lines = [f"# bench_service: {platform.processor() or platform.machine()}, {os.cpu_count()} CPU(s), torch threads 1, "
+    lines = [f"# bench_service: {describe_machine()}, torch threads 1 in the server, "
              f"random-init model, {args.steps} steps/request, {args.per_client} request(s)/client"]  # fmt: skip
     d, n_particles = direct_times(hm, args.steps, 5)
     ser = serialisation_times(hm, args.steps)

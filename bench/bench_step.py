@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import subprocess
 import sys
@@ -26,6 +25,7 @@ import numpy as np
 import torch
 
 from lgbnd.dynamics import LGBND
+from lgbnd.machine import describe_machine
 from lgbnd.gnn import GNNConfig
 from lgbnd.roi import RoIConfig
 from lgbnd.rollout import _pack, step_store, working_set
@@ -153,18 +153,6 @@ def scale_table(sizes, device, steps, threads):
     if len(results) >= 2:
         print(f"\nstep time ratio largest/smallest terrain: {results[-1]['step_ms'] / results[0]['step_ms']:.2f}x")
     return results
-
-
-def describe_machine(device: str) -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    gpu = torch.cuda.get_device_name(0) if device == "cuda" else "none used"
-    return (f"{cpu}, {os.cpu_count()} logical CPUs, torch {torch.__version__}, "
-            f"{torch.get_num_threads()} torch threads, GPU: {gpu}, load average {os.getloadavg()[0]:.1f}")  # fmt: skip
 
 
 def main() -> None:

@@ -15,10 +15,9 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 from torch import nn
-from torch.nn import functional as F
 
 from lgbnd.dynamics import control_vector
-from lgbnd.roi import CONTROL_DIM, _conv_block
+from lgbnd.roi import CONTROL_DIM, UNet
 
 CELL = 0.0125  # m
 CROP = 32  # cells (0.4 m)
@@ -34,44 +33,20 @@ class CNNConfig:
         return asdict(self)
 
 
-class HeightmapUNet(nn.Module):
-    """Three pooling levels with skip connections, output at the input resolution."""
-
-    def __init__(self, c_in: int, c: int):
-        super().__init__()
-        self.enc0, self.enc1 = _conv_block(c_in, c), _conv_block(c, 2 * c)
-        self.enc2, self.bottom = _conv_block(2 * c, 4 * c), _conv_block(4 * c, 4 * c)
-        self.up2, self.up1 = _conv_block(8 * c, 2 * c), _conv_block(4 * c, c)
-        self.up0 = _conv_block(2 * c, c)
-        self.head = nn.Conv2d(c, 1, 1)
-        nn.init.zeros_(self.head.weight)
-        nn.init.zeros_(self.head.bias)
-
-    def forward(self, x):
-        s0 = self.enc0(x)
-        s1 = self.enc1(F.max_pool2d(s0, 2))
-        s2 = self.enc2(F.max_pool2d(s1, 2))
-        b = self.bottom(F.max_pool2d(s2, 2))
-        u = self.up2(torch.cat([F.interpolate(b, scale_factor=2.0), s2], 1))
-        u = self.up1(torch.cat([F.interpolate(u, scale_factor=2.0), s1], 1))
-        u = self.up0(torch.cat([F.interpolate(u, scale_factor=2.0), s0], 1))
-        return self.head(u)[:, 0]
-
-
 class HeightmapCNN(nn.Module):
     def __init__(self, config: CNNConfig | None = None):
         super().__init__()
         self.config = config or CNNConfig()
         c = self.config
         self.control_encoder = nn.Sequential(nn.Linear(CONTROL_DIM, 32), nn.ReLU(), nn.Linear(32, c.control_embedding))
-        self.unet = HeightmapUNet(c.history + 2 + c.control_embedding, c.channels)
+        self.unet = UNet(c.history + 2 + c.control_embedding, c.channels, full_resolution=True)
 
     def forward(self, crops: torch.Tensor, control: torch.Tensor) -> torch.Tensor:
         """crops (B, H+1, S, S) heights relative to the tip, NaN = empty -> (B, S, S) change."""
         occupied = torch.isfinite(crops[:, -1:]).float()
         x = torch.nan_to_num(crops, nan=0.0)
         emb = self.control_encoder(control)[:, :, None, None].expand(-1, -1, crops.shape[2], crops.shape[3])
-        return self.unet(torch.cat([x, occupied, emb], dim=1))
+        return self.unet(torch.cat([x, occupied, emb], dim=1))[:, 0]
 
 
 @dataclass

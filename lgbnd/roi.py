@@ -94,9 +94,13 @@ def _conv_block(c_in: int, c_out: int) -> nn.Sequential:
 
 
 class UNet(nn.Module):
-    """Three pooling levels with skip connections; input (B, C, 2S, 2S) -> output (B, 1, S, S)."""
+    """Three pooling levels with skip connections.
 
-    def __init__(self, c_in: int, c: int):
+    Input (B, C, 2S, 2S) -> output (B, 1, S, S); with ``full_resolution`` one more
+    up-sampling level gives (B, 1, 2S, 2S) (the heightmap CNN baseline).
+    """
+
+    def __init__(self, c_in: int, c: int, full_resolution: bool = False):
         super().__init__()
         self.enc0 = _conv_block(c_in, c)  # 2S
         self.enc1 = _conv_block(c, 2 * c)  # S
@@ -104,6 +108,7 @@ class UNet(nn.Module):
         self.bottom = _conv_block(4 * c, 4 * c)  # S/4
         self.up2 = _conv_block(8 * c, 2 * c)  # S/2
         self.up1 = _conv_block(4 * c, c)  # S
+        self.up0 = _conv_block(2 * c, c) if full_resolution else None  # 2S
         self.head = nn.Conv2d(c, 1, 1)
         nn.init.zeros_(self.head.weight)
         nn.init.zeros_(self.head.bias)
@@ -113,9 +118,11 @@ class UNet(nn.Module):
         s1 = self.enc1(F.max_pool2d(s0, 2))
         s2 = self.enc2(F.max_pool2d(s1, 2))
         b = self.bottom(F.max_pool2d(s2, 2))
-        u2 = self.up2(torch.cat([F.interpolate(b, scale_factor=2.0), s2], 1))
-        u1 = self.up1(torch.cat([F.interpolate(u2, scale_factor=2.0), s1], 1))
-        return self.head(u1)
+        u = self.up2(torch.cat([F.interpolate(b, scale_factor=2.0), s2], 1))
+        u = self.up1(torch.cat([F.interpolate(u, scale_factor=2.0), s1], 1))
+        if self.up0 is not None:
+            u = self.up0(torch.cat([F.interpolate(u, scale_factor=2.0), s0], 1))
+        return self.head(u)
 
 
 class LearnedRoI(RoIProposer):

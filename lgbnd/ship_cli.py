@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import csv
 import json
-import platform
 import shutil
 from pathlib import Path
 
 from lgbnd.checkpoint import CONFIG, WEIGHTS, load_checkpoint, read_config
+from lgbnd.machine import describe_machine
 
 NAME_CHARS = set("abcdefghijklmnopqrstuvwxyz0123456789-_.")
 
@@ -77,7 +77,7 @@ def cmd_ship(args) -> None:
             lines.append(f"- wall time of `{Path(run).name}`: {wall / 60:.1f} min")
     if args.commands:
         lines += ["", "Commands:", "", "```", *args.commands, "```"]
-    lines += ["", f"Hardware: {args.hardware or platform.processor() or platform.machine()}", ""]
+    lines += ["", f"Hardware: {args.hardware or describe_machine()}", ""]
     if rows:
         lines += ["## Held-out evaluation", "", f"`{args.eval_command}`" if args.eval_command else "", ""]
         lines += _eval_table(rows)

@@ -120,10 +120,9 @@ def cmd_eval_plan(args) -> None:
         for task in args.tasks.split(",")
     }
     sweep = batch_sweep(model, [int(b) for b in args.batches.split(",")], 1.0, settings) if args.batches else []
-    import platform
+    from lgbnd.machine import describe_machine
 
-    machine = f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads, device {args.device}"
-    report = write_report(results, sweep, Path(args.out), machine)
+    report = write_report(results, sweep, Path(args.out), describe_machine(args.device))
     print(report.read_text())
 
 
