@@ -1,4 +1,4 @@
-"""L-GBND planning service: FastAPI app, batching, plan jobs (see ``service/README_SECTION.md``)."""
+"""L-GBND planning service: FastAPI app, batching, plan jobs, session logs (see README, "Planning service")."""
 
 from lgbnd_service.app import create_app
 from lgbnd_service.config import Settings
