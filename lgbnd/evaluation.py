@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from lgbnd.dynamics import LGBND, PackedState
+from lgbnd.dynamics import LGBND, PackedState, StepOutput
 from lgbnd.sim.dataset import WindowReader
 from lgbnd.heightmap_cnn import Grid, HeightmapCNN, apply_change, step_inputs
 
@@ -71,6 +71,18 @@ def heightmap_l1(pred: np.ndarray, truth: np.ndarray, floor_z: float = 0.0) -> f
     """Mean |difference| over cells the truth fills; empty predicted cells count at the floor."""
     known = np.isfinite(truth)
     return float(np.abs(np.nan_to_num(pred, nan=floor_z)[known] - truth[known]).mean())
+
+
+class StaticDynamics:
+    """Reference row: a "model" under which nothing moves (the error is the true motion)."""
+
+    def __init__(self, history: int):
+        self.history = history
+        self.device = torch.device("cpu")
+
+    def step(self, state: PackedState, tool_poses: torch.Tensor) -> StepOutput:
+        none = torch.empty(0, dtype=torch.long)
+        return StepOutput(state, none, torch.zeros(state.num_samples, dtype=torch.long))
 
 
 @torch.no_grad()

@@ -64,7 +64,7 @@ def cmd_eval(args) -> None:
     import torch
 
     from lgbnd.checkpoint import load_checkpoint, load_cnn
-    from lgbnd.evaluation import evaluate, evaluate_cnn, load_windows, markdown_table, shift_windows
+    from lgbnd.evaluation import StaticDynamics, evaluate, evaluate_cnn, load_windows, markdown_table, shift_windows
     from lgbnd.roi import RoIConfig
 
     torch.set_num_threads(args.threads)
@@ -75,6 +75,7 @@ def cmd_eval(args) -> None:
         raise ValueError("lgbnd eval needs at least one --checkpoint")
     first = load_checkpoint(checkpoints[0], args.device)
     windows = load_windows(data, first.history, args.horizon, args.max_windows, args.stride)
+    results.append(evaluate(StaticDynamics(first.history), windows, "no motion (reference)", batch=args.batch))
     for path in checkpoints:
         model = load_checkpoint(path, args.device)
         proposers = [p.strip() for p in args.compare.split(",")] if args.compare else [model.roi_config.kind]

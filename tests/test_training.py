@@ -66,7 +66,7 @@ def test_eval_and_cnn_commands_run_end_to_end(tmp_path, capsys):
                  "--json", str(tmp_path / "r.json")])  # fmt: skip
     assert code == 0
     out = capsys.readouterr().out
-    for label in ("L-GBND", "Geo-12", "GBND", "z±100 m", "2-D CNN"):
+    for label in ("no motion", "L-GBND", "Geo-12", "GBND", "z±100 m", "2-D CNN"):
         assert label in out
     import json
 
@@ -75,6 +75,9 @@ def test_eval_and_cnn_commands_run_end_to_end(tmp_path, capsys):
     # normals-based features are translation invariant: z-shifted scores equal the originals
     base, shifted = by_name["final L-GBND"], by_name["final L-GBND z±100 m"]
     assert shifted["rollout_all_mm"] == pytest.approx(base["rollout_all_mm"], rel=1e-4)
+    # the reference row is the true motion: nothing is predicted to move
+    static = by_name["no motion (reference)"]
+    assert static["mean_roi"] == 0 and static["rollout_moving_mm"] > 1.0
 
 
 def test_train_rejects_a_missing_dataset(tmp_path, capsys):
