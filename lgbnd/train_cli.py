@@ -58,6 +58,12 @@ def _finetune(cfg, args):
     return final
 
 
+def _run_name(path) -> str:
+    """'runs/x/final' -> 'x': a checkpoint is named by its run folder."""
+    p = Path(path)
+    return p.parent.name if (p.name == "final" or p.name.startswith("step_")) and p.parent.name else p.name
+
+
 def cmd_eval(args) -> None:
     if args.what == "plan":
         return cmd_eval_plan(args)
@@ -83,7 +89,7 @@ def cmd_eval(args) -> None:
             kind, _, diameter = spec.partition(":")
             roi = RoIConfig(kind=kind, diameter=float(diameter) / 100 if diameter else 0.12)
             m = model.with_proposer(roi) if roi != model.roi_config else model
-            label = f"{Path(path).name} {roi.name}"
+            label = f"{_run_name(path)} {roi.name}"
             results.append(evaluate(m, windows, label, batch=args.batch, progress=True))
             if args.z_shift:
                 shifted = shift_windows(windows, -args.z_shift, args.z_shift, seed=0)

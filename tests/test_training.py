@@ -73,7 +73,7 @@ def test_eval_and_cnn_commands_run_end_to_end(tmp_path, capsys):
     rows = json.loads((tmp_path / "r.json").read_text())
     by_name = {r["name"]: r for r in rows}
     # normals-based features are translation invariant: z-shifted scores equal the originals
-    base, shifted = by_name["final L-GBND"], by_name["final L-GBND z±100 m"]
+    base, shifted = by_name["e L-GBND"], by_name["e L-GBND z±100 m"]
     assert shifted["rollout_all_mm"] == pytest.approx(base["rollout_all_mm"], rel=1e-4)
     # the reference row is the true motion: nothing is predicted to move
     static = by_name["no motion (reference)"]
