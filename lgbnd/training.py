@@ -55,6 +55,7 @@ class TrainConfig:
     moving_threshold: float = 1e-3  # m per 0.1 s step
     margin: float = 0.02  # m, static neighbourhood added around moving particles
     min_component: int = 3  # RoI labels: moving clusters smaller than this are noise
+    miss_weight: float = 4.0  # RoI loss weight where the depth map would drop moving particles
     stats_batches: int = 20
     checkpoint_every: int = 250
     shuffle_buffer: int = 256
@@ -241,7 +242,7 @@ def roi_labels(proposer: LearnedRoI, view, moving: torch.Tensor):
 
     Cells holding moving particles: just below the lowest moving particle. Cells with only
     static particles: just above the highest static one (so none is selected). Returns
-    (target (B,S,S), nonempty (B,S,S) bool).
+    (target (B,S,S), nonempty (B,S,S) bool, moving cells (B,S,S) bool).
     """
     cfg = proposer.config
     s = cfg.out_cells
@@ -260,14 +261,21 @@ def roi_labels(proposer: LearnedRoI, view, moving: torch.Tensor):
     target = torch.where(has_moving, low_moving - 0.002, high_static + 0.005)
     target = torch.where(has_moving | has_static, target, torch.zeros_like(target))
     shape = (view.num_samples, s, s)
-    return target.reshape(shape), (has_moving | has_static).reshape(shape)
+    return target.reshape(shape), (has_moving | has_static).reshape(shape), has_moving.reshape(shape)
 
 
 EMPTY_HINGE = 0.5  # m: empty cells are pushed to g~ >= 0.5 m above the tip
 
 
-def roi_loss(depth: torch.Tensor, target: torch.Tensor, nonempty: torch.Tensor) -> torch.Tensor:
-    l1 = (depth - target).abs()[nonempty]
+def roi_loss(
+    depth: torch.Tensor, target: torch.Tensor, nonempty: torch.Tensor, moving: torch.Tensor, miss_weight: float
+) -> torch.Tensor:
+    """L1 on non-empty cells (``miss_weight`` times where g~ lies above moving particles,
+    i.e. would drop them: a missed moving particle costs more than an extra static one),
+    hinge at ``EMPTY_HINGE`` on empty cells."""
+    err = depth - target
+    weight = torch.where(moving & (err > 0), miss_weight, 1.0)
+    l1 = (err.abs() * weight)[nonempty]
     hinge = torch.relu(EMPTY_HINGE - depth)[~nonempty]
     return torch.cat([l1, hinge]).mean()
 
@@ -295,11 +303,11 @@ def train_roi(cfg: TrainConfig, base: str | None, progress: bool = True) -> Path
         state, poses, nxt = window_batch([next(stream) for _ in range(cfg.batch)], model.history, cfg.device)
         moving = filter_components(state, moving_mask(state, nxt, cfg.moving_threshold), cfg.margin, cfg.min_component)
         view = model.view(state, poses)
-        target, nonempty = roi_labels(model.proposer, view, moving)
+        target, nonempty, moving_cells = roi_labels(model.proposer, view, moving)
         depth = model.proposer.depth_map(view)
         with torch.no_grad():
             active = model.proposer.lookup(depth, view)
-        return roi_loss(depth, target, nonempty), {
+        return roi_loss(depth, target, nonempty, moving_cells, cfg.miss_weight), {
             "recall": float((active & moving).sum() / moving.sum().clamp_min(1)),
             "roi_size": float(active.sum()) / cfg.batch,
             "moving_per_sample": float(moving.sum()) / cfg.batch,
