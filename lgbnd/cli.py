@@ -174,7 +174,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         args.func(args)
-    except (CLIError, TerrainError, TrajectoryError, ValueError, FileNotFoundError) as e:
+    except (CLIError, TerrainError, TrajectoryError, ValueError, FileNotFoundError, FloatingPointError) as e:
         print(f"lgbnd {args.command}: error: {e}", file=sys.stderr)
         return 2
     except BrokenPipeError:  # output piped into `head`

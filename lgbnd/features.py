@@ -24,6 +24,7 @@ def estimate_normals(pos: torch.Tensor, batch: torch.Tensor, k: int, radius: flo
     neighbourhood centroid, so normals on the top face of a slab point up and on the
     bottom face down. Points with fewer than 3 neighbours get a zero normal.
     """
+    pos = pos.detach()  # a feature of the input geometry; eigh has no stable gradient anyway
     n = pos.shape[0]
     senders, receivers = knn_graph(pos, batch, radius, k)
     count = torch.ones(n, device=pos.device, dtype=pos.dtype).index_add_(

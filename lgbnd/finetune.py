@@ -40,17 +40,20 @@ def region(points: torch.Tensor, tips_xy: torch.Tensor, radius: float) -> torch.
     return d <= radius
 
 
+def _sq_dist(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Pairwise squared distances with a finite gradient everywhere (cdist's is NaN at 0)."""
+    return ((a[:, None, :] - b[None, :, :]) ** 2).sum(-1)
+
+
 def chamfer(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    d = torch.cdist(a, b) ** 2
+    d = _sq_dist(a, b)
     return d.amin(dim=1).mean() + d.amin(dim=0).mean()
 
 
 def emd(a: torch.Tensor, b: torch.Tensor, squared: bool = True) -> torch.Tensor:
     import ot  # POT, the optional-transport library
 
-    cost = torch.cdist(a, b)
-    if squared:
-        cost = cost**2
+    cost = _sq_dist(a, b) if squared else torch.cdist(a, b)
     wa = torch.full((len(a),), 1.0 / len(a), dtype=cost.dtype, device=cost.device)
     wb = torch.full((len(b),), 1.0 / len(b), dtype=cost.dtype, device=cost.device)
     return ot.emd2(wa, wb, cost)

@@ -189,6 +189,8 @@ def run_loop(cfg: TrainConfig, start: int, params, loss_fn, save, desc: str, pro
         loss, metrics = loss_fn()
         if loss is None:
             continue
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"{desc}: the loss became {loss.item()} at step {step}; lower --lr or check the data")
         for group in opt.param_groups:
             group["lr"] = _lr(cfg, step)
         opt.zero_grad()

@@ -105,3 +105,25 @@ def test_chamfer_and_emd_are_zero_only_for_identical_clouds():
     b = a + torch.tensor([0.01, 0.0, 0.0], dtype=torch.float64)
     assert float(emd(b, a, squared=False)) == pytest.approx(0.01, rel=1e-6)
     assert float(chamfer(b, a)) > 0
+
+
+def test_a_diverging_loss_stops_training_with_a_clear_error(tmp_path):
+    import torch
+
+    from lgbnd.training import run_loop
+
+    w = torch.nn.Parameter(torch.ones(1))
+    cfg = _cfg(tmp_path, "nan", 5)
+    Path(cfg.out).mkdir(parents=True)
+    with pytest.raises(FloatingPointError, match="step 0"):
+        run_loop(cfg, 0, [w], lambda: (w.sum() * float("nan"), {}), lambda folder, steps: folder, "t", False)
+
+
+def test_finetune_gradients_are_finite_even_for_coincident_points():
+    import torch
+
+    from lgbnd.finetune import chamfer, emd
+
+    a = torch.zeros(4, 3, dtype=torch.float64, requires_grad=True)
+    (chamfer(a, a.detach()) + emd(a, a.detach())).backward()
+    assert torch.isfinite(a.grad).all()
