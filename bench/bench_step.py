@@ -5,7 +5,7 @@ Part 1: per-sample time of one prediction step (ms) for batch sizes 1..1024 on a
 all with the same GNN (random weights: timing does not depend on training, but RoI
 sizes do; the untrained learned proposer selects its bowl prior, sizes are printed).
 
-Part 2: wall time and peak memory (max RSS of a fresh process) of one localized step
+Part 2: wall time and peak memory (peak RSS of a fresh process) of one localized step
 on terrains of 3k, 100k, 1M and 10M particles.
 
     python bench/bench_step.py [--quick] [--threads 2] [--device cpu|cuda]
@@ -113,6 +113,16 @@ def table2(batch_sizes, device, min_seconds, node_budget):
     return rows
 
 
+def peak_rss_mib() -> float:
+    """This process's peak resident memory. VmHWM restarts at exec; ru_maxrss would also
+    count the parent's memory copied at fork."""
+    try:
+        with open("/proc/self/status") as f:
+            return next(int(line.split()[1]) for line in f if line.startswith("VmHWM")) / 1024
+    except (OSError, StopIteration):
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def scale_one(n_target: int, device: str, steps: int) -> dict:
     """Runs in a fresh process: build a terrain of ~n_target particles, time localized steps."""
     depth = 0.05
@@ -130,7 +140,7 @@ def scale_one(n_target: int, device: str, steps: int) -> dict:
         t0 = time.perf_counter()
         sizes.append(step_store(model, store, w))
         times.append(time.perf_counter() - t0)
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # MiB on Linux
+    rss = peak_rss_mib()
     return {"particles": len(store), "side_m": side, "build_s": build, "step_ms": 1000 * float(np.median(times)),
             "roi": float(np.mean(sizes)), "peak_rss_mib": rss}  # fmt: skip
 
