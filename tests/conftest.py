@@ -39,3 +39,51 @@ def scoop_path(x: float = 0.2, y: float = 0.2, yaw: float = 0.3, steps: int = 6,
     start = np.array([x, y, z - 0.02, yaw, 0.3, 0.0])
     step = np.array([0.01 * np.cos(yaw), 0.01 * np.sin(yaw), -0.002, 0.0, 0.0, 0.0])
     return start + t * step
+
+
+# -- real services for the queue tests ----------------------------------------------------
+def require(msg: str):
+    """A missing service fails under CI (CI=true) and skips elsewhere."""
+    import os
+
+    if os.environ.get("CI", "").lower() == "true":
+        pytest.fail(msg)
+    pytest.skip(msg)
+
+
+def start_private_redis(port: int):
+    """A throw-away ``redis-server`` on ``port`` (nothing kept on disk), once it answers."""
+    import shutil
+    import subprocess
+    import time
+
+    import redis
+
+    exe = shutil.which("redis-server")
+    if exe is None:
+        require("redis-server is not installed")
+    proc = subprocess.Popen([exe, "--port", str(port), "--bind", "127.0.0.1", "--save", "", "--appendonly", "no"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    end = time.monotonic() + 10
+    while time.monotonic() < end:
+        try:
+            redis.Redis(port=port, socket_connect_timeout=0.2).ping()
+            return proc
+        except Exception:  # noqa: BLE001
+            time.sleep(0.05)
+    proc.kill()
+    raise AssertionError("redis-server did not start")
+
+
+def stop_process(proc) -> None:
+    """SIGTERM, then SIGKILL if it has not exited within 10 s."""
+    import signal
+    import subprocess
+
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()

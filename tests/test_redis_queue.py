@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import asyncio
 import os
-import shutil
 import signal
 import socket
 import subprocess
@@ -18,6 +17,7 @@ import uuid
 
 import numpy as np
 import pytest
+from conftest import require, start_private_redis, stop_process
 
 redis = pytest.importorskip("redis")
 
@@ -39,10 +39,7 @@ def _need_redis(url: str = URL):
     try:
         redis.Redis.from_url(url, socket_connect_timeout=1).ping()
     except Exception as e:  # noqa: BLE001
-        msg = f"Redis is not reachable at {url}: {e}"
-        if os.environ.get("CI", "").lower() == "true":
-            pytest.fail(msg)
-        pytest.skip(msg)
+        require(f"Redis is not reachable at {url}: {e}")
 
 
 @pytest.fixture
@@ -62,16 +59,6 @@ def start_worker(url, prefix, worker_id, *extra, claim_idle=1.0, max_batch=4):
            "--max-batch-size", str(max_batch), "--batch-window-ms", "20", *extra]  # fmt: skip
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-
-
-def stop(proc):
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
 
 
 async def wait_for(cond, timeout=20.0, what="condition"):
@@ -125,7 +112,7 @@ def test_two_workers_share_load(prefix):
         results = asyncio.run(main())
     finally:
         for p in procs:
-            stop(p)
+            stop_process(p)
     assert [r["y"] for r in results] == [2 * i for i in range(40)]
     by_worker = {}
     for r in results:
@@ -169,9 +156,9 @@ def test_killed_worker_loses_no_job(prefix):
     try:
         results = asyncio.run(main())
     finally:
-        stop(slow)
+        stop_process(slow)
         if other is not None:
-            stop(other)
+            stop_process(other)
     assert sorted(x["y"] for x in results) == [2 * i for i in range(8)]
     assert all(x["worker"] == other.pid for x in results)  # the dead worker answered none
 
@@ -259,30 +246,11 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _start_redis(port):
-    exe = shutil.which("redis-server")
-    if exe is None:
-        if os.environ.get("CI", "").lower() == "true":
-            pytest.fail("redis-server is not installed")
-        pytest.skip("redis-server is not installed")
-    p = subprocess.Popen([exe, "--port", str(port), "--bind", "127.0.0.1", "--save", "", "--appendonly", "no"],
-                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < 10:
-        try:
-            redis.Redis(port=port, socket_connect_timeout=0.2).ping()
-            return p
-        except Exception:  # noqa: BLE001
-            time.sleep(0.05)
-    p.kill()
-    raise AssertionError("redis-server did not start")
-
-
 def test_redis_restart_is_tolerated():
     port = _free_port()
     url = f"redis://127.0.0.1:{port}/0"
     prefix = "lgbnd-restart"
-    server = _start_redis(port)
+    server = start_private_redis(port)
     worker = start_worker(url, prefix, "w", claim_idle=1.0)
 
     async def main():
@@ -301,7 +269,7 @@ def test_redis_restart_is_tolerated():
                 b.submit("m", {"x": 2}, 1, 30)
             assert "unavailable" in str(info.value) and info.value.retry_after >= 1
             await asyncio.sleep(0.5)
-            server = _start_redis(port)
+            server = start_private_redis(port)
             await wait_for(lambda: b.ready, timeout=30, what="recovery")
             assert (await b.submit("m", {"x": 3}, 1, 30).future)["y"] == 6
             res = await asyncio.wait_for(asyncio.gather(*(t.future for t in inflight)), 30)
@@ -312,6 +280,6 @@ def test_redis_restart_is_tolerated():
     try:
         asyncio.run(main())
     finally:
-        stop(worker)
+        stop_process(worker)
         server.kill()
         server.wait()

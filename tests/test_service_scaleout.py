@@ -26,6 +26,7 @@ import uuid
 import httpx
 import numpy as np
 import pytest
+from conftest import require, start_private_redis, stop_process
 import torch
 
 from lgbnd.checkpoint import save_checkpoint
@@ -42,12 +43,6 @@ CI = os.environ.get("CI", "").lower() == "true"
 PDS = dict(x=0.1, y=0.12, yaw=0.2, depth=0.01, attack=0.3, drag_length=0.02, drag_dz=0.0, curl=0.0, lift=0.0)
 
 
-def _missing(msg: str):
-    if CI:
-        pytest.fail(msg)
-    pytest.skip(msg)
-
-
 @pytest.fixture(scope="module")
 def models_dir(tmp_path_factory):
     d = tmp_path_factory.mktemp("models")
@@ -62,11 +57,11 @@ def prefix():
     try:
         import redis
     except ImportError:
-        _missing("the redis package is not installed")
+        require("the redis package is not installed")
     try:
         redis.Redis.from_url(REDIS_URL, socket_connect_timeout=1).ping()
     except Exception as e:  # noqa: BLE001
-        _missing(f"Redis is not reachable at {REDIS_URL}: {e}")
+        require(f"Redis is not reachable at {REDIS_URL}: {e}")
     p = f"lgbnd-scaleout-{uuid.uuid4().hex[:10]}"
     yield p
     r = redis.Redis.from_url(REDIS_URL)
@@ -255,42 +250,13 @@ def test_redis_backend_two_workers_through_the_sdk(models_dir, prefix, tmp_path)
 
 
 # -- Redis goes away and comes back -------------------------------------------------------------
-def _start_redis(port: int) -> subprocess.Popen:
-    import redis
-
-    exe = shutil.which("redis-server")
-    if exe is None:
-        _missing("redis-server is not installed")
-    proc = subprocess.Popen([exe, "--port", str(port), "--bind", "127.0.0.1", "--save", "", "--appendonly", "no"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
-    end = time.monotonic() + 10
-    while time.monotonic() < end:
-        try:
-            redis.Redis(port=port, socket_connect_timeout=0.2).ping()
-            return proc
-        except Exception:  # noqa: BLE001
-            time.sleep(0.05)
-    proc.kill()
-    raise AssertionError("redis-server did not start")
-
-
-def _stop_redis(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-
-
 def test_redis_outage_is_503_and_recovers(models_dir):
     try:
         import redis  # noqa: F401
     except ImportError:
-        _missing("the redis package is not installed")
+        require("the redis package is not installed")
     if shutil.which("redis-server") is None:
-        _missing("redis-server is not installed")
+        require("redis-server is not installed")
     port = free_port()
     url_r = f"redis://127.0.0.1:{port}/0"
     hm, path = bed(), drag()
@@ -305,23 +271,23 @@ def test_redis_outage_is_503_and_recovers(models_dir):
                 c.predict(hm, poses=path)
             assert e.value.error == "unavailable" and e.value.retry_after >= 1
             # Redis and a worker arrive: ready, predicts work
-            server = _start_redis(port)
+            server = start_private_redis(port)
             worker = start_worker(url_r, "lgbnd-outage", models_dir, "outage-w0")
             wait_for(lambda: ready_with(url, 1), 60, "the API to reconnect and see the worker", [worker])
             first = c.predict(hm, poses=path)
             # Redis dies: 503 again (not a 500, not a hang)
-            _stop_redis(server)
+            stop_process(server)
             wait_for(lambda: readyz(url).status_code == 503, 10, "/readyz to notice Redis is gone")
             with pytest.raises(ServiceUnavailable) as e:
                 c.predict(hm, poses=path)
             assert e.value.error == "unavailable" and e.value.retry_after >= 1
             # ... and comes back empty: the worker re-creates its group, the API reconnects
-            server = _start_redis(port)
+            server = start_private_redis(port)
             wait_for(lambda: ready_with(url, 1), 30, "recovery after the Redis restart", [worker])
             again = c.predict(hm, poses=path)
         finally:
             if worker is not None:
                 stop_worker(worker)
             if server is not None:
-                _stop_redis(server)
+                stop_process(server)
     np.testing.assert_array_equal(first.heightmap.data, again.heightmap.data)
