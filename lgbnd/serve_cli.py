@@ -71,8 +71,8 @@ def register(subparsers) -> None:
 
     d = subparsers.add_parser("demo", help="start the service, plan a hole in a synthetic bed through the SDK, write a PNG")
     d.add_argument("--out", default="demo_plan.png")
-    d.add_argument("--budget", type=float, default=5.0, help="planning budget, s")
-    d.add_argument("--batch-size", type=int, default=8)
+    d.add_argument("--budget", type=float, default=15.0, help="planning budget, s (a CPU evaluates a few rollouts per second)")
+    d.add_argument("--batch-size", type=int, default=4)
     d.set_defaults(func=cmd_demo)
 
 

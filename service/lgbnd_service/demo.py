@@ -82,8 +82,8 @@ def render_panels(panels: list[np.ndarray], path_xy: np.ndarray | None, hm: Heig
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="demo_plan.png")
-    ap.add_argument("--budget", type=float, default=5.0, help="planning budget, s")
-    ap.add_argument("--batch-size", type=int, default=8)
+    ap.add_argument("--budget", type=float, default=15.0, help="planning budget, s (a CPU evaluates a few rollouts per second)")
+    ap.add_argument("--batch-size", type=int, default=4)
     ap.add_argument("--url", help="use a running service instead of starting one")
     args = ap.parse_args(argv)
 
