@@ -94,20 +94,25 @@ def cmd_info(args) -> None:
 def cmd_predict(args) -> None:
     import torch
 
-    from lgbnd.io import load_heightmap, save_heightmap
+    from lgbnd.io import load_cloud, load_heightmap, save_heightmap
     from lgbnd.rollout import rollout
     from lgbnd.terrain import TerrainStore
     from lgbnd.trajectory import trajectory_poses
-    from lgbnd_types import Heightmap
+    from lgbnd_types import Heightmap, cloud_heightmap
 
     torch.set_num_threads(args.threads)
     model, _ = _load_model(args)
-    if args.terrain:
-        hm = load_heightmap(args.terrain)
-    else:  # a gently undulating 0.5 m x 0.5 m bed, 5 cm deep
-        x = np.linspace(0, np.pi, 20)
-        hm = Heightmap((0.05 + 0.01 * np.sin(2 * x)[None] * np.cos(x)[:, None]).astype(np.float32), 0.025)
-    store = TerrainStore.from_heightmap(hm, depth=args.depth, density=args.density, history=model.history)
+    if args.terrain and Path(args.terrain).suffix in (".npy", ".ply", ".pcd"):  # a particle cloud, used as is
+        cloud = load_cloud(args.terrain)
+        store = TerrainStore(cloud.positions, history=model.history, frame_id=cloud.frame_id)
+        hm = cloud_heightmap(cloud, 0.025)
+    else:
+        if args.terrain:
+            hm = load_heightmap(args.terrain)
+        else:  # a gently undulating 0.5 m x 0.5 m bed, 5 cm deep
+            x = np.linspace(0, np.pi, 20)
+            hm = Heightmap((0.05 + 0.01 * np.sin(2 * x)[None] * np.cos(x)[:, None]).astype(np.float32), 0.025)
+        store = TerrainStore.from_heightmap(hm, depth=args.depth, density=args.density, history=model.history)
     if args.params:
         params = _parse_params(args.family, args.params)
     else:
@@ -156,7 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     pred = sub.add_parser("predict", help="predict the terrain after one trajectory")
     model_options(pred)
-    pred.add_argument("--terrain", help="heightmap .npz (default: a synthetic 0.5 m bed)")
+    pred.add_argument("--terrain", help="heightmap .npz, or a particle cloud .npy/.ply/.pcd (default: a synthetic 0.5 m bed)")
     pred.add_argument("--family", default="pds", choices=sorted(FAMILIES))
     pred.add_argument("--params", help="comma-separated name=value (see `lgbnd families`)")
     pred.add_argument("--depth", type=float, default=0.05, help="fill depth below the surface, m")

@@ -131,6 +131,3 @@ class TerrainStore:
         p = self.positions[ids]
         near = np.hypot(p[:, 0] - x, p[:, 1] - y) <= radius
         return float(p[near, 2].max()) if near.any() else float("nan")
-
-    def cloud(self) -> ParticleCloud:
-        return ParticleCloud(self.positions.copy(), self.frame_id)

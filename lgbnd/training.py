@@ -18,7 +18,6 @@ Choices (the paper leaves them open):
 from __future__ import annotations
 
 import csv
-import json
 import random
 import time
 from dataclasses import asdict, dataclass, field
@@ -319,10 +318,6 @@ def train_roi(cfg: TrainConfig, base: str | None, progress: bool = True) -> Path
         return save_checkpoint(model, folder, extra={**base_extra, "train_roi": asdict(cfg), "steps_roi": steps})
 
     return run_loop(cfg, start, model.proposer.parameters(), loss_fn, save, "train roi", progress)
-
-
-def describe(path: str | Path) -> str:
-    return json.dumps(read_config(path).get("extra", {}), indent=1)
 
 
 # -- 2-D CNN baseline -------------------------------------------------------------------

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from lgbnd_types import DUMP_PARAMS, PDS_PARAMS, Pose, TrajectoryError, TrajectoryParams, param_bounds
+from lgbnd_types import DUMP_PARAMS, PDS_PARAMS, TrajectoryError, TrajectoryParams, param_bounds
 
 STEP_SECONDS = 0.1
 TRANSLATION_SPEED = 0.10  # m/s: 1 cm per step
@@ -89,10 +89,6 @@ def _dump_poses(p: dict[str, float], surface_z: float) -> np.ndarray:
     rotate = _segment(start, end, _steps(p["post_pitch"] - p["pre_pitch"], ROTATION_SPEED))
     hold = np.repeat(end[None, :], DUMP_HOLD_STEPS, axis=0)
     return np.concatenate([start[None, :], rotate, hold])
-
-
-def start_pose(params: TrajectoryParams, surface_z: float) -> Pose:
-    return Pose.from_array(trajectory_poses(params, surface_z)[0])
 
 
 def sample_params(
