@@ -87,3 +87,26 @@ def stop_process(proc) -> None:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+
+
+def redis_key_prefix(url: str, stem: str):
+    """Yield a key prefix of its own on the shared Redis at ``url``; its keys are deleted afterwards.
+
+    Use from a fixture: ``yield from redis_key_prefix(URL, "lgbnd-test")``.
+    """
+    import uuid
+
+    try:
+        import redis
+    except ImportError:
+        require("the redis package is not installed")
+    try:
+        redis.Redis.from_url(url, socket_connect_timeout=1).ping()
+    except Exception as e:  # noqa: BLE001
+        require(f"Redis is not reachable at {url}: {e}")
+    prefix = f"{stem}-{uuid.uuid4().hex[:10]}"
+    yield prefix
+    r = redis.Redis.from_url(url)
+    keys = list(r.scan_iter(match=prefix + ":*", count=1000))
+    if keys:
+        r.delete(*keys)

@@ -13,11 +13,10 @@ import subprocess
 import sys
 import threading
 import time
-import uuid
 
 import numpy as np
 import pytest
-from conftest import require, start_private_redis, stop_process
+from conftest import redis_key_prefix, require, start_private_redis, stop_process
 
 redis = pytest.importorskip("redis")
 
@@ -35,22 +34,9 @@ URL = os.environ.get("LGBND_TEST_REDIS_URL", "redis://127.0.0.1:6379/0")
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def _need_redis(url: str = URL):
-    try:
-        redis.Redis.from_url(url, socket_connect_timeout=1).ping()
-    except Exception as e:  # noqa: BLE001
-        require(f"Redis is not reachable at {url}: {e}")
-
-
 @pytest.fixture
 def prefix():
-    _need_redis()
-    p = f"lgbnd-test-{uuid.uuid4().hex[:10]}"
-    yield p
-    r = redis.Redis.from_url(URL)
-    keys = list(r.scan_iter(match=p + ":*", count=1000))
-    if keys:
-        r.delete(*keys)
+    yield from redis_key_prefix(URL, "lgbnd-test")
 
 
 def start_worker(url, prefix, worker_id, *extra, claim_idle=1.0, max_batch=4):

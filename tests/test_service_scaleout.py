@@ -21,12 +21,11 @@ import signal
 import subprocess
 import sys
 import time
-import uuid
 
 import httpx
 import numpy as np
 import pytest
-from conftest import require, start_private_redis, stop_process
+from conftest import redis_key_prefix, require, start_private_redis, stop_process
 import torch
 
 from lgbnd.checkpoint import save_checkpoint
@@ -54,20 +53,7 @@ def models_dir(tmp_path_factory):
 @pytest.fixture
 def prefix():
     """A key prefix of its own on the shared Redis; its keys are deleted afterwards."""
-    try:
-        import redis
-    except ImportError:
-        require("the redis package is not installed")
-    try:
-        redis.Redis.from_url(REDIS_URL, socket_connect_timeout=1).ping()
-    except Exception as e:  # noqa: BLE001
-        require(f"Redis is not reachable at {REDIS_URL}: {e}")
-    p = f"lgbnd-scaleout-{uuid.uuid4().hex[:10]}"
-    yield p
-    r = redis.Redis.from_url(REDIS_URL)
-    keys = list(r.scan_iter(match=p + ":*", count=1000))
-    if keys:
-        r.delete(*keys)
+    yield from redis_key_prefix(REDIS_URL, "lgbnd-scaleout")
 
 
 def start_worker(url: str, prefix: str, models_dir, worker_id: str) -> subprocess.Popen:
