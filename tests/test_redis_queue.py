@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import redis_key_prefix, require, start_private_redis, stop_process
+from conftest import redis_key_prefix, start_private_redis, stop_process
 
 redis = pytest.importorskip("redis")
 
