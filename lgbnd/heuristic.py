@@ -2,7 +2,8 @@
 
 With an empty scoop it picks the axis-aligned scoop (yaw in {0, pi/2, pi, -pi/2}) whose
 swept volume, intersected with the material above the target, improves the L1 to the
-target the most; with a full scoop it dumps where material is missing. It needs no
+target the most; with a full scoop it dumps where that helps the L1 most (where material
+is missing, or off the scored cells). It needs no
 dynamics model: its own prediction is the current heightmap with the swept material
 removed (or the held material spread into the dump footprint). It knows nothing about
 settling, spill or flow, which is the point of the comparison in the paper.
@@ -64,12 +65,12 @@ from lgbnd.planner import (
 from lgbnd.terrain import TerrainStore
 from lgbnd.tool import ScoopGeometry
 from lgbnd.trajectory import trajectory_poses
-from lgbnd_types import DUMP_PARAMS, PDS_PARAMS, Heightmap, TrajectoryParams
+from lgbnd_types import PDS_PARAMS, Heightmap, TrajectoryParams
 
 YAWS = (0.0, math.pi, math.pi / 2, -math.pi / 2)  # direction d of _view: +x, -x, +y, -y
 GRADES = (-0.2, -0.1, 0.0, 0.1, 0.2)  # tip-line slope, metres of height per metre along the drag
+DUMP_HEIGHT = 0.06  # m, tip above the surface when dumping: low, so the material lands where aimed
 _SPEC = {s.name: s for s in PDS_PARAMS}
-_DUMP = {s.name: s for s in DUMP_PARAMS}
 
 
 def _view(a: np.ndarray, d: int) -> np.ndarray:
@@ -232,37 +233,37 @@ def _best_scoop(store, grid, h, t, cells, ws, scoop, capacity, n_levels, floor, 
 
 
 def _best_dump(store, grid, h, t, cells, ws, scoop, volume, floor, carried):
-    """Dump where the scoop-sized window misses the most material (outside the task if none)."""
+    """Dump where spreading the held volume over a scoop-sized window helps the L1 most.
+
+    Where material is missing the fill lowers the error; over cells that are not scored
+    (a spoil area) it costs nothing; elsewhere it raises the error. Ties go to the
+    window with fewer scored cells.
+    """
     res = grid.resolution
-    w = max(1, int(round(scoop.width / res)))
     ny, nx = h.shape
-    w = min(w, ny, nx)
-    deficit = np.where(cells, np.maximum(t - h, 0.0), 0.0)
-    csum = np.pad(deficit, ((1, 0), (1, 0))).cumsum(0).cumsum(1)
-    box = csum[w:, w:] - csum[:-w, w:] - csum[w:, :-w] + csum[:-w, :-w]  # (ny-w+1, nx-w+1)
-    iy0, ix0 = np.meshgrid(np.arange(box.shape[0]), np.arange(box.shape[1]), indexing="ij")
+    w = min(max(1, int(round(scoop.width / res))), ny, nx)
+    lift = volume / (w * w * res * res)  # the held volume spread evenly over the window
+    change = np.where(cells, np.abs(h - t) - np.abs(h + lift - t), 0.0)
+
+    def window_sums(a: np.ndarray) -> np.ndarray:
+        c = np.pad(a, ((1, 0), (1, 0))).cumsum(0).cumsum(1)
+        return c[w:, w:] - c[:-w, w:] - c[w:, :-w] + c[:-w, :-w]  # (ny-w+1, nx-w+1)
+
+    iy0, ix0 = np.meshgrid(np.arange(ny - w + 1), np.arange(nx - w + 1), indexing="ij")
     cx = grid.origin[0] + (ix0 + w / 2) * res
     cy = grid.origin[1] + (iy0 + w / 2) * res
     inside = (cx >= ws.x_min) & (cx <= ws.x_max) & (cy >= ws.y_min) & (cy <= ws.y_max)
     if not inside.any():
         raise ValueError("heuristic: no dump window inside the workspace")
-    score = np.where(inside, box, -np.inf)
-    if score.max() <= 1e-9:  # nothing missing: dump on the cells that matter least
-        scored_box = np.pad(cells.astype(float), ((1, 0), (1, 0))).cumsum(0).cumsum(1)
-        n_scored = scored_box[w:, w:] - scored_box[:-w, w:] - scored_box[w:, :-w] + scored_box[:-w, :-w]
-        score = np.where(inside, -n_scored + 1e-3 * box, -np.inf)
-    iy, ix = np.unravel_index(int(np.argmax(score)), score.shape)
-    x, y = float(cx[iy, ix]), float(cy[iy, ix])
-    # prediction: fill the window's deficit first, spread the rest evenly over the window
-    out = h.copy()
-    win = (slice(iy, iy + w), slice(ix, ix + w))
-    need = deficit[win] * res * res
-    fill = min(volume, float(need.sum()))
-    if need.sum() > 0:
-        out[win] += deficit[win] * (fill / float(need.sum()))
-    out[win] += (volume - fill) / (w * w * res * res)
-    values = dict(x=x, y=y, height=0.10, yaw=0.0, pre_pitch=-0.6, post_pitch=1.2)
-    values["x"] = float(np.clip(x, ws.x_min, ws.x_max))
-    values["y"] = float(np.clip(y, ws.y_min, ws.y_max))
-    assert _DUMP["height"].low <= values["height"] <= _DUMP["height"].high
-    return TrajectoryParams.from_dict("dump", values), out
+    score = np.where(inside, window_sums(change) - 1e-9 * window_sums(cells.astype(float)), -np.inf)
+    for flat in np.argsort(-score, axis=None, kind="stable"):
+        iy, ix = np.unravel_index(int(flat), score.shape)
+        if not np.isfinite(score[iy, ix]):
+            break
+        x, y = float(cx[iy, ix]), float(cy[iy, ix])
+        params = TrajectoryParams.from_dict("dump", dict(x=x, y=y, height=DUMP_HEIGHT, yaw=0.0, pre_pitch=-0.6, post_pitch=1.2))
+        if ws.admits(trajectory_poses(params, entry_surface(store, x, y, floor, carried)), scoop):
+            out = h.copy()
+            out[iy : iy + w, ix : ix + w] += lift
+            return params, out
+    raise ValueError("heuristic: no dump window keeps the scoop inside the workspace's tool box")

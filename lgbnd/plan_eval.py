@@ -3,9 +3,14 @@
 Tasks on a flat bed: dig a round hole, and dig a rectangular moat. Each trial rebuilds
 the bed from its seed (so every planner starts from the identical terrain), then plans,
 executes the chosen trajectory in the simulator, observes the cube centres and replans.
-The score after each trajectory is the mean |observed - target| height over the target
-grid (mm). Also: for a fixed budget, rollouts evaluated and the L1 reached after one
-executed trajectory as the MPPI batch size varies.
+
+Dug material has to go somewhere: a *spoil strip* along the bed's +y side (``y >=
+SPOIL_Y``) is left out of the score, and dumps aim there (the dump workspace). Scoops
+enter anywhere inside the task area; every tool point of every motion stays inside
+the bed's walls (the planners' ``tool_box``). The score after each trajectory is the
+mean |observed - target| height over the scored cells (mm). Also: for a fixed budget,
+rollouts evaluated and the L1 reached after one executed trajectory as the MPPI batch
+size varies.
 """
 
 from __future__ import annotations
@@ -26,6 +31,8 @@ from lgbnd_types import Heightmap
 TASKS = ("hole", "moat")
 RES = 0.02  # m, target grid (coarser than the 1.25 cm cubes, so observed cells are rarely empty)
 DIG = 0.03  # m, depth of the hole / moat below the initial surface
+SPOIL_Y = 0.07  # m, cells with centres above this are the spoil strip (not scored)
+TASK_Y = -0.04  # m, y of the hole's / moat's centre: away from the spoil strip
 
 
 def task_target(task: str, surface_z: float, half: float, margin: float = 0.05) -> Heightmap:
@@ -34,6 +41,7 @@ def task_target(task: str, surface_z: float, half: float, margin: float = 0.05) 
     origin = (-half + margin, -half + margin)
     c = origin[0] + (np.arange(n) + 0.5) * RES
     x, y = np.meshgrid(c, c)
+    y = y - TASK_Y
     if task == "hole":
         cut = np.hypot(x, y) <= 0.06
     elif task == "moat":
@@ -46,12 +54,19 @@ def task_target(task: str, surface_z: float, half: float, margin: float = 0.05) 
     return Heightmap(data, RES, origin)
 
 
+def task_mask(target: Heightmap) -> np.ndarray:
+    """Scored cells: everything but the spoil strip."""
+    _, y = target.cell_centers()
+    return np.broadcast_to(y[:, None] < SPOIL_Y, target.shape).copy()
+
+
 @dataclass
 class TrialSettings:
     trials: int = 10
     trajectories: int = 6
     budget: float = 2.0
     batch: int = 16
+    iterations: int | None = None  # MPPI iterations per plan (None: until the budget)
     seed: int = 2_000_000  # bed seeds, disjoint from training and held-out seeds
     cubes: int = 3200
 
@@ -66,36 +81,100 @@ def _surface(executor: SimExecutor) -> float:
     return float(np.nanmedian(executor.observe().terrain.heightmap(grid.resolution, grid.origin, grid.shape).data))
 
 
-def _workspace(executor: SimExecutor) -> Workspace:
-    lim = executor.half_side - executor.cfg.wall_margin - 0.1  # room for the drag inside the walls
-    return Workspace(-lim, lim, -lim, lim)
+def workspaces(executor: SimExecutor, target: Heightmap) -> dict[str, Workspace]:
+    """Entry box per scoop state, all with the bed's inside as the tool box.
+
+    Scoops (empty scoop) enter in the scored area, no nearer the walls than a 0.1 m
+    drag needs (the heuristic only drags straight on); dumps (holding) aim at the spoil strip.
+    """
+    wall = executor.half_side - executor.cfg.wall_margin
+    box = (-wall, wall, -wall, wall)
+    lim = wall - 0.1
+    x0, x1, _, y1 = target.extent
+    return {"empty": Workspace(-lim, lim, -lim, lim, tool_box=box),
+            "holding": Workspace(x0, x1, SPOIL_Y + RES / 2, y1, tool_box=box)}  # fmt: skip
 
 
-def make_planner(name: str, model: LGBND, target: Heightmap, workspace: Workspace, settings: TrialSettings, seed: int):
+def make_planner(name: str, model: LGBND, target: Heightmap, spaces: dict[str, Workspace], settings: TrialSettings,
+                 seed: int):  # fmt: skip
     counter = iter(range(10_000))
+    mask = task_mask(target)
     if name == "mppi":
         dyn = ModelDynamics(model)
         return lambda store, state, pose: plan_mppi(
-            dyn, store, target, state=state, tool_pose=pose, budget=settings.budget, batch_size=settings.batch,
-            seed=seed * 1000 + next(counter), workspace=workspace,
+            dyn, store, target, mask=mask, state=state, tool_pose=pose, budget=settings.budget,
+            batch_size=settings.batch, iterations=settings.iterations, seed=seed * 1000 + next(counter),
+            workspace=spaces[state],
         )  # fmt: skip
     if name == "heuristic":
         return lambda store, state, pose: plan_heuristic(
-            store, target, state=state, tool_pose=pose, workspace=workspace, scoop=model.scoop
+            store, target, mask=mask, state=state, tool_pose=pose, workspace=spaces[state], scoop=model.scoop
         )
     raise ValueError(f"unknown planner {name!r}; expected mppi or heuristic")
 
 
-def run_trials(model: LGBND, task: str, planner: str, settings: TrialSettings, progress: bool = True) -> list[list[float]]:
-    """L1 (mm) before the first trajectory and after each, one list per trial."""
-    out = []
-    for i in tqdm(range(settings.trials), desc=f"{task} / {planner}", disable=not progress):
-        ex = _bed(settings.seed + i, settings, model.history)
-        target = task_target(task, _surface(ex), ex.half_side)
-        plan = make_planner(planner, model, target, _workspace(ex), settings, i)
-        result = run_task(ex, target, plan, max_trajectories=settings.trajectories)
-        out.append([v * 1000 for v in result.l1])
-    return out
+def run_trial(model: LGBND, task: str, planner: str, settings: TrialSettings, index: int) -> dict:
+    """One trial: the observed L1 (mm) before the first trajectory and after each, and what was planned."""
+    ex = _bed(settings.seed + index, settings, model.history)
+    target = task_target(task, _surface(ex), ex.half_side)
+    plan = make_planner(planner, model, target, workspaces(ex, target), settings, index)
+    result = run_task(ex, target, plan, mask=task_mask(target), max_trajectories=settings.trajectories)
+    plans = [{"family": p.family, "predicted_l1_mm": p.score * 1000, "before_l1_mm": p.current_score * 1000,
+              "rollouts": p.rollouts, "iterations": p.iterations, "seconds": p.elapsed} for p in result.plans]  # fmt: skip
+    return {"l1": [v * 1000 for v in result.l1], "plans": plans}
+
+
+_WORKER_MODEL: LGBND | None = None
+
+
+def _init_worker(checkpoint: str, device: str) -> None:
+    global _WORKER_MODEL
+    import torch
+
+    from lgbnd.checkpoint import load_checkpoint
+
+    torch.set_num_threads(1)
+    _WORKER_MODEL = load_checkpoint(checkpoint, device)
+
+
+def _worker_trial(task: str, planner: str, settings: TrialSettings, index: int) -> dict:
+    return run_trial(_WORKER_MODEL, task, planner, settings, index)
+
+
+def run_trials(model: LGBND, tasks: list[str], planners: list[str], settings: TrialSettings, *, workers: int = 1,
+               checkpoint: str | None = None, device: str = "cpu", progress: bool = True) -> dict:  # fmt: skip
+    """Every (task, planner, trial): ``{task: {planner: [trial, ...]}}`` with trials from :func:`run_trial`.
+
+    With ``workers > 1`` trials run in that many processes, each loading ``checkpoint``;
+    every trial is rebuilt from its own seed, so the results do not depend on ``workers``.
+    """
+    for task in tasks:
+        if task not in TASKS:
+            raise ValueError(f"unknown task {task!r}; expected some of {TASKS}")
+    for planner in planners:
+        if planner not in ("mppi", "heuristic"):
+            raise ValueError(f"unknown planner {planner!r}; expected mppi or heuristic")
+    jobs = [(t, p, i) for t in tasks for p in planners for i in range(settings.trials)]
+    bar = tqdm(total=len(jobs), desc="planning trials", unit="trial", disable=not progress)
+    done: dict[tuple[str, str, int], dict] = {}
+    if workers <= 1:
+        for job in jobs:
+            done[job] = run_trial(model, *job[:2], settings, job[2])
+            bar.update()
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        if checkpoint is None:
+            raise ValueError("running trials in several processes needs the checkpoint's path")
+        with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp.get_context("spawn"), initializer=_init_worker,
+                                 initargs=(str(checkpoint), device)) as pool:  # fmt: skip
+            futures = {pool.submit(_worker_trial, t, p, settings, i): (t, p, i) for t, p, i in jobs}
+            for fut in as_completed(futures):
+                done[futures[fut]] = fut.result()
+                bar.update()
+    bar.close()
+    return {t: {p: [done[(t, p, i)] for i in range(settings.trials)] for p in planners} for t in tasks}
 
 
 def batch_sweep(model: LGBND, batches: list[int], budget: float, settings: TrialSettings) -> list[dict]:
@@ -104,40 +183,53 @@ def batch_sweep(model: LGBND, batches: list[int], budget: float, settings: Trial
     for b in batches:
         ex = _bed(settings.seed, settings, model.history)
         target = task_target("hole", _surface(ex), ex.half_side)
-        obs = ex.observe()
-        plan = plan_mppi(ModelDynamics(model), obs.terrain, target, budget=budget, batch_size=b, seed=0,
-                         workspace=_workspace(ex))  # fmt: skip
-        result = run_task(ex, target, lambda *_: plan, max_trajectories=1)
-        rows.append({"batch": b, "rollouts": plan.rollouts, "predicted_l1_mm": plan.score * 1000,
+        mask = task_mask(target)
+        plan = plan_mppi(ModelDynamics(model), ex.observe().terrain, target, mask=mask, budget=budget, batch_size=b,
+                         seed=0, workspace=workspaces(ex, target)["empty"])  # fmt: skip
+        result = run_task(ex, target, lambda *_: plan, mask=mask, max_trajectories=1)
+        rows.append({"batch": b, "budget_s": budget, "rollouts": plan.rollouts, "iterations": plan.iterations, "predicted_l1_mm": plan.score * 1000,
                      "observed_l1_mm": result.l1[-1] * 1000, "start_l1_mm": result.l1[0] * 1000})  # fmt: skip
     return rows
 
 
-def summarise(curves: list[list[float]]) -> list[tuple[float, float, float]]:
-    """(median, q25, q75) per trajectory index."""
-    a = np.array(curves)
+def summarise(trials: list[dict]) -> list[tuple[float, float, float]]:
+    """(median, q25, q75) of the observed L1 per trajectory index."""
+    a = np.array([t["l1"] for t in trials])
     return [(float(np.median(a[:, k])), float(np.percentile(a[:, k], 25)), float(np.percentile(a[:, k], 75)))
             for k in range(a.shape[1])]  # fmt: skip
 
 
-def write_report(results: dict, sweep: list[dict], out_dir: Path, machine: str) -> Path:
+def write_report(results: dict, sweep: list[dict], out_dir: Path, machine: str, settings: TrialSettings) -> Path:
     out_dir.mkdir(parents=True, exist_ok=True)
-    lines = ["# Closed-loop planning in SAPIEN", "", f"machine: {machine}", ""]
+    its = "until the budget" if settings.iterations is None else f"{settings.iterations} iterations"
+    lines = ["# Closed-loop planning in SAPIEN", "", f"machine: {machine}", "",
+             f"MPPI: batch {settings.batch}, {its}, budget {settings.budget:g} s per plan; {settings.cubes} cubes per bed; "
+             f"spoil strip y >= {SPOIL_Y} m not scored.", ""]  # fmt: skip
     for task, by_planner in results.items():
         lines += [f"## {task}: L1 to target (mm) after each trajectory, median [IQR]", ""]
-        n = len(next(iter(by_planner.values()))[0])
+        n = len(next(iter(by_planner.values()))[0]["l1"])
         lines.append("| planner | " + " | ".join(f"after {k}" for k in range(n)) + " |")
         lines.append("|---|" + "---|" * n)
-        for planner, curves in by_planner.items():
-            cells = [f"{m:.2f} [{lo:.2f}, {hi:.2f}]" for m, lo, hi in summarise(curves)]
-            lines.append(f"| {planner} ({len(curves)} trials) | " + " | ".join(cells) + " |")
+        for planner, trials in by_planner.items():
+            cells = [f"{m:.2f} [{lo:.2f}, {hi:.2f}]" for m, lo, hi in summarise(trials)]
+            lines.append(f"| {planner} ({len(trials)} trials) | " + " | ".join(cells) + " |")
+        lines.append("")
+        for planner, trials in by_planner.items():
+            plans = [p for t in trials for p in t["plans"]]
+            if plans:
+                gain = np.array([p["before_l1_mm"] - p["predicted_l1_mm"] for p in plans])
+                rollouts = np.mean([p["rollouts"] for p in plans])
+                secs = np.mean([p["seconds"] for p in plans])
+                lines.append(f"- {planner}: {len(plans)} plans, {rollouts:.1f} rollouts and {secs:.2f} s per plan on average, "
+                             f"{int((gain > 0).sum())} predicted to improve on doing nothing")  # fmt: skip
         lines.append("")
     if sweep:
         lines += ["## Batch size for a fixed budget (hole task, one trajectory)", "",
-                  "| batch | rollouts | predicted L1 (mm) | observed L1 after (mm) | L1 before (mm) |", "|---|---|---|---|---|"]
+                  "| budget (s) | batch | iterations | rollouts | predicted L1 (mm) | observed L1 after (mm) | L1 before (mm) |",
+                  "|---|---|---|---|---|---|---|"]  # fmt: skip
         for r in sweep:
-            lines.append(f"| {r['batch']} | {r['rollouts']} | {r['predicted_l1_mm']:.2f} | {r['observed_l1_mm']:.2f} | "
-                         f"{r['start_l1_mm']:.2f} |")  # fmt: skip
+            lines.append(f"| {r['budget_s']:g} | {r['batch']} | {r['iterations']} | {r['rollouts']} | "
+                         f"{r['predicted_l1_mm']:.2f} | {r['observed_l1_mm']:.2f} | {r['start_l1_mm']:.2f} |")  # fmt: skip
     report = out_dir / "PLANNING.md"
     report.write_text("\n".join(lines) + "\n")
     (out_dir / "planning.json").write_text(json.dumps({"tasks": results, "batch_sweep": sweep}, indent=1))
@@ -153,8 +245,8 @@ def _plot(results: dict, path: Path) -> None:
 
     fig, axes = plt.subplots(1, len(results), figsize=(5 * len(results), 3.5), squeeze=False)
     for ax, (task, by_planner) in zip(axes[0], results.items()):
-        for planner, curves in by_planner.items():
-            s = np.array(summarise(curves))
+        for planner, trials in by_planner.items():
+            s = np.array(summarise(trials))
             k = np.arange(len(s))
             ax.plot(k, s[:, 0], marker="o", label=planner)
             ax.fill_between(k, s[:, 1], s[:, 2], alpha=0.25)

@@ -52,7 +52,7 @@ import numpy as np
 from lgbnd.dynamics import LGBND
 from lgbnd.rollout import execute, held_ids, rollout, transport
 from lgbnd.terrain import TerrainStore
-from lgbnd.tool import ScoopGeometry, in_scoop
+from lgbnd.tool import ScoopGeometry, in_scoop, tool_particles
 from lgbnd.trajectory import trajectory_poses
 from lgbnd_types import FAMILIES, Heightmap, TrajectoryParams, particles_to_heightmap
 
@@ -191,23 +191,43 @@ class ModelDynamics:
 
 
 # -- the sampling space -----------------------------------------------------------------
+def _check_box(name: str, vals: tuple[float, float, float, float]) -> None:
+    if not all(math.isfinite(v) for v in vals) or vals[0] > vals[1] or vals[2] > vals[3]:
+        raise PlanningError(f"{name} must be finite with x_min <= x_max and y_min <= y_max, got {vals}")
+
+
 @dataclass(frozen=True)
 class Workspace:
-    """x-y box for entry (pds) and dump points, metres."""
+    """x-y box for entry (pds) and dump points, metres.
+
+    ``tool_box`` (x_min, x_max, y_min, y_max), when given, is where the whole scoop must
+    stay during the motion (e.g. inside the walls of a bed): a sample whose tool leaves
+    it is rejected before any rollout.
+    """
 
     x_min: float
     x_max: float
     y_min: float
     y_max: float
+    tool_box: tuple[float, float, float, float] | None = None
 
     def __post_init__(self) -> None:
-        vals = (self.x_min, self.x_max, self.y_min, self.y_max)
-        if not all(math.isfinite(v) for v in vals) or self.x_min > self.x_max or self.y_min > self.y_max:
-            raise PlanningError(f"workspace must be finite with x_min <= x_max and y_min <= y_max, got {vals}")
+        _check_box("workspace", (self.x_min, self.x_max, self.y_min, self.y_max))
+        if self.tool_box is not None:
+            _check_box("tool_box", tuple(self.tool_box))
 
     @classmethod
     def of(cls, hm: Heightmap) -> "Workspace":
         return cls(*hm.extent)
+
+    def admits(self, poses: np.ndarray, scoop: ScoopGeometry) -> bool:
+        """The whole scoop stays inside ``tool_box`` at every pose (always true without one)."""
+        if self.tool_box is None:
+            return True
+        x0, x1, y0, y1 = self.tool_box
+        pts = tool_particles(scoop.corner_points(), np.asarray(poses, np.float64))
+        x, y = pts[..., 0], pts[..., 1]
+        return bool(((x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)).all())
 
 
 class ParamSpace:
@@ -224,6 +244,7 @@ class ParamSpace:
         self.low[:2] = workspace.x_min, workspace.y_min
         self.high[:2] = workspace.x_max, workspace.y_max
         self.periodic = np.array([n == "yaw" for n in self.names])
+        self.workspace = workspace
 
     @property
     def dim(self) -> int:
@@ -239,6 +260,41 @@ class ParamSpace:
 
     def to_params(self, u: np.ndarray) -> TrajectoryParams:
         return TrajectoryParams(self.family, tuple(self.to_values(u)))
+
+
+def draw_samples(
+    rng: np.random.Generator,
+    space: ParamSpace,
+    distribution: tuple[np.ndarray, np.ndarray] | None,
+    n: int,
+    path_of: Callable[[np.ndarray], np.ndarray],
+    admits: Callable[[np.ndarray], bool],
+    rounds: int = 20,
+) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Up to ``n`` samples u (uniform, or ``N(mean, std)`` clipped) whose tool path ``admits``.
+
+    Rejected samples are redrawn, ``n`` at a time, for at most ``rounds`` rounds; the
+    batch is smaller when fewer were found, and an error when none was.
+    """
+    kept_u: list[np.ndarray] = []
+    kept_paths: list[np.ndarray] = []
+    for _ in range(rounds):
+        if distribution is None:
+            u = rng.uniform(0.0, 1.0, (n, space.dim))
+        else:
+            mean, std = distribution
+            u = space.clamp(mean + std * rng.standard_normal((n, space.dim)))
+        for row in u:
+            path = path_of(row)
+            if admits(path):
+                kept_u.append(row)
+                kept_paths.append(path)
+                if len(kept_u) == n:
+                    return np.array(kept_u), kept_paths
+    if not kept_u:
+        raise PlanningError(f"no {space.family} trajectory keeps the scoop inside the tool box in {rounds * n} samples; "
+                            "widen the workspace's tool_box or move its entry box away from the edges")  # fmt: skip
+    return np.array(kept_u), kept_paths
 
 
 def mppi_update(
@@ -288,6 +344,11 @@ class PlanResult:
     @property
     def evaluated(self) -> bool:
         return self.rollouts > 0
+
+    @property
+    def improves(self) -> bool:
+        """The predicted terrain is closer to the target than doing nothing."""
+        return bool(np.isfinite(self.score) and self.score < self.current_score)
 
 
 # -- helpers shared by the planners -----------------------------------------------------
@@ -393,6 +454,11 @@ def plan_mppi(
     current_score = float(heightmap_l1(now, target.data, cells, floor))
     fallback_z = float(np.nanmedian(now)) if np.isfinite(now).any() else floor
 
+
+    def path_of(u_row: np.ndarray) -> np.ndarray:
+        params = space.to_params(u_row)
+        return trajectory_poses(params, entry_surface(store, params.values[0], params.values[1], fallback_z, carried))
+
     if seed is None:
         seed = int(np.random.SeedSequence().entropy % (2**63))
     rng = np.random.default_rng(seed)
@@ -408,18 +474,11 @@ def plan_mppi(
         if deadline is not None and time.perf_counter() >= deadline:
             stopped_by = "budget"
             break
-        if iteration == 0:
-            u = rng.uniform(0.0, 1.0, (batch_size, space.dim))
-        else:
-            u = space.clamp(mean + std * rng.standard_normal((batch_size, space.dim)))
+        u, paths = draw_samples(rng, space, None if iteration == 0 else (mean, std), batch_size, path_of,
+                                lambda poses: space.workspace.admits(poses, dynamics.scoop))  # fmt: skip
         iteration += 1
-        paths = []
-        for ui in u:
-            params = space.to_params(ui)
-            z = entry_surface(store, params.values[0], params.values[1], fallback_z, carried)
-            paths.append(trajectory_poses(params, z))
         pred = dynamics.predict(store, paths, grid, carried=carried, deadline=deadline)
-        costs = np.full(batch_size, np.inf)
+        costs = np.full(len(u), np.inf)
         if pred.done.any():
             costs[pred.done] = heightmap_l1(pred.heightmaps[pred.done], target.data, cells, floor)
         rollouts += int(pred.done.sum())
@@ -437,8 +496,7 @@ def plan_mppi(
 
     if best is None:  # nothing finished within the budget: the distribution mean, unevaluated
         params = space.to_params(mean)
-        z = entry_surface(store, params.values[0], params.values[1], fallback_z, carried)
-        poses, predicted, score = trajectory_poses(params, z), None, float("nan")
+        poses, predicted, score = path_of(mean), None, float("nan")
         state_after = "holding" if state == "empty" else "empty"  # what the motion is meant to do
     else:
         score, u_best, poses, hm, holding = best
@@ -577,6 +635,8 @@ def describe(plan: PlanResult) -> list[str]:
         lines.append(f"  {name:<12} {value:>9.4f} {specs[name].unit:<4} {specs[name].doc}")
     score = "not evaluated (budget too small)" if not np.isfinite(plan.score) else f"{plan.score * 1e3:.3f} mm"
     lines.append(f"predicted L1 to target: {score} (now {plan.current_score * 1e3:.3f} mm)")
+    if plan.evaluated and not plan.improves:
+        lines.append("warning: no evaluated trajectory is predicted to improve on doing nothing")
     lines.append(f"rollouts: {plan.rollouts} in {plan.iterations} iteration(s), {plan.elapsed:.2f} s "
                  f"(stopped by {plan.stopped_by}{', last batch cut short' if plan.truncated_batch else ''})")  # fmt: skip
     lines.append(f"scoop after: {plan.state_after}")
@@ -598,6 +658,7 @@ __all__ = [
     "Workspace",
     "current_heightmap",
     "describe",
+    "draw_samples",
     "heightmap_l1",
     "mppi_update",
     "plan_mppi",

@@ -45,6 +45,11 @@ class ScoopGeometry:
         sides = np.array([(x, s * self.width / 2, z) for s in (-1, 1) for x in xs[1:] for z in zs])
         return np.concatenate([bottom, back, sides]).astype(np.float64)
 
+    def corner_points(self) -> np.ndarray:
+        """(8, 3) corners of the scoop's bounding box in the tool frame: its extreme points."""
+        return np.array([(x, y, z) for x in (-self.length, 0.0) for y in (-self.width / 2, self.width / 2)
+                         for z in (0.0, self.wall_height)], np.float64)  # fmt: skip
+
     def box_half_extent(self) -> float:
         """Radius of a vertical cylinder around the tip that contains the whole scoop."""
         return float(np.hypot(self.length, self.width / 2) + self.wall_height)

@@ -121,15 +121,14 @@ def cmd_eval_plan(args) -> None:
         raise ValueError("lgbnd eval plan needs --checkpoint (no shipped checkpoint in models/)")
     model = load_checkpoint(path, args.device)
     settings = TrialSettings(trials=args.trials, trajectories=args.trajectories, budget=args.budget,
-                             batch=args.batch_size, cubes=args.cubes)  # fmt: skip
-    results = {
-        task: {planner: run_trials(model, task, planner, settings) for planner in args.planners.split(",")}
-        for task in args.tasks.split(",")
-    }
-    sweep = batch_sweep(model, [int(b) for b in args.batches.split(",")], 1.0, settings) if args.batches else []
+                             batch=args.batch_size, iterations=args.iterations, cubes=args.cubes)  # fmt: skip
+    results = run_trials(model, args.tasks.split(","), args.planners.split(","), settings, workers=args.workers,
+                         checkpoint=path, device=args.device)  # fmt: skip
+    batches = [int(b) for b in args.batches.split(",")] if args.batches else []
+    sweep = [row for budget in args.sweep_budgets for row in batch_sweep(model, batches, budget, settings)]
     from lgbnd.machine import describe_machine
 
-    report = write_report(results, sweep, Path(args.out), describe_machine(args.device))
+    report = write_report(results, sweep, Path(args.out), describe_machine(args.device), settings)
     print(report.read_text())
 
 
@@ -178,7 +177,11 @@ def register(sub) -> None:
     plan.add_argument("--trajectories", type=int, default=6, help="trajectories per trial")
     plan.add_argument("--budget", type=float, default=2.0, help="planning seconds per trajectory")
     plan.add_argument("--batch-size", type=int, default=16, help="MPPI batch size")
-    plan.add_argument("--batches", default="", help="batch sizes for the 1 s budget sweep, e.g. 1,2,4,8,16")
+    plan.add_argument("--iterations", type=int, help="MPPI iterations per plan (default: until the budget is spent)")
+    plan.add_argument("--batches", default="", help="batch sizes for the fixed-budget sweep, e.g. 1,2,4,8,16")
+    plan.add_argument("--sweep-budgets", type=lambda v: [float(b) for b in v.split(",")], default=[1.0],
+                      help="budgets (s) of that sweep, comma-separated (default 1)")
     plan.add_argument("--cubes", type=int, default=3200, help="cubes per bed")
+    plan.add_argument("--workers", type=int, default=1, help="processes running trials side by side (1 thread each)")
     plan.add_argument("--out", default="bench", help="folder for PLANNING.md, planning.json, planning_l1.png")
     ev.set_defaults(func=cmd_eval)

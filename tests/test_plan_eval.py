@@ -7,7 +7,7 @@ import numpy as np
 from lgbnd.checkpoint import save_checkpoint
 from lgbnd.cli import main
 from lgbnd.dynamics import LGBND
-from lgbnd.plan_eval import task_target
+from lgbnd.plan_eval import TASK_Y, TrialSettings, run_trials, task_target
 
 
 def test_task_targets_cut_the_right_shapes():
@@ -15,9 +15,9 @@ def test_task_targets_cut_the_right_shapes():
     moat = task_target("moat", 0.05, 0.2)
     assert np.isclose(hole.data.min(), 0.02) and np.isclose(hole.data.max(), 0.05)
     x, y = hole.cell_centers()
-    centre = hole.data[np.argmin(np.abs(y)), np.argmin(np.abs(x))]
+    centre = hole.data[np.argmin(np.abs(y - TASK_Y)), np.argmin(np.abs(x))]
     assert np.isclose(centre, 0.02)  # the hole is dug at the centre
-    assert np.isclose(moat.data[np.argmin(np.abs(y)), np.argmin(np.abs(x))], 0.05)  # the moat's island stays
+    assert np.isclose(moat.data[np.argmin(np.abs(y - TASK_Y)), np.argmin(np.abs(x))], 0.05)  # the moat's island stays
 
 
 def test_eval_plan_runs_both_planners_from_the_same_bed(tmp_path, capsys):
@@ -32,7 +32,27 @@ def test_eval_plan_runs_both_planners_from_the_same_bed(tmp_path, capsys):
     curves = data["tasks"]["hole"]
     assert set(curves) == {"mppi", "heuristic"}
     # both planners start from the identical bed rebuilt from its seed
-    assert curves["mppi"][0][0] == curves["heuristic"][0][0] > 0
-    assert all(np.isfinite(c[0]).all() and len(c[0]) == 2 for c in curves.values())
+    assert curves["mppi"][0]["l1"][0] == curves["heuristic"][0]["l1"][0] > 0
+    assert all(np.isfinite(c[0]["l1"]).all() and len(c[0]["l1"]) == 2 for c in curves.values())
+    assert curves["mppi"][0]["plans"][0]["family"] == "pds"
     assert (tmp_path / "out" / "planning_l1.png").stat().st_size > 1000
     assert "hole" in capsys.readouterr().out
+
+
+def test_trials_in_worker_processes_match_one_process(tmp_path):
+    import torch
+
+    torch.manual_seed(0)
+    model = LGBND()
+    ckpt = save_checkpoint(model, tmp_path / "m")
+    settings = TrialSettings(trials=2, trajectories=2, cubes=500)
+    one = run_trials(model, ["moat"], ["heuristic"], settings, progress=False)
+    two = run_trials(model, ["moat"], ["heuristic"], settings, workers=2, checkpoint=str(ckpt), progress=False)
+
+    def untimed(results):  # planning seconds differ from run to run; everything else must not
+        return [[{**p, "seconds": None} for p in t["plans"]] + t["l1"] for t in results["moat"]["heuristic"]]
+
+    assert untimed(one) == untimed(two)
+    first, second = one["moat"]["heuristic"]
+    assert first["l1"][0] != second["l1"][0]  # each trial has its own bed
+    assert [p["family"] for p in first["plans"]] == ["pds", "dump"]
