@@ -1,13 +1,15 @@
 """Checkpoints: safetensors weights + a JSON config (never pickle).
 
 A checkpoint is a directory with ``model.safetensors`` and ``config.json``; the config
-holds the format version, model/feature/RoI settings, tool geometry and normalisation
-statistics. Loading checks the version and every tensor's name and shape.
+holds the format version, model/feature/RoI settings, tool geometry, normalisation
+statistics and the training terrain's particle density (``terrain.density``, null when
+unknown). Loading checks the version and every tensor's name and shape.
 """
 
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import torch
@@ -38,6 +40,7 @@ def save_checkpoint(model: LGBND, directory: str | Path, extra: dict | None = No
         "roi": model.roi_config.to_dict(),
         "scoop": model.scoop.to_dict(),
         "normalization": {k: v.to_dict() for k, v in model.normalizers.items()},
+        "terrain": {"density": model.terrain_density},
         "extra": extra or {},
     }
     tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
@@ -63,6 +66,14 @@ def read_config(directory: str | Path) -> dict:
     return config
 
 
+def terrain_density(config: dict) -> float | None:
+    """The recorded training density (particles per m^3), or None; anything else is an error."""
+    value = (config.get("terrain") or {}).get("density")
+    if value is not None and not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+        raise ValueError(f"terrain.density must be a positive number of particles per m^3, got {value!r}")
+    return None if value is None else float(value)
+
+
 def load_checkpoint(directory: str | Path, device: str | torch.device = "cpu") -> LGBND:
     directory = Path(directory)
     config = read_config(directory)
@@ -72,6 +83,7 @@ def load_checkpoint(directory: str | Path, device: str | torch.device = "cpu") -
             RoIConfig(**config["roi"]),
             ScoopGeometry(**config["scoop"]),
             {k: Normalizer.from_dict(v) for k, v in config["normalization"].items()},
+            terrain_density(config),
         )
     except (KeyError, TypeError, ValueError) as e:
         raise CheckpointError(f"{directory / CONFIG}: invalid settings ({e})") from None

@@ -112,7 +112,8 @@ def cmd_predict(args) -> None:
         else:  # a gently undulating 0.5 m x 0.5 m bed, 5 cm deep
             x = np.linspace(0, np.pi, 20)
             hm = Heightmap((0.05 + 0.01 * np.sin(2 * x)[None] * np.cos(x)[:, None]).astype(np.float32), 0.025)
-        store = TerrainStore.from_heightmap(hm, depth=args.depth, density=args.density, history=model.history)
+        store = TerrainStore.from_heightmap(hm, depth=args.depth, density=args.density or model.fill_density,
+                                            history=model.history)  # fmt: skip
     if args.params:
         params = _parse_params(args.family, args.params)
     else:
@@ -165,7 +166,8 @@ def build_parser() -> argparse.ArgumentParser:
     pred.add_argument("--family", default="pds", choices=sorted(FAMILIES))
     pred.add_argument("--params", help="comma-separated name=value (see `lgbnd families`)")
     pred.add_argument("--depth", type=float, default=0.05, help="fill depth below the surface, m")
-    pred.add_argument("--density", type=float, default=5e5, help="particles per m^3 (paper: 0.5 per cm^3)")
+    pred.add_argument("--density", type=float,
+                      help="particles per m^3 to fill a heightmap with (default: the model's training density)")
     pred.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     pred.add_argument("--out", help="write the predicted heightmap (.npz)")
     pred.set_defaults(func=cmd_predict)

@@ -19,6 +19,7 @@ from lgbnd.frames import to_local, vectors_to_local, vectors_to_world
 from lgbnd.gnn import TERRAIN, TOOL, GNNConfig, ParticleGNN
 from lgbnd.graph import knn_graph
 from lgbnd.roi import CONTROL_DIM, RoIConfig, StepView, build_proposer
+from lgbnd.terrain import FALLBACK_DENSITY
 from lgbnd.tool import ScoopGeometry, tool_particles
 
 
@@ -73,8 +74,12 @@ class LGBND(nn.Module):
         roi: RoIConfig | None = None,
         scoop: ScoopGeometry | None = None,
         normalizers: dict[str, Normalizer] | None = None,
+        terrain_density: float | None = None,
     ):
         super().__init__()
+        # particles per m^3 of the training terrain (lgbnd.terrain.surface_density); heightmaps
+        # are filled at this density so the model sees the particle spacing it was trained on
+        self.terrain_density = terrain_density
         self.gnn_config = gnn or GNNConfig()
         self.roi_config = roi or RoIConfig()
         self.scoop = scoop or ScoopGeometry()
@@ -92,12 +97,17 @@ class LGBND(nn.Module):
         return self.gnn_config.history
 
     @property
+    def fill_density(self) -> float:
+        """Particles per m^3 to fill heightmaps with: the training terrain's, else the paper's 5e5."""
+        return self.terrain_density or FALLBACK_DENSITY
+
+    @property
     def device(self) -> torch.device:
         return self.tool_local.device
 
     def with_proposer(self, roi: RoIConfig) -> "LGBND":
         """The same dynamics with another RoI proposer (for Geo-X / full-graph comparisons)."""
-        other = LGBND(self.gnn_config, roi, self.scoop, self.normalizers).to(self.device)
+        other = LGBND(self.gnn_config, roi, self.scoop, self.normalizers, self.terrain_density).to(self.device)
         other.gnn.load_state_dict(self.gnn.state_dict())
         if roi.kind == "learned" and self.roi_config.kind == "learned":
             other.proposer.load_state_dict(self.proposer.state_dict())

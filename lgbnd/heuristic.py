@@ -49,7 +49,6 @@ import time
 import numpy as np
 
 from lgbnd.planner import (
-    DEFAULT_DENSITY,
     DEFAULT_DEPTH,
     Grid,
     PlanResult,
@@ -108,7 +107,7 @@ def plan_heuristic(
     lift: float = 0.05,
     empty_height: float | None = None,
     depth: float = DEFAULT_DEPTH,
-    density: float = DEFAULT_DENSITY,
+    density: float | None = None,
 ) -> PlanResult:
     """The baseline's next trajectory (pds when ``state='empty'``, dump when ``'holding'``).
 

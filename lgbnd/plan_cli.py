@@ -79,7 +79,7 @@ def cmd_plan(args) -> None:
     from lgbnd.cli import CLIError, _load_model
     from lgbnd.heuristic import plan_heuristic
     from lgbnd.io import load_heightmap
-    from lgbnd.planner import ModelDynamics, describe, plan_mppi
+    from lgbnd.planner import ModelDynamics, as_store, describe, plan_mppi
     from lgbnd.terrain import TerrainStore
 
     torch.set_num_threads(args.threads)
@@ -101,13 +101,13 @@ def cmd_plan(args) -> None:
                        f"({x0:g}..{x1:g}, {y0:g}..{y1:g} m)")  # fmt: skip
     if args.planner == "mppi":
         model, path = _load_model(args)
-        store = TerrainStore.from_heightmap(terrain, args.depth, args.density, history=model.history)
+        store = TerrainStore.from_heightmap(terrain, args.depth, args.density or model.fill_density, history=model.history)
         print(f"model: {path if path else 'random init (untrained)'}; terrain {len(store)} particles")
         result = plan_mppi(ModelDynamics(model), store, target, mask=mask, state=args.state, budget=args.budget,
                            batch_size=args.batch, seed=args.seed, iterations=args.iterations,
                            temperature=args.temperature)  # fmt: skip
     else:
-        store = TerrainStore.from_heightmap(terrain, args.depth, args.density)
+        store = as_store(terrain, args.depth, args.density)
         result = plan_heuristic(store, target, mask=mask, state=args.state)
     for line in describe(result):
         print(line)
@@ -137,7 +137,8 @@ def register(sub) -> None:
     p.add_argument("--temperature", type=float, default=None,
                    help="MPPI lambda in metres of mean L1 (default: set per iteration from the batch's costs)")
     p.add_argument("--depth", type=float, default=0.05, help="fill depth below the surface, m")
-    p.add_argument("--density", type=float, default=5e5, help="particles per m^3")
+    p.add_argument("--density", type=float, help="particles per m^3 (default: the model's training density; "
+                   "the heuristic: 5e5)")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument("--out", help="write the predicted heightmap as a PNG")
     p.add_argument("--scale", type=int, default=8, help="PNG pixels per heightmap cell")

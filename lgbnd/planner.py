@@ -51,7 +51,7 @@ import numpy as np
 
 from lgbnd.dynamics import LGBND
 from lgbnd.rollout import execute, held_ids, rollout, transport
-from lgbnd.terrain import TerrainStore
+from lgbnd.terrain import FALLBACK_DENSITY, TerrainStore
 from lgbnd.tool import ScoopGeometry, in_scoop, tool_particles
 from lgbnd.trajectory import trajectory_poses
 from lgbnd_types import FAMILIES, Heightmap, TrajectoryParams, particles_to_heightmap
@@ -59,7 +59,6 @@ from lgbnd_types import FAMILIES, Heightmap, TrajectoryParams, particles_to_heig
 STATES = ("empty", "holding")
 STATE_FAMILY = {"empty": "pds", "holding": "dump"}
 DEFAULT_DEPTH = 0.05  # m, fill depth when a Heightmap is turned into a TerrainStore
-DEFAULT_DENSITY = 5e5  # particles per m^3 (paper: 0.5 per cm^3)
 
 
 class PlanningError(ValueError):
@@ -352,12 +351,13 @@ class PlanResult:
 
 
 # -- helpers shared by the planners -----------------------------------------------------
-def as_store(terrain: TerrainStore | Heightmap, depth: float = DEFAULT_DEPTH, density: float = DEFAULT_DENSITY,
+def as_store(terrain: TerrainStore | Heightmap, depth: float = DEFAULT_DEPTH, density: float | None = None,
              history: int = 3, seed: int = 0) -> TerrainStore:  # fmt: skip
+    """The terrain as a store; a Heightmap is filled ``depth`` deep at ``density`` (None: 5e5 per m^3)."""
     if isinstance(terrain, TerrainStore):
         return terrain
     if isinstance(terrain, Heightmap):
-        return TerrainStore.from_heightmap(terrain, depth, density, history=history, seed=seed)
+        return TerrainStore.from_heightmap(terrain, depth, density or FALLBACK_DENSITY, history=history, seed=seed)
     raise PlanningError(f"terrain must be a TerrainStore or a Heightmap, got {type(terrain).__name__}")
 
 
@@ -419,7 +419,7 @@ def plan_mppi(
     tool_pose: np.ndarray | None = None,
     empty_height: float | None = None,
     depth: float = DEFAULT_DEPTH,
-    density: float = DEFAULT_DENSITY,
+    density: float | None = None,
 ) -> PlanResult:
     """Plan the next trajectory with MPPI (paper Alg. 2); see the module docstring.
 
@@ -428,7 +428,8 @@ def plan_mppi(
     iterations. With a seed and ``iterations`` the result is deterministic as long as
     the budget does not cut it short. ``tool_pose`` is where the scoop is now; with
     ``state="holding"`` the particles inside it are carried to each dump's start.
-    ``depth``/``density`` are used only when ``terrain`` is a Heightmap.
+    ``depth``/``density`` are used only when ``terrain`` is a Heightmap; ``density``
+    defaults to the model's training density (``LGBND.fill_density``).
     """
     t0 = time.perf_counter()
     state = check_state(state)
@@ -444,7 +445,8 @@ def plan_mppi(
         raise PlanningError(f"temperature (lambda) must be positive, got {temperature}")
     batch_size = int(batch_size)
     deadline = None if budget is None else t0 + budget
-    store = as_store(terrain, depth, density, history=getattr(getattr(dynamics, "model", None), "history", 3))
+    model = getattr(dynamics, "model", None)
+    store = as_store(terrain, depth, density or getattr(model, "fill_density", None), history=getattr(model, "history", 3))
     grid = Grid.of(target)
     cells = scored_cells(target, mask)
     space = ParamSpace(STATE_FAMILY[state], workspace or Workspace.of(target))
@@ -590,7 +592,7 @@ def run_task(
     scoop: ScoopGeometry | None = None,
     empty_height: float | None = None,
     depth: float = DEFAULT_DEPTH,
-    density: float = DEFAULT_DENSITY,
+    density: float | None = None,
 ) -> TaskResult:
     """Plan, execute, observe, replan until ``max_trajectories`` or the L1 drops to ``stop_l1``.
 

@@ -39,12 +39,43 @@ def _eval_table(rows: list[dict]) -> list[str]:
     return out
 
 
+DENSITY_HEADING = "## Particle density"
+
+
+def _density_section(density: float, data: str) -> list[str]:
+    return [DENSITY_HEADING, "",
+            f"- {density:.3g} particles per m^3 in the top 3 cm of the training terrain (median over the first frames "
+            f"of the episodes in `{data}`, `lgbnd.terrain.surface_density`), recorded as `terrain.density` in "
+            "config.json. Heightmaps given to `lgbnd predict`, `lgbnd plan` and the service are filled at this "
+            "density unless a request names another."]  # fmt: skip
+
+
+def _stamp_density(dest: Path, data: str) -> float:
+    """Record the measured training density in dest's config and model card."""
+    from lgbnd.sim.dataset import dataset_density
+
+    density = dataset_density(data)
+    config = json.loads((dest / CONFIG).read_text())
+    config["terrain"] = {"density": density}
+    (dest / CONFIG).write_text(json.dumps(config, indent=2))
+    card = dest / "MODEL_CARD.md"
+    text = card.read_text() if card.is_file() else f"# {dest.name}\n"
+    text = text.split("\n" + DENSITY_HEADING)[0].rstrip("\n")  # replace an earlier stamp
+    card.write_text(text + "\n\n" + "\n".join(_density_section(density, data)) + "\n")
+    return density
+
+
 def cmd_ship(args) -> None:
     src = Path(args.checkpoint)
     model = load_checkpoint(src)  # validates the checkpoint before anything is copied
     if not set(args.name) <= NAME_CHARS or args.name.startswith("."):
         raise ValueError(f"--name must use lower-case letters, digits, '-', '_', '.', got {args.name!r}")
     dest = Path(args.models_dir) / args.name
+    if dest.resolve() == src.resolve():  # re-shipping in place: only (re)measure the density
+        if not args.measure_density:
+            raise ValueError(f"{src} is already shipped as {args.name!r}; in place, only --measure-density DATA applies")
+        print(f"{dest}: terrain.density = {_stamp_density(dest, args.measure_density):.4g} per m^3")
+        return
     dest.mkdir(parents=True, exist_ok=True)
     for f in (WEIGHTS, CONFIG):
         shutil.copy2(src / f, dest / f)
@@ -84,6 +115,11 @@ def cmd_ship(args) -> None:
     if args.notes:
         lines += ["", "## Notes", "", Path(args.notes).read_text().strip()]
     (dest / "MODEL_CARD.md").write_text("\n".join(lines) + "\n")
+    if args.measure_density:
+        _stamp_density(dest, args.measure_density)
+    elif model.terrain_density is not None:
+        with (dest / "MODEL_CARD.md").open("a") as card:
+            card.write("\n" + "\n".join(_density_section(model.terrain_density, extra.get("train", {}).get("data", "?"))) + "\n")
     print(f"shipped {dest} ({(dest / WEIGHTS).stat().st_size / 1e6:.1f} MB weights)")
 
 
@@ -100,4 +136,7 @@ def register(sub) -> None:
     p.add_argument("--commands", nargs="*", help="training commands, for the card")
     p.add_argument("--hardware", help="where it was trained")
     p.add_argument("--notes", help="a text file with remarks for the card")
+    p.add_argument("--measure-density", metavar="DATA",
+                   help="measure the training terrain's particle density on this dataset and record it (for "
+                        "checkpoints that predate the record; with --checkpoint models/NAME it updates that one in place)")
     p.set_defaults(func=cmd_ship)

@@ -15,6 +15,29 @@ import numpy as np
 from lgbnd_types import Heightmap, ParticleCloud, TerrainError, heightmap_to_particles, particles_to_heightmap
 
 MOVE_EPS = 1e-6  # m per step; smaller displacements count as "not moving"
+FALLBACK_DENSITY = 5e5  # particles per m^3 (paper: 0.5 per cm^3), for checkpoints that record none
+
+
+def surface_density(positions: np.ndarray, resolution: float = 0.02, layer: float = 0.03) -> float:
+    """Particles per m^3 in the top ``layer`` metres under the surface (max-z per x-y cell).
+
+    Only cells whose material is deeper than the layer count, so the bed's edges and
+    thin spots do not bias it; each cell's top particle defines its surface and is not
+    counted (counting it would bias a random packing upwards). This is the density to fill a heightmap with
+    (``TerrainStore.from_heightmap``) so that it looks like the measured terrain.
+    """
+    p = ParticleCloud(positions).positions
+    lo = p[:, :2].min(0)
+    nx, ny = (np.floor((p[:, :2].max(0) - lo) / resolution).astype(int) + 1).tolist()
+    hm = particles_to_heightmap(p, resolution, (float(lo[0]), float(lo[1])), (ny, nx))
+    ix, iy, _ = hm.cell_index(p[:, 0], p[:, 1])
+    floor = float(p[:, 2].min())
+    top = hm.data[iy, ix].astype(np.float64)
+    deep = np.isfinite(hm.data) & (hm.data - floor > layer)
+    counted = deep[iy, ix] & (p[:, 2] > top - layer) & (p[:, 2] < top)  # the top particle only marks the surface
+    if not deep.any():
+        raise TerrainError(f"no cell holds more than {layer} m of material; cannot measure a density")
+    return float(counted.sum() / (deep.sum() * resolution * resolution * layer))
 
 
 class TerrainStore:

@@ -38,7 +38,7 @@ from lgbnd.gnn import GNNConfig
 from lgbnd.graph import knn_graph
 from lgbnd.heightmap_cnn import CNNConfig, Grid, HeightmapCNN, _crop, step_inputs
 from lgbnd.roi import LearnedRoI, RoIConfig
-from lgbnd.sim.dataset import WindowReader
+from lgbnd.sim.dataset import WindowReader, dataset_density
 
 
 @dataclass
@@ -223,6 +223,8 @@ def train_dynamics(cfg: TrainConfig, base: str | None = None, progress: bool = T
     if resume is None:
         batches = [window_batch([next(stream) for _ in range(cfg.batch)], h, cfg.device) for _ in range(cfg.stats_batches)]
         model.normalizers = measure_normalizers(model, batches, cfg)
+    if model.terrain_density is None:
+        model.terrain_density = dataset_density(cfg.data)
 
     def loss_fn():
         state, poses, nxt = window_batch([next(stream) for _ in range(cfg.batch)], h, cfg.device)

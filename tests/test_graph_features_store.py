@@ -11,7 +11,8 @@ from lgbnd.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from lgbnd.features import estimate_normals
 from lgbnd.graph import knn_graph
 from lgbnd.rollout import rollout
-from lgbnd.terrain import TerrainStore
+from lgbnd.terrain import FALLBACK_DENSITY, TerrainStore, surface_density
+from lgbnd_types import TerrainError
 
 
 def _cloud(n, seed, scale=0.1):
@@ -117,3 +118,28 @@ def test_checkpoint_rejects_bad_files(tmp_path):
     (path / "config.json").write_text(json.dumps(cfg_b))
     with pytest.raises(CheckpointError, match="node_features"):
         load_checkpoint(path)
+    cfg_d = dict(cfg, terrain={"density": -1})
+    (path / "config.json").write_text(json.dumps(cfg_d))
+    with pytest.raises(CheckpointError, match="terrain.density"):
+        load_checkpoint(path)
+
+
+def test_checkpoint_records_the_training_density(tmp_path):
+    model = random_model("geo")
+    assert model.terrain_density is None and model.fill_density == FALLBACK_DENSITY
+    model.terrain_density = 2.5e5
+    loaded = load_checkpoint(save_checkpoint(model, tmp_path / "ckpt"))
+    assert loaded.terrain_density == loaded.fill_density == 2.5e5
+    from lgbnd.roi import RoIConfig
+
+    assert loaded.with_proposer(RoIConfig(kind="full")).fill_density == 2.5e5
+
+
+@pytest.mark.parametrize("density", [2.8e5, 1e6])
+def test_surface_density_measures_a_random_packing(density):
+    rng = np.random.default_rng(0)
+    n = int(density * 0.4 * 0.4 * 0.06)
+    points = rng.uniform([0, 0, 0], [0.4, 0.4, 0.06], (n, 3))
+    assert surface_density(points) == pytest.approx(density, rel=0.2)
+    with pytest.raises(TerrainError, match="deeper|more than"):
+        surface_density(points * [1, 1, 0.1])  # a 6 mm film: no cell deep enough

@@ -23,6 +23,8 @@ from lgbnd_types import Heightmap, ParticleCloud, TrajectoryParams, heightmap_to
 
 RES = 0.025
 
+TINY_DENSITY = 3e5  # particles per m^3 recorded in the test checkpoint
+
 
 def bed(n: int = 10, seed: int = 0) -> Heightmap:
     rng = np.random.default_rng(seed)
@@ -59,7 +61,7 @@ def settings(tmp_path, **kw) -> Settings:
 def models_dir(tmp_path_factory):
     d = tmp_path_factory.mktemp("models")
     torch.manual_seed(0)
-    save_checkpoint(LGBND(), d / "tiny")
+    save_checkpoint(LGBND(terrain_density=TINY_DENSITY), d / "tiny")
     (d / "tiny" / "model_card.md").write_text("# tiny\nrandom weights for tests\n")
     return d
 
@@ -91,7 +93,8 @@ def direct(models_dir, hm: Heightmap, path: np.ndarray) -> np.ndarray:
     from lgbnd.checkpoint import load_checkpoint
 
     model = load_checkpoint(models_dir / "tiny")
-    store = TerrainStore(heightmap_to_particles(hm, 0.05, 5e5, seed=0).positions, history=model.history)
+    assert model.fill_density == TINY_DENSITY  # requests without a density are filled at the model's
+    store = TerrainStore(heightmap_to_particles(hm, 0.05, model.fill_density, seed=0).positions, history=model.history)
     res = rollout(model, store, [path])
     return res.heightmap(store, 0, hm.resolution, hm.origin, hm.shape).data
 
@@ -103,6 +106,7 @@ def test_health_ready_models(client):
     (m,) = client.models()
     assert m["name"] == "tiny" and m["default"] and m["source"] == "checkpoint"
     assert "gnn" in m["config"] and m["card"].startswith("# tiny")
+    assert m["fill_density"] == m["config"]["terrain"]["density"] == TINY_DENSITY
 
 
 def test_predict_round_trip_matches_library(client, models_dir):

@@ -1,6 +1,7 @@
 """Training and evaluation on the committed CI fixture (a tiny SAPIEN dataset)."""
 
 import csv
+import json
 from pathlib import Path
 
 import numpy as np
@@ -9,6 +10,7 @@ import pytest
 from lgbnd.checkpoint import load_checkpoint
 from lgbnd.cli import main
 from lgbnd.evaluation import load_windows
+from lgbnd.sim.dataset import dataset_density
 from lgbnd.training import TrainConfig, dynamics_loss, train_dynamics, train_roi
 
 FIXTURE = Path(__file__).parent / "fixtures" / "tiny_sim"
@@ -35,6 +37,9 @@ def test_dynamics_training_lowers_the_loss_and_reloads_identically(tmp_path, win
     assert dynamics_loss(again, windows, cfg) == after
     stats = trained.normalizers["target"]
     assert (stats.std > 0).all() and not np.allclose(stats.std.numpy(), 0.005)  # measured, not the default
+    # the training terrain's particle density is measured and kept (the fixture records 600 of 900 cubes)
+    assert trained.terrain_density == dataset_density(FIXTURE)
+    assert 0.5e5 < trained.terrain_density < 3e5
 
 
 def test_training_resumes_from_its_last_checkpoint(tmp_path):
@@ -127,3 +132,23 @@ def test_finetune_gradients_are_finite_even_for_coincident_points():
     a = torch.zeros(4, 3, dtype=torch.float64, requires_grad=True)
     (chamfer(a, a.detach()) + emd(a, a.detach())).backward()
     assert torch.isfinite(a.grad).all()
+
+
+def test_ship_writes_the_card_and_stamps_the_density(tmp_path, capsys):
+    ckpt = train_dynamics(_cfg(tmp_path, "run", 1), progress=False)
+    models = tmp_path / "models"
+    assert main(["ship", "--checkpoint", str(ckpt), "--name", "m", "--models-dir", str(models)]) == 0
+    density = dataset_density(FIXTURE)
+    assert load_checkpoint(models / "m").terrain_density == density
+    assert "## Particle density" in (models / "m" / "MODEL_CARD.md").read_text()
+    # a checkpoint from before the record: measured and stamped in place, the card's other text kept
+    config = json.loads((models / "m" / "config.json").read_text())
+    config.pop("terrain")
+    (models / "m" / "config.json").write_text(json.dumps(config))
+    assert load_checkpoint(models / "m").terrain_density is None
+    in_place = ["ship", "--checkpoint", str(models / "m"), "--name", "m", "--models-dir", str(models)]
+    assert main(in_place) != 0 and "--measure-density" in capsys.readouterr().err
+    assert main(in_place + ["--measure-density", str(FIXTURE)]) == 0
+    assert load_checkpoint(models / "m").terrain_density == density
+    card = (models / "m" / "MODEL_CARD.md").read_text()
+    assert card.startswith("# m") and card.count("## Particle density") == 1

@@ -170,7 +170,7 @@ def to_plan(r: PlanResult) -> Plan:
 
 
 # -- request building -------------------------------------------------------------------
-def terrain_msg(terrain, encoding: str = "base64", fill_depth: float = 0.05, density: float = 5e5, seed: int = 0):
+def terrain_msg(terrain, encoding: str = "base64", fill_depth: float = 0.05, density: float | None = None, seed: int = 0):
     """A Heightmap, a ParticleCloud or an (N, 3) array as a TerrainMsg."""
     if isinstance(terrain, Heightmap):
         return TerrainMsg(heightmap=HeightmapMsg.from_heightmap(terrain, encoding), fill_depth=fill_depth, density=density, seed=seed)
@@ -203,7 +203,7 @@ def predict_request(
     model: str | None = None,
     encoding: str = "base64",
     fill_depth: float = 0.05,
-    density: float = 5e5,
+    density: float | None = None,
     seed: int = 0,
     timeout_s: float | None = None,
 ) -> PredictRequest:
@@ -239,7 +239,7 @@ def plan_request(
     model: str | None = None,
     encoding: str = "base64",
     fill_depth: float = 0.05,
-    density: float = 5e5,
+    density: float | None = None,
 ) -> PlanRequest:
     return PlanRequest(
         model=model,

@@ -193,13 +193,15 @@ class TerrainMsg(_Model):
     """The current terrain: exactly one of ``heightmap`` or ``cloud``.
 
     A heightmap is turned into particles by filling each known cell from its surface down to
-    ``fill_depth`` at ``density`` particles per m^3 (jittered lattice, ``seed``).
+    ``fill_depth`` at ``density`` particles per m^3 (jittered lattice, ``seed``); without a
+    ``density``, at the density of the model's training terrain (``GET /v1/models``).
     """
 
     heightmap: HeightmapMsg | None = None
     cloud: CloudMsg | None = None
     fill_depth: float = Field(0.05, gt=0, le=1.0, allow_inf_nan=False, description="m below the surface")
-    density: float = Field(5e5, gt=0, le=1e7, allow_inf_nan=False, description="particles per m^3")
+    density: float | None = Field(None, gt=0, le=1e7, allow_inf_nan=False,
+                                  description="particles per m^3 (default: the model's training density)")
     seed: int = Field(0, ge=0, le=2**31 - 1)
 
     @model_validator(mode="after")
@@ -379,6 +381,7 @@ class ModelInfo(_Model):
     loaded: bool
     source: str = Field(description="'checkpoint' or 'random-init'")
     config: dict = Field(default_factory=dict)
+    fill_density: float = Field(description="particles per m^3 a heightmap terrain is filled at when a request gives no density")
     card: str | None = Field(None, description="model card text (model_card.md / README.md in the checkpoint folder)")
 
 

@@ -28,6 +28,8 @@ from typing import Iterator
 
 import numpy as np
 
+from lgbnd.terrain import surface_density
+
 FORMAT = "lgbnd-sim-dataset/1"
 HELDOUT_SEED_OFFSET = 1_000_000  # training beds use seeds below this, held-out beds at or above it
 
@@ -230,3 +232,16 @@ class WindowReader:
                 if "heightmaps" in a:
                     out["heightmaps"] = a["heightmaps"][s:s + w]
                 yield out
+
+
+def dataset_density(data_dir: str | os.PathLike, max_episodes: int = 50) -> float:
+    """Median particle density (per m^3, ``surface_density``) of the first frame of up to ``max_episodes`` episodes."""
+    reader = WindowReader(data_dir, include_flagged=True)
+    values = []
+    for _, arrays in reader.episodes():
+        values.append(surface_density(arrays["positions"][0].astype(np.float64)))
+        if len(values) >= max_episodes:
+            break
+    if not values:
+        raise ValueError(f"{data_dir}: no episodes to measure the particle density on")
+    return float(np.median(values))

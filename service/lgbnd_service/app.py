@@ -433,7 +433,7 @@ def create_app(settings: Settings | None = None, backend: BatchBackend | None = 
         sid = svc.session_id(request)
         name = svc.registry.resolve(req.model)
         model = await anyio.to_thread.run_sync(svc.registry.get, name)
-        job = await anyio.to_thread.run_sync(prepare_predict, req, name, model.proposer.reach, settings)
+        job = await anyio.to_thread.run_sync(prepare_predict, req, name, model, settings)
         timeout = min(req.timeout_s or settings.request_timeout_s, settings.request_timeout_s)
         # the caller's own deadline expiring is a 408; the server's limit expiring is a 504
         status = 408 if req.timeout_s is not None and req.timeout_s <= settings.request_timeout_s else 504
@@ -456,8 +456,8 @@ def create_app(settings: Settings | None = None, backend: BatchBackend | None = 
 
     async def _start_plan(req: PlanRequest):
         name = svc.registry.resolve(req.model)
-        await anyio.to_thread.run_sync(svc.registry.get, name)
-        spec = await anyio.to_thread.run_sync(prepare_plan, req, name, settings)
+        model = await anyio.to_thread.run_sync(svc.registry.get, name)
+        spec = await anyio.to_thread.run_sync(prepare_plan, req, name, model, settings)
         return svc.plans.submit(spec)
 
     def _plan_answer(job) -> tuple[bytes, int]:

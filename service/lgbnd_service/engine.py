@@ -95,22 +95,27 @@ def fill_count(known_cells: int, resolution: float, depth: float, density: float
     return int(known_cells) * n * n * layers
 
 
-def terrain_cloud(msg, settings: Settings, field: str = "terrain") -> tuple[ParticleCloud, Grid | None]:
-    """A TerrainMsg as particles (+ the heightmap's grid, if it came as one)."""
+def terrain_cloud(msg, settings: Settings, fill_density: float, field: str = "terrain") -> tuple[ParticleCloud, Grid | None]:
+    """A TerrainMsg as particles (+ the heightmap's grid, if it came as one).
+
+    A heightmap is filled at the message's ``density``, or else at ``fill_density`` (the
+    served model's training density).
+    """
+    density = msg.density if msg.density is not None else fill_density
     try:
         if msg.heightmap is not None:
             hm = msg.heightmap.to_heightmap(field + ".heightmap", settings.max_heightmap_cells)
             known = int(np.isfinite(hm.data).sum())
             if known == 0:
                 raise RequestError(field + ".heightmap.data", "has no known (non-NaN) cells")
-            expected = fill_count(known, hm.resolution, msg.fill_depth, msg.density)
+            expected = fill_count(known, hm.resolution, msg.fill_depth, density)
             if expected > settings.max_particles:
                 raise RequestError(
                     field + ".density",
-                    f"filling {known} cells {msg.fill_depth:g} m deep at {msg.density:g}/m^3 gives {expected} "
+                    f"filling {known} cells {msg.fill_depth:g} m deep at {density:g}/m^3 gives {expected} "
                     f"particles, more than the limit {settings.max_particles}",
                 )
-            cloud = heightmap_to_particles(hm, msg.fill_depth, msg.density, seed=msg.seed)
+            cloud = heightmap_to_particles(hm, msg.fill_depth, density, seed=msg.seed)
             if len(cloud) > settings.max_particles:
                 raise RequestError(field + ".density", f"gives {len(cloud)} particles, limit {settings.max_particles}")
             return cloud, Grid(hm.resolution, hm.origin, hm.shape)
@@ -179,8 +184,9 @@ def reach_cost(positions: np.ndarray, path: np.ndarray, reach: float | None) -> 
     return int(np.all((xy >= lo) & (xy <= hi), axis=1).sum())
 
 
-def prepare_predict(req: PredictRequest, model_name: str, reach: float | None, settings: Settings) -> PredictJob:
-    cloud, grid = terrain_cloud(req.terrain, settings)
+def prepare_predict(req: PredictRequest, model_name: str, model, settings: Settings) -> PredictJob:
+    """Validate and convert a request for ``model`` (an LGBND: its tool reach and fill density)."""
+    cloud, grid = terrain_cloud(req.terrain, settings, model.fill_density)
     path = trajectory_path(req, cloud.positions, settings)
     out = req.output
     grid = output_grid(out.grid, grid, cloud, settings)
@@ -202,7 +208,7 @@ def prepare_predict(req: PredictRequest, model_name: str, reach: float | None, s
         want_cloud=out.cloud,
         per_step=out.per_step,
         encoding=out.encoding,
-        cost=reach_cost(cloud.positions, path, reach),
+        cost=reach_cost(cloud.positions, path, model.proposer.reach),
     )
 
 

@@ -8,6 +8,7 @@ import threading
 from dataclasses import dataclass
 from pathlib import Path
 
+from lgbnd.terrain import FALLBACK_DENSITY
 from lgbnd_client.wire import NAME_PATTERN
 
 RANDOM_INIT = "random-init"
@@ -97,12 +98,14 @@ class ModelRegistry:
         entry = self._entries[name]
         config: dict = {}
         card = None
+        density = None
         if entry.path is not None:
-            from lgbnd.checkpoint import CheckpointError, read_config
+            from lgbnd.checkpoint import CheckpointError, read_config, terrain_density
 
             try:
                 config = read_config(entry.path)
-            except CheckpointError as e:
+                density = terrain_density(config)
+            except (CheckpointError, ValueError) as e:
                 config = {"error": str(e)}
             config.pop("normalization", None)  # numeric statistics; not useful on the wire
             for f in CARD_FILES:
@@ -123,5 +126,6 @@ class ModelRegistry:
             "loaded": entry.model is not None,
             "source": entry.source,
             "config": config,
+            "fill_density": density or FALLBACK_DENSITY,
             "card": card,
         }

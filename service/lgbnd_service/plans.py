@@ -54,8 +54,8 @@ class PlanSpec:
     encoding: str
 
 
-def prepare_plan(req: PlanRequest, model_name: str, settings: Settings) -> PlanSpec:
-    cloud, _ = terrain_cloud(req.terrain, settings)
+def prepare_plan(req: PlanRequest, model_name: str, model, settings: Settings) -> PlanSpec:
+    cloud, _ = terrain_cloud(req.terrain, settings, model.fill_density)
     try:
         target = req.target.to_heightmap("target", settings.max_heightmap_cells)
         mask = None

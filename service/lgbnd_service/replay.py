@@ -152,7 +152,7 @@ def replay(path: str | Path, checkpoint: str | Path | None = None, model=None, s
                 name = logged["body"].get("model") or req.model
                 item.model = name
                 m = models.get(name)
-                job = prepare_predict(req, name, m.proposer.reach, settings)
+                job = prepare_predict(req, name, m, settings)
                 out = run_predict_batch(m, [job])[0]
                 if isinstance(out, BaseException):
                     raise out
