@@ -38,7 +38,7 @@ def request_body(seed: int, cloud: bool = False) -> dict:
 def serve(model, body: dict) -> dict:
     """What the service answers: wire -> engine -> core rollout -> wire, one job per call."""
     req = PredictRequest.model_validate(body)
-    job = prepare_predict(req, "ckpt", model.proposer.reach, Settings())
+    job = prepare_predict(req, "ckpt", model, Settings())
     out = run_predict_batch(model, [job])[0]
     return predict_response(job, out, time.perf_counter()).model_dump(mode="json")
 
@@ -116,6 +116,13 @@ def test_replay_reproduces_logged_responses(session, tmp_path):
     other = save_checkpoint(random_model(seed=11), tmp_path / "other")
     diff = replay(path, checkpoint=other)
     assert not diff.identical and max(i.heightmap_max_abs for i in diff.items if i.status == "compared") > 0
+
+
+def test_replay_finds_the_model_in_the_models_dir_of_the_environment(session, monkeypatch):
+    tmp, path, _, _, _ = session
+    monkeypatch.setenv("LGBND_MODELS_DIR", str(tmp))  # holds the folder "ckpt" the responses name
+    report = replay(path)
+    assert [i.model for i in report.items[:2]] == ["ckpt", "ckpt"] and report.identical, report.to_dict()
 
 
 def test_cli_log_info_and_replay(session, capsys):

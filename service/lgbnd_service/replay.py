@@ -125,7 +125,7 @@ def replay(path: str | Path, checkpoint: str | Path | None = None, model=None, s
     from lgbnd_service.config import Settings
     from lgbnd_service.engine import predict_response, prepare_predict, run_predict_batch
 
-    settings = settings or Settings()
+    settings = settings or Settings.from_env()  # LGBND_MODELS_DIR etc., as the service that wrote the log
     torch.set_num_threads(settings.torch_threads)
     models = _Models(checkpoint, settings, model)
     req_topic, resp_topic = f"/lgbnd/{endpoint}/request", f"/lgbnd/{endpoint}/response"
