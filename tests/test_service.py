@@ -57,13 +57,17 @@ def settings(tmp_path, **kw) -> Settings:
     return Settings(**base)
 
 
-@pytest.fixture(scope="module")
-def models_dir(tmp_path_factory):
-    d = tmp_path_factory.mktemp("models")
+def tiny_models(d):
+    """A models folder with one random-weight checkpoint, "tiny", that records a training density."""
     torch.manual_seed(0)
     save_checkpoint(LGBND(terrain_density=TINY_DENSITY), d / "tiny")
     (d / "tiny" / "model_card.md").write_text("# tiny\nrandom weights for tests\n")
     return d
+
+
+@pytest.fixture(scope="module")
+def models_dir(tmp_path_factory):
+    return tiny_models(tmp_path_factory.mktemp("models"))
 
 
 @pytest.fixture(scope="module")
@@ -184,7 +188,10 @@ def test_disconnected_request_is_dropped_unrun(url):
 
     async def go():
         async with AsyncClient(url) as c:
-            slow = asyncio.create_task(c.predict(hm, poses=drag(steps=40)))
+            back_and_forth = drag(steps=60)
+            back_and_forth[:, 0] = 0.08 + 0.01 * np.abs((np.arange(61) % 10) - 5)  # stays on the bed: slow
+            back_and_forth[:, 2] = 0.035
+            slow = asyncio.create_task(c.predict(hm, poses=back_and_forth))
             await asyncio.sleep(0.3)  # the slow one is running now
             with pytest.raises(httpx.TimeoutException):
                 await c.request("POST", "/v1/predict", _body(hm, drag(steps=2)), timeout=0.3)

@@ -26,15 +26,12 @@ import httpx
 import numpy as np
 import pytest
 from conftest import redis_key_prefix, require, start_private_redis, stop_process
-import torch
 
-from lgbnd.checkpoint import save_checkpoint
-from lgbnd.dynamics import LGBND
 from lgbnd_client import AsyncClient, BadRequest, Client, ServiceUnavailable
 from lgbnd_client.wire import PlanResult, PredictResponse
 from lgbnd_service.server import free_port, running_server
 from lgbnd_types import Heightmap, TrajectoryParams
-from test_service import RES, bed, direct, drag, settings
+from test_service import RES, bed, direct, drag, settings, tiny_models
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 REDIS_URL = os.environ.get("LGBND_TEST_REDIS_URL", "redis://127.0.0.1:6379/0")
@@ -44,10 +41,7 @@ PDS = dict(x=0.1, y=0.12, yaw=0.2, depth=0.01, attack=0.3, drag_length=0.02, dra
 
 @pytest.fixture(scope="module")
 def models_dir(tmp_path_factory):
-    d = tmp_path_factory.mktemp("models")
-    torch.manual_seed(0)
-    save_checkpoint(LGBND(), d / "tiny")
-    return d
+    return tiny_models(tmp_path_factory.mktemp("models"))
 
 
 @pytest.fixture
