@@ -19,6 +19,7 @@ from lgbnd.planner import (
     Prediction,
     Workspace,
     current_heightmap,
+    describe,
     heightmap_l1,
     mppi_update,
     plan_mppi,
@@ -27,7 +28,7 @@ from lgbnd.planner import (
 )
 from lgbnd.rollout import rollout
 from lgbnd.terrain import TerrainStore
-from lgbnd.tool import ScoopGeometry
+from lgbnd.tool import ScoopGeometry, tool_particles
 from lgbnd_types import FAMILIES, Heightmap, TrajectoryParams
 
 torch.set_num_threads(1)
@@ -190,6 +191,37 @@ def test_scoop_state_rules():
         plan_mppi(dyn, store, flat_target(), state="full", iterations=1)
 
 
+def test_tool_box_keeps_every_sampled_scoop_inside():
+    store = toy_store(toy_terrain())
+    box = (0.05, 0.45, 0.05, 0.45)
+    ws = Workspace(0.1, 0.4, 0.1, 0.4, tool_box=box)
+    dyn = SweepDynamics()
+    res = plan_mppi(dyn, store, flat_target(), budget=None, iterations=3, batch_size=16, seed=2, workspace=ws)
+    paths = [p for batch, _ in dyn.calls for p in batch]
+    assert len(paths) == 3 * 16  # rejected samples are redrawn: full batches
+    corners = np.concatenate([tool_particles(dyn.scoop.corner_points(), p).reshape(-1, 3) for p in paths])
+    assert corners[:, 0].min() >= box[0] and corners[:, 0].max() <= box[1]
+    assert corners[:, 1].min() >= box[2] and corners[:, 1].max() <= box[3]
+    # without the box, the same sampling lets scoops reach past it
+    free = SweepDynamics()
+    plan_mppi(free, store, flat_target(), budget=None, iterations=3, batch_size=16, seed=2,
+              workspace=Workspace(0.1, 0.4, 0.1, 0.4))  # fmt: skip
+    assert not all(ws.admits(p, free.scoop) for batch, _ in free.calls for p in batch)
+    assert res.improves == (res.score < res.current_score)
+    with pytest.raises(ValueError, match="tool box"):  # a box the scoop cannot fit in
+        plan_mppi(dyn, store, flat_target(), budget=None, iterations=1, batch_size=4, seed=0,
+                  workspace=Workspace(0.2, 0.21, 0.2, 0.21, tool_box=(0.19, 0.22, 0.19, 0.22)))  # fmt: skip
+    with pytest.raises(ValueError, match="tool_box"):
+        Workspace(0, 1, 0, 1, tool_box=(1.0, 0.0, 0.0, 1.0))
+
+
+def test_a_plan_worse_than_doing_nothing_says_so():
+    store = toy_store(flat_target())  # already at the target: every dig makes it worse
+    res = plan_mppi(SweepDynamics(), store, flat_target(), budget=None, iterations=1, batch_size=8, seed=0)
+    assert res.evaluated and not res.improves and res.score > res.current_score
+    assert any("improve on doing nothing" in line for line in describe(res))
+
+
 # -- MPPI with the real (random-init) L-GBND model -----------------------------------------------
 @pytest.fixture(scope="module")
 def model():
@@ -238,6 +270,14 @@ def test_heuristic_removes_the_excess(turn):
     # its trajectory does under the toy truth what it predicts
     truth = sweep(data, Grid.of(flat_target()), res.poses)
     assert heightmap_l1(truth, flat_target().data, scored_cells(flat_target()), 0.0) < 0.35 * res.current_score
+
+
+def test_heuristic_dumps_off_the_scored_cells_when_nothing_is_missing():
+    hm = flat_target()
+    mask = np.ones(hm.shape, bool)
+    mask[:, 14:] = False  # x >= 0.35 m: a spoil strip
+    res = plan_heuristic(toy_store(hm), flat_target(), mask=mask, state="holding")
+    assert res.family == "dump" and res.params["x"] >= 0.35
 
 
 def test_heuristic_dumps_into_the_hole():
