@@ -15,6 +15,7 @@ from lgbnd.checkpoint import save_checkpoint
 from lgbnd.dynamics import LGBND
 from lgbnd.rollout import rollout
 from lgbnd.terrain import TerrainStore
+from lgbnd.tool import ScoopGeometry, tool_particles
 from lgbnd_client import AsyncClient, AuthError, BadRequest, Client, NotFound, ServiceUnavailable
 from lgbnd_client.client import plan_request, predict_request
 from lgbnd_service.config import Settings
@@ -179,6 +180,13 @@ def test_plan_round_trip_and_job(client, url):
     with pytest.raises(NotFound):
         client.plan_job("0" * 32)
     assert metric(url, "lgbnd_plan_jobs_total", state="done") >= 2
+    # a tool box: every point of the scoop stays inside it; one the scoop cannot fit in is a 422
+    box = (0.0, 0.25, 0.0, 0.25)
+    boxed = client.plan(hm, target, mask, budget=30.0, batch_size=2, iterations=1, seed=1, workspace=ws, tool_box=box)
+    corners = tool_particles(ScoopGeometry().corner_points(), boxed.poses).reshape(-1, 3)
+    assert corners[:, :2].min() >= 0.0 and corners[:, :2].max() <= 0.25
+    with pytest.raises(BadRequest, match="tool box"):
+        client.plan(hm, target, mask, budget=30.0, batch_size=2, iterations=1, workspace=ws, tool_box=(0.1, 0.12, 0.1, 0.12))
 
 
 def test_disconnected_request_is_dropped_unrun(url):
@@ -304,6 +312,7 @@ BAD_PLAN = {
     "unknown scoop state": (lambda d: _set(d, "scoop", "full"), "scoop"),
     "target frame differs": (lambda d: _set(d, "target.frame_id", "map"), "target.frame_id"),
     "bad workspace": (lambda d: _set(d, "workspace", {"x_min": 1, "x_max": 0, "y_min": 0, "y_max": 1}), "workspace"),
+    "bad tool box": (lambda d: _set(d, "tool_box", {"x_min": 0, "x_max": 1, "y_min": 1, "y_max": 0}), "tool_box"),
 }
 
 

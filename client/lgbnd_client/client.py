@@ -236,11 +236,15 @@ def plan_request(
     iterations: int | None = None,
     seed: int = 0,
     workspace: tuple[float, float, float, float] | None = None,
+    tool_box: tuple[float, float, float, float] | None = None,
     model: str | None = None,
     encoding: str = "base64",
     fill_depth: float = 0.05,
     density: float | None = None,
 ) -> PlanRequest:
+    def box(b):
+        return None if b is None else Box2(x_min=b[0], x_max=b[1], y_min=b[2], y_max=b[3])
+
     return PlanRequest(
         model=model,
         terrain=terrain_msg(terrain, encoding, fill_depth, density),
@@ -252,7 +256,8 @@ def plan_request(
         batch_size=batch_size,
         iterations=iterations,
         seed=seed,
-        workspace=None if workspace is None else Box2(x_min=workspace[0], x_max=workspace[1], y_min=workspace[2], y_max=workspace[3]),
+        workspace=box(workspace),
+        tool_box=box(tool_box),
         encoding=encoding,
     )
 

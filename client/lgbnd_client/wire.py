@@ -337,6 +337,8 @@ class PlanRequest(_Model):
     iterations: int | None = Field(None, ge=1, le=10000, description="stop after this many iterations (default: budget)")
     seed: int = Field(0, ge=0, le=2**31 - 1)
     workspace: Box2 | None = Field(None, description="x-y box for entry / dump points (default: target extent)")
+    tool_box: Box2 | None = Field(None, description="x-y box every point of the scoop must stay in during the motion, "
+                                  "e.g. inside the bed's walls; samples that leave it are redrawn (default: no limit)")
     encoding: Literal["base64", "list"] = "base64"
 
 

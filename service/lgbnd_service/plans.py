@@ -51,6 +51,7 @@ class PlanSpec:
     iterations: int | None
     seed: int
     workspace: tuple[float, float, float, float] | None
+    tool_box: tuple[float, float, float, float] | None
     encoding: str
 
 
@@ -76,10 +77,9 @@ def prepare_plan(req: PlanRequest, model_name: str, model, settings: Settings) -
         raise RequestError("budget_s", f"{req.budget_s:g} s exceeds the limit {settings.max_plan_budget_s:g} s")
     if req.batch_size > settings.max_plan_batch:
         raise RequestError("batch_size", f"{req.batch_size} exceeds the limit {settings.max_plan_batch}")
-    ws = None
-    if req.workspace is not None:
-        w = req.workspace
-        ws = (w.x_min, w.x_max, w.y_min, w.y_max)
+    def box(b):
+        return None if b is None else (b.x_min, b.x_max, b.y_min, b.y_max)
+
     pose = None
     if req.tool_pose is not None:
         p = req.tool_pose
@@ -96,7 +96,8 @@ def prepare_plan(req: PlanRequest, model_name: str, model, settings: Settings) -
         batch_size=req.batch_size,
         iterations=req.iterations,
         seed=req.seed,
-        workspace=ws,
+        workspace=box(req.workspace),
+        tool_box=box(req.tool_box),
         encoding=req.encoding,
     )
 
@@ -251,7 +252,7 @@ class PlanManager:
                 batch_size=spec.batch_size,
                 seed=spec.seed,
                 iterations=spec.iterations,
-                workspace=None if spec.workspace is None else Workspace(*spec.workspace),
+                workspace=Workspace(*(spec.workspace or spec.target.extent), tool_box=spec.tool_box),
                 tool_pose=spec.tool_pose,
             )
             job.result = PlanResult(
