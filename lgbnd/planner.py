@@ -12,7 +12,8 @@ Sampling happens in a normalised space ``u in [0, 1]^D`` that maps linearly onto
 parameter's valid range (x and y onto the workspace box). Iteration 0 samples ``u``
 uniformly; later iterations sample ``N(mean, std)`` and clip to [0, 1], except yaw,
 which wraps around (it is periodic). A sample whose scoop would leave the workspace's
-``tool_box`` is redrawn (:func:`draw_samples`) before anything is rolled out. After each iteration, with costs ``c_i``::
+``tool_box`` is redrawn (:func:`draw_samples`) before anything is rolled out. After
+each iteration, with costs ``c_i``::
 
     w_i  = exp(-(c_i - min c) / lambda) / sum_j exp(-(c_j - min c) / lambda)
     mean = sum_i w_i u_i                   (circular mean for yaw)
@@ -456,7 +457,6 @@ def plan_mppi(
     now = current_heightmap(store, grid, carried)
     current_score = float(heightmap_l1(now, target.data, cells, floor))
     fallback_z = float(np.nanmedian(now)) if np.isfinite(now).any() else floor
-
 
     def path_of(u_row: np.ndarray) -> np.ndarray:
         params = space.to_params(u_row)
