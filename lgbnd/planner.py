@@ -54,7 +54,7 @@ import numpy as np
 from lgbnd.dynamics import LGBND
 from lgbnd.rollout import execute, held_ids, rollout, transport
 from lgbnd.terrain import FALLBACK_DENSITY, TerrainStore
-from lgbnd.tool import ScoopGeometry, in_scoop, tool_particles
+from lgbnd.tool import ScoopGeometry, held_mask, tool_particles
 from lgbnd.trajectory import trajectory_poses
 from lgbnd_types import FAMILIES, Heightmap, TrajectoryParams, particles_to_heightmap
 
@@ -164,8 +164,10 @@ class ModelDynamics:
     """The L-GBND model as planner dynamics: batched localized rollouts with a deadline.
 
     A thin layer over ``lgbnd.rollout.rollout`` (which carries held material and checks
-    the deadline before every step) that renders heightmaps on the target grid. The scoop holds material at the end of a path when at least
-    ``hold_threshold`` particles lie inside it at the final pose.
+    the deadline before every step) that renders heightmaps on the target grid. The scoop
+    holds material at the end of a path when at least ``hold_threshold`` particles lie
+    inside it at the final pose (``lgbnd.tool.held_mask``); the rendered terrain leaves them
+    out, as the current terrain leaves out what the scoop carries.
     """
 
     def __init__(self, model: LGBND, hold_threshold: int = 3):
@@ -182,12 +184,15 @@ class ModelDynamics:
         maps = np.full((len(paths), ny, nx), np.nan, np.float32)
         holding = np.zeros(len(paths), bool)
         reach = self.scoop.box_half_extent()
+        region = store.crop(grid.lo, grid.hi)
         for b in np.flatnonzero(result.done):
-            maps[b] = result.heightmap(store, b, grid.resolution, grid.origin, grid.shape).data
             end = np.asarray(paths[b], np.float64)[-1]
-            near = np.setdiff1d(store.crop(end[:2] - reach, end[:2] + reach), result.ids[b], assume_unique=True)
-            cand = np.concatenate([result.positions[b], store.positions[near]])
-            holding[b] = int(in_scoop(cand, end, self.scoop).sum()) >= self.hold_threshold
+            near = np.union1d(region, store.crop(end[:2] - reach, end[:2] + reach))
+            untouched = np.setdiff1d(near, result.ids[b], assume_unique=True)
+            points = np.concatenate([result.positions[b], store.positions[untouched]])
+            in_hand = held_mask(points, end, self.scoop)
+            holding[b] = int(in_hand.sum()) >= self.hold_threshold
+            maps[b] = grid.render(points[~in_hand])  # the terrain, as current_heightmap sees it: without the load
         return Prediction(maps, holding, result.done)
 
 

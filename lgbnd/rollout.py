@@ -16,7 +16,7 @@ import torch
 
 from lgbnd.dynamics import LGBND, PackedState
 from lgbnd.terrain import TerrainStore
-from lgbnd.tool import ScoopGeometry, carry, in_scoop
+from lgbnd.tool import ScoopGeometry, carry, held_mask
 from lgbnd_types import Heightmap, particles_to_heightmap
 
 
@@ -160,7 +160,7 @@ def held_ids(store: TerrainStore, pose: np.ndarray, scoop: ScoopGeometry) -> np.
     """Ids of the particles the scoop holds at ``pose``."""
     reach = scoop.box_half_extent()
     ids = store.crop(np.asarray(pose[:2]) - reach, np.asarray(pose[:2]) + reach)
-    return ids[in_scoop(store.positions[ids], pose, scoop)]
+    return ids[held_mask(store.positions[ids], pose, scoop)]
 
 
 def transport(store: TerrainStore, from_pose: np.ndarray, to_pose: np.ndarray, scoop: ScoopGeometry) -> np.ndarray:

@@ -106,6 +106,14 @@ def in_scoop(
     )
 
 
+HEAP_MARGIN = 0.03  # m, material heaped this far above the walls still rides with the scoop
+
+
+def held_mask(points: np.ndarray, pose: np.ndarray, geometry: ScoopGeometry) -> np.ndarray:
+    """Mask of points the scoop holds at ``pose``: inside it, heap above the walls included."""
+    return in_scoop(points, pose, geometry, top_margin=HEAP_MARGIN)
+
+
 def carry(points: np.ndarray, from_pose: np.ndarray, to_pose: np.ndarray) -> np.ndarray:
     """Move points rigidly with the tool from one pose to another (transit between motions)."""
     a, b = np.asarray(from_pose, np.float64), np.asarray(to_pose, np.float64)

@@ -3,7 +3,8 @@
 Implements ``lgbnd.planner.Executor``: ``execute`` carries the scoop (unrecorded transit
 above the pile) to the path's first pose, follows the path kinematically at 0.1 s per
 pose, lets the material settle for a moment and observes the cube centres as the new
-terrain. The scoop holds material when at least ``hold_threshold`` cubes lie inside it.
+terrain. The scoop holds material when at least ``hold_threshold`` cubes lie inside it
+(``lgbnd.tool.held_mask``, the planner's rule).
 """
 
 from __future__ import annotations
@@ -13,8 +14,9 @@ from dataclasses import replace
 import numpy as np
 
 from lgbnd.planner import Observation
-from lgbnd.sim.episode import Bed, SimConfig, inside_scoop
+from lgbnd.sim.episode import Bed, SimConfig
 from lgbnd.terrain import TerrainStore
+from lgbnd.tool import held_mask
 
 SETTLE_FRAMES = 5  # 0.5 s of rest after each motion, before observing
 
@@ -46,7 +48,7 @@ class SimExecutor:
         self.bed.record(poses, np.arange(len(self.bed.cubes)))
         self.bed.hold(SETTLE_FRAMES)
         self.tool_pose = poses[-1].copy()
-        held = inside_scoop(self.bed.positions().astype(np.float64), self.tool_pose, self.cfg.scoop)
+        held = held_mask(self.bed.positions().astype(np.float64), self.tool_pose, self.cfg.scoop)
         self.holding = int(held.sum()) >= self.hold_threshold
         return self.observe()
 
