@@ -124,11 +124,13 @@ def cmd_eval_plan(args) -> None:
                              batch=args.batch_size, iterations=args.iterations, cubes=args.cubes)  # fmt: skip
     results = run_trials(model, args.tasks.split(","), args.planners.split(","), settings, workers=args.workers,
                          checkpoint=path, device=args.device)  # fmt: skip
-    batches = [int(b) for b in args.batches.split(",")] if args.batches else []
-    sweep = [row for budget in args.sweep_budgets for row in batch_sweep(model, batches, budget, settings)]
     from lgbnd.machine import describe_machine
 
-    report = write_report(results, sweep, Path(args.out), describe_machine(args.device), settings)
+    report = write_report(results, [], Path(args.out), describe_machine(args.device), settings)  # kept if the sweep fails
+    batches = [int(b) for b in args.batches.split(",")] if args.batches else []
+    if batches:
+        sweep = [row for budget in args.sweep_budgets for row in batch_sweep(model, batches, budget, settings)]
+        report = write_report(results, sweep, Path(args.out), describe_machine(args.device), settings)
     print(report.read_text())
 
 
