@@ -23,8 +23,8 @@ def surface_density(positions: np.ndarray, resolution: float = 0.02, layer: floa
 
     Only cells whose material is deeper than the layer count, so the bed's edges and
     thin spots do not bias it; each cell's top particle defines its surface and is not
-    counted (counting it would bias a random packing upwards). This is the density to fill a heightmap with
-    (``TerrainStore.from_heightmap``) so that it looks like the measured terrain.
+    counted (counting it would bias a random packing upwards). A heightmap filled at this
+    density (``TerrainStore.from_heightmap``) has about the measured particle spacing.
     """
     p = ParticleCloud(positions).positions
     lo = p[:, :2].min(0)
@@ -34,9 +34,9 @@ def surface_density(positions: np.ndarray, resolution: float = 0.02, layer: floa
     floor = float(p[:, 2].min())
     top = hm.data[iy, ix].astype(np.float64)
     deep = np.isfinite(hm.data) & (hm.data - floor > layer)
-    counted = deep[iy, ix] & (p[:, 2] > top - layer) & (p[:, 2] < top)  # the top particle only marks the surface
     if not deep.any():
         raise TerrainError(f"no cell holds more than {layer} m of material; cannot measure a density")
+    counted = deep[iy, ix] & (p[:, 2] > top - layer) & (p[:, 2] < top)  # the top particle only marks the surface
     return float(counted.sum() / (deep.sum() * resolution * resolution * layer))
 
 
