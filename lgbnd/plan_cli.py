@@ -80,7 +80,6 @@ def cmd_plan(args) -> None:
     from lgbnd.heuristic import plan_heuristic
     from lgbnd.io import load_heightmap
     from lgbnd.planner import ModelDynamics, as_store, describe, plan_mppi
-    from lgbnd.terrain import TerrainStore
 
     torch.set_num_threads(args.threads)
     if args.budget is not None and not args.budget >= 0:
@@ -101,7 +100,7 @@ def cmd_plan(args) -> None:
                        f"({x0:g}..{x1:g}, {y0:g}..{y1:g} m)")  # fmt: skip
     if args.planner == "mppi":
         model, path = _load_model(args)
-        store = TerrainStore.from_heightmap(terrain, args.depth, args.density or model.fill_density, history=model.history)
+        store = as_store(terrain, args.depth, args.density or model.fill_density, history=model.history)
         print(f"model: {path if path else 'random init (untrained)'}; terrain {len(store)} particles")
         result = plan_mppi(ModelDynamics(model), store, target, mask=mask, state=args.state, budget=args.budget,
                            batch_size=args.batch, seed=args.seed, iterations=args.iterations,

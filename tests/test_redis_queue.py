@@ -13,6 +13,7 @@ import subprocess
 import sys
 import threading
 import time
+from contextlib import contextmanager
 
 import numpy as np
 import pytest
@@ -149,6 +150,19 @@ def test_killed_worker_loses_no_job(prefix):
     assert all(x["worker"] == other.pid for x in results)  # the dead worker answered none
 
 
+@contextmanager
+def worker_thread(runner, cfg: WorkerConfig):
+    """A ``Worker`` running in a background thread; stopped and joined on exit."""
+    worker = Worker(runner, cfg)
+    th = threading.Thread(target=worker.run_forever, daemon=True)
+    th.start()
+    try:
+        yield worker
+    finally:
+        worker.stop()
+        th.join(10)
+
+
 # -- poison job: dead letter + error, batch mates unharmed -------------------------------------
 def test_poison_job_goes_to_dead_letter(prefix):
     keys = Keys(prefix)
@@ -156,9 +170,6 @@ def test_poison_job_goes_to_dead_letter(prefix):
                        claim_idle_s=0.5, reclaim_every_s=0.2, max_deliveries=3)  # fmt: skip
     from lgbnd_service.redis_queue import synthetic_runner
 
-    worker = Worker(synthetic_runner, cfg)
-    th = threading.Thread(target=worker.run_forever, daemon=True)
-    th.start()
 
     async def main():
         b = make_backend(URL, prefix)
@@ -174,11 +185,8 @@ def test_poison_job_goes_to_dead_letter(prefix):
         finally:
             await b.stop()
 
-    try:
+    with worker_thread(synthetic_runner, cfg):
         good_results, err = asyncio.run(main())
-    finally:
-        worker.stop()
-        th.join(10)
     assert [g["y"] for g in good_results] == [0, 2, 4]
     assert err.deliveries == 3 and "dead-letter" in str(err)
     r = redis.Redis.from_url(URL)
@@ -197,9 +205,6 @@ def test_expired_jobs_are_dropped_unrun(prefix):
         return [{"y": p["x"]} for p in payloads]
 
     cfg = WorkerConfig(URL, prefix, ("m",), max_batch_size=1, batch_window_ms=0, heartbeat_s=0.1, block_ms=100)
-    worker = Worker(runner, cfg)
-    th = threading.Thread(target=worker.run_forever, daemon=True)
-    th.start()
 
     async def main():
         b = make_backend(URL, prefix)
@@ -217,11 +222,8 @@ def test_expired_jobs_are_dropped_unrun(prefix):
         finally:
             await b.stop()
 
-    try:
+    with worker_thread(runner, cfg) as worker:
         asyncio.run(main())
-    finally:
-        worker.stop()
-        th.join(10)
     assert seen == [1, 2] and worker.stats["dropped"] == 3
 
 
