@@ -20,7 +20,7 @@ from lgbnd.gnn import TERRAIN, TOOL, GNNConfig, ParticleGNN
 from lgbnd.graph import knn_graph
 from lgbnd.roi import CONTROL_DIM, RoIConfig, StepView, build_proposer
 from lgbnd.terrain import FALLBACK_DENSITY
-from lgbnd.tool import ScoopGeometry, tool_particles
+from lgbnd.tool import ScoopGeometry, rigid_carry, tool_particles
 
 
 @dataclass
@@ -44,6 +44,7 @@ class GraphInputs:
     receivers: torch.Tensor
     active: torch.Tensor  # (n_terrain,) row indices into the PackedState
     yaw: torch.Tensor  # (n_terrain,) tool yaw of each active particle's sample
+    prior: torch.Tensor  # (n_terrain, 3) tool-frame rigid-carry displacement (zeros without carry_prior)
 
 
 @dataclass
@@ -171,18 +172,33 @@ class LGBND(nn.Module):
             z = torch.cat([state.pos[active, 2], tool_world[:, h, :, 2].reshape(-1)]).float()
         velocities = torch.cat([t_vel, k_vel])
         impulse = torch.cat([torch.zeros(n, 3, device=local.device), k_impulse])
-        node_x = self.normalizers["node"].normalize(node_features(velocities, impulse, cfg.node_features, normals, z))
+        features = node_features(velocities, impulse, cfg.node_features, normals, z)
+        prior = torch.zeros(n, 3, device=local.device)
+        if cfg.carry_prior:
+            _, carried = rigid_carry(state.pos[active], tool_poses[t_sample, h], tool_poses[t_sample, h + 1], self.scoop)
+            prior = vectors_to_local(carried.float(), t_yaw)
+            features = torch.cat([features, torch.cat([prior, torch.zeros(b * m, 3, device=local.device)])], dim=1)
+        node_x = self.normalizers["node"].normalize(features)
         edge_x = self.normalizers["edge"].normalize(edge_features(pos_hist, senders, receivers))
-        return GraphInputs(node_x, node_class, edge_x, senders, receivers, active, t_yaw)
+        return GraphInputs(node_x, node_class, edge_x, senders, receivers, active, t_yaw, prior)
+
+    def predict_normalized(self, g: GraphInputs) -> torch.Tensor:
+        """The GNN's raw output for each active terrain particle: the normalised (residual) displacement."""
+        return self.gnn(g.node_x, g.node_class, g.edge_x, g.senders, g.receivers)[: g.active.shape[0]]
+
+    def normalized_target(self, g: GraphInputs, displacement: torch.Tensor) -> torch.Tensor:
+        """Tool-frame displacements (n_terrain, 3) -> what ``predict_normalized`` should output."""
+        return self.normalizers["target"].normalize(displacement - g.prior)
 
     def predict_displacement(self, g: GraphInputs) -> torch.Tensor:
         """Tool-frame displacement (n_terrain, 3) of each active terrain particle."""
-        out = self.gnn(g.node_x, g.node_class, g.edge_x, g.senders, g.receivers)[: g.active.shape[0]]
-        return self.normalizers["target"].denormalize(out)
+        return g.prior + self.normalizers["target"].denormalize(self.predict_normalized(g))
 
     @torch.no_grad()
-    def step(self, state: PackedState, tool_poses: torch.Tensor) -> StepOutput:
-        g = self.prepare(state, tool_poses)
+    def step(self, state: PackedState, tool_poses: torch.Tensor, active_mask: torch.Tensor | None = None) -> StepOutput:
+        """One step of every sample: ``tool_poses`` (B, H+2, 6) as in ``prepare``; ``active_mask``
+        (N,) replaces the proposer (training's push-forward step)."""
+        g = self.prepare(state, tool_poses, active_mask)
         disp = vectors_to_world(self.predict_displacement(g).double(), g.yaw.double())
         pos = state.pos.clone()
         pos[g.active] += disp

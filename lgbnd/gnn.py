@@ -31,6 +31,9 @@ class GNNConfig:
     normal_k: int = 12
     normal_radius: float = 0.03
     node_features: str = "normals"  # "normals" (L-GBND) | "none" (plain GBND) | "z" (GBND + z)
+    # carried-load prior: terrain particles the scoop holds get the rigid-carry displacement as a
+    # node feature and the network predicts only the residual on it (lgbnd.tool.rigid_carry)
+    carry_prior: bool = False
 
     def __post_init__(self) -> None:
         if self.node_features not in NODE_FEATURE_MODES:
@@ -47,7 +50,7 @@ class GNNConfig:
 
     @property
     def node_in(self) -> int:
-        return node_feature_dim(self.history, self.node_features)
+        return node_feature_dim(self.history, self.node_features) + (3 if self.carry_prior else 0)
 
     @property
     def edge_in(self) -> int:

@@ -27,15 +27,22 @@ def _wall_time(run_dir: Path) -> float | None:
     return float(rows[-1]["elapsed_s"]) if rows else None
 
 
-def _eval_table(rows: list[dict]) -> list[str]:
-    out = ["| model | windows | 1-step moving (mm) | rollout moving (mm) | rollout all (mm) | heightmap L1 (mm) | ms/sample-step | RoI |",
-           "|---|---|---|---|---|---|---|---|"]  # fmt: skip
-    for r in rows:
-        if "one_step_moving_mm" not in r:
-            out.append(f"| {r['name']} | {r['windows']} | | | | {r['heightmap_l1_mm']:.3f} | | |")
-            continue
-        out.append(f"| {r['name']} | {r['windows']} | {r['one_step_moving_mm']:.2f} | {r['rollout_moving_mm']:.2f} | "
-                   f"{r['rollout_all_mm']:.3f} | {r['heightmap_l1_mm']:.3f} | {r['ms_per_sample_step']:.2f} | {r['mean_roi']:.0f} |")  # fmt: skip
+def _eval_sections(report: dict | list) -> list[str]:
+    """The card's evaluation tables, from `lgbnd eval --json` (a list: the windows rows of older evals)."""
+    from lgbnd.evaluation import EvalResult, TrajectoryResult, markdown_table, trajectory_table
+
+    report = {"windows": report} if isinstance(report, list) else report
+    out = []
+    windows = [r for r in report.get("windows", []) if "one_step_moving_mm" in r]
+    if windows:
+        horizon = report.get("horizon", "H")
+        out += [f"### {horizon}-step windows ({windows[0]['windows']} held-out windows)", "",
+                markdown_table([EvalResult(**r) for r in windows], horizon), ""]  # fmt: skip
+    for r in report.get("cnn", []):
+        out += [f"- {r['name']}: heightmap L1 {r['heightmap_l1_mm']:.3f} mm on the same windows", ""]
+    if report.get("trajectories"):
+        out += ["### Whole trajectories (from each episode's first frame)", "",
+                trajectory_table([TrajectoryResult(**r) for r in report["trajectories"]]), ""]  # fmt: skip
     return out
 
 
@@ -83,7 +90,7 @@ def cmd_ship(args) -> None:
         shutil.copy2(src / f, dest / f)
     extra = read_config(src)["extra"]
     manifest = json.loads((Path(args.data) / "manifest.json").read_text()) if args.data else {}
-    rows = json.loads(Path(args.eval).read_text()) if args.eval else []
+    report = json.loads(Path(args.eval).read_text()) if args.eval else []
     totals = manifest.get("totals", {})
     lines = [f"# {args.name}", "", "L-GBND checkpoint trained by this repository's own commands.", ""]
     lines += ["## Model", "", f"- GNN: `{json.dumps(model.gnn_config.to_dict())}`",
@@ -111,9 +118,9 @@ def cmd_ship(args) -> None:
     if args.commands:
         lines += ["", "Commands:", "", "```", *args.commands, "```"]
     lines += ["", f"Hardware: {args.hardware or describe_machine()}", ""]
-    if rows:
+    if report:
         lines += ["## Held-out evaluation", "", f"`{args.eval_command}`" if args.eval_command else "", ""]
-        lines += _eval_table(rows)
+        lines += _eval_sections(report)
     if args.notes:
         lines += ["", "## Notes", "", Path(args.notes).read_text().strip()]
     (dest / "MODEL_CARD.md").write_text("\n".join(lines) + "\n")

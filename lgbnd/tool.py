@@ -89,21 +89,39 @@ def controls(local_points: np.ndarray, poses: np.ndarray) -> np.ndarray:
     return pts[1:] - pts[:-1]
 
 
+def to_tool_frame(points, poses):
+    """World points (..., 3) -> the full tool frame of ``poses`` (..., 6): R^T (p - t).
+
+    numpy or torch alike; ``poses`` broadcasts against ``points`` (one pose, or one per point).
+    """
+    rot = rotation_matrices(poses[..., 3], poses[..., 4], poses[..., 5])
+    return ((points - poses[..., :3])[..., None, :] @ rot).squeeze(-2)  # row-vector form of R^T (p - t)
+
+
+def from_tool_frame(local, poses):
+    """Inverse of ``to_tool_frame``: R l + t."""
+    rot = rotation_matrices(poses[..., 3], poses[..., 4], poses[..., 5])
+    return (rot @ local[..., None]).squeeze(-1) + poses[..., :3]
+
+
+def inside_bucket(local, geometry: ScoopGeometry, margin: float, top_margin: float):
+    """Mask of tool-frame points between the bucket's plates, up to ``top_margin`` above the walls."""
+    return (
+        (local[..., 0] >= -geometry.length - margin)
+        & (local[..., 0] <= margin)
+        & (abs(local[..., 1]) <= geometry.width / 2 + margin)
+        & (local[..., 2] >= -margin)
+        & (local[..., 2] <= geometry.wall_height + top_margin)
+    )
+
+
 def in_scoop(
     points: np.ndarray, pose: np.ndarray, geometry: ScoopGeometry, margin: float = 0.005, top_margin: float | None = None
 ) -> np.ndarray:
     """Mask of world points inside the bucket (between its plates, up to ``top_margin`` above the walls)."""
     top_margin = margin if top_margin is None else top_margin
-    pose = np.asarray(pose, dtype=np.float64)
-    rot = rotation_matrices(pose[3], pose[4], pose[5])
-    local = (np.asarray(points, np.float64) - pose[:3]) @ rot  # row-vector form of R^T (p - t)
-    return (
-        (local[:, 0] >= -geometry.length - margin)
-        & (local[:, 0] <= margin)
-        & (np.abs(local[:, 1]) <= geometry.width / 2 + margin)
-        & (local[:, 2] >= -margin)
-        & (local[:, 2] <= geometry.wall_height + top_margin)
-    )
+    local = to_tool_frame(np.asarray(points, np.float64), np.asarray(pose, dtype=np.float64))
+    return inside_bucket(local, geometry, margin, top_margin)
 
 
 HEAP_MARGIN = 0.03  # m, material heaped this far above the walls still rides with the scoop
@@ -117,6 +135,17 @@ def held_mask(points: np.ndarray, pose: np.ndarray, geometry: ScoopGeometry) -> 
 def carry(points: np.ndarray, from_pose: np.ndarray, to_pose: np.ndarray) -> np.ndarray:
     """Move points rigidly with the tool from one pose to another (transit between motions)."""
     a, b = np.asarray(from_pose, np.float64), np.asarray(to_pose, np.float64)
-    ra, rb = rotation_matrices(a[3], a[4], a[5]), rotation_matrices(b[3], b[4], b[5])
-    local = (np.asarray(points, np.float64) - a[:3]) @ ra
-    return local @ rb.T + b[:3]
+    return from_tool_frame(to_tool_frame(np.asarray(points, np.float64), a), b)
+
+
+def rigid_carry(points, pose_now, pose_next, geometry: ScoopGeometry):
+    """What the rigid-carry rule predicts for one step: the points the scoop holds at ``pose_now``
+    (``held_mask``'s rule) move rigidly with it to ``pose_next``, all others stay.
+
+    points (n, 3), poses (n, 6) or (6,), float64, numpy or torch -> (held (n,) bool, displacement (n, 3)).
+    It is both a baseline predictor and the dynamics model's carried-load prior.
+    """
+    local = to_tool_frame(points, pose_now)
+    held = inside_bucket(local, geometry, 0.005, HEAP_MARGIN)
+    moved = from_tool_frame(local, pose_next) - points
+    return held, moved * held[..., None]

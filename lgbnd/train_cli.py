@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 from pathlib import Path
 
@@ -16,7 +17,15 @@ def _gnn_overrides(args) -> dict:
             out[name] = v
     if getattr(args, "node_features", None):
         out["node_features"] = args.node_features
+    if getattr(args, "carry_prior", None) is not None:
+        out["carry_prior"] = args.carry_prior
     return out
+
+
+def _recipe(args) -> dict:
+    """The dynamics recipe options given on the command line (TrainConfig fields)."""
+    names = ("noise", "region", "margin", "pushforward", "loss_weighting", "feature_floor")
+    return {n: getattr(args, n) for n in names if getattr(args, n, None) is not None}
 
 
 def cmd_train(args) -> None:
@@ -28,7 +37,7 @@ def cmd_train(args) -> None:
     data = args.data or str(default_data_dir() / "train")
     cfg = TrainConfig(
         data=data, out=args.out, steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed,
-        device=args.device, checkpoint_every=args.checkpoint_every, gnn=_gnn_overrides(args),
+        device=args.device, checkpoint_every=args.checkpoint_every, gnn=_gnn_overrides(args), **_recipe(args),
     )  # fmt: skip
     if args.what == "dynamics":
         final = train_dynamics(cfg, base=args.base)
@@ -64,48 +73,68 @@ def _run_name(path) -> str:
     return p.parent.name if (p.name == "final" or p.name.startswith("step_")) and p.parent.name else p.name
 
 
+def _proposer_variants(model, path, compare: str | None):
+    """(label, model) for each RoI proposer to compare (``--compare learned,full,geo:12``)."""
+    from lgbnd.roi import RoIConfig
+
+    specs = [p.strip() for p in compare.split(",")] if compare else [model.roi_config.kind]
+    for spec in specs:
+        kind, _, diameter = spec.partition(":")
+        try:
+            roi = RoIConfig(kind=kind, diameter=float(diameter) / 100 if diameter else 0.12)
+        except ValueError as e:
+            raise ValueError(f"--compare {spec!r}: {e}") from None
+        yield f"{_run_name(path)} {roi.name}", (model.with_proposer(roi) if roi != model.roi_config else model)
+
+
 def cmd_eval(args) -> None:
     if args.what == "plan":
         return cmd_eval_plan(args)
     import torch
 
     from lgbnd.checkpoint import load_checkpoint, load_cnn
-    from lgbnd.evaluation import StaticDynamics, evaluate, evaluate_cnn, load_windows, markdown_table, shift_windows
-    from lgbnd.roi import RoIConfig
+    from lgbnd.evaluation import (RigidCarryDynamics, StaticDynamics, evaluate, evaluate_cnn, evaluate_trajectories,
+                                  load_episodes, load_windows, markdown_table, shift_windows, trajectory_table)  # fmt: skip
 
     torch.set_num_threads(args.threads)
     data = args.data or str(default_data_dir() / "heldout")
-    results = []
     checkpoints = args.checkpoint or []
     if not checkpoints:
         raise ValueError("lgbnd eval needs at least one --checkpoint")
     first = load_checkpoint(checkpoints[0], args.device)
-    windows = load_windows(data, first.history, args.horizon, args.max_windows, args.stride)
-    results.append(evaluate(StaticDynamics(first.history), windows, "no motion (reference)", batch=args.batch))
+    baselines = [("no motion", StaticDynamics(first.history)), ("rigid carry", RigidCarryDynamics(first.history, first.scoop))]
+    predictors = list(baselines)
     for path in checkpoints:
-        model = load_checkpoint(path, args.device)
-        proposers = [p.strip() for p in args.compare.split(",")] if args.compare else [model.roi_config.kind]
-        for spec in proposers:
-            kind, _, diameter = spec.partition(":")
-            roi = RoIConfig(kind=kind, diameter=float(diameter) / 100 if diameter else 0.12)
-            m = model.with_proposer(roi) if roi != model.roi_config else model
-            label = f"{_run_name(path)} {roi.name}"
-            results.append(evaluate(m, windows, label, batch=args.batch, progress=True))
-            if args.z_shift:
-                shifted = shift_windows(windows, -args.z_shift, args.z_shift, seed=0)
-                results.append(evaluate(m, shifted, f"{label} z±{args.z_shift:g} m", batch=args.batch, progress=True))
-    print(markdown_table(results, args.horizon))
-    rows = [r.to_dict() for r in results]
-    if args.cnn:
-        cnn = load_cnn(args.cnn)
-        rows.append(evaluate_cnn(cnn, windows))
+        predictors += list(_proposer_variants(load_checkpoint(path, args.device), path, args.compare))
+    report: dict = {"data": data, "horizon": args.horizon}
+    if args.horizon > 0:
+        windows = load_windows(data, first.history, args.horizon, args.max_windows, args.stride)
+        results = [evaluate(m, windows, label, batch=args.batch, progress=label not in dict(baselines))
+                   for label, m in predictors]  # fmt: skip
         if args.z_shift:
-            rows.append(evaluate_cnn(cnn, shift_windows(windows, -args.z_shift, args.z_shift, 0), f"2-D CNN z±{args.z_shift:g} m"))
-        for r in rows[len(results) :]:
-            print(f"| {r['name']} | {r['windows']} | heightmap L1 {args.horizon}-step {r['heightmap_l1_mm']:.3f} mm "
-                  f"(1-step {r['one_step_heightmap_l1_mm']:.3f} mm) |")  # fmt: skip
+            shifted = shift_windows(windows, -args.z_shift, args.z_shift, seed=0)
+            results += [evaluate(m, shifted, f"{label} z±{args.z_shift:g} m", batch=args.batch, progress=True)
+                        for label, m in predictors[len(baselines):]]  # fmt: skip
+        print(f"## {args.horizon}-step windows ({len(windows)}, {data})\n")
+        print(markdown_table(results, args.horizon))
+        report["windows"] = [r.to_dict() for r in results]
+        if args.cnn:
+            cnn = load_cnn(args.cnn)
+            rows = [evaluate_cnn(cnn, windows)]
+            if args.z_shift:
+                rows.append(evaluate_cnn(cnn, shift_windows(windows, -args.z_shift, args.z_shift, 0), f"2-D CNN z±{args.z_shift:g} m"))
+            for r in rows:
+                print(f"| {r['name']} | {r['windows']} | heightmap L1 {args.horizon}-step {r['heightmap_l1_mm']:.3f} mm "
+                      f"(1-step {r['one_step_heightmap_l1_mm']:.3f} mm) |")  # fmt: skip
+            report["cnn"] = rows
+    if args.episodes:
+        episodes = load_episodes(data, args.episodes)
+        traj = [evaluate_trajectories(m, episodes, label, progress=True) for label, m in predictors]
+        print(f"\n## Whole trajectories ({len(episodes)} episodes from their first frame, {data})\n")
+        print(trajectory_table(traj))
+        report["trajectories"] = [r.to_dict() for r in traj]
     if args.json:
-        Path(args.json).write_text(json.dumps(rows, indent=1))
+        Path(args.json).write_text(json.dumps(report, indent=1))
 
 
 def cmd_eval_plan(args) -> None:
@@ -153,6 +182,19 @@ def register(sub) -> None:
     train.add_argument("--history", type=int)
     train.add_argument("--k", type=int)
     train.add_argument("--node-features", choices=["normals", "none", "z"])
+    recipe = train.add_argument_group("dynamics recipe (defaults: v0's; see README, Training)")
+    recipe.add_argument("--region", choices=["proposer", "moving"],
+                        help="GNN training region: the proposer's selection plus the moving set, or the moving set "
+                             "dilated by --margin (default moving)")
+    recipe.add_argument("--margin", type=float, help="m, dilation of the moving set for --region moving (0.02)")
+    recipe.add_argument("--noise", type=float, help="m, std of the noise on input displacements (2e-4)")
+    recipe.add_argument("--pushforward", type=float,
+                        help="fraction of steps trained one model step ahead, on its own prediction (0)")
+    recipe.add_argument("--loss-weighting", choices=["particle", "window"],
+                        help="pool the MSE over particles, or average each window first (default particle)")
+    recipe.add_argument("--feature-floor", type=float, help="smallest node/edge normaliser std (1e-6)")
+    recipe.add_argument("--carry-prior", action=argparse.BooleanOptionalAction, default=None,
+                        help="held particles: rigid-carry displacement as a feature, the GNN predicts the residual")
     train.add_argument("--horizon", type=int, default=3, help="finetune: rollout steps per window")
     train.add_argument("--eval-data", help="finetune: dataset for the before/after error (default: --data)")
     train.add_argument("--max-windows", type=int, default=40, help="finetune: windows in the before/after error")
@@ -164,7 +206,9 @@ def register(sub) -> None:
     ev.add_argument("--data", help="held-out dataset folder (default: .../data/heldout)")
     ev.add_argument("--compare", help="proposers to compare, e.g. learned,full,geo:6,geo:12,geo:18")
     ev.add_argument("--cnn", help="also score this 2-D CNN baseline checkpoint (lgbnd train cnn)")
-    ev.add_argument("--horizon", type=int, default=10)
+    ev.add_argument("--horizon", type=int, default=10, help="steps per window (0: no window evaluation)")
+    ev.add_argument("--episodes", type=int, default=0,
+                    help="also roll out up to N whole episodes (trajectories) from their first frame (default 0)")
     ev.add_argument("--max-windows", type=int, default=200)
     ev.add_argument("--stride", type=int, default=5, help="frames between window starts")
     ev.add_argument("--batch", type=int, default=8)

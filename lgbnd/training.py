@@ -28,6 +28,7 @@ import numpy as np
 import torch
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from lgbnd.checkpoint import load_checkpoint, load_cnn, read_config, save_checkpoint, save_cnn
@@ -52,7 +53,14 @@ class TrainConfig:
     seed: int = 0
     noise: float = 2e-4  # m, std of the noise on input displacements
     moving_threshold: float = 1e-3  # m per 0.1 s step
-    margin: float = 0.02  # m, static neighbourhood added around moving particles
+    margin: float = 0.02  # m, static neighbourhood added around moving particles (region "moving")
+    # the GNN's training region: "proposer" = what the model's RoI proposer selects plus the
+    # observed moving set (what it sees at inference, plus what it must learn to move);
+    # "moving" = the moving set dilated by ``margin`` (v0's recipe; uses the future)
+    region: str = "moving"
+    pushforward: float = 0.0  # fraction of steps trained on the model's own one-step prediction
+    loss_weighting: str = "particle"  # "particle": MSE pooled over particles; "window": every window counts once
+    feature_floor: float = 1e-6  # smallest node/edge normaliser std (m or unit vectors)
     min_component: int = 3  # RoI labels: moving clusters smaller than this are noise
     miss_weight: float = 4.0  # RoI loss weight where the depth map would drop moving particles
     stats_batches: int = 20
@@ -83,16 +91,19 @@ def shuffled_windows(reader: WindowReader, buffer: int, seed: int) -> Iterator[d
                 yield pool.pop()
 
 
-def window_batch(windows: list[dict], history: int, device) -> tuple[PackedState, torch.Tensor, torch.Tensor]:
-    """Windows of H+1 (+future) frames -> state at t, tool poses t-H..t+1, positions at t+1."""
+def window_batch(windows: list[dict], history: int, device, offset: int = 0):
+    """Windows of H+1+offset (+future) frames -> state at t = H+offset, tool poses t-H..t+1, positions at t+1.
+
+    Returns (PackedState, poses (B, H+2, 6) float64, next positions (N, 3) float64).
+    """
     pos, hist, nxt, sample, poses = [], [], [], [], []
     for b, w in enumerate(windows):
-        p = w["positions"].astype(np.float64)
+        p = w["positions"][offset:].astype(np.float64)
         pos.append(p[history])
         hist.append((p[1 : history + 1] - p[:history]).transpose(1, 0, 2))
         nxt.append(p[history + 1])
         sample.append(np.full(p.shape[1], b))
-        poses.append(w["tool_poses"][: history + 2])
+        poses.append(w["tool_poses"][offset : offset + history + 2])
     state = PackedState(
         torch.from_numpy(np.concatenate(pos)).to(device),
         torch.from_numpy(np.concatenate(hist).astype(np.float32)).to(device),
@@ -106,12 +117,21 @@ def moving_mask(state: PackedState, next_pos: torch.Tensor, threshold: float) ->
     return (next_pos - state.pos).abs().amax(dim=1) > threshold
 
 
+SAMPLE_SPACING = 1e4  # m: samples laid this far apart in x never share a neighbour
+
+
 def dilate(state: PackedState, mask: torch.Tensor, margin: float) -> torch.Tensor:
-    """mask plus every particle within ``margin`` of a masked one (same sample)."""
-    senders, receivers = knn_graph(state.pos.float(), state.sample, margin, 32)
-    out = mask.clone()
-    out[receivers[mask[senders]]] = True
-    return out
+    """mask plus every particle within ``margin`` of a masked one (same sample).
+
+    One k=1 query of every particle against a KD-tree of the masked ones: a particle is in
+    when its nearest masked particle is within ``margin``.
+    """
+    if not bool(mask.any()):
+        return mask.clone()
+    pos = state.pos.detach().cpu().numpy().copy()
+    pos[:, 0] += state.sample.cpu().numpy() * SAMPLE_SPACING
+    dist, _ = cKDTree(pos[mask.cpu().numpy()]).query(pos, k=1, distance_upper_bound=margin)
+    return torch.from_numpy(np.isfinite(dist)).to(mask.device) | mask
 
 
 def filter_components(state: PackedState, mask: torch.Tensor, radius: float, min_size: int) -> torch.Tensor:
@@ -131,13 +151,56 @@ def filter_components(state: PackedState, mask: torch.Tensor, radius: float, min
 
 
 # -- dynamics -------------------------------------------------------------------------
+REGIONS = ("proposer", "moving")
+LOSS_WEIGHTINGS = ("particle", "window")
+
+
+def training_region(model: LGBND, state: PackedState, poses, moving: torch.Tensor, cfg: TrainConfig) -> torch.Tensor:
+    """(N,) mask of the terrain particles the GNN is trained on for this step (``cfg.region``)."""
+    if cfg.region == "moving":
+        return dilate(state, moving, cfg.margin)
+    with torch.no_grad():
+        return model.proposer(model.view(state, poses)) | moving
+
+
 def dynamics_targets(model: LGBND, state, poses, next_pos, cfg: TrainConfig, noise: float = 0.0):
-    active = dilate(state, moving_mask(state, next_pos, cfg.moving_threshold), cfg.margin)
+    """Graph of one step on the training region and its tool-frame target displacements."""
+    active = training_region(model, state, poses, moving_mask(state, next_pos, cfg.moving_threshold), cfg)
     if noise > 0:
         state = PackedState(state.pos, state.hist + noise * torch.randn_like(state.hist), state.sample, state.num_samples)
     g = model.prepare(state, poses, active_mask=active)
     target = vectors_to_local((next_pos[g.active] - state.pos[g.active]).float(), g.yaw)
     return g, target
+
+
+def pushforward_batch(model: LGBND, windows: list[dict], cfg: TrainConfig, noise: float):
+    """The state one model step after t (no gradient), as a rollout reaches it, and the truth after it.
+
+    Windows hold H+1+2 frames. The model steps from t on the training region of t; its
+    prediction becomes the positions and newest history entry at t+1, so the loss at t+1
+    teaches the network to correct its own one-step errors (push-forward).
+    """
+    h = model.history
+    state, poses, nxt = window_batch(windows, h, model.device)
+    active = training_region(model, state, poses, moving_mask(state, nxt, cfg.moving_threshold), cfg)
+    if noise > 0:
+        state = PackedState(state.pos, state.hist + noise * torch.randn_like(state.hist), state.sample, state.num_samples)
+    pushed = model.step(state, poses, active_mask=active).state
+    _, poses1, nxt1 = window_batch(windows, h, model.device, offset=1)
+    return pushed, poses1, nxt1
+
+
+def step_loss(model: LGBND, g, target: torch.Tensor, state: PackedState, weighting: str) -> torch.Tensor:
+    """Normalised MSE of the GNN on one step; ``weighting`` "window" averages per sample first,
+    so a dump window with 30 active particles counts as much as a push with 300."""
+    err = (model.predict_normalized(g) - model.normalized_target(g, target)).pow(2).mean(dim=1)
+    if weighting == "particle":
+        return err.mean()
+    sample, b = state.sample[g.active], state.num_samples
+    total = torch.zeros(b, device=err.device).index_add_(0, sample, err)
+    count = torch.zeros(b, device=err.device).index_add_(0, sample, torch.ones_like(err))
+    has = count > 0
+    return (total[has] / count[has]).mean()
 
 
 @torch.no_grad()
@@ -147,11 +210,11 @@ def measure_normalizers(model: LGBND, batches: list, cfg: TrainConfig) -> dict[s
         g, target = dynamics_targets(model, state, poses, nxt, cfg)
         nodes.append(model.normalizers["node"].denormalize(g.node_x))
         edges.append(model.normalizers["edge"].denormalize(g.edge_x))
-        targets.append(target)
+        targets.append(target - g.prior)
     return {
-        "node": Normalizer.from_samples(torch.cat(nodes).cpu()),
-        "edge": Normalizer.from_samples(torch.cat(edges).cpu()),
-        "target": Normalizer.from_samples(torch.cat(targets).cpu()),
+        "node": Normalizer.from_samples(torch.cat(nodes).cpu(), cfg.feature_floor),
+        "edge": Normalizer.from_samples(torch.cat(edges).cpu(), cfg.feature_floor),
+        "target": Normalizer.from_samples(torch.cat(targets).cpu(), min(cfg.feature_floor, 1e-4)),
     }
 
 
@@ -210,28 +273,48 @@ def train_dynamics(cfg: TrainConfig, base: str | None = None, progress: bool = T
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
-    reader = WindowReader(cfg.data, history=GNNConfig(**cfg.gnn).history + 1, future=1, shuffle=True, seed=cfg.seed)
+    if cfg.region not in REGIONS:
+        raise ValueError(f"region must be one of {REGIONS}, got {cfg.region!r}")
+    if cfg.loss_weighting not in LOSS_WEIGHTINGS:
+        raise ValueError(f"loss_weighting must be one of {LOSS_WEIGHTINGS}, got {cfg.loss_weighting!r}")
+    # two future frames: the second is the push-forward step's target
+    reader = WindowReader(cfg.data, history=GNNConfig(**cfg.gnn).history + 1, future=2, shuffle=True, seed=cfg.seed)
     stream = shuffled_windows(reader, cfg.shuffle_buffer, cfg.seed)
     resume, start = _latest(out)
     if resume is not None:
         model = load_checkpoint(resume, cfg.device).train()
     elif base is not None:
         model = load_checkpoint(base, cfg.device).train()
+        if cfg.gnn and GNNConfig(**{**model.gnn_config.to_dict(), **cfg.gnn}) != model.gnn_config:
+            # a new GNN on the base's proposer (train roi first, then the dynamics on its region)
+            fresh = LGBND(GNNConfig(**{**model.gnn_config.to_dict(), **cfg.gnn}), model.roi_config, model.scoop,
+                          terrain_density=model.terrain_density)  # fmt: skip
+            fresh.proposer.load_state_dict(model.proposer.state_dict())
+            model = fresh.to(cfg.device).train()
     else:
         model = LGBND(GNNConfig(**cfg.gnn), RoIConfig(**cfg.roi)).to(cfg.device).train()
+    model.proposer.eval()
     h = model.history
     if resume is None:
         batches = [window_batch([next(stream) for _ in range(cfg.batch)], h, cfg.device) for _ in range(cfg.stats_batches)]
         model.normalizers = measure_normalizers(model, batches, cfg)
     if model.terrain_density is None:
         model.terrain_density = dataset_density(cfg.data)
+    rng = random.Random(cfg.seed + start)
 
     def loss_fn():
-        state, poses, nxt = window_batch([next(stream) for _ in range(cfg.batch)], h, cfg.device)
-        g, target = dynamics_targets(model, state, poses, nxt, cfg, noise=cfg.noise)
-        pred = model.gnn(g.node_x, g.node_class, g.edge_x, g.senders, g.receivers)[: g.active.shape[0]]
-        loss = torch.nn.functional.mse_loss(pred, model.normalizers["target"].normalize(target))
-        return loss, {"active_per_sample": g.active.shape[0] / cfg.batch}
+        windows = [next(stream) for _ in range(cfg.batch)]
+        pushed = rng.random() < cfg.pushforward
+        if pushed:
+            state, poses, nxt = pushforward_batch(model, windows, cfg, cfg.noise)
+            g, target = dynamics_targets(model, state, poses, nxt, cfg)
+        else:
+            state, poses, nxt = window_batch(windows, h, cfg.device)
+            g, target = dynamics_targets(model, state, poses, nxt, cfg, noise=cfg.noise)
+        if g.active.numel() == 0:  # nothing moves and nothing is proposed: no graph to learn from
+            return None, {}
+        loss = step_loss(model, g, target, state, cfg.loss_weighting)
+        return loss, {"active_per_sample": g.active.shape[0] / cfg.batch, "pushforward": float(pushed)}
 
     def save(folder, steps):
         return save_checkpoint(model, folder, extra={"train": asdict(cfg), "steps": steps})
@@ -361,11 +444,10 @@ def train_cnn(cfg: TrainConfig, progress: bool = True) -> Path:
 
 @torch.no_grad()
 def dynamics_loss(model: LGBND, windows: list[dict], cfg: TrainConfig) -> float:
-    """Mean normalised MSE of the GNN on ``windows`` (no noise), as in training."""
+    """Mean normalised MSE of the GNN on ``windows`` (no noise, no push-forward), as in training."""
     losses = []
     for lo in range(0, len(windows), cfg.batch):
         state, poses, nxt = window_batch(windows[lo : lo + cfg.batch], model.history, model.device)
         g, target = dynamics_targets(model, state, poses, nxt, cfg)
-        pred = model.gnn(g.node_x, g.node_class, g.edge_x, g.senders, g.receivers)[: g.active.shape[0]]
-        losses.append(torch.nn.functional.mse_loss(pred, model.normalizers["target"].normalize(target)).item())
+        losses.append(step_loss(model, g, target, state, cfg.loss_weighting).item())
     return float(np.mean(losses))

@@ -23,9 +23,10 @@ def store() -> TerrainStore:
     return TerrainStore.from_heightmap(bumpy_heightmap(), depth=0.04, density=5e5, seed=1)
 
 
-def random_model(kind: str = "learned", node_features: str = "normals", seed: int = 0, **roi) -> LGBND:
+def random_model(kind: str = "learned", node_features: str = "normals", seed: int = 0, carry_prior: bool = False,
+                 **roi) -> LGBND:  # fmt: skip
     torch.manual_seed(seed)
-    model = LGBND(GNNConfig(node_features=node_features), RoIConfig(kind=kind, **roi)).eval()
+    model = LGBND(GNNConfig(node_features=node_features, carry_prior=carry_prior), RoIConfig(kind=kind, **roi)).eval()
     # a random (untrained) model: perturb the RoI head so the learned RoI is not just its prior
     if kind == "learned":
         with torch.no_grad():

@@ -19,12 +19,12 @@ def _rotate(points: np.ndarray, angle: float) -> np.ndarray:
     return points @ rot.T
 
 
-@pytest.mark.parametrize("kind", ["learned", "geo", "full"])
-@pytest.mark.parametrize("shift", [(0.0, 0.0, 100.0), (0.0, 0.0, -100.0), (3.7, -12.25, 0.4)])
-def test_translation_invariance(store, kind, shift):
+@pytest.mark.parametrize("kind, carry_prior", [("learned", False), ("geo", False), ("full", False), ("learned", True)])
+@pytest.mark.parametrize("shift", [(0.0, 0.0, 100.0), (0.0, 0.0, -100.0), (3.7, -12.25, 0.4), (500.0, 300.0, 0.0)])
+def test_translation_invariance(store, kind, carry_prior, shift):
     # Two steps: the invariance is a property of each step; over long rollouts an untrained
     # model is chaotic and float64 rounding of the shift (1e-14 m) can flip a k-NN near-tie.
-    model = random_model(kind)
+    model = random_model(kind, carry_prior=carry_prior)
     shift = np.array(shift)
     path = scoop_path(steps=2)
     base = rollout(model, store, [path])
