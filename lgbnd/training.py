@@ -277,8 +277,9 @@ def train_dynamics(cfg: TrainConfig, base: str | None = None, progress: bool = T
         raise ValueError(f"region must be one of {REGIONS}, got {cfg.region!r}")
     if cfg.loss_weighting not in LOSS_WEIGHTINGS:
         raise ValueError(f"loss_weighting must be one of {LOSS_WEIGHTINGS}, got {cfg.loss_weighting!r}")
-    # two future frames: the second is the push-forward step's target
-    reader = WindowReader(cfg.data, history=GNNConfig(**cfg.gnn).history + 1, future=2, shuffle=True, seed=cfg.seed)
+    # push-forward needs a second future frame: its step's target
+    future = 2 if cfg.pushforward > 0 else 1
+    reader = WindowReader(cfg.data, history=GNNConfig(**cfg.gnn).history + 1, future=future, shuffle=True, seed=cfg.seed)
     stream = shuffled_windows(reader, cfg.shuffle_buffer, cfg.seed)
     resume, start = _latest(out)
     if resume is not None:
