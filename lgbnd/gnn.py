@@ -66,24 +66,81 @@ def mlp(d_in: int, hidden: int, d_out: int, layers: int, layer_norm: bool = True
     return nn.Sequential(*mods)
 
 
+EDGE_CHUNK = 8192  # edges per slice of an inference round: its (chunk, hidden) temporaries stay in L2
+# oneDNN's linear with the bias and ReLU in its epilogue (no separate passes over the output);
+# inference only (no autograd formula). Measured bit-identical to addmm + relu_ on this CPU.
+_ONEDNN_LINEAR = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+
+
+def linear(x: torch.Tensor, layer: nn.Linear, relu: bool) -> torch.Tensor:
+    """(rows, in) -> (rows, out): ``layer(x)``, then ReLU if ``relu``."""
+    if _ONEDNN_LINEAR and x.device.type == "cpu" and x.dtype == torch.float32 and not torch.is_grad_enabled():
+        return torch.ops.mkldnn._linear_pointwise(x, layer.weight, layer.bias, "relu" if relu else "none", [], "")
+    x = torch.addmm(layer.bias, x, layer.weight.t())
+    return torch.relu_(x) if relu else x
+
+
+def run_mlp(layers: nn.Sequential, x: torch.Tensor, start: int = 0) -> torch.Tensor:
+    """``layers[start:](x)`` for an ``mlp``: each Linear fused with the ReLU after it.
+
+    With ``start`` = 1, ``x`` is the (rows, hidden) output of the first Linear, computed by the
+    caller; it must then be a fresh tensor (its ReLU runs in place).
+    """
+    mods = list(layers)
+    i = start
+    while i < len(mods):
+        layer = mods[i]
+        relu = i + 1 < len(mods) and isinstance(mods[i + 1], nn.ReLU)
+        if isinstance(layer, nn.Linear):
+            x = linear(x, layer, relu)
+            i += 2 if relu else 1
+            continue
+        if isinstance(layer, nn.ReLU):
+            x = torch.relu_(x)
+        else:
+            x = F.layer_norm(x, layer.normalized_shape, layer.weight, layer.bias, layer.eps)
+        i += 1
+    return x
+
+
 class InteractionRound(nn.Module):
     def __init__(self, hidden: int, layers: int):
         super().__init__()
         self.edge_update = mlp(3 * hidden, hidden, hidden, layers)
         self.node_update = mlp(2 * hidden, hidden, hidden, layers)
 
+    def edge_messages(self, edges, at_receiver, at_sender, senders, receivers) -> torch.Tensor:
+        """(e, h) edges of a slice -> (e, h) edge-MLP outputs (the residual is the caller's).
+
+        The first edge layer acts on [edge, receiver, sender]; its node blocks were applied
+        per node (``at_receiver`` / ``at_sender``, (N, h)) and are gathered here, the same
+        product at a fraction of the cost (E >> N); the layer's bias is in ``at_receiver``.
+        """
+        x = torch.mm(edges, self.edge_update[0].weight[:, : edges.shape[1]].t())
+        x += at_receiver.index_select(0, receivers)
+        x += at_sender.index_select(0, senders)
+        return run_mlp(self.edge_update, x, start=1)
+
     def forward(self, nodes, edges, senders, receivers):
-        # The first edge layer acts on [edge, receiver, sender]; applying its node blocks per
-        # node and gathering is the same product at a fraction of the cost (E >> N).
-        first, h = self.edge_update[0], nodes.shape[1]
+        """(N, h) nodes, (E, h) edges, (E,) sender / receiver ids -> updated (nodes, edges).
+
+        Under ``torch.no_grad`` the edges are updated in place, ``EDGE_CHUNK`` at a time.
+        """
+        h = nodes.shape[1]
+        first = self.edge_update[0]
         w = first.weight
-        x = F.linear(edges, w[:, :h], first.bias)
-        x = x + F.linear(nodes, w[:, h : 2 * h])[receivers] + F.linear(nodes, w[:, 2 * h :])[senders]
-        for layer in list(self.edge_update)[1:]:
-            x = layer(x)
-        edges = edges + x
-        incoming = torch.zeros_like(nodes).index_add_(0, receivers, edges)
-        nodes = nodes + self.node_update(torch.cat([nodes, incoming], dim=1))
+        at_receiver = F.linear(nodes, w[:, h : 2 * h], first.bias)
+        at_sender = F.linear(nodes, w[:, 2 * h :])
+        incoming = torch.zeros_like(nodes)
+        if torch.is_grad_enabled():
+            edges = edges + self.edge_messages(edges, at_receiver, at_sender, senders, receivers)
+            incoming.index_add_(0, receivers, edges)
+        else:
+            for lo in range(0, edges.shape[0], EDGE_CHUNK):
+                part, send, recv = edges[lo : lo + EDGE_CHUNK], senders[lo : lo + EDGE_CHUNK], receivers[lo : lo + EDGE_CHUNK]
+                part += self.edge_messages(part, at_receiver, at_sender, send, recv)
+                incoming.index_add_(0, recv, part)
+        nodes = nodes + run_mlp(self.node_update, torch.cat([nodes, incoming], dim=1))
         return nodes, edges
 
 
@@ -100,10 +157,30 @@ class ParticleGNN(nn.Module):
         self.rounds = nn.ModuleList(InteractionRound(h, layers) for _ in range(config.rounds))
         self.decoder = mlp(h, h, 3, layers, layer_norm=False)
 
+    def encode(self, node_x, node_class, edge_x, senders, receivers) -> tuple[torch.Tensor, torch.Tensor]:
+        """(N, F) node and (E, F_e) edge features -> (N, h) node and (E, h) edge latents.
+
+        The encoders' inputs end in class embeddings; their share of the first layer is one
+        row per class (nodes) or per (receiver class, sender class) pair (edges), looked up
+        instead of concatenated.
+        """
+        emb = self.class_embedding.weight  # (C, c)
+        c, f_node, f_edge = emb.shape[1], node_x.shape[1], edge_x.shape[1]
+        first = self.node_encoder[0]
+        per_class = F.linear(emb, first.weight[:, f_node:], first.bias)  # (C, h)
+        x = torch.addmm(per_class.index_select(0, node_class), node_x, first.weight[:, :f_node].t())
+        nodes = run_mlp(self.node_encoder, x, start=1)
+
+        first = self.edge_encoder[0]
+        w_receiver, w_sender = first.weight[:, f_edge : f_edge + c], first.weight[:, f_edge + c :]
+        per_pair = (F.linear(emb, w_receiver, first.bias)[:, None] + F.linear(emb, w_sender)[None]).flatten(0, 1)
+        pair = node_class.index_select(0, receivers) * NUM_CLASSES + node_class.index_select(0, senders)
+        x = torch.addmm(per_pair.index_select(0, pair), edge_x, first.weight[:, :f_edge].t())
+        return nodes, run_mlp(self.edge_encoder, x, start=1)
+
     def forward(self, node_x, node_class, edge_x, senders, receivers):
-        emb = self.class_embedding(node_class)
-        nodes = self.node_encoder(torch.cat([node_x, emb], dim=1))
-        edges = self.edge_encoder(torch.cat([edge_x, emb[receivers], emb[senders]], dim=1))
+        """(N, F) node features, (N,) classes, (E, F_e) edge features, (E,) ids -> (N, 3)."""
+        nodes, edges = self.encode(node_x, node_class, edge_x, senders, receivers)
         for block in self.rounds:
             nodes, edges = block(nodes, edges, senders, receivers)
-        return self.decoder(nodes)
+        return run_mlp(self.decoder, nodes)
