@@ -17,7 +17,7 @@ from torch import nn
 from lgbnd.features import Normalizer, edge_features, estimate_normals, node_features
 from lgbnd.frames import to_local, vectors_to_local, vectors_to_world
 from lgbnd.gnn import TERRAIN, TOOL, GNNConfig, ParticleGNN
-from lgbnd.graph import knn_graph
+from lgbnd.graph import knn_graph, knn_graph_and_neighbours
 from lgbnd.roi import CONTROL_DIM, RoIConfig, StepView, build_proposer
 from lgbnd.terrain import FALLBACK_DENSITY
 from lgbnd.tool import ScoopGeometry, tool_particles
@@ -161,13 +161,16 @@ class LGBND(nn.Module):
             [torch.full((n,), TERRAIN, device=local.device), torch.full((b * m,), TOOL, device=local.device)]
         ).long()
         is_tool = node_class == TOOL
-        senders, receivers = knn_graph(pos_hist[:, -1], node_batch, cfg.radius, cfg.k, is_tool)
-
         normals = z = None
-        if cfg.node_features == "normals":
-            t_normals = estimate_normals(t_now, t_sample, cfg.normal_k, cfg.normal_radius)
+        if cfg.node_features == "normals":  # one neighbour search for the graph and the normals
+            (senders, receivers), terrain_neighbours = knn_graph_and_neighbours(
+                pos_hist[:, -1], node_batch, cfg.radius, cfg.k, is_tool, cfg.normal_radius, cfg.normal_k
+            )
+            t_normals = estimate_normals(t_now, t_sample, cfg.normal_k, cfg.normal_radius, terrain_neighbours)
             normals = torch.cat([t_normals, torch.zeros(b * m, 3, device=local.device)])
-        elif cfg.node_features == "z":
+        else:
+            senders, receivers = knn_graph(pos_hist[:, -1], node_batch, cfg.radius, cfg.k, is_tool)
+        if cfg.node_features == "z":
             z = torch.cat([state.pos[active, 2], tool_world[:, h, :, 2].reshape(-1)]).float()
         velocities = torch.cat([t_vel, k_vel])
         impulse = torch.cat([torch.zeros(n, 3, device=local.device), k_impulse])

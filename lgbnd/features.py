@@ -16,29 +16,86 @@ from lgbnd.graph import knn_graph
 NODE_FEATURE_MODES = ("normals", "none", "z")
 
 
-def estimate_normals(pos: torch.Tensor, batch: torch.Tensor, k: int, radius: float) -> torch.Tensor:
-    """PCA surface normals of each sample's point set, oriented outwards.
+# Rows whose smallest eigenvalue is this close (relative to the spread of the spectrum) to the
+# next one, or whose normal is this close to perpendicular to the point's offset from the centroid,
+# are left to ``torch.linalg.eigh``: their eigenvector (or its orientation) is not well defined and
+# eigh's choice is what the model was trained with.
+_EIGEN_GAP = 1e-4
+_ORIENTATION_MARGIN = 1e-5
+
+
+def smallest_eigenvectors(cov: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(n, 3, 3) symmetric float64 -> ((n, 3) unit eigenvectors of the smallest eigenvalue, (n,) well-posed).
+
+    Closed form: the eigenvalues from the trigonometric solution of the characteristic cubic,
+    the eigenvector as the largest cross product of two rows of ``cov - lambda_min I``, then one
+    Rayleigh-quotient refinement of lambda_min and the cross product again. ``well_posed`` is
+    False where the gap between the two smallest eigenvalues is below ``_EIGEN_GAP`` times the
+    largest (collinear, duplicate or isotropic points); there the vector is arbitrary.
+    """
+    a00, a01, a02, _, a11, a12, _, _, a22 = cov.reshape(-1, 9).t().contiguous()  # (n,) each
+    q = (a00 + a11 + a22) / 3
+    d00, d11, d22 = a00 - q, a11 - q, a22 - q
+    p = torch.sqrt((d00 * d00 + d11 * d11 + d22 * d22 + 2 * (a01 * a01 + a02 * a02 + a12 * a12)) / 6)
+    inv_p = 1 / torch.where(p > 0, p, torch.ones_like(p))
+    b00, b11, b22, b01, b02, b12 = d00 * inv_p, d11 * inv_p, d22 * inv_p, a01 * inv_p, a02 * inv_p, a12 * inv_p
+    det_b = b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02)
+    phi = torch.acos((det_b / 2).clamp(-1, 1)) / 3
+    largest = q + 2 * p * torch.cos(phi)
+    smallest = q + 2 * p * torch.cos(phi + 2 * torch.pi / 3)
+    middle = 3 * q - largest - smallest
+    well_posed = middle - smallest > _EIGEN_GAP * largest
+
+    def null_vector(lam: torch.Tensor) -> torch.Tensor:
+        """(n,) eigenvalue -> (n, 3) unit vector spanning the null space of cov - lam I (rank 2)."""
+        r00, r11, r22 = a00 - lam, a11 - lam, a22 - lam  # rows (r00 a01 a02), (a01 r11 a12), (a02 a12 r22)
+        best = torch.stack([a01 * a12 - a02 * r11, a02 * a01 - r00 * a12, r00 * r11 - a01 * a01])  # row 0 x row 1
+        for c in (
+            torch.stack([a01 * r22 - a02 * a12, a02 * a02 - r00 * r22, r00 * a12 - a01 * a02]),  # row 0 x row 2
+            torch.stack([r11 * r22 - a12 * a12, a12 * a02 - a01 * r22, a01 * a12 - r11 * a02]),  # row 1 x row 2
+        ):
+            best = torch.where((c * c).sum(0) > (best * best).sum(0), c, best)
+        return best / best.norm(dim=0).clamp_min(torch.finfo(cov.dtype).tiny)
+
+    v0, v1, v2 = null_vector(smallest)
+    rayleigh = a00 * v0 * v0 + a11 * v1 * v1 + a22 * v2 * v2 + 2 * (a01 * v0 * v1 + a02 * v0 * v2 + a12 * v1 * v2)
+    return null_vector(rayleigh).t(), well_posed
+
+
+def estimate_normals(
+    pos: torch.Tensor, batch: torch.Tensor, k: int, radius: float, neighbours: tuple[torch.Tensor, torch.Tensor] | None = None
+) -> torch.Tensor:
+    """(N, 3) points, (N,) sample ids -> (N, 3) PCA surface normals of each sample's point set, oriented outwards.
 
     The normal is the covariance eigenvector of smallest eigenvalue over the point and its
     k nearest neighbours within ``radius``; its sign is chosen to point away from the
     neighbourhood centroid, so normals on the top face of a slab point up and on the
     bottom face down. Points with fewer than 3 neighbours get a zero normal.
+    ``neighbours``: that kNN graph as (senders, receivers) when the caller has it already
+    (``lgbnd.graph.knn_graph_and_neighbours``); otherwise it is searched here.
+    The eigenvectors are closed-form (``smallest_eigenvectors``); ill-posed rows go to eigh.
     """
     pos = pos.detach()  # a feature of the input geometry; eigh has no stable gradient anyway
     n = pos.shape[0]
-    senders, receivers = knn_graph(pos, batch, radius, k)
+    senders, receivers = knn_graph(pos, batch, radius, k) if neighbours is None else neighbours
     count = torch.ones(n, device=pos.device, dtype=pos.dtype).index_add_(
         0, receivers, torch.ones_like(receivers, dtype=pos.dtype)
     )
-    centroid = pos.clone().index_add_(0, receivers, pos[senders]) / count[:, None]
+    centroid = pos.clone().index_add_(0, receivers, pos.index_select(0, senders)) / count[:, None]
     rel_self = pos - centroid
-    rel = pos[senders] - centroid[receivers]
+    rel = pos.index_select(0, senders) - centroid.index_select(0, receivers)
     cov = rel_self[:, :, None] * rel_self[:, None, :]
     cov = cov.index_add_(0, receivers, rel[:, :, None] * rel[:, None, :]) / count[:, None, None]
-    _, vecs = torch.linalg.eigh(cov.double())
-    normal = vecs[:, :, 0].to(pos.dtype)
-    sign = torch.where((normal * rel_self).sum(-1) < 0, -1.0, 1.0).to(pos.dtype)
-    normal = normal * sign[:, None]
+    cov = cov.double()
+    normal, exact = smallest_eigenvectors(cov)
+    normal = normal.to(pos.dtype)
+    facing = (normal * rel_self).sum(-1)
+    exact &= facing.abs() > _ORIENTATION_MARGIN * rel_self.norm(dim=-1)
+    ill_posed = (~exact & (count >= 4)).nonzero().squeeze(1)
+    if ill_posed.numel():
+        normal[ill_posed] = torch.linalg.eigh(cov[ill_posed])[1][:, :, 0].to(pos.dtype)
+        facing[ill_posed] = (normal[ill_posed] * rel_self[ill_posed]).sum(-1)
+    normal = normal * torch.where(facing < 0, -1.0, 1.0).to(pos.dtype)[:, None]
     return torch.where((count >= 4)[:, None], normal, torch.zeros_like(normal))
 
 

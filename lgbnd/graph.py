@@ -159,41 +159,109 @@ def _knn_voxel_hash(pos, batch, radius, k, is_tool):
     return send[keep], recv[keep]
 
 
-def _knn_kdtree(pos, batch, radius, k, is_tool):
-    """One KD-tree over all samples, each shifted along x far from the others."""
+def _packed_coordinates(pos: torch.Tensor, batch: torch.Tensor, radius: float) -> np.ndarray:
+    """(N, 3) float64 positions with each sample shifted along x far (> radius) from the others."""
     pos_np = pos.detach().cpu().double().numpy()
     batch_np = batch.detach().cpu().numpy()
-    tool_np = is_tool.detach().cpu().numpy()
-    n = len(pos_np)
-    if n == 0:
-        empty = torch.empty(0, dtype=torch.long, device=pos.device)
-        return empty, empty
     lo = pos_np.min(axis=0)
     spread = float((pos_np.max(axis=0) - lo).max()) + 4 * radius
     shifted = pos_np - lo
     shifted[:, 0] += batch_np * spread
-    senders, receivers = [], []
+    return shifted
+
+
+def _query(points: np.ndarray, receiver_ids: np.ndarray, candidate_ids: np.ndarray, k: int, radius: float, tree=None):
+    """Up to k nearest candidates within ``radius`` of each receiver, itself excluded.
+
+    Returns (senders, distances, valid), each (len(receiver_ids), k): node ids, distances
+    (ascending per row) and which entries are neighbours; all-empty rows when there are no candidates.
+    """
+    n = receiver_ids.size
+    if n == 0 or candidate_ids.size == 0:
+        return np.zeros((n, 0), np.int64), np.zeros((n, 0)), np.zeros((n, 0), bool)
+    kk = min(k + 1, candidate_ids.size)
+    tree = cKDTree(points[candidate_ids]) if tree is None else tree
+    dist, nbr = tree.query(points[receiver_ids], k=kk, distance_upper_bound=radius * (1 + 1e-12))
+    dist, nbr = dist.reshape(n, kk), nbr.reshape(n, kk)
+    valid = nbr < candidate_ids.size
+    send = np.where(valid, candidate_ids[np.minimum(nbr, candidate_ids.size - 1)], -1)
+    valid &= send != receiver_ids[:, None]
+    valid &= np.cumsum(valid, axis=1) <= k  # the first k valid neighbours, in distance order
+    return send, dist, valid
+
+
+def _edges(receiver_ids: np.ndarray, send: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return send[valid], np.repeat(receiver_ids[:, None], send.shape[1], axis=1)[valid]
+
+
+def _to_graph(parts: list[tuple[np.ndarray, np.ndarray]], device) -> tuple[torch.Tensor, torch.Tensor]:
+    """(senders, receivers) pieces -> one graph sorted by receiver, each receiver's edges in their order."""
+    if not parts:
+        empty = torch.empty(0, dtype=torch.long, device=device)
+        return empty, empty
+    s, r = np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+    order = np.argsort(r, kind="stable")  # group by receiver, keep distance order
+    return torch.from_numpy(s[order]).to(device), torch.from_numpy(r[order]).to(device)
+
+
+def _knn_kdtree(pos, batch, radius, k, is_tool):
+    """One KD-tree over all samples, each shifted along x far from the others."""
+    n = pos.shape[0]
+    if n == 0:
+        return _to_graph([], pos.device)
+    shifted = _packed_coordinates(pos, batch, radius)
+    tool_np = is_tool.detach().cpu().numpy()
+    parts = []
     # terrain receivers may hear anyone; tool receivers only terrain (no tool-tool edges)
     for receiver_ids, candidate_ids in ((np.flatnonzero(~tool_np), np.arange(n)), (np.flatnonzero(tool_np), np.flatnonzero(~tool_np))):
-        if receiver_ids.size == 0 or candidate_ids.size == 0:
-            continue
-        kk = min(k + 1, candidate_ids.size)
-        dist, nbr = cKDTree(shifted[candidate_ids]).query(
-            shifted[receiver_ids], k=kk, distance_upper_bound=radius * (1 + 1e-12)
-        )
-        dist, nbr = dist.reshape(len(receiver_ids), kk), nbr.reshape(len(receiver_ids), kk)
-        valid = nbr < candidate_ids.size
-        send = np.where(valid, candidate_ids[np.minimum(nbr, candidate_ids.size - 1)], -1)
-        recv = np.repeat(receiver_ids[:, None], kk, axis=1)
-        valid &= send != recv
-        # the first k valid neighbours of each receiver, in distance order
-        rank = np.cumsum(valid, axis=1) - 1
-        valid &= rank < k
-        receivers.append(recv[valid])
-        senders.append(send[valid])
-    if not senders:
-        empty = torch.empty(0, dtype=torch.long, device=pos.device)
-        return empty, empty
-    s, r = np.concatenate(senders), np.concatenate(receivers)
-    order = np.argsort(r, kind="stable")  # group by receiver, keep distance order
-    return torch.from_numpy(s[order]).to(pos.device), torch.from_numpy(r[order]).to(pos.device)
+        send, _, valid = _query(shifted, receiver_ids, candidate_ids, k, radius)
+        parts.append(_edges(receiver_ids, send, valid))
+    return _to_graph(parts, pos.device)
+
+
+def knn_graph_and_neighbours(
+    pos: torch.Tensor,
+    batch: torch.Tensor,
+    radius: float,
+    k: int,
+    is_tool: torch.Tensor,
+    neighbour_radius: float,
+    neighbour_k: int,
+) -> tuple[tuple[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]:
+    """Two graphs of (N, 3) points from one neighbour search: the step's and the terrain's own.
+
+    Returns ``knn_graph(pos, batch, radius, k, is_tool)`` and ``knn_graph`` of the non-tool
+    points alone with ``neighbour_radius`` / ``neighbour_k`` (the surface-normal neighbourhoods),
+    its ids indexing ``pos``; each (senders, receivers) of (E,) long, the same graphs up to
+    ties in distance. On CPU one KD-tree over the terrain answers both terrain queries (its
+    ``max(k, neighbour_k)`` nearest hold the step graph's terrain neighbours), merged with a
+    small tree over the tool; elsewhere the two graphs are built separately.
+    """
+    terrain = (~is_tool).nonzero().squeeze(1)
+    if pos.device.type != "cpu" or pos.shape[0] == 0:
+        graph = knn_graph(pos, batch, radius, k, is_tool)
+        s, r = knn_graph(pos[terrain], batch[terrain], neighbour_radius, neighbour_k)
+        return graph, (terrain[s], terrain[r])
+    shifted = _packed_coordinates(pos, batch, max(radius, neighbour_radius))
+    tool_np = is_tool.detach().cpu().numpy()
+    terrain_ids, tool_ids = np.flatnonzero(~tool_np), np.flatnonzero(tool_np)
+    terrain_tree = cKDTree(shifted[terrain_ids]) if terrain_ids.size else None
+    wide = max(radius, neighbour_radius)
+    send, dist, valid = _query(shifted, terrain_ids, terrain_ids, max(k, neighbour_k), wide, terrain_tree)
+
+    def first(keep: np.ndarray, count: int) -> np.ndarray:
+        return keep & (np.cumsum(keep, axis=1) <= count)
+
+    bound = 1 + 1e-12
+    neighbours = _edges(terrain_ids, send, first(valid & (dist < neighbour_radius * bound), neighbour_k))
+    # the step graph's terrain receivers: their k nearest of the terrain's and the tool's candidates
+    tool_send, tool_dist, tool_valid = _query(shifted, terrain_ids, tool_ids, k, radius)
+    in_graph = first(valid & (dist < radius * bound), k)
+    send = np.concatenate([send, tool_send], axis=1)
+    dist = np.where(np.concatenate([in_graph, tool_valid], axis=1), np.concatenate([dist, tool_dist], axis=1), np.inf)
+    nearest = np.argsort(dist, axis=1, kind="stable")[:, :k]
+    send, dist = np.take_along_axis(send, nearest, 1), np.take_along_axis(dist, nearest, 1)
+    parts = [_edges(terrain_ids, send, np.isfinite(dist))]
+    tool_send, _, tool_valid = _query(shifted, tool_ids, terrain_ids, k, radius, terrain_tree)
+    parts.append(_edges(tool_ids, tool_send, tool_valid))
+    return _to_graph(parts, pos.device), _to_graph([neighbours], pos.device)
