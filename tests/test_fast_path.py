@@ -1,0 +1,166 @@
+"""The CPU fast path (issue 12) computes today's step: tested against the frozen copy in lgbnd.reference.
+
+"Within 1e-6" below means max |new - reference| <= 1e-6 * max |reference| over the tensor.
+That holds on the shipped checkpoint (measured 1e-7..4e-7). Random untrained models sit at
+fp32's noise floor: the reference itself is 5e-7..1e-6 away from an fp64 evaluation, and the
+fast path as close or closer, so there the two fp32 results are allowed 2e-6 apart and the
+fast path must be as near to fp64 as the reference.
+"""
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import bumpy_heightmap, random_model, scoop_path
+from lgbnd.checkpoint import load_checkpoint
+from lgbnd.features import estimate_normals, smallest_eigenvectors
+from lgbnd.graph import knn_graph, knn_graph_and_neighbours
+from lgbnd.reference import reference_estimate_normals, reference_gnn_forward, reference_prepare, reference_step
+from lgbnd.rollout import _pack, working_set
+from lgbnd.terrain import TerrainStore
+
+SHIPPED = "models/lgbnd-sapien-v0"
+RTOL = 1e-6
+RTOL_RANDOM = 2e-6
+
+
+def assert_close(new: torch.Tensor, ref: torch.Tensor, rtol: float = RTOL) -> None:
+    scale = ref.abs().max().item()
+    assert scale > 0
+    err = (new - ref).abs().max().item()
+    assert err <= rtol * scale, f"max error {err:.3e} > {rtol:g} * {scale:.3e}"
+
+
+def _covariances(points: torch.Tensor) -> torch.Tensor:
+    rel = points - points.mean(1, keepdim=True)
+    return torch.einsum("npi,npj->nij", rel, rel) / points.shape[1]
+
+
+def test_smallest_eigenvectors_match_eigh_where_well_posed():
+    torch.manual_seed(0)
+    x = torch.randn(4000, 13, 3, dtype=torch.float64)
+    rotations = torch.linalg.qr(torch.randn(4000, 3, 3, dtype=torch.float64))[0]
+    cases = {
+        "random": _covariances(x),
+        "flat": _covariances(x * torch.tensor([1.0, 1.0, 1e-3], dtype=torch.float64)),
+        "planar": _covariances(torch.cat([x[..., :2], torch.zeros_like(x[..., :1])], -1)),
+        "disc (two equal largest)": rotations @ torch.diag(torch.tensor([1.0, 1.0, 0.0], dtype=torch.float64)) @ rotations.mT,
+        "close gap": rotations @ torch.diag(torch.tensor([1.0, 1e-3, 0.0], dtype=torch.float64)) @ rotations.mT,
+    }
+    for name, cov in cases.items():
+        vec, well_posed = smallest_eigenvectors(cov)
+        assert well_posed.all(), name
+        ref = torch.linalg.eigh(cov)[1][:, :, 0]
+        err = torch.minimum((vec - ref).norm(dim=-1), (vec + ref).norm(dim=-1)).max().item()
+        assert err < 1e-10, (name, err)
+    # ill-posed: collinear, duplicate (zero) and isotropic covariances are flagged, not guessed
+    degenerate = torch.cat([
+        _covariances(x[..., :1] * torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)),
+        torch.zeros(5, 3, 3, dtype=torch.float64),
+        torch.eye(3, dtype=torch.float64).expand(5, 3, 3) * 2.5,
+    ])  # fmt: skip
+    assert not smallest_eigenvectors(degenerate)[1].any()
+
+
+def _cloud(kind: str, n: int = 300, seed: int = 0) -> torch.Tensor:
+    rng = np.random.default_rng(seed)
+    if kind == "random":
+        p = rng.uniform(0, 0.1, (n, 3))
+    elif kind == "planar grid":  # symmetric neighbourhoods: points at their centroid
+        g = np.arange(18) * 0.01
+        p = np.stack(np.meshgrid(g, g, [0.05]), -1).reshape(-1, 3)
+    elif kind == "collinear":
+        p = np.outer(rng.uniform(0, 0.3, n), [1.0, 0.5, 0.2])
+    else:  # duplicates: clusters of identical points
+        p = np.repeat(rng.uniform(0, 0.1, (n // 6, 3)), 6, axis=0)
+    return torch.from_numpy(p).float()
+
+
+@pytest.mark.parametrize("kind", ["random", "planar grid", "collinear", "duplicates"])
+def test_normals_match_the_eigh_reference(kind):
+    pos = _cloud(kind)
+    batch = torch.zeros(len(pos), dtype=torch.long)
+    batch[len(pos) // 2 :] = 1
+    new = estimate_normals(pos, batch, 12, 0.03)
+    ref = reference_estimate_normals(pos, batch, 12, 0.03)
+    assert (ref.norm(dim=-1) > 0).sum() > len(pos) // 2  # most points have a normal
+    torch.testing.assert_close(new, ref, rtol=0, atol=RTOL)
+
+
+def test_one_search_gives_both_graphs():
+    rng = np.random.default_rng(3)
+    pos = torch.from_numpy(rng.uniform(0, 0.12, (900, 3))).float()
+    batch = torch.from_numpy(np.repeat(np.arange(3), 300))
+    is_tool = torch.from_numpy(rng.uniform(size=900) < 0.15)
+    for (radius, k), (n_radius, n_k) in [((0.03, 8), (0.03, 12)), ((0.02, 10), (0.035, 6))]:
+        (s, r), (ns, nr) = knn_graph_and_neighbours(pos, batch, radius, k, is_tool, n_radius, n_k)
+        torch.testing.assert_close((s, r), knn_graph(pos, batch, radius, k, is_tool), rtol=0, atol=0)
+        terrain = (~is_tool).nonzero().squeeze(1)
+        ts, tr = knn_graph(pos[terrain], batch[terrain], n_radius, n_k)
+        torch.testing.assert_close((ns, nr), (terrain[ts], terrain[tr]), rtol=0, atol=0)
+        assert len(ns) > 3 * len(terrain)
+
+
+def _windows(store: TerrainStore, count: int, history: int) -> np.ndarray:
+    """(count, H+2, 6) windows of scoops dragging through the bed at different spots and headings."""
+    out = []
+    for i in range(count):
+        yaw = -2.0 + 1.3 * i
+        path = scoop_path(x=0.16 + 0.02 * (i % 4), y=0.2 - 0.02 * (i % 3), yaw=yaw, steps=history + 1, z=0.05)
+        out.append(path)
+    return np.stack(out)
+
+
+def _batch(model, count: int):
+    store = TerrainStore.from_heightmap(bumpy_heightmap(20), depth=0.04, density=5e5, seed=2)
+    windows = _windows(store, count, model.history)
+    ids = [working_set(store, w[-2:], model.proposer.reach) for w in windows]
+    return _pack([store.positions[i] for i in ids], [store.history(i) for i in ids], "cpu"), torch.from_numpy(windows)
+
+
+@pytest.mark.parametrize("model_name", ["shipped", "random", "random z"])
+def test_step_matches_todays_step(model_name):
+    if model_name == "shipped":
+        model = load_checkpoint(SHIPPED).eval()  # saved by the code before the fast path
+    else:
+        model = random_model("geo", node_features="z" if model_name == "random z" else "normals", diameter=0.12)
+    state, windows = _batch(model, 5)
+    with torch.no_grad():
+        new_g, ref_g = model.prepare(state, windows), reference_prepare(model, state, windows)
+    torch.testing.assert_close((new_g.senders, new_g.receivers), (ref_g.senders, ref_g.receivers), rtol=0, atol=0)
+    assert_close(new_g.node_x, ref_g.node_x)
+    new, ref = model.step(state, windows), reference_step(model, state, windows)
+    assert torch.equal(new.active, ref.active) and len(ref.active) > 100
+    rtol = RTOL if model_name == "shipped" else RTOL_RANDOM
+    assert_close(new.state.pos - state.pos, ref.state.pos - state.pos, rtol)
+    assert_close(new.state.hist, ref.state.hist, rtol)
+
+
+@pytest.mark.parametrize("chunk", [None, 100])  # the whole edge set at once, and in slices
+def test_gnn_matches_reference_with_gradients(monkeypatch, chunk):
+    import lgbnd.gnn
+
+    if chunk:
+        monkeypatch.setattr(lgbnd.gnn, "EDGE_CHUNK", chunk)
+    model = random_model("geo", diameter=0.12, seed=4)
+    state, windows = _batch(model, 3)
+    with torch.no_grad():
+        g = model.prepare(state, windows)
+    args = (g.node_x, g.node_class, g.edge_x, g.senders, g.receivers)
+    with torch.no_grad():
+        new, ref = model.gnn(*args), reference_gnn_forward(model.gnn, *args)
+        exact = reference_gnn_forward(model.gnn.double(), *(a.double() if a.is_floating_point() else a for a in args))
+        model.gnn.float()
+    assert_close(new, ref, RTOL_RANDOM)
+    assert (new - exact).abs().max() <= 1.25 * (ref - exact).abs().max()
+    model.train()
+    grads = []
+    for forward in (model.gnn, lambda *a: reference_gnn_forward(model.gnn, *a)):
+        model.zero_grad()
+        out = forward(*args)
+        (out.square().mean() + out[:, 0].sum()).backward()
+        grads.append({k: p.grad.clone() for k, p in model.gnn.named_parameters()})
+    # gradients agree to ~2e-6 except where a pre-activation within fp32 noise of 0 takes the
+    # other side of a ReLU (measured once: 1.6e-5 on one layer, the reference as far from fp64 there)
+    for name, ref in grads[1].items():
+        assert_close(grads[0][name], ref, rtol=1e-4)
