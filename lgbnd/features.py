@@ -120,8 +120,9 @@ def node_features(
 
 
 def edge_features(pos_history: torch.Tensor, senders: torch.Tensor, receivers: torch.Tensor) -> torch.Tensor:
-    """Receiver-minus-sender positions over the history window, plus their current distance."""
-    rel = pos_history[receivers] - pos_history[senders]  # (E, H+1, 3)
+    """(N, H+1, 3) positions, (E,) ids -> (E, 3(H+1)+1): receiver-minus-sender positions over the
+    history window, plus their current distance."""
+    rel = pos_history.index_select(0, receivers) - pos_history.index_select(0, senders)  # (E, H+1, 3)
     return torch.cat([rel.flatten(1), rel[:, -1].norm(dim=-1, keepdim=True)], dim=1)
 
 
