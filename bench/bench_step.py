@@ -9,6 +9,14 @@ Part 2: wall time and peak memory (peak RSS of a fresh process) of one localized
 on terrains of 3k, 100k, 1M and 10M particles.
 
     python bench/bench_step.py [--quick] [--threads 2] [--device cpu|cuda]
+
+``--fast-path``: instead, today's step (``lgbnd.reference``, frozen) against the current one
+on a checkpoint (default the shipped one), interleaved in one run: per sample-step ms at
+batch 1/16/256, their ratio, the largest output difference, the GNN's GEMM FLOPs and the
+bound they set at this CPU's measured GEMM rate; plus the GNN's forward+backward at a
+training batch.
+
+    python bench/bench_step.py --fast-path --threads 1 [--checkpoint DIR] [--batches 1,16,256]
 """
 
 from __future__ import annotations
@@ -24,9 +32,11 @@ import time
 import numpy as np
 import torch
 
+from lgbnd.checkpoint import load_checkpoint
 from lgbnd.dynamics import LGBND
 from lgbnd.machine import describe_machine
 from lgbnd.gnn import GNNConfig
+from lgbnd.reference import reference_gnn_forward, reference_step
 from lgbnd.roi import RoIConfig
 from lgbnd.rollout import _pack, step_store, working_set
 from lgbnd.terrain import TerrainStore
@@ -165,6 +175,90 @@ def scale_table(sizes, device, steps, threads):
     return results
 
 
+def gnn_gemm_flops(cfg: GNNConfig, nodes: int, edges: int) -> float:
+    """FLOPs of the GNN's matrix products for one graph, as the fast path computes them."""
+    h, extra = cfg.hidden, cfg.mlp_layers - 1
+
+    def mlp_flops(rows: int, d_in: int, d_out: int) -> float:
+        return 2.0 * rows * (d_in * h + extra * h * h + h * d_out)
+
+    c = cfg.class_embedding
+    total = mlp_flops(nodes, cfg.node_in + c, h) + mlp_flops(edges, cfg.edge_in + 2 * c, h) + mlp_flops(nodes, h, 3)
+    per_round = mlp_flops(edges, h, h) + 2.0 * 2 * nodes * h * h + mlp_flops(nodes, 2 * h, h)  # edge MLP on [edge] + node blocks
+    return total + cfg.rounds * per_round
+
+
+def gemm_rate(hidden: int, rows: int = 8192, repeats: int = 30) -> float:
+    """Best FLOP/s of an fp32 (rows, hidden) x (hidden, hidden) product, the GNN's dominant shape."""
+    a, w = torch.randn(rows, hidden), torch.randn(hidden, hidden)
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        torch.mm(a, w)
+        best = min(best, time.perf_counter() - t0)
+    return 2.0 * rows * hidden * hidden / best
+
+
+def fast_path_table(checkpoint: str, batches: list[int], min_seconds: float) -> None:
+    """Today's step vs the current one on ``checkpoint``, interleaved (the machine's load hits both).
+
+    Times are medians (ratios of medians); the FLOP bound uses the best GEMM time, so it is
+    set against the fast path's best step time.
+    """
+    model = load_checkpoint(checkpoint).eval()
+    store = terrain(0.5, 0.024)
+    windows = mid_drag_windows(store, max(batches), model.history, np.random.default_rng(0))
+    rate = gemm_rate(model.gnn_config.hidden)
+    print(f"\n## Fast path vs today's step: {checkpoint}, {len(store)} particles, mid-drag windows\n")
+    print(f"fp32 GEMM rate at ({8192}, {model.gnn_config.hidden}) x ({model.gnn_config.hidden}, {model.gnn_config.hidden}): "
+          f"{rate / 1e9:.0f} GFLOP/s (best of 30)\n")  # fmt: skip
+    print("| batch | RoI / sample | nodes / edges per sample | today (ms / sample) | fast path (ms / sample) | speed-up | "
+          "fast path, best (ms / sample) | GNN GEMM MFLOP / sample | FLOP bound (ms / sample) | best / bound | max rel. difference |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for b in batches:
+        ids = [working_set(store, w[-2:], model.proposer.reach) for w in windows[:b]]
+        state = _pack([store.positions[i] for i in ids], [store.history(i) for i in ids], "cpu")
+        win = torch.from_numpy(windows[:b])
+        with torch.no_grad():
+            g = model.prepare(state, win)
+        old, new = reference_step(model, state, win), model.step(state, win)  # also the warm-up
+        d_old, d_new = old.state.pos - state.pos, new.state.pos - state.pos
+        diff = float((d_new - d_old).abs().max() / d_old.abs().max())
+        t_old, t_new, start = [], [], time.perf_counter()
+        while len(t_old) < 3 or (time.perf_counter() - start < min_seconds and len(t_old) < 50):
+            for fn, times in ((lambda: reference_step(model, state, win), t_old), (lambda: model.step(state, win), t_new)):
+                t0 = time.perf_counter()
+                fn()
+                times.append(time.perf_counter() - t0)
+        ms_old, ms_new = 1e3 * np.median(t_old) / b, 1e3 * np.median(t_new) / b
+        n, e = g.node_x.shape[0] / b, g.senders.shape[0] / b
+        flops = gnn_gemm_flops(model.gnn_config, g.node_x.shape[0], g.senders.shape[0]) / b
+        bound, best = 1e3 * flops / rate, 1e3 * min(t_new) / b  # both the least disturbed by other load
+        print(f"| {b} | {g.active.shape[0] / b:.0f} | {n:.0f} / {e:.0f} | {ms_old:.2f} | {ms_new:.2f} | {ms_old / ms_new:.2f}x | "
+              f"{best:.2f} | {flops / 1e6:.0f} | {bound:.2f} | {best / bound:.2f}x | {diff:.1e} |", flush=True)  # fmt: skip
+    train_batch = 4
+    state_ids = [working_set(store, w[-2:], model.proposer.reach) for w in windows[:train_batch]]
+    state = _pack([store.positions[i] for i in state_ids], [store.history(i) for i in state_ids], "cpu")
+    with torch.no_grad():
+        g = model.prepare(state, torch.from_numpy(windows[:train_batch]))
+    args = (g.node_x, g.node_class, g.edge_x, g.senders, g.receivers)
+    model.train()
+
+    def train_pass(forward) -> None:
+        model.zero_grad()
+        forward(*args).square().mean().backward()
+
+    t_old, t_new = [], []
+    for _ in range(10):
+        for fn, times in ((lambda: train_pass(lambda *a: reference_gnn_forward(model.gnn, *a)), t_old), (lambda: train_pass(model.gnn), t_new)):
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+    print(f"\nGNN forward + backward, batch {train_batch} ({g.node_x.shape[0]} nodes, {g.senders.shape[0]} edges): "
+          f"today {1e3 * np.median(t_old):.1f} ms, fast path {1e3 * np.median(t_new):.1f} ms, "
+          f"{np.median(t_old) / np.median(t_new):.2f}x (median of 10, interleaved)")  # fmt: skip
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -174,8 +268,15 @@ def main() -> None:
     ap.add_argument("--min-seconds", type=float, default=1.0, help="time per table cell")
     ap.add_argument("--node-budget", type=int, default=1_600_000, help="skip full-graph cells with more nodes")
     ap.add_argument("--scale-one", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--fast-path", action="store_true", help="today's step vs the current one (see above)")
+    ap.add_argument("--checkpoint", default="models/lgbnd-sapien-v0", help="for --fast-path")
+    ap.add_argument("--batches", default="1,16,256", help="for --fast-path")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    if args.fast_path:
+        print(f"machine: {describe_machine('cpu')}")
+        fast_path_table(args.checkpoint, [int(b) for b in args.batches.split(",")], args.min_seconds)
+        return
     if args.scale_one:
         print(json.dumps(scale_one(args.scale_one, args.device, args.steps)))
         return
