@@ -166,6 +166,7 @@ class LGBND(nn.Module):
             (senders, receivers), terrain_neighbours = knn_graph_and_neighbours(
                 pos_hist[:, -1], node_batch, cfg.radius, cfg.k, is_tool, cfg.normal_radius, cfg.normal_k
             )
+            # terrain nodes come first, so the neighbours' ids index t_now as well
             t_normals = estimate_normals(t_now, t_sample, cfg.normal_k, cfg.normal_radius, terrain_neighbours)
             normals = torch.cat([t_normals, torch.zeros(b * m, 3, device=local.device)])
         else:
