@@ -64,8 +64,10 @@ def reference_gnn_forward(gnn: ParticleGNN, node_x, node_class, edge_x, senders,
 
 
 def reference_prepare(model: LGBND, state: PackedState, tool_poses: torch.Tensor, active_mask=None) -> GraphInputs:
-    """Today's ``LGBND.prepare`` (two kNN searches, eigh normals)."""
+    """Today's ``LGBND.prepare`` (two kNN searches, eigh normals); models without the carried-load prior."""
     cfg = model.gnn_config
+    if cfg.carry_prior:
+        raise ValueError("the frozen reference step predates the carried-load prior")
     h = cfg.history
     b = state.num_samples
     origin, yaw = tool_poses[:, h, :3], tool_poses[:, h, 3]
@@ -107,7 +109,7 @@ def reference_prepare(model: LGBND, state: PackedState, tool_poses: torch.Tensor
     impulse = torch.cat([torch.zeros(n, 3, device=local.device), k_impulse])
     node_x = model.normalizers["node"].normalize(node_features(velocities, impulse, cfg.node_features, normals, z))
     edge_x = model.normalizers["edge"].normalize(edge_features(pos_hist, senders, receivers))
-    return GraphInputs(node_x, node_class, edge_x, senders, receivers, active, t_yaw)
+    return GraphInputs(node_x, node_class, edge_x, senders, receivers, active, t_yaw, torch.zeros(n, 3, device=local.device))
 
 
 @torch.no_grad()

@@ -75,14 +75,15 @@ def test_eval_and_cnn_commands_run_end_to_end(tmp_path, capsys):
         assert label in out
     import json
 
-    rows = json.loads((tmp_path / "r.json").read_text())
-    by_name = {r["name"]: r for r in rows}
+    report = json.loads((tmp_path / "r.json").read_text())
+    by_name = {r["name"]: r for r in report["windows"]}
     # normals-based features are translation invariant: z-shifted scores equal the originals
     base, shifted = by_name["e L-GBND"], by_name["e L-GBND z±100 m"]
     assert shifted["rollout_all_mm"] == pytest.approx(base["rollout_all_mm"], rel=1e-4)
     # the reference row is the true motion: nothing is predicted to move
-    static = by_name["no motion (reference)"]
+    static = by_name["no motion"]
     assert static["mean_roi"] == 0 and static["rollout_moving_mm"] > 1.0
+    assert "rigid carry" in by_name and report["cnn"][0]["name"] == "2-D CNN"
 
 
 def test_train_rejects_a_missing_dataset(tmp_path, capsys):
