@@ -66,6 +66,18 @@ def control_vector(pose_t: torch.Tensor, pose_next: torch.Tensor) -> torch.Tenso
     return ctrl
 
 
+def carried_load_prior(pos: torch.Tensor, tool_poses: torch.Tensor, yaw: torch.Tensor, h: int,
+                       scoop: ScoopGeometry) -> torch.Tensor:  # fmt: skip
+    """The carried-load prior: each terrain particle's rigid-carry displacement (zero unless the
+    scoop holds it), in its sample's tool frame.
+
+    pos (n, 3) float64 world; tool_poses (n, H+2, 6) float64 of each particle's sample; yaw (n,)
+    -> (n, 3) float32 displacement over the step t -> t+1 (t = pose index ``h``).
+    """
+    _, carried = rigid_carry(pos, tool_poses[:, h], tool_poses[:, h + 1], scoop)
+    return vectors_to_local(carried.float(), yaw)
+
+
 class LGBND(nn.Module):
     """RoI proposer + particle GNN + tool geometry + normalisation statistics."""
 
@@ -179,8 +191,7 @@ class LGBND(nn.Module):
         features = node_features(velocities, impulse, cfg.node_features, normals, z)
         prior = torch.zeros(n, 3, device=local.device)
         if cfg.carry_prior:
-            _, carried = rigid_carry(state.pos[active], tool_poses[t_sample, h], tool_poses[t_sample, h + 1], self.scoop)
-            prior = vectors_to_local(carried.float(), t_yaw)
+            prior = carried_load_prior(state.pos[active], tool_poses[t_sample], t_yaw, h, self.scoop)
             features = torch.cat([features, torch.cat([prior, torch.zeros(b * m, 3, device=local.device)])], dim=1)
         node_x = self.normalizers["node"].normalize(features)
         edge_x = self.normalizers["edge"].normalize(edge_features(pos_hist, senders, receivers))

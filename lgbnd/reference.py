@@ -12,7 +12,7 @@ from __future__ import annotations
 import torch
 from torch.nn import functional as F
 
-from lgbnd.dynamics import GraphInputs, LGBND, PackedState, StepOutput
+from lgbnd.dynamics import LGBND, GraphInputs, PackedState, StepOutput, carried_load_prior
 from lgbnd.features import edge_features, node_features
 from lgbnd.frames import to_local, vectors_to_local, vectors_to_world
 from lgbnd.gnn import TERRAIN, TOOL, ParticleGNN
@@ -64,10 +64,8 @@ def reference_gnn_forward(gnn: ParticleGNN, node_x, node_class, edge_x, senders,
 
 
 def reference_prepare(model: LGBND, state: PackedState, tool_poses: torch.Tensor, active_mask=None) -> GraphInputs:
-    """Today's ``LGBND.prepare`` (two kNN searches, eigh normals); models without the carried-load prior."""
+    """Today's ``LGBND.prepare`` (two kNN searches, eigh normals)."""
     cfg = model.gnn_config
-    if cfg.carry_prior:
-        raise ValueError("the frozen reference step predates the carried-load prior")
     h = cfg.history
     b = state.num_samples
     origin, yaw = tool_poses[:, h, :3], tool_poses[:, h, 3]
@@ -107,9 +105,14 @@ def reference_prepare(model: LGBND, state: PackedState, tool_poses: torch.Tensor
         z = torch.cat([state.pos[active, 2], tool_world[:, h, :, 2].reshape(-1)]).float()
     velocities = torch.cat([t_vel, k_vel])
     impulse = torch.cat([torch.zeros(n, 3, device=local.device), k_impulse])
-    node_x = model.normalizers["node"].normalize(node_features(velocities, impulse, cfg.node_features, normals, z))
+    features = node_features(velocities, impulse, cfg.node_features, normals, z)
+    prior = torch.zeros(n, 3, device=local.device)
+    if cfg.carry_prior:  # not part of the fast path: the same rule as LGBND.prepare
+        prior = carried_load_prior(state.pos[active], tool_poses[t_sample], t_yaw, h, model.scoop)
+        features = torch.cat([features, torch.cat([prior, torch.zeros(b * m, 3, device=local.device)])], dim=1)
+    node_x = model.normalizers["node"].normalize(features)
     edge_x = model.normalizers["edge"].normalize(edge_features(pos_hist, senders, receivers))
-    return GraphInputs(node_x, node_class, edge_x, senders, receivers, active, t_yaw, torch.zeros(n, 3, device=local.device))
+    return GraphInputs(node_x, node_class, edge_x, senders, receivers, active, t_yaw, prior)
 
 
 @torch.no_grad()
@@ -117,7 +120,7 @@ def reference_step(model: LGBND, state: PackedState, tool_poses: torch.Tensor) -
     """Today's ``LGBND.step`` on ``model``'s parameters."""
     g = reference_prepare(model, state, tool_poses)
     out = reference_gnn_forward(model.gnn, g.node_x, g.node_class, g.edge_x, g.senders, g.receivers)
-    disp = model.normalizers["target"].denormalize(out[: g.active.shape[0]])
+    disp = g.prior + model.normalizers["target"].denormalize(out[: g.active.shape[0]])
     disp = vectors_to_world(disp.double(), g.yaw.double())
     pos = state.pos.clone()
     pos[g.active] += disp
