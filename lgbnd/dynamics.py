@@ -212,7 +212,19 @@ class LGBND(nn.Module):
     @torch.no_grad()
     def step(self, state: PackedState, tool_poses: torch.Tensor, active_mask: torch.Tensor | None = None) -> StepOutput:
         """One step of every sample: ``tool_poses`` (B, H+2, 6) as in ``prepare``; ``active_mask``
-        (N,) replaces the proposer (training's push-forward step)."""
+        (N,) replaces the proposer (training's push-forward step).
+
+        A step whose RoI is empty costs no graph and no GNN call; with no particle within the
+        proposer's reach of any tool it costs no proposer call either (the tool in the air).
+        """
+        if active_mask is None:
+            view = self.view(state, tool_poses)
+            reach = self.proposer.reach
+            if reach is not None and not bool((view.local_pos[:, :2].square().sum(1) <= reach**2).any()):
+                return self.quiet_step(state)
+            active_mask = self.proposer(view)
+        if not bool(active_mask.any()):
+            return self.quiet_step(state)
         g = self.prepare(state, tool_poses, active_mask)
         disp = vectors_to_world(self.predict_displacement(g).double(), g.yaw.double())
         pos = state.pos.clone()
@@ -221,3 +233,11 @@ class LGBND(nn.Module):
         hist[g.active, -1] = disp.float()
         counts = torch.bincount(state.sample[g.active], minlength=state.num_samples)
         return StepOutput(PackedState(pos, hist, state.sample, state.num_samples), g.active, counts)
+
+    @staticmethod
+    def quiet_step(state: PackedState) -> StepOutput:
+        """The step in which nothing is in the RoI: positions kept, history shifted in zeros."""
+        hist = torch.cat([state.hist[:, 1:], torch.zeros_like(state.hist[:, :1])], dim=1)
+        none = torch.empty(0, dtype=torch.long, device=state.pos.device)
+        counts = torch.zeros(state.num_samples, dtype=torch.long, device=state.pos.device)
+        return StepOutput(PackedState(state.pos, hist, state.sample, state.num_samples), none, counts)

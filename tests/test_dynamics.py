@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from conftest import random_model, scoop_path
+from lgbnd.dynamics import PackedState
 from lgbnd.rollout import execute, rollout
 from lgbnd.terrain import TerrainStore
 
@@ -158,3 +159,19 @@ def test_rollout_carries_held_particles_and_stops_at_the_deadline(store):
     assert np.linalg.norm(res.positions[0][-5:, :2] - path[0, :2], axis=1).max() < 0.2
     late = rollout(model, store, [path], deadline=time.perf_counter() - 1)
     assert not late.done[0] and (late.active_counts == -1).all()
+
+
+@pytest.mark.parametrize("kind", ["learned", "geo"])
+def test_a_tool_out_of_reach_moves_nothing_and_calls_no_network(store, kind, monkeypatch):
+    model = random_model(kind)
+    far = scoop_path(x=50.0, y=50.0, steps=2)  # 70 m from the bed
+    calls = []
+    monkeypatch.setattr(model.proposer, "forward", lambda view: calls.append("proposer"))
+    monkeypatch.setattr(model.gnn, "forward", lambda *a: calls.append("gnn"))
+    pos = torch.from_numpy(store.positions)
+    hist = torch.rand(len(pos), model.history, 3)
+    state = PackedState(pos, hist, torch.zeros(len(pos), dtype=torch.long), 1)
+    out = model.step(state, torch.from_numpy(np.stack([far[0]] * model.history + list(far[:2])))[None])
+    assert calls == [] and out.active.numel() == 0 and out.active_per_sample.tolist() == [0]
+    assert torch.equal(out.state.pos, pos)
+    assert torch.equal(out.state.hist[:, :-1], hist[:, 1:]) and (out.state.hist[:, -1] == 0).all()
