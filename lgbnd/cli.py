@@ -180,13 +180,14 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        args.func(args)
+        status = args.func(args)  # a command may return its exit status (lgbnd plan: the verdict)
     except (CLIError, TerrainError, TrajectoryError, ValueError, FileNotFoundError, FloatingPointError) as e:
         print(f"lgbnd {args.command}: error: {e}", file=sys.stderr)
         return 2
     except BrokenPipeError:  # output piped into `head`
         sys.stderr.close()
-    return 0
+        return 0
+    return int(status or 0)
 
 
 if __name__ == "__main__":

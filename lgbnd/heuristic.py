@@ -32,43 +32,53 @@ the segment of ``l`` columns ending at column ``k`` and ``V[l, k]`` its volume::
 for l up to the longest drag (0.30 m). A segment is feasible when its volume fits the
 scoop (``V <= width * length * wall_height``), the entry depth below the surface lies in
 [0, 0.08] m and the depth change in [-0.04, 0.04] m (the pds ranges). The answer is the
-feasible (direction, lane, line, l, k) with the largest gain (ties: the shorter drag).
+feasible (direction, lane, line, l, k) with the largest gain, one per direction and
+drag length (ties: the shorter drag); the tip must stay in the workspace along the whole
+drag, and the scoop's footprint (at every pitch of the motion) inside the tool box.
 Cost: O(4 * lanes * lines * columns * l_max) additions.
 
-The best segment becomes a pds trajectory (entry at the centre of column a in the lane's
-middle, fixed attack / curl / lift); the prediction and score are then recomputed from
-that trajectory's actual tip line (its depth is relative to the store's surface height
-under the entry, as for every pds).
+Each such segment becomes a pds trajectory (entry at the centre of column a in the
+lane's middle, fixed attack / curl / lift) and is checked pose by pose against the
+workspace (``Workspace.admits``); its prediction and score are recomputed from the
+trajectory's actual tip line (its depth is relative to the store's surface height under
+the entry, as for every pds). The plan is the candidate with the best recomputed score
+if it beats doing nothing (``lgbnd.planner.beats_doing_nothing``), else doing nothing.
+:func:`heuristic_candidates` hands the ranked candidates to MPPI as proposals.
 """
 
 from __future__ import annotations
 
 import math
 import time
+from itertools import islice
+from typing import Iterator
 
 import numpy as np
 
 from lgbnd.planner import (
     DEFAULT_DEPTH,
+    Candidate,
     Grid,
+    PlanningError,
     PlanResult,
+    Scorer,
     Workspace,
     as_store,
+    beats_doing_nothing,
     carried_particles,
     check_state,
-    current_heightmap,
+    decide,
     entry_surface,
-    heightmap_l1,
-    scored_cells,
 )
 from lgbnd.terrain import TerrainStore
-from lgbnd.tool import ScoopGeometry
+from lgbnd.tool import ScoopGeometry, tool_particles
 from lgbnd.trajectory import trajectory_poses
 from lgbnd_types import PDS_PARAMS, Heightmap, TrajectoryParams
 
 YAWS = (0.0, math.pi, math.pi / 2, -math.pi / 2)  # direction d of _view: +x, -x, +y, -y
 GRADES = (-0.2, -0.1, 0.0, 0.1, 0.2)  # tip-line slope, metres of height per metre along the drag
 DUMP_HEIGHT = 0.06  # m, tip above the surface when dumping: low, so the material lands where aimed
+MAX_CANDIDATES = 64  # ranked candidates whose prediction is recomputed
 _SPEC = {s.name: s for s in PDS_PARAMS}
 
 
@@ -82,13 +92,57 @@ def _unview(a: np.ndarray, d: int) -> np.ndarray:
     return (a, a[:, ::-1], a.T, a[:, ::-1].T)[d]
 
 
-def _to_world(grid: Grid, d: int, row: float, col: float) -> tuple[float, float]:
-    """World (x, y) of a (fractional, cell-centred) position (row, col) of direction d's view."""
+def _to_world(grid: Grid, d: int, row, col):
+    """World (x, y) of (fractional, cell-centred) positions (row, col) of direction d's view."""
     ny, nx = grid.shape
     ox, oy = grid.origin
     r = grid.resolution
     iy, ix = ((row, col), (row, nx - 1 - col), (col, row), (ny - 1 - col, row))[d]
     return ox + (ix + 0.5) * r, oy + (iy + 0.5) * r
+
+
+def _footprint(scoop: ScoopGeometry, attack: float, curl: float, lift: float) -> tuple[float, float, float, float]:
+    """Along-heading extent of the scoop relative to the tip: (lo, hi) while dragging, (lo, hi) while curling/lifting.
+
+    The heuristic's drags are axis-aligned with zero roll, so across the heading the scoop
+    spans exactly +-width/2; along it, the extent depends only on the pitch.
+    """
+    params = TrajectoryParams.from_dict("pds", dict(x=0.0, y=0.0, yaw=0.0, depth=0.0, attack=attack, drag_length=0.0,
+                                                    drag_dz=0.0, curl=curl, lift=lift))  # fmt: skip
+    poses = trajectory_poses(params, 0.0)
+    along = tool_particles(scoop.corner_points(), poses)[..., 0] - poses[:, :1]  # (T+1, 8)
+    drag = along[poses[:, 4] == attack]
+    return float(drag.min()), float(drag.max()), float(along.min()), float(along.max())
+
+
+def _inside(x, y, box: tuple[float, float, float, float], tol: float = 1e-9):
+    x0, x1, y0, y1 = box
+    return (x >= x0 - tol) & (x <= x1 + tol) & (y >= y0 - tol) & (y <= y1 + tol)
+
+
+class _Setup:
+    """What both heuristic entry points derive from their input."""
+
+    def __init__(self, terrain, target, mask, state, scoop, workspace, tool_pose, empty_height, depth, density):
+        self.state = check_state(state)
+        self.scoop = scoop or ScoopGeometry()
+        self.store = as_store(terrain, depth, density)
+        self.scorer = Scorer.of(target, mask, self.store, empty_height)
+        self.grid = self.scorer.grid
+        self.ws = workspace or Workspace.of(target)
+        self.carried = carried_particles(self.store, self.state, tool_pose, self.scoop)
+        self.floor = self.scorer.empty_height
+        self.now, self.current = self.scorer.now(self.store, self.carried)
+        self.h = np.where(np.isnan(self.now), self.floor, self.now).astype(np.float64)
+        self.t = np.asarray(target.data, np.float64)
+        self.capacity = self.scoop.width * self.scoop.length * self.scoop.wall_height
+
+    def ranked(self, levels, attack, curl, lift, held_volume) -> Iterator[tuple[TrajectoryParams, np.ndarray]]:
+        """(trajectory, predicted heights) of the admitted candidates, best first by the DP's own measure."""
+        if self.state == "empty":
+            return _ranked_scoops(self, levels, attack, curl, lift)
+        vol = 0.5 * self.capacity if held_volume is None else float(held_volume)
+        return _ranked_dumps(self, vol)
 
 
 def plan_heuristic(
@@ -109,64 +163,68 @@ def plan_heuristic(
     depth: float = DEFAULT_DEPTH,
     density: float | None = None,
 ) -> PlanResult:
-    """The baseline's next trajectory (pds when ``state='empty'``, dump when ``'holding'``).
+    """The baseline's next trajectory (pds when ``state='empty'``, dump when ``'holding'``), or doing nothing.
 
     ``held_volume`` (m^3) is what the scoop carries when dumping (default: half its
     capacity). Other arguments as for :func:`lgbnd.planner.plan_mppi`.
     """
     t0 = time.perf_counter()
-    state = check_state(state)
-    scoop = scoop or ScoopGeometry()
-    store = as_store(terrain, depth, density)
-    grid = Grid.of(target)
-    cells = scored_cells(target, mask)
-    ws = workspace or Workspace.of(target)
-    carried = carried_particles(store, state, tool_pose, scoop)
-    floor = float(store.positions[:, 2].min()) if empty_height is None else float(empty_height)
-    now = current_heightmap(store, grid, carried)
-    current = float(heightmap_l1(now, target.data, cells, floor))
-    h = np.where(np.isnan(now), floor, now).astype(np.float64)
-    t = np.asarray(target.data, np.float64)
-    capacity = scoop.width * scoop.length * scoop.wall_height
-    if state == "empty":
-        params, pred = _best_scoop(store, grid, h, t, cells, ws, scoop, capacity, levels, floor, carried,
-                                   attack, curl, lift)  # fmt: skip
-        state_after = "holding"
-    else:
-        vol = 0.5 * capacity if held_volume is None else float(held_volume)
-        params, pred = _best_dump(store, grid, h, t, cells, ws, scoop, vol, floor, carried)
-        state_after = "empty"
-    predicted = np.where(np.isnan(now) & (pred <= floor), np.nan, pred).astype(np.float32)
-    score = float(heightmap_l1(predicted, t, cells, floor))
-    z = entry_surface(store, params.values[0], params.values[1], floor, carried)
-    return PlanResult(
-        planner="heuristic",
-        family=params.family,
-        params=params,
-        poses=trajectory_poses(params, z),
-        predicted=grid.heightmap(predicted),
-        score=score,
-        current_score=current,
-        rollouts=0,
-        iterations=1,
-        elapsed=time.perf_counter() - t0,
-        history=[score],
-        stopped_by="iterations",
-        state_after=state_after,
-        seed=None,
-    )
+    s = _Setup(terrain, target, mask, state, scoop, workspace, tool_pose, empty_height, depth, density)
+    family = "pds" if s.state == "empty" else "dump"
+    state_after = "holding" if family == "pds" else "empty"  # what its open-loop model assumes
+    best: Candidate | None = None
+    for params, pred in islice(s.ranked(levels, attack, curl, lift, held_volume), MAX_CANDIDATES):
+        predicted = np.where(np.isnan(s.now) & (pred <= s.floor), np.nan, pred).astype(np.float32)
+        score = float(s.scorer.l1(predicted))
+        if best is None or score < best.score:
+            z = entry_surface(s.store, params.values[0], params.values[1], s.floor, s.carried)
+            best = Candidate(params, trajectory_poses(params, z), s.grid.heightmap(predicted), score, state_after)
+    if best is None:
+        what = "axis-aligned scoop" if family == "pds" else "dump window"
+        raise PlanningError(f"heuristic: no {what} keeps the tip in the workspace and the scoop in its tool box "
+                            "(is the terrain larger than the scoop?)")  # fmt: skip
+    ok = bool(beats_doing_nothing(family, np.array([best.score]), np.array([False]), s.current)[0])
+    return decide("heuristic", family, s.state, s.grid, s.now, s.current, best, best if ok else None, rollouts=0,
+                  iterations=1, elapsed=time.perf_counter() - t0, history=[best.score], stopped_by="iterations")  # fmt: skip
 
 
-def _best_scoop(store, grid, h, t, cells, ws, scoop, capacity, n_levels, floor, carried, attack, curl, lift):
+def heuristic_candidates(
+    terrain: TerrainStore | Heightmap,
+    target: Heightmap,
+    *,
+    mask: np.ndarray | None = None,
+    state: str = "empty",
+    scoop: ScoopGeometry | None = None,
+    workspace: Workspace | None = None,
+    tool_pose: np.ndarray | None = None,
+    limit: int = 8,
+    held_volume: float | None = None,
+    levels: int = 24,
+    attack: float = 0.2,
+    curl: float = 1.2,
+    lift: float = 0.05,
+    empty_height: float | None = None,
+    depth: float = DEFAULT_DEPTH,
+    density: float | None = None,
+) -> list[TrajectoryParams]:
+    """The heuristic's ``limit`` best admitted trajectories (its DP's ranking), e.g. as MPPI proposals."""
+    s = _Setup(terrain, target, mask, state, scoop, workspace, tool_pose, empty_height, depth, density)
+    return [params for params, _ in islice(s.ranked(levels, attack, curl, lift, held_volume), int(limit))]
+
+
+def _ranked_scoops(s: _Setup, n_levels: int, attack: float, curl: float, lift: float):
+    grid, h, t, cells, ws, floor = s.grid, s.h, s.t, s.scorer.cells, s.ws, s.floor
     res = grid.resolution
     area = res * res
-    w = max(1, int(round(scoop.width / res)))
+    w = max(1, int(round(s.scoop.width / res)))
+    half_w = s.scoop.width / 2 / res  # scoop half width in cells
+    drag_lo, drag_hi, end_lo, end_hi = (v / res for v in _footprint(s.scoop, attack, curl, lift))
     l_max = int(math.floor(_SPEC["drag_length"].high / res + 1e-9)) + 1
     lo = max(floor, float(t[cells].min()) - _SPEC["depth"].high)
     hi = float(h.max())
     z_levels = np.unique(np.concatenate([np.linspace(lo, hi, n_levels), np.quantile(t[cells], [0, 0.25, 0.5, 0.75, 1])]))
     z_levels = z_levels[z_levels >= floor]
-    best = None  # (gain, -length, d, lane, z_mid, grade, a, b)
+    found = []  # (gain, length, d, lane, z_mid, grade, a, b, kc)
     for d in range(4):
         hv, tv, cv = _view(h, d), _view(t, d), _view(cells, d)
         n_rows, n_cols = hv.shape
@@ -188,9 +246,8 @@ def _best_scoop(store, grid, h, t, cells, ws, scoop, capacity, n_levels, floor, 
         vol = np.maximum(Hb - zb, 0.0).sum(3) * area
         surf = H.max(1)[:, None, None, :]  # (L, 1, 1, C) surface at each entry column
         depth_at = surf - z[None]  # entry depth if the drag starts at column a
-        ex, ey = _to_world(grid, d, lanes[:, None] + (w - 1) / 2, k[None, :])
-        x_ok = (ex >= ws.x_min) & (ex <= ws.x_max) & (ey >= ws.y_min) & (ey <= ws.y_max)
-        entry_ok = (depth_at >= 0) & (depth_at <= _SPEC["depth"].high) & x_ok[:, None, None, :]
+        entry_ok = (depth_at >= 0) & (depth_at <= _SPEC["depth"].high)
+        centre = (lanes + (w - 1) / 2)[:, None]  # (L, 1) lane middle, in rows
         G, V = gain.copy(), vol.copy()
         for length in range(1, min(l_max, n_cols) + 1):
             if length > 1:  # the DP step: extend every segment ending at k-1 by column k
@@ -198,49 +255,61 @@ def _best_scoop(store, grid, h, t, cells, ws, scoop, capacity, n_levels, floor, 
                 V = V[..., :-1] + vol[..., length - 1:]
             # segments of `length` columns ending at k = length-1 .. C-1, starting at a = k-length+1
             a_idx = np.arange(G.shape[-1])
+            b_idx = a_idx + length - 1
+            # the tip stays in the workspace from entry to end (a straight drag in a box)
+            tip_ok = (_inside(*_to_world(grid, d, centre, a_idx[None]), (ws.x_min, ws.x_max, ws.y_min, ws.y_max))
+                      & _inside(*_to_world(grid, d, centre, b_idx[None]), (ws.x_min, ws.x_max, ws.y_min, ws.y_max)))
+            if ws.tool_box is not None:  # the footprint over the whole motion: rows +-half_w, columns lo..hi
+                col_lo = np.minimum(a_idx + drag_lo, b_idx + end_lo)[None]
+                col_hi = np.maximum(b_idx + drag_hi, b_idx + end_hi)[None]
+                tip_ok &= (_inside(*_to_world(grid, d, centre - half_w, col_lo), ws.tool_box)
+                           & _inside(*_to_world(grid, d, centre + half_w, col_hi), ws.tool_box))  # fmt: skip
             dz = grades * (length - 1)  # extra depth gained over the drag
-            ok = (V <= capacity) & entry_ok[..., a_idx] & (np.abs(dz) <= _SPEC["drag_dz"].high + 1e-12)[None, None, :, None]
+            ok = ((V <= s.capacity) & entry_ok[..., a_idx] & tip_ok[:, None, None, :]
+                  & (np.abs(dz) <= _SPEC["drag_dz"].high + 1e-12)[None, None, :, None])  # fmt: skip
             cand = np.where(ok, G, -np.inf)
             i = np.unravel_index(int(np.argmax(cand)), cand.shape)
             g = float(cand[i])
-            if np.isfinite(g) and (best is None or g > best[0] + 1e-15):
+            if np.isfinite(g):
                 li, zi, gi, a = (int(v) for v in i)
-                best = (g, d, int(lanes[li]), float(z_levels[zi]), float(grades[gi]), a, a + length - 1, kc)
-    if best is None:
-        raise ValueError("heuristic: no feasible axis-aligned scoop (is the terrain larger than the scoop?)")
-    _, d, lane, z_mid, grade, a, b, kc = best
-    x, y = _to_world(grid, d, lane + (w - 1) / 2, a)
-    surface = entry_surface(store, x, y, floor, carried)
-    z_a = z_mid - grade * (a - kc)
-    drag_dz = grade * (b - a)
-    values = dict(
-        x=x, y=y, yaw=YAWS[d],
-        depth=float(np.clip(surface - z_a, _SPEC["depth"].low, _SPEC["depth"].high)),
-        attack=attack, drag_length=(b - a) * res,
-        drag_dz=float(np.clip(drag_dz, _SPEC["drag_dz"].low, _SPEC["drag_dz"].high)),
-        curl=curl, lift=lift,
-    )  # fmt: skip
-    params = TrajectoryParams.from_dict("pds", values)
-    # prediction from the trajectory's actual tip line: z = surface - depth - drag_dz * s
-    z_start = surface - values["depth"]
-    hv = _view(h, d).copy()
-    cols = np.arange(a, b + 1)
-    frac = (cols - a) / max(b - a, 1)
-    z_line = z_start - values["drag_dz"] * frac
-    hv[lane : lane + w, a : b + 1] = np.minimum(hv[lane : lane + w, a : b + 1], z_line[None, :])
-    return params, _unview(hv, d)
+                found.append((g, length, d, int(lanes[li]), float(z_levels[zi]), float(grades[gi]), a, a + length - 1, kc))
+    found.sort(key=lambda f: (-f[0], f[1]))
+    for _, _, d, lane, z_mid, grade, a, b, kc in found:
+        x, y = _to_world(grid, d, lane + (w - 1) / 2, a)
+        surface = entry_surface(s.store, x, y, floor, s.carried)
+        z_a = z_mid - grade * (a - kc)
+        drag_dz = grade * (b - a)
+        values = dict(
+            x=float(x), y=float(y), yaw=YAWS[d],
+            depth=float(np.clip(surface - z_a, _SPEC["depth"].low, _SPEC["depth"].high)),
+            attack=attack, drag_length=min((b - a) * res, _SPEC["drag_length"].high),
+            drag_dz=float(np.clip(drag_dz, _SPEC["drag_dz"].low, _SPEC["drag_dz"].high)),
+            curl=curl, lift=lift,
+        )  # fmt: skip
+        params = TrajectoryParams.from_dict("pds", values)
+        if not ws.admits(trajectory_poses(params, surface), s.scoop):
+            continue
+        # prediction from the trajectory's actual tip line: z = surface - depth - drag_dz * s
+        z_start = surface - values["depth"]
+        hv = _view(h, d).copy()
+        cols = np.arange(a, b + 1)
+        frac = (cols - a) / max(b - a, 1)
+        z_line = z_start - values["drag_dz"] * frac
+        hv[lane : lane + w, a : b + 1] = np.minimum(hv[lane : lane + w, a : b + 1], z_line[None, :])
+        yield params, _unview(hv, d)
 
 
-def _best_dump(store, grid, h, t, cells, ws, scoop, volume, floor, carried):
-    """Dump where spreading the held volume over a scoop-sized window helps the L1 most.
+def _ranked_dumps(s: _Setup, volume: float):
+    """Dump windows, best first: spreading the held volume over a scoop-sized window helps the L1 most.
 
     Where material is missing the fill lowers the error; over cells that are not scored
     (a spoil area) it costs nothing; elsewhere it raises the error. Ties go to the
     window with fewer scored cells.
     """
+    grid, h, t, cells, ws = s.grid, s.h, s.t, s.scorer.cells, s.ws
     res = grid.resolution
     ny, nx = h.shape
-    w = min(max(1, int(round(scoop.width / res))), ny, nx)
+    w = min(max(1, int(round(s.scoop.width / res))), ny, nx)
     lift = volume / (w * w * res * res)  # the held volume spread evenly over the window
     change = np.where(cells, np.abs(h - t) - np.abs(h + lift - t), 0.0)
 
@@ -251,9 +320,7 @@ def _best_dump(store, grid, h, t, cells, ws, scoop, volume, floor, carried):
     iy0, ix0 = np.meshgrid(np.arange(ny - w + 1), np.arange(nx - w + 1), indexing="ij")
     cx = grid.origin[0] + (ix0 + w / 2) * res
     cy = grid.origin[1] + (iy0 + w / 2) * res
-    inside = (cx >= ws.x_min) & (cx <= ws.x_max) & (cy >= ws.y_min) & (cy <= ws.y_max)
-    if not inside.any():
-        raise ValueError("heuristic: no dump window inside the workspace")
+    inside = _inside(cx, cy, (ws.x_min, ws.x_max, ws.y_min, ws.y_max))
     score = np.where(inside, window_sums(change) - 1e-9 * window_sums(cells.astype(float)), -np.inf)
     for flat in np.argsort(-score, axis=None, kind="stable"):
         iy, ix = np.unravel_index(int(flat), score.shape)
@@ -261,8 +328,7 @@ def _best_dump(store, grid, h, t, cells, ws, scoop, volume, floor, carried):
             break
         x, y = float(cx[iy, ix]), float(cy[iy, ix])
         params = TrajectoryParams.from_dict("dump", dict(x=x, y=y, height=DUMP_HEIGHT, yaw=0.0, pre_pitch=-0.6, post_pitch=1.2))
-        if ws.admits(trajectory_poses(params, entry_surface(store, x, y, floor, carried)), scoop):
+        if ws.admits(trajectory_poses(params, entry_surface(s.store, x, y, s.floor, s.carried)), s.scoop):
             out = h.copy()
             out[iy : iy + w, ix : ix + w] += lift
-            return params, out
-    raise ValueError("heuristic: no dump window keeps the scoop inside the workspace's tool box")
+            yield params, out

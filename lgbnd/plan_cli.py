@@ -1,4 +1,9 @@
-"""``lgbnd plan``: the next trajectory towards a target heightmap (MPPI with L-GBND, or the heuristic)."""
+"""``lgbnd plan``: the next trajectory towards a target heightmap (MPPI with L-GBND, or the heuristic).
+
+Exit status: 0 a trajectory predicted to improve on doing nothing; 1 no improving
+trajectory found (the plan is to do nothing); 3 nothing evaluated within the budget
+(do nothing); 2 bad input.
+"""
 
 from __future__ import annotations
 
@@ -73,7 +78,10 @@ def _read_heightmap(load, path: str, option: str):
         raise CLIError(f"{option} {path}: not a heightmap .npz (needs data, resolution, origin, frame_id): {e}") from None
 
 
-def cmd_plan(args) -> None:
+EXIT_STATUS = {"improves": 0, "no_improvement": 1, "not_evaluated": 3}
+
+
+def cmd_plan(args) -> int:
     import torch
 
     from lgbnd.cli import CLIError, _load_model
@@ -98,30 +106,33 @@ def cmd_plan(args) -> None:
     if tx1 <= x0 or tx0 >= x1 or ty1 <= y0 or ty0 >= y1:
         raise CLIError(f"the target ({tx0:g}..{tx1:g}, {ty0:g}..{ty1:g} m) does not overlap the terrain "
                        f"({x0:g}..{x1:g}, {y0:g}..{y1:g} m)")  # fmt: skip
+    # one terrain store (the model's density and scoop) for both planners: the same input scores the same "now"
+    model, path = _load_model(args)
+    store = as_store(terrain, args.depth, args.density or model.fill_density, history=model.history)
     if args.planner == "mppi":
-        model, path = _load_model(args)
-        store = as_store(terrain, args.depth, args.density or model.fill_density, history=model.history)
         print(f"model: {path if path else 'random init (untrained)'}; terrain {len(store)} particles")
         result = plan_mppi(ModelDynamics(model), store, target, mask=mask, state=args.state, budget=args.budget,
                            batch_size=args.batch, seed=args.seed, iterations=args.iterations,
                            temperature=args.temperature)  # fmt: skip
     else:
-        store = as_store(terrain, args.depth, args.density)
-        result = plan_heuristic(store, target, mask=mask, state=args.state)
+        result = plan_heuristic(store, target, mask=mask, state=args.state, scoop=model.scoop)
     for line in describe(result):
         print(line)
     if args.out:
-        if result.predicted is None:
-            print("no predicted heightmap (nothing evaluated within the budget); no image written", file=sys.stderr)
-            return
+        if not result.improves:
+            print(f"no trajectory to show ({result.verdict}); no image written", file=sys.stderr)
+            return EXIT_STATUS[result.verdict]
         both = np.concatenate([result.predicted.data.ravel(), target.data.ravel()])
         lo, hi = float(np.nanmin(both)), float(np.nanmax(both))
         write_png(args.out, heightmap_image(result.predicted.data, lo, hi, scale=args.scale))
         print(f"wrote {args.out} (predicted heightmap, {lo * 100:.2f} cm dark .. {hi * 100:.2f} cm bright, +y up)")
+    return EXIT_STATUS[result.verdict]
 
 
 def register(sub) -> None:
-    p = sub.add_parser("plan", help="plan the next trajectory towards a target heightmap")
+    p = sub.add_parser("plan", help="plan the next trajectory towards a target heightmap",
+                       description="Exit status: 0 improves, 1 no improving trajectory (do nothing), "
+                       "3 nothing evaluated within the budget (do nothing), 2 bad input.")  # fmt: skip
     p.add_argument("--terrain", required=True, help="current terrain heightmap .npz")
     p.add_argument("--target", required=True, help="target heightmap .npz (NaN cells: don't care)")
     p.add_argument("--budget", type=float, default=None, help="time budget in seconds (mppi)")
@@ -136,8 +147,7 @@ def register(sub) -> None:
     p.add_argument("--temperature", type=float, default=None,
                    help="MPPI lambda in metres of mean L1 (default: set per iteration from the batch's costs)")
     p.add_argument("--depth", type=float, default=0.05, help="fill depth below the surface, m")
-    p.add_argument("--density", type=float, help="particles per m^3 (default: the model's training density; "
-                   "the heuristic: 5e5)")
+    p.add_argument("--density", type=float, help="particles per m^3 (default: the model's training density)")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument("--out", help="write the predicted heightmap as a PNG")
     p.add_argument("--scale", type=int, default=8, help="PNG pixels per heightmap cell")

@@ -6,8 +6,10 @@ executes the chosen trajectory in the simulator, observes the cube centres and r
 
 Dug material has to go somewhere: a *spoil strip* along the bed's +y side (``y >=
 SPOIL_Y``) is left out of the score, and dumps aim there (the dump workspace). Scoops
-enter anywhere inside the task area; every tool point of every motion stays inside
-the bed's walls (the planners' ``tool_box``). The score after each trajectory is the
+enter anywhere inside the bed; every tool point of every motion stays inside the bed's
+walls (the planners' ``tool_box``). MPPI plans with :func:`lgbnd.planner.receding_horizon`:
+each plan's first batch holds the task's last plan of its family and the heuristic's best
+candidates. A plan that does not beat doing nothing is not executed. The score after each trajectory is the
 mean |observed - target| height over the scored cells (mm). Also: for a fixed budget,
 rollouts evaluated and the L1 reached after one executed trajectory as the MPPI batch
 size varies.
@@ -24,7 +26,7 @@ from tqdm import tqdm
 
 from lgbnd.dynamics import LGBND
 from lgbnd.heuristic import plan_heuristic
-from lgbnd.planner import ModelDynamics, Workspace, plan_mppi, run_task
+from lgbnd.planner import ModelDynamics, Workspace, plan_mppi, receding_horizon, run_task
 from lgbnd.sim.executor import SimExecutor, flat_bed_config
 from lgbnd_types import Heightmap
 
@@ -82,30 +84,24 @@ def _surface(executor: SimExecutor) -> float:
 
 
 def workspaces(executor: SimExecutor, target: Heightmap) -> dict[str, Workspace]:
-    """Entry box per scoop state, all with the bed's inside as the tool box.
+    """Tip box per scoop state, all with the bed's inside as the tool box.
 
-    Scoops (empty scoop) enter in the scored area, no nearer the walls than a 0.1 m
-    drag needs (the heuristic only drags straight on); dumps (holding) aim at the spoil strip.
+    Scoops (empty scoop) move anywhere inside the walls (the tool box keeps the whole
+    scoop there, at every pose); dumps (holding) aim at the spoil strip.
     """
     wall = executor.half_side - executor.cfg.wall_margin
     box = (-wall, wall, -wall, wall)
-    lim = wall - 0.1
     x0, x1, _, y1 = target.extent
-    return {"empty": Workspace(-lim, lim, -lim, lim, tool_box=box),
+    return {"empty": Workspace(-wall, wall, -wall, wall, tool_box=box),
             "holding": Workspace(x0, x1, SPOIL_Y + RES / 2, y1, tool_box=box)}  # fmt: skip
 
 
 def make_planner(name: str, model: LGBND, target: Heightmap, spaces: dict[str, Workspace], settings: TrialSettings,
                  seed: int):  # fmt: skip
-    counter = iter(range(10_000))
     mask = task_mask(target)
     if name == "mppi":
-        dyn = ModelDynamics(model)
-        return lambda store, state, pose: plan_mppi(
-            dyn, store, target, mask=mask, state=state, tool_pose=pose, budget=settings.budget,
-            batch_size=settings.batch, iterations=settings.iterations, seed=seed * 1000 + next(counter),
-            workspace=spaces[state],
-        )  # fmt: skip
+        return receding_horizon(ModelDynamics(model), target, mask=mask, workspaces=spaces, seed=seed,
+                                budget=settings.budget, batch_size=settings.batch, iterations=settings.iterations)  # fmt: skip
     if name == "heuristic":
         return lambda store, state, pose: plan_heuristic(
             store, target, mask=mask, state=state, tool_pose=pose, workspace=spaces[state], scoop=model.scoop
@@ -119,8 +115,9 @@ def run_trial(model: LGBND, task: str, planner: str, settings: TrialSettings, in
     target = task_target(task, _surface(ex), ex.half_side)
     plan = make_planner(planner, model, target, workspaces(ex, target), settings, index)
     result = run_task(ex, target, plan, mask=task_mask(target), max_trajectories=settings.trajectories)
-    plans = [{"family": p.family, "predicted_l1_mm": p.score * 1000, "before_l1_mm": p.current_score * 1000,
-              "rollouts": p.rollouts, "iterations": p.iterations, "seconds": p.elapsed} for p in result.plans]  # fmt: skip
+    plans = [{"family": p.family, "verdict": p.verdict, "predicted_l1_mm": p.score * 1000,
+              "before_l1_mm": p.current_score * 1000, "rollouts": p.rollouts, "iterations": p.iterations,
+              "seconds": p.elapsed} for p in result.plans]  # fmt: skip
     return {"l1": [v * 1000 for v in result.l1], "plans": plans}
 
 
@@ -220,8 +217,9 @@ def write_report(results: dict, sweep: list[dict], out_dir: Path, machine: str, 
                 gain = np.array([p["before_l1_mm"] - p["predicted_l1_mm"] for p in plans])
                 rollouts = np.mean([p["rollouts"] for p in plans])
                 secs = np.mean([p["seconds"] for p in plans])
+                executed = sum(p.get("verdict", "improves") == "improves" for p in plans)
                 lines.append(f"- {planner}: {len(plans)} plans, {rollouts:.1f} rollouts and {secs:.2f} s per plan on average, "
-                             f"{int((gain > 0).sum())} predicted to improve on doing nothing")  # fmt: skip
+                             f"{int((gain > 0).sum())} predicted to improve on doing nothing, {executed} executed")  # fmt: skip
         lines.append("")
     if sweep:
         lines += ["## Batch size for a fixed budget (hole task, one trajectory)", "",

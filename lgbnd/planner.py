@@ -10,10 +10,11 @@ best trajectory seen.
 
 Sampling happens in a normalised space ``u in [0, 1]^D`` that maps linearly onto each
 parameter's valid range (x and y onto the workspace box). Iteration 0 samples ``u``
-uniformly; later iterations sample ``N(mean, std)`` and clip to [0, 1], except yaw,
-which wraps around (it is periodic). A sample whose scoop would leave the workspace's
-``tool_box`` is redrawn (:func:`draw_samples`) before anything is rolled out. After
-each iteration, with costs ``c_i``::
+uniformly (after any ``proposals``: given trajectories rolled out first); later
+iterations sample ``N(mean, std)`` and clip to [0, 1], except yaw, which wraps around
+(it is periodic). A sample whose tip leaves the workspace at any pose, or whose scoop
+leaves the workspace's ``tool_box``, is redrawn (:func:`draw_samples`) before anything
+is rolled out. After each iteration, with costs ``c_i``::
 
     w_i  = exp(-(c_i - min c) / lambda) / sum_j exp(-(c_j - min c) / lambda)
     mean = sum_i w_i u_i                   (circular mean for yaw)
@@ -24,22 +25,34 @@ each iteration, with costs ``c_i``::
 ``lambda = (median c - min c) / 5`` (so a median sample weighs e^-5 of the best one),
 which keeps the update meaningful whatever the scale of the task's L1.
 
-Score (:func:`heightmap_l1`): mean absolute height difference, in metres, between the
-predicted heightmap and the target over the *scored cells*: cells where the mask is
-true (all cells when no mask is given) and the target is known (target NaN = "don't
-care"). A predicted NaN cell has no material at all, so it counts as lying at
+Score (:class:`Scorer`, :func:`heightmap_l1`): mean absolute height difference, in metres,
+between the predicted heightmap and the target over the *scored cells*: cells where the
+mask is true (all cells when no mask is given) and the target is known (target NaN =
+"don't care"). A predicted NaN cell has no material at all, so it counts as lying at
 ``empty_height``, the floor of the material: by default the lowest particle of the
-terrain store the plan starts from (everything above it was dug away).
+terrain store the plan starts from (everything above it was dug away). The same scorer
+gives the L1 "now", every prediction's L1 (both planners) and the observed L1 of a task.
 
-Deadlines: the L-GBND adapter checks the deadline before every model step. A sample
-whose path has not finished when the deadline passes is dropped (its cost is +inf and
-it does not count as a rollout), so a plan returns within about one batched model step
-of its budget. If nothing finished, the result carries the mean of the sampling
-distribution, unevaluated (``rollouts == 0``, ``score`` NaN, no predicted heightmap).
+Never worse than doing nothing: doing nothing is always a candidate. A trajectory is
+returned only when it beats it (:func:`beats_doing_nothing`: a scoop lowers the L1, a dump
+empties the scoop without raising it); otherwise the plan is to do nothing, with the
+verdict ``"no_improvement"`` (the best rejected trajectory in ``candidate``) or
+``"not_evaluated"`` (no rollout finished within the budget). See :class:`PlanResult`.
+
+Budgets: with a budget and dynamics that measure their own cost
+(``ModelDynamics.sample_step_seconds``), every batch is sized to finish in the time
+left (:func:`affordable_batch`; the first batch of a fresh dynamics is a probe of
+:data:`PROBE_BATCH`). The L-GBND adapter also checks the deadline before every model
+step. A sample whose path has not finished when the deadline passes is dropped (its
+cost is +inf and it does not count as a rollout), so a plan returns within about one
+batched model step of its budget. The result always says how many rollouts, iterations
+and which batch sizes it used.
 
 Multi-step tasks (:func:`run_task`) plan, execute through an :class:`Executor` (the
-model itself: :class:`ModelExecutor`; the SAPIEN simulator will implement the same
-interface), observe and replan, recording the L1 to the target after each trajectory.
+model itself: :class:`ModelExecutor`; the SAPIEN simulator: ``lgbnd.sim.executor``),
+observe and replan, recording the L1 to the target after each trajectory;
+:func:`receding_horizon` warm-starts each plan from the task's last plan and the
+heuristic's candidates.
 """
 
 from __future__ import annotations
@@ -122,6 +135,57 @@ def heightmap_l1(predicted: np.ndarray, target: np.ndarray, cells: np.ndarray, e
     return diff.mean(axis=-1)
 
 
+@dataclass(frozen=True)
+class Scorer:
+    """The one score of planning: mean |heightmap - target| (m) over the scored cells.
+
+    Used for the L1 "now", for every predicted terrain (both planners) and for the L1
+    observed after each executed trajectory (:func:`run_task`), so all three are comparable.
+    ``empty_height`` is where a cell with no material counts as lying (see :func:`heightmap_l1`).
+    """
+
+    target: Heightmap
+    cells: np.ndarray  # (ny, nx) bool, from scored_cells
+    empty_height: float
+
+    @classmethod
+    def of(cls, target: Heightmap, mask: np.ndarray | None, store: TerrainStore,
+           empty_height: float | None = None) -> "Scorer":  # fmt: skip
+        """Scorer for ``target``/``mask``; ``empty_height`` defaults to the lowest particle of ``store``."""
+        floor = float(store.positions[:, 2].min()) if empty_height is None else float(empty_height)
+        return cls(target, scored_cells(target, mask), floor)
+
+    @property
+    def grid(self) -> Grid:
+        return Grid.of(self.target)
+
+    def l1(self, heightmaps: np.ndarray) -> np.ndarray:
+        """L1 of one (ny, nx) heightmap (a 0-d array) or of a batch (B, ny, nx)."""
+        return heightmap_l1(heightmaps, self.target.data, self.cells, self.empty_height)
+
+    def now(self, store: TerrainStore, carried: "Carried | None" = None) -> tuple[np.ndarray, float]:
+        """The terrain's heightmap on the target grid (held material left out) and its L1."""
+        hm = current_heightmap(store, self.grid, carried)
+        return hm, float(self.l1(hm))
+
+
+VERDICTS = ("improves", "no_improvement", "not_evaluated")
+
+
+def beats_doing_nothing(family: str, scores: np.ndarray, holding_after: np.ndarray, current_score: float) -> np.ndarray:
+    """Which candidates are better than doing nothing (the rule both planners use).
+
+    A scoop (pds) must lower the L1 below ``current_score``. A dump must empty the scoop
+    without raising the L1 (dumping on a spoil area leaves the score as it is, and frees
+    the scoop for the next scoop). NaN scores (not evaluated) never qualify.
+    """
+    scores = np.asarray(scores, np.float64)
+    finite = np.isfinite(scores)
+    if family == "dump":
+        return finite & ~np.asarray(holding_after, bool) & (np.where(finite, scores, np.inf) <= current_score)
+    return finite & (np.where(finite, scores, np.inf) < current_score)
+
+
 # -- dynamics ---------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Carried:
@@ -174,12 +238,15 @@ class ModelDynamics:
         self.model = model
         self.scoop = model.scoop
         self.hold_threshold = int(hold_threshold)
+        self.sample_step_seconds: float | None = None  # measured model time per sample and step (running mean)
 
     def predict(self, store, paths, grid, *, carried=None, deadline=None) -> Prediction:
         if not paths:
             raise PlanningError("predict needs at least one tool path")
         held = None if carried is None else (np.asarray(carried.ids, np.int64), carried.pose)
+        t0 = time.perf_counter()
         result = rollout(self.model, store, list(paths), carried=held, deadline=deadline)
+        self._measure(time.perf_counter() - t0, int((result.active_counts >= 0).sum()))
         ny, nx = grid.shape
         maps = np.full((len(paths), ny, nx), np.nan, np.float32)
         holding = np.zeros(len(paths), bool)
@@ -195,6 +262,13 @@ class ModelDynamics:
             maps[b] = grid.render(points[~in_hand])  # the terrain, as current_heightmap sees it: without the load
         return Prediction(maps, holding, result.done)
 
+    def _measure(self, seconds: float, sample_steps: int) -> None:
+        """Update the cost estimate the planner sizes its batches with."""
+        if sample_steps > 0:
+            per = seconds / sample_steps
+            old = self.sample_step_seconds
+            self.sample_step_seconds = per if old is None else 0.5 * (old + per)
+
 
 # -- the sampling space -----------------------------------------------------------------
 def _check_box(name: str, vals: tuple[float, float, float, float]) -> None:
@@ -204,11 +278,12 @@ def _check_box(name: str, vals: tuple[float, float, float, float]) -> None:
 
 @dataclass(frozen=True)
 class Workspace:
-    """x-y box for entry (pds) and dump points, metres.
+    """x-y box the scoop tip stays in during the whole motion (entry, drag, dump), metres.
 
-    ``tool_box`` (x_min, x_max, y_min, y_max), when given, is where the whole scoop must
-    stay during the motion (e.g. inside the walls of a bed): a sample whose tool leaves
-    it is rejected before any rollout.
+    Entry and dump points are sampled in it, and a trajectory is admitted only when the
+    tip lies in it at every pose. ``tool_box`` (x_min, x_max, y_min, y_max), when given,
+    is where every point of the scoop must stay at every pose (e.g. inside the walls of
+    a bed). Both planners reject trajectories that leave either box before any rollout.
     """
 
     x_min: float
@@ -226,8 +301,13 @@ class Workspace:
     def of(cls, hm: Heightmap) -> "Workspace":
         return cls(*hm.extent)
 
-    def admits(self, poses: np.ndarray, scoop: ScoopGeometry) -> bool:
-        """The whole scoop stays inside ``tool_box`` at every pose (always true without one)."""
+    def admits(self, poses: np.ndarray, scoop: ScoopGeometry, tol: float = 1e-9) -> bool:
+        """The tip stays in the workspace and the whole scoop in ``tool_box`` (if any) at every pose."""
+        poses = np.asarray(poses, np.float64)
+        tip_x, tip_y = poses[:, 0], poses[:, 1]
+        if not (((tip_x >= self.x_min - tol) & (tip_x <= self.x_max + tol)
+                 & (tip_y >= self.y_min - tol) & (tip_y <= self.y_max + tol)).all()):  # fmt: skip
+            return False
         if self.tool_box is None:
             return True
         x0, x1, y0, y1 = self.tool_box
@@ -266,6 +346,30 @@ class ParamSpace:
 
     def to_params(self, u: np.ndarray) -> TrajectoryParams:
         return TrajectoryParams(self.family, tuple(self.to_values(u)))
+
+    def to_u(self, params: TrajectoryParams) -> np.ndarray | None:
+        """The normalised point of ``params`` (None: another family, or outside this space's ranges)."""
+        if params.family != self.family:
+            return None
+        v = np.asarray(params.values, np.float64)
+        span = np.where(self.high > self.low, self.high - self.low, 1.0)
+        u = (v - self.low) / span
+        if np.any(~self.periodic & ((u < -1e-9) | (u > 1 + 1e-9))):
+            return None
+        return self.clamp(u)
+
+    def proposals(self, params: Sequence[TrajectoryParams], path_of: Callable[[np.ndarray], np.ndarray],
+                  admits: Callable[[np.ndarray], bool]) -> tuple[np.ndarray, list[np.ndarray]]:  # fmt: skip
+        """The given trajectories that lie in this space and whose path ``admits``: (u, paths)."""
+        rows, paths = [], []
+        for p in params:
+            u = self.to_u(p)
+            if u is not None:
+                path = path_of(u)
+                if admits(path):
+                    rows.append(u)
+                    paths.append(path)
+        return np.array(rows).reshape(len(rows), self.dim), paths
 
 
 def draw_samples(
@@ -325,21 +429,46 @@ def mppi_update(
 
 # -- results ----------------------------------------------------------------------------
 @dataclass
-class PlanResult:
-    planner: str  # "mppi" | "heuristic"
-    family: str  # "pds" | "dump"
+class Candidate:
+    """One evaluated trajectory: what it is, what it is predicted to do, and its score."""
+
     params: TrajectoryParams
     poses: np.ndarray  # (T+1, 6) tool poses, one per 0.1 s step
-    predicted: Heightmap | None  # predicted terrain after the trajectory, on the target's grid
-    score: float  # predicted L1 to the target (m); NaN if nothing was evaluated
+    predicted: Heightmap | None  # predicted terrain after it, on the target's grid (None: not evaluated)
+    score: float  # predicted L1 to the target (m); NaN if not evaluated
+    state_after: str  # predicted scoop state after it
+
+
+@dataclass
+class PlanResult:
+    """What to do next, and why: never worse than doing nothing.
+
+    ``verdict`` is ``"improves"`` when a trajectory is predicted to beat doing nothing
+    (:func:`beats_doing_nothing`); then ``params``/``poses`` are that trajectory and
+    ``predicted``/``score`` what it is predicted to leave. Otherwise the plan is to do
+    nothing: ``params`` is None, ``poses`` is empty (0, 6), ``predicted`` is the terrain
+    now and ``score == current_score``; the verdict says why (``"no_improvement"``:
+    candidates were evaluated and none beat doing nothing, the best of them is in
+    ``candidate``; ``"not_evaluated"``: no candidate was scored within the budget).
+    """
+
+    planner: str  # "mppi" | "heuristic"
+    family: str  # "pds" | "dump": the family that was searched
+    verdict: str  # one of VERDICTS
+    params: TrajectoryParams | None  # the trajectory to execute; None = do nothing
+    poses: np.ndarray  # (T+1, 6) tool poses, one per 0.1 s step; (0, 6) = do nothing
+    predicted: Heightmap  # predicted terrain after executing the plan, on the target's grid
+    score: float  # predicted L1 to the target after the plan (m); <= current_score
     current_score: float  # L1 of the terrain before the trajectory (m)
-    rollouts: int  # trajectories evaluated (predictions that finished)
+    rollouts: int  # trajectories evaluated with the model (predictions that finished)
     iterations: int  # sampling iterations started
     elapsed: float  # seconds
     history: list[float] = field(default_factory=list)  # best score found in each iteration (NaN: none finished)
+    batch_sizes: list[int] = field(default_factory=list)  # trajectories rolled out in each iteration
     stopped_by: str = "iterations"  # "budget" | "iterations"
     truncated_batch: bool = False  # the last batch was cut mid-rollout by the deadline
-    state_after: str = "empty"  # predicted scoop state after the trajectory
+    state_after: str = "empty"  # predicted scoop state after the plan
+    candidate: Candidate | None = None  # the best evaluated trajectory when it was rejected (verdict no_improvement)
     seed: int | None = None
 
     @property
@@ -349,13 +478,33 @@ class PlanResult:
 
     @property
     def evaluated(self) -> bool:
-        return self.rollouts > 0
+        """At least one candidate was scored (for MPPI: at least one rollout finished)."""
+        return self.verdict != "not_evaluated"
 
     @property
     def improves(self) -> bool:
-        """The predicted terrain is closer to the target than doing nothing."""
-        return bool(np.isfinite(self.score) and self.score < self.current_score)
+        """The plan is a trajectory predicted to beat doing nothing."""
+        return self.verdict == "improves"
 
+    @property
+    def gain(self) -> float:
+        """Predicted drop of the L1 to the target (m), >= 0 (0 when doing nothing)."""
+        return float(self.current_score - self.score)
+
+
+def decide(planner: str, family: str, state: str, grid: Grid, now: np.ndarray, current_score: float,
+           best: Candidate | None, accepted: Candidate | None, **stats) -> PlanResult:  # fmt: skip
+    """The plan from a search: ``accepted`` (the best candidate that beats doing nothing), else do nothing.
+
+    ``best`` is the best evaluated candidate, accepted or not; ``stats`` are the remaining
+    :class:`PlanResult` fields (rollouts, iterations, elapsed, history, ...).
+    """
+    if accepted is not None:
+        return PlanResult(planner, family, "improves", accepted.params, accepted.poses, accepted.predicted,
+                          accepted.score, current_score, state_after=accepted.state_after, **stats)  # fmt: skip
+    verdict = "no_improvement" if best is not None else "not_evaluated"
+    return PlanResult(planner, family, verdict, None, np.empty((0, 6)), grid.heightmap(np.asarray(now, np.float32)),
+                      current_score, current_score, state_after=state, candidate=best, **stats)  # fmt: skip
 
 # -- helpers shared by the planners -----------------------------------------------------
 def as_store(terrain: TerrainStore | Heightmap, depth: float = DEFAULT_DEPTH, density: float | None = None,
@@ -407,6 +556,22 @@ def entry_surface(store: TerrainStore, x: float, y: float, fallback: float, carr
 
 
 # -- MPPI -------------------------------------------------------------------------------
+PROBE_BATCH = 2  # first batch when the dynamics has no cost estimate yet
+COST_SAFETY = 1.25  # a batch is sized to finish in remaining time / COST_SAFETY
+
+
+def affordable_batch(steps: Sequence[int], remaining: float, sample_step_seconds: float | None) -> int:
+    """How many of the drawn paths (their step counts, in order) to roll out in ``remaining`` seconds.
+
+    With no cost estimate yet (``None``) a probe of :data:`PROBE_BATCH`; otherwise the longest
+    prefix whose predicted cost (``sample_step_seconds`` per sample and step) fits, at least one.
+    """
+    if sample_step_seconds is None:
+        return min(len(steps), PROBE_BATCH)
+    cost = np.cumsum(np.asarray(steps, np.float64)) * sample_step_seconds * COST_SAFETY
+    return max(1, int((cost <= remaining).sum()))
+
+
 def plan_mppi(
     dynamics: Dynamics,
     terrain: TerrainStore | Heightmap,
@@ -427,16 +592,20 @@ def plan_mppi(
     empty_height: float | None = None,
     depth: float = DEFAULT_DEPTH,
     density: float | None = None,
+    proposals: Sequence[TrajectoryParams] = (),
 ) -> PlanResult:
     """Plan the next trajectory with MPPI (paper Alg. 2); see the module docstring.
 
     ``budget`` seconds (None: no limit, then ``iterations`` is required) bounds the
     whole call; ``iterations`` (None: until the budget) fixes the number of sampling
     iterations. With a seed and ``iterations`` the result is deterministic as long as
-    the budget does not cut it short. ``tool_pose`` is where the scoop is now; with
+    the budget does not cut it short (and, for dynamics that estimate their cost, does
+    not size the batches). ``tool_pose`` is where the scoop is now; with
     ``state="holding"`` the particles inside it are carried to each dump's start.
     ``depth``/``density`` are used only when ``terrain`` is a Heightmap; ``density``
-    defaults to the model's training density (``LGBND.fill_density``).
+    defaults to the model's training density (``LGBND.fill_density``). ``proposals``
+    (e.g. the last plan of a task, the heuristic's candidates) are rolled out first,
+    in the first batch, next to the random samples.
     """
     t0 = time.perf_counter()
     state = check_state(state)
@@ -454,26 +623,31 @@ def plan_mppi(
     deadline = None if budget is None else t0 + budget
     model = getattr(dynamics, "model", None)
     store = as_store(terrain, depth, density or getattr(model, "fill_density", None), history=getattr(model, "history", 3))
-    grid = Grid.of(target)
-    cells = scored_cells(target, mask)
+    scorer = Scorer.of(target, mask, store, empty_height)
+    grid = scorer.grid
     space = ParamSpace(STATE_FAMILY[state], workspace or Workspace.of(target))
     carried = carried_particles(store, state, tool_pose, dynamics.scoop)
-    floor = float(store.positions[:, 2].min()) if empty_height is None else float(empty_height)
-    now = current_heightmap(store, grid, carried)
-    current_score = float(heightmap_l1(now, target.data, cells, floor))
-    fallback_z = float(np.nanmedian(now)) if np.isfinite(now).any() else floor
+    now, current_score = scorer.now(store, carried)
+    fallback_z = float(np.nanmedian(now)) if np.isfinite(now).any() else scorer.empty_height
+    sized = deadline is not None and hasattr(dynamics, "sample_step_seconds")  # the dynamics measures its cost
 
     def path_of(u_row: np.ndarray) -> np.ndarray:
         params = space.to_params(u_row)
         return trajectory_poses(params, entry_surface(store, params.values[0], params.values[1], fallback_z, carried))
 
+    def admits(poses: np.ndarray) -> bool:
+        return space.workspace.admits(poses, dynamics.scoop)
+
+    proposed_u, proposed_paths = space.proposals(proposals, path_of, admits)
     if seed is None:
         seed = int(np.random.SeedSequence().entropy % (2**63))
     rng = np.random.default_rng(seed)
     mean = np.full(space.dim, 0.5)
     std = np.full(space.dim, init_std)
-    best: tuple[float, np.ndarray, np.ndarray, np.ndarray, bool] | None = None  # cost, u, poses, map, holding
+    best: Candidate | None = None  # best evaluated trajectory
+    accepted: Candidate | None = None  # best one that beats doing nothing
     history: list[float] = []
+    batch_sizes: list[int] = []
     rollouts = iteration = 0
     stopped_by, truncated = "iterations", False
     while True:
@@ -482,53 +656,46 @@ def plan_mppi(
         if deadline is not None and time.perf_counter() >= deadline:
             stopped_by = "budget"
             break
-        u, paths = draw_samples(rng, space, None if iteration == 0 else (mean, std), batch_size, path_of,
-                                lambda poses: space.workspace.admits(poses, dynamics.scoop))  # fmt: skip
+        u, paths = draw_samples(rng, space, None if iteration == 0 else (mean, std), batch_size, path_of, admits)
+        if iteration == 0 and proposed_paths:
+            u = np.concatenate([proposed_u, u])[:batch_size]
+            paths = (proposed_paths + paths)[:batch_size]
+        if sized:
+            n = affordable_batch([len(p) - 1 for p in paths], deadline - time.perf_counter(), dynamics.sample_step_seconds)
+            u, paths = u[:n], paths[:n]
         iteration += 1
+        batch_sizes.append(len(paths))
         pred = dynamics.predict(store, paths, grid, carried=carried, deadline=deadline)
         costs = np.full(len(u), np.inf)
         if pred.done.any():
-            costs[pred.done] = heightmap_l1(pred.heightmaps[pred.done], target.data, cells, floor)
+            costs[pred.done] = scorer.l1(pred.heightmaps[pred.done])
         rollouts += int(pred.done.sum())
         if not pred.done.all():
             truncated, stopped_by = True, "budget"
         finite = np.isfinite(costs)
         history.append(float(costs[finite].min()) if finite.any() else float("nan"))
         if finite.any():
+            ok = beats_doing_nothing(space.family, costs, pred.holding, current_score)
+
+            def candidate(i: int) -> Candidate:
+                return Candidate(space.to_params(u[i]), paths[i], grid.heightmap(pred.heightmaps[i].copy()),
+                                 float(costs[i]), "holding" if pred.holding[i] else "empty")  # fmt: skip
+
             i = int(np.argmin(costs))
-            if best is None or costs[i] < best[0]:
-                best = (float(costs[i]), u[i].copy(), paths[i], pred.heightmaps[i].copy(), bool(pred.holding[i]))
-            mean, std = mppi_update(u, costs, temperature, space.periodic, min_std, max_std)
+            if best is None or costs[i] < best.score:
+                best = candidate(i)
+            if ok.any():
+                j = int(np.flatnonzero(ok)[np.argmin(costs[ok])])
+                if accepted is None or costs[j] < accepted.score:
+                    accepted = candidate(j)
+            # a dump that keeps its load ranks after every dump that pours
+            ranked = costs + (pred.holding & (space.family == "dump")) * (abs(current_score) + 1.0)
+            mean, std = mppi_update(u, ranked, temperature, space.periodic, min_std, max_std)
         if truncated:
             break
-
-    if best is None:  # nothing finished within the budget: the distribution mean, unevaluated
-        params = space.to_params(mean)
-        poses, predicted, score = path_of(mean), None, float("nan")
-        state_after = "holding" if state == "empty" else "empty"  # what the motion is meant to do
-    else:
-        score, u_best, poses, hm, holding = best
-        params = space.to_params(u_best)
-        predicted = grid.heightmap(hm)
-        state_after = "holding" if holding else "empty"
-    return PlanResult(
-        planner="mppi",
-        family=space.family,
-        params=params,
-        poses=poses,
-        predicted=predicted,
-        score=score,
-        current_score=current_score,
-        rollouts=rollouts,
-        iterations=iteration,
-        elapsed=time.perf_counter() - t0,
-        history=history,
-        stopped_by=stopped_by,
-        truncated_batch=truncated,
-        state_after=state_after,
-        seed=seed,
-    )
-
+    return decide("mppi", space.family, state, grid, now, current_score, best, accepted, rollouts=rollouts,
+                  iterations=iteration, elapsed=time.perf_counter() - t0, history=history, batch_sizes=batch_sizes,
+                  stopped_by=stopped_by, truncated_batch=truncated, seed=seed)  # fmt: skip
 
 # -- execution and multi-step tasks -----------------------------------------------------
 @dataclass
@@ -600,58 +767,112 @@ def run_task(
     depth: float = DEFAULT_DEPTH,
     density: float | None = None,
 ) -> TaskResult:
-    """Plan, execute, observe, replan until ``max_trajectories`` or the L1 drops to ``stop_l1``.
+    """Plan, execute, observe, replan until ``max_trajectories`` plans or the L1 drops to ``stop_l1``.
 
     ``planner(store, state, tool_pose)`` returns the next plan, e.g.
-    ``lambda s, st, pose: plan_mppi(dyn, s, target, state=st, tool_pose=pose, budget=1)``.
-    The observed L1 ignores particles held in the scoop; its ``empty_height`` defaults
-    to the floor of the terrain observed first, and stays fixed over the task.
+    ``lambda s, st, pose: plan_mppi(dyn, s, target, state=st, tool_pose=pose, budget=1)``
+    or a :func:`receding_horizon` planner. A plan that does nothing (its verdict is not
+    ``"improves"``) is recorded and not executed: the observed L1 stays as it was. The
+    observed L1 is the planners' score (:class:`Scorer`); it ignores particles held in the
+    scoop, and its ``empty_height`` defaults to the floor of the terrain observed first and
+    stays fixed over the task.
     """
     scoop = scoop or ScoopGeometry()
-    grid = Grid.of(target)
-    cells = scored_cells(target, mask)
     obs = executor.observe()
+    scorer = Scorer.of(target, mask, as_store(obs.terrain, depth, density), empty_height)
 
     def measure(o: Observation) -> tuple[TerrainStore, str, float]:
         store = as_store(o.terrain, depth, density)
         st = "holding" if o.holding else "empty"
-        now = current_heightmap(store, grid, carried_particles(store, st, o.tool_pose, scoop))
-        return store, st, float(heightmap_l1(now, target.data, cells, floor))
+        return store, st, scorer.now(store, carried_particles(store, st, o.tool_pose, scoop))[1]
 
-    first = as_store(obs.terrain, depth, density)
-    floor = float(first.positions[:, 2].min()) if empty_height is None else float(empty_height)
     store, st, l1 = measure(obs)
     plans, l1s, states = [], [l1], [st]
     for _ in range(int(max_trajectories)):
         if stop_l1 is not None and l1 <= stop_l1:
             break
         plan = planner(store, st, obs.tool_pose)
-        obs = executor.execute(plan.poses, plan.family)
-        store, st, l1 = measure(obs)
+        if plan.params is not None:
+            obs = executor.execute(plan.poses, plan.family)
+            store, st, l1 = measure(obs)
         plans.append(plan)
         l1s.append(l1)
         states.append(st)
     return TaskResult(plans, l1s, states, obs)
 
 
+def receding_horizon(dynamics: Dynamics, target: Heightmap, *, mask: np.ndarray | None = None,
+                     workspaces: dict[str, Workspace] | None = None, heuristic_proposals: int = 8,
+                     seed: int = 0, **mppi_options) -> Planner:  # fmt: skip
+    """An MPPI planner for :func:`run_task` that warm-starts each plan.
+
+    Every plan's first batch holds, before the random samples: the last plan of the same
+    family in this task (receding horizon: the next scoop is often next to the last one)
+    and the ``heuristic_proposals`` best candidates of the heuristic's DP
+    (:func:`lgbnd.heuristic.heuristic_candidates`), so the model ranks the heuristic's
+    open-loop volume guesses next to MPPI's own samples. ``workspaces`` maps a scoop state
+    to its :class:`Workspace`; ``mppi_options`` go to :func:`plan_mppi` (budget, batch_size, ...).
+    """
+    from lgbnd.heuristic import heuristic_candidates
+
+    last: dict[str, TrajectoryParams] = {}
+    count = iter(range(1 << 30))
+
+    def plan(store: TerrainStore, state: str, tool_pose) -> PlanResult:
+        ws = (workspaces or {}).get(state) or Workspace.of(target)
+        family = STATE_FAMILY[check_state(state)]
+        proposals = [last[family]] if family in last else []
+        if heuristic_proposals > 0:
+            proposals += heuristic_candidates(store, target, mask=mask, state=state, scoop=dynamics.scoop, workspace=ws,
+                                              tool_pose=tool_pose, limit=heuristic_proposals)  # fmt: skip
+        result = plan_mppi(dynamics, store, target, mask=mask, state=state, tool_pose=tool_pose, workspace=ws,
+                           proposals=proposals, seed=seed * 1000 + next(count), **mppi_options)  # fmt: skip
+        if result.params is not None:
+            last[family] = result.params
+        return result
+
+    return plan
+
+
+def verdict_line(verdict: str, current_score: float, score: float, seconds: float,
+                 candidate_score: float | None = None) -> str:  # fmt: skip
+    """One sentence a person can act on: what a plan is predicted to do, or why it does nothing (scores in m)."""
+    now = current_score * 1e3
+    if verdict == "improves":
+        return (f"verdict: improves by {(current_score - score) * 1e3:.2f} mm (predicted L1 to target "
+                f"{score * 1e3:.2f} mm, now {now:.2f} mm)")  # fmt: skip
+    if verdict == "no_improvement":
+        best = "" if candidate_score is None else f"; best candidate predicted {candidate_score * 1e3:.2f} mm"
+        return f"verdict: no improving plan found in {seconds:.1f} s: do nothing (L1 now {now:.2f} mm{best})"
+    return (f"verdict: not evaluated: no rollout finished within {seconds:.1f} s: do nothing (L1 now {now:.2f} mm); "
+            "give a larger budget")  # fmt: skip
+
+
 def describe(plan: PlanResult) -> list[str]:
-    """Human-readable lines: family, parameters with units, score, rollouts, time."""
-    specs = {s.name: s for s in FAMILIES[plan.family]}
-    lines = [f"planner: {plan.planner}   trajectory: {plan.family} ({len(plan.poses) - 1} steps, "
-             f"{(len(plan.poses) - 1) * 0.1:.1f} s of motion)"]  # fmt: skip
-    for name, value in plan.params.as_dict().items():
-        lines.append(f"  {name:<12} {value:>9.4f} {specs[name].unit:<4} {specs[name].doc}")
-    score = "not evaluated (budget too small)" if not np.isfinite(plan.score) else f"{plan.score * 1e3:.3f} mm"
-    lines.append(f"predicted L1 to target: {score} (now {plan.current_score * 1e3:.3f} mm)")
-    if plan.evaluated and not plan.improves:
-        lines.append("warning: no evaluated trajectory is predicted to improve on doing nothing")
-    lines.append(f"rollouts: {plan.rollouts} in {plan.iterations} iteration(s), {plan.elapsed:.2f} s "
+    """Human-readable lines: the verdict, the trajectory with units (if any), rollouts, time."""
+    lines = [verdict_line(plan.verdict, plan.current_score, plan.score, plan.elapsed,
+                          None if plan.candidate is None else plan.candidate.score)]  # fmt: skip
+    shown = plan.params if plan.params is not None else (plan.candidate.params if plan.candidate else None)
+    if shown is not None:
+        specs = {s.name: s for s in FAMILIES[shown.family]}
+        poses = plan.poses if plan.params is not None else plan.candidate.poses
+        role = "trajectory" if plan.params is not None else "rejected candidate (not to execute)"
+        lines.append(f"planner: {plan.planner}   {role}: {shown.family} ({len(poses) - 1} steps, "
+                     f"{(len(poses) - 1) * 0.1:.1f} s of motion)")  # fmt: skip
+        for name, value in shown.as_dict().items():
+            lines.append(f"  {name:<12} {value:>9.4f} {specs[name].unit:<4} {specs[name].doc}")
+    else:
+        lines.append(f"planner: {plan.planner}   trajectory: none ({plan.family} searched)")
+    sizes = ", ".join(str(b) for b in plan.batch_sizes) if plan.batch_sizes else "-"
+    lines.append(f"rollouts: {plan.rollouts} in {plan.iterations} iteration(s) (batches {sizes}), {plan.elapsed:.2f} s "
                  f"(stopped by {plan.stopped_by}{', last batch cut short' if plan.truncated_batch else ''})")  # fmt: skip
     lines.append(f"scoop after: {plan.state_after}")
     return lines
 
 
 __all__ = [
+    "VERDICTS",
+    "Candidate",
     "Carried",
     "Dynamics",
     "Executor",
@@ -662,14 +883,20 @@ __all__ = [
     "ParamSpace",
     "PlanResult",
     "PlanningError",
+    "Scorer",
     "TaskResult",
     "Workspace",
+    "affordable_batch",
+    "beats_doing_nothing",
     "current_heightmap",
+    "decide",
     "describe",
     "draw_samples",
     "heightmap_l1",
     "mppi_update",
     "plan_mppi",
+    "receding_horizon",
     "run_task",
     "scored_cells",
+    "verdict_line",
 ]

@@ -45,10 +45,11 @@ def _safe(url: str) -> str:
     return ("redis://***@" + tail) if at else url
 
 
-def cmd_demo(args) -> None:
+def cmd_demo(args) -> int:
     from lgbnd_service.demo import main as demo_main
 
-    demo_main(["--out", args.out, "--budget", str(args.budget), "--batch-size", str(args.batch_size)])
+    argv = ["--out", args.out, "--budget", str(args.budget), "--batch-size", str(args.batch_size)]
+    return demo_main(argv + (["--executor", args.executor] if args.executor else []))
 
 
 def register(subparsers) -> None:
@@ -69,10 +70,14 @@ def register(subparsers) -> None:
     p.add_argument("--log-level", default="info")
     p.set_defaults(func=cmd_serve)
 
-    d = subparsers.add_parser("demo", help="start the service, plan a hole in a synthetic bed through the SDK, write a PNG")
+    d = subparsers.add_parser("demo", help="start the service, plan a hole through the SDK, print the verdict, "
+                              "write a PNG (--executor sapien: and execute the plan in SAPIEN)")  # fmt: skip
     d.add_argument("--out", default="demo_plan.png")
     d.add_argument("--budget", type=float, default=15.0, help="planning budget, s (a CPU evaluates a few rollouts per second)")
-    d.add_argument("--batch-size", type=int, default=4)
+    d.add_argument("--batch-size", type=int, default=16, help="most trajectories per MPPI batch (sized to the time left)")
+    d.add_argument("--executor", choices=("sapien", "none"),
+                   help="sapien: plan on a bed of cubes and execute the plan in SAPIEN; "
+                   "none: a synthetic heightmap, nothing executed (default)")  # fmt: skip
     d.set_defaults(func=cmd_demo)
 
 

@@ -8,9 +8,10 @@ import torch
 
 from conftest import random_model
 from lgbnd.cli import main
-from lgbnd.heuristic import YAWS, plan_heuristic
+from lgbnd.heuristic import YAWS, heuristic_candidates, plan_heuristic
 from lgbnd.io import save_heightmap
 from lgbnd.planner import (
+    Candidate,
     Grid,
     ModelDynamics,
     ModelExecutor,
@@ -18,17 +19,20 @@ from lgbnd.planner import (
     ParamSpace,
     Prediction,
     Workspace,
+    affordable_batch,
     current_heightmap,
     describe,
     heightmap_l1,
     mppi_update,
     plan_mppi,
+    receding_horizon,
     run_task,
     scored_cells,
 )
 from lgbnd.rollout import rollout
 from lgbnd.terrain import TerrainStore
 from lgbnd.tool import ScoopGeometry, held_mask, tool_particles
+from lgbnd.trajectory import trajectory_poses
 from lgbnd_types import FAMILIES, Heightmap, TrajectoryParams
 
 torch.set_num_threads(1)
@@ -215,11 +219,154 @@ def test_tool_box_keeps_every_sampled_scoop_inside():
         Workspace(0, 1, 0, 1, tool_box=(1.0, 0.0, 0.0, 1.0))
 
 
-def test_a_plan_worse_than_doing_nothing_says_so():
+def test_a_plan_worse_than_doing_nothing_returns_doing_nothing():
     store = toy_store(flat_target())  # already at the target: every dig makes it worse
     res = plan_mppi(SweepDynamics(), store, flat_target(), budget=None, iterations=1, batch_size=8, seed=0)
-    assert res.evaluated and not res.improves and res.score > res.current_score
-    assert any("improve on doing nothing" in line for line in describe(res))
+    assert res.verdict == "no_improvement" and res.evaluated and not res.improves
+    assert res.params is None and res.poses.shape == (0, 6) and res.state_after == "empty"
+    assert res.score == res.current_score and res.gain == 0.0
+    np.testing.assert_array_equal(res.predicted.data, current_heightmap(store, Grid.of(flat_target())))
+    assert res.candidate is not None and res.candidate.score > res.current_score  # what was rejected, and why
+    assert res.rollouts == 8 and res.batch_sizes == [8]
+    text = describe(res)
+    assert text[0].startswith("verdict: no improving plan found") and "rejected candidate" in text[1]
+    # the heuristic reaches the same verdict on the same input, with the same L1 now
+    h = plan_heuristic(store, flat_target())
+    assert h.verdict == "no_improvement" and h.params is None and h.current_score == res.current_score
+
+
+def test_a_plan_with_no_finished_rollout_is_not_evaluated(model, small):
+    store, target = small
+    res = plan_mppi(ModelDynamics(model), store, target, budget=0.0, batch_size=4, seed=0)
+    assert res.verdict == "not_evaluated" and res.rollouts == 0 and not res.evaluated
+    assert res.params is None and res.poses.shape == (0, 6) and res.candidate is None
+    assert res.score == res.current_score and res.stopped_by == "budget"
+    assert describe(res)[0].startswith("verdict: not evaluated")
+
+
+def test_mppi_and_heuristic_report_the_same_l1_now():
+    store = toy_store(toy_terrain())
+    mask = np.zeros((N, N), bool)
+    mask[4:14, 2:12] = True
+    m = plan_mppi(SweepDynamics(), store, flat_target(), mask=mask, budget=None, iterations=1, batch_size=4, seed=0)
+    h = plan_heuristic(store, flat_target(), mask=mask)
+    assert m.current_score == h.current_score > 0
+
+
+def _inside(poses, scoop, ws):
+    tips = poses[:, :2]
+    assert (tips[:, 0] >= ws.x_min - 1e-9).all() and (tips[:, 0] <= ws.x_max + 1e-9).all()
+    assert (tips[:, 1] >= ws.y_min - 1e-9).all() and (tips[:, 1] <= ws.y_max + 1e-9).all()
+    pts = tool_particles(scoop.corner_points(), poses).reshape(-1, 3)
+    x0, x1, y0, y1 = ws.tool_box
+    assert pts[:, 0].min() >= x0 - 1e-9 and pts[:, 0].max() <= x1 + 1e-9
+    assert pts[:, 1].min() >= y0 - 1e-9 and pts[:, 1].max() <= y1 + 1e-9
+
+
+@pytest.mark.parametrize("turn", range(4))
+def test_every_pose_of_both_planners_stays_in_the_workspace_and_tool_box(turn):
+    # the mound hugs one edge: the best unconstrained drag would run off the bed
+    data = np.full((N, N), 0.05, np.float32)
+    data[8:11, 15:20] += 0.02
+    terrain = Heightmap(np.rot90(data, turn).copy(), RES)
+    store = toy_store(terrain)
+    ws = Workspace(0.0, 0.5, 0.0, 0.5, tool_box=(0.0, 0.5, 0.0, 0.5))
+    h = plan_heuristic(store, flat_target(), workspace=ws)
+    assert h.improves
+    _inside(h.poses, ScoopGeometry(), ws)
+    for params in heuristic_candidates(store, flat_target(), workspace=ws, limit=20):
+        _inside(trajectory_poses(params, 0.05), ScoopGeometry(), ws)
+    dyn = SweepDynamics()
+    m = plan_mppi(dyn, store, flat_target(), budget=None, iterations=3, batch_size=32, seed=turn, workspace=ws)
+    for batch, _ in dyn.calls:
+        for p in batch:
+            _inside(p, dyn.scoop, ws)
+    assert m.improves
+    _inside(m.poses, dyn.scoop, ws)
+
+
+def test_the_tip_stays_in_the_workspace_without_a_tool_box():
+    ws = Workspace(0.1, 0.4, 0.1, 0.4)
+    dyn = SweepDynamics()
+    plan_mppi(dyn, toy_store(toy_terrain()), flat_target(), budget=None, iterations=2, batch_size=16, seed=0, workspace=ws)
+    tips = np.concatenate([p[:, :2] for batch, _ in dyn.calls for p in batch])
+    assert tips.min() >= 0.1 - 1e-9 and tips.max() <= 0.4 + 1e-9
+    h = plan_heuristic(toy_store(toy_terrain()), flat_target(), workspace=ws)
+    assert h.poses[:, :2].min() >= 0.1 - 1e-9 and h.poses[:, :2].max() <= 0.4 + 1e-9
+
+
+def test_affordable_batch_fits_the_time_left():
+    assert affordable_batch([40, 40, 40], 10.0, None) == 2  # no estimate yet: a probe
+    assert affordable_batch([40, 40, 40, 40], 1.0, 0.005) == 4  # 4 * 40 * 5 ms * 1.25 = 1 s
+    assert affordable_batch([40, 40, 40, 40], 0.5, 0.005) == 2
+    assert affordable_batch([40, 40], 0.01, 0.005) == 1  # always at least one
+
+
+class TimedSweep(SweepDynamics):
+    """The scripted truth, with a cost estimate the planner sizes its batches by."""
+
+    def __init__(self, sample_step_seconds):
+        super().__init__()
+        self.sample_step_seconds = sample_step_seconds
+
+
+def test_batches_are_sized_to_the_budget():
+    store = toy_store(toy_terrain())
+    dyn = TimedSweep(0.002)  # 2 ms per sample-step: about 8 pds paths per second
+    res = plan_mppi(dyn, store, flat_target(), budget=0.5, iterations=2, batch_size=64, seed=0)
+    first = dyn.calls[0][0]
+    assert len(first) == res.batch_sizes[0] < 64
+    assert sum(len(p) - 1 for p in first) * 0.002 * 1.25 <= 0.5
+    assert res.rollouts == sum(res.batch_sizes) and res.iterations == len(res.batch_sizes) == 2
+    fresh = TimedSweep(None)  # no estimate yet: the first batch is a probe
+    plan_mppi(fresh, store, flat_target(), budget=5.0, iterations=1, batch_size=64, seed=0)
+    assert len(fresh.calls[0][0]) == 2
+    fixed = TimedSweep(0.002)  # no budget: the batch size asked for
+    assert plan_mppi(fixed, store, flat_target(), budget=None, iterations=1, batch_size=64, seed=0).batch_sizes == [64]
+
+
+def test_proposals_are_rolled_out_first_and_can_win():
+    store = toy_store(toy_terrain())
+    best = plan_heuristic(store, flat_target()).params
+    dyn = SweepDynamics()
+    res = plan_mppi(dyn, store, flat_target(), budget=None, iterations=1, batch_size=4, seed=0, proposals=[best])
+    first_path = dyn.calls[0][0][0]
+    assert first_path[0, 0] == pytest.approx(best["x"]) and first_path[0, 1] == pytest.approx(best["y"])
+    assert res.improves and res.params == best  # 3 random samples do not beat the heuristic's scoop
+    other = TrajectoryParams.from_dict("dump", dict(x=0.2, y=0.2, height=0.05, yaw=0.0, pre_pitch=-0.3, post_pitch=0.3))
+    dyn = SweepDynamics()
+    plan_mppi(dyn, store, flat_target(), budget=None, iterations=1, batch_size=4, seed=0, proposals=[other])
+    assert len(dyn.calls[0][0]) == 4  # a proposal of another family is ignored
+
+
+def test_run_task_does_not_execute_doing_nothing():
+    target = flat_target()
+    ex = SweepExecutor(flat_target())  # already at the target
+    calls = []
+
+    def execute(poses, family):
+        calls.append(family)
+        return SweepExecutor.execute(ex, poses, family)
+
+    ex.execute = execute
+    task = run_task(ex, target, lambda s, st, pose: plan_heuristic(s, target, state=st), max_trajectories=2,
+                    depth=0.03, density=2e5)  # fmt: skip
+    assert [p.verdict for p in task.plans] == ["no_improvement"] * 2 and calls == []
+    assert task.l1 == [task.l1[0]] * 3 and task.states == ["empty"] * 3
+
+
+def test_receding_horizon_warm_starts_from_the_last_plan_and_the_heuristic():
+    target = flat_target()
+    ex = SweepExecutor(toy_terrain())
+    dyn = SweepDynamics()
+    plan = receding_horizon(dyn, target, heuristic_proposals=2, budget=None, iterations=2, batch_size=24)
+    task = run_task(ex, target, plan, max_trajectories=3, depth=0.03, density=2e5)
+    assert [p.family for p in task.plans] == ["pds", "dump", "pds"]
+    assert task.l1[1] < 0.5 * task.l1[0]
+    pds_calls = [paths for paths, carried in dyn.calls if carried is None and paths[0][1, 2] < paths[0][0, 2]]
+    third = pds_calls[2][0]  # the first batch of the second scoop starts with the first scoop
+    first_plan = task.plans[0].params
+    assert third[0][0] == pytest.approx(first_plan["x"]) and third[0][1] == pytest.approx(first_plan["y"])
 
 
 # -- MPPI with the real (random-init) L-GBND model -----------------------------------------------
@@ -240,8 +387,9 @@ def test_budget_is_respected_with_the_model(model, small):
     res = plan_mppi(ModelDynamics(model), store, target, budget=0.1, batch_size=4, seed=0)
     elapsed = time.perf_counter() - t0
     assert elapsed < 0.5 and res.elapsed < 0.5
-    assert res.stopped_by == "budget" and res.params.family == "pds"
-    TrajectoryParams(res.family, res.params.values)  # a valid trajectory even if nothing finished
+    assert res.stopped_by == "budget" and res.family == "pds"
+    assert res.iterations == len(res.batch_sizes) >= 1 and res.batch_sizes[0] <= 4
+    assert (res.params is not None) == (res.verdict == "improves")
 
 
 def test_model_dynamics_matches_rollout_and_is_deterministic(model, small):
@@ -249,10 +397,11 @@ def test_model_dynamics_matches_rollout_and_is_deterministic(model, small):
     kw = dict(budget=None, iterations=1, batch_size=2, seed=3)
     a = plan_mppi(ModelDynamics(model), store, target, **kw)
     b = plan_mppi(ModelDynamics(model), store, target, **kw)
-    assert a.rollouts == 2 and a.params == b.params and a.score == b.score
+    assert a.rollouts == 2 and a.params == b.params and a.score == b.score and a.verdict == b.verdict
     np.testing.assert_array_equal(a.predicted.data, b.predicted.data)
-    ref = rollout(model, store, [a.poses]).heightmap(store, 0, target.resolution, target.origin, target.shape)
-    np.testing.assert_array_equal(ref.data, a.predicted.data)
+    best = Candidate(a.params, a.poses, a.predicted, a.score, a.state_after) if a.improves else a.candidate
+    ref = rollout(model, store, [best.poses]).heightmap(store, 0, target.resolution, target.origin, target.shape)
+    np.testing.assert_array_equal(ref.data, best.predicted.data)
 
 
 # -- heuristic ---------------------------------------------------------------------------------
@@ -328,9 +477,19 @@ def test_cli_plan_end_to_end(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "trajectory: pds" in text and "drag_length" in text and " m " in text and "predicted L1" in text
     out = tmp_path / "m.png"
-    assert main(common + ["--budget", "60", "--iterations", "1", "--batch", "1", "--out", str(out)]) == 0
-    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert "rollouts: 1 in 1 iteration" in capsys.readouterr().out
+    status = main(common + ["--budget", "60", "--iterations", "1", "--batch", "1", "--out", str(out)])
+    text = capsys.readouterr().out
+    assert "rollouts: 1 in 1 iteration" in text
+    # the exit status is the verdict (whatever the checkpoint predicts); an image only for a plan to execute
+    assert status == (0 if "verdict: improves by" in text else 1)
+    assert out.exists() == (status == 0)
+    if status == 1:
+        assert "verdict: no improving plan found" in text and "rejected candidate" in text
+    # nothing evaluated within the budget: exit 3, do nothing, no parameter table
+    assert main(common + ["--budget", "0", "--out", str(tmp_path / "none.png")]) == 3
+    text = capsys.readouterr().out
+    assert "verdict: not evaluated" in text and "trajectory: none" in text and "drag_length" not in text
+    assert "rollouts: 0 in 0 iteration(s)" in text and not (tmp_path / "none.png").exists()
     np.save(tmp_path / "bad.npy", np.ones((3, 3), bool))
     assert main(common + ["--budget", "1", "--mask", str(tmp_path / "bad.npy")]) == 2
     assert main(["plan", "--terrain", str(tmp_path / "nope.npz"), "--target", str(target), "--budget", "1"]) == 2

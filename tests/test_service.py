@@ -166,15 +166,19 @@ def test_plan_round_trip_and_job(client, url):
     mask[3:7, 3:7] = True
     ws = (0.08, 0.16, 0.08, 0.16)
     plan = client.plan(hm, target, mask, budget=30.0, batch_size=2, iterations=1, seed=1, workspace=ws)
-    assert plan.params.family == "pds" and plan.iterations == 1
-    assert plan.poses.shape[1] == 6 and len(plan.score_history) == 1
-    if plan.rollouts:
-        assert plan.predicted.shape == hm.shape and np.isfinite(plan.score)
+    assert plan.family == "pds" and plan.iterations == 1 and plan.batch_sizes == [2] and len(plan.score_history) == 1
+    assert plan.predicted.shape == hm.shape and plan.score <= plan.current_score  # never worse than doing nothing
+    if plan.improves:
+        assert plan.params.family == "pds" and plan.poses.shape[1] == 6 and plan.score < plan.current_score
+    else:  # doing nothing: no trajectory; the rejected candidate (if any) says what was tried
+        assert plan.params is None and plan.poses.shape == (0, 6) and plan.score == plan.current_score
+        assert plan.verdict == ("no_improvement" if plan.rollouts else "not_evaluated")
+        assert (plan.candidate is not None) == (plan.rollouts > 0)
     job = client.start_plan(hm, target, mask, budget=30.0, batch_size=2, iterations=1, seed=1, workspace=ws)
     assert job.state in ("queued", "running")
     result = client.wait_plan(job.id, poll=0.1)
     if plan.stopped_by == result.stopped_by == "iterations":
-        assert result.params == plan.params  # same seed, same answer
+        assert result.params == plan.params and result.verdict == plan.verdict  # same seed, same answer
     final = client.plan_job(job.id)
     assert final.state == "done" and final.progress.iterations == 1
     with pytest.raises(NotFound):
@@ -183,7 +187,8 @@ def test_plan_round_trip_and_job(client, url):
     # a tool box: every point of the scoop stays inside it; one the scoop cannot fit in is a 422
     box = (0.0, 0.25, 0.0, 0.25)
     boxed = client.plan(hm, target, mask, budget=30.0, batch_size=2, iterations=1, seed=1, workspace=ws, tool_box=box)
-    corners = tool_particles(ScoopGeometry().corner_points(), boxed.poses).reshape(-1, 3)
+    shown = boxed.poses if boxed.improves else boxed.candidate.poses
+    corners = tool_particles(ScoopGeometry().corner_points(), shown).reshape(-1, 3)
     assert corners[:, :2].min() >= 0.0 and corners[:, :2].max() <= 0.25
     with pytest.raises(BadRequest, match="tool box"):
         client.plan(hm, target, mask, budget=30.0, batch_size=2, iterations=1, workspace=ws, tool_box=(0.1, 0.12, 0.1, 0.12))

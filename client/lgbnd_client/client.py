@@ -114,20 +114,46 @@ class Prediction:
 
 
 @dataclass
-class Plan:
-    model: str
+class Candidate:
+    """The best evaluated trajectory when it was rejected (predicted not to beat doing nothing)."""
+
     params: TrajectoryParams
     poses: np.ndarray  # (T+1, 6)
     predicted: Heightmap | None
-    score: float  # NaN when nothing was evaluated
+    score: float
+
+
+@dataclass
+class Plan:
+    """A plan from the service. Unless ``verdict == "improves"`` it is to do nothing:
+    ``params`` is None, ``poses`` is empty (0, 6) and ``predicted`` is the terrain now."""
+
+    model: str
+    family: str  # the family searched: "pds" | "dump"
+    verdict: str  # "improves" | "no_improvement" | "not_evaluated"
+    params: TrajectoryParams | None  # None: do nothing
+    poses: np.ndarray  # (T+1, 6); (0, 6) when doing nothing
+    predicted: Heightmap | None
+    score: float  # predicted L1 after the plan (m), <= current_score
     current_score: float
     rollouts: int
     iterations: int
+    batch_sizes: list[int]
     time_s: float
     score_history: list[float]
     stopped_by: str
     state_after: str
+    candidate: Candidate | None  # the best rejected trajectory (verdict "no_improvement")
     raw: PlanResult = field(repr=False)
+
+    @property
+    def improves(self) -> bool:
+        return self.verdict == "improves"
+
+    @property
+    def gain(self) -> float:
+        """Predicted drop of the L1 to the target (m); 0 when doing nothing."""
+        return float(self.current_score - self.score)
 
 
 def _hm(msg: HeightmapMsg | None) -> Heightmap | None:
@@ -152,19 +178,26 @@ def to_prediction(r: PredictResponse) -> Prediction:
 
 def to_plan(r: PlanResult) -> Plan:
     nan = float("nan")
+    c = r.candidate
+    candidate = None if c is None else Candidate(
+        TrajectoryParams.from_dict(c.trajectory.family, c.trajectory.params), _poses(c.poses), _hm(c.predicted), c.score)
     return Plan(
         r.model,
-        TrajectoryParams.from_dict(r.trajectory.family, r.trajectory.params),
+        r.family,
+        r.verdict,
+        None if r.trajectory is None else TrajectoryParams.from_dict(r.trajectory.family, r.trajectory.params),
         _poses(r.poses),
         _hm(r.predicted),
-        nan if r.score is None else r.score,
+        r.current_score if r.score is None else r.score,
         r.current_score,
         r.rollouts,
         r.iterations,
+        list(r.batch_sizes),
         r.time_s,
         [nan if v is None else v for v in r.score_history],
         r.stopped_by,
         r.state_after,
+        candidate,
         r,
     )
 

@@ -336,7 +336,8 @@ class PlanRequest(_Model):
     batch_size: int = Field(64, ge=1, le=4096, description="trajectories rolled out per MPPI iteration")
     iterations: int | None = Field(None, ge=1, le=10000, description="stop after this many iterations (default: budget)")
     seed: int = Field(0, ge=0, le=2**31 - 1)
-    workspace: Box2 | None = Field(None, description="x-y box for entry / dump points (default: target extent)")
+    workspace: Box2 | None = Field(None, description="x-y box the scoop tip stays in at every pose of the motion; entry "
+                                   "and dump points are sampled in it (default: target extent)")
     tool_box: Box2 | None = Field(None, description="x-y box every point of the scoop must stay in during the motion, "
                                   "e.g. inside the bed's walls; samples that leave it are redrawn (default: no limit)")
     encoding: Literal["base64", "list"] = "base64"
@@ -349,20 +350,42 @@ class PlanProgress(_Model):
     elapsed_s: float = 0.0
 
 
+Verdict = Literal["improves", "no_improvement", "not_evaluated"]
+
+
+class CandidateMsg(_Model):
+    """The best evaluated trajectory when it was rejected: predicted not to beat doing nothing."""
+
+    trajectory: TrajectoryMsg
+    poses: list[PoseMsg] = Field(description="its tool poses, one per 0.1 s step")
+    predicted: HeightmapMsg | None = Field(None, description="its predicted terrain on the target grid")
+    score: float = Field(description="its predicted masked L1 to the target, m (not below current_score)")
+    state_after: str = Field(description="its predicted scoop state")
+
+
 class PlanResult(_Model):
     model: str
     planner: str
-    trajectory: TrajectoryMsg
-    poses: list[PoseMsg] = Field(description="tool poses of the best trajectory, one per 0.1 s step")
-    predicted: HeightmapMsg | None = Field(None, description="predicted terrain on the target grid (None: not evaluated)")
-    score: float | None = Field(None, description="predicted masked mean |terrain - target|, m (None: not evaluated)")
+    family: Literal["pds", "dump"] = Field(description="the trajectory family searched (pds: scoop, dump)")
+    verdict: Verdict = Field(description="improves: execute `trajectory`; no_improvement: nothing evaluated beats doing "
+                             "nothing (the best is in `candidate`); not_evaluated: no rollout finished within the "
+                             "budget. Unless it is improves, the plan is to do nothing (no trajectory, no poses)")
+    trajectory: TrajectoryMsg | None = Field(None, description="the trajectory to execute (None: do nothing)")
+    poses: list[PoseMsg] = Field(description="its tool poses, one per 0.1 s step (empty: do nothing)")
+    predicted: HeightmapMsg | None = Field(None, description="predicted terrain after the plan on the target grid "
+                                           "(doing nothing: the terrain now)")
+    score: float | None = Field(None, description="predicted masked mean |terrain - target| after the plan, m; "
+                                "never above current_score (doing nothing: equal to it)")
     current_score: float = Field(description="the same score of the terrain before the trajectory, m")
-    rollouts: int
-    iterations: int
+    rollouts: int = Field(description="trajectories evaluated with the model")
+    iterations: int = Field(description="sampling iterations started")
+    batch_sizes: list[int] = Field(default_factory=list, description="trajectories rolled out in each iteration "
+                                   "(sized to the time left)")
     time_s: float
     score_history: list[float | None] = Field(description="best score of each iteration (None: nothing finished)")
     stopped_by: str
-    state_after: str = Field(description="predicted scoop state after the trajectory")
+    state_after: str = Field(description="predicted scoop state after the plan")
+    candidate: CandidateMsg | None = Field(None, description="with verdict no_improvement: the best rejected trajectory")
     seed: int | None = None
 
 

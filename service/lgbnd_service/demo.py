@@ -1,23 +1,31 @@
-"""Demo: start the service, plan a hole in a synthetic bed through the SDK, print it, write a PNG.
+"""Demo: start the service, plan a hole through the SDK, execute it, print the verdict, write a PNG.
 
-``python -m lgbnd_service.demo`` or ``lgbnd demo`` (``--out demo_plan.png``). The PNG shows,
-left to right: the terrain now, the target, the predicted terrain after the planned
-trajectory (tool path in red); one colour scale, NaN grey.
+``python -m lgbnd_service.demo`` or ``lgbnd demo`` (``--out demo_plan.png``). By default
+(``--executor none``) the terrain is a synthetic heightmap, the target a bowl dug in its
+middle, and nothing is executed. With ``--executor sapien`` the terrain is a settled bed
+of cubes in the SAPIEN simulator, the target a 3 cm deep round hole (the closed-loop
+evaluation's hole task), and the plan is executed in the simulator.
+
+It prints the verdict ("improves by X mm" or "no improving plan found in S s"). The PNG
+shows labelled panels, heights in mm on one colour bar, metres on the axes: the terrain
+now, the target (scored cells outlined), the terrain the planner predicts after its plan
+and, with SAPIEN, the terrain observed after executing it; the planned tool path (tip)
+is drawn in red, clipped to the grid. The title gives the predicted (and observed) L1.
 """
 
 from __future__ import annotations
 
 import argparse
-import struct
 import sys
 import time
-import zlib
+from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 
 from lgbnd_types import Heightmap
 
-_ANCHORS = np.array([[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]], np.float64)
+EXECUTORS = ("sapien", "none")
 
 
 def synthetic_bed(n: int = 16, res: float = 0.025, seed: int = 0) -> Heightmap:
@@ -38,94 +46,200 @@ def hole_target(bed: Heightmap, radius: float = 0.07, depth: float = 0.03) -> tu
     return Heightmap((bed.data - bowl).astype(np.float32), bed.resolution, bed.origin, bed.frame_id), mask
 
 
-def _colour(data: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    t = np.clip((np.nan_to_num(data, nan=lo) - lo) / max(hi - lo, 1e-9), 0, 1) * (len(_ANCHORS) - 1)
-    i = np.minimum(t.astype(int), len(_ANCHORS) - 2)
-    f = (t - i)[..., None]
-    rgb = _ANCHORS[i] * (1 - f) + _ANCHORS[i + 1] * f
-    rgb[np.isnan(data)] = 128
-    return rgb.astype(np.uint8)
+@dataclass
+class Panel:
+    """One picture of the figure: a heightmap (m) on the target grid, or None with a note."""
+
+    label: str
+    data: np.ndarray | None
+    show_path: bool = False
+    note: str = ""
 
 
-def write_png(path: str, rgb: np.ndarray) -> None:
-    """Minimal PNG writer (8-bit RGB, no dependencies)."""
-    h, w, _ = rgb.shape
-    raw = b"".join(b"\x00" + rgb[y].tobytes() for y in range(h))
+def render_panels(panels: Sequence[Panel], grid: Heightmap, *, path_xy: np.ndarray | None = None,
+                  path_label: str = "planned tool path (tip)", path_style: str = "-", mask: np.ndarray | None = None,
+                  title: str = ""):  # fmt: skip
+    """A matplotlib Figure: one labelled panel per heightmap, heights in mm on one shared colour bar.
 
-    def chunk(tag: bytes, data: bytes) -> bytes:
-        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
+    Axes are world x / y in metres (+y up) over ``grid``'s extent; NaN cells (no material /
+    don't care) are grey. ``path_xy`` (N, 2), the tool tip's x-y, is drawn on the panels
+    that ask for it, clipped to the grid. ``mask`` (the scored cells) is outlined on the
+    panels without a path.
+    """
+    import matplotlib
 
-    png = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
-    png += chunk(b"IDAT", zlib.compress(raw, 9)) + chunk(b"IEND", b"")
-    with open(path, "wb") as f:
-        f.write(png)
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
 
-
-def render_panels(panels: list[np.ndarray], path_xy: np.ndarray | None, hm: Heightmap, scale: int = 12) -> np.ndarray:
-    vals = np.concatenate([p[np.isfinite(p)] for p in panels])
+    known = [p.data[np.isfinite(p.data)] for p in panels if p.data is not None and np.isfinite(p.data).any()]
+    vals = np.concatenate(known) * 1e3 if known else np.zeros(1)
     lo, hi = float(vals.min()), float(vals.max())
-    imgs = []
-    for k, p in enumerate(panels):
-        img = _colour(p[::-1], lo, hi)  # rows along y: flip so +y is up
-        img = np.repeat(np.repeat(img, scale, 0), scale, 1)
-        if k == len(panels) - 1 and path_xy is not None:
-            ny, nx = p.shape
-            for x, y in path_xy:
-                cx = int((x - hm.origin[0]) / hm.resolution * scale)
-                cy = int((ny - (y - hm.origin[1]) / hm.resolution) * scale)
-                img[max(cy - 2, 0) : cy + 2, max(cx - 2, 0) : cx + 2] = (230, 30, 30)
-        imgs.append(img)
-        imgs.append(np.full((img.shape[0], 6, 3), 255, np.uint8))
-    return np.concatenate(imgs[:-1], axis=1)
+    if hi - lo < 1e-6:
+        lo, hi = lo - 0.5, hi + 0.5
+    cmap = matplotlib.colormaps["viridis"].with_extremes(bad="0.6")
+    x0, x1, y0, y1 = grid.extent
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.3 * len(panels) + 1.2, 3.9), squeeze=False,
+                             constrained_layout=True)  # fmt: skip
+    image = None
+    for ax, panel in zip(axes[0], panels):
+        ax.set_title(panel.label, fontsize=10)
+        ax.set_xlabel("x (m)")
+        ax.set_aspect("equal")
+        if panel.data is None:
+            ax.text(0.5, 0.5, panel.note or "n/a", ha="center", va="center", transform=ax.transAxes, wrap=True)
+        else:
+            image = ax.imshow(np.ma.masked_invalid(panel.data * 1e3), origin="lower", extent=(x0, x1, y0, y1),
+                              cmap=cmap, vmin=lo, vmax=hi, interpolation="nearest")  # fmt: skip
+        if panel.show_path and path_xy is not None and len(path_xy):
+            ax.plot(path_xy[:, 0], path_xy[:, 1], path_style, color="red", lw=2, label=path_label)
+            ax.plot(path_xy[:1, 0], path_xy[:1, 1], "o", color="red", ms=5)  # the entry point
+        elif mask is not None and panel.data is not None:
+            ax.contour(np.asarray(mask, float), levels=[0.5], colors="white", linewidths=1, linestyles="--",
+                       extent=(x0, x1, y0, y1), origin="lower")  # fmt: skip
+        ax.set_xlim(x0, x1)  # the path is clipped to the grid
+        ax.set_ylim(y0, y1)
+    axes[0][0].set_ylabel("y (m)")
+    if any(p.show_path for p in panels) and path_xy is not None and len(path_xy):
+        axes[0][0].legend(loc="upper left", fontsize=7, framealpha=0.8)
+    if image is not None:
+        fig.colorbar(image, ax=list(axes[0]), label="height (mm)", shrink=0.85)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    return fig
+
+
+def plan_figure(plan, now: np.ndarray, target: Heightmap, mask: np.ndarray | None, after: np.ndarray | None,
+                observed_l1: float | None, executor: str):  # fmt: skip
+    """The demo's figure for a plan (an ``lgbnd_client.Plan``): panels, path and title from its verdict."""
+    path_style, path_label, path = "-", "planned tool path (tip)", plan.poses[:, :2]
+    if plan.verdict == "improves":
+        predicted = Panel(f"predicted after the plan\nL1 {plan.score * 1e3:.2f} mm", plan.predicted.data, True)
+    elif plan.candidate is not None:
+        c = plan.candidate
+        path_style, path_label, path = "--", "rejected candidate (not executed)", c.poses[:, :2]
+        data = None if c.predicted is None else c.predicted.data
+        predicted = Panel(f"best candidate, rejected\nL1 {c.score * 1e3:.2f} mm", data, True)
+    else:
+        predicted = Panel("predicted", None, note="nothing evaluated\nwithin the budget")
+    panels = [Panel(f"now\nL1 {plan.current_score * 1e3:.2f} mm", now, True), Panel("target (scored cells dashed)", target.data),
+              predicted]  # fmt: skip
+    if executor == "sapien":
+        label = "observed after executing (SAPIEN)" if plan.improves else "observed (nothing executed)"
+        panels.append(Panel(f"{label}\nL1 {observed_l1 * 1e3:.2f} mm", after, plan.improves))
+    observed = "" if observed_l1 is None else f", observed {observed_l1 * 1e3:.2f} mm"
+    title = (f"{verdict_sentence(plan)}\nL1 to target: now {plan.current_score * 1e3:.2f} mm, predicted "
+             f"{plan.score * 1e3:.2f} mm{observed}")  # fmt: skip
+    return render_panels(panels, target, path_xy=path, path_label=path_label, path_style=path_style, mask=mask,
+                         title=title)  # fmt: skip
+
+
+def verdict_sentence(plan) -> str:
+    """The verdict of an ``lgbnd_client.Plan``, in words (see ``lgbnd.planner.verdict_line``)."""
+    from lgbnd.planner import verdict_line
+
+    c = plan.candidate
+    return verdict_line(plan.verdict, plan.current_score, plan.score, plan.time_s, None if c is None else c.score)
+
+
+def _sapien_available() -> bool:
+    try:
+        import sapien  # noqa: F401
+    except Exception:  # noqa: BLE001 - any import failure means: not available
+        return False
+    return True
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="demo_plan.png")
     ap.add_argument("--budget", type=float, default=15.0, help="planning budget, s (a CPU evaluates a few rollouts per second)")
-    ap.add_argument("--batch-size", type=int, default=4)
+    ap.add_argument("--batch-size", type=int, default=16, help="most trajectories per MPPI batch (sized to the time left)")
+    ap.add_argument("--executor", choices=EXECUTORS, default="none",
+                    help="sapien: plan on a bed of cubes and execute the plan in SAPIEN (about a minute more); "
+                    "none: plan on a synthetic heightmap, execute nothing (default)")  # fmt: skip
+    ap.add_argument("--seed", type=int, default=2_000_000, help="SAPIEN bed seed")
     ap.add_argument("--url", help="use a running service instead of starting one")
     args = ap.parse_args(argv)
+    executor = args.executor or "none"
+    if executor == "sapien" and not _sapien_available():
+        print("lgbnd demo: error: --executor sapien needs SAPIEN (pip install '.[sim]')", file=sys.stderr)
+        return 2
 
     from lgbnd_client import Client
+    from lgbnd_types import ParticleCloud
 
-    bed = synthetic_bed()
-    target, mask = hole_target(bed)
+    if executor == "sapien":
+        from lgbnd.plan_eval import _surface, task_mask, task_target, workspaces
+        from lgbnd.sim.executor import SimExecutor, flat_bed_config
 
-    def run(url: str) -> None:
+        print("settling a bed of cubes in SAPIEN ...", flush=True)
+        sim = SimExecutor(args.seed, flat_bed_config(n_cubes=3200))
+        target = task_target("hole", _surface(sim), sim.half_side)
+        mask = task_mask(target)
+        ws = workspaces(sim, target)["empty"]
+        first = sim.observe().terrain
+        terrain = ParticleCloud(first.positions.astype(np.float32))
+        box, tool_box = (ws.x_min, ws.x_max, ws.y_min, ws.y_max), ws.tool_box
+        what = (f"terrain: SAPIEN bed, {len(first)} cubes; target: a hole {100 * 0.03:.0f} cm deep; "
+                f"{int(mask.sum())} scored cells (the +y strip is spoil)")  # fmt: skip
+    else:
+        sim = None
+        bed = synthetic_bed()
+        target, mask = hole_target(bed)
+        terrain = bed
+        box = tool_box = bed.extent  # the whole scoop stays on the bed
+        what = (f"terrain: {bed.shape[1]}x{bed.shape[0]} heightmap at {bed.resolution * 100:g} cm; target: a bowl "
+                f"{(bed.data - target.data).max() * 100:.1f} cm deep; {int(mask.sum())} scored cells")  # fmt: skip
+
+    def run(url: str) -> int:
+        from lgbnd.planner import Scorer, carried_particles
+        from lgbnd.planner import as_store as store_of
+
         with Client(url, api_key=None) as c:
             models = c.models()
             print(f"service {url}: models {[m['name'] for m in models]} (default {c.ready()['model']})")
-            print(f"terrain: {bed.shape[1]}x{bed.shape[0]} heightmap at {bed.resolution * 100:g} cm; target: a bowl "
-                  f"{(bed.data - target.data).max() * 100:.1f} cm deep; {int(mask.sum())} scored cells")  # fmt: skip
+            print(what)
             t0 = time.perf_counter()
-            x0, x1, y0, y1 = bed.extent  # entry points around the hole
-            ws = (x0 + 0.25 * (x1 - x0), x1 - 0.25 * (x1 - x0), y0 + 0.25 * (y1 - y0), y1 - 0.25 * (y1 - y0))
-            plan = c.plan(bed, target, mask, budget=args.budget, batch_size=args.batch_size, seed=0, workspace=ws)
-            print(f"plan: {plan.params.family} in {time.perf_counter() - t0:.2f} s round trip "
-                  f"({plan.rollouts} rollouts, {plan.iterations} iteration(s), stopped by {plan.stopped_by})")  # fmt: skip
-            for k, v in plan.params.as_dict().items():
-                print(f"  {k:<12} {v:9.4f}")
-            if np.isfinite(plan.score):
-                print(f"predicted L1 to target: {plan.score * 1e3:.2f} mm (now {plan.current_score * 1e3:.2f} mm)")
-            else:
-                print(f"not evaluated within the budget (now {plan.current_score * 1e3:.2f} mm); try a larger --budget")
-            pred = plan.predicted
-            if pred is None:  # fall back to predicting the chosen trajectory
-                pred = c.predict(bed, plan.params).heightmap
-            png = render_panels([bed.data, target.data, pred.data], plan.poses[:, :2], bed)
-            write_png(args.out, png)
-            print(f"wrote {args.out} (terrain now | target | predicted after the plan, tool path red)")
+            plan = c.plan(terrain, target, mask, budget=args.budget, batch_size=args.batch_size, seed=0, workspace=box,
+                          tool_box=tool_box)  # fmt: skip
+            print(f"plan in {time.perf_counter() - t0:.2f} s round trip: {plan.rollouts} rollouts in {plan.iterations} "
+                  f"iteration(s) (batches {plan.batch_sizes}), stopped by {plan.stopped_by}")  # fmt: skip
+            shown = plan.params or (plan.candidate.params if plan.candidate else None)
+            if shown is not None:
+                print("trajectory:" if plan.params is not None else "best candidate (rejected, not executed):")
+                for k, v in shown.as_dict().items():
+                    print(f"  {k:<12} {v:9.4f}")
+            now, after, observed = (terrain.data if sim is None else None), None, None
+            if sim is not None:
+                store = store_of(first)
+                scorer = Scorer.of(target, mask, store)
+                now = scorer.now(store)[0]
+                if plan.params is not None:
+                    print("executing the plan in SAPIEN ...", flush=True)
+                    obs = sim.execute(plan.poses, plan.params.family)
+                    done = store_of(obs.terrain)
+                    state = "holding" if obs.holding else "empty"
+                    after, observed = scorer.now(done, carried_particles(done, state, obs.tool_pose, sim.cfg.scoop))
+                else:
+                    after, observed = now, scorer.now(store)[1]
+            print(verdict_sentence(plan))
+            if observed is not None and plan.params is not None:
+                print(f"observed L1 to target after executing in SAPIEN: {observed * 1e3:.2f} mm "
+                      f"(predicted {plan.score * 1e3:.2f} mm, before {plan.current_score * 1e3:.2f} mm)")  # fmt: skip
+            elif observed is not None:
+                print(f"nothing executed: the L1 to target stays {observed * 1e3:.2f} mm")
+            fig = plan_figure(plan, now, target, mask, after, observed, executor)
+            fig.savefig(args.out, dpi=110)
+            print(f"wrote {args.out}")
+            return 0
 
     if args.url:
-        run(args.url)
-    else:
-        from lgbnd_service import Settings
-        from lgbnd_service.server import running_server
+        return run(args.url)
+    from lgbnd_service import Settings
+    from lgbnd_service.server import running_server
 
-        with running_server(Settings.from_env(embedded=True, max_plan_budget_s=max(60.0, args.budget))) as url:
-            run(url)
-    return 0
+    with running_server(Settings.from_env(embedded=True, max_plan_budget_s=max(60.0, args.budget))) as url:
+        return run(url)
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lgbnd_client.wire import (
+    CandidateMsg,
     HeightmapMsg,
     PlanJob,
     PlanProgress,
@@ -109,20 +110,19 @@ def _finite_or_none(v: float) -> float | None:
 class _ProgressDynamics:
     """Wraps planner dynamics: counts rollouts, tracks the best score, honours cancellation."""
 
-    def __init__(self, inner, job: "_Job", target: Heightmap, mask, floor: float):
-        from lgbnd.planner import scored_cells
-
+    def __init__(self, inner, job: "_Job", scorer):
         self.inner = inner
         self.scoop = inner.scoop
         self.model = getattr(inner, "model", None)
         self.job = job
-        self.target = target
-        self.cells = scored_cells(target, mask)
-        self.floor = floor
+        self.scorer = scorer  # lgbnd.planner.Scorer: the planner's own score
+
+    @property
+    def sample_step_seconds(self):
+        """The inner dynamics' cost estimate (the planner sizes its batches with it)."""
+        return self.inner.sample_step_seconds
 
     def predict(self, store, paths, grid, **kw):
-        from lgbnd.planner import heightmap_l1
-
         if self.job.cancel_requested:
             raise PlanCancelled("the plan was cancelled")
         pred = self.inner.predict(store, paths, grid, **kw)
@@ -131,11 +131,43 @@ class _ProgressDynamics:
         done = int(pred.done.sum())
         prog.rollouts += done
         if done:
-            best = float(heightmap_l1(pred.heightmaps[pred.done], self.target.data, self.cells, self.floor).min())
+            best = float(self.scorer.l1(pred.heightmaps[pred.done]).min())
             if prog.best_score is None or best < prog.best_score:
                 prog.best_score = best
         prog.elapsed_s = time.time() - self.job.started_at
         return pred
+
+
+def plan_message(model: str, res, encoding: str) -> PlanResult:
+    """The wire form of an ``lgbnd.planner.PlanResult``."""
+
+    def heightmap(hm):
+        return None if hm is None else HeightmapMsg.from_heightmap(hm, encoding)
+
+    c = res.candidate
+    return PlanResult(
+        model=model,
+        planner=res.planner,
+        family=res.family,
+        verdict=res.verdict,
+        trajectory=None if res.params is None else TrajectoryMsg(family=res.family, params=res.params.as_dict()),
+        poses=[PoseMsg.from_array(p) for p in res.poses],
+        predicted=heightmap(res.predicted),
+        score=_finite_or_none(res.score),
+        current_score=float(res.current_score),
+        rollouts=res.rollouts,
+        iterations=res.iterations,
+        batch_sizes=list(res.batch_sizes),
+        time_s=res.elapsed,
+        score_history=[_finite_or_none(v) for v in res.history],
+        stopped_by=res.stopped_by,
+        state_after=res.state_after,
+        candidate=None if c is None else CandidateMsg(
+            trajectory=TrajectoryMsg(family=c.params.family, params=c.params.as_dict()),
+            poses=[PoseMsg.from_array(p) for p in c.poses], predicted=heightmap(c.predicted), score=float(c.score),
+            state_after=c.state_after),  # fmt: skip
+        seed=res.seed,
+    )
 
 
 @dataclass
@@ -173,6 +205,7 @@ class PlanManager:
         self._jobs: collections.OrderedDict[str, _Job] = collections.OrderedDict()
         self._lock = threading.Lock()
         self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="lgbnd-plan")
+        self._dynamics_by_model: dict[str, object] = {}  # model name -> lgbnd.planner.ModelDynamics (plan thread only)
 
     def shutdown(self) -> None:
         for job in list(self._jobs.values()):
@@ -227,8 +260,17 @@ class PlanManager:
         if self.hooks:
             self.hooks.plan_finished(state, job.finished_at - job.created_at)
 
+    def _dynamics(self, name: str, model):
+        """One ModelDynamics per model, kept across jobs: its cost estimate sizes the next job's first batch."""
+        from lgbnd.planner import ModelDynamics
+
+        dyn = self._dynamics_by_model.get(name)
+        if dyn is None or dyn.model is not model:
+            dyn = self._dynamics_by_model[name] = ModelDynamics(model)
+        return dyn
+
     def _run(self, job: _Job) -> None:
-        from lgbnd.planner import ModelDynamics, PlanningError, Workspace, plan_mppi
+        from lgbnd.planner import PlanningError, Scorer, Workspace, plan_mppi
         from lgbnd.terrain import TerrainStore
 
         if job.cancel_requested:
@@ -240,8 +282,7 @@ class PlanManager:
         try:
             model = self.registry.get(spec.model)
             store = TerrainStore(spec.positions, history=model.history, frame_id=spec.frame_id)
-            floor = float(store.positions[:, 2].min())
-            dyn = _ProgressDynamics(ModelDynamics(model), job, spec.target, spec.mask, floor)
+            dyn = _ProgressDynamics(self._dynamics(spec.model, model), job, Scorer.of(spec.target, spec.mask, store))
             res = plan_mppi(
                 dyn,
                 store,
@@ -255,22 +296,7 @@ class PlanManager:
                 workspace=Workspace(*(spec.workspace or spec.target.extent), tool_box=spec.tool_box),
                 tool_pose=spec.tool_pose,
             )
-            job.result = PlanResult(
-                model=spec.model,
-                planner=res.planner,
-                trajectory=TrajectoryMsg(family=res.family, params=res.params.as_dict()),
-                poses=[PoseMsg.from_array(p) for p in res.poses],
-                predicted=None if res.predicted is None else HeightmapMsg.from_heightmap(res.predicted, spec.encoding),
-                score=_finite_or_none(res.score),
-                current_score=float(res.current_score),
-                rollouts=res.rollouts,
-                iterations=res.iterations,
-                time_s=res.elapsed,
-                score_history=[_finite_or_none(v) for v in res.history],
-                stopped_by=res.stopped_by,
-                state_after=res.state_after,
-                seed=res.seed,
-            )
+            job.result = plan_message(spec.model, res, spec.encoding)
             job.progress.elapsed_s = res.elapsed
             job.progress.rollouts = res.rollouts
             job.progress.iterations = res.iterations
