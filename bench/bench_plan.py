@@ -1,8 +1,9 @@
 """Planning benchmark: the paper's Table III shape (rollouts and L1 within a fixed budget vs batch size).
 
 For each batch size, one MPPI plan (``lgbnd.planner.plan_mppi`` with the L-GBND model) on
-a small terrain towards a "dig a pit" target, with a fixed time budget; prints the number
-of rollouts that finished and the best predicted L1 to the target, as a markdown table,
+a small terrain towards a "dig a pit" target, with a fixed time budget (``batch_size`` is the
+most per batch: batches are sized to the time left); prints the number of rollouts that
+finished and the best predicted L1 to the target (kept or rejected), as a markdown table,
 plus a line describing the machine. Timing does not depend on training; the L1 of a
 randomly initialised model (the default until a checkpoint ships) is not meaningful.
 
@@ -75,9 +76,11 @@ def main(argv: list[str] | None = None) -> int:
         runs = [plan_mppi(dyn, store, target, mask=mask, budget=args.budget, batch_size=b, seed=s)
                 for s in range(args.repeats)]  # fmt: skip
         rollouts.append(np.mean([r.rollouts for r in runs]))
-        scores = [r.score for r in runs if np.isfinite(r.score)]
+        best = [r.score if r.improves else r.candidate.score for r in runs if r.evaluated]  # best predicted, kept or not
+        scores = [v for v in best if np.isfinite(v)]
         l1.append(np.mean(scores) if scores else float("nan"))
-        print(f"  batch {b}: {rollouts[-1]:.0f} rollouts, L1 {l1[-1] * 1e3:.2f}e-3 m", file=sys.stderr)
+        print(f"  batch {b}: {rollouts[-1]:.0f} rollouts (batches {runs[0].batch_sizes}), L1 {l1[-1] * 1e3:.2f}e-3 m, "
+              f"verdicts {[r.verdict for r in runs]}", file=sys.stderr)  # fmt: skip
     now = runs[0].current_score
     print(f"Planning with a {args.budget:g} s budget, L-GBND ({label}), {len(store)} particles, "
           f"{target.shape[1]}x{target.shape[0]} target, L1 now {now * 1e3:.2f}e-3 m\n")  # fmt: skip

@@ -79,6 +79,7 @@ def _read_heightmap(load, path: str, option: str):
 
 
 EXIT_STATUS = {"improves": 0, "no_improvement": 1, "not_evaluated": 3}
+HEURISTIC_PROPOSALS = 8  # the heuristic's best candidates, rolled out first
 
 
 def cmd_plan(args) -> int:
@@ -113,7 +114,7 @@ def cmd_plan(args) -> int:
         print(f"model: {path if path else 'random init (untrained)'}; terrain {len(store)} particles")
         result = plan_mppi(ModelDynamics(model), store, target, mask=mask, state=args.state, budget=args.budget,
                            batch_size=args.batch, seed=args.seed, iterations=args.iterations,
-                           temperature=args.temperature)  # fmt: skip
+                           temperature=args.temperature, heuristic_proposals=HEURISTIC_PROPOSALS)  # fmt: skip
     else:
         result = plan_heuristic(store, target, mask=mask, state=args.state, scoop=model.scoop)
     for line in describe(result):

@@ -10,7 +10,7 @@ best trajectory seen.
 
 Sampling happens in a normalised space ``u in [0, 1]^D`` that maps linearly onto each
 parameter's valid range (x and y onto the workspace box). Iteration 0 samples ``u``
-uniformly (after any ``proposals``: given trajectories rolled out first); later
+uniformly, taking turns with any ``proposals`` (given trajectories); later
 iterations sample ``N(mean, std)`` and clip to [0, 1], except yaw, which wraps around
 (it is periodic). A sample whose tip leaves the workspace at any pose, or whose scoop
 leaves the workspace's ``tool_box``, is redrawn (:func:`draw_samples`) before anything
@@ -572,6 +572,14 @@ def affordable_batch(steps: Sequence[int], remaining: float, sample_step_seconds
     return max(1, int((cost <= remaining).sum()))
 
 
+def interleave(n_first: int, n_second: int) -> np.ndarray:
+    """Indices into ``first + second`` taking one of each in turn, then what is left of the longer one."""
+    a, b = list(range(n_first)), list(range(n_first, n_first + n_second))
+    out = [i for pair in zip(a, b) for i in pair]
+    k = min(n_first, n_second)
+    return np.array(out + a[k:] + b[k:], np.int64)
+
+
 def plan_mppi(
     dynamics: Dynamics,
     terrain: TerrainStore | Heightmap,
@@ -593,6 +601,7 @@ def plan_mppi(
     depth: float = DEFAULT_DEPTH,
     density: float | None = None,
     proposals: Sequence[TrajectoryParams] = (),
+    heuristic_proposals: int = 0,
 ) -> PlanResult:
     """Plan the next trajectory with MPPI (paper Alg. 2); see the module docstring.
 
@@ -604,8 +613,10 @@ def plan_mppi(
     ``state="holding"`` the particles inside it are carried to each dump's start.
     ``depth``/``density`` are used only when ``terrain`` is a Heightmap; ``density``
     defaults to the model's training density (``LGBND.fill_density``). ``proposals``
-    (e.g. the last plan of a task, the heuristic's candidates) are rolled out first,
-    in the first batch, next to the random samples.
+    (e.g. the last plan of a task) are rolled out in the first batch, taking turns with
+    the random samples (a probe batch of 2 holds one of each); ``heuristic_proposals`` adds that many
+    of the heuristic's best DP candidates (:func:`lgbnd.heuristic.heuristic_candidates`)
+    after them, so the model ranks the heuristic's open-loop guesses next to its own samples.
     """
     t0 = time.perf_counter()
     state = check_state(state)
@@ -638,6 +649,12 @@ def plan_mppi(
     def admits(poses: np.ndarray) -> bool:
         return space.workspace.admits(poses, dynamics.scoop)
 
+    if heuristic_proposals > 0:
+        from lgbnd.heuristic import heuristic_candidates
+
+        proposals = list(proposals) + heuristic_candidates(
+            store, target, mask=mask, state=state, scoop=dynamics.scoop, workspace=space.workspace, tool_pose=tool_pose,
+            limit=int(heuristic_proposals), empty_height=scorer.empty_height)  # fmt: skip
     proposed_u, proposed_paths = space.proposals(proposals, path_of, admits)
     if seed is None:
         seed = int(np.random.SeedSequence().entropy % (2**63))
@@ -657,9 +674,10 @@ def plan_mppi(
             stopped_by = "budget"
             break
         u, paths = draw_samples(rng, space, None if iteration == 0 else (mean, std), batch_size, path_of, admits)
-        if iteration == 0 and proposed_paths:
-            u = np.concatenate([proposed_u, u])[:batch_size]
-            paths = (proposed_paths + paths)[:batch_size]
+        if iteration == 0 and proposed_paths:  # proposals next to random samples: p0, r0, p1, r1, ..., then the rest
+            order = interleave(len(proposed_paths), len(paths))[:batch_size]
+            pool_u, pool_paths = np.concatenate([proposed_u, u]), proposed_paths + paths
+            u, paths = pool_u[order], [pool_paths[i] for i in order]
         if sized:
             n = affordable_batch([len(p) - 1 for p in paths], deadline - time.perf_counter(), dynamics.sample_step_seconds)
             u, paths = u[:n], paths[:n]
@@ -813,20 +831,15 @@ def receding_horizon(dynamics: Dynamics, target: Heightmap, *, mask: np.ndarray 
     open-loop volume guesses next to MPPI's own samples. ``workspaces`` maps a scoop state
     to its :class:`Workspace`; ``mppi_options`` go to :func:`plan_mppi` (budget, batch_size, ...).
     """
-    from lgbnd.heuristic import heuristic_candidates
-
     last: dict[str, TrajectoryParams] = {}
     count = iter(range(1 << 30))
 
     def plan(store: TerrainStore, state: str, tool_pose) -> PlanResult:
         ws = (workspaces or {}).get(state) or Workspace.of(target)
         family = STATE_FAMILY[check_state(state)]
-        proposals = [last[family]] if family in last else []
-        if heuristic_proposals > 0:
-            proposals += heuristic_candidates(store, target, mask=mask, state=state, scoop=dynamics.scoop, workspace=ws,
-                                              tool_pose=tool_pose, limit=heuristic_proposals)  # fmt: skip
         result = plan_mppi(dynamics, store, target, mask=mask, state=state, tool_pose=tool_pose, workspace=ws,
-                           proposals=proposals, seed=seed * 1000 + next(count), **mppi_options)  # fmt: skip
+                           proposals=[last[family]] if family in last else [], heuristic_proposals=heuristic_proposals,
+                           seed=seed * 1000 + next(count), **mppi_options)  # fmt: skip
         if result.params is not None:
             last[family] = result.params
         return result

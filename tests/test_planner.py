@@ -333,6 +333,13 @@ def test_proposals_are_rolled_out_first_and_can_win():
     first_path = dyn.calls[0][0][0]
     assert first_path[0, 0] == pytest.approx(best["x"]) and first_path[0, 1] == pytest.approx(best["y"])
     assert res.improves and res.params == best  # 3 random samples do not beat the heuristic's scoop
+    assert len(dyn.calls[0][0]) == 4
+    proposals = heuristic_candidates(store, flat_target(), limit=3)
+    dyn = SweepDynamics()
+    plan_mppi(dyn, store, flat_target(), budget=None, iterations=1, batch_size=4, seed=0, heuristic_proposals=3)
+    entries = [tuple(p[0, :2]) for p in dyn.calls[0][0]]
+    assert entries[0] == pytest.approx((proposals[0]["x"], proposals[0]["y"]))  # taking turns with random samples
+    assert entries[2] == pytest.approx((proposals[1]["x"], proposals[1]["y"]))
     other = TrajectoryParams.from_dict("dump", dict(x=0.2, y=0.2, height=0.05, yaw=0.0, pre_pitch=-0.3, post_pitch=0.3))
     dyn = SweepDynamics()
     plan_mppi(dyn, store, flat_target(), budget=None, iterations=1, batch_size=4, seed=0, proposals=[other])

@@ -1,5 +1,8 @@
 """Plan jobs: validated plan requests run by ``lgbnd.planner.plan_mppi`` in a plan worker thread.
 
+Each plan's first batch starts with the heuristic's best candidates (``HEURISTIC_PROPOSALS``),
+ranked by the model next to MPPI's samples; batches are sized to the budget left.
+
 Progress (iterations, rollouts, best score so far) is observed by wrapping the planner's
 dynamics; a cancelled job stops at its next batched prediction.
 """
@@ -32,6 +35,9 @@ from lgbnd_service.batching import QueueFull
 from lgbnd_service.config import Settings
 from lgbnd_service.engine import RequestError, terrain_cloud
 from lgbnd_types import Heightmap
+
+
+HEURISTIC_PROPOSALS = 8  # the heuristic's best candidates, rolled out first in every plan
 
 
 class PlanCancelled(RuntimeError):
@@ -295,6 +301,7 @@ class PlanManager:
                 iterations=spec.iterations,
                 workspace=Workspace(*(spec.workspace or spec.target.extent), tool_box=spec.tool_box),
                 tool_pose=spec.tool_pose,
+                heuristic_proposals=HEURISTIC_PROPOSALS,
             )
             job.result = plan_message(spec.model, res, spec.encoding)
             job.progress.elapsed_s = res.elapsed
