@@ -184,7 +184,8 @@ def batch_sweep(model: LGBND, batches: list[int], budget: float, settings: Trial
         plan = plan_mppi(ModelDynamics(model), ex.observe().terrain, target, mask=mask, budget=budget, batch_size=b,
                          seed=0, workspace=workspaces(ex, target)["empty"])  # fmt: skip
         result = run_task(ex, target, lambda *_: plan, mask=mask, max_trajectories=1)
-        rows.append({"batch": b, "budget_s": budget, "rollouts": plan.rollouts, "iterations": plan.iterations, "predicted_l1_mm": plan.score * 1000,
+        rows.append({"batch": b, "budget_s": budget, "rollouts": plan.rollouts, "iterations": plan.iterations,
+                     "batch_sizes": plan.batch_sizes, "verdict": plan.verdict, "predicted_l1_mm": plan.score * 1000,
                      "observed_l1_mm": result.l1[-1] * 1000, "start_l1_mm": result.l1[0] * 1000})  # fmt: skip
     return rows
 

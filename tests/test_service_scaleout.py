@@ -114,7 +114,7 @@ def test_session_log_through_the_api_and_replay(models_dir, tmp_path):
             assert bad.value.status == 422 and bad.value.field == "poses"
             plan = c.plan(hm, target, mask, **plan_kw)
             job = c.start_plan(hm, target, mask, **plan_kw)
-            c.wait_plan(job.id, poll=0.1)
+            job_plan = c.wait_plan(job.id, poll=0.1)
         # the header comes back; without one the server starts a session and says which
         body = json.loads(p1.raw.model_dump_json())
         r = httpx.post(url + "/v1/predict", json={"terrain": body_terrain(hm), "poses": body["poses"]}, timeout=60)
@@ -154,7 +154,8 @@ def test_session_log_through_the_api_and_replay(models_dir, tmp_path):
         "/terrain/target/grid": 2, "/terrain/target/points": 2,  # the plan targets
         "/terrain/after/grid": 2, "/terrain/after/points": 3,  # the 200 predicts (+ p2's cloud)
         "/tool/path": 6,  # poses of p1 and the bad request; of p1's, p2's and the plans' answers
-        "/tf": 12,  # both ends of every path
+        # both ends of every path; a plan that does nothing (whatever the checkpoint predicts) has no poses
+        "/tf": 8 + 2 * sum(len(p.poses) > 1 for p in (plan, job_plan)),
     }, counts  # fmt: skip
     assert schemas["/lgbnd/predict/request"] == "lgbnd.Request" and schemas["/terrain/after/grid"] == "foxglove.Grid"
     assert schemas["/tool/path"] == "foxglove.PosesInFrame" and schemas["/tf"] == "foxglove.FrameTransform"
