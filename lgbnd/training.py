@@ -317,8 +317,12 @@ def train_dynamics(cfg: TrainConfig, base: str | None = None, progress: bool = T
         loss = step_loss(model, g, target, state, cfg.loss_weighting)
         return loss, {"active_per_sample": g.active.shape[0] / cfg.batch, "pushforward": float(pushed)}
 
+    # the proposer's training record travels with it (the model card reports both)
+    proposer_extra = {k: v for src in (base, resume) if src for k, v in read_config(src)["extra"].items()
+                      if k in ("train_roi", "steps_roi")}  # fmt: skip
+
     def save(folder, steps):
-        return save_checkpoint(model, folder, extra={"train": asdict(cfg), "steps": steps})
+        return save_checkpoint(model, folder, extra={**proposer_extra, "train": asdict(cfg), "steps": steps})
 
     return run_loop(cfg, start, model.gnn.parameters(), loss_fn, save, "train dynamics", progress)
 

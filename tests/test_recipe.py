@@ -168,3 +168,14 @@ def test_baselines_on_windows_and_whole_trajectories():
     moved = [np.linalg.norm(e["positions"][-1] - e["positions"][0], axis=1) for e in episodes]
     assert t_still.final_moving_mm == pytest.approx(np.mean([m[m > 1e-3].mean() * 1000 for m in moved]), rel=1e-5)
     assert t_still.steps == sum(len(e["positions"]) - 1 for e in episodes)
+
+
+def test_the_dynamics_checkpoint_keeps_its_proposers_training_record(tmp_path):
+    from lgbnd.checkpoint import read_config
+    from lgbnd.training import train_roi
+
+    small = dict(data=str(FIXTURE), batch=2, stats_batches=2, shuffle_buffer=8, checkpoint_every=5)
+    roi = train_roi(TrainConfig(out=str(tmp_path / "roi"), steps=3, **small), base=None, progress=False)
+    dyn = train_dynamics(TrainConfig(out=str(tmp_path / "dyn"), steps=3, **small), base=str(roi), progress=False)
+    extra = read_config(dyn)["extra"]
+    assert extra["steps_roi"] == 3 and extra["train_roi"]["out"] == str(tmp_path / "roi") and extra["steps"] == 3
