@@ -69,14 +69,19 @@ class TerrainStore:
         return c[:, 0], c[:, 1]
 
     def _rebuild_buckets(self) -> None:
+        """Index the occupied cells only (sorted keys + offsets), so memory grows with the
+        particles, never with the extent: one outlier 10 km away adds one cell, not 4e10."""
         xy = self.positions[:, :2]
         self._grid_origin = xy.min(axis=0)
         cx, cy = self._cells(xy)
         self._nx, self._ny = int(cx.max()) + 1, int(cy.max()) + 1
+        if self._nx * self._ny >= 2**62:  # the int64 cell key would overflow
+            raise TerrainError(f"particles span {self._nx} x {self._ny} cells of {self.bucket_size} m; too large to index")
         key = cy * self._nx + cx
         self._bucket_key = key
         self._order = np.argsort(key, kind="stable")
-        self._cell_start = np.searchsorted(key[self._order], np.arange(self._nx * self._ny + 1))
+        self._cell_keys, starts = np.unique(key[self._order], return_index=True)
+        self._cell_start = np.append(starts, key.size)
         self._overflow = np.empty(0, np.int64)
 
     def crop(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -86,11 +91,19 @@ class TerrainStore:
         cx0, cy0 = max(cx0, 0), max(cy0, 0)
         cx1, cy1 = min(cx1, self._nx - 1), min(cy1, self._ny - 1)
         parts = [self._overflow]
-        for cy in range(cy0, cy1 + 1):
-            if cx0 > cx1:
-                break
-            a, b = self._cell_start[cy * self._nx + cx0], self._cell_start[cy * self._nx + cx1 + 1]
-            parts.append(self._order[a:b])
+        if cx0 <= cx1 and cy0 <= cy1:
+            keys = self._cell_keys
+            if cy1 - cy0 + 1 <= keys.size:  # few rows: the cells of each row are one run of keys
+                rows = np.arange(cy0, cy1 + 1, dtype=np.int64) * self._nx
+                first = np.searchsorted(keys, rows + cx0, "left")
+                last = np.searchsorted(keys, rows + cx1, "right")
+            else:  # a box taller than the occupied cells are many: test those cells instead
+                kx, ky = keys % self._nx, keys // self._nx
+                first = np.flatnonzero((kx >= cx0) & (kx <= cx1) & (ky >= cy0) & (ky <= cy1))
+                last = first + 1
+            for a, b in zip(self._cell_start[first], self._cell_start[last]):
+                if b > a:
+                    parts.append(self._order[a:b])
         ids = np.unique(np.concatenate(parts))
         xy = self.positions[ids, :2]
         inside = np.all((xy >= lo) & (xy <= hi), axis=1)
