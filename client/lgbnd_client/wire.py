@@ -27,7 +27,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from lgbnd_types import Heightmap, ParticleCloud, Pose
+from lgbnd_types import DENSITY_RANGE, MAX_COORD, MIN_RESOLUTION, Heightmap, ParticleCloud, Pose
 
 API_VERSION = "v1"
 NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"  # model names: no '/', no '..' prefix
@@ -46,12 +46,38 @@ class WireError(ValueError):
 
 
 class _Model(BaseModel):
+    """Request-side messages: unknown fields and loose types are errors (``true`` is not 1 m)."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+
+class _Out(BaseModel):
+    """Answer-only messages: built by the server from numpy values, so not strict."""
+
     model_config = ConfigDict(extra="forbid")
+
+
+def _exactly_one(*keys: str, needs: dict[str, list[str]] | None = None) -> dict:
+    """JSON-schema ``oneOf`` for "exactly one of ``keys`` is given" (absent and null are the same:
+    answers carry the unused key as null); ``needs[k]``: keys that must come with ``k``. The
+    model validators enforce the same rule."""
+    needs = needs or {}
+    not_null, null = {"not": {"type": "null"}}, {"type": "null"}
+    return {"oneOf": [{"required": [k, *needs.get(k, [])],
+                       "properties": {**{o: (not_null if o == k else null) for o in keys}, **{n: not_null for n in needs.get(k, [])}}}
+                      for k in keys]}  # fmt: skip
+
+
+def _coord(default=..., **kw):
+    """A coordinate in metres: finite and within +-MAX_COORD."""
+    return Field(default, ge=-MAX_COORD, le=MAX_COORD, allow_inf_nan=False, **kw)
 
 
 # -- arrays -------------------------------------------------------------------------
 class ArrayMsg(_Model):
     """An n-d numeric array: exactly one of ``b64`` (with ``shape``) or ``values``."""
+
+    model_config = ConfigDict(extra="forbid", strict=True, json_schema_extra=_exactly_one("b64", "values", needs={"b64": ["shape"]}))
 
     shape: list[int] | None = Field(
         None, max_length=4, description="dimensions, C order; required with b64, checked against values"
@@ -114,21 +140,22 @@ class ArrayMsg(_Model):
             if math.prod(self.shape) != a.size:
                 raise WireError(field + ".shape", f"{self.shape} does not match the {a.size} values given")
             a = a.reshape(self.shape)
-        return a.astype(_DTYPES[self.dtype].newbyteorder("="))
+        with np.errstate(over="ignore"):  # a value beyond the dtype becomes inf, which the terrain checks refuse
+            return a.astype(_DTYPES[self.dtype].newbyteorder("="))
 
 
 # -- geometry -------------------------------------------------------------------------
 class Point2(_Model):
-    x: float = Field(0.0, allow_inf_nan=False)
-    y: float = Field(0.0, allow_inf_nan=False)
+    x: float = _coord(0.0)
+    y: float = _coord(0.0)
 
 
 class PoseMsg(_Model):
     """Scoop tip pose (m, rad) in the terrain's frame; R = Rz(yaw) Ry(pitch) Rx(roll)."""
 
-    x: float = Field(allow_inf_nan=False)
-    y: float = Field(allow_inf_nan=False)
-    z: float = Field(allow_inf_nan=False)
+    x: float = _coord()
+    y: float = _coord()
+    z: float = _coord()
     yaw: float = Field(0.0, allow_inf_nan=False)
     pitch: float = Field(0.0, allow_inf_nan=False)
     roll: float = Field(0.0, allow_inf_nan=False)
@@ -146,7 +173,7 @@ class HeightmapMsg(_Model):
     """Heightmap: ``data`` (ny, nx) float32, rows along y; ``origin`` = min-x, min-y corner."""
 
     data: ArrayMsg
-    resolution: float = Field(gt=0, le=10.0, allow_inf_nan=False, description="metres per cell")
+    resolution: float = Field(ge=MIN_RESOLUTION, le=10.0, allow_inf_nan=False, description="metres per cell")
     origin: Point2 = Field(default_factory=Point2, description="grid corner (min x, min y), metres")
     frame_id: str = Field("world", pattern=FRAME_PATTERN)
 
@@ -156,6 +183,8 @@ class HeightmapMsg(_Model):
             raise WireError(field + ".data", f"must be a non-empty 2-D array (ny, nx), got shape {list(data.shape)}")
         if np.isinf(data).any():
             raise WireError(field + ".data", "contains inf (use NaN / null for unknown cells)")
+        if np.nanmax(np.abs(data), initial=0.0) > MAX_COORD:
+            raise WireError(field + ".data", f"holds heights beyond +-{MAX_COORD:g} m")
         return Heightmap(data.astype(np.float32), self.resolution, (self.origin.x, self.origin.y), self.frame_id)
 
     @classmethod
@@ -182,6 +211,8 @@ class CloudMsg(_Model):
             raise WireError(field + ".positions", "is empty (a cloud needs at least one particle)")
         if not np.isfinite(pos).all():
             raise WireError(field + ".positions", "contains NaN or inf")
+        if np.abs(pos).max() > MAX_COORD:
+            raise WireError(field + ".positions", f"holds coordinates beyond +-{MAX_COORD:g} m")
         return ParticleCloud(pos.astype(np.float64), self.frame_id)
 
     @classmethod
@@ -197,10 +228,12 @@ class TerrainMsg(_Model):
     ``density``, at the density of the model's training terrain (``GET /v1/models``).
     """
 
+    model_config = ConfigDict(extra="forbid", strict=True, json_schema_extra=_exactly_one("heightmap", "cloud"))
+
     heightmap: HeightmapMsg | None = None
     cloud: CloudMsg | None = None
     fill_depth: float = Field(0.05, gt=0, le=1.0, allow_inf_nan=False, description="m below the surface")
-    density: float | None = Field(None, gt=0, le=1e7, allow_inf_nan=False,
+    density: float | None = Field(None, ge=DENSITY_RANGE[0], le=DENSITY_RANGE[1], allow_inf_nan=False,
                                   description="particles per m^3 (default: the model's training density)")
     seed: int = Field(0, ge=0, le=2**31 - 1)
 
@@ -221,7 +254,7 @@ class TrajectoryMsg(_Model):
 class GridSpec(_Model):
     """Where to render output heightmaps (default: the input heightmap's grid, or the cloud's bounding box)."""
 
-    resolution: float = Field(gt=0, le=10.0, allow_inf_nan=False)
+    resolution: float = Field(ge=MIN_RESOLUTION, le=10.0, allow_inf_nan=False)
     origin: Point2 = Field(default_factory=Point2)
     shape: list[int] = Field(min_length=2, max_length=2, description="[ny, nx]")
 
@@ -268,7 +301,8 @@ _EXAMPLE_PLAN = {
 
 # -- predict --------------------------------------------------------------------------
 class PredictRequest(_Model):
-    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [_EXAMPLE_PREDICT]})
+    model_config = ConfigDict(extra="forbid", strict=True,
+                              json_schema_extra={"examples": [_EXAMPLE_PREDICT], **_exactly_one("trajectory", "poses")})
 
     model: str | None = Field(None, pattern=NAME_PATTERN, description="model name (GET /v1/models); default model if unset")
     terrain: TerrainMsg
@@ -284,13 +318,13 @@ class PredictRequest(_Model):
         return self
 
 
-class StepTerrain(_Model):
+class StepTerrain(_Out):
     step: int
     heightmap: HeightmapMsg | None = None
     cloud: CloudMsg | None = None
 
 
-class Timing(_Model):
+class Timing(_Out):
     queue_ms: float = Field(description="time waiting for a batch")
     model_ms: float = Field(description="time of the batched model call this request was part of")
     total_ms: float = Field(description="server-side time from arrival to response")
@@ -298,7 +332,7 @@ class Timing(_Model):
     batch_particles: int = Field(description="particles in reach of the tool, summed over the batch")
 
 
-class PredictResponse(_Model):
+class PredictResponse(_Out):
     model: str
     heightmap: HeightmapMsg | None = None
     cloud: CloudMsg | None = None
@@ -311,10 +345,10 @@ class PredictResponse(_Model):
 
 # -- plan -----------------------------------------------------------------------------
 class Box2(_Model):
-    x_min: float = Field(allow_inf_nan=False)
-    x_max: float = Field(allow_inf_nan=False)
-    y_min: float = Field(allow_inf_nan=False)
-    y_max: float = Field(allow_inf_nan=False)
+    x_min: float = _coord()
+    x_max: float = _coord()
+    y_min: float = _coord()
+    y_max: float = _coord()
 
     @model_validator(mode="after")
     def _ordered(self) -> "Box2":
@@ -324,7 +358,7 @@ class Box2(_Model):
 
 
 class PlanRequest(_Model):
-    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [_EXAMPLE_PLAN]})
+    model_config = ConfigDict(extra="forbid", strict=True, json_schema_extra={"examples": [_EXAMPLE_PLAN]})
 
     model: str | None = Field(None, pattern=NAME_PATTERN)
     terrain: TerrainMsg
@@ -342,14 +376,14 @@ class PlanRequest(_Model):
     encoding: Literal["base64", "list"] = "base64"
 
 
-class PlanProgress(_Model):
+class PlanProgress(_Out):
     iterations: int = 0
     rollouts: int = 0
     best_score: float | None = Field(None, description="best masked L1 so far, m")
     elapsed_s: float = 0.0
 
 
-class PlanResult(_Model):
+class PlanResult(_Out):
     model: str
     planner: str
     trajectory: TrajectoryMsg
@@ -366,7 +400,7 @@ class PlanResult(_Model):
     seed: int | None = None
 
 
-class PlanJob(_Model):
+class PlanJob(_Out):
     id: str
     state: Literal["queued", "running", "done", "failed", "cancelled"]
     progress: PlanProgress
@@ -377,7 +411,7 @@ class PlanJob(_Model):
 
 
 # -- misc -----------------------------------------------------------------------------
-class ModelInfo(_Model):
+class ModelInfo(_Out):
     name: str
     default: bool
     loaded: bool
@@ -387,7 +421,7 @@ class ModelInfo(_Model):
     card: str | None = Field(None, description="model card text (model_card.md / README.md in the checkpoint folder)")
 
 
-class ModelsResponse(_Model):
+class ModelsResponse(_Out):
     models: list[ModelInfo]
 
 

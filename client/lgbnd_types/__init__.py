@@ -1,9 +1,14 @@
 """Types shared by the L-GBND core library, the planning service and the client SDK (numpy only)."""
 
 from lgbnd_types.terrain import (
+    DENSITY_RANGE,
+    MAX_COORD,
+    MIN_RESOLUTION,
     Heightmap,
     ParticleCloud,
     TerrainError,
+    boxes_overlap,
+    check_density,
     cloud_heightmap,
     heightmap_to_particles,
     particles_to_heightmap,
@@ -20,6 +25,9 @@ from lgbnd_types.trajectory import (
 )
 
 __all__ = [
+    "DENSITY_RANGE",
+    "MAX_COORD",
+    "MIN_RESOLUTION",
     "DUMP_PARAMS",
     "FAMILIES",
     "PDS_PARAMS",
@@ -30,6 +38,8 @@ __all__ = [
     "TerrainError",
     "TrajectoryError",
     "TrajectoryParams",
+    "boxes_overlap",
+    "check_density",
     "cloud_heightmap",
     "heightmap_to_particles",
     "param_bounds",

@@ -19,8 +19,25 @@ from dataclasses import dataclass
 import numpy as np
 
 
+# Physical limits for inputs from outside (files, requests). A fill density outside this range
+# either puts the second particle layer metres below the surface (too low) or is far finer than
+# any granular bed a model is trained on (too high: 1e7/m^3 is a 4.6 mm spacing); coordinates beyond MAX_COORD (more than any UTM easting /
+# northing) lose the millimetres the model works in when a float64 is cast to float32 later.
+DENSITY_RANGE = (1e4, 1e7)  # particles per m^3 (sand beds: ~3e5..5e5)
+MAX_COORD = 1e7  # m, |x|, |y|, |z| of any point, origin or box
+MIN_RESOLUTION = 1e-3  # m per heightmap cell
+
+
 class TerrainError(ValueError):
     """Raised for malformed terrain input; the message names the offending field."""
+
+
+def check_density(density: float, name: str = "density") -> float:
+    """``density`` if it lies in ``DENSITY_RANGE``; else a ``TerrainError`` naming ``name``."""
+    lo, hi = DENSITY_RANGE
+    if not (np.isfinite(density) and lo <= density <= hi):
+        raise TerrainError(f"{name} must be between {lo:g} and {hi:g} particles per m^3, got {density:g}")
+    return float(density)
 
 
 @dataclass(frozen=True)
@@ -98,6 +115,17 @@ class ParticleCloud:
 
     def __len__(self) -> int:
         return int(self.positions.shape[0])
+
+    @property
+    def extent(self) -> tuple[float, float, float, float]:
+        """(x_min, x_max, y_min, y_max) of the particles in metres."""
+        lo, hi = self.positions[:, :2].min(0), self.positions[:, :2].max(0)
+        return float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1])
+
+
+def boxes_overlap(a: tuple[float, float, float, float], b: tuple[float, float, float, float]) -> bool:
+    """Whether two (x_min, x_max, y_min, y_max) boxes share any area (touching edges count)."""
+    return a[0] <= b[1] and b[0] <= a[1] and a[2] <= b[3] and b[2] <= a[3]
 
 
 def particles_to_heightmap(
