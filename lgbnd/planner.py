@@ -64,7 +64,12 @@ DEFAULT_DEPTH = 0.05  # m, fill depth when a Heightmap is turned into a TerrainS
 
 
 class PlanningError(ValueError):
-    """Raised for invalid planning input; the message names the offending argument."""
+    """Raised for invalid planning input; the message names the offending argument, ``field``
+    (when set) the request field a service should blame."""
+
+    def __init__(self, message: str, field: str | None = None):
+        super().__init__(message)
+        self.field = field
 
 
 # -- grids and scores -------------------------------------------------------------------
@@ -299,7 +304,7 @@ def draw_samples(
                     return np.array(kept_u), kept_paths
     if not kept_u:
         raise PlanningError(f"no {space.family} trajectory keeps the scoop inside the tool box in {rounds * n} samples; "
-                            "widen the workspace's tool_box or move its entry box away from the edges")  # fmt: skip
+                            "widen the workspace's tool_box or move its entry box away from the edges", field="tool_box")  # fmt: skip
     return np.array(kept_u), kept_paths
 
 

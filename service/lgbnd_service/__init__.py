@@ -10,4 +10,6 @@ def serve(settings: Settings | None = None, host: str = "127.0.0.1", port: int =
     """Run the service with uvicorn (blocking)."""
     import uvicorn
 
-    uvicorn.run(create_app(settings), host=host, port=port, log_level=log_level)
+    from lgbnd_service.server import EnvelopeH11Protocol
+
+    uvicorn.run(create_app(settings), host=host, port=port, log_level=log_level, http=EnvelopeH11Protocol)

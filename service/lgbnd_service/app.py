@@ -17,6 +17,7 @@ the response's ``X-Session-Id``.
 from __future__ import annotations
 
 import asyncio
+import hashlib
 import hmac
 import json
 import logging
@@ -48,7 +49,13 @@ from lgbnd_service.metrics import Metrics
 from lgbnd_service.models import ModelRegistry, UnknownModel
 from lgbnd_service.plans import PlanManager, prepare_plan
 from lgbnd_service.redis_queue import BackendUnavailable, RedisStreamsBackend
-from lgbnd_service.session_log import SessionLogError, SessionLogManager, check_session_id, new_session_id
+from lgbnd_service.session_log import (
+    ANONYMOUS_PREFIX,
+    SessionLogError,
+    SessionLogManager,
+    anonymous_session_id,
+    check_session_id,
+)
 from lgbnd_types import FAMILIES
 
 ERRORS = {
@@ -64,6 +71,11 @@ SESSION_HEADER = "X-Session-Id"
 # routes whose exchanges go to the session log -> the endpoint name in the log's topics
 LOGGED_ROUTES = {("POST", "/v1/predict"): "predict", ("POST", "/v1/plan"): "plan", ("POST", "/v1/plan/jobs"): "plan_job"}
 log = logging.getLogger("lgbnd.service")
+
+
+# what an error without a named field is about: the URL, the framing, or the body
+DEFAULT_FIELD = {400: "body", 401: "header", 404: "path", 405: "path", 408: "timeout_s", 411: "header", 413: "body",
+                 415: "header", 422: "body", 499: "body", 504: "timeout_s"}  # fmt: skip
 
 
 def _err(status: int, error: str, message: str, field: str | None = None, headers=None, **extra) -> JSONResponse:
@@ -87,9 +99,11 @@ class _BodyLimit:
                     n = int(v)
                 except ValueError:
                     n = -1
-                if n > self.max_bytes or n < 0:
-                    msg = f"request body of {n} bytes exceeds the limit of {self.max_bytes}" if n >= 0 else "bad Content-Length"
-                    return await _err(413 if n >= 0 else 400, "body_too_large" if n >= 0 else "bad_request", msg, "body")(
+                if n > self.max_bytes:
+                    msg = f"request body of {n} bytes exceeds the limit of {self.max_bytes}"
+                    return await _err(413, "body_too_large", msg, "body")(scope, receive, send)
+                if n < 0:
+                    return await _err(400, "bad_request", "Content-Length: not a non-negative integer", "header")(
                         scope, receive, send
                     )
         seen = 0
@@ -173,10 +187,15 @@ class Service:
         sid = getattr(request.state, "session_id", None)
         if sid is None:
             given = request.headers.get(SESSION_HEADER)
+            # clients without a session share one per key and address (not a file per request)
+            anonymous = anonymous_session_id(_given_key(request), request.client.host if request.client else None)
             try:
-                sid = check_session_id(given) if given else new_session_id()
+                sid = check_session_id(given) if given else anonymous
             except SessionLogError as e:
                 raise RequestError(SESSION_HEADER, str(e)) from None
+            if sid.startswith(ANONYMOUS_PREFIX) and sid != anonymous:
+                raise RequestError(SESSION_HEADER, f"ids starting with {ANONYMOUS_PREFIX!r} are the server's; "
+                                   "send the one it gave you, or an id of your own")  # fmt: skip
             request.state.session_id = sid
             if getattr(request.state, "raw_body", None) is None:  # for handlers that get a fresh Request
                 request.state.raw_body = getattr(request, "_body", None)
@@ -268,9 +287,16 @@ def _session_header(
     return x_session_id
 
 
-def _field(loc) -> str:
-    parts = [str(p) for p in loc if p not in ("body",)]
+def _field(error: dict) -> str:
+    if error.get("type") == "json_invalid":  # loc is ("body", byte offset): the body is what is broken
+        return "body"
+    parts = [str(p) for p in error.get("loc", ()) if p not in ("body",)]
     return ".".join(parts) or "body"
+
+
+def key_owner(key: str | None) -> str | None:
+    """Who owns a plan job: a digest of the caller's API key (None with auth off). The key itself is not kept."""
+    return None if key is None else hashlib.sha256(key.encode()).hexdigest()
 
 
 def create_app(settings: Settings | None = None, backend: BatchBackend | None = None) -> FastAPI:
@@ -283,7 +309,15 @@ def create_app(settings: Settings | None = None, backend: BatchBackend | None = 
 
         torch.set_num_threads(max(1, settings.torch_threads))
         if settings.session_log_dir is not None:
-            svc.sessions = SessionLogManager(settings.session_log_dir, idle_close_s=settings.session_idle_close_s)
+            svc.sessions = SessionLogManager(
+                settings.session_log_dir,
+                idle_close_s=settings.session_idle_close_s,
+                max_open=settings.session_max_open,
+                max_files=settings.session_max_files,
+                max_bytes=settings.session_max_bytes,
+                max_age_s=settings.session_max_age_s,
+                max_file_bytes=settings.session_max_file_bytes,
+            )
         await svc.backend.start()
         try:  # load the default model now so /readyz means "ready to predict"
             await anyio.to_thread.run_sync(svc.registry.get, None)
@@ -315,6 +349,9 @@ def create_app(settings: Settings | None = None, backend: BatchBackend | None = 
             "Heightmap data[iy][ix], rows along y; origin = the grid's min-x, min-y corner."
         ),
         lifespan=lifespan,
+        docs_url=None,  # served below from local assets (robots' networks are often offline)
+        redoc_url=None,
+        openapi_url=None if settings.docs_require_key and settings.api_keys else "/openapi.json",
     )
     app.state.service = svc
 
@@ -347,16 +384,17 @@ def create_app(settings: Settings | None = None, backend: BatchBackend | None = 
     async def _validation(request: Request, exc: RequestValidationError):
         errors = [{"loc": [str(p) for p in e.get("loc", ())], "msg": str(e.get("msg")), "type": str(e.get("type"))} for e in exc.errors()]
         first = exc.errors()[0] if exc.errors() else {}
-        field = _field(first.get("loc", ()))
+        field = _field(first)
         return await _logged(request, _err(422, "validation_error", f"{field}: {first.get('msg', 'invalid request')}", field,
                                            detail=errors))  # fmt: skip
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException):
         detail = str(exc.detail)
-        field = detail.split(":", 1)[0] if ":" in detail else None
-        codes = {401: "unauthorized", 404: "not_found", 405: "method_not_allowed", 408: "timeout", 413: "body_too_large",
-                 504: "timeout"}
+        head = detail.split(":", 1)[0]  # our messages start with the field ("job_id: no plan job ...")
+        field = head if ":" in detail and " " not in head.strip() else DEFAULT_FIELD.get(exc.status_code, "body")
+        codes = {400: "bad_request", 401: "unauthorized", 404: "not_found", 405: "method_not_allowed", 408: "timeout",
+                 413: "body_too_large", 504: "timeout"}
         return await _logged(request, _err(exc.status_code, codes.get(exc.status_code, "http_error"), detail, field,
                                            headers=exc.headers))  # fmt: skip
 
@@ -376,6 +414,30 @@ def create_app(settings: Settings | None = None, backend: BatchBackend | None = 
     @app.exception_handler(Exception)
     async def _internal(request: Request, exc: Exception):
         return await _logged(request, _err(500, "internal_error", f"internal error: {type(exc).__name__}: {exc}"))
+
+    # -- docs: Swagger UI from the installed swagger-ui-bundle, so /docs works offline ----------
+    docs_deps = [Depends(auth)] if settings.docs_require_key else []
+    if app.openapi_url is None:  # docs_require_key with auth on: the schema needs the key too
+
+        @app.get("/openapi.json", include_in_schema=False, dependencies=docs_deps)
+        async def openapi_json():
+            return JSONResponse(app.openapi())
+
+    from fastapi.openapi.docs import get_swagger_ui_html
+    from fastapi.staticfiles import StaticFiles
+    from swagger_ui_bundle import swagger_ui_path
+
+    app.mount("/docs/assets", StaticFiles(directory=str(swagger_ui_path)), name="docs-assets")
+
+    @app.get("/docs", include_in_schema=False, dependencies=docs_deps)
+    async def docs():
+        return get_swagger_ui_html(
+            openapi_url="/openapi.json",
+            title=app.title + " - docs",
+            swagger_js_url="/docs/assets/swagger-ui-bundle.js",
+            swagger_css_url="/docs/assets/swagger-ui.css",
+            swagger_favicon_url="/docs/assets/favicon-32x32.png",
+        )
 
     # -- health / metrics ------------------------------------------------------------
     @app.get("/healthz", tags=["ops"])
@@ -454,30 +516,30 @@ def create_app(settings: Settings | None = None, backend: BatchBackend | None = 
         await svc.log_exchange(request, "predict", data, 200)
         return Response(data, media_type="application/json", headers={SESSION_HEADER: sid})
 
-    async def _start_plan(req: PlanRequest):
+    async def _start_plan(req: PlanRequest, request: Request):
         name = svc.registry.resolve(req.model)
         model = await anyio.to_thread.run_sync(svc.registry.get, name)
         spec = await anyio.to_thread.run_sync(prepare_plan, req, name, model, settings)
-        return svc.plans.submit(spec)
+        return svc.plans.submit(spec, owner=key_owner(_given_key(request)) if svc.keys else None)
 
     def _plan_answer(job) -> tuple[bytes, int]:
         if job.state == "done":
             return job.result.model_dump_json().encode(), 200
         if job.state == "cancelled":
             return _err(409, "cancelled", job.error or "the plan was cancelled").body, 409
-        return _err(job.error_status, "plan_failed", job.error or "plan failed").body, job.error_status
+        return _err(job.error_status, "plan_failed", job.error or "plan failed", job.error_field).body, job.error_status
 
     @app.post("/v1/plan", response_model=PlanResult, tags=["plan"], **v1)
     async def plan(req: PlanRequest, request: Request, _sid: str | None = Depends(_session_header)):
         """Plan the next trajectory (MPPI within ``budget_s``) and wait for the result."""
         sid = svc.session_id(request)
-        job = await _start_plan(req)
+        job = await _start_plan(req, request)
         waiter = asyncio.ensure_future(svc.plans.wait(job))
         try:
             while not waiter.done():
                 await asyncio.wait({waiter}, timeout=DISCONNECT_POLL_S * 4)
                 if not waiter.done() and await request.is_disconnected():
-                    svc.plans.cancel(job.id)
+                    svc.plans.cancel(job.id, job.owner)
                     raise HTTPException(499, "client disconnected")
         finally:
             if not waiter.done():
@@ -492,7 +554,7 @@ def create_app(settings: Settings | None = None, backend: BatchBackend | None = 
 
         The session log gets the job's final answer (result or error), logged when it finishes."""
         sid = svc.session_id(request)
-        job = await _start_plan(req)
+        job = await _start_plan(req, request)
         if svc.sessions is not None:
             body = _raw_body(request)
 
@@ -506,11 +568,14 @@ def create_app(settings: Settings | None = None, backend: BatchBackend | None = 
             task.add_done_callback(svc.background.discard)
         return JSONResponse(json.loads(job.view().model_dump_json()), status_code=202, headers={SESSION_HEADER: sid})
 
+    def _owner(request: Request) -> str | None:
+        return key_owner(_given_key(request)) if svc.keys else None
+
     job_id_path = Path(pattern=r"^[0-9a-f]{32}$", description="job id from POST /v1/plan/jobs")
 
     @app.get("/v1/plan/jobs/{job_id}", response_model=PlanJob, tags=["plan"], **v1)
-    async def get_plan_job(job_id: str = job_id_path):
-        job = svc.plans.get(job_id)
+    async def get_plan_job(request: Request, job_id: str = job_id_path):
+        job = svc.plans.get(job_id, _owner(request))
         if job is None:
             raise HTTPException(404, f"job_id: no plan job {job_id!r}")
         if job.state == "running":
@@ -518,8 +583,8 @@ def create_app(settings: Settings | None = None, backend: BatchBackend | None = 
         return Response(job.view().model_dump_json().encode(), media_type="application/json")
 
     @app.delete("/v1/plan/jobs/{job_id}", response_model=PlanJob, tags=["plan"], **v1)
-    async def cancel_plan_job(job_id: str = job_id_path):
-        job = svc.plans.cancel(job_id)
+    async def cancel_plan_job(request: Request, job_id: str = job_id_path):
+        job = svc.plans.cancel(job_id, _owner(request))
         if job is None:
             raise HTTPException(404, f"job_id: no plan job {job_id!r}")
         return Response(job.view().model_dump_json().encode(), media_type="application/json")

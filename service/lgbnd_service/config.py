@@ -58,6 +58,15 @@ class Settings:
     # DEFAULT_SESSION_LOG_DIR; LGBND_SESSION_LOG_DIR="" (or "off") turns them off there too
     session_log_dir: Path | None = None
     session_idle_close_s: float = 300.0  # finish a session's file after this long without a request
+    # retention of the session log folder (0 = no limit): finished files beyond these are deleted, oldest first
+    session_max_open: int = 64  # files open at once; the least recently written is finished first
+    session_max_files: int = 1000
+    session_max_bytes: int = 1 << 30  # 1 GiB for the whole folder
+    session_max_age_s: float = 7 * 86400.0
+    session_max_file_bytes: int = 64 << 20  # a session's file past this size continues in a new part
+    # docs: /docs (Swagger UI, served from the installed swagger-ui-bundle, no CDN) and /openapi.json;
+    # True: they need the API key too when auth is on
+    docs_require_key: bool = False
 
     def __post_init__(self) -> None:
         if self.queue_backend not in QUEUE_BACKENDS:

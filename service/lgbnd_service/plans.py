@@ -9,6 +9,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import concurrent.futures
+import hmac
 import math
 import threading
 import time
@@ -30,7 +31,7 @@ from lgbnd_client.wire import (
 from lgbnd_service.batching import QueueFull
 from lgbnd_service.config import Settings
 from lgbnd_service.engine import RequestError, terrain_cloud
-from lgbnd_types import Heightmap
+from lgbnd_types import Heightmap, boxes_overlap
 
 
 class PlanCancelled(RuntimeError):
@@ -77,6 +78,24 @@ def prepare_plan(req: PlanRequest, model_name: str, model, settings: Settings) -
         raise RequestError("budget_s", f"{req.budget_s:g} s exceeds the limit {settings.max_plan_budget_s:g} s")
     if req.batch_size > settings.max_plan_batch:
         raise RequestError("batch_size", f"{req.batch_size} exceeds the limit {settings.max_plan_batch}")
+    # every MPPI iteration predicts batch_size heightmaps on the target grid: bound that before it runs
+    values = req.batch_size * target.data.size
+    if values > settings.max_output_values:
+        raise RequestError("batch_size", f"{req.batch_size} heightmaps of the target's {target.data.size} cells are "
+                           f"{values} numbers per iteration, more than the limit {settings.max_output_values}")
+    terrain_box = cloud.extent
+
+    def fmt(b) -> str:
+        return f"x {b[0]:g}..{b[1]:g}, y {b[2]:g}..{b[3]:g} m"
+
+    if not boxes_overlap(target.extent, terrain_box):  # nothing to score: the plan would run over empty ground
+        raise RequestError("target.origin", f"the target grid ({fmt(target.extent)}) does not overlap the terrain "
+                           f"({fmt(terrain_box)})")
+    for name, b in (("workspace", req.workspace), ("tool_box", req.tool_box)):
+        if b is not None and not boxes_overlap((b.x_min, b.x_max, b.y_min, b.y_max), terrain_box):
+            raise RequestError(name, f"({fmt((b.x_min, b.x_max, b.y_min, b.y_max))}) does not overlap the terrain "
+                               f"({fmt(terrain_box)})")
+
     def box(b):
         return None if b is None else (b.x_min, b.x_max, b.y_min, b.y_max)
 
@@ -147,10 +166,12 @@ class _Job:
     result: PlanResult | None = None
     error: str | None = None
     error_status: int = 500
+    error_field: str | None = None  # the request field a failed plan blames
     created_at: float = field(default_factory=time.time)
     started_at: float = 0.0
     finished_at: float | None = None
     cancel_requested: bool = False
+    owner: str | None = None  # digest of the API key that created it (None: auth off)
     waiters: list = field(default_factory=list)  # (loop, future) pairs
 
     def view(self) -> PlanJob:
@@ -182,13 +203,13 @@ class PlanManager:
     def active(self) -> int:
         return sum(j.state in ("queued", "running") for j in self._jobs.values())
 
-    def submit(self, spec: PlanSpec) -> _Job:
+    def submit(self, spec: PlanSpec, owner: str | None = None) -> _Job:
         with self._lock:
             if self.active() >= self.settings.plan_queue_size:
                 if self.hooks:
                     self.hooks.dropped("plan_queue_full")
                 raise QueueFull(self.settings.retry_after_s)
-            job = _Job(uuid.uuid4().hex, spec)
+            job = _Job(uuid.uuid4().hex, spec, owner=owner)
             self._jobs[job.id] = job
             while len(self._jobs) > self.settings.plan_jobs_kept:  # forget the oldest finished jobs
                 old = next((k for k, j in self._jobs.items() if j.finished_at is not None), None)
@@ -198,11 +219,15 @@ class PlanManager:
         self._executor.submit(self._run, job)
         return job
 
-    def get(self, job_id: str) -> _Job | None:
-        return self._jobs.get(job_id)
-
-    def cancel(self, job_id: str) -> _Job | None:
+    def get(self, job_id: str, owner: str | None = None) -> _Job | None:
+        """The job, if ``owner`` created it: another key's job is indistinguishable from none."""
         job = self._jobs.get(job_id)
+        if job is None or not hmac.compare_digest(job.owner or "", owner or ""):
+            return None
+        return job
+
+    def cancel(self, job_id: str, owner: str | None = None) -> _Job | None:
+        job = self.get(job_id, owner)
         if job is not None and job.finished_at is None:
             job.cancel_requested = True
         return job
@@ -280,6 +305,7 @@ class PlanManager:
             self._finish(job, "cancelled")
         except (PlanningError, ValueError) as e:
             job.error, job.error_status = f"plan: {e}", 422
+            job.error_field = getattr(e, "field", None) or "body"
             self._finish(job, "failed")
         except Exception as e:  # noqa: BLE001 - one job fails, the server keeps going
             job.error = f"internal error: {type(e).__name__}: {e}"

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lgbnd_service.session_log import read_messages
+from lgbnd_service.session_log import ENDPOINTS, read_messages
 
 
 @dataclass
@@ -35,13 +35,15 @@ class ReplayItem:
 class ReplayReport:
     path: str
     items: list[ReplayItem] = field(default_factory=list)
+    skipped: dict[str, int] = field(default_factory=dict)  # endpoint -> logged requests not replayed
 
     @property
     def identical(self) -> bool:
         return all(i.identical for i in self.items if i.status == "compared")
 
     def to_dict(self) -> dict:
-        return {"path": self.path, "identical": self.identical, "items": [asdict(i) for i in self.items]}
+        return {"path": self.path, "identical": self.identical, "items": [asdict(i) for i in self.items],
+                "skipped": self.skipped}  # fmt: skip
 
 
 def _array(msg: dict | None) -> np.ndarray | None:
@@ -116,7 +118,10 @@ class _Models:
 
 
 def replay(path: str | Path, checkpoint: str | Path | None = None, model=None, settings=None, endpoint: str = "predict") -> ReplayReport:
-    """Re-run every ``/lgbnd/<endpoint>/request`` in ``path`` and compare with its response."""
+    """Re-run every ``/lgbnd/<endpoint>/request`` in ``path`` and compare with its response.
+
+    Requests of the other endpoints are counted in ``report.skipped``: a plan samples its
+    trajectories under a time budget, so re-running it need not give the logged answer."""
     import time
 
     import torch
@@ -132,13 +137,17 @@ def replay(path: str | Path, checkpoint: str | Path | None = None, model=None, s
     requests: dict[str, dict] = {}
     responses: dict[str, dict] = {}
     order: list[str] = []
-    for topic, _, msg in read_messages(path, topics=[req_topic, resp_topic]):
-        if topic == req_topic:
+    others = {f"/lgbnd/{e}/request": e for e in ENDPOINTS if e != endpoint}
+    skipped: dict[str, int] = {}
+    for topic, _, msg in read_messages(path, topics=[req_topic, resp_topic, *others]):
+        if topic in others:
+            skipped[others[topic]] = skipped.get(others[topic], 0) + 1
+        elif topic == req_topic:
             requests[msg["request_id"]] = msg
             order.append(msg["request_id"])
         else:
             responses[msg["request_id"]] = msg
-    report = ReplayReport(str(path))
+    report = ReplayReport(str(path), skipped=skipped)
     for rid in order:
         logged = responses.get(rid)
         item = ReplayItem(rid, "compared")

@@ -23,6 +23,7 @@ being written; ``read_messages`` recovers every complete chunk of such a file.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -69,8 +70,17 @@ class SessionLogError(ValueError):
     pass
 
 
+ANONYMOUS_PREFIX = "anon-"  # ids the server gives clients without X-Session-Id; reserved
+
+
 def new_session_id() -> str:
     return time.strftime("%Y%m%dT%H%M%S") + "-" + uuid.uuid4().hex[:8]
+
+
+def anonymous_session_id(api_key: str | None, client_host: str | None) -> str:
+    """One session per anonymous client (API key and address), not one file per request."""
+    digest = hashlib.sha256(f"{api_key or ''}|{client_host or ''}".encode()).hexdigest()[:16]
+    return ANONYMOUS_PREFIX + digest
 
 
 def check_session_id(session_id: str) -> str:
@@ -346,41 +356,93 @@ def _json_default(o):
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
+CONTINUATION = "~"  # <id>~<n>.mcap continues <id>.mcap; '~' is not allowed in a session id, so no client can collide
+
+
+def session_files(directory: Path) -> list[Path]:
+    return [p for p in directory.glob("*.mcap") if p.is_file()]
+
+
 class SessionLogManager:
-    """Open session logs by id under ``directory`` (``<session_id>.mcap``).
+    """Open session logs by id under ``directory`` (``<session_id>.mcap``), within limits.
 
     ``get(None)`` starts a session with a generated id. Sessions idle for ``idle_close_s`` are
     finished by ``close_idle()`` (call it periodically); ``close_all()`` on shutdown. At most
     ``max_open`` files stay open (the least recently written is finished first); a session that
-    comes back after its file was finished continues in ``<session_id>.<n>.mcap``.
+    comes back after its file was finished, or whose file grew past ``max_file_bytes``, continues
+    in ``<session_id>~<n>.mcap``.
+
+    Retention (checked whenever a file is started and by ``close_idle``): finished files older
+    than ``max_age_s`` are deleted, then the oldest finished files until the folder holds at
+    most ``max_files`` files and ``max_bytes`` bytes. ``None`` (or 0) turns a limit off.
     """
 
-    def __init__(self, directory: str | Path, idle_close_s: float = 300.0, max_open: int = 64, **log_kwargs):
+    def __init__(self, directory: str | Path, idle_close_s: float = 300.0, max_open: int = 64,
+                 max_files: int | None = 1000, max_bytes: int | None = 1 << 30, max_age_s: float | None = 7 * 86400.0,
+                 max_file_bytes: int | None = 64 << 20, **log_kwargs):  # fmt: skip
         self.directory = Path(directory)
         self.directory.mkdir(parents=True, exist_ok=True)
         self.idle_close_s = idle_close_s
-        self.max_open = max_open
+        self.max_open = max(1, int(max_open))
+        self.max_files = max_files or None
+        self.max_bytes = max_bytes or None
+        self.max_age_s = max_age_s or None
+        self.max_file_bytes = max_file_bytes or None
         self.log_kwargs = log_kwargs
         self._open: dict[str, SessionLog] = {}
         self._lock = threading.Lock()
+        self.deleted = 0  # files removed by the retention policy
 
     def get(self, session_id: str | None = None) -> SessionLog:
         sid = check_session_id(session_id) if session_id else new_session_id()
         with self._lock:
             log = self._open.get(sid)
             if log is not None:
-                return log
+                if self.max_file_bytes is None or _size(log.path) <= self.max_file_bytes:
+                    return log
+                self._open.pop(sid).close()  # too big: continue in the next part
             if len(self._open) >= self.max_open:
                 oldest = min(self._open.values(), key=lambda s: s.last_write)
                 self._open.pop(oldest.session_id).close()
             path = self.directory / f"{sid}.mcap"
             n = 1
             while path.exists():
-                path = self.directory / f"{sid}.{n}.mcap"
+                path = self.directory / f"{sid}{CONTINUATION}{n}.mcap"
                 n += 1
             log = SessionLog(path, sid, **self.log_kwargs)
             self._open[sid] = log
+            self._enforce_retention()
             return log
+
+    def _enforce_retention(self) -> None:
+        """Delete finished files beyond the age / count / size limits, oldest first (lock held)."""
+        if self.max_files is None and self.max_bytes is None and self.max_age_s is None:
+            return
+        busy = {s.path.resolve() for s in self._open.values()}
+        files = []
+        for p in session_files(self.directory):
+            try:
+                st = p.stat()
+            except FileNotFoundError:
+                continue
+            files.append((st.st_mtime, st.st_size, p))
+        files.sort()
+        count, total = len(files), sum(f[1] for f in files)
+        now = time.time()
+        for mtime, size, p in files:
+            too_old = self.max_age_s is not None and now - mtime > self.max_age_s
+            too_many = self.max_files is not None and count > self.max_files
+            too_big = self.max_bytes is not None and total > self.max_bytes
+            if not (too_old or too_many or too_big):
+                break
+            if p.resolve() in busy:
+                continue
+            try:
+                p.unlink()
+            except FileNotFoundError:
+                pass
+            count, total = count - 1, total - size
+            self.deleted += 1
 
     def close_idle(self) -> int:
         now = time.monotonic()
@@ -388,6 +450,7 @@ class SessionLogManager:
             idle = [s for s in self._open.values() if now - s.last_write > self.idle_close_s]
             for s in idle:
                 self._open.pop(s.session_id).close()
+            self._enforce_retention()
         return len(idle)
 
     def close_all(self) -> None:
@@ -397,7 +460,29 @@ class SessionLogManager:
             self._open.clear()
 
 
+def _size(path: Path) -> int:
+    try:
+        return path.stat().st_size
+    except FileNotFoundError:
+        return 0
+
+
 # -- reading ---------------------------------------------------------------------------------
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+ENDPOINTS = ("predict", "plan", "plan_job")  # the exchanges the service logs
+
+
+def check_mcap(path: str | Path) -> Path:
+    """``path`` if it starts like an MCAP file; else a ``SessionLogError`` that says so (not "crashed")."""
+    path = Path(path)
+    if not path.is_file():
+        raise SessionLogError(f"{path}: no such file")
+    with open(path, "rb") as f:
+        if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+            raise SessionLogError(f"{path}: not an MCAP file (a session log starts with the MCAP magic bytes)")
+    return path
+
+
 def read_messages(path: str | Path, topics: list[str] | None = None) -> Iterator[tuple[str, int, Any]]:
     """Yield ``(topic, log_time_ns, message)`` in file order: JSON channels as dicts, protobuf
     channels as foxglove messages. A file whose writer was killed (no summary, a truncated last
@@ -408,7 +493,7 @@ def read_messages(path: str | Path, topics: list[str] | None = None) -> Iterator
 
     factory = DecoderFactory()
     decoders: dict[int, Any] = {}
-    with open(path, "rb") as f:
+    with open(check_mcap(path), "rb") as f:
         reader = NonSeekingReader(f, validate_crcs=True)
         it = reader.iter_messages(topics=topics, log_time_order=False)
         while True:
@@ -432,7 +517,7 @@ def summarize(path: str | Path) -> dict:
     finished (has a summary) — what ``lgbnd log info`` prints."""
     from mcap.reader import make_reader
 
-    info: dict = {"path": str(path), "bytes": os.path.getsize(path), "finished": False}
+    info: dict = {"path": str(path), "bytes": os.path.getsize(check_mcap(path)), "finished": False}
     try:
         with open(path, "rb") as f:
             reader = make_reader(f)
