@@ -5,13 +5,13 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import math
 import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
-from lgbnd_types import FAMILIES, TerrainError, TrajectoryError, TrajectoryParams
+# numpy, torch and the model load lazily inside the subcommands: `lgbnd --help` stays fast
+from lgbnd_types import DENSITY_RANGE, FAMILIES, TerrainError, TrajectoryError, TrajectoryParams
 
 REPO_MODELS = Path(__file__).resolve().parent.parent / "models"
 SUBCOMMAND_MODULES = (
@@ -22,11 +22,83 @@ SUBCOMMAND_MODULES = (
     "lgbnd.worker_cli",  # worker
     "lgbnd.log_cli",  # replay, log
     "lgbnd.ship_cli",  # ship
+    "lgbnd.terrain_cli",  # terrain
 )
+
+
+PLAUSIBLE_DEPTH = 0.08  # m, the deepest entry of the pds family (its `depth` range)
 
 
 class CLIError(Exception):
     """A user-facing error: printed as one line, exit code 2."""
+
+
+# -- option checking: every bad option is one line and exit status 2, before any work ----------
+ZERO_OK = {"--seed", "--seed-offset", "--shard-index", "--z-shift", "--budget", "--max-wait-ms", "--batch-window-ms",
+           "--friction"}  # numeric options for which 0 is meaningful  # fmt: skip
+RANGES = {"--density": DENSITY_RANGE, "--port": (1, 65535)}
+
+
+def checked_number(kind, option: str):
+    """An argparse ``type`` for ``option``: a finite ``kind`` (int | float), >= 1 for counts and > 0
+    for amounts unless 0 is meaningful for it (``ZERO_OK``), within ``RANGES`` where listed."""
+    lo, hi = RANGES.get(option, (None, None))
+
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {'an integer' if kind is int else 'a number'}, got {text!r}") from None
+        if not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+        if lo is not None and not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"must be between {lo:g} and {hi:g}, got {text}")
+        if lo is None and option in ZERO_OK and value < 0:
+            raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
+        if lo is None and option not in ZERO_OK and not value > 0:
+            raise argparse.ArgumentTypeError(f"must be {'>= 1' if kind is int else '> 0'}, got {text}")
+        return value
+
+    parse.__name__ = kind.__name__
+    return parse
+
+
+def roi_spec(text: str) -> str:
+    """--roi: learned | full | geo:DIAMETER_CM (checked when parsed, so the error names the option)."""
+    kind, sep, diameter = text.partition(":")
+    if kind in ("learned", "full") and not sep:
+        return text
+    if kind == "geo":
+        try:
+            d = float(diameter) if diameter else 12.0
+        except ValueError:
+            d = float("nan")
+        if math.isfinite(d) and d > 0:
+            return text
+        raise argparse.ArgumentTypeError(f"geo needs a diameter in cm > 0 (geo:12), got {text!r}")
+    raise argparse.ArgumentTypeError(f"expected learned, full or geo:DIAMETER_CM, got {text!r}")
+
+
+def writable_file(text: str) -> str:
+    """--out: its folder must exist now, not after minutes of work."""
+    folder = Path(text).expanduser().parent
+    if not folder.is_dir():
+        raise argparse.ArgumentTypeError(f"folder {str(folder)!r} does not exist")
+    return text
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (exit 2) and checked numeric options (``checked_number``),
+    for every subcommand's options, argument groups included."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+    def parse_known_args(self, args=None, namespace=None):
+        for action in self._actions:  # groups share this list
+            if action.type in (int, float) and action.option_strings:
+                action.type = checked_number(action.type, max(action.option_strings, key=len))
+        return super().parse_known_args(args, namespace)
 
 
 def default_checkpoint() -> Path | None:
@@ -52,15 +124,25 @@ def _load_model(args):
         model = LGBND()
     else:
         model = load_checkpoint(path)
-    if args.roi:
+    if args.roi:  # checked by roi_spec when parsed
         kind, _, diameter = args.roi.partition(":")
         roi = RoIConfig(kind=kind, diameter=float(diameter) / 100 if diameter else 0.12)
         model = model.with_proposer(roi)
     return model.eval(), path
 
 
-def _parse_params(family: str, text: str) -> TrajectoryParams:
-    values = {}
+def default_params(family: str, extent: tuple[float, float, float, float]) -> dict[str, float]:
+    """A sensible motion of ``family`` in the middle of a terrain of ``extent``: a 12 cm scoop, or a dump."""
+    x0, x1, y0, y1 = extent
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    if family == "dump":
+        return dict(x=cx, y=cy, height=0.08, yaw=0.0, pre_pitch=-0.3, post_pitch=1.2)
+    return dict(x=cx - 0.08, y=cy, yaw=0.0, depth=0.03, attack=0.3, drag_length=0.12, drag_dz=0.0, curl=0.8, lift=0.03)
+
+
+def _parse_params(family: str, text: str, defaults: dict[str, float] | None = None) -> TrajectoryParams:
+    """``name=value,...`` over ``defaults``: each given value overrides one default."""
+    values = dict(defaults or {})
     for item in filter(None, text.split(",")):
         name, sep, value = item.partition("=")
         if not sep:
@@ -69,14 +151,18 @@ def _parse_params(family: str, text: str) -> TrajectoryParams:
             values[name.strip()] = float(value)
         except ValueError:
             raise CLIError(f"--params: {name.strip()!r} is not a number: {value!r}") from None
-    return TrajectoryParams.from_dict(family, values)
+    try:
+        return TrajectoryParams.from_dict(family, values)
+    except TrajectoryError as e:
+        raise CLIError(f"--params: {e}") from None
 
 
 def cmd_families(args) -> None:
     for family, specs in FAMILIES.items():
         print(f"{family} ({len(specs)} parameters)")
-        for s in specs:
-            print(f"  {s.name:<12} [{s.low:g}, {s.high:g}] {s.unit:<4} {s.doc}")
+        for s in specs:  # x, y are only bounded by the terrain (the planner's workspace)
+            limits = "workspace" if s.name in ("x", "y") else f"[{s.low:g}, {s.high:g}]"
+            print(f"  {s.name:<12} {limits:<14} {s.unit:<4} {s.doc}")
 
 
 def cmd_info(args) -> None:
@@ -85,6 +171,7 @@ def cmd_info(args) -> None:
     print(json.dumps({
         "checkpoint": str(path) if path else None,
         "parameters": n_params,
+        "terrain_density": model.fill_density,  # particles per m^3 heightmaps are filled at
         "gnn": model.gnn_config.to_dict(),
         "roi": model.roi_config.to_dict(),
         "scoop": model.scoop.to_dict(),
@@ -94,11 +181,14 @@ def cmd_info(args) -> None:
 def cmd_predict(args) -> None:
     import torch
 
+    import numpy as np
+
+    from lgbnd.beds import default_bed
     from lgbnd.io import load_cloud, load_heightmap, save_heightmap
     from lgbnd.rollout import rollout
     from lgbnd.terrain import TerrainStore
     from lgbnd.trajectory import trajectory_poses
-    from lgbnd_types import Heightmap, cloud_heightmap
+    from lgbnd_types import cloud_heightmap
 
     torch.set_num_threads(args.threads)
     model, _ = _load_model(args)
@@ -107,22 +197,10 @@ def cmd_predict(args) -> None:
         store = TerrainStore(cloud.positions, history=model.history, frame_id=cloud.frame_id)
         hm = cloud_heightmap(cloud, 0.025)
     else:
-        if args.terrain:
-            hm = load_heightmap(args.terrain)
-        else:  # a gently undulating 0.5 m x 0.5 m bed, 5 cm deep
-            x = np.linspace(0, np.pi, 20)
-            hm = Heightmap((0.05 + 0.01 * np.sin(2 * x)[None] * np.cos(x)[:, None]).astype(np.float32), 0.025)
+        hm = load_heightmap(args.terrain) if args.terrain else default_bed()
         store = TerrainStore.from_heightmap(hm, depth=args.depth, density=args.density or model.fill_density,
                                             history=model.history)  # fmt: skip
-    if args.params:
-        params = _parse_params(args.family, args.params)
-    else:
-        x0, x1, y0, y1 = hm.extent
-        cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
-        params = TrajectoryParams.from_dict(
-            "pds",
-            dict(x=cx - 0.08, y=cy, yaw=0.0, depth=0.03, attack=0.3, drag_length=0.12, drag_dz=0.0, curl=0.8, lift=0.03),
-        )
+    params = _parse_params(args.family, args.params or "", default_params(args.family, hm.extent))
     p = params.as_dict()
     surface = store.surface_height(p["x"], p["y"])
     if not np.isfinite(surface):
@@ -139,21 +217,26 @@ def cmd_predict(args) -> None:
     print(f"trajectory: {params.family} {json.dumps({k: round(v, 4) for k, v in p.items()})}")
     print(f"steps: {len(path) - 1} ({(len(path) - 1) * 0.1:.1f} s of motion), predicted in {elapsed:.2f} s")
     print(f"RoI size per step: mean {counts.mean():.0f}, max {counts.max()} (of {len(result.ids[0])} in reach)")
-    print(f"particles moved > 1 cm: {(moved > 0.01).sum()}; max height change {np.abs(diff).max() * 100:.2f} cm")
+    change = float(np.abs(diff).max())
+    print(f"particles moved > 1 cm: {(moved > 0.01).sum()}; max height change {change * 100:.2f} cm")
+    reach = PLAUSIBLE_DEPTH + model.scoop.wall_height  # the deepest cut plus a scoop full of material
+    if change > reach:
+        print(f"warning: a height change of {change * 100:.1f} cm is more than one motion can make (~{reach * 100:.0f} cm); "
+              "the model is untrained or far from its training data", file=sys.stderr)
     if args.out:
         save_heightmap(after, args.out)
         print(f"wrote {args.out}")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="lgbnd", description="Localized graph-based neural dynamics for terrain")
+    parser = Parser(prog="lgbnd", description="Localized graph-based neural dynamics for terrain")
     sub = parser.add_subparsers(dest="command", required=True)
 
     sub.add_parser("families", help="list the trajectory families and their parameters").set_defaults(func=cmd_families)
 
     def model_options(p):
         p.add_argument("--checkpoint", help="checkpoint folder (default: the one shipped in models/)")
-        p.add_argument("--roi", help="override the RoI proposer: learned | full | geo:DIAMETER_CM")
+        p.add_argument("--roi", type=roi_spec, help="override the RoI proposer: learned | full | geo:DIAMETER_CM")
         p.add_argument("--seed", type=int, default=0, help="seed for an untrained model")
 
     info = sub.add_parser("info", help="describe a checkpoint")
@@ -164,12 +247,12 @@ def build_parser() -> argparse.ArgumentParser:
     model_options(pred)
     pred.add_argument("--terrain", help="heightmap .npz, or a particle cloud .npy/.ply/.pcd (default: a synthetic 0.5 m bed)")
     pred.add_argument("--family", default="pds", choices=sorted(FAMILIES))
-    pred.add_argument("--params", help="comma-separated name=value (see `lgbnd families`)")
+    pred.add_argument("--params", help="comma-separated name=value, each overriding one default (see `lgbnd families`)")
     pred.add_argument("--depth", type=float, default=0.05, help="fill depth below the surface, m")
     pred.add_argument("--density", type=float,
                       help="particles per m^3 to fill a heightmap with (default: the model's training density)")
     pred.add_argument("--threads", type=int, default=1, help="torch CPU threads")
-    pred.add_argument("--out", help="write the predicted heightmap (.npz)")
+    pred.add_argument("--out", type=writable_file, help="write the predicted heightmap (.npz)")
     pred.set_defaults(func=cmd_predict)
 
     for module in SUBCOMMAND_MODULES:  # each adds its own subcommands; imports stay lazy inside them

@@ -27,9 +27,13 @@ def load_heightmap(path: str | Path) -> Heightmap:
         raise TerrainError(f"{path}: not a heightmap .npz (save one with lgbnd.io.save_heightmap)")
     with f:
         try:
-            return Heightmap(f["data"], float(f["resolution"]), tuple(f["origin"]), str(f["frame_id"]))
+            fields = f["data"], float(f["resolution"]), tuple(f["origin"]), str(f["frame_id"])
         except (KeyError, ValueError, TypeError) as e:
             raise TerrainError(f"{path}: not a heightmap .npz (needs data, resolution, origin, frame_id): {e}") from None
+        try:
+            return Heightmap(*fields)
+        except TerrainError as e:  # a heightmap .npz, but with bad values (inf, ...)
+            raise TerrainError(f"{path}: {e}") from None
 
 
 def load_cloud(path: str | Path) -> ParticleCloud:
@@ -38,7 +42,10 @@ def load_cloud(path: str | Path) -> ParticleCloud:
     if not path.is_file():
         raise TerrainError(f"{path}: no such point-cloud file")
     if path.suffix == ".npy":
-        return ParticleCloud(np.load(path, allow_pickle=False))
+        try:
+            return ParticleCloud(np.load(path, allow_pickle=False))
+        except (ValueError, OSError) as e:  # TerrainError too: name the file
+            raise TerrainError(f"{path}: not an (N, 3) point cloud .npy: {e}") from None
     if path.suffix in (".ply", ".pcd"):
         try:
             import open3d as o3d

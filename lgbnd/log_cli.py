@@ -21,7 +21,11 @@ def cmd_replay(args) -> None:
                   f"{'yes' if i.identical else 'no'}{'  ' + i.error if i.error else ''}")  # fmt: skip
         n = sum(i.status == "compared" for i in report.items)
         same = sum(i.identical for i in report.items)
-        print(f"{len(report.items)} requests, {n} replayed, {same} identical (max abs differences in metres)")
+        print(f"{len(report.items)} predict requests, {n} replayed, {same} identical (max abs differences in metres)")
+        if report.skipped:
+            what = ", ".join(f"{k} {e}" for e, k in sorted(report.skipped.items()))
+            print(f"skipped {what} request(s): replay re-runs predict requests only (a plan samples under a time "
+                  "budget, so its answer is not reproducible)")  # fmt: skip
     if args.strict and not (report.identical and all(i.status in ("compared", "logged-error") for i in report.items)):
         sys.exit(1)
 

@@ -80,6 +80,7 @@ def cmd_plan(args) -> None:
     from lgbnd.heuristic import plan_heuristic
     from lgbnd.io import load_heightmap
     from lgbnd.planner import ModelDynamics, as_store, describe, plan_mppi
+    from lgbnd_types import boxes_overlap
 
     torch.set_num_threads(args.threads)
     if args.budget is not None and not args.budget >= 0:
@@ -95,7 +96,7 @@ def cmd_plan(args) -> None:
     mask = _load_mask(args.mask, target.shape) if args.mask else None
     tx0, tx1, ty0, ty1 = target.extent
     x0, x1, y0, y1 = terrain.extent
-    if tx1 <= x0 or tx0 >= x1 or ty1 <= y0 or ty0 >= y1:
+    if not boxes_overlap(target.extent, terrain.extent):
         raise CLIError(f"the target ({tx0:g}..{tx1:g}, {ty0:g}..{ty1:g} m) does not overlap the terrain "
                        f"({x0:g}..{x1:g}, {y0:g}..{y1:g} m)")  # fmt: skip
     if args.planner == "mppi":
@@ -121,6 +122,8 @@ def cmd_plan(args) -> None:
 
 
 def register(sub) -> None:
+    from lgbnd.cli import roi_spec, writable_file
+
     p = sub.add_parser("plan", help="plan the next trajectory towards a target heightmap")
     p.add_argument("--terrain", required=True, help="current terrain heightmap .npz")
     p.add_argument("--target", required=True, help="target heightmap .npz (NaN cells: don't care)")
@@ -129,7 +132,7 @@ def register(sub) -> None:
     p.add_argument("--iterations", type=int, default=None, help="fixed number of MPPI iterations")
     p.add_argument("--seed", type=int, default=0, help="sampling seed (and the seed of an untrained model)")
     p.add_argument("--checkpoint", help="checkpoint folder (default: the one shipped in models/)")
-    p.add_argument("--roi", help="override the RoI proposer: learned | full | geo:DIAMETER_CM")
+    p.add_argument("--roi", type=roi_spec, help="override the RoI proposer: learned | full | geo:DIAMETER_CM")
     p.add_argument("--state", choices=("empty", "holding"), default="empty", help="scoop state now")
     p.add_argument("--mask", help="cells that matter: .npy bool array or .npz with 'mask', target-shaped")
     p.add_argument("--planner", choices=("mppi", "heuristic"), default="mppi")
@@ -139,6 +142,6 @@ def register(sub) -> None:
     p.add_argument("--density", type=float, help="particles per m^3 (default: the model's training density; "
                    "the heuristic: 5e5)")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
-    p.add_argument("--out", help="write the predicted heightmap as a PNG")
+    p.add_argument("--out", type=writable_file, help="write the predicted heightmap as a PNG")
     p.add_argument("--scale", type=int, default=8, help="PNG pixels per heightmap cell")
     p.set_defaults(func=cmd_plan)

@@ -22,13 +22,14 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from lgbnd.beds import TASKS
+from lgbnd.beds import cut as dig_cut
 from lgbnd.dynamics import LGBND
 from lgbnd.heuristic import plan_heuristic
 from lgbnd.planner import ModelDynamics, Workspace, plan_mppi, run_task
 from lgbnd.sim.executor import SimExecutor, flat_bed_config
 from lgbnd_types import Heightmap
 
-TASKS = ("hole", "moat")
 RES = 0.02  # m, target grid (coarser than the 1.25 cm cubes, so observed cells are rarely empty)
 DIG = 0.03  # m, depth of the hole / moat below the initial surface
 SPOIL_Y = 0.07  # m, cells with centres above this are the spoil strip (not scored)
@@ -42,14 +43,7 @@ def task_target(task: str, surface_z: float, half: float, margin: float = 0.05) 
     c = origin[0] + (np.arange(n) + 0.5) * RES
     x, y = np.meshgrid(c, c)
     y = y - TASK_Y
-    if task == "hole":
-        cut = np.hypot(x, y) <= 0.06
-    elif task == "moat":
-        outer = (np.abs(x) <= 0.10) & (np.abs(y) <= 0.07)
-        inner = (np.abs(x) <= 0.05) & (np.abs(y) <= 0.02)
-        cut = outer & ~inner
-    else:
-        raise ValueError(f"unknown task {task!r}; expected one of {TASKS}")
+    cut = dig_cut(task, x, y)
     data = np.where(cut, surface_z - DIG, surface_z).astype(np.float32)
     return Heightmap(data, RES, origin)
 

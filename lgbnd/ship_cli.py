@@ -12,8 +12,6 @@ import json
 import shutil
 from pathlib import Path
 
-from lgbnd.checkpoint import CONFIG, WEIGHTS, load_checkpoint, read_config
-from lgbnd.machine import describe_machine
 
 NAME_CHARS = set("abcdefghijklmnopqrstuvwxyz0123456789-_.")
 
@@ -53,6 +51,7 @@ def _density_section(density: float, data: str, command: str | None = None) -> l
 
 def _stamp_density(dest: Path, data: str, command: str | None = None) -> float:
     """Record the measured training density in dest's config and model card."""
+    from lgbnd.checkpoint import CONFIG
     from lgbnd.sim.dataset import dataset_density
 
     density = dataset_density(data)
@@ -67,6 +66,9 @@ def _stamp_density(dest: Path, data: str, command: str | None = None) -> float:
 
 
 def cmd_ship(args) -> None:
+    from lgbnd.checkpoint import CONFIG, WEIGHTS, load_checkpoint, read_config  # torch: only when shipping
+    from lgbnd.machine import describe_machine
+
     src = Path(args.checkpoint)
     model = load_checkpoint(src)  # validates the checkpoint before anything is copied
     if not set(args.name) <= NAME_CHARS or args.name.startswith("."):

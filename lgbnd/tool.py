@@ -10,8 +10,9 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
+import sys
+
 import numpy as np
-import torch
 
 
 @dataclass(frozen=True)
@@ -55,12 +56,18 @@ class ScoopGeometry:
         return float(np.hypot(self.length, self.width / 2) + self.wall_height)
 
 
+def _torch_tensor(x) -> bool:
+    """Whether ``x`` is a torch tensor, without importing torch (numpy-only callers stay light)."""
+    torch = sys.modules.get("torch")
+    return torch is not None and isinstance(x, torch.Tensor)
+
+
 def rotation_matrices(yaw, pitch, roll):
     """R = Rz(yaw) Ry(pitch) Rx(roll), shape (..., 3, 3); positive pitch turns +x downwards.
 
     Works on numpy arrays and on torch tensors alike.
     """
-    lib = torch if isinstance(yaw, torch.Tensor) else np
+    lib = sys.modules["torch"] if _torch_tensor(yaw) else np
     cy, sy = lib.cos(yaw), lib.sin(yaw)
     cp, sp = lib.cos(pitch), lib.sin(pitch)
     cr, sr = lib.cos(roll), lib.sin(roll)
@@ -77,7 +84,7 @@ def tool_particles(local_points, poses):
 
     numpy in, numpy out; torch in, torch out (same dtype as ``poses``).
     """
-    if not isinstance(poses, torch.Tensor):
+    if not _torch_tensor(poses):
         poses = np.asarray(poses, dtype=np.float64)
     rot = rotation_matrices(poses[..., 3], poses[..., 4], poses[..., 5])
     return (rot[..., None, :, :] @ local_points[..., None]).squeeze(-1) + poses[..., None, :3]

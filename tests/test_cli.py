@@ -1,0 +1,132 @@
+"""The ``lgbnd`` command line as a new user meets it: every option error is one line and exit 2,
+before any work; --params overrides defaults one by one; terrain files without code; fast start."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lgbnd.cli import default_params, main
+from lgbnd.io import load_heightmap, save_heightmap
+from lgbnd_types import Heightmap
+
+
+def run(capsys, *argv: str) -> tuple[int, str, str]:
+    try:
+        rc = main(list(argv))
+    except SystemExit as e:  # argparse errors exit from inside parse_args
+        rc = e.code
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def one_line_error(capsys, *argv: str, mentions: str) -> str:
+    rc, out, err = run(capsys, *argv)
+    assert rc == 2, (argv, rc, out, err)
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert mentions in lines[0], (mentions, lines[0])
+    return lines[0]
+
+
+@pytest.fixture
+def files(tmp_path):
+    hm = Heightmap(np.full((8, 8), 0.05, np.float32), 0.025)
+    save_heightmap(hm, tmp_path / "bed.npz")
+    np.save(tmp_path / "flat.npy", np.zeros((4, 2)))  # not (N, 3)
+    (tmp_path / "notes.mcap").write_text("not an mcap file\n")
+    bad = hm.data.copy()
+    bad[0, 0] = np.inf
+    np.savez(tmp_path / "inf.npz", data=bad, resolution=0.025, origin=np.zeros(2), frame_id=np.array("world"))
+    return tmp_path
+
+
+OPTION_ERRORS = [  # (argv, what the one line must name)
+    (["predict", "--threads", "0"], "--threads"),
+    (["predict", "--depth", "-1"], "--depth"),
+    (["predict", "--density", "100"], "--density"),
+    (["predict", "--density", "nan"], "--density"),
+    (["predict", "--roi", "geo:abc"], "--roi"),
+    (["predict", "--roi", "fancy"], "--roi"),
+    (["predict", "--family", "pds", "--params", "depth=abc"], "--params"),
+    (["predict", "--params", "depth=0.5"], "--params"),
+    (["predict", "--out", "/no/such/folder/out.npz"], "--out"),
+    (["info", "--roi", "geo:-3"], "--roi"),
+    (["plan", "--terrain", "a.npz", "--target", "b.npz", "--threads", "-1"], "--threads"),
+    (["plan", "--terrain", "a.npz", "--target", "b.npz", "--batch", "0"], "--batch"),
+    (["plan", "--terrain", "a.npz", "--target", "b.npz", "--budget", "-1"], "--budget"),
+    (["plan", "--terrain", "a.npz", "--target", "b.npz", "--temperature", "0"], "--temperature"),
+    (["plan", "--terrain", "a.npz", "--target", "b.npz", "--budget", "1", "--out", "/no/such/folder/p.png"], "--out"),
+    (["simulate", "--workers", "0"], "--workers"),
+    (["simulate", "--episodes", "-1"], "--episodes"),
+    (["train", "dynamics", "--out", "r", "--steps", "0"], "--steps"),
+    (["eval", "--checkpoint", "c", "--z-shift", "-1"], "--z-shift"),
+    (["eval", "plan", "--checkpoint", "c", "--trials", "0"], "--trials"),
+    (["serve", "--port", "0"], "--port"),
+    (["serve", "--threads", "0"], "--threads"),
+    (["serve", "--max-wait-ms", "inf"], "--max-wait-ms"),
+    (["worker", "--max-deliveries", "0"], "--max-deliveries"),
+    (["worker", "--threads", "x"], "--threads"),
+    (["terrain", "hole", "--out", "/no/such/folder/t.npz"], "--out"),
+    (["terrain", "bumpy", "--out", "t.npz", "--resolution", "0"], "--resolution"),
+    (["predict", "--bogus"], "--bogus"),
+]
+
+
+@pytest.mark.parametrize("argv,mentions", OPTION_ERRORS, ids=[" ".join(a) for a, _ in OPTION_ERRORS])
+def test_option_errors_are_one_line_and_exit_2(capsys, argv, mentions):
+    one_line_error(capsys, *argv, mentions=mentions)
+
+
+def test_file_errors_name_the_file(capsys, files):
+    one_line_error(capsys, "predict", "--terrain", str(files / "flat.npy"), mentions="flat.npy")
+    one_line_error(capsys, "predict", "--terrain", str(files / "missing.npz"), mentions="missing.npz")
+    line = one_line_error(capsys, "predict", "--terrain", str(files / "inf.npz"), mentions="inf.npz")
+    assert "inf" in line.split("inf.npz", 1)[1] and "not a heightmap" not in line
+    one_line_error(capsys, "replay", str(files / "notes.mcap"), mentions="not an MCAP file")
+    one_line_error(capsys, "log", "info", str(files / "notes.mcap"), mentions="not an MCAP file")
+
+
+def test_params_override_defaults_one_by_one(capsys, files):
+    rc, out, err = run(capsys, "predict", "--terrain", str(files / "bed.npz"), "--params", "depth=0.02,curl=0")
+    assert rc == 0, err
+    line = next(l for l in out.splitlines() if l.startswith("trajectory:"))
+    assert '"depth": 0.02' in line and '"curl": 0.0' in line and '"attack": 0.3' in line, line
+    dump = default_params("dump", (0.0, 0.2, 0.0, 0.2))
+    assert set(dump) == {"x", "y", "height", "yaw", "pre_pitch", "post_pitch"}  # --family dump runs a dump, not pds
+
+
+def test_terrain_command_writes_beds_and_targets(capsys, tmp_path):
+    for kind, extra in (("default", []), ("bumpy", ["--seed", "3"]), ("hole", []), ("moat", ["--depth", "0.02"])):
+        rc, out, err = run(capsys, "terrain", kind, "--out", str(tmp_path / f"{kind}.npz"), *extra)
+        assert rc == 0 and "wrote" in out, err
+        with np.load(tmp_path / f"{kind}.npz") as f:
+            assert set(f.files) == {"data", "resolution", "origin", "frame_id"}  # the keys the README documents
+    bed, hole, moat = (load_heightmap(tmp_path / f"{k}.npz") for k in ("default", "hole", "moat"))
+    assert hole.shape == bed.shape and np.nanmax(bed.data - hole.data) == pytest.approx(0.03, abs=1e-6)
+    assert np.nanmax(bed.data - moat.data) == pytest.approx(0.02, abs=1e-6)
+    run(capsys, "terrain", "bumpy", "--seed", "3", "--out", str(tmp_path / "again.npz"))
+    assert np.array_equal(load_heightmap(tmp_path / "again.npz").data, load_heightmap(tmp_path / "bumpy.npz").data)
+    rc, out, err = run(capsys, "plan", "--terrain", str(tmp_path / "default.npz"), "--target", str(tmp_path / "hole.npz"),
+                       "--planner", "heuristic")  # fmt: skip
+    assert rc == 0, err
+
+
+def test_families_and_info(capsys):
+    rc, out, _ = run(capsys, "families")
+    x = next(l for l in out.splitlines() if l.strip().startswith("x "))
+    assert "workspace" in x and "10000" not in x, x
+    rc, out, err = run(capsys, "info")
+    assert rc == 0 and '"terrain_density"' in out, err
+
+
+def test_help_starts_without_torch():
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    code = "import sys; from lgbnd.cli import build_parser; build_parser(); print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True).stdout
+    assert out.strip() == "False", "importing the CLI pulls in torch: `lgbnd --help` pays seconds for nothing"
