@@ -11,9 +11,10 @@ $(STAMP): pyproject.toml client/pyproject.toml
 		(apt-get update >/dev/null && apt-get install -y libusb-1.0-0 >/dev/null)) || \
 		echo "warning: could not install libusb-1.0-0 (open3d's .ply/.pcd reading needs it)"
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e ./client -e '.[sim,pointcloud,test]'
+	@# -qq: errors only (this keeps ~100 lines of per-package notes out of the log; failures still print and stop make)
+	$(PY) -m pip install -qq --upgrade pip
+	$(PY) -m pip install -qq torch==2.13.0
+	$(PY) -m pip install -qq -e ./client -e '.[sim,pointcloud,test]'
 	touch $(STAMP)
 
 setup: $(STAMP)

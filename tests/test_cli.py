@@ -130,3 +130,16 @@ def test_help_starts_without_torch():
     code = "import sys; from lgbnd.cli import build_parser; build_parser(); print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True).stdout
     assert out.strip() == "False", "importing the CLI pulls in torch: `lgbnd --help` pays seconds for nothing"
+
+
+def test_replay_says_what_it_skipped(capsys, tmp_path):
+    from lgbnd_service.session_log import SessionLogManager
+
+    manager = SessionLogManager(tmp_path)
+    log = manager.get("plans-only")
+    log.log_exchange("plan", {"budget_s": 1.0}, {"score": 0.01}, request_id="p1")
+    log.log_exchange("plan_job", {"budget_s": 1.0}, {"score": 0.01}, request_id="p2")
+    manager.close_all()
+    rc, out, err = run(capsys, "replay", str(log.path))
+    assert rc == 0, err
+    assert "0 predict requests" in out and "skipped 1 plan, 1 plan_job request(s)" in out, out

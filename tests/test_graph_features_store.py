@@ -143,3 +143,16 @@ def test_surface_density_measures_a_random_packing(density):
     assert surface_density(points) == pytest.approx(density, rel=0.2)
     with pytest.raises(TerrainError, match="deeper|more than"):
         surface_density(points * [1, 1, 0.1])  # a 6 mm film: no cell deep enough
+
+
+def test_store_memory_follows_particles_not_extent():
+    """An outlier 10 km away adds one bucket, not a 10 km grid; crops still match brute force."""
+    rng = np.random.default_rng(0)
+    pts = np.concatenate([rng.uniform([0, 0, 0], [0.3, 0.3, 0.05], (3000, 3)), [[1e4, 1e4, 0.0], [-50.0, 7.0, 0.0]]])
+    store = TerrainStore(pts)
+    assert store._cell_start.size <= len(pts) + 1 and store._nx * store._ny > 1e10
+    boxes = [((0.05, 0.05), (0.12, 0.2)), ((-1e5, -1e5), (1e5, 1e5)), ((0.1, -1.0), (0.11, 2e4)), ((5.0, 5.0), (6.0, 6.0))]
+    for lo, hi in boxes:  # small boxes walk rows; tall ones test the occupied cells instead
+        lo, hi = np.array(lo), np.array(hi)
+        expected = np.flatnonzero(np.all((pts[:, :2] >= lo) & (pts[:, :2] <= hi), axis=1))
+        assert np.array_equal(store.crop(lo, hi), expected)
