@@ -284,7 +284,8 @@ def test_session_logs_stay_within_limits(models_dir, tmp_path):
             assert httpx.post(u + "/v1/predict", content=body, headers={**headers, "X-Session-Id": f"s{i % 4}"}).status_code == 200
             assert len(list(logs.glob("*.mcap"))) <= 3
         # reserved and ambiguous names
-        assert_envelope(httpx.post(u + "/v1/predict", content=body, headers={**headers, "X-Session-Id": "anon-0123"}), 422, "X-Session-Id")
+        r = httpx.post(u + "/v1/predict", content=body, headers={**headers, "X-Session-Id": "anon-0123"})  # another's id
+        assert r.status_code == 200 and r.headers["X-Session-Id"] in ids, r.headers  # ... is replaced by its own
         assert_envelope(httpx.post(u + "/v1/predict", content=body, headers={**headers, "X-Session-Id": "s1~1"}), 422, "X-Session-Id")
     for f in logs.glob("*.mcap"):
         assert any(t.endswith("/response") for t, _, _ in read_messages(f)), f

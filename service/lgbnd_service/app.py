@@ -193,9 +193,8 @@ class Service:
                 sid = check_session_id(given) if given else anonymous
             except SessionLogError as e:
                 raise RequestError(SESSION_HEADER, str(e)) from None
-            if sid.startswith(ANONYMOUS_PREFIX) and sid != anonymous:
-                raise RequestError(SESSION_HEADER, f"ids starting with {ANONYMOUS_PREFIX!r} are the server's; "
-                                   "send the one it gave you, or an id of your own")  # fmt: skip
+            if sid.startswith(ANONYMOUS_PREFIX):  # the server's ids: a client only ever gets its own (after a
+                sid = anonymous  # restart or an address change, too), never another client's file
             request.state.session_id = sid
             if getattr(request.state, "raw_body", None) is None:  # for handlers that get a fresh Request
                 request.state.raw_body = getattr(request, "_body", None)
