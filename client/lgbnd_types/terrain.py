@@ -21,8 +21,9 @@ import numpy as np
 
 # Physical limits for inputs from outside (files, requests). A fill density outside this range
 # either puts the second particle layer metres below the surface (too low) or is far finer than
-# any granular bed a model is trained on (too high: 1e7/m^3 is a 4.6 mm spacing); coordinates beyond MAX_COORD (more than any UTM easting /
-# northing) lose the millimetres the model works in when a float64 is cast to float32 later.
+# any granular bed a model is trained on (too high: 1e7/m^3 is a 4.6 mm spacing). Coordinates
+# beyond MAX_COORD (more than any UTM easting / northing) are no worksite, and far out float64
+# cannot tell particles millimetres apart (at 1e300 m a whole bed collapses into one cell).
 DENSITY_RANGE = (1e4, 1e7)  # particles per m^3 (sand beds: ~3e5..5e5)
 MAX_COORD = 1e7  # m, |x|, |y|, |z| of any point, origin or box
 MIN_RESOLUTION = 1e-3  # m per heightmap cell
@@ -30,14 +31,6 @@ MIN_RESOLUTION = 1e-3  # m per heightmap cell
 
 class TerrainError(ValueError):
     """Raised for malformed terrain input; the message names the offending field."""
-
-
-def check_density(density: float, name: str = "density") -> float:
-    """``density`` if it lies in ``DENSITY_RANGE``; else a ``TerrainError`` naming ``name``."""
-    lo, hi = DENSITY_RANGE
-    if not (np.isfinite(density) and lo <= density <= hi):
-        raise TerrainError(f"{name} must be between {lo:g} and {hi:g} particles per m^3, got {density:g}")
-    return float(density)
 
 
 @dataclass(frozen=True)
