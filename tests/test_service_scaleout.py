@@ -115,12 +115,16 @@ def test_session_log_through_the_api_and_replay(models_dir, tmp_path):
             plan = c.plan(hm, target, mask, **plan_kw)
             job = c.start_plan(hm, target, mask, **plan_kw)
             c.wait_plan(job.id, poll=0.1)
-        # the header comes back; without one the server starts a session and says which
+        # the header comes back; without one the server names the client's anonymous session (one per
+        # key and address, so anonymous requests share a file) and says which
         body = json.loads(p1.raw.model_dump_json())
-        r = httpx.post(url + "/v1/predict", json={"terrain": body_terrain(hm), "poses": body["poses"]}, timeout=60)
-        assert r.status_code == 200
-        generated = r.headers["X-Session-Id"]
-        assert re.fullmatch(r"[0-9]{8}T[0-9]{6}-[0-9a-f]{8}", generated), generated
+        generated = None
+        for _ in range(2):
+            r = httpx.post(url + "/v1/predict", json={"terrain": body_terrain(hm), "poses": body["poses"]}, timeout=60)
+            assert r.status_code == 200
+            assert generated in (None, r.headers["X-Session-Id"])
+            generated = r.headers["X-Session-Id"]
+        assert re.fullmatch(r"anon-[0-9a-f]{16}", generated), generated
         for evil in ("../escape", "a/b", "..", ".hidden", "x" * 200, "sp ace"):
             r = httpx.post(url + "/v1/predict", json={"terrain": body_terrain(hm), "poses": body["poses"]},
                            headers={"X-Session-Id": evil}, timeout=60)  # fmt: skip
