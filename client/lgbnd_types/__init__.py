@@ -1,9 +1,13 @@
 """Types shared by the L-GBND core library, the planning service and the client SDK (numpy only)."""
 
 from lgbnd_types.terrain import (
+    DENSITY_RANGE,
+    MAX_COORD,
+    MIN_RESOLUTION,
     Heightmap,
     ParticleCloud,
     TerrainError,
+    boxes_overlap,
     cloud_heightmap,
     heightmap_to_particles,
     particles_to_heightmap,
@@ -20,6 +24,9 @@ from lgbnd_types.trajectory import (
 )
 
 __all__ = [
+    "DENSITY_RANGE",
+    "MAX_COORD",
+    "MIN_RESOLUTION",
     "DUMP_PARAMS",
     "FAMILIES",
     "PDS_PARAMS",
@@ -30,6 +37,7 @@ __all__ = [
     "TerrainError",
     "TrajectoryError",
     "TrajectoryParams",
+    "boxes_overlap",
     "cloud_heightmap",
     "heightmap_to_particles",
     "param_bounds",
