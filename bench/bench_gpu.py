@@ -120,7 +120,7 @@ def cpu_agreement(model, store, device, batch: int, tolerance: float) -> bool:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cuda")
-    ap.add_argument("--checkpoint", default="models/lgbnd-sapien-v0")
+    ap.add_argument("--checkpoint", default="models/lgbnd-sapien-v1")
     ap.add_argument("--quick", action="store_true", help="small batches only (a smoke run)")
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     ap.add_argument("--min-seconds", type=float, default=1.0, help="time per step-table cell")

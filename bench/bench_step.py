@@ -269,7 +269,7 @@ def main() -> None:
     ap.add_argument("--node-budget", type=int, default=1_600_000, help="skip full-graph cells with more nodes")
     ap.add_argument("--scale-one", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--fast-path", action="store_true", help="today's step vs the current one (see above)")
-    ap.add_argument("--checkpoint", default="models/lgbnd-sapien-v0", help="for --fast-path")
+    ap.add_argument("--checkpoint", default="models/lgbnd-sapien-v1", help="for --fast-path")
     ap.add_argument("--batches", default="1,16,256", help="for --fast-path")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)

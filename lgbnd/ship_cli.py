@@ -21,8 +21,12 @@ def _wall_time(run_dir: Path) -> float | None:
     if not log.is_file():
         return None
     with log.open() as f:
-        rows = list(csv.DictReader(f))
-    return float(rows[-1]["elapsed_s"]) if rows else None
+        elapsed = [float(row["elapsed_s"]) for row in csv.DictReader(f)]
+    if not elapsed:
+        return None
+    # every resume restarts the clock: add up the segments
+    ends = [a for a, b in zip(elapsed, elapsed[1:]) if b < a]
+    return sum(ends) + elapsed[-1]
 
 
 def _eval_sections(report: dict | list) -> list[str]:

@@ -7,6 +7,8 @@ fast path as close or closer, so there the two fp32 results are allowed 2e-6 apa
 fast path must be as near to fp64 as the reference.
 """
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -19,7 +21,9 @@ from lgbnd.reference import reference_estimate_normals, reference_gnn_forward, r
 from lgbnd.rollout import _pack, working_set
 from lgbnd.terrain import TerrainStore
 
-SHIPPED = "models/lgbnd-sapien-v0"
+ROOT = Path(__file__).resolve().parent.parent
+LEGACY = ROOT / "tests" / "fixtures" / "lgbnd-sapien-v0"  # saved by the code before the fast path and the v1 recipe
+SHIPPED = ROOT / "models" / "lgbnd-sapien-v1"  # the default checkpoint (carried-load prior)
 RTOL = 1e-6
 RTOL_RANDOM = 2e-6
 
@@ -118,10 +122,10 @@ def _batch(model, count: int):
     return _pack([store.positions[i] for i in ids], [store.history(i) for i in ids], "cpu"), torch.from_numpy(windows)
 
 
-@pytest.mark.parametrize("model_name", ["shipped", "random", "random z"])
+@pytest.mark.parametrize("model_name", ["legacy", "shipped", "random", "random z"])
 def test_step_matches_todays_step(model_name):
-    if model_name == "shipped":
-        model = load_checkpoint(SHIPPED).eval()  # saved by the code before the fast path
+    if model_name in ("legacy", "shipped"):
+        model = load_checkpoint(LEGACY if model_name == "legacy" else SHIPPED).eval()
     else:
         model = random_model("geo", node_features="z" if model_name == "random z" else "normals", diameter=0.12)
     state, windows = _batch(model, 5)
@@ -131,7 +135,7 @@ def test_step_matches_todays_step(model_name):
     assert_close(new_g.node_x, ref_g.node_x)
     new, ref = model.step(state, windows), reference_step(model, state, windows)
     assert torch.equal(new.active, ref.active) and len(ref.active) > 100
-    rtol = RTOL if model_name == "shipped" else RTOL_RANDOM
+    rtol = RTOL if model_name in ("legacy", "shipped") else RTOL_RANDOM
     assert_close(new.state.pos - state.pos, ref.state.pos - state.pos, rtol)
     assert_close(new.state.hist, ref.state.hist, rtol)
 
