@@ -1,14 +1,21 @@
 """Training the dynamics GNN and the RoI proposer on simulated episodes.
 
-Choices (the paper leaves them open):
+Choices (the paper leaves them open; each dynamics choice is a ``TrainConfig`` field whose
+default is v0's recipe, measured against the others in bench/RESULTS.md):
 
-* Dynamics RoI during training = the observed moving set (displacement over the step
-  above ``moving_threshold``) dilated by ``margin``. The margin puts static particles
-  on the RoI boundary into every graph, so the network learns that boundary particles
-  with outward normals stay put; it also decouples GNN training from proposer errors.
-* Drift: Gaussian noise (``noise`` m) on the history displacements of the input, as in
-  learned particle simulators; cheaper than a multi-step rollout loss, and it makes the
-  model robust to its own imperfect velocities during rollouts.
+* Training region (``region``): "proposer" trains the GNN on what the RoI proposer selects
+  plus the observed moving set, i.e. on the inputs inference will give it plus the particles
+  it must learn to move; "moving" (v0) uses the moving set dilated by ``margin``, which needs
+  the future and which the proposer does not reproduce at inference.
+* Drift: Gaussian noise (``noise`` m) on the input displacement history, and a push-forward
+  step (``pushforward``: the share of batches where the model first steps once without
+  gradient and the loss is taken on the state it reached), so the network learns to correct
+  its own one-step errors.
+* The carried-load prior (``GNNConfig.carry_prior``): the rigid-carry displacement of held
+  particles is a node feature and the target is the residual on it.
+* ``loss_weighting`` "window" averages the MSE per window before the batch mean;
+  ``feature_floor`` bounds the normaliser std from below so a feature constant in training
+  cannot be amplified at inference.
 * Normalisation statistics are measured on the first ``stats_batches`` batches and stored
   in the checkpoint.
 * Resume: weights and the step counter come from the latest checkpoint in ``out``; the
