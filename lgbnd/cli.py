@@ -125,9 +125,7 @@ def _load_model(args):
     else:
         model = load_checkpoint(path)
     if args.roi:  # checked by roi_spec when parsed
-        kind, _, diameter = args.roi.partition(":")
-        roi = RoIConfig(kind=kind, diameter=float(diameter) / 100 if diameter else 0.12)
-        model = model.with_proposer(roi)
+        model = model.with_proposer(RoIConfig.from_spec(args.roi))
     return model.eval(), path
 
 

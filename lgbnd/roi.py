@@ -48,6 +48,12 @@ class RoIConfig:
     def to_dict(self) -> dict:
         return asdict(self)
 
+    @classmethod
+    def from_spec(cls, spec: str) -> "RoIConfig":
+        """The command line's proposer names: "learned", "full", "geo:DIAMETER_CM" (default 12 cm)."""
+        kind, _, diameter = spec.strip().partition(":")
+        return cls(kind=kind, diameter=float(diameter) / 100 if diameter else 0.12)
+
     @property
     def name(self) -> str:
         return {"learned": "L-GBND", "full": "GBND"}.get(self.kind, f"Geo-{self.diameter * 100:g}")

@@ -79,9 +79,8 @@ def _proposer_variants(model, path, compare: str | None):
 
     specs = [p.strip() for p in compare.split(",")] if compare else [model.roi_config.kind]
     for spec in specs:
-        kind, _, diameter = spec.partition(":")
         try:
-            roi = RoIConfig(kind=kind, diameter=float(diameter) / 100 if diameter else 0.12)
+            roi = RoIConfig.from_spec(spec)
         except ValueError as e:
             raise ValueError(f"--compare {spec!r}: {e}") from None
         yield f"{_run_name(path)} {roi.name}", (model.with_proposer(roi) if roi != model.roi_config else model)
