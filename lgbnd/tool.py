@@ -132,11 +132,12 @@ def in_scoop(
 
 
 HEAP_MARGIN = 0.03  # m, material heaped this far above the walls still rides with the scoop
+HELD_MARGIN = 0.005  # m, tolerance around the plates for what the scoop holds
 
 
 def held_mask(points: np.ndarray, pose: np.ndarray, geometry: ScoopGeometry) -> np.ndarray:
     """Mask of points the scoop holds at ``pose``: inside it, heap above the walls included."""
-    return in_scoop(points, pose, geometry, top_margin=HEAP_MARGIN)
+    return in_scoop(points, pose, geometry, margin=HELD_MARGIN, top_margin=HEAP_MARGIN)
 
 
 def carry(points: np.ndarray, from_pose: np.ndarray, to_pose: np.ndarray) -> np.ndarray:
@@ -153,6 +154,6 @@ def rigid_carry(points, pose_now, pose_next, geometry: ScoopGeometry):
     It is both a baseline predictor and the dynamics model's carried-load prior.
     """
     local = to_tool_frame(points, pose_now)
-    held = inside_bucket(local, geometry, 0.005, HEAP_MARGIN)
+    held = inside_bucket(local, geometry, HELD_MARGIN, HEAP_MARGIN)
     moved = from_tool_frame(local, pose_next) - points
     return held, moved * held[..., None]

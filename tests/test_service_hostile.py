@@ -21,7 +21,7 @@ import pytest
 from lgbnd_client.client import plan_request, predict_request
 from lgbnd_service.server import running_server
 from lgbnd_service.session_log import read_messages
-from test_service import bed, drag, settings, tiny_models
+from test_service import bed, drag, models_dir, settings  # noqa: F401 (models_dir: a fixture)
 
 KEY_A, KEY_B = "key-a", "key-b"
 A = {"X-API-Key": KEY_A}
@@ -33,11 +33,6 @@ def hostile_settings(models_dir, **kw):
                 max_output_values=2_000_000, max_plan_budget_s=2.0)  # fmt: skip
     base.update(kw)
     return settings(models_dir, **base)
-
-
-@pytest.fixture(scope="module")
-def models_dir(tmp_path_factory):
-    return tiny_models(tmp_path_factory.mktemp("models"))
 
 
 @pytest.fixture(scope="module")

@@ -31,17 +31,12 @@ from lgbnd_client import AsyncClient, BadRequest, Client, ServiceUnavailable
 from lgbnd_client.wire import PlanResult, PredictResponse
 from lgbnd_service.server import free_port, running_server
 from lgbnd_types import Heightmap, TrajectoryParams
-from test_service import RES, bed, direct, drag, settings, tiny_models
+from test_service import RES, bed, direct, drag, models_dir, settings  # noqa: F401 (models_dir: a fixture)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 REDIS_URL = os.environ.get("LGBND_TEST_REDIS_URL", "redis://127.0.0.1:6379/0")
 CI = os.environ.get("CI", "").lower() == "true"
 PDS = dict(x=0.1, y=0.12, yaw=0.2, depth=0.01, attack=0.3, drag_length=0.02, drag_dz=0.0, curl=0.0, lift=0.0)
-
-
-@pytest.fixture(scope="module")
-def models_dir(tmp_path_factory):
-    return tiny_models(tmp_path_factory.mktemp("models"))
 
 
 @pytest.fixture
