@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 # numpy, torch and the model load lazily inside the subcommands: `lgbnd --help` stays fast
-from lgbnd_types import DENSITY_RANGE, FAMILIES, TerrainError, TrajectoryError, TrajectoryParams
+from lgbnd_types import DENSITY_RANGE, FAMILIES, PRECISIONS, TerrainError, TrajectoryError, TrajectoryParams
 
 REPO_MODELS = Path(__file__).resolve().parent.parent / "models"
 SUBCOMMAND_MODULES = (
@@ -126,6 +126,7 @@ def _load_model(args):
         model = load_checkpoint(path)
     if args.roi:  # checked by roi_spec when parsed
         model = model.with_proposer(RoIConfig.from_spec(args.roi))
+    model.precision = getattr(args, "precision", "fp32")
     return model.eval(), path
 
 
@@ -170,6 +171,7 @@ def cmd_info(args) -> None:
         "checkpoint": str(path) if path else None,
         "parameters": n_params,
         "terrain_density": model.fill_density,  # particles per m^3 heightmaps are filled at
+        "precision": model.precision,
         "gnn": model.gnn_config.to_dict(),
         "roi": model.roi_config.to_dict(),
         "scoop": model.scoop.to_dict(),
@@ -236,6 +238,9 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--checkpoint", help="checkpoint folder (default: the one shipped in models/)")
         p.add_argument("--roi", type=roi_spec, help="override the RoI proposer: learned | full | geo:DIAMETER_CM")
         p.add_argument("--seed", type=int, default=0, help="seed for an untrained model")
+        p.add_argument("--precision", choices=PRECISIONS, default="fp32",
+                       help="GNN arithmetic: fp32 (exact) or bf16 (autocast; faster on AMX/GPU, rollouts drift, "
+                            "see bench/RESULTS.md)")  # fmt: skip
 
     info = sub.add_parser("info", help="describe a checkpoint")
     model_options(info)

@@ -21,6 +21,12 @@ from lgbnd.graph import knn_graph, knn_graph_and_neighbours
 from lgbnd.roi import CONTROL_DIM, RoIConfig, StepView, build_proposer
 from lgbnd.terrain import FALLBACK_DENSITY
 from lgbnd.tool import ScoopGeometry, rigid_carry, tool_particles
+from lgbnd_types import PRECISIONS
+
+def check_precision(precision: str) -> str:
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    return precision
 
 
 @dataclass
@@ -104,6 +110,9 @@ class LGBND(nn.Module):
             "target": Normalizer(torch.zeros(3), torch.full((3,), 0.005)),  # ~0.5 cm per step
         }
         self.register_buffer("tool_local", torch.from_numpy(self.scoop.surface_points()), persistent=False)
+        # PRECISIONS: "bf16" autocasts the GNN's matrix products (AMX CPUs, GPUs); layer norms, sums
+        # and positions stay float32/64. Not part of a checkpoint; measured in bench/bench_precision.py.
+        self.precision = "fp32"
 
     @property
     def history(self) -> int:
@@ -121,6 +130,7 @@ class LGBND(nn.Module):
     def with_proposer(self, roi: RoIConfig) -> "LGBND":
         """The same dynamics with another RoI proposer (for Geo-X / full-graph comparisons)."""
         other = LGBND(self.gnn_config, roi, self.scoop, self.normalizers, self.terrain_density).to(self.device)
+        other.precision = self.precision
         other.gnn.load_state_dict(self.gnn.state_dict())
         if roi.kind == "learned" and self.roi_config.kind == "learned":
             other.proposer.load_state_dict(self.proposer.state_dict())
@@ -198,8 +208,11 @@ class LGBND(nn.Module):
         return GraphInputs(node_x, node_class, edge_x, senders, receivers, active, t_yaw, prior)
 
     def predict_normalized(self, g: GraphInputs) -> torch.Tensor:
-        """The GNN's raw output for each active terrain particle: the normalised (residual) displacement."""
-        return self.gnn(g.node_x, g.node_class, g.edge_x, g.senders, g.receivers)[: g.active.shape[0]]
+        """The GNN's raw output for each active terrain particle: the normalised (residual) displacement,
+        (n_terrain, 3) float32 whatever ``precision``."""
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=check_precision(self.precision) == "bf16"):
+            out = self.gnn(g.node_x, g.node_class, g.edge_x, g.senders, g.receivers)[: g.active.shape[0]]
+        return out.float()
 
     def normalized_target(self, g: GraphInputs, displacement: torch.Tensor) -> torch.Tensor:
         """Tool-frame displacements (n_terrain, 3) -> what ``predict_normalized`` should output."""

@@ -77,7 +77,9 @@ _ONEDNN_LINEAR = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkld
 
 def linear(x: torch.Tensor, layer: nn.Linear, relu: bool) -> torch.Tensor:
     """(rows, in) -> (rows, out): ``layer(x)``, then ReLU if ``relu``."""
-    if _ONEDNN_LINEAR and x.device.type == "cpu" and x.dtype == torch.float32 and not torch.is_grad_enabled():
+    fused = _ONEDNN_LINEAR and x.device.type == "cpu" and x.dtype == torch.float32
+    # the fused op has no autocast rule: under bf16 autocast it would silently run in float32
+    if fused and not torch.is_grad_enabled() and not torch.is_autocast_enabled("cpu"):
         return torch.ops.mkldnn._linear_pointwise(x, layer.weight, layer.bias, "relu" if relu else "none", [], "")
     x = torch.addmm(layer.bias, x, layer.weight.t())
     return torch.relu_(x) if relu else x

@@ -112,7 +112,7 @@ def cmd_plan(args) -> int:
     model, path = _load_model(args)
     store = as_store(terrain, args.depth, args.density or model.fill_density, history=model.history)
     if args.planner == "mppi":
-        print(f"model: {path if path else 'random init (untrained)'}; terrain {len(store)} particles")
+        print(f"model: {path if path else 'random init (untrained)'} ({model.precision}); terrain {len(store)} particles")
         result = plan_mppi(ModelDynamics(model), store, target, mask=mask, state=args.state, budget=args.budget,
                            batch_size=args.batch, seed=args.seed, iterations=args.iterations,
                            temperature=args.temperature, heuristic_proposals=HEURISTIC_PROPOSALS)  # fmt: skip
@@ -133,6 +133,7 @@ def cmd_plan(args) -> int:
 
 def register(sub) -> None:
     from lgbnd.cli import roi_spec, writable_file
+    from lgbnd_types import PRECISIONS
 
     p = sub.add_parser("plan", help="plan the next trajectory towards a target heightmap",
                        description="Exit status: 0 improves, 1 no improving trajectory (do nothing), "
@@ -145,6 +146,7 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="sampling seed (and the seed of an untrained model)")
     p.add_argument("--checkpoint", help="checkpoint folder (default: the one shipped in models/)")
     p.add_argument("--roi", type=roi_spec, help="override the RoI proposer: learned | full | geo:DIAMETER_CM")
+    p.add_argument("--precision", choices=PRECISIONS, default="fp32", help="GNN arithmetic: fp32 (exact) or bf16")
     p.add_argument("--state", choices=("empty", "holding"), default="empty", help="scoop state now")
     p.add_argument("--mask", help="cells that matter: .npy bool array or .npz with 'mask', target-shaped")
     p.add_argument("--planner", choices=("mppi", "heuristic"), default="mppi")

@@ -57,6 +57,7 @@ OPTION_ERRORS = [  # (argv, what the one line must name)
     (["predict", "--params", "depth=0.5"], "--params"),
     (["predict", "--out", "/no/such/folder/out.npz"], "--out"),
     (["info", "--roi", "geo:-3"], "--roi"),
+    (["info", "--precision", "fp16"], "--precision"),
     (["plan", "--terrain", "a.npz", "--target", "b.npz", "--threads", "-1"], "--threads"),
     (["plan", "--terrain", "a.npz", "--target", "b.npz", "--batch", "0"], "--batch"),
     (["plan", "--terrain", "a.npz", "--target", "b.npz", "--budget", "-1"], "--budget"),
@@ -122,7 +123,9 @@ def test_families_and_info(capsys):
     x = next(l for l in out.splitlines() if l.strip().startswith("x "))
     assert "workspace" in x and "10000" not in x, x
     rc, out, err = run(capsys, "info")
-    assert rc == 0 and '"terrain_density"' in out, err
+    assert rc == 0 and '"terrain_density"' in out and '"precision": "fp32"' in out, err
+    rc, out, err = run(capsys, "info", "--precision", "bf16")
+    assert rc == 0 and '"precision": "bf16"' in out, err
 
 
 def test_help_starts_without_torch():

@@ -168,3 +168,24 @@ def test_gnn_matches_reference_with_gradients(monkeypatch, chunk):
     # other side of a ReLU (measured once: 1.6e-5 on one layer, the reference as far from fp64 there)
     for name, ref in grads[1].items():
         assert_close(grads[0][name], ref, rtol=1e-4)
+
+
+def test_bf16_is_opt_in_and_close_to_fp32():
+    """precision="bf16" really runs the GNN's products in bfloat16 (different rounding from fp32,
+    the fused fp32 kernel bypassed) and stays within bf16's error on one step; fp32 is the default."""
+    model = load_checkpoint(SHIPPED).eval()
+    assert model.precision == "fp32"
+    state, windows = _batch(model, 3)
+    exact = model.step(state, windows)
+    model.precision = "bf16"
+    low = model.step(state, windows)
+    assert torch.equal(low.active, exact.active) and len(exact.active) > 100
+    moved_exact, moved_low = exact.state.pos - state.pos, low.state.pos - state.pos
+    assert low.state.hist.dtype == torch.float32 and moved_low.dtype == torch.float64
+    err = (moved_low - moved_exact).abs().max().item()
+    scale = moved_exact.abs().max().item()
+    assert 1e-6 * scale < err <= 0.03 * scale, (err, scale)  # bf16 has an 8-bit mantissa: ~0.4% per product
+    assert model.with_proposer(model.roi_config).precision == "bf16"
+    model.precision = "fp16"
+    with pytest.raises(ValueError, match="precision must be one of"):
+        model.step(state, windows)

@@ -1,5 +1,9 @@
 """Types shared by the L-GBND core library, the planning service and the client SDK (numpy only)."""
 
+# The model's arithmetic: "fp32" (exact, the default) or "bf16" (autocast matrix products;
+# lgbnd.dynamics.LGBND.precision). A runtime choice, recorded with every result.
+PRECISIONS = ("fp32", "bf16")
+
 from lgbnd_types.terrain import (
     DENSITY_RANGE,
     MAX_COORD,
@@ -24,6 +28,7 @@ from lgbnd_types.trajectory import (
 )
 
 __all__ = [
+    "PRECISIONS",
     "DENSITY_RANGE",
     "MAX_COORD",
     "MIN_RESOLUTION",
