@@ -191,6 +191,40 @@ def summarise(trials: list[dict]) -> list[tuple[float, float, float]]:
             for k in range(a.shape[1])]  # fmt: skip
 
 
+WORSE_MM = 0.5  # an executed plan that raises the observed L1 by more than this made the terrain worse
+
+
+def executed_plans(trials: list[dict]) -> list[dict]:
+    """Every executed plan (verdict "improves") with its observed L1 before and after (mm)."""
+    out = []
+    for t in trials:
+        for k, p in enumerate(t["plans"]):
+            if p.get("verdict", "improves") == "improves":
+                out.append({**p, "observed_before_mm": t["l1"][k], "observed_after_mm": t["l1"][k + 1]})
+    return out
+
+
+def plan_summary(planner: str, trials: list[dict]) -> list[str]:
+    """The planner's plans in numbers: how many ran, were executed, made it worse, and how well
+    the predicted gain (L1 before - predicted L1) tracked the observed one."""
+    plans = [p for t in trials for p in t["plans"]]
+    if not plans:
+        return []
+    done = executed_plans(trials)
+    rollouts, secs = np.mean([p["rollouts"] for p in plans]), np.mean([p["seconds"] for p in plans])
+    lines = [f"- {planner}: {len(plans)} plans, {rollouts:.1f} rollouts and {secs:.2f} s per plan on average; "
+             f"{len(done)} executed, {len(plans) - len(done)} not (doing nothing was as good)"]  # fmt: skip
+    if done:
+        observed = np.array([p["observed_before_mm"] - p["observed_after_mm"] for p in done])
+        predicted = np.array([p["before_l1_mm"] - p["predicted_l1_mm"] for p in done])
+        worse = -observed > WORSE_MM
+        corr = float(np.corrcoef(predicted, observed)[0, 1]) if len(done) > 2 and predicted.std() > 0 else float("nan")
+        lines.append(f"  - gain per executed plan, predicted {predicted.mean():+.2f} mm vs observed {observed.mean():+.2f} mm "
+                     f"on average, correlation {corr:.2f}; {int(worse.sum())} left the terrain more than "
+                     f"{WORSE_MM} mm worse (worst {-observed.min():+.2f} mm)")  # fmt: skip
+    return lines
+
+
 def write_report(results: dict, sweep: list[dict], out_dir: Path, machine: str, settings: TrialSettings) -> Path:
     out_dir.mkdir(parents=True, exist_ok=True)
     its = "until the budget" if settings.iterations is None else f"{settings.iterations} iterations"
@@ -207,14 +241,7 @@ def write_report(results: dict, sweep: list[dict], out_dir: Path, machine: str, 
             lines.append(f"| {planner} ({len(trials)} trials) | " + " | ".join(cells) + " |")
         lines.append("")
         for planner, trials in by_planner.items():
-            plans = [p for t in trials for p in t["plans"]]
-            if plans:
-                gain = np.array([p["before_l1_mm"] - p["predicted_l1_mm"] for p in plans])
-                rollouts = np.mean([p["rollouts"] for p in plans])
-                secs = np.mean([p["seconds"] for p in plans])
-                executed = sum(p.get("verdict", "improves") == "improves" for p in plans)
-                lines.append(f"- {planner}: {len(plans)} plans, {rollouts:.1f} rollouts and {secs:.2f} s per plan on average, "
-                             f"{int((gain > 0).sum())} predicted to improve on doing nothing, {executed} executed")  # fmt: skip
+            lines += plan_summary(planner, trials)
         lines.append("")
     if sweep:
         lines += ["## Batch size for a fixed budget (hole task, one trajectory)", "",
