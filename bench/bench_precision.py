@@ -65,19 +65,8 @@ def run(model, store, paths, scorer, batch: int) -> tuple[np.ndarray, np.ndarray
     return scorer.l1(maps), maps, seconds, steps
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--checkpoint", default="models/lgbnd-sapien-v1")
-    ap.add_argument("--scoops", type=int, default=64)
-    ap.add_argument("--batch", type=int, default=16, help="scoops rolled out together")
-    ap.add_argument("--side", type=float, default=0.4, help="bed side, m")
-    ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--data", help="dataset folder: also score 10-step windows against the simulator")
-    ap.add_argument("--windows", type=int, default=60)
-    args = ap.parse_args(argv)
-    torch.set_num_threads(args.threads)
-    model = load_checkpoint(args.checkpoint).eval()
+def compare_scoops(model, args) -> None:
+    """The table over planner-style scoops: speed, cost ranking and drift of bf16 against fp32."""
     store, target, mask = task(args.side, model.fill_density, args.seed)
     paths, scorer = scoop_paths(store, target, mask, model.scoop, args.scoops, args.seed)
     run(model, store, paths[:2], scorer, 2)  # warm-up (oneDNN kernels for both precisions)
@@ -107,10 +96,27 @@ def main(argv: list[str] | None = None) -> int:
     print(f"| fp32, batch {max(1, args.batch // 2)} (rounding only) | {1e3 * regrouped[2] / regrouped[3]:.2f} | "
           f"{s32 / regrouped[2]:.2f}x | {versus(regrouped[0], regrouped[1])} |")
     print(f"| bf16 | {1e3 * s16 / n16:.2f} | {s32 / s16:.2f}x | {versus(c16, m16)} |")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--checkpoint", default="models/lgbnd-sapien-v1")
+    ap.add_argument("--scoops", type=int, default=64, help="0: skip the scoop comparison")
+    ap.add_argument("--batch", type=int, default=16, help="scoops rolled out together")
+    ap.add_argument("--side", type=float, default=0.4, help="bed side, m")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--data", help="dataset folder: also score 10-step windows against the simulator")
+    ap.add_argument("--windows", type=int, default=60)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    model = load_checkpoint(args.checkpoint).eval()
+    if args.scoops > 0:
+        compare_scoops(model, args)
     if args.data:
         from lgbnd.evaluation import evaluate, load_windows
 
-        windows = load_windows(args.data, model.history, 10, args.windows, stride=5)
+        windows = load_windows(args.data, model.history, 10, args.windows, stride=8)
         print(f"\n10-step windows against the simulator ({len(windows)} windows of {args.data})\n")
         print("| precision | heightmap L1 (mm) | one-step error, moving particles (mm) | false motion (mm) |")
         print("|---|---|---|---|")
