@@ -1,11 +1,17 @@
-"""Service settings: defaults, overridable from ``LGBND_*`` environment variables or code."""
+"""Service settings: defaults, overridable from ``LGBND_*`` environment variables or code.
+
+``Settings`` is a pydantic-settings ``BaseSettings``: every field ``name`` reads ``LGBND_<NAME>``
+(case-insensitive), keyword arguments win over the environment. ``api_keys`` also takes the
+file ``LGBND_API_KEYS_FILE`` (one key per line, ``#`` comments).
+"""
 
 from __future__ import annotations
 
-import os
-from dataclasses import dataclass, field, fields
 from pathlib import Path
+from typing import Annotated, Literal
 
+from pydantic import Field, field_validator, model_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 QUEUE_BACKENDS = ("inprocess", "redis")
 DEFAULT_SESSION_LOG_DIR = Path("sessions")  # relative to the working directory (`lgbnd serve` / `lgbnd demo`)
@@ -23,9 +29,10 @@ def session_log_dir_from(raw: str | None) -> Path | None:
     return Path(raw)
 
 
-@dataclass
-class Settings:
-    models_dir: Path = field(default_factory=_repo_models)
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="LGBND_", extra="forbid", validate_assignment=True)
+
+    models_dir: Path = Field(default_factory=_repo_models)
     default_model: str | None = None  # None: the first checkpoint folder in models_dir, else random init
     allow_random_init: bool = True  # serve a random-init model when models_dir holds no checkpoint
     torch_threads: int = 1
@@ -49,9 +56,10 @@ class Settings:
     plan_queue_size: int = 8
     plan_jobs_kept: int = 256
     # auth: keys from LGBND_API_KEYS (comma separated) and/or the file LGBND_API_KEYS_FILE (one per line)
-    api_keys: tuple[str, ...] = ()
-    # queue backend: "inprocess" (the API runs the model) | "redis" (lgbnd worker processes do)
-    queue_backend: str = "inprocess"
+    api_keys: Annotated[tuple[str, ...], NoDecode] = ()
+    api_keys_file: Path | None = None
+    # queue backend: "inprocess" (the API runs the models) | "redis" (lgbnd worker processes do)
+    queue_backend: Literal["inprocess", "redis"] = "inprocess"
     redis_url: str = "redis://127.0.0.1:6379/0"
     redis_prefix: str = "lgbnd"
     # MCAP session logs (one file per X-Session-Id); None: off. `lgbnd serve` / `lgbnd demo` default to
@@ -68,44 +76,38 @@ class Settings:
     # True: they need the API key too when auth is on
     docs_require_key: bool = False
 
-    def __post_init__(self) -> None:
-        if self.queue_backend not in QUEUE_BACKENDS:
-            raise ValueError(f"queue_backend must be one of {QUEUE_BACKENDS}, got {self.queue_backend!r}")
-        if self.session_log_dir is not None and not isinstance(self.session_log_dir, Path):
-            self.session_log_dir = Path(self.session_log_dir)
+    @field_validator("api_keys", mode="before")
+    @classmethod
+    def _split_keys(cls, v):
+        if isinstance(v, str):
+            v = v.split(",")
+        return tuple(k.strip() for k in v if k and k.strip())
+
+    @field_validator("session_log_dir", mode="before")
+    @classmethod
+    def _log_dir(cls, v):
+        return session_log_dir_from(v) if isinstance(v, str) else v
+
+    @field_validator("default_model", mode="before")
+    @classmethod
+    def _no_empty_name(cls, v):
+        return v or None
+
+    @model_validator(mode="after")
+    def _keys_from_file(self) -> "Settings":
+        if self.api_keys_file is not None:
+            lines = self.api_keys_file.read_text().splitlines()
+            extra = tuple(k for k in (line.strip() for line in lines if not line.startswith("#")) if k)
+            self.__dict__["api_keys"] = tuple(dict.fromkeys(self.api_keys + extra))  # no re-validation loop
+            self.__dict__["api_keys_file"] = None  # read once: copies do not read it again
+        return self
 
     @classmethod
-    def from_env(cls, env: dict[str, str] | None = None, embedded: bool = False, **overrides) -> "Settings":
+    def from_env(cls, embedded: bool = False, **overrides) -> "Settings":
         """Settings from ``LGBND_*`` variables, then ``overrides``. ``embedded`` (``lgbnd serve`` /
         ``lgbnd demo``): session logs default to ``DEFAULT_SESSION_LOG_DIR`` instead of off."""
-        env = dict(os.environ if env is None else env)
-        if embedded and "LGBND_SESSION_LOG_DIR" not in env:
-            env["LGBND_SESSION_LOG_DIR"] = str(DEFAULT_SESSION_LOG_DIR)
-        kwargs: dict = {}
-        for f in fields(cls):
-            key = "LGBND_" + f.name.upper()
-            if key not in env or f.name == "api_keys":
-                continue
-            raw = env[key]
-            kind = type(getattr(cls(), f.name))
-            if f.name == "models_dir":
-                kwargs[f.name] = Path(raw)
-            elif f.name == "session_log_dir":
-                kwargs[f.name] = session_log_dir_from(raw)
-            elif f.name == "default_model":
-                kwargs[f.name] = raw or None
-            elif kind is bool:
-                kwargs[f.name] = raw.strip().lower() in ("1", "true", "yes", "on")
-            else:
-                kwargs[f.name] = kind(raw)
-        kwargs["api_keys"] = load_api_keys(env)
-        kwargs.update(overrides)
-        return cls(**kwargs)
+        import os
 
-
-def load_api_keys(env: dict[str, str]) -> tuple[str, ...]:
-    keys = [k.strip() for k in env.get("LGBND_API_KEYS", "").split(",")]
-    path = env.get("LGBND_API_KEYS_FILE")
-    if path:
-        keys += [line.strip() for line in Path(path).read_text().splitlines() if not line.startswith("#")]
-    return tuple(k for k in keys if k)
+        if embedded and "session_log_dir" not in overrides and "LGBND_SESSION_LOG_DIR" not in os.environ:
+            overrides["session_log_dir"] = DEFAULT_SESSION_LOG_DIR
+        return cls(**overrides)
