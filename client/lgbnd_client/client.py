@@ -203,6 +203,21 @@ def to_plan(r: PlanResult) -> Plan:
 
 
 # -- request building -------------------------------------------------------------------
+FLOAT32_EXACT_M = 1000.0  # beyond this distance from the frame's origin float32 positions step by > 0.06 mm
+
+
+def positions_dtype(terrain) -> str:
+    """The wire dtype that keeps ``terrain``'s coordinates to well under 1 mm: float32 near the frame's
+    origin, float64 at survey-grid coordinates (float32 steps by 25 cm at 4,000 km)."""
+    if isinstance(terrain, Heightmap):
+        ny, nx = terrain.shape
+        far = max(abs(terrain.origin[0]) + nx * terrain.resolution, abs(terrain.origin[1]) + ny * terrain.resolution)
+    else:
+        pos = terrain.positions if isinstance(terrain, ParticleCloud) else np.asarray(terrain)
+        far = float(np.abs(pos).max()) if pos.size else 0.0
+    return "float64" if far > FLOAT32_EXACT_M else "float32"
+
+
 def terrain_msg(terrain, encoding: str = "base64", fill_depth: float = 0.05, density: float | None = None, seed: int = 0):
     """A Heightmap, a ParticleCloud or an (N, 3) array as a TerrainMsg."""
     if isinstance(terrain, Heightmap):
@@ -210,7 +225,7 @@ def terrain_msg(terrain, encoding: str = "base64", fill_depth: float = 0.05, den
     if isinstance(terrain, np.ndarray):
         terrain = ParticleCloud(terrain)
     if isinstance(terrain, ParticleCloud):
-        return TerrainMsg(cloud=CloudMsg.from_cloud(terrain, encoding), fill_depth=fill_depth, density=density, seed=seed)
+        return TerrainMsg(cloud=CloudMsg.from_cloud(terrain, encoding, positions_dtype(terrain)), fill_depth=fill_depth, density=density, seed=seed)
     raise TypeError(f"terrain must be a Heightmap, a ParticleCloud or an (N, 3) array, got {type(terrain).__name__}")
 
 
@@ -239,7 +254,9 @@ def predict_request(
     density: float | None = None,
     seed: int = 0,
     timeout_s: float | None = None,
+    cloud_dtype: str | None = None,
 ) -> PredictRequest:
+    """``cloud_dtype``: of returned particle positions (None: ``positions_dtype(terrain)``)."""
     traj = None
     if trajectory is not None:
         traj = TrajectoryMsg(family=trajectory.family, params=trajectory.as_dict())
@@ -252,7 +269,8 @@ def predict_request(
         terrain=terrain_msg(terrain, encoding, fill_depth, density, seed),
         trajectory=traj,
         poses=None if poses is None else _pose_msgs(poses),
-        output=OutputSpec(heightmap=heightmap, cloud=cloud, per_step=per_step, grid=spec, encoding=encoding),
+        output=OutputSpec(heightmap=heightmap, cloud=cloud, per_step=per_step, grid=spec, encoding=encoding,
+                          cloud_dtype=cloud_dtype or positions_dtype(terrain)),
         timeout_s=timeout_s,
     )
 

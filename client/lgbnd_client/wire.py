@@ -216,8 +216,8 @@ class CloudMsg(_Model):
         return ParticleCloud(pos.astype(np.float64), self.frame_id)
 
     @classmethod
-    def from_cloud(cls, cloud: ParticleCloud, encoding: str = "base64") -> "CloudMsg":
-        return cls(positions=ArrayMsg.from_numpy(cloud.positions, encoding), frame_id=cloud.frame_id)
+    def from_cloud(cls, cloud: ParticleCloud, encoding: str = "base64", dtype: str = "float32") -> "CloudMsg":
+        return cls(positions=ArrayMsg.from_numpy(cloud.positions, encoding, dtype=dtype), frame_id=cloud.frame_id)
 
 
 class TerrainMsg(_Model):
@@ -271,6 +271,10 @@ class OutputSpec(_Model):
     per_step: bool = Field(False, description="also return the terrain after every 0.1 s step")
     grid: GridSpec | None = None
     encoding: Literal["base64", "list"] = "base64"
+    cloud_dtype: Literal["float32", "float64"] = Field(
+        "float32", description="element type of returned particle positions: float32 is exact to ~0.1 mm only "
+        "within ~1 km of the frame's origin (at 4,000 km its step is 25 cm); ask for float64 at survey-grid "
+        "coordinates")
 
 
 _EXAMPLE_HM = {
@@ -429,7 +433,9 @@ class PlanJob(_Out):
     progress: PlanProgress
     result: PlanResult | None = None
     error: str | None = None
-    created_at: float
+    created_at: float = Field(description="unix time the job was accepted; its budget counts from here")
+    started_at: float | None = Field(None, description="unix time a model runner started it (after a worker "
+                                     "died: when another one took it over)")
     finished_at: float | None = None
 
 

@@ -1,10 +1,17 @@
-"""Queue / batcher backends: the endpoints see only ``BatchBackend``.
+"""Queue / batcher backends: the one seam between the endpoints and the models.
 
-``InProcessBatcher`` groups queued jobs of the same model into batches (at most
-``max_batch_size`` jobs and ``max_batch_particles`` summed job costs, waiting at most
-``max_wait_ms`` for more after the first) and hands each batch to a runner in one worker
-thread, off the event loop. A Redis Streams backend would implement the same interface:
-``submit`` XADDs the job and resolves the future from a reply stream.
+Every model call goes through a ``BatchBackend``: predict jobs (``submit``, batched) and plan
+jobs (``submit_plan``, one at a time, with progress reports and cancellation). Two backends:
+
+* ``InProcessBatcher`` groups queued predict jobs of the same model into batches (at most
+  ``max_batch_size`` jobs and ``max_batch_particles`` summed job costs, waiting at most
+  ``max_wait_ms`` for more after the first) and hands each batch to the runner in one model
+  thread, off the event loop; plan jobs run in a plan thread of their own.
+* ``lgbnd_service.redis_queue.RedisStreamsBackend`` XADDs jobs to Redis Streams served by
+  ``lgbnd worker`` processes and resolves the futures from a reply stream.
+
+Both hand jobs to the same runner (``lgbnd_service.runner.ModelRunner``): ``runner(key,
+payloads)`` for a predict batch, ``runner.run_plan(key, payload, context)`` for a plan.
 """
 
 from __future__ import annotations
@@ -15,7 +22,8 @@ import collections
 import concurrent.futures
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable
+import threading
+from typing import Any, Callable, Protocol
 
 
 class QueueFull(RuntimeError):
@@ -26,7 +34,19 @@ class QueueFull(RuntimeError):
         self.retry_after = retry_after
 
 
-@dataclass
+class BackendUnavailable(QueueFull):
+    """The job queue (or a worker for the model) is not reachable: the API answers 503 + Retry-After."""
+
+    def __init__(self, message: str, retry_after: int = 1):
+        super().__init__(retry_after)
+        self.args = (message,)
+        self.message = message
+
+    def __str__(self) -> str:
+        return self.message
+
+
+@dataclass(eq=False)  # identity: tickets live in sets
 class Ticket:
     key: str  # jobs batch together only with the same key (the model name)
     payload: Any
@@ -34,6 +54,7 @@ class Ticket:
     deadline: float  # time.monotonic() after which the job is dropped unrun
     future: asyncio.Future
     enqueued: float = field(default_factory=time.monotonic)
+    on_progress: Callable[[dict], None] | None = None  # plan jobs: called in the event loop per report
 
     def cancel(self) -> None:
         if not self.future.done():
@@ -42,6 +63,18 @@ class Ticket:
 
 # runner(key, payloads) -> one result or exception per payload (runs in a worker thread)
 Runner = Callable[[str, list], list]
+
+
+class PlanContext(Protocol):
+    """What a running plan sees of its queue: where progress goes, whether it was cancelled."""
+
+    def report(self, progress: dict) -> None: ...
+
+    def cancelled(self) -> bool: ...
+
+
+# plan_runner(key, payload, context) -> the result, or an exception (as a value) for the caller
+PlanRunner = Callable[[str, Any, PlanContext], Any]
 
 
 class BatchBackend(abc.ABC):
@@ -54,6 +87,10 @@ class BatchBackend(abc.ABC):
     @abc.abstractmethod
     def submit(self, key: str, payload: Any, cost: int, timeout_s: float) -> Ticket:
         """Enqueue a job; raises ``QueueFull``. Await ``ticket.future``; ``ticket.cancel()`` drops it."""
+
+    @abc.abstractmethod
+    def submit_plan(self, key: str, payload: Any, timeout_s: float, on_progress: Callable[[dict], None]) -> Ticket:
+        """Enqueue a plan job: ``on_progress(dict)`` gets its reports, ``ticket.cancel()`` stops it."""
 
     @abc.abstractmethod
     def depth(self) -> int: ...
@@ -94,8 +131,12 @@ class InProcessBatcher(BatchBackend):
         retry_after_s: int = 1,
         hooks: Hooks | None = None,
         executor: concurrent.futures.Executor | None = None,
+        plan_runner: PlanRunner | None = None,
     ):
         self.runner = runner
+        self.plan_runner = plan_runner or getattr(runner, "run_plan", None)
+        self._plan_executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="lgbnd-plan")
+        self._plans: set[Ticket] = set()
         self.max_batch_size = max(1, int(max_batch_size))
         self.max_wait = max_wait_ms / 1e3
         self.max_batch_particles = int(max_batch_particles)
@@ -121,9 +162,10 @@ class InProcessBatcher(BatchBackend):
                 await self._task
             except (asyncio.CancelledError, Exception):
                 pass
-        for t in self._pending:
+        for t in list(self._pending) + list(self._plans):
             t.cancel()
         self._pending.clear()
+        self._plan_executor.shutdown(wait=False, cancel_futures=True)
         if self._own_executor:
             self._executor.shutdown(wait=False, cancel_futures=True)
 
@@ -144,6 +186,27 @@ class InProcessBatcher(BatchBackend):
         self._pending.append(ticket)
         self.hooks.depth(len(self._pending))
         self._wakeup.set()
+        return ticket
+
+    def submit_plan(self, key: str, payload: Any, timeout_s: float, on_progress: Callable[[dict], None]) -> Ticket:
+        if self.plan_runner is None:
+            raise BackendUnavailable("this backend's runner does not run plans")
+        loop = asyncio.get_running_loop()
+        ticket = Ticket(key, payload, 0, time.monotonic() + timeout_s, loop.create_future(), on_progress=on_progress)
+        context = _ThreadPlanContext(loop, ticket)
+        self._plans.add(ticket)
+
+        def run() -> None:
+            if context.cancelled():
+                return
+            try:
+                result = self.plan_runner(key, payload, context)
+            except Exception as e:  # noqa: BLE001 - the runner failed: this plan only
+                result = e
+            loop.call_soon_threadsafe(_resolve, ticket, result)
+
+        self._plan_executor.submit(run)
+        ticket.future.add_done_callback(lambda f: self._plans.discard(ticket))
         return ticket
 
     # -- internals -----------------------------------------------------------------
@@ -225,3 +288,29 @@ class InProcessBatcher(BatchBackend):
                     t.future.set_exception(r)
                 else:
                     t.future.set_result(r)
+
+
+def _resolve(ticket: Ticket, result: Any) -> None:
+    if ticket.future.done():
+        return
+    if isinstance(result, BaseException):
+        ticket.future.set_exception(result)
+    else:
+        ticket.future.set_result(result)
+
+
+class _ThreadPlanContext:
+    """A plan running in this process: reports go to the event loop, cancellation is the ticket's."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, ticket: Ticket):
+        self.loop = loop
+        self.ticket = ticket
+        self._cancelled = threading.Event()
+        ticket.future.add_done_callback(lambda f: self._cancelled.set())  # cancelled, timed out or shut down
+
+    def report(self, progress: dict) -> None:
+        if self.ticket.on_progress is not None and not self._cancelled.is_set():
+            self.loop.call_soon_threadsafe(self.ticket.on_progress, dict(progress))
+
+    def cancelled(self) -> bool:
+        return self._cancelled.is_set()

@@ -70,6 +70,7 @@ class PredictJob:
     want_cloud: bool = False
     per_step: bool = False
     encoding: str = "base64"
+    cloud_dtype: str = "float32"  # of returned positions (float64 for survey-grid coordinates)
     cost: int = 0  # particles in reach of the tool (what the batch bound counts)
     arrived: float = field(default_factory=time.perf_counter)
 
@@ -185,8 +186,12 @@ def reach_cost(positions: np.ndarray, path: np.ndarray, reach: float | None) -> 
 
 
 def prepare_predict(req: PredictRequest, model_name: str, model, settings: Settings) -> PredictJob:
-    """Validate and convert a request for ``model`` (an LGBND: its tool reach and fill density)."""
-    cloud, grid = terrain_cloud(req.terrain, settings, model.fill_density)
+    """Validate and convert a request for ``model``: a ``ModelMeta`` (the API side) or a loaded LGBND,
+    for its tool reach and fill density."""
+    from lgbnd_service.models import ModelMeta
+
+    meta = model if isinstance(model, ModelMeta) else ModelMeta.of_model(model_name, model)
+    cloud, grid = terrain_cloud(req.terrain, settings, meta.fill_density)
     path = trajectory_path(req, cloud.positions, settings)
     out = req.output
     grid = output_grid(out.grid, grid, cloud, settings)
@@ -208,7 +213,8 @@ def prepare_predict(req: PredictRequest, model_name: str, model, settings: Setti
         want_cloud=out.cloud,
         per_step=out.per_step,
         encoding=out.encoding,
-        cost=reach_cost(cloud.positions, path, model.proposer.reach),
+        cloud_dtype=out.cloud_dtype,
+        cost=reach_cost(cloud.positions, path, meta.reach),
     )
 
 
@@ -221,7 +227,7 @@ def predict_response(job: PredictJob, outcome: PredictOutcome, finished: float) 
         )
 
     def cl(pos):
-        return CloudMsg.from_cloud(ParticleCloud(pos, job.frame_id), job.encoding)
+        return CloudMsg.from_cloud(ParticleCloud(pos, job.frame_id), job.encoding, job.cloud_dtype)
 
     steps = None
     if outcome.steps is not None:
@@ -252,7 +258,7 @@ def predict_response(job: PredictJob, outcome: PredictOutcome, finished: float) 
 
 
 # -- batched execution ------------------------------------------------------------------
-def _run_group(model, jobs: list[PredictJob]) -> list[PredictOutcome]:
+def _run_merged_rollout(model, jobs: list[PredictJob]) -> list[PredictOutcome]:
     from lgbnd.rollout import rollout
     from lgbnd.terrain import TerrainStore
 
@@ -307,12 +313,12 @@ def run_predict_batch(model, jobs: list[PredictJob]) -> list[PredictOutcome | Ba
     total = sum(j.cost for j in jobs)
     for group in groups:
         try:
-            outs: list = _run_group(model, group)
+            outs: list = _run_merged_rollout(model, group)
         except Exception:
             outs = []
             for j in group:
                 try:
-                    outs.extend(_run_group(model, [j]))
+                    outs.extend(_run_merged_rollout(model, [j]))
                 except Exception as e:  # noqa: BLE001 - reported to that request only
                     outs.append(e)
         for o in outs:

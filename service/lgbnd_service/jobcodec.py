@@ -73,14 +73,15 @@ def register_module(module) -> None:
 
 
 def _load_defaults() -> None:
-    """The service's job types (engine) and the shared terrain types, if importable."""
+    """The service's job types (engine, plans) and the shared terrain types, if importable."""
     global _defaults_loaded
     if _defaults_loaded:
         return
     _defaults_loaded = True
     import importlib
 
-    for mod in ("lgbnd_service.engine", "lgbnd_types.terrain", "lgbnd_types.trajectory", "lgbnd_service.models"):
+    for mod in ("lgbnd_service.engine", "lgbnd_service.plans", "lgbnd_service.batching", "lgbnd_types.terrain",
+                "lgbnd_types.trajectory", "lgbnd_service.models"):
         try:
             register_module(importlib.import_module(mod))
         except Exception:  # noqa: BLE001 - an optional module that does not import here

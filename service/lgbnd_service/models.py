@@ -1,12 +1,20 @@
-"""Model registry: checkpoints are loaded by name, only from the configured models directory."""
+"""Model registry: checkpoints are loaded by name, only from the configured models directory.
+
+What the API needs of a model (``ModelMeta``: fill density, tool reach, history, config, card)
+comes from the checkpoint's ``config.json`` without importing torch, so an API process whose
+models run on ``lgbnd worker`` processes never loads one (``ModelRegistry.meta``).
+"""
 
 from __future__ import annotations
 
+import json
+import math
 import re
 import sys
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 from lgbnd.terrain import FALLBACK_DENSITY
 from lgbnd_client.wire import NAME_PATTERN
@@ -22,18 +30,86 @@ class UnknownModel(LookupError):
         self.name = name
 
 
+CONFIG_FILE = "config.json"
+
+
+class ModelConfigError(ValueError):
+    """A checkpoint's ``config.json`` that the API cannot read its metadata from."""
+
+
+def proposer_reach(roi: dict) -> float | None:
+    """The horizontal reach of the RoI proposer that ``lgbnd.roi.build_proposer`` makes of ``roi``
+    (a ``RoIConfig`` as a dict): beyond it from the tip nothing is ever active (None: unbounded)."""
+    kind = roi.get("kind", "learned")
+    if kind == "full":
+        return None
+    if kind == "geo":
+        return float(roi["diameter"]) / 2
+    return float(roi["crop"]) / 2 * math.sqrt(2.0)  # the learned crop's half-diagonal
+
+
+@dataclass
+class ModelMeta:
+    """What the API side knows of a model without loading it."""
+
+    name: str
+    history: int  # velocity frames the model needs (TerrainStore history)
+    reach: float | None  # m, see proposer_reach
+    fill_density: float  # particles per m^3 heightmaps are filled at by default
+    config: dict = field(default_factory=dict)  # config.json without the normalisation statistics
+
+    @classmethod
+    def from_config(cls, name: str, config: dict) -> "ModelMeta":
+        try:
+            density = (config.get("terrain") or {}).get("density")
+            if density is not None and not (isinstance(density, (int, float)) and math.isfinite(density) and density > 0):
+                raise ValueError(f"terrain.density must be a positive number of particles per m^3, got {density!r}")
+            return cls(name, int(config["gnn"]["history"]), proposer_reach(config["roi"]),
+                       float(density) if density else FALLBACK_DENSITY,
+                       {k: v for k, v in config.items() if k != "normalization"})  # fmt: skip
+        except (KeyError, TypeError, ValueError) as e:
+            raise ModelConfigError(f"model {name!r}: {CONFIG_FILE}: {type(e).__name__}: {e}") from None
+
+    @classmethod
+    def of_model(cls, name: str, model) -> "ModelMeta":
+        """The metadata of a loaded ``lgbnd.dynamics.LGBND``."""
+        config = {"gnn": model.gnn_config.to_dict(), "roi": model.roi_config.to_dict(), "scoop": model.scoop.to_dict(),
+                  "terrain": {"density": model.terrain_density}}  # fmt: skip
+        return cls(name, int(model.history), model.proposer.reach, float(model.fill_density), config)
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "history": self.history, "reach": self.reach, "fill_density": self.fill_density,
+                "config": self.config}  # fmt: skip
+
+
+def read_model_config(path: Path) -> dict:
+    """A checkpoint folder's ``config.json`` (torch-free; the worker's load validates the weights)."""
+    try:
+        config = json.loads((path / CONFIG_FILE).read_text())
+    except (OSError, ValueError) as e:
+        raise ModelConfigError(f"{path / CONFIG_FILE}: {e}") from None
+    if not isinstance(config, dict):
+        raise ModelConfigError(f"{path / CONFIG_FILE}: not a JSON object")
+    return config
+
+
 @dataclass
 class Entry:
     name: str
     source: str  # "checkpoint" | "random-init"
     path: Path | None
     model: object | None = None  # lgbnd.dynamics.LGBND once loaded
+    meta: ModelMeta | None = None
 
 
 class ModelRegistry:
     """Maps names to checkpoint folders directly inside ``models_dir``; loads lazily, caches."""
 
-    def __init__(self, models_dir: Path, default: str | None = None, allow_random_init: bool = True, seed: int = 0):
+    def __init__(self, models_dir: Path, default: str | None = None, allow_random_init: bool = True, seed: int = 0,
+                 remote_meta: Callable[[str], ModelMeta | None] | None = None):  # fmt: skip
+        """``remote_meta``: where a model without a config.json (random init) gets its metadata when
+        this process does not load models (the workers publish theirs); None: load it here."""
+        self.remote_meta = remote_meta
         self.models_dir = Path(models_dir).resolve()
         self._lock = threading.Lock()
         self._entries: dict[str, Entry] = {}
@@ -94,31 +170,38 @@ class ModelRegistry:
                     entry.model = load_checkpoint(entry.path)
             return entry.model
 
+    def meta(self, name: str | None) -> ModelMeta:
+        """The model's metadata, torch-free for a checkpoint (its config.json)."""
+        name = self.resolve(name)
+        entry = self._entries[name]
+        if entry.meta is None:
+            if entry.path is not None:
+                entry.meta = ModelMeta.from_config(name, read_model_config(entry.path))
+            elif self.remote_meta is not None:
+                meta = self.remote_meta(name)
+                if meta is None:
+                    from lgbnd_service.batching import BackendUnavailable
+
+                    raise BackendUnavailable(f"no live worker has announced model {name!r} yet")
+                entry.meta = meta
+            else:
+                entry.meta = ModelMeta.of_model(name, self.get(name))
+        return entry.meta
+
     def info(self, name: str) -> dict:
         entry = self._entries[name]
-        config: dict = {}
         card = None
-        density = None
+        try:
+            meta = self.meta(name)
+            config, density = meta.config, meta.fill_density
+        except ModelConfigError as e:
+            config, density = {"error": str(e)}, FALLBACK_DENSITY
         if entry.path is not None:
-            from lgbnd.checkpoint import CheckpointError, read_config, terrain_density
-
-            try:
-                config = read_config(entry.path)
-                density = terrain_density(config)
-            except (CheckpointError, ValueError) as e:
-                config = {"error": str(e)}
-            config.pop("normalization", None)  # numeric statistics; not useful on the wire
             for f in CARD_FILES:
                 if (entry.path / f).is_file():
                     card = (entry.path / f).read_text()[:65536]
                     break
         else:
-            model = self.get(name)
-            config = {
-                "gnn": model.gnn_config.to_dict(),
-                "roi": model.roi_config.to_dict(),
-                "scoop": model.scoop.to_dict(),
-            }
             card = "Randomly initialised, untrained L-GBND model (no checkpoint shipped in models/)."
         return {
             "name": name,
@@ -126,6 +209,6 @@ class ModelRegistry:
             "loaded": entry.model is not None,
             "source": entry.source,
             "config": config,
-            "fill_density": density or FALLBACK_DENSITY,
+            "fill_density": density,
             "card": card,
         }

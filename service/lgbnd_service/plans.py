@@ -1,19 +1,16 @@
-"""Plan jobs: validated plan requests run by ``lgbnd.planner.plan_mppi`` in a plan worker thread.
-
-Each plan's first batch starts with the heuristic's best candidates (``HEURISTIC_PROPOSALS``),
-ranked by the model next to MPPI's samples; batches are sized to the budget left.
-
-Progress (iterations, rollouts, best score so far) is observed by wrapping the planner's
-dynamics; a cancelled job stops at its next batched prediction.
+"""Plan jobs, API side: ``prepare_plan`` validates a request into a ``PlanSpec`` (numpy only),
+``PlanManager`` keeps the jobs of this API and sends each through the batching backend
+(``submit_plan``) to the runner that owns the models (``lgbnd_service.runner``): in this
+process, or on an ``lgbnd worker``. Progress reports and the result come back through the
+backend; cancelling a job cancels its ticket (in Redis mode: the job's cancel key, which the
+worker checks before each batched prediction).
 """
 
 from __future__ import annotations
 
 import asyncio
 import collections
-import concurrent.futures
 import hmac
-import math
 import threading
 import time
 import uuid
@@ -21,28 +18,24 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lgbnd_client.wire import (
-    CandidateMsg,
-    HeightmapMsg,
-    PlanJob,
-    PlanProgress,
-    PlanRequest,
-    PlanResult,
-    PoseMsg,
-    TrajectoryMsg,
-    WireError,
-)
-from lgbnd_service.batching import QueueFull
+from lgbnd_client.wire import PlanJob, PlanProgress, PlanRequest, PlanResult, WireError
+from lgbnd_service.batching import BatchBackend, QueueFull
 from lgbnd_service.config import Settings
 from lgbnd_service.engine import RequestError, terrain_cloud
 from lgbnd_types import Heightmap, boxes_overlap
 
 
-HEURISTIC_PROPOSALS = 8  # the heuristic's best candidates, rolled out first in every plan
-
-
 class PlanCancelled(RuntimeError):
-    pass
+    """The plan stopped because its job was cancelled."""
+
+
+class PlanFailed(RuntimeError):
+    """A plan the runner could not finish: ``status`` and ``field`` for the error answer."""
+
+    def __init__(self, message: str, status: int = 500, field: str | None = None):
+        super().__init__(message)
+        self.status = status
+        self.field = field
 
 
 @dataclass
@@ -61,10 +54,12 @@ class PlanSpec:
     workspace: tuple[float, float, float, float] | None
     tool_box: tuple[float, float, float, float] | None
     encoding: str
+    accepted_at: float = 0.0  # unix time the API accepted the job: the budget counts from here (0: from the start)
 
 
-def prepare_plan(req: PlanRequest, model_name: str, model, settings: Settings) -> PlanSpec:
-    cloud, _ = terrain_cloud(req.terrain, settings, model.fill_density)
+def prepare_plan(req: PlanRequest, model_name: str, meta, settings: Settings) -> PlanSpec:
+    """Validate and convert a request for a model (``meta``: a ``ModelMeta`` or a loaded model: its fill density)."""
+    cloud, _ = terrain_cloud(req.terrain, settings, meta.fill_density)
     try:
         target = req.target.to_heightmap("target", settings.max_heightmap_cells)
         mask = None
@@ -128,75 +123,10 @@ def prepare_plan(req: PlanRequest, model_name: str, model, settings: Settings) -
     )
 
 
-def _finite_or_none(v: float) -> float | None:
-    return float(v) if v is not None and math.isfinite(v) else None
-
-
-class _ProgressDynamics:
-    """Wraps planner dynamics: counts rollouts, tracks the best score, honours cancellation."""
-
-    def __init__(self, inner, job: "_Job", scorer):
-        self.inner = inner
-        self.scoop = inner.scoop
-        self.model = getattr(inner, "model", None)
-        self.job = job
-        self.scorer = scorer  # lgbnd.planner.Scorer: the planner's own score
-
-    @property
-    def sample_step_seconds(self):
-        """The inner dynamics' cost estimate (the planner sizes its batches with it)."""
-        return self.inner.sample_step_seconds
-
-    def predict(self, store, paths, grid, **kw):
-        if self.job.cancel_requested:
-            raise PlanCancelled("the plan was cancelled")
-        pred = self.inner.predict(store, paths, grid, **kw)
-        prog = self.job.progress
-        prog.iterations += 1
-        done = int(pred.done.sum())
-        prog.rollouts += done
-        if done:
-            best = float(self.scorer.l1(pred.heightmaps[pred.done]).min())
-            if prog.best_score is None or best < prog.best_score:
-                prog.best_score = best
-        prog.elapsed_s = time.time() - self.job.started_at
-        return pred
-
-
-def plan_message(model: str, res, encoding: str) -> PlanResult:
-    """The wire form of an ``lgbnd.planner.PlanResult``."""
-
-    def heightmap(hm):
-        return None if hm is None else HeightmapMsg.from_heightmap(hm, encoding)
-
-    c = res.candidate
-    return PlanResult(
-        model=model,
-        planner=res.planner,
-        family=res.family,
-        verdict=res.verdict,
-        trajectory=None if res.params is None else TrajectoryMsg(family=res.family, params=res.params.as_dict()),
-        poses=[PoseMsg.from_array(p) for p in res.poses],
-        predicted=heightmap(res.predicted),
-        score=_finite_or_none(res.score),
-        current_score=float(res.current_score),
-        rollouts=res.rollouts,
-        iterations=res.iterations,
-        batch_sizes=list(res.batch_sizes),
-        time_s=res.elapsed,
-        score_history=[_finite_or_none(v) for v in res.history],
-        stopped_by=res.stopped_by,
-        state_after=res.state_after,
-        candidate=None if c is None else CandidateMsg(
-            trajectory=TrajectoryMsg(family=c.params.family, params=c.params.as_dict()),
-            poses=[PoseMsg.from_array(p) for p in c.poses], predicted=heightmap(c.predicted), score=float(c.score),
-            state_after=c.state_after),  # fmt: skip
-        seed=res.seed,
-    )
-
-
 @dataclass
-class _Job:
+class PlanJobState:
+    """One plan job as this API keeps it."""
+
     id: str
     spec: PlanSpec
     state: str = "queued"
@@ -206,140 +136,121 @@ class _Job:
     error_status: int = 500
     error_field: str | None = None  # the request field a failed plan blames
     created_at: float = field(default_factory=time.time)
-    started_at: float = 0.0
+    started_at: float | None = None  # when a runner started it (the latest delivery's start)
     finished_at: float | None = None
-    cancel_requested: bool = False
     owner: str | None = None  # digest of the API key that created it (None: auth off)
-    waiters: list = field(default_factory=list)  # (loop, future) pairs
+    ticket: object | None = None  # the backend's Ticket
+    finished: asyncio.Event = field(default_factory=asyncio.Event)
 
     def view(self) -> PlanJob:
+        progress = self.progress.model_copy()
+        if self.state == "running" and self.started_at is not None:
+            progress.elapsed_s = max(progress.elapsed_s, time.time() - self.started_at)
         return PlanJob(
             id=self.id,
             state=self.state,
-            progress=self.progress.model_copy(),
+            progress=progress,
             result=self.result,
             error=self.error,
             created_at=self.created_at,
+            started_at=self.started_at,
             finished_at=self.finished_at,
         )
 
 
 class PlanManager:
-    def __init__(self, registry, settings: Settings, hooks=None):
-        self.registry = registry
+    """The plan jobs of this API; every plan runs where the backend runs models."""
+
+    def __init__(self, backend: BatchBackend, settings: Settings, hooks=None):
+        self.backend = backend
         self.settings = settings
         self.hooks = hooks
-        self._jobs: collections.OrderedDict[str, _Job] = collections.OrderedDict()
+        self._jobs: collections.OrderedDict[str, PlanJobState] = collections.OrderedDict()
         self._lock = threading.Lock()
-        self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="lgbnd-plan")
-        self._dynamics_by_model: dict[str, object] = {}  # model name -> lgbnd.planner.ModelDynamics (plan thread only)
 
     def shutdown(self) -> None:
         for job in list(self._jobs.values()):
-            job.cancel_requested = True
-        self._executor.shutdown(wait=False, cancel_futures=True)
+            if job.ticket is not None:
+                job.ticket.cancel()
 
     def active(self) -> int:
         return sum(j.state in ("queued", "running") for j in self._jobs.values())
 
-    def submit(self, spec: PlanSpec, owner: str | None = None) -> _Job:
+    def submit(self, spec: PlanSpec, owner: str | None = None) -> PlanJobState:
+        """Accept a plan job (in the event loop); raises ``QueueFull`` / ``BackendUnavailable``."""
         with self._lock:
             if self.active() >= self.settings.plan_queue_size:
                 if self.hooks:
                     self.hooks.dropped("plan_queue_full")
                 raise QueueFull(self.settings.retry_after_s)
-            job = _Job(uuid.uuid4().hex, spec, owner=owner)
+            job = PlanJobState(uuid.uuid4().hex, spec, owner=owner)
+            spec.accepted_at = job.created_at
+            # the budget, then the server's timeout for finding a worker, reclaiming a dead one's job, answering
+            job.ticket = self.backend.submit_plan(spec.model, spec, spec.budget + self.settings.request_timeout_s,
+                                                  lambda p, j=job: self._progress(j, p))  # fmt: skip
             self._jobs[job.id] = job
             while len(self._jobs) > self.settings.plan_jobs_kept:  # forget the oldest finished jobs
                 old = next((k for k, j in self._jobs.items() if j.finished_at is not None), None)
                 if old is None:
                     break
                 del self._jobs[old]
-        self._executor.submit(self._run, job)
+        job.ticket.future.add_done_callback(lambda f, j=job: self._finish(j, f))
         return job
 
-    def get(self, job_id: str, owner: str | None = None) -> _Job | None:
+    def get(self, job_id: str, owner: str | None = None) -> PlanJobState | None:
         """The job, if ``owner`` created it: another key's job is indistinguishable from none."""
         job = self._jobs.get(job_id)
         if job is None or not hmac.compare_digest(job.owner or "", owner or ""):
             return None
         return job
 
-    def cancel(self, job_id: str, owner: str | None = None) -> _Job | None:
+    def cancel(self, job_id: str, owner: str | None = None) -> PlanJobState | None:
         job = self.get(job_id, owner)
-        if job is not None and job.finished_at is None:
-            job.cancel_requested = True
+        if job is not None and job.finished_at is None and job.ticket is not None:
+            job.ticket.cancel()
         return job
 
-    async def wait(self, job: _Job) -> _Job:
-        loop = asyncio.get_running_loop()
-        fut = loop.create_future()
-        with self._lock:
-            if job.finished_at is not None:
-                return job
-            job.waiters.append((loop, fut))
-        await fut
+    async def wait(self, job: PlanJobState) -> PlanJobState:
+        await job.finished.wait()
         return job
 
-    def _finish(self, job: _Job, state: str) -> None:
-        with self._lock:
-            job.state = state
-            job.finished_at = time.time()
-            waiters, job.waiters = job.waiters, []
-        for loop, fut in waiters:
-            loop.call_soon_threadsafe(lambda f=fut: f.done() or f.set_result(None))
-        if self.hooks:
-            self.hooks.plan_finished(state, job.finished_at - job.created_at)
-
-    def _dynamics(self, name: str, model):
-        """One ModelDynamics per model, kept across jobs: its cost estimate sizes the next job's first batch."""
-        from lgbnd.planner import ModelDynamics
-
-        dyn = self._dynamics_by_model.get(name)
-        if dyn is None or dyn.model is not model:
-            dyn = self._dynamics_by_model[name] = ModelDynamics(model)
-        return dyn
-
-    def _run(self, job: _Job) -> None:
-        from lgbnd.planner import PlanningError, Scorer, Workspace, plan_mppi
-        from lgbnd.terrain import TerrainStore
-
-        if job.cancel_requested:
-            self._finish(job, "cancelled")
+    def _progress(self, job: PlanJobState, report: dict) -> None:
+        if job.finished_at is not None:
             return
         job.state = "running"
-        job.started_at = time.time()
-        spec = job.spec
-        try:
-            model = self.registry.get(spec.model)
-            store = TerrainStore(spec.positions, history=model.history, frame_id=spec.frame_id)
-            dyn = _ProgressDynamics(self._dynamics(spec.model, model), job, Scorer.of(spec.target, spec.mask, store))
-            res = plan_mppi(
-                dyn,
-                store,
-                spec.target,
-                mask=spec.mask,
-                state=spec.state,
-                budget=spec.budget,
-                batch_size=spec.batch_size,
-                seed=spec.seed,
-                iterations=spec.iterations,
-                workspace=Workspace(*(spec.workspace or spec.target.extent), tool_box=spec.tool_box),
-                tool_pose=spec.tool_pose,
-                heuristic_proposals=HEURISTIC_PROPOSALS,
-            )
-            job.result = plan_message(spec.model, res, spec.encoding)
-            job.progress.elapsed_s = res.elapsed
-            job.progress.rollouts = res.rollouts
-            job.progress.iterations = res.iterations
-            self._finish(job, "done")
-        except PlanCancelled as e:
-            job.error = str(e)
-            self._finish(job, "cancelled")
-        except (PlanningError, ValueError) as e:
-            job.error, job.error_status = f"plan: {e}", 422
-            job.error_field = getattr(e, "field", None) or "body"
-            self._finish(job, "failed")
-        except Exception as e:  # noqa: BLE001 - one job fails, the server keeps going
-            job.error = f"internal error: {type(e).__name__}: {e}"
-            self._finish(job, "failed")
+        job.started_at = report.get("started_at", job.started_at)
+        job.progress = PlanProgress(**{k: report[k] for k in ("iterations", "rollouts", "best_score", "elapsed_s")
+                                       if k in report})  # fmt: skip
+
+    def _finish(self, job: PlanJobState, fut: asyncio.Future) -> None:
+        from lgbnd_service.jobcodec import RemoteJobError
+
+        state = "failed"
+        if fut.cancelled():
+            state, job.error = "cancelled", "the plan was cancelled"
+        else:
+            e = fut.exception()
+            if e is None:
+                job.result = PlanResult.model_validate_json(fut.result())
+                job.progress.elapsed_s = job.result.time_s
+                job.progress.rollouts = job.result.rollouts
+                job.progress.iterations = job.result.iterations
+                state = "done"
+            elif isinstance(e, PlanCancelled):
+                state, job.error = "cancelled", str(e)
+            elif isinstance(e, PlanFailed):
+                job.error, job.error_status, job.error_field = str(e), e.status, e.field
+            elif isinstance(e, TimeoutError):
+                job.error, job.error_status, job.error_field = (
+                    f"plan: no result within {self.settings.request_timeout_s:g} s after the budget (no worker "
+                    "finished it)", 504, "budget_s")  # fmt: skip
+            elif isinstance(e, QueueFull):
+                job.error, job.error_status = f"plan: {e}", 503
+            else:  # e.g. JobFailed (dead-lettered) or a worker's unexpected error
+                kind = e.type if isinstance(e, RemoteJobError) else type(e).__name__
+                job.error = f"plan failed on the worker: {kind}: {getattr(e, 'message', e)}"
+        job.state = state
+        job.finished_at = time.time()
+        job.finished.set()
+        if self.hooks:
+            self.hooks.plan_finished(state, job.finished_at - job.created_at)

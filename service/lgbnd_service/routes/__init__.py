@@ -1,0 +1,1 @@
+"""The app's routers: ``predict``, ``plan`` and ``ops`` (health, readiness, metrics, models)."""
