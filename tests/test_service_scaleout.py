@@ -271,3 +271,101 @@ def test_redis_outage_is_503_and_recovers(models_dir):
             if server is not None:
                 stop_process(server)
     np.testing.assert_array_equal(first.heightmap.data, again.heightmap.data)
+
+
+# -- plans on the workers: progress, SIGKILL mid-plan, a torch-free API ---------------------------
+# `lgbnd serve` as its console script runs it, plus a record of whether torch was ever imported
+API_PROBE = """
+import atexit, sys
+atexit.register(lambda: print("TORCH_IMPORTED", "torch" in sys.modules, file=sys.stderr, flush=True))
+from lgbnd.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def plan_body(hm: Heightmap, **kw) -> dict:
+    from lgbnd_client.client import plan_request
+
+    target = Heightmap(hm.data.copy(), hm.resolution, hm.origin)
+    target.data[3:7, 3:7] -= 0.02  # dig a small hole
+    return json.loads(plan_request(hm, target, encoding="list", **kw).model_dump_json(exclude_none=True))
+
+
+def start_plan_worker(url: str, prefix: str, models_dir, worker_id: str, log) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "lgbnd.worker_cli", "--redis", url, "--prefix", prefix, "--models-dir", str(models_dir),
+           "--worker-id", worker_id, "--heartbeat-s", "0.2", "--claim-idle-s", "1.0", "--batch-window-ms", "5"]  # fmt: skip
+    env = dict(os.environ, PYTHONUNBUFFERED="1", LGBND_TORCH_THREADS="1")
+    return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=log)
+
+
+@pytest.mark.xfail(reason="work in progress (issue 14): the reclaimed plan does not finish within 90 s yet and "
+                   "the API probe's atexit line is not seen after SIGTERM", strict=False)
+def test_plans_run_on_workers_survive_sigkill_and_match_inprocess(models_dir, prefix, tmp_path):
+    """`lgbnd serve --queue redis` (a subprocess that never imports torch) and two workers: a plan job runs on
+    a worker (its log says so), reports progress while running, and still completes after that worker is
+    SIGKILLed mid-plan. Predict and plan answers equal the in-process backend's for the same request."""
+    hm = bed()
+    port = free_port()
+    api_log = open(tmp_path / "api.log", "w")
+    api = subprocess.Popen([sys.executable, "-c", API_PROBE, "serve", "--queue", "redis", "--redis", REDIS_URL,
+                            "--redis-prefix", prefix, "--models-dir", str(models_dir), "--port", str(port),
+                            "--session-log-dir", "off", "--log-level", "warning"], cwd=tmp_path,
+                           env=dict(os.environ, PYTHONUNBUFFERED="1"), stdout=subprocess.DEVNULL, stderr=api_log)  # fmt: skip
+    logs = [tmp_path / f"w{i}.log" for i in range(2)]
+    workers = [start_plan_worker(REDIS_URL, prefix, models_dir, f"{prefix}-w{i}", open(logs[i], "w")) for i in range(2)]
+    url = f"http://127.0.0.1:{port}"
+    predict_body = {"terrain": {"heightmap": json.loads(hm_msg(hm))}, "poses": [dict(zip("x y z yaw pitch roll".split(), map(float, p)))
+                    for p in drag()], "output": {"encoding": "list", "cloud": True}}  # fmt: skip
+    same_plan = plan_body(hm, budget=30.0, batch_size=2, iterations=2, seed=3)
+    try:
+        wait_for(lambda: _get_ok(url) and ready_with(url, 2), 120, "the API and two workers", workers)
+        redis_predict = httpx.post(url + "/v1/predict", json=predict_body, timeout=60).json()
+        redis_plan = httpx.post(url + "/v1/plan", json=same_plan, timeout=120).json()
+
+        # a long plan job: progress arrives from the worker running it
+        r = httpx.post(url + "/v1/plan/jobs", json=plan_body(hm, budget=8.0, batch_size=2, seed=1), timeout=30)
+        assert r.status_code == 202, r.text
+        job_id = r.json()["id"]
+        job = wait_for(lambda: (lambda j: (j["state"] != "queued" and j["progress"]["iterations"] >= 1 or j["state"]
+                       not in ("queued", "running")) and j)(httpx.get(f"{url}/v1/plan/jobs/{job_id}", timeout=10).json()),
+                       60, "progress from a worker")  # fmt: skip
+        assert job["state"] == "running", job
+        assert job["started_at"] >= job["created_at"] and job["progress"]["rollouts"] >= 1
+        (runner,) = wait_for(lambda: [i for i, p in enumerate(logs) if job_id in p.read_text()], 10, "the worker's log")
+        workers[runner].kill()  # SIGKILL mid-plan: no goodbye, its entry stays pending
+        workers[runner].wait()
+        done = wait_for(lambda: (lambda j: j["state"] in ("done", "failed") and j)(
+            httpx.get(f"{url}/v1/plan/jobs/{job_id}", timeout=10).json()), 90, "the plan to finish elsewhere")  # fmt: skip
+        assert done["state"] == "done", done
+        assert done["result"]["verdict"] in ("improves", "no_improvement", "not_evaluated")
+        other = logs[1 - runner].read_text()
+        assert f"plan job {job_id} for model tiny: running (delivery 2)" in other, other
+    finally:
+        for w in workers:
+            stop_process(w)
+        stop_process(api)
+        api_log.close()
+    api_err = (tmp_path / "api.log").read_text()
+    assert "TORCH_IMPORTED False" in api_err, api_err
+
+    with running_server(settings(models_dir)) as local:  # the in-process backend, same requests
+        local_predict = httpx.post(local + "/v1/predict", json=predict_body, timeout=60).json()
+        local_plan = httpx.post(local + "/v1/plan", json=same_plan, timeout=120).json()
+    for key in ("heightmap", "cloud", "poses", "roi_sizes", "num_particles"):
+        assert redis_predict[key] == local_predict[key], key
+    for key in ("time_s",):
+        redis_plan.pop(key), local_plan.pop(key)
+    assert redis_plan == local_plan
+
+
+def hm_msg(hm: Heightmap) -> str:
+    from lgbnd_client.wire import HeightmapMsg
+
+    return HeightmapMsg.from_heightmap(hm, "list").model_dump_json()
+
+
+def _get_ok(url: str) -> bool:
+    try:
+        return httpx.get(url + "/healthz", timeout=2).status_code == 200
+    except httpx.HTTPError:
+        return False

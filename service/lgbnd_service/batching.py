@@ -89,8 +89,10 @@ class BatchBackend(abc.ABC):
         """Enqueue a job; raises ``QueueFull``. Await ``ticket.future``; ``ticket.cancel()`` drops it."""
 
     @abc.abstractmethod
-    def submit_plan(self, key: str, payload: Any, timeout_s: float, on_progress: Callable[[dict], None]) -> Ticket:
-        """Enqueue a plan job: ``on_progress(dict)`` gets its reports, ``ticket.cancel()`` stops it."""
+    def submit_plan(self, key: str, payload: Any, timeout_s: float, on_progress: Callable[[dict], None],
+                    job_id: str | None = None) -> Ticket:  # fmt: skip
+        """Enqueue a plan job: ``on_progress(dict)`` gets its reports, ``ticket.cancel()`` stops it;
+        ``job_id``: the API's id of the job (so the workers' logs name it)."""
 
     @abc.abstractmethod
     def depth(self) -> int: ...
@@ -188,7 +190,8 @@ class InProcessBatcher(BatchBackend):
         self._wakeup.set()
         return ticket
 
-    def submit_plan(self, key: str, payload: Any, timeout_s: float, on_progress: Callable[[dict], None]) -> Ticket:
+    def submit_plan(self, key: str, payload: Any, timeout_s: float, on_progress: Callable[[dict], None],
+                    job_id: str | None = None) -> Ticket:  # fmt: skip
         if self.plan_runner is None:
             raise BackendUnavailable("this backend's runner does not run plans")
         loop = asyncio.get_running_loop()

@@ -187,7 +187,7 @@ class PlanManager:
             spec.accepted_at = job.created_at
             # the budget, then the server's timeout for finding a worker, reclaiming a dead one's job, answering
             job.ticket = self.backend.submit_plan(spec.model, spec, spec.budget + self.settings.request_timeout_s,
-                                                  lambda p, j=job: self._progress(j, p))  # fmt: skip
+                                                  lambda p, j=job: self._progress(j, p), job_id=job.id)  # fmt: skip
             self._jobs[job.id] = job
             while len(self._jobs) > self.settings.plan_jobs_kept:  # forget the oldest finished jobs
                 old = next((k for k, j in self._jobs.items() if j.finished_at is not None), None)

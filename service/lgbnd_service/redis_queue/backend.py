@@ -156,10 +156,12 @@ class RedisStreamsBackend(BatchBackend):
     def submit(self, key: str, payload: Any, cost: int, timeout_s: float) -> Ticket:
         return self._enqueue(self.keys.jobs(key), key, payload, cost, timeout_s, None)
 
-    def submit_plan(self, key: str, payload: Any, timeout_s: float, on_progress: Callable[[dict], None]) -> Ticket:
-        return self._enqueue(self.keys.plans(key), key, payload, 0, timeout_s, on_progress)
+    def submit_plan(self, key: str, payload: Any, timeout_s: float, on_progress: Callable[[dict], None],
+                    job_id: str | None = None) -> Ticket:  # fmt: skip
+        return self._enqueue(self.keys.plans(key), key, payload, 0, timeout_s, on_progress, job_id)
 
-    def _enqueue(self, stream: str, key: str, payload: Any, cost: int, timeout_s: float, on_progress) -> Ticket:
+    def _enqueue(self, stream: str, key: str, payload: Any, cost: int, timeout_s: float, on_progress,
+                 job_id: str | None = None) -> Ticket:  # fmt: skip
         if not self._connected:
             self.hooks.dropped("unavailable")
             raise BackendUnavailable(
@@ -173,7 +175,7 @@ class RedisStreamsBackend(BatchBackend):
             raise QueueFull(self.retry_after_s)
         loop = asyncio.get_running_loop()
         ticket = Ticket(key, payload, int(cost), time.monotonic() + timeout_s, loop.create_future(), on_progress=on_progress)
-        job_id = uuid.uuid4().hex
+        job_id = job_id or uuid.uuid4().hex
         now = time.time()
         fields = {
             "id": job_id,
