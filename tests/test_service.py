@@ -13,6 +13,7 @@ import torch
 
 from lgbnd.checkpoint import save_checkpoint
 from lgbnd.dynamics import LGBND
+from lgbnd.roi import RoIConfig, build_proposer
 from lgbnd.rollout import rollout
 from lgbnd.terrain import TerrainStore
 from lgbnd.tool import ScoopGeometry, tool_particles
@@ -104,6 +105,18 @@ def direct(models_dir, hm: Heightmap, path: np.ndarray) -> np.ndarray:
     return res.heightmap(store, 0, hm.resolution, hm.origin, hm.shape).data
 
 
+def direct_cloud(models_dir, hm: Heightmap, path: np.ndarray) -> np.ndarray:
+    """The library's particle positions (float64) after the same terrain and path."""
+    from lgbnd.checkpoint import load_checkpoint
+
+    model = load_checkpoint(models_dir / "tiny")
+    store = TerrainStore(heightmap_to_particles(hm, 0.05, model.fill_density, seed=0).positions, history=model.history)
+    res = rollout(model, store, [path])
+    positions = np.array(store.positions, np.float64)
+    positions[res.ids[0]] = res.positions[0]
+    return positions
+
+
 # -- round trips -------------------------------------------------------------------------
 def test_health_ready_models(client):
     assert client.health() == {"status": "ok"}
@@ -126,6 +139,26 @@ def test_predict_round_trip_matches_library(client, models_dir):
     np.testing.assert_allclose(pred.poses, path)
     assert pred.timing["model_ms"] > 0 and pred.timing["batch_size"] >= 1
     np.testing.assert_allclose(pred.heightmap.data, direct(models_dir, hm, path), atol=1e-5, equal_nan=True)
+
+
+SURVEY_ORIGIN = (500_000.0, 4_000_000.0)  # x = +500 km, y = +4,000 km: a survey-grid scene
+
+
+def test_survey_grid_scene_predicts_through_http_like_the_library(client, models_dir):
+    """At survey-grid coordinates float32 steps by 3 cm in x and 25 cm in y: positions travel as float64
+    (the SDK asks for it beyond 1 km from the frame's origin, or ``cloud_dtype="float64"``)."""
+    near = bed()
+    hm = Heightmap(near.data, RES, SURVEY_ORIGIN)
+    path = drag() + np.array([*SURVEY_ORIGIN, 0.0, 0.0, 0.0, 0.0])
+    want_hm, want_cloud = direct(models_dir, hm, path), direct_cloud(models_dir, hm, path)
+    for pred in (client.predict(hm, poses=path, cloud=True), client.predict(hm, poses=path, cloud=True, cloud_dtype="float64")):
+        assert pred.raw.cloud.positions.dtype == "float64"
+        assert pred.heightmap.origin == SURVEY_ORIGIN
+        assert np.nanmax(np.abs(pred.heightmap.data - want_hm)) < 1e-3
+        assert np.array_equal(np.isnan(pred.heightmap.data), np.isnan(want_hm))
+        assert pred.cloud.positions.dtype == np.float64 and pred.cloud.positions.shape == want_cloud.shape
+        assert np.abs(pred.cloud.positions - want_cloud).max() < 1e-3
+        assert np.abs(pred.poses - path).max() < 1e-3
 
 
 def test_predict_trajectory_cloud_list_encoding(client):
@@ -380,3 +413,19 @@ def test_tool_far_from_terrain_moves_nothing(client):
 
 def test_no_keys_means_auth_off(client):
     assert client.models()  # the module server has no keys configured
+
+
+# -- torch-free model metadata ------------------------------------------------------------------
+@pytest.mark.parametrize("roi", [RoIConfig(kind="geo", diameter=0.09), RoIConfig(kind="full"), RoIConfig(kind="learned", crop=0.3)],
+                         ids=lambda r: r.kind)  # fmt: skip
+def test_config_json_metadata_equals_the_loaded_model(roi, tmp_path):
+    """What the API reads from config.json (no torch) is what the worker's loaded model says, for every proposer."""
+    from lgbnd.checkpoint import load_checkpoint
+    from lgbnd_service.models import ModelMeta, proposer_reach, read_model_config
+
+    assert proposer_reach(roi.to_dict()) == build_proposer(roi).reach
+    save_checkpoint(LGBND(roi=roi, terrain_density=TINY_DENSITY), tmp_path / "m")
+    model = load_checkpoint(tmp_path / "m")
+    from_config, loaded = ModelMeta.from_config("m", read_model_config(tmp_path / "m")), ModelMeta.of_model("m", model)
+    assert from_config.reach == loaded.reach == model.proposer.reach
+    assert (from_config.history, from_config.fill_density) == (loaded.history, loaded.fill_density)

@@ -274,10 +274,22 @@ def test_redis_outage_is_503_and_recovers(models_dir):
 
 
 # -- plans on the workers: progress, SIGKILL mid-plan, a torch-free API ---------------------------
-# `lgbnd serve` as its console script runs it, plus a record of whether torch was ever imported
+# `lgbnd serve` as its console script runs it, behind a tripwire: the first attempt to import torch
+# writes its stack to the file named by LGBND_TORCH_TRIPWIRE at once, so the test reads the verdict
+# while the API is alive (an exit hook would never run if the API has to be SIGKILLed)
 API_PROBE = """
-import atexit, sys
-atexit.register(lambda: print("TORCH_IMPORTED", "torch" in sys.modules, file=sys.stderr, flush=True))
+import os, sys, traceback
+record = os.environ["LGBND_TORCH_TRIPWIRE"]
+assert "torch" not in sys.modules
+
+class TorchTripwire:
+    def find_spec(self, name, path=None, target=None):
+        if name.partition(".")[0] == "torch":
+            with open(record, "a") as f:
+                f.write(f"import {name}\\n" + "".join(traceback.format_stack()))
+        return None  # a record, not a block: the API behaves as it would without the probe
+
+sys.meta_path.insert(0, TorchTripwire())
 from lgbnd.cli import main
 sys.exit(main(sys.argv[1:]))
 """
@@ -291,66 +303,82 @@ def plan_body(hm: Heightmap, **kw) -> dict:
     return json.loads(plan_request(hm, target, encoding="list", **kw).model_dump_json(exclude_none=True))
 
 
+# a dead worker's entry is reclaimed after this long without a heartbeat refresh: several 0.2 s
+# heartbeats, so a live worker starved of CPU on a loaded machine keeps its plan
+CLAIM_IDLE_S = 3.0
+
+
 def start_plan_worker(url: str, prefix: str, models_dir, worker_id: str, log) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "lgbnd.worker_cli", "--redis", url, "--prefix", prefix, "--models-dir", str(models_dir),
-           "--worker-id", worker_id, "--heartbeat-s", "0.2", "--claim-idle-s", "1.0", "--batch-window-ms", "5"]  # fmt: skip
+           "--worker-id", worker_id, "--heartbeat-s", "0.2", "--claim-idle-s", str(CLAIM_IDLE_S), "--batch-window-ms", "5"]  # fmt: skip
     env = dict(os.environ, PYTHONUNBUFFERED="1", LGBND_TORCH_THREADS="1")
     return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=log)
 
 
-@pytest.mark.xfail(reason="work in progress (issue 14): the reclaimed plan does not finish within 90 s yet and "
-                   "the API probe's atexit line is not seen after SIGTERM", strict=False)
+def plan_job(url: str, job_id: str) -> dict:
+    return httpx.get(f"{url}/v1/plan/jobs/{job_id}", timeout=30).json()
+
+
 def test_plans_run_on_workers_survive_sigkill_and_match_inprocess(models_dir, prefix, tmp_path):
     """`lgbnd serve --queue redis` (a subprocess that never imports torch) and two workers: a plan job runs on
     a worker (its log says so), reports progress while running, and still completes after that worker is
     SIGKILLed mid-plan. Predict and plan answers equal the in-process backend's for the same request."""
     hm = bed()
     port = free_port()
+    tripwire = tmp_path / "torch-imports.txt"
     api_log = open(tmp_path / "api.log", "w")
+    # the plans below end by their iteration count: their budgets are only a cap, generous because one
+    # rollout takes a minute of wall time on a loaded 2-core machine (and well under a second on an idle one)
+    api_env = dict(os.environ, PYTHONUNBUFFERED="1", LGBND_TORCH_TRIPWIRE=str(tripwire), LGBND_MAX_PLAN_BUDGET_S="600")
     api = subprocess.Popen([sys.executable, "-c", API_PROBE, "serve", "--queue", "redis", "--redis", REDIS_URL,
                             "--redis-prefix", prefix, "--models-dir", str(models_dir), "--port", str(port),
                             "--session-log-dir", "off", "--log-level", "warning"], cwd=tmp_path,
-                           env=dict(os.environ, PYTHONUNBUFFERED="1"), stdout=subprocess.DEVNULL, stderr=api_log)  # fmt: skip
+                           env=api_env, stdout=subprocess.DEVNULL, stderr=api_log)  # fmt: skip
     logs = [tmp_path / f"w{i}.log" for i in range(2)]
     workers = [start_plan_worker(REDIS_URL, prefix, models_dir, f"{prefix}-w{i}", open(logs[i], "w")) for i in range(2)]
     url = f"http://127.0.0.1:{port}"
     predict_body = {"terrain": {"heightmap": json.loads(hm_msg(hm))}, "poses": [dict(zip("x y z yaw pitch roll".split(), map(float, p)))
                     for p in drag()], "output": {"encoding": "list", "cloud": True}}  # fmt: skip
-    same_plan = plan_body(hm, budget=30.0, batch_size=2, iterations=2, seed=3)
+    # deterministic: one iteration of a fresh runner's probe batch (2), and a budget that never cuts it short
+    same_plan = plan_body(hm, budget=300.0, batch_size=2, iterations=1, seed=3)
     try:
-        wait_for(lambda: _get_ok(url) and ready_with(url, 2), 120, "the API and two workers", workers)
-        redis_predict = httpx.post(url + "/v1/predict", json=predict_body, timeout=60).json()
-        redis_plan = httpx.post(url + "/v1/plan", json=same_plan, timeout=120).json()
+        wait_for(lambda: _get_ok(url) and ready_with(url, 2), 180, "the API and two workers", workers)
+        redis_predict = httpx.post(url + "/v1/predict", json=predict_body, timeout=120).json()
+        redis_plan = httpx.post(url + "/v1/plan", json=same_plan, timeout=400).json()
 
-        # a long plan job: progress arrives from the worker running it
-        r = httpx.post(url + "/v1/plan/jobs", json=plan_body(hm, budget=8.0, batch_size=2, seed=1), timeout=30)
+        # a plan job of three batched predictions, each reported: one worker starts it, the test SIGKILLs
+        # that worker after its first report (two predictions left: a margin on a fast machine), and the other
+        # worker reclaims and finishes it (within the budget left, which counts from when the API accepted it)
+        r = httpx.post(url + "/v1/plan/jobs", json=plan_body(hm, budget=300.0, batch_size=1, iterations=3, seed=1), timeout=30)
         assert r.status_code == 202, r.text
         job_id = r.json()["id"]
         job = wait_for(lambda: (lambda j: (j["state"] != "queued" and j["progress"]["iterations"] >= 1 or j["state"]
-                       not in ("queued", "running")) and j)(httpx.get(f"{url}/v1/plan/jobs/{job_id}", timeout=10).json()),
-                       60, "progress from a worker")  # fmt: skip
-        assert job["state"] == "running", job
-        assert job["started_at"] >= job["created_at"] and job["progress"]["rollouts"] >= 1
+                       not in ("queued", "running")) and j)(plan_job(url, job_id)), 300, "progress from a worker")  # fmt: skip
         (runner,) = wait_for(lambda: [i for i, p in enumerate(logs) if job_id in p.read_text()], 10, "the worker's log")
         workers[runner].kill()  # SIGKILL mid-plan: no goodbye, its entry stays pending
         workers[runner].wait()
-        done = wait_for(lambda: (lambda j: j["state"] in ("done", "failed") and j)(
-            httpx.get(f"{url}/v1/plan/jobs/{job_id}", timeout=10).json()), 90, "the plan to finish elsewhere")  # fmt: skip
+        assert job["state"] == "running", job
+        assert job["started_at"] >= job["created_at"] and job["progress"]["rollouts"] >= 1
+        assert f"plan job {job_id} for model tiny: running\n" in logs[runner].read_text()
+        done = wait_for(lambda: (lambda j: j["state"] in ("done", "failed") and j)(plan_job(url, job_id)),
+                        420, "the plan to finish on the other worker", [workers[1 - runner]])  # fmt: skip
         assert done["state"] == "done", done
         assert done["result"]["verdict"] in ("improves", "no_improvement", "not_evaluated")
         other = logs[1 - runner].read_text()
         assert f"plan job {job_id} for model tiny: running (delivery 2)" in other, other
+        assert done["started_at"] > job["started_at"]  # the job's clock shows the second delivery's start
+        assert _get_ok(url)  # the API is alive and has served everything without torch
+        assert not tripwire.exists(), tripwire.read_text()
     finally:
         for w in workers:
             stop_process(w)
         stop_process(api)
         api_log.close()
-    api_err = (tmp_path / "api.log").read_text()
-    assert "TORCH_IMPORTED False" in api_err, api_err
 
-    with running_server(settings(models_dir)) as local:  # the in-process backend, same requests
-        local_predict = httpx.post(local + "/v1/predict", json=predict_body, timeout=60).json()
-        local_plan = httpx.post(local + "/v1/plan", json=same_plan, timeout=120).json()
+    local_settings = settings(models_dir, max_plan_budget_s=600.0, request_timeout_s=600.0)
+    with running_server(local_settings) as local:  # the in-process backend, same requests
+        local_predict = httpx.post(local + "/v1/predict", json=predict_body, timeout=120).json()
+        local_plan = httpx.post(local + "/v1/plan", json=same_plan, timeout=400).json()
     for key in ("heightmap", "cloud", "poses", "roi_sizes", "num_particles"):
         assert redis_predict[key] == local_predict[key], key
     for key in ("time_s",):
