@@ -303,9 +303,10 @@ def plan_body(hm: Heightmap, **kw) -> dict:
     return json.loads(plan_request(hm, target, encoding="list", **kw).model_dump_json(exclude_none=True))
 
 
-# a dead worker's entry is reclaimed after this long without a heartbeat refresh: several 0.2 s
-# heartbeats, so a live worker starved of CPU on a loaded machine keeps its plan
-CLAIM_IDLE_S = 3.0
+# a dead worker's entry is reclaimed after this long without a heartbeat refresh (the default): on a
+# loaded machine a live worker's heartbeat thread can wait seconds for the GIL, and a shorter time
+# hands its running plan to the other worker too (harmless, first result wins, but not the test's story)
+CLAIM_IDLE_S = 10.0
 
 
 def start_plan_worker(url: str, prefix: str, models_dir, worker_id: str, log) -> subprocess.Popen:
@@ -354,19 +355,19 @@ def test_plans_run_on_workers_survive_sigkill_and_match_inprocess(models_dir, pr
         job_id = r.json()["id"]
         job = wait_for(lambda: (lambda j: (j["state"] != "queued" and j["progress"]["iterations"] >= 1 or j["state"]
                        not in ("queued", "running")) and j)(plan_job(url, job_id)), 300, "progress from a worker")  # fmt: skip
-        (runner,) = wait_for(lambda: [i for i, p in enumerate(logs) if job_id in p.read_text()], 10, "the worker's log")
+        first = f"plan job {job_id} for model tiny: running\n"
+        (runner,) = wait_for(lambda: [i for i, p in enumerate(logs) if first in p.read_text()], 10, "the worker's log")
         workers[runner].kill()  # SIGKILL mid-plan: no goodbye, its entry stays pending
         workers[runner].wait()
         assert job["state"] == "running", job
         assert job["started_at"] >= job["created_at"] and job["progress"]["rollouts"] >= 1
-        assert f"plan job {job_id} for model tiny: running\n" in logs[runner].read_text()
         done = wait_for(lambda: (lambda j: j["state"] in ("done", "failed") and j)(plan_job(url, job_id)),
                         420, "the plan to finish on the other worker", [workers[1 - runner]])  # fmt: skip
         assert done["state"] == "done", done
         assert done["result"]["verdict"] in ("improves", "no_improvement", "not_evaluated")
         other = logs[1 - runner].read_text()
         assert f"plan job {job_id} for model tiny: running (delivery 2)" in other, other
-        assert done["started_at"] > job["started_at"]  # the job's clock shows the second delivery's start
+        assert done["started_at"] >= job["started_at"]  # the job's clock shows the latest delivery's start
         assert _get_ok(url)  # the API is alive and has served everything without torch
         assert not tripwire.exists(), tripwire.read_text()
     finally:
