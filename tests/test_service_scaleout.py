@@ -4,7 +4,9 @@
   ``mcap`` reader, and replayed by ``lgbnd replay``;
 * ``queue_backend="redis"`` with two ``lgbnd worker`` processes (own key prefix per test):
   ``/readyz`` before / after the workers announce themselves, predict through the SDK;
-* Redis going away and coming back (a private ``redis-server`` on a free port).
+* Redis going away and coming back (a private ``redis-server`` on a free port);
+* ``lgbnd serve --queue redis`` (a subprocess behind a torch-import tripwire) with two workers: plans
+  run on a worker, report progress, survive a SIGKILL of that worker; answers equal the in-process backend's.
 
 Without Redis (or ``redis-server``) the Redis tests skip, except under CI=true where they fail.
 """
