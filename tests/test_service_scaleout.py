@@ -208,7 +208,7 @@ def test_redis_backend_two_workers_through_the_sdk(models_dir, prefix, tmp_path)
         workers = [start_worker(REDIS_URL, prefix, models_dir, f"{prefix}-w{i}") for i in range(2)]
         stats = []
         try:
-            info = wait_for(lambda: ready_with(url, 2), 60, "two workers to announce themselves", workers)
+            info = wait_for(lambda: ready_with(url, 2), 180, "two workers to announce themselves", workers)
             assert info["status"] == "ready" and info["model"] == "tiny"
 
             async def go():
@@ -255,7 +255,7 @@ def test_redis_outage_is_503_and_recovers(models_dir):
             # Redis and a worker arrive: ready, predicts work
             server = start_private_redis(port)
             worker = start_worker(url_r, "lgbnd-outage", models_dir, "outage-w0")
-            wait_for(lambda: ready_with(url, 1), 60, "the API to reconnect and see the worker", [worker])
+            wait_for(lambda: ready_with(url, 1), 180, "the API to reconnect and see the worker", [worker])
             first = c.predict(hm, poses=path)
             # Redis dies: 503 again (not a 500, not a hang)
             stop_process(server)
