@@ -4,7 +4,9 @@
   ``mcap`` reader, and replayed by ``lgbnd replay``;
 * ``queue_backend="redis"`` with two ``lgbnd worker`` processes (own key prefix per test):
   ``/readyz`` before / after the workers announce themselves, predict through the SDK;
-* Redis going away and coming back (a private ``redis-server`` on a free port).
+* Redis going away and coming back (a private ``redis-server`` on a free port);
+* ``lgbnd serve --queue redis`` (a subprocess behind a torch-import tripwire) with two workers: plans
+  run on a worker, report progress, survive a SIGKILL of that worker; answers equal the in-process backend's.
 
 Without Redis (or ``redis-server``) the Redis tests skip, except under CI=true where they fail.
 """
@@ -206,7 +208,7 @@ def test_redis_backend_two_workers_through_the_sdk(models_dir, prefix, tmp_path)
         workers = [start_worker(REDIS_URL, prefix, models_dir, f"{prefix}-w{i}") for i in range(2)]
         stats = []
         try:
-            info = wait_for(lambda: ready_with(url, 2), 60, "two workers to announce themselves", workers)
+            info = wait_for(lambda: ready_with(url, 2), 180, "two workers to announce themselves", workers)
             assert info["status"] == "ready" and info["model"] == "tiny"
 
             async def go():
@@ -253,7 +255,7 @@ def test_redis_outage_is_503_and_recovers(models_dir):
             # Redis and a worker arrive: ready, predicts work
             server = start_private_redis(port)
             worker = start_worker(url_r, "lgbnd-outage", models_dir, "outage-w0")
-            wait_for(lambda: ready_with(url, 1), 60, "the API to reconnect and see the worker", [worker])
+            wait_for(lambda: ready_with(url, 1), 180, "the API to reconnect and see the worker", [worker])
             first = c.predict(hm, poses=path)
             # Redis dies: 503 again (not a 500, not a hang)
             stop_process(server)
@@ -271,3 +273,130 @@ def test_redis_outage_is_503_and_recovers(models_dir):
             if server is not None:
                 stop_process(server)
     np.testing.assert_array_equal(first.heightmap.data, again.heightmap.data)
+
+
+# -- plans on the workers: progress, SIGKILL mid-plan, a torch-free API ---------------------------
+# `lgbnd serve` as its console script runs it, behind a tripwire: the first attempt to import torch
+# writes its stack to the file named by LGBND_TORCH_TRIPWIRE at once, so the test reads the verdict
+# while the API is alive (an exit hook would never run if the API has to be SIGKILLed)
+API_PROBE = """
+import os, sys, traceback
+record = os.environ["LGBND_TORCH_TRIPWIRE"]
+assert "torch" not in sys.modules
+
+class TorchTripwire:
+    def find_spec(self, name, path=None, target=None):
+        if name.partition(".")[0] == "torch":
+            with open(record, "a") as f:
+                f.write(f"import {name}\\n" + "".join(traceback.format_stack()))
+        return None  # a record, not a block: the API behaves as it would without the probe
+
+sys.meta_path.insert(0, TorchTripwire())
+from lgbnd.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def plan_body(hm: Heightmap, **kw) -> dict:
+    from lgbnd_client.client import plan_request
+
+    target = Heightmap(hm.data.copy(), hm.resolution, hm.origin)
+    target.data[3:7, 3:7] -= 0.02  # dig a small hole
+    return json.loads(plan_request(hm, target, encoding="list", **kw).model_dump_json(exclude_none=True))
+
+
+# a dead worker's entry is reclaimed after this long without a heartbeat refresh (the default): on a
+# loaded machine a live worker's heartbeat thread can wait seconds for the GIL, and a shorter time
+# hands its running plan to the other worker too (harmless, first result wins, but not the test's story)
+CLAIM_IDLE_S = 10.0
+
+
+def start_plan_worker(url: str, prefix: str, models_dir, worker_id: str, log) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "lgbnd.worker_cli", "--redis", url, "--prefix", prefix, "--models-dir", str(models_dir),
+           "--worker-id", worker_id, "--heartbeat-s", "0.2", "--claim-idle-s", str(CLAIM_IDLE_S), "--batch-window-ms", "5"]  # fmt: skip
+    env = dict(os.environ, PYTHONUNBUFFERED="1", LGBND_TORCH_THREADS="1")
+    return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=log)
+
+
+def plan_job(url: str, job_id: str) -> dict:
+    return httpx.get(f"{url}/v1/plan/jobs/{job_id}", timeout=30).json()
+
+
+def test_plans_run_on_workers_survive_sigkill_and_match_inprocess(models_dir, prefix, tmp_path):
+    """`lgbnd serve --queue redis` (a subprocess that never imports torch) and two workers: a plan job runs on
+    a worker (its log says so), reports progress while running, and still completes after that worker is
+    SIGKILLed mid-plan. Predict and plan answers equal the in-process backend's for the same request."""
+    hm = bed()
+    port = free_port()
+    tripwire = tmp_path / "torch-imports.txt"
+    api_log = open(tmp_path / "api.log", "w")
+    # the plans below end by their iteration count: their budgets are only a cap, generous because one
+    # rollout takes a minute of wall time on a loaded 2-core machine (and well under a second on an idle one)
+    api_env = dict(os.environ, PYTHONUNBUFFERED="1", LGBND_TORCH_TRIPWIRE=str(tripwire), LGBND_MAX_PLAN_BUDGET_S="600")
+    api = subprocess.Popen([sys.executable, "-c", API_PROBE, "serve", "--queue", "redis", "--redis", REDIS_URL,
+                            "--redis-prefix", prefix, "--models-dir", str(models_dir), "--port", str(port),
+                            "--session-log-dir", "off", "--log-level", "warning"], cwd=tmp_path,
+                           env=api_env, stdout=subprocess.DEVNULL, stderr=api_log)  # fmt: skip
+    logs = [tmp_path / f"w{i}.log" for i in range(2)]
+    workers = [start_plan_worker(REDIS_URL, prefix, models_dir, f"{prefix}-w{i}", open(logs[i], "w")) for i in range(2)]
+    url = f"http://127.0.0.1:{port}"
+    predict_body = {"terrain": {"heightmap": json.loads(hm_msg(hm))}, "poses": [dict(zip("x y z yaw pitch roll".split(), map(float, p)))
+                    for p in drag()], "output": {"encoding": "list", "cloud": True}}  # fmt: skip
+    # deterministic: one iteration of a fresh runner's probe batch (2), and a budget that never cuts it short
+    same_plan = plan_body(hm, budget=300.0, batch_size=2, iterations=1, seed=3)
+    try:
+        wait_for(lambda: _get_ok(url) and ready_with(url, 2), 180, "the API and two workers", workers)
+        redis_predict = httpx.post(url + "/v1/predict", json=predict_body, timeout=120).json()
+        redis_plan = httpx.post(url + "/v1/plan", json=same_plan, timeout=400).json()
+
+        # a plan job of three batched predictions, each reported: one worker starts it, the test SIGKILLs
+        # that worker after its first report (two predictions left: a margin on a fast machine), and the other
+        # worker reclaims and finishes it (within the budget left, which counts from when the API accepted it)
+        r = httpx.post(url + "/v1/plan/jobs", json=plan_body(hm, budget=300.0, batch_size=1, iterations=3, seed=1), timeout=30)
+        assert r.status_code == 202, r.text
+        job_id = r.json()["id"]
+        job = wait_for(lambda: (lambda j: (j["state"] != "queued" and j["progress"]["iterations"] >= 1 or j["state"]
+                       not in ("queued", "running")) and j)(plan_job(url, job_id)), 300, "progress from a worker")  # fmt: skip
+        first = f"plan job {job_id} for model tiny: running\n"
+        (runner,) = wait_for(lambda: [i for i, p in enumerate(logs) if first in p.read_text()], 10, "the worker's log")
+        workers[runner].kill()  # SIGKILL mid-plan: no goodbye, its entry stays pending
+        workers[runner].wait()
+        assert job["state"] == "running", job
+        assert job["started_at"] >= job["created_at"] and job["progress"]["rollouts"] >= 1
+        done = wait_for(lambda: (lambda j: j["state"] in ("done", "failed") and j)(plan_job(url, job_id)),
+                        420, "the plan to finish on the other worker", [workers[1 - runner]])  # fmt: skip
+        assert done["state"] == "done", done
+        assert done["result"]["verdict"] in ("improves", "no_improvement", "not_evaluated")
+        other = logs[1 - runner].read_text()
+        assert f"plan job {job_id} for model tiny: running (delivery 2)" in other, other
+        assert done["started_at"] >= job["started_at"]  # the job's clock shows the latest delivery's start
+        assert _get_ok(url)  # the API is alive and has served everything without torch
+        assert not tripwire.exists(), tripwire.read_text()
+    finally:
+        for w in workers:
+            stop_process(w)
+        stop_process(api)
+        api_log.close()
+
+    local_settings = settings(models_dir, max_plan_budget_s=600.0, request_timeout_s=600.0)
+    with running_server(local_settings) as local:  # the in-process backend, same requests
+        local_predict = httpx.post(local + "/v1/predict", json=predict_body, timeout=120).json()
+        local_plan = httpx.post(local + "/v1/plan", json=same_plan, timeout=400).json()
+    for key in ("heightmap", "cloud", "poses", "roi_sizes", "num_particles"):
+        assert redis_predict[key] == local_predict[key], key
+    for key in ("time_s",):
+        redis_plan.pop(key), local_plan.pop(key)
+    assert redis_plan == local_plan
+
+
+def hm_msg(hm: Heightmap) -> str:
+    from lgbnd_client.wire import HeightmapMsg
+
+    return HeightmapMsg.from_heightmap(hm, "list").model_dump_json()
+
+
+def _get_ok(url: str) -> bool:
+    try:
+        return httpx.get(url + "/healthz", timeout=2).status_code == 200
+    except httpx.HTTPError:
+        return False
