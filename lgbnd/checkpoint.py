@@ -30,6 +30,12 @@ class CheckpointError(ValueError):
     pass
 
 
+def random_init_model(seed: int = 0) -> LGBND:
+    """The fallback where no checkpoint is shipped: an untrained model, its weights drawn from ``seed``."""
+    torch.manual_seed(seed)
+    return LGBND().eval()
+
+
 def save_checkpoint(model: LGBND, directory: str | Path, extra: dict | None = None) -> Path:
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)

@@ -13,7 +13,6 @@ from pathlib import Path
 # numpy, torch and the model load lazily inside the subcommands: `lgbnd --help` stays fast
 from lgbnd_types import DENSITY_RANGE, FAMILIES, TerrainError, TrajectoryError, TrajectoryParams
 
-REPO_MODELS = Path(__file__).resolve().parent.parent / "models"
 SUBCOMMAND_MODULES = (
     "lgbnd.sim.cli_simulate",  # simulate
     "lgbnd.train_cli",  # train, eval
@@ -101,27 +100,15 @@ class Parser(argparse.ArgumentParser):
         return super().parse_known_args(args, namespace)
 
 
-def default_checkpoint() -> Path | None:
-    """The shipped checkpoint: the first folder in models/ holding a config.json."""
-    if REPO_MODELS.is_dir():
-        for d in sorted(REPO_MODELS.iterdir()):
-            if (d / "config.json").is_file():
-                return d
-    return None
-
-
 def _load_model(args):
-    import torch
-
-    from lgbnd.checkpoint import load_checkpoint
-    from lgbnd.dynamics import LGBND
+    from lgbnd.checkpoint import load_checkpoint, random_init_model
+    from lgbnd.models_dir import default_checkpoint
     from lgbnd.roi import RoIConfig
 
     path = Path(args.checkpoint) if args.checkpoint else default_checkpoint()
     if path is None:
         print("note: no trained checkpoint in models/ yet; using a randomly initialised (untrained) model", file=sys.stderr)
-        torch.manual_seed(args.seed)
-        model = LGBND()
+        model = random_init_model(args.seed)
     else:
         model = load_checkpoint(path)
     if args.roi:  # checked by roi_spec when parsed

@@ -31,7 +31,7 @@ from tqdm import tqdm
 
 from lgbnd.dynamics import LGBND, PackedState, StepOutput
 from lgbnd.sim.dataset import WindowReader
-from lgbnd.heightmap_cnn import Grid, HeightmapCNN, apply_change, step_inputs
+from lgbnd.heightmap_cnn import HeightmapCNN, apply_change, bed_grid, bed_heights, step_inputs
 from lgbnd.tool import ScoopGeometry, held_mask, rigid_carry
 
 MOVING = 1e-3  # m
@@ -92,8 +92,8 @@ def heightmap_l1(pred: np.ndarray, truth: np.ndarray, floor_z: float = 0.0, cell
 
 def heightmap_scores(pred_end, truth_start, truth_end, floor_z: float = 0.0) -> tuple[float, float]:
     """(heightmap L1, false motion), m, of particle positions (N, 3) on the 1.25 cm grid of the bed."""
-    grid = Grid.around(truth_start)
-    before, after, pred = grid.project(truth_start), grid.project(truth_end), grid.project(pred_end)
+    grid = bed_grid(truth_start)
+    before, after, pred = bed_heights(grid, truth_start), bed_heights(grid, truth_end), bed_heights(grid, pred_end)
     unchanged = np.abs(np.nan_to_num(after - before, nan=np.inf)) <= UNCHANGED
     return heightmap_l1(pred, after, floor_z), heightmap_l1(pred, after, floor_z, unchanged)
 
@@ -319,15 +319,15 @@ def evaluate_cnn(model: HeightmapCNN, windows: list[dict], name: str = "2-D CNN"
         p = w["positions"].astype(np.float64)
         poses = w["tool_poses"]
         dz = w.get("dz", 0.0)
-        grid = Grid.around(p[0])
-        maps = [grid.project(x) for x in p[: h + 1]]
+        grid = bed_grid(p[0])
+        maps = [bed_heights(grid, x) for x in p[: h + 1]]
         horizon = len(p) - h - 1
         for k in range(horizon):
             crops, ctrl, corner = step_inputs(np.stack(maps[-(h + 1) :]), poses[k : k + h + 2], grid, h)
             delta = model(torch.from_numpy(crops)[None], ctrl[None])[0].numpy()
             maps.append(apply_change(maps[-1], delta, corner))
             if k == 0:
-                l1_one.append(heightmap_l1(maps[-1], grid.project(p[h + 1]), dz) * 1000)
-        l1_roll.append(heightmap_l1(maps[-1], grid.project(p[-1]), dz) * 1000)
+                l1_one.append(heightmap_l1(maps[-1], bed_heights(grid, p[h + 1]), dz) * 1000)
+        l1_roll.append(heightmap_l1(maps[-1], bed_heights(grid, p[-1]), dz) * 1000)
     return {"name": name, "windows": len(windows), "one_step_heightmap_l1_mm": float(np.mean(l1_one)),
             "heightmap_l1_mm": float(np.mean(l1_roll))}  # fmt: skip

@@ -18,6 +18,7 @@ from torch import nn
 
 from lgbnd.dynamics import control_vector
 from lgbnd.roi import CONTROL_DIM, UNet
+from lgbnd_types import Grid
 
 CELL = 0.0125  # m
 CROP = 32  # cells (0.4 m)
@@ -49,35 +50,20 @@ class HeightmapCNN(nn.Module):
         return self.unet(torch.cat([x, occupied, emb], dim=1))[:, 0]
 
 
-@dataclass
-class Grid:
-    """World-aligned grid over a bed: origin corner and shape (ny, nx)."""
+def bed_grid(positions: np.ndarray, margin: float = 0.25) -> Grid:
+    """The CNN's world-aligned grid over a bed: ``CELL`` cells, the corner on a multiple of ``CELL``."""
+    return Grid.covering(positions, CELL, margin, snap=True)
 
-    origin: np.ndarray
-    shape: tuple[int, int]
 
-    @classmethod
-    def around(cls, positions: np.ndarray, margin: float = 0.25) -> "Grid":
-        lo = np.floor((positions[:, :2].min(0) - margin) / CELL) * CELL
-        hi = positions[:, :2].max(0) + margin
-        nx, ny = (np.ceil((hi - lo) / CELL)).astype(int)
-        return cls(lo, (int(ny), int(nx)))
+def bed_heights(grid: Grid, positions: np.ndarray) -> np.ndarray:
+    """Max-z heightmap (ny, nx) of a bed, NaN where empty; float64, as the baseline was trained on."""
+    return grid.render(positions, np.float64)
 
-    def project(self, positions: np.ndarray) -> np.ndarray:
-        """Max-z heightmap (ny, nx), NaN where empty."""
-        ix = np.floor((positions[:, 0] - self.origin[0]) / CELL).astype(int)
-        iy = np.floor((positions[:, 1] - self.origin[1]) / CELL).astype(int)
-        ny, nx = self.shape
-        ok = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
-        flat = np.full(ny * nx, -np.inf)
-        np.maximum.at(flat, iy[ok] * nx + ix[ok], positions[ok, 2])
-        flat[np.isneginf(flat)] = np.nan
-        return flat.reshape(ny, nx)
 
-    def crop_corner(self, tip_xy: np.ndarray) -> tuple[int, int]:
-        """(row, col) of the crop's corner cell for a tip position (crop centred on the tip)."""
-        c = np.floor((tip_xy - self.origin) / CELL).astype(int) - CROP // 2
-        return int(c[1]), int(c[0])
+def crop_corner(grid: Grid, tip_xy: np.ndarray) -> tuple[int, int]:
+    """(row, col) of the crop's corner cell for a tip position (crop centred on the tip)."""
+    c = np.floor((tip_xy - grid.lo) / CELL).astype(int) - CROP // 2
+    return int(c[1]), int(c[0])
 
 
 def _crop(maps: np.ndarray, corner: tuple[int, int]) -> np.ndarray:
@@ -94,7 +80,7 @@ def _crop(maps: np.ndarray, corner: tuple[int, int]) -> np.ndarray:
 def step_inputs(maps: np.ndarray, poses: np.ndarray, grid: Grid, history: int):
     """Heightmaps t-H..t (H+1, ny, nx) and poses t-H..t+1 -> crops relative to the tip, control, corner."""
     tip = poses[history]
-    corner = grid.crop_corner(tip[:2])
+    corner = crop_corner(grid, tip[:2])
     crops = _crop(maps, corner) - tip[2]
     ctrl = control_vector(torch.from_numpy(poses[history][None]), torch.from_numpy(poses[history + 1][None]))[0]
     return crops.astype(np.float32), ctrl, corner

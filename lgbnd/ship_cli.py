@@ -79,12 +79,13 @@ def _stamp_density(dest: Path, data: str, command: str | None = None) -> float:
 def cmd_ship(args) -> None:
     from lgbnd.checkpoint import CONFIG, WEIGHTS, load_checkpoint, read_config  # torch: only when shipping
     from lgbnd.machine import describe_machine
+    from lgbnd.models_dir import models_dir
 
     src = Path(args.checkpoint)
     model = load_checkpoint(src)  # validates the checkpoint before anything is copied
     if not set(args.name) <= NAME_CHARS or args.name.startswith("."):
         raise ValueError(f"--name must use lower-case letters, digits, '-', '_', '.', got {args.name!r}")
-    dest = Path(args.models_dir) / args.name
+    dest = (Path(args.models_dir) if args.models_dir else models_dir()) / args.name
     if dest.resolve() == src.resolve():  # re-shipping in place: only (re)measure the density
         if not args.measure_density:
             raise ValueError(f"{src} is already shipped as {args.name!r}; in place, only --measure-density DATA applies")
@@ -142,7 +143,7 @@ def register(sub) -> None:
     p = sub.add_parser("ship", help="copy a trained checkpoint into models/ and write its model card")
     p.add_argument("--checkpoint", required=True, help="the run's final checkpoint folder")
     p.add_argument("--name", required=True, help="folder name under models/")
-    p.add_argument("--models-dir", default=str(Path(__file__).resolve().parent.parent / "models"))
+    p.add_argument("--models-dir", default=None, help="default: LGBND_MODELS_DIR or the checkout's models/")
     p.add_argument("--data", help="dataset folder the model was trained on (for the card)")
     p.add_argument("--data-command", help="the command that generated the data")
     p.add_argument("--eval", help="JSON from `lgbnd eval --json`")

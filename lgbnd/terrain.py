@@ -12,7 +12,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from lgbnd_types import Heightmap, ParticleCloud, TerrainError, heightmap_to_particles, particles_to_heightmap
+from lgbnd_types import (
+    ENTRY_RADIUS,
+    Heightmap,
+    ParticleCloud,
+    TerrainError,
+    heightmap_to_particles,
+    particles_to_heightmap,
+    surface_height,
+)
 
 MOVE_EPS = 1e-6  # m per step; smaller displacements count as "not moving"
 FALLBACK_DENSITY = 5e5  # particles per m^3 (paper: 0.5 per cm^3), for checkpoints that record none
@@ -159,11 +167,11 @@ class TerrainStore:
         ids = self.crop(np.array([ox, oy]), np.array([ox + nx * resolution, oy + ny * resolution]))
         return particles_to_heightmap(self.positions[ids], resolution, origin, shape, self.frame_id)
 
-    def surface_height(self, x: float, y: float, radius: float = 0.03) -> float:
-        """Highest particle within ``radius`` (x-y) of a point; NaN where there is none."""
+    def surface_height(self, x: float, y: float, radius: float = ENTRY_RADIUS, exclude: np.ndarray | None = None) -> float:
+        """The surface under (x, y) by the one rule (``lgbnd_types.surface_height``): the highest
+        particle within ``radius`` (x-y), leaving out the ids in ``exclude`` (material held in the
+        scoop is no surface); NaN where there is none."""
         ids = self.crop(np.array([x - radius, y - radius]), np.array([x + radius, y + radius]))
-        if ids.size == 0:
-            return float("nan")
-        p = self.positions[ids]
-        near = np.hypot(p[:, 0] - x, p[:, 1] - y) <= radius
-        return float(p[near, 2].max()) if near.any() else float("nan")
+        if exclude is not None and len(exclude):
+            ids = np.setdiff1d(ids, exclude, assume_unique=True)
+        return surface_height(self.positions[ids], x, y, radius) if ids.size else float("nan")

@@ -140,7 +140,7 @@ def cmd_eval_plan(args) -> None:
     import torch
 
     from lgbnd.checkpoint import load_checkpoint
-    from lgbnd.cli import default_checkpoint
+    from lgbnd.models_dir import default_checkpoint
     from lgbnd.plan_eval import TrialSettings, batch_sweep, run_trials, write_report
 
     torch.set_num_threads(args.threads)

@@ -44,7 +44,7 @@ from lgbnd.features import Normalizer
 from lgbnd.frames import vectors_to_local
 from lgbnd.gnn import GNNConfig
 from lgbnd.graph import knn_graph
-from lgbnd.heightmap_cnn import CNNConfig, Grid, HeightmapCNN, _crop, step_inputs
+from lgbnd.heightmap_cnn import CNNConfig, HeightmapCNN, _crop, bed_grid, bed_heights, step_inputs
 from lgbnd.roi import LearnedRoI, RoIConfig
 from lgbnd.sim.dataset import WindowReader, dataset_density
 
@@ -423,8 +423,8 @@ def cnn_batch(windows: list[dict], history: int):
     crops, ctrls, targets = [], [], []
     for w in windows:
         p = w["positions"].astype(np.float64)
-        grid = Grid.around(p[0])
-        maps = np.stack([grid.project(x) for x in p[: history + 2]])
+        grid = bed_grid(p[0])
+        maps = np.stack([bed_heights(grid, x) for x in p[: history + 2]])
         c, ctrl, corner = step_inputs(maps[: history + 1], w["tool_poses"][: history + 2], grid, history)
         before, after = (_crop(maps[i], corner) for i in (history, history + 1))
         crops.append(c)

@@ -15,8 +15,9 @@ pytest.importorskip("sapien")
 
 from lgbnd.sim import cli_simulate  # noqa: E402
 from lgbnd.sim.dataset import WindowReader, build_manifest, write_shard  # noqa: E402
-from lgbnd.sim.episode import SimConfig, SimConfigError, euler_to_quat, run_bed, scoop_boxes  # noqa: E402
+from lgbnd.sim.episode import SimConfig, SimConfigError, run_bed, scoop_boxes  # noqa: E402
 from lgbnd.tool import ScoopGeometry, rotation_matrices  # noqa: E402
+from lgbnd_types import euler_to_quaternion  # noqa: E402
 
 TINY = dict(n_cubes=500, bed_side=0.26, episodes_per_bed=2, max_steps=10, n_tracked=400, p_scoop=0.0)
 
@@ -63,7 +64,7 @@ def test_scoop_boxes_match_geometry_and_quaternion():
     import sapien
 
     for ypr in [(0.3, 0.5, 0.1), (-2.0, 1.2, 0.0), (3.0, -0.7, -0.4)]:
-        m = sapien.Pose([0, 0, 0], euler_to_quat(*ypr).tolist()).to_transformation_matrix()[:3, :3]
+        m = sapien.Pose([0, 0, 0], list(euler_to_quaternion(*ypr))).to_transformation_matrix()[:3, :3]
         assert np.allclose(m, rotation_matrices(*map(np.array, ypr)), atol=1e-6)
 
 

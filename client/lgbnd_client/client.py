@@ -12,6 +12,7 @@ import httpx
 import numpy as np
 
 from lgbnd_client.wire import (
+    SESSION_HEADER,
     ArrayMsg,
     Box2,
     CloudMsg,
@@ -22,11 +23,12 @@ from lgbnd_client.wire import (
     PlanRequest,
     PlanResult,
     Point2,
-    PoseMsg,
     PredictRequest,
     PredictResponse,
     TerrainMsg,
     TrajectoryMsg,
+    poses_to_array,
+    poses_to_msgs,
 )
 from lgbnd_types import Heightmap, ParticleCloud, Pose, TrajectoryParams
 
@@ -164,14 +166,10 @@ def _cl(msg: CloudMsg | None) -> ParticleCloud | None:
     return None if msg is None else msg.to_cloud()
 
 
-def _poses(ps: list[PoseMsg]) -> np.ndarray:
-    return np.array([[p.x, p.y, p.z, p.yaw, p.pitch, p.roll] for p in ps], np.float64).reshape(-1, 6)
-
-
 def to_prediction(r: PredictResponse) -> Prediction:
     steps = None if r.steps is None else [(_hm(s.heightmap), _cl(s.cloud)) for s in r.steps]
     return Prediction(
-        r.model, _hm(r.heightmap), _cl(r.cloud), steps, _poses(r.poses), np.asarray(r.roi_sizes, np.int64),
+        r.model, _hm(r.heightmap), _cl(r.cloud), steps, poses_to_array(r.poses), np.asarray(r.roi_sizes, np.int64),
         r.num_particles, r.timing.model_dump(), r,
     )  # fmt: skip
 
@@ -180,13 +178,13 @@ def to_plan(r: PlanResult) -> Plan:
     nan = float("nan")
     c = r.candidate
     candidate = None if c is None else Candidate(
-        TrajectoryParams.from_dict(c.trajectory.family, c.trajectory.params), _poses(c.poses), _hm(c.predicted), c.score)
+        TrajectoryParams.from_dict(c.trajectory.family, c.trajectory.params), poses_to_array(c.poses), _hm(c.predicted), c.score)
     return Plan(
         r.model,
         r.family,
         r.verdict,
         None if r.trajectory is None else TrajectoryParams.from_dict(r.trajectory.family, r.trajectory.params),
-        _poses(r.poses),
+        poses_to_array(r.poses),
         _hm(r.predicted),
         r.current_score if r.score is None else r.score,
         r.current_score,
@@ -212,16 +210,6 @@ def terrain_msg(terrain, encoding: str = "base64", fill_depth: float = 0.05, den
     if isinstance(terrain, ParticleCloud):
         return TerrainMsg(cloud=CloudMsg.from_cloud(terrain, encoding), fill_depth=fill_depth, density=density, seed=seed)
     raise TypeError(f"terrain must be a Heightmap, a ParticleCloud or an (N, 3) array, got {type(terrain).__name__}")
-
-
-def _pose_msgs(poses) -> list[PoseMsg]:
-    out = []
-    for p in poses:
-        if isinstance(p, Pose):
-            out.append(PoseMsg(x=p.x, y=p.y, z=p.z, yaw=p.yaw, pitch=p.pitch, roll=p.roll))
-        else:
-            out.append(PoseMsg.from_array(p))
-    return out
 
 
 def predict_request(
@@ -251,7 +239,7 @@ def predict_request(
         model=model,
         terrain=terrain_msg(terrain, encoding, fill_depth, density, seed),
         trajectory=traj,
-        poses=None if poses is None else _pose_msgs(poses),
+        poses=None if poses is None else poses_to_msgs(poses),
         output=OutputSpec(heightmap=heightmap, cloud=cloud, per_step=per_step, grid=spec, encoding=encoding),
         timeout_s=timeout_s,
     )
@@ -284,7 +272,7 @@ def plan_request(
         target=HeightmapMsg.from_heightmap(target, encoding),
         mask=None if mask is None else ArrayMsg.from_numpy(np.asarray(mask, np.uint8), encoding, dtype="uint8"),
         scoop=scoop,
-        tool_pose=None if tool_pose is None else _pose_msgs([tool_pose])[0],
+        tool_pose=None if tool_pose is None else poses_to_msgs([tool_pose])[0],
         budget_s=budget,
         batch_size=batch_size,
         iterations=iterations,
@@ -296,7 +284,6 @@ def plan_request(
 
 
 # -- clients ----------------------------------------------------------------------------
-SESSION_HEADER = "X-Session-Id"
 
 
 class _Base:

@@ -32,6 +32,7 @@ from lgbnd_types import DENSITY_RANGE, MAX_COORD, MIN_RESOLUTION, Heightmap, Par
 API_VERSION = "v1"
 NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"  # model names: no '/', no '..' prefix
 FRAME_PATTERN = r"^[A-Za-z0-9_./-]{1,64}$"
+SESSION_HEADER = "X-Session-Id"  # the HTTP header naming a client's session (its MCAP log)
 
 _DTYPES = {"float32": np.dtype("<f4"), "float64": np.dtype("<f8"), "uint8": np.dtype("u1")}
 
@@ -163,10 +164,24 @@ class PoseMsg(_Model):
     def to_pose(self, frame_id: str = "world") -> Pose:
         return Pose(self.x, self.y, self.z, self.yaw, self.pitch, self.roll, frame_id)
 
+    def to_array(self) -> np.ndarray:
+        """(6,) float64: x, y, z, yaw, pitch, roll (the core's pose rows)."""
+        return np.array([self.x, self.y, self.z, self.yaw, self.pitch, self.roll], np.float64)
+
     @classmethod
     def from_array(cls, a) -> "PoseMsg":
         x, y, z, yaw, pitch, roll = (float(v) for v in np.asarray(a, np.float64))
         return cls(x=x, y=y, z=z, yaw=yaw, pitch=pitch, roll=roll)
+
+
+def poses_to_array(msgs) -> np.ndarray:
+    """Pose messages as the core's (T, 6) float64 pose rows."""
+    return np.array([m.to_array() for m in msgs], np.float64).reshape(-1, 6)
+
+
+def poses_to_msgs(poses) -> list[PoseMsg]:
+    """(T, 6) pose rows (or ``Pose`` objects) as pose messages."""
+    return [PoseMsg.from_array(p.as_array() if isinstance(p, Pose) else p) for p in poses]
 
 
 class HeightmapMsg(_Model):

@@ -72,14 +72,13 @@ class Heightmap:
         ox, oy = self.origin
         return ox + (np.arange(nx) + 0.5) * self.resolution, oy + (np.arange(ny) + 0.5) * self.resolution
 
+    @property
+    def grid(self) -> "Grid":
+        return Grid.of(self)
+
     def cell_index(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(ix, iy, inside) of the cells containing points (x, y)."""
-        ox, oy = self.origin
-        ix = np.floor((np.asarray(x) - ox) / self.resolution).astype(np.int64)
-        iy = np.floor((np.asarray(y) - oy) / self.resolution).astype(np.int64)
-        ny, nx = self.shape
-        inside = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
-        return ix, iy, inside
+        return self.grid.cell_index(x, y)
 
     def height_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Cell height at points (x, y); NaN outside the grid or in unknown cells."""
@@ -121,6 +120,71 @@ def boxes_overlap(a: tuple[float, float, float, float], b: tuple[float, float, f
     return a[0] <= b[1] and b[0] <= a[1] and a[2] <= b[3] and b[2] <= a[3]
 
 
+ENTRY_RADIUS = 0.03  # m, x-y radius around an entry / dump point that defines the surface height under it
+
+
+@dataclass(frozen=True)
+class Grid:
+    """A heightmap's cells without the heights: ``resolution`` (m per cell), ``origin`` (the
+    min-x, min-y corner), ``shape`` (ny, nx) and ``frame_id``. Where predicted or observed
+    terrains are rendered (``render``: max z per cell, the one particles -> heightmap rule)."""
+
+    resolution: float
+    origin: tuple[float, float]
+    shape: tuple[int, int]
+    frame_id: str = "world"
+
+    @classmethod
+    def of(cls, hm: "Heightmap") -> "Grid":
+        return cls(hm.resolution, hm.origin, hm.shape, hm.frame_id)
+
+    @classmethod
+    def covering(cls, xy: np.ndarray, resolution: float, margin: float = 0.0, snap: bool = False,
+                 frame_id: str = "world") -> "Grid":
+        """The grid over the x-y bounding box of points (plus ``margin``); ``snap`` puts its
+        corner on a multiple of ``resolution`` (grids of different terrains then line up)."""
+        xy = np.asarray(xy)[:, :2]
+        lo = xy.min(0) - margin
+        if snap:
+            lo = np.floor(lo / resolution) * resolution
+        hi = xy.max(0) + margin
+        nx, ny = (int(v) for v in np.maximum(np.ceil((hi - lo) / resolution), 1))
+        return cls(resolution, (float(lo[0]), float(lo[1])), (ny, nx), frame_id)
+
+    @property
+    def lo(self) -> np.ndarray:
+        """(x_min, y_min), m."""
+        return np.asarray(self.origin, np.float64)
+
+    @property
+    def hi(self) -> np.ndarray:
+        """(x_max, y_max), m."""
+        ny, nx = self.shape
+        return self.lo + np.array([nx, ny]) * self.resolution
+
+    def cell_index(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(ix, iy, inside) of the cells containing points (x, y)."""
+        ox, oy = self.origin
+        ix = np.floor((np.asarray(x) - ox) / self.resolution).astype(np.int64)
+        iy = np.floor((np.asarray(y) - oy) / self.resolution).astype(np.int64)
+        ny, nx = self.shape
+        inside = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
+        return ix, iy, inside
+
+    def render(self, points: np.ndarray, dtype=np.float32) -> np.ndarray:
+        """Max-z heightmap data (ny, nx) of points (N, 3); NaN where a cell holds none."""
+        pos = np.asarray(points)
+        ny, nx = self.shape
+        ix, iy, inside = self.cell_index(pos[:, 0], pos[:, 1])
+        flat = np.full(ny * nx, -np.inf)
+        np.maximum.at(flat, iy[inside] * nx + ix[inside], pos[inside, 2])
+        flat[np.isneginf(flat)] = np.nan
+        return flat.reshape(ny, nx).astype(dtype)
+
+    def heightmap(self, data: np.ndarray) -> "Heightmap":
+        return Heightmap(data, self.resolution, self.origin, self.frame_id)
+
+
 def particles_to_heightmap(
     positions: np.ndarray,
     resolution: float,
@@ -129,22 +193,39 @@ def particles_to_heightmap(
     frame_id: str = "world",
 ) -> Heightmap:
     """Max-z projection of particles onto a grid; cells without particles are NaN."""
+    grid = Grid(float(resolution), tuple(float(v) for v in origin), tuple(shape), frame_id)
+    return grid.heightmap(grid.render(positions))
+
+
+def surface_height(positions: np.ndarray, x: float, y: float, radius: float = ENTRY_RADIUS) -> float:
+    """The surface under a point: the highest of ``positions`` (N, 3) within ``radius`` (x-y) of
+    (x, y); NaN where none lies that close. The one rule for where an entry / dump pose's
+    heights start (``/v1/predict``, ``/v1/plan``, both planners, ``lgbnd predict``)."""
     pos = np.asarray(positions)
-    ny, nx = shape
-    grid = Heightmap(np.full((ny, nx), np.nan, np.float32), resolution, origin, frame_id)
-    ix, iy, inside = grid.cell_index(pos[:, 0], pos[:, 1])
-    flat = np.full(ny * nx, -np.inf)
-    np.maximum.at(flat, iy[inside] * nx + ix[inside], pos[inside, 2])
-    flat[np.isneginf(flat)] = np.nan
-    return Heightmap(flat.reshape(ny, nx).astype(np.float32), resolution, origin, frame_id)
+    near = (pos[:, 0] - x) ** 2 + (pos[:, 1] - y) ** 2 <= radius * radius
+    return float(pos[near, 2].max()) if near.any() else float("nan")
 
 
 def cloud_heightmap(cloud: ParticleCloud, resolution: float, margin: float = 0.0) -> Heightmap:
     """Max-z heightmap covering the cloud's x-y bounding box (plus ``margin``)."""
-    lo = cloud.positions[:, :2].min(0) - margin
-    hi = cloud.positions[:, :2].max(0) + margin
-    shape = tuple(int(v) for v in np.maximum(np.ceil((hi - lo) / resolution), 1).astype(int)[::-1])
-    return particles_to_heightmap(cloud.positions, resolution, (float(lo[0]), float(lo[1])), shape, cloud.frame_id)
+    grid = Grid.covering(cloud.positions, resolution, margin, frame_id=cloud.frame_id)
+    return grid.heightmap(grid.render(cloud.positions))
+
+
+def fill_lattice(resolution: float, depth: float, density: float) -> tuple[int, float, int]:
+    """The lattice ``heightmap_to_particles`` fills a cell with: (n, dz, layers), ``n`` x ``n``
+    columns per cell, layers ``dz`` apart; a cell holds ``n * n * layers`` particles."""
+    spacing = density ** (-1.0 / 3.0)
+    n = max(1, int(round(resolution / spacing)))
+    dz = n * n / (density * resolution * resolution)
+    layers = max(1, int(np.floor(depth / dz)) + 1)
+    return n, dz, layers
+
+
+def fill_count(known_cells: int, resolution: float, depth: float, density: float) -> int:
+    """How many particles filling ``known_cells`` cells makes (known before allocating them)."""
+    n, _, layers = fill_lattice(resolution, depth, density)
+    return int(known_cells) * n * n * layers
 
 
 def heightmap_to_particles(
@@ -170,11 +251,8 @@ def heightmap_to_particles(
     if not 0 <= jitter < 0.5:
         raise TerrainError(f"jitter must be in [0, 0.5), got {jitter}")
     res = heightmap.resolution
-    spacing = density ** (-1.0 / 3.0)
-    n = max(1, int(round(res / spacing)))
+    n, dz, layers = fill_lattice(res, depth, density)
     dxy = res / n
-    dz = n * n / (density * res * res)
-    layers = max(1, int(np.floor(depth / dz)) + 1)
     iy, ix = np.nonzero(np.isfinite(heightmap.data))
     if iy.size == 0:
         raise TerrainError("heightmap has no known cells to fill")

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -117,6 +118,32 @@ class TrajectoryParams:
 
     def __getitem__(self, name: str) -> float:
         return self.as_dict()[name]
+
+
+class Quaternion(NamedTuple):
+    """A unit quaternion with named parts; SAPIEN takes (w, x, y, z), ROS and Foxglove ``xyzw``."""
+
+    w: float
+    x: float
+    y: float
+    z: float
+
+    @property
+    def xyzw(self) -> tuple[float, float, float, float]:
+        return (self.x, self.y, self.z, self.w)
+
+
+def euler_to_quaternion(yaw: float, pitch: float, roll: float) -> Quaternion:
+    """The rotation R = Rz(yaw) Ry(pitch) Rx(roll) of a pose (radians) as a quaternion."""
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    return Quaternion(
+        w=cy * cp * cr + sy * sp * sr,
+        x=cy * cp * sr - sy * sp * cr,
+        y=cy * sp * cr + sy * cp * sr,
+        z=sy * cp * cr - cy * sp * sr,
+    )
 
 
 @dataclass(frozen=True)

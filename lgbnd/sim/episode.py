@@ -34,7 +34,7 @@ import numpy as np
 from lgbnd.sim.terrain_gen import TerrainParams, sample_surface
 from lgbnd.tool import ScoopGeometry, in_scoop, tool_particles
 from lgbnd.trajectory import STEP_SECONDS, TrajectoryParams, trajectory_poses
-from lgbnd_types import particles_to_heightmap
+from lgbnd_types import euler_to_quaternion, particles_to_heightmap, surface_height
 
 GENERATOR_VERSION = "lgbnd-sim/1"
 FAR_FROM_TOOL = 0.15  # m: cubes this far (in x-y) from everywhere the tool went should not move
@@ -139,19 +139,6 @@ class SimConfig:
 
 
 # ----------------------------------------------------------------------------- geometry
-
-
-def euler_to_quat(yaw: float, pitch: float, roll: float) -> np.ndarray:
-    """Quaternion (w, x, y, z) of R = Rz(yaw) Ry(pitch) Rx(roll)."""
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    return np.array([
-        cy * cp * cr + sy * sp * sr,
-        cy * cp * sr - sy * sp * cr,
-        cy * sp * cr + sy * cp * sr,
-        sy * cp * cr - cy * sp * sr,
-    ])
 
 
 def scoop_boxes(scoop: ScoopGeometry, t: float) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -316,7 +303,7 @@ class Bed:
 
     # -- low level
     def _pose(self, p: np.ndarray):
-        return self.sapien.Pose(np.asarray(p[:3], dtype=np.float64).tolist(), euler_to_quat(*p[3:6]).tolist())
+        return self.sapien.Pose(np.asarray(p[:3], dtype=np.float64).tolist(), list(euler_to_quaternion(*p[3:6])))
 
     def positions(self) -> np.ndarray:
         return np.array([c.entity_pose.p for c in self.cubes], dtype=np.float32)
@@ -382,11 +369,11 @@ class Bed:
 
     # -- terrain queries
     def surface_z(self, pos: np.ndarray, x: float, y: float, radius: float = 0.02) -> float:
-        d2 = (pos[:, 0] - x) ** 2 + (pos[:, 1] - y) ** 2
-        near = d2 < radius ** 2
-        if not near.any():
-            return 0.0
-        return float(pos[near, 2].max() + self.cfg.material.cube_size / 2)
+        """The top of the cubes under (x, y): the surface rule of the model's inputs
+        (``lgbnd_types.surface_height``) on cube centres, plus half a cube; 0 (the floor) where
+        none. The radius stays the recorded episodes' 2 cm, so a seed replays the same motion."""
+        top = surface_height(pos, x, y, radius)
+        return top + self.cfg.material.cube_size / 2 if np.isfinite(top) else 0.0
 
     def tool_extremes(self, poses: np.ndarray) -> np.ndarray:
         return tool_particles(self.hull, poses).reshape(-1, 3)

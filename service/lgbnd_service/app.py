@@ -33,6 +33,7 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from lgbnd_client.wire import (
+    SESSION_HEADER,
     ErrorBody,
     ModelInfo,
     ModelsResponse,
@@ -67,7 +68,6 @@ ERRORS = {
     504: {"model": ErrorBody, "description": "the server's request timeout expired"},
 }
 DISCONNECT_POLL_S = 0.05
-SESSION_HEADER = "X-Session-Id"
 # routes whose exchanges go to the session log -> the endpoint name in the log's topics
 LOGGED_ROUTES = {("POST", "/v1/predict"): "predict", ("POST", "/v1/plan"): "plan", ("POST", "/v1/plan/jobs"): "plan_job"}
 log = logging.getLogger("lgbnd.service")

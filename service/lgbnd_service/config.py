@@ -6,14 +6,11 @@ import os
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
+from lgbnd.models_dir import default_models_dir
 
 QUEUE_BACKENDS = ("inprocess", "redis")
 DEFAULT_SESSION_LOG_DIR = Path("sessions")  # relative to the working directory (`lgbnd serve` / `lgbnd demo`)
 SESSION_LOG_OFF = ("", "off", "none", "0", "false", "no")
-
-
-def _repo_models() -> Path:
-    return Path(__file__).resolve().parents[2] / "models"
 
 
 def session_log_dir_from(raw: str | None) -> Path | None:
@@ -25,7 +22,7 @@ def session_log_dir_from(raw: str | None) -> Path | None:
 
 @dataclass
 class Settings:
-    models_dir: Path = field(default_factory=_repo_models)
+    models_dir: Path = field(default_factory=default_models_dir)
     default_model: str | None = None  # None: the first checkpoint folder in models_dir, else random init
     allow_random_init: bool = True  # serve a random-init model when models_dir holds no checkpoint
     torch_threads: int = 1

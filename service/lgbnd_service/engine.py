@@ -19,26 +19,29 @@ from lgbnd_client.wire import (
     CloudMsg,
     GridSpec,
     HeightmapMsg,
-    PoseMsg,
     PredictRequest,
     PredictResponse,
     StepTerrain,
     Timing,
     WireError,
+    poses_to_array,
+    poses_to_msgs,
 )
 from lgbnd_service.config import Settings
 from lgbnd_types import (
-    Heightmap,
+    ENTRY_RADIUS,
+    Grid,
     ParticleCloud,
     TerrainError,
     TrajectoryError,
     TrajectoryParams,
+    fill_count,
     heightmap_to_particles,
     particles_to_heightmap,
+    surface_height,
 )
 
 CLOUD_GRID_RESOLUTION = 0.025  # m, output grid for cloud terrains when no grid is given
-SURFACE_RADIUS = 0.03  # m, search radius for the surface height under an entry point
 STRIP_GAP = 1.0  # m between the translated terrains of a merged batch
 
 
@@ -50,13 +53,6 @@ class RequestError(ValueError):
         self.field = field
         self.message = message
         self.status = status
-
-
-@dataclass
-class Grid:
-    resolution: float
-    origin: tuple[float, float]
-    shape: tuple[int, int]
 
 
 @dataclass
@@ -86,15 +82,6 @@ class PredictOutcome:
 
 
 # -- boundary conversion ---------------------------------------------------------------
-def fill_count(known_cells: int, resolution: float, depth: float, density: float) -> int:
-    """How many particles ``heightmap_to_particles`` makes (its lattice, computed before allocating)."""
-    spacing = density ** (-1.0 / 3.0)
-    n = max(1, int(round(resolution / spacing)))
-    dz = n * n / (density * resolution * resolution)
-    layers = max(1, int(np.floor(depth / dz)) + 1)
-    return int(known_cells) * n * n * layers
-
-
 def terrain_cloud(msg, settings: Settings, fill_density: float, field: str = "terrain") -> tuple[ParticleCloud, Grid | None]:
     """A TerrainMsg as particles (+ the heightmap's grid, if it came as one).
 
@@ -127,12 +114,6 @@ def terrain_cloud(msg, settings: Settings, fill_density: float, field: str = "te
         raise RequestError(field, str(e)) from None
 
 
-def surface_height(positions: np.ndarray, x: float, y: float, radius: float = SURFACE_RADIUS) -> float:
-    d2 = (positions[:, 0] - x) ** 2 + (positions[:, 1] - y) ** 2
-    near = d2 <= radius * radius
-    return float(positions[near, 2].max()) if near.any() else float("nan")
-
-
 def output_grid(spec: GridSpec | None, fallback: Grid | None, cloud: ParticleCloud, settings: Settings) -> Grid:
     if spec is not None:
         grid = Grid(spec.resolution, (spec.origin.x, spec.origin.y), (spec.shape[0], spec.shape[1]))
@@ -140,10 +121,7 @@ def output_grid(spec: GridSpec | None, fallback: Grid | None, cloud: ParticleClo
     elif fallback is not None:
         return fallback
     else:
-        lo = cloud.positions[:, :2].min(0)
-        hi = cloud.positions[:, :2].max(0)
-        nx, ny = (int(v) for v in np.maximum(np.ceil((hi - lo) / CLOUD_GRID_RESOLUTION), 1))
-        grid = Grid(CLOUD_GRID_RESOLUTION, (float(lo[0]), float(lo[1])), (ny, nx))
+        grid = Grid.covering(cloud.positions, CLOUD_GRID_RESOLUTION)
         where = "terrain.cloud.positions"
     cells = grid.shape[0] * grid.shape[1]
     if cells > settings.max_heightmap_cells:
@@ -157,7 +135,7 @@ def trajectory_path(req, positions: np.ndarray, settings: Settings) -> np.ndarra
     if req.poses is not None:
         if len(req.poses) - 1 > settings.max_steps:
             raise RequestError("poses", f"{len(req.poses) - 1} steps exceed the limit {settings.max_steps}")
-        return np.array([[p.x, p.y, p.z, p.yaw, p.pitch, p.roll] for p in req.poses], np.float64)
+        return poses_to_array(req.poses)
     t = req.trajectory
     try:
         params = TrajectoryParams.from_dict(t.family, t.params)
@@ -167,7 +145,7 @@ def trajectory_path(req, positions: np.ndarray, settings: Settings) -> np.ndarra
     z = surface_height(positions, p["x"], p["y"])
     if not np.isfinite(z):
         raise RequestError(
-            "trajectory.params", f"no terrain within {SURFACE_RADIUS} m of the entry point ({p['x']:g}, {p['y']:g})"
+            "trajectory.params", f"no terrain within {ENTRY_RADIUS} m of the entry point ({p['x']:g}, {p['y']:g})"
         )
     path = trajectory_poses(params, z)
     if len(path) - 1 > settings.max_steps:
@@ -238,7 +216,7 @@ def predict_response(job: PredictJob, outcome: PredictOutcome, finished: float) 
         heightmap=hm(outcome.final) if job.want_heightmap else None,
         cloud=cl(outcome.final) if job.want_cloud else None,
         steps=steps,
-        poses=[PoseMsg.from_array(p) for p in job.path],
+        poses=poses_to_msgs(job.path),
         roi_sizes=outcome.roi_sizes,
         num_particles=len(job.positions),
         timing=Timing(
@@ -252,7 +230,7 @@ def predict_response(job: PredictJob, outcome: PredictOutcome, finished: float) 
 
 
 # -- batched execution ------------------------------------------------------------------
-def _run_group(model, jobs: list[PredictJob]) -> list[PredictOutcome]:
+def _run_merged(model, jobs: list[PredictJob]) -> list[PredictOutcome]:
     from lgbnd.rollout import rollout
     from lgbnd.terrain import TerrainStore
 
@@ -307,12 +285,12 @@ def run_predict_batch(model, jobs: list[PredictJob]) -> list[PredictOutcome | Ba
     total = sum(j.cost for j in jobs)
     for group in groups:
         try:
-            outs: list = _run_group(model, group)
+            outs: list = _run_merged(model, group)
         except Exception:
             outs = []
             for j in group:
                 try:
-                    outs.extend(_run_group(model, [j]))
+                    outs.extend(_run_merged(model, [j]))
                 except Exception as e:  # noqa: BLE001 - reported to that request only
                     outs.append(e)
         for o in outs:

@@ -82,14 +82,10 @@ class ModelRegistry:
         entry = self._entries[name]
         with self._lock:
             if entry.model is None:
-                import torch
-
-                from lgbnd.checkpoint import load_checkpoint
-                from lgbnd.dynamics import LGBND
+                from lgbnd.checkpoint import load_checkpoint, random_init_model
 
                 if entry.path is None:
-                    torch.manual_seed(self.seed)
-                    entry.model = LGBND().eval()
+                    entry.model = random_init_model(self.seed)
                 else:
                     entry.model = load_checkpoint(entry.path)
             return entry.model

@@ -28,9 +28,9 @@ from lgbnd_client.wire import (
     PlanProgress,
     PlanRequest,
     PlanResult,
-    PoseMsg,
     TrajectoryMsg,
     WireError,
+    poses_to_msgs,
 )
 from lgbnd_service.batching import QueueFull
 from lgbnd_service.config import Settings
@@ -106,10 +106,7 @@ def prepare_plan(req: PlanRequest, model_name: str, model, settings: Settings) -
     def box(b):
         return None if b is None else (b.x_min, b.x_max, b.y_min, b.y_max)
 
-    pose = None
-    if req.tool_pose is not None:
-        p = req.tool_pose
-        pose = np.array([p.x, p.y, p.z, p.yaw, p.pitch, p.roll], np.float64)
+    pose = None if req.tool_pose is None else req.tool_pose.to_array()
     return PlanSpec(
         model=model_name,
         positions=np.asarray(cloud.positions, np.float64),
@@ -176,7 +173,7 @@ def plan_message(model: str, res, encoding: str) -> PlanResult:
         family=res.family,
         verdict=res.verdict,
         trajectory=None if res.params is None else TrajectoryMsg(family=res.family, params=res.params.as_dict()),
-        poses=[PoseMsg.from_array(p) for p in res.poses],
+        poses=poses_to_msgs(res.poses),
         predicted=heightmap(res.predicted),
         score=_finite_or_none(res.score),
         current_score=float(res.current_score),
@@ -189,7 +186,7 @@ def plan_message(model: str, res, encoding: str) -> PlanResult:
         state_after=res.state_after,
         candidate=None if c is None else CandidateMsg(
             trajectory=TrajectoryMsg(family=c.params.family, params=c.params.as_dict()),
-            poses=[PoseMsg.from_array(p) for p in c.poses], predicted=heightmap(c.predicted), score=float(c.score),
+            poses=poses_to_msgs(c.poses), predicted=heightmap(c.predicted), score=float(c.score),
             state_after=c.state_after),  # fmt: skip
         seed=res.seed,
     )

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import os
 import re
 import struct
@@ -36,6 +35,8 @@ from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
+
+from lgbnd_types import euler_to_quaternion
 
 SESSION_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 PROFILE = "lgbnd"
@@ -87,18 +88,6 @@ def check_session_id(session_id: str) -> str:
     if not SESSION_PATTERN.match(session_id) or ".." in session_id:
         raise SessionLogError(f"session id {session_id!r} must match {SESSION_PATTERN.pattern}")
     return session_id
-
-
-def quaternion_xyzw(yaw: float, pitch: float, roll: float) -> tuple[float, float, float, float]:
-    """R = Rz(yaw) Ry(pitch) Rx(roll) as a unit quaternion in ROS / Foxglove order (x, y, z, w)."""
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    w = cy * cp * cr + sy * sp * sr
-    x = cy * cp * sr - sy * sp * cr
-    y = cy * sp * cr + sy * cp * sr
-    z = sy * cp * cr - cy * sp * sr
-    return (x, y, z, w)
 
 
 class _Foxglove:
@@ -238,7 +227,7 @@ class SessionLog:
         _stamp(msg, t_ns)
         msg.frame_id = frame_id
         for p in poses:
-            _set_pose(msg.poses.add(), p[:3], quaternion_xyzw(*p[3:6]))
+            _set_pose(msg.poses.add(), p[:3], euler_to_quaternion(*p[3:6]).xyzw)
         with self._lock:
             self._add(self._proto_channel(topic, fg.PosesInFrame), topic, msg.SerializeToString(), t_ns)
         if len(poses):
@@ -252,7 +241,7 @@ class SessionLog:
         _stamp(tf, t_ns)
         tf.parent_frame_id, tf.child_frame_id = parent, child
         tf.translation.x, tf.translation.y, tf.translation.z = (float(v) for v in pose6[:3])
-        q = quaternion_xyzw(*[float(v) for v in pose6[3:6]])
+        q = euler_to_quaternion(*[float(v) for v in pose6[3:6]]).xyzw
         tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = q
         with self._lock:
             self._add(self._proto_channel("/tf", fg.FrameTransform), "/tf", tf.SerializeToString(), t_ns)

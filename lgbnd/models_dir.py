@@ -1,0 +1,41 @@
+"""Where shipped checkpoints live: the one models-directory resolver (no torch, no service).
+
+``LGBND_MODELS_DIR`` when set; else the ``models/`` folder of the source checkout this
+package was imported from; else ``./models`` in the working directory (an installed wheel
+has no checkout: a path relative to the package would point into site-packages).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+MODELS_ENV = "LGBND_MODELS_DIR"
+_CHECKOUT = Path(__file__).resolve().parent.parent  # the repository root when run from a checkout
+
+
+def default_models_dir() -> Path:
+    """``models/`` of the source checkout (it has a pyproject.toml beside the package), else ``./models``."""
+    if (_CHECKOUT / "pyproject.toml").is_file() and (_CHECKOUT / "models").is_dir():
+        return _CHECKOUT / "models"
+    return Path.cwd() / "models"
+
+
+def models_dir(environ: dict | None = None) -> Path:
+    """``LGBND_MODELS_DIR`` (from ``environ``, default ``os.environ``) or :func:`default_models_dir`."""
+    raw = (os.environ if environ is None else environ).get(MODELS_ENV)
+    return Path(raw) if raw else default_models_dir()
+
+
+def checkpoint_dirs(root: Path) -> list[Path]:
+    """The checkpoint folders directly inside ``root`` (those holding a config.json), sorted by name."""
+    root = Path(root)
+    if not root.is_dir():
+        return []
+    return [d for d in sorted(root.iterdir()) if d.is_dir() and (d / "config.json").is_file()]
+
+
+def default_checkpoint(root: Path | None = None) -> Path | None:
+    """The shipped checkpoint: the first checkpoint folder in ``root`` (default :func:`models_dir`)."""
+    found = checkpoint_dirs(models_dir() if root is None else root)
+    return found[0] if found else None
