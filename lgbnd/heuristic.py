@@ -42,7 +42,7 @@ lane's middle, fixed attack / curl / lift) and is checked pose by pose against t
 workspace (``Workspace.admits``); its prediction and score are recomputed from the
 trajectory's actual tip line (its depth is relative to the store's surface height under
 the entry, as for every pds). The plan is the candidate with the best recomputed score
-if it beats doing nothing (``lgbnd.planner.beats_doing_nothing``), else doing nothing.
+if it beats doing nothing (``lgbnd.plan_scene.beats_doing_nothing``), else doing nothing.
 :func:`heuristic_candidates` hands the ranked candidates to MPPI as proposals.
 """
 
@@ -55,25 +55,22 @@ from typing import Iterator
 
 import numpy as np
 
-from lgbnd.planner import (
+from lgbnd.plan_result import Candidate, PlanDecision, decide
+from lgbnd.plan_scene import (
     DEFAULT_DEPTH,
-    Candidate,
-    Grid,
     PlanningError,
-    PlanResult,
     Scorer,
     Workspace,
     as_store,
     beats_doing_nothing,
     carried_particles,
     check_state,
-    decide,
     entry_surface,
 )
 from lgbnd.terrain import TerrainStore
 from lgbnd.tool import ScoopGeometry, tool_particles
 from lgbnd.trajectory import trajectory_poses
-from lgbnd_types import PDS_PARAMS, Heightmap, TrajectoryParams
+from lgbnd_types import PDS_PARAMS, Grid, Heightmap, TrajectoryParams
 
 YAWS = (0.0, math.pi, math.pi / 2, -math.pi / 2)  # direction d of _view: +x, -x, +y, -y
 GRADES = (-0.2, -0.1, 0.0, 0.1, 0.2)  # tip-line slope, metres of height per metre along the drag
@@ -162,11 +159,11 @@ def plan_heuristic(
     empty_height: float | None = None,
     depth: float = DEFAULT_DEPTH,
     density: float | None = None,
-) -> PlanResult:
+) -> PlanDecision:
     """The baseline's next trajectory (pds when ``state='empty'``, dump when ``'holding'``), or doing nothing.
 
     ``held_volume`` (m^3) is what the scoop carries when dumping (default: half its
-    capacity). Other arguments as for :func:`lgbnd.planner.plan_mppi`.
+    capacity). Other arguments as for :func:`lgbnd.mppi.plan_mppi`.
     """
     t0 = time.perf_counter()
     s = _Setup(terrain, target, mask, state, scoop, workspace, tool_pose, empty_height, depth, density)

@@ -109,9 +109,9 @@ def run_trial(model: LGBND, task: str, planner: str, settings: TrialSettings, in
     target = task_target(task, _surface(ex), ex.half_side)
     plan = make_planner(planner, model, target, workspaces(ex, target), settings, index)
     result = run_task(ex, target, plan, mask=task_mask(target), max_trajectories=settings.trajectories)
-    plans = [{"family": p.family, "verdict": p.verdict, "predicted_l1_mm": p.score * 1000,
-              "before_l1_mm": p.current_score * 1000, "rollouts": p.rollouts, "iterations": p.iterations,
-              "seconds": p.elapsed} for p in result.plans]  # fmt: skip
+    plans = [{"family": p.family, "verdict": p.verdict, "executed": p.improves, "predicted_l1_mm": p.score * 1000,
+              "before_l1_mm": p.current_score * 1000, "predicted_gain_mm": p.gain * 1000, "rollouts": p.rollouts,
+              "iterations": p.iterations, "seconds": p.elapsed} for p in result.plans]  # fmt: skip
     return {"l1": [v * 1000 for v in result.l1], "plans": plans}
 
 
@@ -209,12 +209,15 @@ def write_report(results: dict, sweep: list[dict], out_dir: Path, machine: str, 
         for planner, trials in by_planner.items():
             plans = [p for t in trials for p in t["plans"]]
             if plans:
-                gain = np.array([p["before_l1_mm"] - p["predicted_l1_mm"] for p in plans])
                 rollouts = np.mean([p["rollouts"] for p in plans])
                 secs = np.mean([p["seconds"] for p in plans])
-                executed = sum(p.get("verdict", "improves") == "improves" for p in plans)
+                executed = [p for p in plans if p.get("verdict", "improves") == "improves"]
+                lower = sum(p["before_l1_mm"] - p["predicted_l1_mm"] > 0 for p in executed)
+                # a dump onto the unscored spoil strip leaves the L1 as it is and frees the scoop for the next scoop
+                frees = sum(p["family"] == "dump" and p["before_l1_mm"] - p["predicted_l1_mm"] <= 0 for p in executed)
                 lines.append(f"- {planner}: {len(plans)} plans, {rollouts:.1f} rollouts and {secs:.2f} s per plan on average, "
-                             f"{int((gain > 0).sum())} predicted to improve on doing nothing, {executed} executed")  # fmt: skip
+                             f"{len(executed)} executed: {lower} predicted to lower the L1, {frees} dumps that empty "
+                             "the scoop without changing it")
         lines.append("")
     if sweep:
         lines += ["## Batch size for a fixed budget (hole task, one trajectory)", "",

@@ -1,5 +1,6 @@
 """MPPI planner, heuristic baseline, task loop and the `lgbnd plan` CLI (fast)."""
 
+import dataclasses
 import time
 
 import numpy as np
@@ -11,15 +12,15 @@ from lgbnd.cli import main
 from lgbnd.heuristic import YAWS, heuristic_candidates, plan_heuristic
 from lgbnd.io import save_heightmap
 from lgbnd.planner import (
+    BatchPrediction,
     Candidate,
-    Grid,
     ModelDynamics,
     ModelExecutor,
     Observation,
     ParamSpace,
-    Prediction,
     Workspace,
     affordable_batch,
+    beats_doing_nothing,
     current_heightmap,
     describe,
     heightmap_l1,
@@ -33,7 +34,7 @@ from lgbnd.rollout import rollout
 from lgbnd.terrain import TerrainStore
 from lgbnd.tool import ScoopGeometry, held_mask, tool_particles
 from lgbnd.trajectory import trajectory_poses
-from lgbnd_types import FAMILIES, Heightmap, TrajectoryParams
+from lgbnd_types import FAMILIES, Grid, Heightmap, TrajectoryParams
 
 torch.set_num_threads(1)
 RES = 0.025
@@ -82,7 +83,7 @@ class SweepDynamics:
         now = current_heightmap(store, grid, carried)
         maps = np.stack([sweep(now, grid, p) for p in paths]).astype(np.float32)
         removed = np.nansum(np.maximum(now[None] - maps, 0), axis=(1, 2)) > 0
-        return Prediction(maps, removed, np.ones(len(paths), bool))
+        return BatchPrediction(maps, removed, np.ones(len(paths), bool))
 
 
 class SweepExecutor:
@@ -362,6 +363,33 @@ def test_run_task_does_not_execute_doing_nothing():
     assert task.l1 == [task.l1[0]] * 3 and task.states == ["empty"] * 3
 
 
+def test_run_task_executes_only_a_plan_predicted_to_beat_doing_nothing():
+    """A plan that carries a trajectory but not the verdict "improves" is recorded, never executed."""
+    target = flat_target()
+    ex = SweepExecutor(toy_terrain())
+    calls = []
+    ex.execute = lambda poses, family: calls.append(family) or ex.observe()
+    scoop = plan_heuristic(ex.observe().terrain, target)
+    assert scoop.verdict == "improves"
+    rejected = dataclasses.replace(scoop, verdict="no_improvement")  # params kept: a planner's bug must not move the arm
+    task = run_task(ex, target, lambda *_: rejected, max_trajectories=2, depth=0.03, density=2e5)
+    assert calls == [] and task.l1 == [task.l1[0]] * 3
+
+
+def test_a_neutral_dump_is_executed_for_the_scoop_it_frees_and_says_so():
+    """The heuristic's dump onto unscored cells leaves the L1 as it is: executed (it frees the scoop), and its
+    verdict line says the L1 does not change; a dump predicted to raise the L1 or to keep the load is not."""
+    hm = flat_target()
+    mask = np.ones(hm.shape, bool)
+    mask[:, 14:] = False  # x >= 0.35 m: a spoil strip
+    dump = plan_heuristic(toy_store(hm), flat_target(), mask=mask, state="holding")
+    assert dump.improves and dump.gain == 0.0 and dump.state_after == "empty"
+    assert "empties the scoop without changing the L1" in describe(dump)[0]
+    assert not beats_doing_nothing("dump", np.array([0.01]), np.array([False]), 0.009)[0]  # raises the L1
+    assert not beats_doing_nothing("dump", np.array([0.009]), np.array([True]), 0.009)[0]  # keeps the load
+    assert not beats_doing_nothing("pds", np.array([0.009]), np.array([True]), 0.009)[0]  # a scoop must lower it
+
+
 def test_receding_horizon_warm_starts_from_the_last_plan_and_the_heuristic():
     target = flat_target()
     ex = SweepExecutor(toy_terrain())
@@ -409,6 +437,39 @@ def test_model_dynamics_matches_rollout_and_is_deterministic(model, small):
     best = Candidate(a.params, a.poses, a.predicted, a.score, a.state_after) if a.improves else a.candidate
     ref = rollout(model, store, [best.poses]).heightmap(store, 0, target.resolution, target.origin, target.shape)
     np.testing.assert_array_equal(ref.data, best.predicted.data)
+
+
+def test_rollouts_whose_tool_never_reaches_material_are_skipped(model, small):
+    """A path in the air or off the terrain costs no model call; its predicted terrain is the current one."""
+    store, target = small
+    dyn = ModelDynamics(model)
+    grid = Grid.of(target)
+    params = TrajectoryParams.from_dict("pds", dict(x=0.06, y=0.1, yaw=0.0, depth=0.02, attack=0.3, drag_length=0.06,
+                                                    drag_dz=0.0, curl=0.8, lift=0.03))  # fmt: skip
+    digs = trajectory_poses(params, 0.06)
+    in_the_air = digs + np.array([0, 0, 0.5, 0, 0, 0])
+    off_the_bed = digs + np.array([3.0, 0, 0, 0, 0, 0])
+    sizes = []
+    step = model.step
+    model.step = lambda state, poses, *a: sizes.append(state.num_samples) or step(state, poses, *a)
+    try:
+        pred = dyn.predict(store, [digs, in_the_air, off_the_bed], grid)
+    finally:
+        del model.step
+    assert pred.skipped.tolist() == [False, True, True] and pred.done.all() and set(sizes) == {1}
+    now = current_heightmap(store, grid)
+    for b in (1, 2):
+        np.testing.assert_array_equal(pred.heightmaps[b], now)
+        assert not pred.holding[b]
+    alone = ModelDynamics(model).predict(store, [digs], grid)
+    np.testing.assert_array_equal(pred.heightmaps[0], alone.heightmaps[0])
+    sizes.clear()
+    model.step = lambda state, poses, *a: sizes.append(state.num_samples) or step(state, poses, *a)
+    try:
+        none = dyn.predict(store, [in_the_air], grid, deadline=time.perf_counter() - 1)  # past deadline: still done
+    finally:
+        del model.step
+    assert sizes == [] and none.done.all() and none.skipped.all()
 
 
 # -- heuristic ---------------------------------------------------------------------------------

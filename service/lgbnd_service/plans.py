@@ -161,7 +161,7 @@ class _ProgressDynamics:
 
 
 def plan_message(model: str, res, encoding: str) -> PlanResult:
-    """The wire form of an ``lgbnd.planner.PlanResult``."""
+    """The wire form of an ``lgbnd.plan_result.PlanDecision``."""
 
     def heightmap(hm):
         return None if hm is None else HeightmapMsg.from_heightmap(hm, encoding)
