@@ -1,0 +1,101 @@
+"""One implementation of each shared conversion, and the paths that must agree through it (fast)."""
+
+import numpy as np
+import pytest
+
+from lgbnd.planner import Carried, entry_surface
+from lgbnd.terrain import TerrainStore
+from lgbnd.tool import rotation_matrices
+from lgbnd.trajectory import trajectory_poses
+from lgbnd_client import predict_request
+from lgbnd_client.wire import PoseMsg, poses_to_array, poses_to_msgs
+from lgbnd_service.config import Settings
+from lgbnd_service.engine import terrain_cloud, trajectory_path
+from lgbnd_types import (
+    ENTRY_RADIUS,
+    Grid,
+    Heightmap,
+    Pose,
+    TrajectoryParams,
+    euler_to_quaternion,
+    fill_count,
+    heightmap_to_particles,
+    particles_to_heightmap,
+    surface_height,
+)
+
+
+def bumpy(n: int = 16, res: float = 0.025) -> Heightmap:
+    x = np.linspace(0, 3, n)
+    data = 0.05 + 0.01 * np.sin(2 * x)[None] * np.cos(x)[:, None]
+    data[0, :3] = np.nan
+    return Heightmap(data.astype(np.float32), res, (1.5, -0.25))
+
+
+def test_predict_and_plan_turn_the_same_parameters_into_the_same_pose():
+    """/v1/predict (engine.trajectory_path) and /v1/plan (the planners' entry_surface) share one surface rule."""
+    hm = bumpy()
+    rng = np.random.default_rng(0)
+    x0, x1, y0, y1 = hm.extent
+    store = None
+    for _ in range(40):
+        values = dict(x=rng.uniform(x0 + 0.02, x1 - 0.02), y=rng.uniform(y0 + 0.02, y1 - 0.02), yaw=rng.uniform(-3, 3),
+                      depth=0.02, attack=0.3, drag_length=0.1, drag_dz=0.0, curl=0.8, lift=0.03)  # fmt: skip
+        params = TrajectoryParams.from_dict("pds", values)
+        req = predict_request(hm, params, density=2e5, seed=3)
+        if store is None:  # the terrain both endpoints fill from the heightmap
+            cloud, _ = terrain_cloud(req.terrain, Settings(), fill_density=2e5)
+            store = TerrainStore(cloud.positions)
+        predicted = trajectory_path(req, cloud.positions, Settings())
+        planned = trajectory_poses(params, entry_surface(store, values["x"], values["y"], fallback=np.nan))
+        np.testing.assert_array_equal(predicted, planned)
+
+
+def test_the_surface_rule_leaves_held_material_out_and_falls_back_only_off_the_terrain():
+    pos = np.array([[0.0, 0.0, 0.05], [0.01, 0.0, 0.12], [0.0, 0.02, 0.06], [0.5, 0.5, 0.3]])
+    store = TerrainStore(pos)
+    assert surface_height(pos, 0.0, 0.0) == store.surface_height(0.0, 0.0) == pytest.approx(0.12)
+    held = Carried(np.array([1]), np.zeros(6))  # the 12 cm particle sits in the scoop
+    assert entry_surface(store, 0.0, 0.0, fallback=-1.0, carried=held) == pytest.approx(0.06)
+    assert np.isnan(surface_height(pos, 0.2, 0.2)) and entry_surface(store, 0.2, 0.2, fallback=-1.0) == -1.0
+    assert surface_height(pos, 0.0, 0.0 - ENTRY_RADIUS + 0.02) == pytest.approx(0.12)
+
+
+def test_grid_renders_as_particles_to_heightmap_and_covers_clouds():
+    rng = np.random.default_rng(1)
+    pts = rng.uniform([-0.2, 0.3, 0.0], [0.2, 0.6, 0.1], (400, 3))
+    grid = Grid.covering(pts, 0.02)
+    hm = particles_to_heightmap(pts, grid.resolution, grid.origin, grid.shape)
+    np.testing.assert_array_equal(grid.render(pts), hm.data)
+    assert Grid.of(hm) == grid == hm.grid
+    assert (grid.lo <= pts[:, :2].min(0)).all() and (grid.hi >= pts[:, :2].max(0)).all()
+    snapped = Grid.covering(pts, 0.0125, margin=0.25, snap=True)
+    assert np.allclose(np.round(np.asarray(snapped.origin) / 0.0125), np.asarray(snapped.origin) / 0.0125)
+
+
+@pytest.mark.parametrize("density", [1e4, 2e5, 5e5, 3e6])
+def test_fill_count_is_what_filling_makes(density):
+    hm = bumpy()
+    assert fill_count(int(np.isfinite(hm.data).sum()), hm.resolution, 0.04, density) == len(
+        heightmap_to_particles(hm, 0.04, density))
+
+
+def test_one_euler_to_quaternion_for_sapien_and_foxglove():
+    rng = np.random.default_rng(2)
+    for yaw, pitch, roll in rng.uniform(-3, 3, (20, 3)):
+        q = euler_to_quaternion(yaw, pitch, roll)
+        w, x, y, z = q
+        r = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                      [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])  # fmt: skip
+        np.testing.assert_allclose(r, rotation_matrices(yaw, pitch, roll), atol=1e-12)
+        assert q.xyzw == (x, y, z, w)
+
+
+def test_pose_messages_round_trip():
+    poses = np.random.default_rng(3).normal(size=(5, 6))
+    msgs = poses_to_msgs(poses)
+    assert all(isinstance(m, PoseMsg) for m in msgs)
+    np.testing.assert_array_equal(poses_to_array(msgs), poses)
+    np.testing.assert_array_equal(poses_to_array(poses_to_msgs([Pose.from_array(p) for p in poses])), poses)
+    assert poses_to_array([]).shape == (0, 6)
