@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml client/pyproject.toml
 	@# -qq: errors only (this keeps ~100 lines of per-package notes out of the log; failures still print and stop make)
 	$(PY) -m pip install -qq --upgrade pip
 	$(PY) -m pip install -qq torch==2.13.0
-	$(PY) -m pip install -qq -e ./client -e '.[sim,pointcloud,test]'
+	$(PY) -m pip install -qq -e ./client -e '.[service,sim,pointcloud,test]'
 	touch $(STAMP)
 
 setup: $(STAMP)

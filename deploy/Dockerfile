@@ -10,7 +10,7 @@ FROM ${BASE_IMAGE}
 # torch: the CPU default installs the pinned CPU wheel; for a CUDA image give the wheel index
 ARG TORCH_SPEC="torch==2.13.0"
 ARG TORCH_INDEX_URL=""
-ARG EXTRAS=""
+ARG EXTRAS="[service]"  # the API and the workers are the service; add sim etc. with --build-arg EXTRAS=...
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \

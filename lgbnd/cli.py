@@ -25,6 +25,14 @@ SUBCOMMAND_MODULES = (
 )
 
 
+# top-level modules an optional extra provides -> the extra (the core never imports them at module level)
+EXTRA_OF_MODULE = {
+    **dict.fromkeys(("lgbnd_service", "fastapi", "starlette", "uvicorn", "swagger_ui_bundle", "prometheus_client",
+                     "redis", "mcap", "mcap_protobuf", "foxglove_schemas_protobuf"), "service"),
+    "sapien": "sim",
+    "open3d": "pointcloud",
+}
+
 PLAUSIBLE_DEPTH = 0.08  # m, the deepest entry of the pds family (its `depth` range)
 
 
@@ -251,6 +259,13 @@ def main(argv: list[str] | None = None) -> int:
         status = args.func(args)  # a command may return its exit status (lgbnd plan: the verdict)
     except (CLIError, TerrainError, TrajectoryError, ValueError, FileNotFoundError, FloatingPointError) as e:
         print(f"lgbnd {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as e:
+        extra = EXTRA_OF_MODULE.get((e.name or "").partition(".")[0])
+        if extra is None:
+            raise
+        hint = f"pip install 'lgbnd[{extra}]'"
+        print(f"lgbnd {args.command}: error: needs the {extra!r} extra (no module {e.name!r}): {hint}", file=sys.stderr)
         return 2
     except BrokenPipeError:  # output piped into `head`
         sys.stderr.close()

@@ -1,0 +1,65 @@
+"""Packaging matches the layers: the core installs and imports without the service's dependencies (fast)."""
+
+import os
+import pkgutil
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import lgbnd
+
+ROOT = Path(__file__).resolve().parents[1]
+SERVICE_ONLY = (
+    "fastapi",
+    "uvicorn",
+    "redis",
+    "mcap",
+    "mcap-protobuf-support",
+    "foxglove-schemas-protobuf",
+    "prometheus-client",
+    "swagger-ui-bundle-v2",
+)
+SERVICE_MODULES = ("lgbnd_service", "fastapi", "uvicorn", "redis", "mcap", "foxglove_schemas_protobuf", "prometheus_client")
+
+
+def _run(code: str) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+
+
+def test_the_core_distribution_does_not_require_the_service():
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    names = {d.split(">")[0].split("=")[0].split("[")[0].strip().lower() for d in project["dependencies"]}
+    assert not names & set(SERVICE_ONLY), names & set(SERVICE_ONLY)
+    extra = {d.split(">")[0].split("=")[0].strip().lower() for d in project["optional-dependencies"]["service"]}
+    assert set(SERVICE_ONLY) <= extra
+    assert "service" in (ROOT / "Makefile").read_text().split("pip install -qq -e ./client -e '.[")[1].split("]")[0]
+
+
+def test_importing_the_core_never_imports_the_service():
+    modules = [m.name for m in pkgutil.walk_packages(lgbnd.__path__, "lgbnd.") if not m.name.startswith("lgbnd.sim")]
+    code = (
+        f"import importlib, sys\nfor m in {modules!r}:\n    importlib.import_module(m)\n"
+        f"print(sorted(m for m in sys.modules if m.split('.')[0] in {SERVICE_MODULES!r}))"
+    )
+    out = _run(code)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
+
+
+def test_a_service_command_without_the_extra_says_which_extra_in_one_line():
+    code = (
+        "import importlib.abc, sys\n"
+        "class NoFastAPI(importlib.abc.MetaPathFinder):\n"
+        "    def find_spec(self, name, path=None, target=None):\n"
+        "        if name.split('.')[0] == 'fastapi':\n"
+        "            raise ModuleNotFoundError(f'No module named {name!r}', name=name)\n"
+        "sys.meta_path.insert(0, NoFastAPI())\n"
+        "from lgbnd.cli import main\n"
+        "sys.exit(main(['serve']))"
+    )
+    out = _run(code)
+    lines = out.stderr.strip().splitlines()
+    assert out.returncode == 2 and len(lines) == 1, out.stderr
+    assert "lgbnd serve: error: needs the 'service' extra" in lines[0] and "pip install 'lgbnd[service]'" in lines[0]
