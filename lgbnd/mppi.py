@@ -374,12 +374,11 @@ def plan_mppi(
     space = ParamSpace(STATE_FAMILY[state], workspace or Workspace.of(target))
     carried = carried_particles(store, state, tool_pose, dynamics.scoop)
     now, current_score = scorer.now(store, carried)
-    fallback_z = float(np.nanmedian(now)) if np.isfinite(now).any() else scorer.empty_height
     sized = deadline is not None and hasattr(dynamics, "sample_step_seconds")  # the dynamics measures its cost
 
     def path_of(u_row: np.ndarray) -> np.ndarray:
         params = space.to_params(u_row)
-        return trajectory_poses(params, entry_surface(store, params.values[0], params.values[1], fallback_z, carried))
+        return trajectory_poses(params, entry_surface(store, params.values[0], params.values[1], scorer.empty_height, carried))
 
     def admits(poses: np.ndarray) -> bool:
         return space.workspace.admits(poses, dynamics.scoop)

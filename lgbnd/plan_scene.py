@@ -209,6 +209,8 @@ def entry_surface(store: TerrainStore, x: float, y: float, fallback: float, carr
     """The surface under an entry / dump point by the one rule (``TerrainStore.surface_height``:
     the highest particle within ``ENTRY_RADIUS``, held material left out), as ``/v1/predict``
     and ``lgbnd predict`` see it; ``fallback`` where no terrain lies that close (a planner's
-    sample may aim off the material, where ``/v1/predict`` answers an error)."""
+    sample may aim off the material, where ``/v1/predict`` answers an error). Both planners
+    pass the scorer's ``empty_height``: a column with no material is empty down to the floor,
+    as the score counts an empty cell."""
     z = store.surface_height(x, y, exclude=None if carried is None else carried.ids)
     return z if math.isfinite(z) else float(fallback)
