@@ -113,7 +113,7 @@ def cpu_agreement(model, store, device, batch: int, tolerance: float) -> bool:
     diff = float(((out.state.pos.cpu() - state.pos) - d_ref).abs().max() / d_ref.abs().max()) if same_roi else float("inf")
     ok = same_roi and diff <= tolerance
     print(f"\n{device} vs cpu, batch {batch}: same RoI {same_roi}, max displacement difference {diff:.1e} of the largest "
-          f"(tolerance {tolerance:g}): {'ok' if ok else 'FAILED'}")  # fmt: skip
+          f"(tolerance {tolerance:g}): {'ok' if ok else 'FAILED'}")
     return ok
 
 

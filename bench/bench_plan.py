@@ -74,16 +74,16 @@ def main(argv: list[str] | None = None) -> int:
     rollouts, l1 = [], []
     for b in batches:
         runs = [plan_mppi(dyn, store, target, mask=mask, budget=args.budget, batch_size=b, seed=s)
-                for s in range(args.repeats)]  # fmt: skip
+                for s in range(args.repeats)]
         rollouts.append(np.mean([r.rollouts for r in runs]))
         best = [r.score if r.improves else r.candidate.score for r in runs if r.evaluated]  # best predicted, kept or not
         scores = [v for v in best if np.isfinite(v)]
         l1.append(np.mean(scores) if scores else float("nan"))
         print(f"  batch {b}: {rollouts[-1]:.0f} rollouts (batches {runs[0].batch_sizes}), L1 {l1[-1] * 1e3:.2f}e-3 m, "
-              f"verdicts {[r.verdict for r in runs]}", file=sys.stderr)  # fmt: skip
+              f"verdicts {[r.verdict for r in runs]}", file=sys.stderr)
     now = runs[0].current_score
     print(f"Planning with a {args.budget:g} s budget, L-GBND ({label}), {len(store)} particles, "
-          f"{target.shape[1]}x{target.shape[0]} target, L1 now {now * 1e3:.2f}e-3 m\n")  # fmt: skip
+          f"{target.shape[1]}x{target.shape[0]} target, L1 now {now * 1e3:.2f}e-3 m\n")
     print("| Batch | " + " | ".join(str(b) for b in batches) + " |")
     print("|---|" + "---|" * len(batches))
     print("| # rollouts | " + " | ".join(f"{r:.0f}" for r in rollouts) + " |")

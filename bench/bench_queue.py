@@ -30,7 +30,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 def payload(i, args):
     rng = np.random.default_rng(i)
     return {"x": i, "sleep": args.batch_ms / 1e3, "sleep_per_job": args.job_ms / 1e3,
-            "positions": rng.normal(size=(args.particles, 3)), "blob": np.zeros((64, 64), np.float32)}  # fmt: skip
+            "positions": rng.normal(size=(args.particles, 3)), "blob": np.zeros((64, 64), np.float32)}
 
 
 async def measure(backend, args, label):
@@ -63,7 +63,7 @@ async def measure(backend, args, label):
         assert [r["y"] for r in res] == [2 * i for i in range(args.jobs)]
         batches = np.mean([r["batch"] for r in res])
         return {"label": label, "jobs_per_s": args.jobs / wall, "mean_batch": batches,
-                "p50_ms": float(np.percentile(lat, 50)), "p99_ms": float(np.percentile(lat, 99))}  # fmt: skip
+                "p50_ms": float(np.percentile(lat, 50)), "p99_ms": float(np.percentile(lat, 99))}
     finally:
         await backend.stop()
 
@@ -72,7 +72,7 @@ def start_workers(n, args, prefix):
     procs = []
     for i in range(n):
         cmd = [sys.executable, "-m", "lgbnd.worker_cli", "--redis", args.redis, "--prefix", prefix, "--runner", "synthetic",
-               "--model", "m", "--max-batch-size", str(args.max_batch), "--batch-window-ms", str(args.window_ms)]  # fmt: skip
+               "--model", "m", "--max-batch-size", str(args.max_batch), "--batch-window-ms", str(args.window_ms)]
         procs.append(subprocess.Popen(cmd, cwd=ROOT, stderr=subprocess.DEVNULL))
     return procs
 
@@ -90,7 +90,7 @@ def main():
     args = ap.parse_args()
     rows = []
     inproc = InProcessBatcher(synthetic_runner, max_batch_size=args.max_batch, max_wait_ms=args.window_ms, queue_size=1024,
-                              max_batch_particles=10**9)  # fmt: skip
+                              max_batch_particles=10**9)
     rows.append(asyncio.run(measure(inproc, args, "in-process batcher")))
     for n in (1, 2):
         prefix = f"lgbnd-bench-{uuid.uuid4().hex[:6]}"
@@ -110,13 +110,13 @@ def main():
             if keys:
                 r.delete(*keys)
     print(f"predict-like jobs: {args.particles} particles in (float64), 64x64 float32 out; runner {args.batch_ms:g} ms/batch "
-          f"+ {args.job_ms:g} ms/job; max batch {args.max_batch}, window {args.window_ms:g} ms; {os.cpu_count()} CPUs")  # fmt: skip
+          f"+ {args.job_ms:g} ms/job; max batch {args.max_batch}, window {args.window_ms:g} ms; {os.cpu_count()} CPUs")
     print(f"{'backend':<22} {'jobs/s':>8} {'mean batch':>11} {'p50 ms':>8} {'p99 ms':>8}")
     for r in rows:
         print(f"{r['label']:<22} {r['jobs_per_s']:>8.0f} {r['mean_batch']:>11.1f} {r['p50_ms']:>8.2f} {r['p99_ms']:>8.2f}")
     base = rows[0]
     print(f"Redis hop adds p50 {rows[1]['p50_ms'] - base['p50_ms']:+.2f} ms, p99 {rows[1]['p99_ms'] - base['p99_ms']:+.2f} ms "
-          f"(1 worker, unloaded)")  # fmt: skip
+          f"(1 worker, unloaded)")
 
 
 if __name__ == "__main__":

@@ -45,7 +45,7 @@ def pct(v, q):
 
 def start_server(port: int, batching: bool, models_dir: str, max_batch: int, wait_ms: float) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "lgbnd.cli", "serve", "--port", str(port), "--models-dir", models_dir,
-           "--threads", "1", "--log-level", "warning", "--max-batch-size", str(max_batch), "--max-wait-ms", str(wait_ms)]  # fmt: skip
+           "--threads", "1", "--log-level", "warning", "--max-batch-size", str(max_batch), "--max-wait-ms", str(wait_ms)]
     if not batching:
         cmd.append("--no-batching")
     env = dict(os.environ, LGBND_QUEUE_SIZE="4096")
@@ -126,7 +126,7 @@ def serialisation_times(hm, steps: int, n: int = 20) -> float:
         resp = PredictResponse(
             model="m", heightmap=HeightmapMsg.from_heightmap(hm), poses=[PoseMsg.from_array(q) for q in p],
             roi_sizes=[1] * steps, num_particles=1, timing=Timing(queue_ms=0, model_ms=0, total_ms=0, batch_size=1, batch_particles=1),
-        )  # fmt: skip
+        )
         to_prediction(PredictResponse.model_validate_json(resp.model_dump_json()))
     return (time.perf_counter() - t) / n
 
@@ -146,7 +146,7 @@ def main() -> None:
 
     hm = bed()
     lines = [f"# bench_service: {describe_machine()}, torch threads 1 in the server, "
-             f"random-init model, {args.steps} steps/request, {args.per_client} request(s)/client"]  # fmt: skip
+             f"random-init model, {args.steps} steps/request, {args.per_client} request(s)/client"]
     d, n_particles = direct_times(hm, args.steps, 5)
     ser = serialisation_times(hm, args.steps)
     lines.append(f"# terrain {hm.shape[1]}x{hm.shape[0]} cells -> {n_particles} particles")
@@ -166,7 +166,7 @@ def main() -> None:
                     if n == 1:
                         single[mode] = lat
                     row = (f"| {mode} | {n} | {len(lat)} | {len(lat) / wall:.2f} | {pct(lat, 50):.0f} | "
-                           f"{pct(lat, 99):.0f} | {np.mean(sizes):.1f} |")  # fmt: skip
+                           f"{pct(lat, 99):.0f} | {np.mean(sizes):.1f} |")
                     lines.append(row)
                     print(row, flush=True)
             finally:
@@ -177,7 +177,7 @@ def main() -> None:
     lines.append(f"direct library call (same request, in-process): p50 {pct(d, 50):.0f} ms")
     if via:
         lines.append(f"through the service, 1 client: p50 {pct(via, 50):.0f} ms -> HTTP + serialisation + queueing "
-                     f"overhead {pct(via, 50) - pct(d, 50):.0f} ms per request")  # fmt: skip
+                     f"overhead {pct(via, 50) - pct(d, 50):.0f} ms per request")
     lines.append(f"wire encode + decode of one request and response (no HTTP, no model): {ser * 1e3:.1f} ms")
     print("\n".join(lines[-3:]))
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)

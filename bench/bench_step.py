@@ -119,7 +119,7 @@ def table2(batch_sizes, device, min_seconds, node_budget):
         rows.append(cells)
         print(f"| {b} | " + " | ".join(cells) + " |", flush=True)
     print("\nmean RoI size (terrain particles per sample): " + ", ".join(
-        f"{k} {np.mean(v):.0f}" for k, v in sizes.items() if v))  # fmt: skip
+        f"{k} {np.mean(v):.0f}" for k, v in sizes.items() if v))
     return rows
 
 
@@ -152,7 +152,7 @@ def scale_one(n_target: int, device: str, steps: int) -> dict:
         times.append(time.perf_counter() - t0)
     rss = peak_rss_mib()
     return {"particles": len(store), "side_m": side, "build_s": build, "step_ms": 1000 * float(np.median(times)),
-            "roi": float(np.mean(sizes)), "peak_rss_mib": rss}  # fmt: skip
+            "roi": float(np.mean(sizes)), "peak_rss_mib": rss}
 
 
 def scale_table(sizes, device, steps, threads):
@@ -169,7 +169,7 @@ def scale_table(sizes, device, steps, threads):
         r = json.loads(out.stdout.strip().splitlines()[-1])
         results.append(r)
         print(f"| {r['particles']:,} | {r['side_m']:.1f} m square | {r['build_s']:.1f} | {r['step_ms']:.1f} | "
-              f"{r['roi']:.0f} | {r['peak_rss_mib']:.0f} |", flush=True)  # fmt: skip
+              f"{r['roi']:.0f} | {r['peak_rss_mib']:.0f} |", flush=True)
     if len(results) >= 2:
         print(f"\nstep time ratio largest/smallest terrain: {results[-1]['step_ms'] / results[0]['step_ms']:.2f}x")
     return results
@@ -211,9 +211,9 @@ def fast_path_table(checkpoint: str, batches: list[int], min_seconds: float) -> 
     rate = gemm_rate(model.gnn_config.hidden)
     print(f"\n## Fast path vs today's step: {checkpoint}, {len(store)} particles, mid-drag windows\n")
     print(f"fp32 GEMM rate at ({8192}, {model.gnn_config.hidden}) x ({model.gnn_config.hidden}, {model.gnn_config.hidden}): "
-          f"{rate / 1e9:.0f} GFLOP/s (best of 30)\n")  # fmt: skip
+          f"{rate / 1e9:.0f} GFLOP/s (best of 30)\n")
     print("| batch | RoI / sample | nodes / edges per sample | today (ms / sample) | fast path (ms / sample) | speed-up | "
-          "fast path, best (ms / sample) | GNN GEMM MFLOP / sample | FLOP bound (ms / sample) | best / bound | max rel. difference |")  # fmt: skip
+          "fast path, best (ms / sample) | GNN GEMM MFLOP / sample | FLOP bound (ms / sample) | best / bound | max rel. difference |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for b in batches:
         ids = [working_set(store, w[-2:], model.proposer.reach) for w in windows[:b]]
@@ -235,7 +235,7 @@ def fast_path_table(checkpoint: str, batches: list[int], min_seconds: float) -> 
         flops = gnn_gemm_flops(model.gnn_config, g.node_x.shape[0], g.senders.shape[0]) / b
         bound, best = 1e3 * flops / rate, 1e3 * min(t_new) / b  # both the least disturbed by other load
         print(f"| {b} | {g.active.shape[0] / b:.0f} | {n:.0f} / {e:.0f} | {ms_old:.2f} | {ms_new:.2f} | {ms_old / ms_new:.2f}x | "
-              f"{best:.2f} | {flops / 1e6:.0f} | {bound:.2f} | {best / bound:.2f}x | {diff:.1e} |", flush=True)  # fmt: skip
+              f"{best:.2f} | {flops / 1e6:.0f} | {bound:.2f} | {best / bound:.2f}x | {diff:.1e} |", flush=True)
     train_batch = 4
     state_ids = [working_set(store, w[-2:], model.proposer.reach) for w in windows[:train_batch]]
     state = _pack([store.positions[i] for i in state_ids], [store.history(i) for i in state_ids], "cpu")
@@ -256,7 +256,7 @@ def fast_path_table(checkpoint: str, batches: list[int], min_seconds: float) -> 
             times.append(time.perf_counter() - t0)
     print(f"\nGNN forward + backward, batch {train_batch} ({g.node_x.shape[0]} nodes, {g.senders.shape[0]} edges): "
           f"today {1e3 * np.median(t_old):.1f} ms, fast path {1e3 * np.median(t_new):.1f} ms, "
-          f"{np.median(t_old) / np.median(t_new):.2f}x (median of 10, interleaved)")  # fmt: skip
+          f"{np.median(t_old) / np.median(t_new):.2f}x (median of 10, interleaved)")
 
 
 def main() -> None:

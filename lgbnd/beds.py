@@ -20,7 +20,7 @@ def default_bed() -> Heightmap:
 
 
 def bumpy_bed(seed: int, side: float = 0.4, resolution: float = 0.0125, height: float = 0.05,
-              amplitude: float = 0.01, roughness: float = 0.5) -> Heightmap:  # fmt: skip
+              amplitude: float = 0.01, roughness: float = 0.5) -> Heightmap:
     """A diamond-square surface (the simulator's bed generator) ``height`` high, +-``amplitude``."""
     from lgbnd.sim.terrain_gen import TerrainParams, sample_surface
 

@@ -42,7 +42,7 @@ class CLIError(Exception):
 
 # -- option checking: every bad option is one line and exit status 2, before any work ----------
 ZERO_OK = {"--seed", "--seed-offset", "--shard-index", "--z-shift", "--budget", "--max-wait-ms", "--batch-window-ms",
-           "--friction"}  # numeric options for which 0 is meaningful  # fmt: skip
+           "--friction"}  # numeric options for which 0 is meaningful
 RANGES = {"--density": DENSITY_RANGE, "--port": (1, 65535)}
 
 
@@ -168,7 +168,7 @@ def cmd_info(args) -> None:
         "gnn": model.gnn_config.to_dict(),
         "roi": model.roi_config.to_dict(),
         "scoop": model.scoop.to_dict(),
-    }, indent=2))  # fmt: skip
+    }, indent=2))
 
 
 def cmd_predict(args) -> None:
@@ -192,7 +192,7 @@ def cmd_predict(args) -> None:
     else:
         hm = load_heightmap(args.terrain) if args.terrain else default_bed()
         store = TerrainStore.from_heightmap(hm, depth=args.depth, density=args.density or model.fill_density,
-                                            history=model.history)  # fmt: skip
+                                            history=model.history)
     params = _parse_params(args.family, args.params or "", default_params(args.family, hm.extent))
     p = params.as_dict()
     surface = store.surface_height(p["x"], p["y"])

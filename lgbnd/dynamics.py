@@ -67,7 +67,7 @@ def control_vector(pose_t: torch.Tensor, pose_next: torch.Tensor) -> torch.Tenso
 
 
 def carried_load_prior(pos: torch.Tensor, tool_poses: torch.Tensor, yaw: torch.Tensor, h: int,
-                       scoop: ScoopGeometry) -> torch.Tensor:  # fmt: skip
+                       scoop: ScoopGeometry) -> torch.Tensor:
     """The carried-load prior: each terrain particle's rigid-carry displacement (zero unless the
     scoop holds it), in its sample's tool frame.
 

@@ -144,7 +144,7 @@ def evaluate(model: LGBND, windows: list[dict], name: str, batch: int = 8, progr
             torch.from_numpy(np.concatenate([(x[1 : h + 1] - x[:h]).transpose(1, 0, 2) for x in p]).astype(np.float32)).to(model.device),
             torch.repeat_interleave(torch.arange(len(group)), torch.tensor(n)).to(model.device),
             len(group),
-        )  # fmt: skip
+        )
         poses = torch.from_numpy(np.stack([w["tool_poses"] for w in group])).to(model.device)
         start = state.pos.cpu().numpy()
         for k in range(horizon):
@@ -228,7 +228,7 @@ def load_episodes(data_dir, max_episodes: int) -> list[dict]:
 
 @torch.no_grad()
 def evaluate_trajectories(model, episodes: list[dict], name: str, scoop: ScoopGeometry | None = None,
-                          progress: bool = False) -> TrajectoryResult:  # fmt: skip
+                          progress: bool = False) -> TrajectoryResult:
     """Roll every episode out from its first frame (zero history, the tool held still before it)."""
     scoop = scoop or getattr(model, "scoop", None) or ScoopGeometry()
     h = model.history
@@ -239,7 +239,7 @@ def evaluate_trajectories(model, episodes: list[dict], name: str, scoop: ScoopGe
         poses = np.concatenate([np.repeat(ep["tool_poses"][:1], h, axis=0), ep["tool_poses"]])
         n = p.shape[1]
         state = PackedState(torch.from_numpy(p[0]).to(model.device), torch.zeros(n, h, 3, device=model.device),
-                            torch.zeros(n, dtype=torch.long, device=model.device), 1)  # fmt: skip
+                            torch.zeros(n, dtype=torch.long, device=model.device), 1)
         poses_t = torch.from_numpy(poses)[None].to(model.device)
         for k in range(len(p) - 1):
             t0 = time.perf_counter()
@@ -281,7 +281,7 @@ def evaluate_trajectories(model, episodes: list[dict], name: str, scoop: ScoopGe
 def trajectory_table(results: list[TrajectoryResult]) -> str:
     modes = sorted({m for r in results for m in r.by_mode})
     head = ("| predictor | episodes | heightmap L1 (mm) | vs no motion | false motion (mm) | final error, moved (mm) | "
-            "scoop load held: pred / sim (right ones) | " + " | ".join(f"L1 {m}" for m in modes) + " | ms / step | RoI |")  # fmt: skip
+            "scoop load held: pred / sim (right ones) | " + " | ".join(f"L1 {m}" for m in modes) + " | ms / step | RoI |")
     rows = [head, "|" + "---|" * (9 + len(modes))]
     ref = results[0].heightmap_l1_mm if results else float("nan")
     for r in results:
@@ -297,7 +297,7 @@ def trajectory_table(results: list[TrajectoryResult]) -> str:
 def markdown_table(results: list[EvalResult], horizon: int) -> str:
     head = (f"| predictor | windows | 1-step all (mm) | 1-step moving mean / median (mm) | {horizon}-step all (mm) | "
             f"{horizon}-step moving mean / median (mm) | heightmap L1 (mm) | vs no motion | false motion (mm) | "
-            f"ms / sample-step | RoI | RoI recall |")  # fmt: skip
+            f"ms / sample-step | RoI | RoI recall |")
     rows = [head, "|" + "---|" * 12]
     ref = results[0].heightmap_l1_mm if results else float("nan")
     for r in results:
@@ -330,4 +330,4 @@ def evaluate_cnn(model: HeightmapCNN, windows: list[dict], name: str = "2-D CNN"
                 l1_one.append(heightmap_l1(maps[-1], bed_heights(grid, p[h + 1]), dz) * 1000)
         l1_roll.append(heightmap_l1(maps[-1], bed_heights(grid, p[-1]), dz) * 1000)
     return {"name": name, "windows": len(windows), "one_step_heightmap_l1_mm": float(np.mean(l1_one)),
-            "heightmap_l1_mm": float(np.mean(l1_roll))}  # fmt: skip
+            "heightmap_l1_mm": float(np.mean(l1_roll))}

@@ -105,7 +105,7 @@ def _footprint(scoop: ScoopGeometry, attack: float, curl: float, lift: float) ->
     spans exactly +-width/2; along it, the extent depends only on the pitch.
     """
     params = TrajectoryParams.from_dict("pds", dict(x=0.0, y=0.0, yaw=0.0, depth=0.0, attack=attack, drag_length=0.0,
-                                                    drag_dz=0.0, curl=curl, lift=lift))  # fmt: skip
+                                                    drag_dz=0.0, curl=curl, lift=lift))
     poses = trajectory_poses(params, 0.0)
     along = tool_particles(scoop.corner_points(), poses)[..., 0] - poses[:, :1]  # (T+1, 8)
     drag = along[poses[:, 4] == attack]
@@ -179,10 +179,10 @@ def plan_heuristic(
     if best is None:
         what = "axis-aligned scoop" if family == "pds" else "dump window"
         raise PlanningError(f"heuristic: no {what} keeps the tip in the workspace and the scoop in its tool box "
-                            "(is the terrain larger than the scoop?)")  # fmt: skip
+                            "(is the terrain larger than the scoop?)")
     ok = bool(beats_doing_nothing(family, np.array([best.score]), np.array([False]), s.current)[0])
     return decide("heuristic", family, s.state, s.grid, s.now, s.current, best, best if ok else None, rollouts=0,
-                  iterations=1, elapsed=time.perf_counter() - t0, history=[best.score], stopped_by="iterations")  # fmt: skip
+                  iterations=1, elapsed=time.perf_counter() - t0, history=[best.score], stopped_by="iterations")
 
 
 def heuristic_candidates(
@@ -260,10 +260,10 @@ def _ranked_scoops(s: _Setup, n_levels: int, attack: float, curl: float, lift: f
                 col_lo = np.minimum(a_idx + drag_lo, b_idx + end_lo)[None]
                 col_hi = np.maximum(b_idx + drag_hi, b_idx + end_hi)[None]
                 tip_ok &= (_inside(*_to_world(grid, d, centre - half_w, col_lo), ws.tool_box)
-                           & _inside(*_to_world(grid, d, centre + half_w, col_hi), ws.tool_box))  # fmt: skip
+                           & _inside(*_to_world(grid, d, centre + half_w, col_hi), ws.tool_box))
             dz = grades * (length - 1)  # extra depth gained over the drag
             ok = ((V <= s.capacity) & entry_ok[..., a_idx] & tip_ok[:, None, None, :]
-                  & (np.abs(dz) <= _SPEC["drag_dz"].high + 1e-12)[None, None, :, None])  # fmt: skip
+                  & (np.abs(dz) <= _SPEC["drag_dz"].high + 1e-12)[None, None, :, None])
             cand = np.where(ok, G, -np.inf)
             i = np.unravel_index(int(np.argmax(cand)), cand.shape)
             g = float(cand[i])
@@ -282,7 +282,7 @@ def _ranked_scoops(s: _Setup, n_levels: int, attack: float, curl: float, lift: f
             attack=attack, drag_length=min((b - a) * res, _SPEC["drag_length"].high),
             drag_dz=float(np.clip(drag_dz, _SPEC["drag_dz"].low, _SPEC["drag_dz"].high)),
             curl=curl, lift=lift,
-        )  # fmt: skip
+        )
         params = TrajectoryParams.from_dict("pds", values)
         if not ws.admits(trajectory_poses(params, surface), s.scoop):
             continue

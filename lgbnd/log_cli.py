@@ -18,14 +18,14 @@ def cmd_replay(args) -> None:
         for i in report.items:
             print(f"{i.request_id:<34} {i.status:<12} {str(i.model or '-'):<14} {fmt(i.heightmap_max_abs):>10} "
                   f"{fmt(i.cloud_max_abs):>10} {fmt(i.steps_max_abs):>10} {'-' if i.roi_sizes_equal is None else 'ok' if i.roi_sizes_equal else 'DIFF':<4} "
-                  f"{'yes' if i.identical else 'no'}{'  ' + i.error if i.error else ''}")  # fmt: skip
+                  f"{'yes' if i.identical else 'no'}{'  ' + i.error if i.error else ''}")
         n = sum(i.status == "compared" for i in report.items)
         same = sum(i.identical for i in report.items)
         print(f"{len(report.items)} predict requests, {n} replayed, {same} identical (max abs differences in metres)")
         if report.skipped:
             what = ", ".join(f"{k} {e}" for e, k in sorted(report.skipped.items()))
             print(f"skipped {what} request(s): replay re-runs predict requests only (a plan samples under a time "
-                  "budget, so its answer is not reproducible)")  # fmt: skip
+                  "budget, so its answer is not reproducible)")
     if args.strict and not (report.identical and all(i.status in ("compared", "logged-error") for i in report.items)):
         sys.exit(1)
 
@@ -38,7 +38,7 @@ def cmd_log_info(args) -> None:
         print(json.dumps(info, indent=2))
         return
     print(f"{info['path']}: {info['bytes']} bytes, session {info.get('session_id', '?')}, "
-          f"{'finished' if info['finished'] else 'NOT finished (recovered complete chunks)'}")  # fmt: skip
+          f"{'finished' if info['finished'] else 'NOT finished (recovered complete chunks)'}")
     if info.get("start_ns") is not None:
         print(f"time: {(info['end_ns'] - info['start_ns']) / 1e9:.3f} s")
     for topic, t in info.get("topics", {}).items():

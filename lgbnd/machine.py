@@ -17,4 +17,4 @@ def describe_machine(device: str = "cpu") -> str:
         pass
     gpu = torch.cuda.get_device_name(0) if str(device).startswith("cuda") else "none used"
     return (f"{cpu}, {os.cpu_count()} logical CPUs, Python {platform.python_version()}, torch {torch.__version__} "
-            f"with {torch.get_num_threads()} thread(s), GPU: {gpu}, load average {os.getloadavg()[0]:.1f}")  # fmt: skip
+            f"with {torch.get_num_threads()} thread(s), GPU: {gpu}, load average {os.getloadavg()[0]:.1f}")

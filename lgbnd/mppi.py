@@ -143,7 +143,7 @@ class ModelDynamics:
         carrying = carried is not None and np.asarray(carried.ids).size > 0
         reach = self.model.proposer.reach
         live = np.array([carrying or reaches_material(store, p, self.scoop, reach, self.contact_clearance)
-                         for p in paths])  # fmt: skip
+                         for p in paths])
         done = ~live
         moved_ids = [np.empty(0, np.int64)] * len(paths)
         moved_pos = [np.empty((0, 3))] * len(paths)
@@ -222,7 +222,7 @@ class ParamSpace:
         return self.clamp(u)
 
     def proposals(self, params: Sequence[TrajectoryParams], path_of: Callable[[np.ndarray], np.ndarray],
-                  admits: Callable[[np.ndarray], bool]) -> tuple[np.ndarray, list[np.ndarray]]:  # fmt: skip
+                  admits: Callable[[np.ndarray], bool]) -> tuple[np.ndarray, list[np.ndarray]]:
         """The given trajectories that lie in this space and whose path ``admits``: (u, paths)."""
         rows, paths = [], []
         for p in params:
@@ -266,7 +266,7 @@ def draw_samples(
                     return np.array(kept_u), kept_paths
     if not kept_u:
         raise PlanningError(f"no {space.family} trajectory keeps the scoop inside the tool box in {rounds * n} samples; "
-                            "widen the workspace's tool_box or move its entry box away from the edges", field="tool_box")  # fmt: skip
+                            "widen the workspace's tool_box or move its entry box away from the edges", field="tool_box")
     return np.array(kept_u), kept_paths
 
 
@@ -388,7 +388,7 @@ def plan_mppi(
 
         proposals = list(proposals) + heuristic_candidates(
             store, target, mask=mask, state=state, scoop=dynamics.scoop, workspace=space.workspace, tool_pose=tool_pose,
-            limit=int(heuristic_proposals), empty_height=scorer.empty_height)  # fmt: skip
+            limit=int(heuristic_proposals), empty_height=scorer.empty_height)
     proposed_u, proposed_paths = space.proposals(proposals, path_of, admits)
     if seed is None:
         seed = int(np.random.SeedSequence().entropy % (2**63))
@@ -431,7 +431,7 @@ def plan_mppi(
 
             def candidate(i: int) -> Candidate:
                 return Candidate(space.to_params(u[i]), paths[i], grid.heightmap(pred.heightmaps[i].copy()),
-                                 float(costs[i]), "holding" if pred.holding[i] else "empty")  # fmt: skip
+                                 float(costs[i]), "holding" if pred.holding[i] else "empty")
 
             i = int(np.argmin(costs))
             if best is None or costs[i] < best.score:
@@ -447,5 +447,5 @@ def plan_mppi(
             break
     return decide("mppi", space.family, state, grid, now, current_score, best, accepted, rollouts=rollouts,
                   iterations=iteration, elapsed=time.perf_counter() - t0, history=history, batch_sizes=batch_sizes,
-                  stopped_by=stopped_by, truncated_batch=truncated, seed=seed)  # fmt: skip
+                  stopped_by=stopped_by, truncated_batch=truncated, seed=seed)
 

@@ -107,7 +107,7 @@ def cmd_plan(args) -> int:
     x0, x1, y0, y1 = terrain.extent
     if not boxes_overlap(target.extent, terrain.extent):
         raise CLIError(f"the target ({tx0:g}..{tx1:g}, {ty0:g}..{ty1:g} m) does not overlap the terrain "
-                       f"({x0:g}..{x1:g}, {y0:g}..{y1:g} m)")  # fmt: skip
+                       f"({x0:g}..{x1:g}, {y0:g}..{y1:g} m)")
     # one terrain store (the model's density and scoop) for both planners: the same input scores the same "now"
     model, path = _load_model(args)
     store = as_store(terrain, args.depth, args.density or model.fill_density, history=model.history)
@@ -115,7 +115,7 @@ def cmd_plan(args) -> int:
         print(f"model: {path if path else 'random init (untrained)'}; terrain {len(store)} particles")
         result = plan_mppi(ModelDynamics(model), store, target, mask=mask, state=args.state, budget=args.budget,
                            batch_size=args.batch, seed=args.seed, iterations=args.iterations,
-                           temperature=args.temperature, heuristic_proposals=HEURISTIC_PROPOSALS)  # fmt: skip
+                           temperature=args.temperature, heuristic_proposals=HEURISTIC_PROPOSALS)
     else:
         result = plan_heuristic(store, target, mask=mask, state=args.state, scoop=model.scoop)
     for line in describe(result):
@@ -136,7 +136,7 @@ def register(sub) -> None:
 
     p = sub.add_parser("plan", help="plan the next trajectory towards a target heightmap",
                        description="Exit status: 0 improves, 1 no improving trajectory (do nothing), "
-                       "3 nothing evaluated within the budget (do nothing), 2 bad input.")  # fmt: skip
+                       "3 nothing evaluated within the budget (do nothing), 2 bad input.")
     p.add_argument("--terrain", required=True, help="current terrain heightmap .npz")
     p.add_argument("--target", required=True, help="target heightmap .npz (NaN cells: don't care)")
     p.add_argument("--budget", type=float, default=None, help="time budget in seconds (mppi)")

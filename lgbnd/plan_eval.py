@@ -87,15 +87,15 @@ def workspaces(executor: SimExecutor, target: Heightmap) -> dict[str, Workspace]
     box = (-wall, wall, -wall, wall)
     x0, x1, _, y1 = target.extent
     return {"empty": Workspace(-wall, wall, -wall, wall, tool_box=box),
-            "holding": Workspace(x0, x1, SPOIL_Y + RES / 2, y1, tool_box=box)}  # fmt: skip
+            "holding": Workspace(x0, x1, SPOIL_Y + RES / 2, y1, tool_box=box)}
 
 
 def make_planner(name: str, model: LGBND, target: Heightmap, spaces: dict[str, Workspace], settings: TrialSettings,
-                 seed: int):  # fmt: skip
+                 seed: int):
     mask = task_mask(target)
     if name == "mppi":
         return receding_horizon(ModelDynamics(model), target, mask=mask, workspaces=spaces, seed=seed,
-                                budget=settings.budget, batch_size=settings.batch, iterations=settings.iterations)  # fmt: skip
+                                budget=settings.budget, batch_size=settings.batch, iterations=settings.iterations)
     if name == "heuristic":
         return lambda store, state, pose: plan_heuristic(
             store, target, mask=mask, state=state, tool_pose=pose, workspace=spaces[state], scoop=model.scoop
@@ -111,7 +111,7 @@ def run_trial(model: LGBND, task: str, planner: str, settings: TrialSettings, in
     result = run_task(ex, target, plan, mask=task_mask(target), max_trajectories=settings.trajectories)
     plans = [{"family": p.family, "verdict": p.verdict, "executed": p.improves, "predicted_l1_mm": p.score * 1000,
               "before_l1_mm": p.current_score * 1000, "predicted_gain_mm": p.gain * 1000, "rollouts": p.rollouts,
-              "iterations": p.iterations, "seconds": p.elapsed} for p in result.plans]  # fmt: skip
+              "iterations": p.iterations, "seconds": p.elapsed} for p in result.plans]
     return {"l1": [v * 1000 for v in result.l1], "plans": plans}
 
 
@@ -133,7 +133,7 @@ def _worker_trial(task: str, planner: str, settings: TrialSettings, index: int) 
 
 
 def run_trials(model: LGBND, tasks: list[str], planners: list[str], settings: TrialSettings, *, workers: int = 1,
-               checkpoint: str | None = None, device: str = "cpu", progress: bool = True) -> dict:  # fmt: skip
+               checkpoint: str | None = None, device: str = "cpu", progress: bool = True) -> dict:
     """Every (task, planner, trial): ``{task: {planner: [trial, ...]}}`` with trials from :func:`run_trial`.
 
     With ``workers > 1`` trials run in that many processes, each loading ``checkpoint``;
@@ -159,7 +159,7 @@ def run_trials(model: LGBND, tasks: list[str], planners: list[str], settings: Tr
         if checkpoint is None:
             raise ValueError("running trials in several processes needs the checkpoint's path")
         with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp.get_context("spawn"), initializer=_init_worker,
-                                 initargs=(str(checkpoint), device)) as pool:  # fmt: skip
+                                 initargs=(str(checkpoint), device)) as pool:
             futures = {pool.submit(_worker_trial, t, p, settings, i): (t, p, i) for t, p, i in jobs}
             for fut in as_completed(futures):
                 done[futures[fut]] = fut.result()
@@ -176,11 +176,11 @@ def batch_sweep(model: LGBND, batches: list[int], budget: float, settings: Trial
         target = task_target("hole", _surface(ex), ex.half_side)
         mask = task_mask(target)
         plan = plan_mppi(ModelDynamics(model), ex.observe().terrain, target, mask=mask, budget=budget, batch_size=b,
-                         seed=0, workspace=workspaces(ex, target)["empty"])  # fmt: skip
+                         seed=0, workspace=workspaces(ex, target)["empty"])
         result = run_task(ex, target, lambda *_: plan, mask=mask, max_trajectories=1)
         rows.append({"batch": b, "budget_s": budget, "rollouts": plan.rollouts, "iterations": plan.iterations,
                      "batch_sizes": plan.batch_sizes, "verdict": plan.verdict, "predicted_l1_mm": plan.score * 1000,
-                     "observed_l1_mm": result.l1[-1] * 1000, "start_l1_mm": result.l1[0] * 1000})  # fmt: skip
+                     "observed_l1_mm": result.l1[-1] * 1000, "start_l1_mm": result.l1[0] * 1000})
     return rows
 
 
@@ -188,7 +188,7 @@ def summarise(trials: list[dict]) -> list[tuple[float, float, float]]:
     """(median, q25, q75) of the observed L1 per trajectory index."""
     a = np.array([t["l1"] for t in trials])
     return [(float(np.median(a[:, k])), float(np.percentile(a[:, k], 25)), float(np.percentile(a[:, k], 75)))
-            for k in range(a.shape[1])]  # fmt: skip
+            for k in range(a.shape[1])]
 
 
 def write_report(results: dict, sweep: list[dict], out_dir: Path, machine: str, settings: TrialSettings) -> Path:
@@ -196,7 +196,7 @@ def write_report(results: dict, sweep: list[dict], out_dir: Path, machine: str, 
     its = "until the budget" if settings.iterations is None else f"{settings.iterations} iterations"
     lines = ["# Closed-loop planning in SAPIEN", "", f"machine: {machine}", "",
              f"MPPI: batch {settings.batch}, {its}, budget {settings.budget:g} s per plan; {settings.cubes} cubes per bed; "
-             f"spoil strip y >= {SPOIL_Y} m not scored.", ""]  # fmt: skip
+             f"spoil strip y >= {SPOIL_Y} m not scored.", ""]
     for task, by_planner in results.items():
         lines += [f"## {task}: L1 to target (mm) after each trajectory, median [IQR]", ""]
         n = len(next(iter(by_planner.values()))[0]["l1"])
@@ -222,10 +222,10 @@ def write_report(results: dict, sweep: list[dict], out_dir: Path, machine: str, 
     if sweep:
         lines += ["## Batch size for a fixed budget (hole task, one trajectory)", "",
                   "| budget (s) | batch | iterations | rollouts | predicted L1 (mm) | observed L1 after (mm) | L1 before (mm) |",
-                  "|---|---|---|---|---|---|---|"]  # fmt: skip
+                  "|---|---|---|---|---|---|---|"]
         for r in sweep:
             lines.append(f"| {r['budget_s']:g} | {r['batch']} | {r['iterations']} | {r['rollouts']} | "
-                         f"{r['predicted_l1_mm']:.2f} | {r['observed_l1_mm']:.2f} | {r['start_l1_mm']:.2f} |")  # fmt: skip
+                         f"{r['predicted_l1_mm']:.2f} | {r['observed_l1_mm']:.2f} | {r['start_l1_mm']:.2f} |")
     report = out_dir / "PLANNING.md"
     report.write_text("\n".join(lines) + "\n")
     (out_dir / "planning.json").write_text(json.dumps({"tasks": results, "batch_sweep": sweep}, indent=1))

@@ -84,7 +84,7 @@ class PlanDecision:
 
 
 def decide(planner: str, family: str, state: str, grid: Grid, now: np.ndarray, current_score: float,
-           best: Candidate | None, accepted: Candidate | None, **stats) -> PlanDecision:  # fmt: skip
+           best: Candidate | None, accepted: Candidate | None, **stats) -> PlanDecision:
     """The plan from a search: ``accepted`` (the best candidate that beats doing nothing), else do nothing.
 
     ``best`` is the best evaluated candidate, accepted or not; ``stats`` are the remaining
@@ -92,10 +92,10 @@ def decide(planner: str, family: str, state: str, grid: Grid, now: np.ndarray, c
     """
     if accepted is not None:
         return PlanDecision(planner, family, "improves", accepted.params, accepted.poses, accepted.predicted,
-                          accepted.score, current_score, state_after=accepted.state_after, **stats)  # fmt: skip
+                          accepted.score, current_score, state_after=accepted.state_after, **stats)
     verdict = "no_improvement" if best is not None else "not_evaluated"
     return PlanDecision(planner, family, verdict, None, np.empty((0, 6)), grid.heightmap(np.asarray(now, np.float32)),
-                      current_score, current_score, state_after=state, candidate=best, **stats)  # fmt: skip
+                      current_score, current_score, state_after=state, candidate=best, **stats)
 
 
 def verdict_line(verdict: str, current_score: float, score: float, seconds: float,
@@ -111,12 +111,12 @@ def verdict_line(verdict: str, current_score: float, score: float, seconds: floa
                 "the scoop is free for the next scoop")
     if verdict == "improves":
         return (f"verdict: improves by {(current_score - score) * 1e3:.2f} mm (predicted L1 to target "
-                f"{score * 1e3:.2f} mm, now {now:.2f} mm)")  # fmt: skip
+                f"{score * 1e3:.2f} mm, now {now:.2f} mm)")
     if verdict == "no_improvement":
         best = "" if candidate_score is None else f"; best candidate predicted {candidate_score * 1e3:.2f} mm"
         return f"verdict: no improving plan found in {seconds:.1f} s: do nothing (L1 now {now:.2f} mm{best})"
     return (f"verdict: not evaluated: no rollout finished within {seconds:.1f} s: do nothing (L1 now {now:.2f} mm); "
-            "give a larger budget")  # fmt: skip
+            "give a larger budget")
 
 
 def describe(plan: PlanDecision) -> list[str]:
@@ -129,13 +129,13 @@ def describe(plan: PlanDecision) -> list[str]:
         poses = plan.poses if plan.params is not None else plan.candidate.poses
         role = "trajectory" if plan.params is not None else "rejected candidate (not to execute)"
         lines.append(f"planner: {plan.planner}   {role}: {shown.family} ({len(poses) - 1} steps, "
-                     f"{(len(poses) - 1) * 0.1:.1f} s of motion)")  # fmt: skip
+                     f"{(len(poses) - 1) * 0.1:.1f} s of motion)")
         for name, value in shown.as_dict().items():
             lines.append(f"  {name:<12} {value:>9.4f} {specs[name].unit:<4} {specs[name].doc}")
     else:
         lines.append(f"planner: {plan.planner}   trajectory: none ({plan.family} searched)")
     sizes = ", ".join(str(b) for b in plan.batch_sizes) if plan.batch_sizes else "-"
     lines.append(f"rollouts: {plan.rollouts} in {plan.iterations} iteration(s) (batches {sizes}), {plan.elapsed:.2f} s "
-                 f"(stopped by {plan.stopped_by}{', last batch cut short' if plan.truncated_batch else ''})")  # fmt: skip
+                 f"(stopped by {plan.stopped_by}{', last batch cut short' if plan.truncated_batch else ''})")
     lines.append(f"scoop after: {plan.state_after}")
     return lines

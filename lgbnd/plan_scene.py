@@ -80,7 +80,7 @@ class Scorer:
 
     @classmethod
     def of(cls, target: Heightmap, mask: np.ndarray | None, store: TerrainStore,
-           empty_height: float | None = None) -> "Scorer":  # fmt: skip
+           empty_height: float | None = None) -> "Scorer":
         """Scorer for ``target``/``mask``; ``empty_height`` defaults to the lowest particle of ``store``."""
         floor = float(store.positions[:, 2].min()) if empty_height is None else float(empty_height)
         return cls(target, scored_cells(target, mask), floor)
@@ -160,7 +160,7 @@ class Workspace:
         poses = np.asarray(poses, np.float64)
         tip_x, tip_y = poses[:, 0], poses[:, 1]
         if not (((tip_x >= self.x_min - tol) & (tip_x <= self.x_max + tol)
-                 & (tip_y >= self.y_min - tol) & (tip_y <= self.y_max + tol)).all()):  # fmt: skip
+                 & (tip_y >= self.y_min - tol) & (tip_y <= self.y_max + tol)).all()):
             return False
         if self.tool_box is None:
             return True
@@ -172,7 +172,7 @@ class Workspace:
 
 # -- helpers shared by the planners -----------------------------------------------------
 def as_store(terrain: TerrainStore | Heightmap, depth: float = DEFAULT_DEPTH, density: float | None = None,
-             history: int = 3, seed: int = 0) -> TerrainStore:  # fmt: skip
+             history: int = 3, seed: int = 0) -> TerrainStore:
     """The terrain as a store; a Heightmap is filled ``depth`` deep at ``density`` (None: 5e5 per m^3)."""
     if isinstance(terrain, TerrainStore):
         return terrain

@@ -55,7 +55,7 @@ class ModelExecutor:
     """Executes paths with the L-GBND model itself, in place on ``store`` (open-loop "world")."""
 
     def __init__(self, model: LGBND, store: TerrainStore, tool_pose: np.ndarray | None = None,
-                 holding: bool = False, hold_threshold: int = 3):  # fmt: skip
+                 holding: bool = False, hold_threshold: int = 3):
         self.model = model
         self.store = store
         self.tool_pose = None if tool_pose is None else np.asarray(tool_pose, np.float64)
@@ -135,7 +135,7 @@ def run_task(
 
 def receding_horizon(dynamics: Dynamics, target: Heightmap, *, mask: np.ndarray | None = None,
                      workspaces: dict[str, Workspace] | None = None, heuristic_proposals: int = 8,
-                     seed: int = 0, **mppi_options) -> Planner:  # fmt: skip
+                     seed: int = 0, **mppi_options) -> Planner:
     """An MPPI planner for :func:`run_task` that warm-starts each plan.
 
     Every plan's first batch holds, before the random samples: the last plan of the same
@@ -153,7 +153,7 @@ def receding_horizon(dynamics: Dynamics, target: Heightmap, *, mask: np.ndarray 
         family = STATE_FAMILY[check_state(state)]
         result = plan_mppi(dynamics, store, target, mask=mask, state=state, tool_pose=tool_pose, workspace=ws,
                            proposals=[last[family]] if family in last else [], heuristic_proposals=heuristic_proposals,
-                           seed=seed * 1000 + next(count), **mppi_options)  # fmt: skip
+                           seed=seed * 1000 + next(count), **mppi_options)
         if result.params is not None:
             last[family] = result.params
         return result

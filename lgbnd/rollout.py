@@ -98,7 +98,7 @@ def rollout(
     for p in paths:
         ids = np.setdiff1d(working_set(store, p, model.proposer.reach), held, assume_unique=True)
         pos_sets.append(np.concatenate([store.positions[ids], carry(store.positions[held], carried[1], p[0])])
-                        if held.size else store.positions[ids])  # fmt: skip
+                        if held.size else store.positions[ids])
         hist_sets.append(np.concatenate([store.history(ids), np.zeros((held.size, model.history, 3), np.float32)]))
         id_sets.append(np.concatenate([ids, held]))
     device = model.device
@@ -133,7 +133,7 @@ def rollout(
     return RolloutResult(
         id_sets, [pos[a:b] for a, b in zip(bounds[:-1], bounds[1:])], counts, steps <= reached,
         snapshots if record is not None else None,
-    )  # fmt: skip
+    )
 
 
 @torch.no_grad()

@@ -34,7 +34,7 @@ def cmd_serve(args) -> None:
     auth = f"on ({len(settings.api_keys)} key(s))" if settings.api_keys else "off (set LGBND_API_KEYS or LGBND_API_KEYS_FILE)"
     print(f"lgbnd serve: http://{args.host}:{args.port}  docs /docs  models from {settings.models_dir}  auth {auth}")
     queue = "in-process batcher" if settings.queue_backend == "inprocess" else (
-        f"Redis {settings.redis_prefix}@{_safe(settings.redis_url)} (run `lgbnd worker`)")  # fmt: skip
+        f"Redis {settings.redis_prefix}@{_safe(settings.redis_url)} (run `lgbnd worker`)")
     logs = settings.session_log_dir.resolve() if settings.session_log_dir else "off"
     print(f"lgbnd serve: queue {queue}  session logs {logs}")
     serve(settings, host=args.host, port=args.port, log_level=args.log_level)
@@ -66,18 +66,18 @@ def register(subparsers) -> None:
     p.add_argument("--redis", metavar="URL", help="Redis URL for --queue redis (env LGBND_REDIS_URL)")
     p.add_argument("--redis-prefix", metavar="PREFIX", help="Redis key prefix, as the workers' --prefix (env LGBND_REDIS_PREFIX)")
     p.add_argument("--session-log-dir", metavar="DIR",
-                   help="MCAP session logs (env LGBND_SESSION_LOG_DIR; default ./sessions; '' or 'off' disables)")  # fmt: skip
+                   help="MCAP session logs (env LGBND_SESSION_LOG_DIR; default ./sessions; '' or 'off' disables)")
     p.add_argument("--log-level", default="info")
     p.set_defaults(func=cmd_serve)
 
     d = subparsers.add_parser("demo", help="start the service, plan a hole through the SDK, print the verdict, "
-                              "write a PNG (--executor sapien: and execute the plan in SAPIEN)")  # fmt: skip
+                              "write a PNG (--executor sapien: and execute the plan in SAPIEN)")
     d.add_argument("--out", default="demo_plan.png")
     d.add_argument("--budget", type=float, default=15.0, help="planning budget, s (a CPU evaluates a few rollouts per second)")
     d.add_argument("--batch-size", type=int, default=16, help="most trajectories per MPPI batch (sized to the time left)")
     d.add_argument("--executor", choices=("sapien", "none"),
                    help="sapien: plan on a bed of cubes and execute the plan in SAPIEN; "
-                   "none: a synthetic heightmap, nothing executed (default)")  # fmt: skip
+                   "none: a synthetic heightmap, nothing executed (default)")
     d.set_defaults(func=cmd_demo)
 
 

@@ -16,7 +16,7 @@ def cmd_terrain(args) -> None:
     save_heightmap(hm, args.out)
     x0, x1, y0, y1 = hm.extent
     print(f"wrote {args.out}: {args.kind} {hm.shape[1]}x{hm.shape[0]} cells of {hm.resolution * 100:g} cm, "
-          f"x {x0:g}..{x1:g} m, y {y0:g}..{y1:g} m, heights {float(hm.data.min()) * 100:.2f}..{float(hm.data.max()) * 100:.2f} cm")  # fmt: skip
+          f"x {x0:g}..{x1:g} m, y {y0:g}..{y1:g} m, heights {float(hm.data.min()) * 100:.2f}..{float(hm.data.max()) * 100:.2f} cm")
 
 
 def register(sub) -> None:
@@ -24,7 +24,7 @@ def register(sub) -> None:
 
     p = sub.add_parser("terrain", help="write a terrain (default or bumpy bed) or a target (hole, moat) heightmap .npz",
                        description="The .npz holds data (ny, nx) float32 heights in m (rows along y, NaN = unknown), "
-                       "resolution (m per cell), origin (x, y of the grid's min corner) and frame_id.")  # fmt: skip
+                       "resolution (m per cell), origin (x, y of the grid's min corner) and frame_id.")
     p.add_argument("kind", choices=("default", "bumpy", "hole", "moat"),
                    help="default: the bed `lgbnd predict` uses; bumpy: a seeded diamond-square bed; hole / moat: a target")
     p.add_argument("--out", required=True, type=writable_file, help="heightmap .npz to write")

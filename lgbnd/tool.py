@@ -49,7 +49,7 @@ class ScoopGeometry:
     def corner_points(self) -> np.ndarray:
         """(8, 3) corners of the scoop's bounding box in the tool frame: its extreme points."""
         return np.array([(x, y, z) for x in (-self.length, 0.0) for y in (-self.width / 2, self.width / 2)
-                         for z in (0.0, self.wall_height)], np.float64)  # fmt: skip
+                         for z in (0.0, self.wall_height)], np.float64)
 
     def box_half_extent(self) -> float:
         """Radius of a vertical cylinder around the tip that contains the whole scoop."""
@@ -75,7 +75,7 @@ def rotation_matrices(yaw, pitch, roll):
         cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr,
         sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr,
         -sp, cp * sr, cp * cr,
-    ]  # fmt: skip
+    ]
     return lib.stack(rows, -1).reshape(tuple(yaw.shape) + (3, 3))
 
 

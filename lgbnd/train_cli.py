@@ -38,7 +38,7 @@ def cmd_train(args) -> None:
     cfg = TrainConfig(
         data=data, out=args.out, steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed,
         device=args.device, checkpoint_every=args.checkpoint_every, gnn=_gnn_overrides(args), **_recipe(args),
-    )  # fmt: skip
+    )
     if args.what == "dynamics":
         final = train_dynamics(cfg, base=args.base)
     elif args.what == "roi":
@@ -63,7 +63,7 @@ def _finetune(cfg, args):
     before, after = cloud_error(base, windows, args.horizon), cloud_error(load_checkpoint(final), windows, args.horizon)
     print(f"{args.horizon}-step error on {before['windows']} observed windows: "
           f"Chamfer {before['chamfer_mm']:.2f} -> {after['chamfer_mm']:.2f} mm, "
-          f"EMD {before['emd_mm']:.2f} -> {after['emd_mm']:.2f} mm")  # fmt: skip
+          f"EMD {before['emd_mm']:.2f} -> {after['emd_mm']:.2f} mm")
     return final
 
 
@@ -93,7 +93,7 @@ def cmd_eval(args) -> None:
 
     from lgbnd.checkpoint import load_checkpoint, load_cnn
     from lgbnd.evaluation import (RigidCarryDynamics, StaticDynamics, evaluate, evaluate_cnn, evaluate_trajectories,
-                                  load_episodes, load_windows, markdown_table, shift_windows, trajectory_table)  # fmt: skip
+                                  load_episodes, load_windows, markdown_table, shift_windows, trajectory_table)
 
     torch.set_num_threads(args.threads)
     data = args.data or str(default_data_dir() / "heldout")
@@ -109,11 +109,11 @@ def cmd_eval(args) -> None:
     if args.horizon > 0:
         windows = load_windows(data, first.history, args.horizon, args.max_windows, args.stride)
         results = [evaluate(m, windows, label, batch=args.batch, progress=label not in dict(baselines))
-                   for label, m in predictors]  # fmt: skip
+                   for label, m in predictors]
         if args.z_shift:
             shifted = shift_windows(windows, -args.z_shift, args.z_shift, seed=0)
             results += [evaluate(m, shifted, f"{label} z±{args.z_shift:g} m", batch=args.batch, progress=True)
-                        for label, m in predictors[len(baselines):]]  # fmt: skip
+                        for label, m in predictors[len(baselines):]]
         print(f"## {args.horizon}-step windows ({len(windows)}, {data})\n")
         print(markdown_table(results, args.horizon))
         report["windows"] = [r.to_dict() for r in results]
@@ -124,7 +124,7 @@ def cmd_eval(args) -> None:
                 rows.append(evaluate_cnn(cnn, shift_windows(windows, -args.z_shift, args.z_shift, 0), f"2-D CNN z±{args.z_shift:g} m"))
             for r in rows:
                 print(f"| {r['name']} | {r['windows']} | heightmap L1 {args.horizon}-step {r['heightmap_l1_mm']:.3f} mm "
-                      f"(1-step {r['one_step_heightmap_l1_mm']:.3f} mm) |")  # fmt: skip
+                      f"(1-step {r['one_step_heightmap_l1_mm']:.3f} mm) |")
             report["cnn"] = rows
     if args.episodes:
         episodes = load_episodes(data, args.episodes)
@@ -149,9 +149,9 @@ def cmd_eval_plan(args) -> None:
         raise ValueError("lgbnd eval plan needs --checkpoint (no shipped checkpoint in models/)")
     model = load_checkpoint(path, args.device)
     settings = TrialSettings(trials=args.trials, trajectories=args.trajectories, budget=args.budget,
-                             batch=args.batch_size, iterations=args.iterations, cubes=args.cubes)  # fmt: skip
+                             batch=args.batch_size, iterations=args.iterations, cubes=args.cubes)
     results = run_trials(model, args.tasks.split(","), args.planners.split(","), settings, workers=args.workers,
-                         checkpoint=path, device=args.device)  # fmt: skip
+                         checkpoint=path, device=args.device)
     from lgbnd.machine import describe_machine
 
     report = write_report(results, [], Path(args.out), describe_machine(args.device), settings)  # kept if the sweep fails

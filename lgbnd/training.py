@@ -269,7 +269,7 @@ def run_loop(cfg: TrainConfig, start: int, params, loss_fn, save, desc: str, pro
         done = step + 1
         if done % 10 == 0 or done == cfg.steps:
             _log_row(out / "train_log.csv", {"step": done, "loss": loss.item(), **metrics, "lr": _lr(cfg, step),
-                                             "elapsed_s": time.time() - t0})  # fmt: skip
+                                             "elapsed_s": time.time() - t0})
         if done % cfg.checkpoint_every == 0 or done == cfg.steps:
             save(out / f"step_{done}", done)
     return save(out / "final", cfg.steps)
@@ -296,7 +296,7 @@ def train_dynamics(cfg: TrainConfig, base: str | None = None, progress: bool = T
         if cfg.gnn and GNNConfig(**{**model.gnn_config.to_dict(), **cfg.gnn}) != model.gnn_config:
             # a new GNN on the base's proposer (train roi first, then the dynamics on its region)
             fresh = LGBND(GNNConfig(**{**model.gnn_config.to_dict(), **cfg.gnn}), model.roi_config, model.scoop,
-                          terrain_density=model.terrain_density)  # fmt: skip
+                          terrain_density=model.terrain_density)
             fresh.proposer.load_state_dict(model.proposer.state_dict())
             model = fresh.to(cfg.device).train()
     else:
@@ -326,7 +326,7 @@ def train_dynamics(cfg: TrainConfig, base: str | None = None, progress: bool = T
 
     # the proposer's training record travels with it (the model card reports both)
     proposer_extra = {k: v for src in (base, resume) if src for k, v in read_config(src)["extra"].items()
-                      if k in ("train_roi", "steps_roi")}  # fmt: skip
+                      if k in ("train_roi", "steps_roi")}
 
     def save(folder, steps):
         return save_checkpoint(model, folder, extra={**proposer_extra, "train": asdict(cfg), "steps": steps})
@@ -442,7 +442,7 @@ def train_cnn(cfg: TrainConfig, progress: bool = True) -> Path:
     model = load_cnn(resume).train() if resume is not None else HeightmapCNN(CNNConfig()).train()
     h = model.config.history
     stream = shuffled_windows(WindowReader(cfg.data, history=h + 1, future=1, shuffle=True, seed=cfg.seed),
-                              cfg.shuffle_buffer, cfg.seed)  # fmt: skip
+                              cfg.shuffle_buffer, cfg.seed)
 
     def loss_fn():
         crops, ctrl, target, known = cnn_batch([next(stream) for _ in range(cfg.batch)], h)

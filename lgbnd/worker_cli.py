@@ -80,7 +80,7 @@ def _safe(url: str) -> str:
 def register(subparsers) -> None:
     p = subparsers.add_parser("worker", help="run a model worker on the Redis Streams job queue")
     p.add_argument("--redis", default=os.environ.get("LGBND_REDIS_URL", "redis://127.0.0.1:6379/0"),
-                   help="Redis URL (env LGBND_REDIS_URL)")  # fmt: skip
+                   help="Redis URL (env LGBND_REDIS_URL)")
     p.add_argument("--prefix", default=os.environ.get("LGBND_REDIS_PREFIX", "lgbnd"), help="key prefix (env LGBND_REDIS_PREFIX)")
     p.add_argument("--models-dir", help="checkpoint folders (default: LGBND_MODELS_DIR or the repo's models/)")
     p.add_argument("--model", action="append", help="a model to hold (repeatable; default: all in --models-dir)")

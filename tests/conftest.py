@@ -24,7 +24,7 @@ def store() -> TerrainStore:
 
 
 def random_model(kind: str = "learned", node_features: str = "normals", seed: int = 0, carry_prior: bool = False,
-                 **roi) -> LGBND:  # fmt: skip
+                 **roi) -> LGBND:
     torch.manual_seed(seed)
     model = LGBND(GNNConfig(node_features=node_features, carry_prior=carry_prior), RoIConfig(kind=kind, **roi)).eval()
     # a random (untrained) model: perturb the RoI head so the learned RoI is not just its prior
@@ -64,7 +64,7 @@ def start_private_redis(port: int):
     if exe is None:
         require("redis-server is not installed")
     proc = subprocess.Popen([exe, "--port", str(port), "--bind", "127.0.0.1", "--save", "", "--appendonly", "no"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     end = time.monotonic() + 10
     while time.monotonic() < end:
         try:

@@ -113,7 +113,7 @@ def test_terrain_command_writes_beds_and_targets(capsys, tmp_path):
     run(capsys, "terrain", "bumpy", "--seed", "3", "--out", str(tmp_path / "again.npz"))
     assert np.array_equal(load_heightmap(tmp_path / "again.npz").data, load_heightmap(tmp_path / "bumpy.npz").data)
     rc, out, err = run(capsys, "plan", "--terrain", str(tmp_path / "default.npz"), "--target", str(tmp_path / "hole.npz"),
-                       "--planner", "heuristic")  # fmt: skip
+                       "--planner", "heuristic")
     assert rc == 0, err
 
 

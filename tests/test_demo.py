@@ -9,7 +9,7 @@ from lgbnd_service.demo import Panel, hole_target, plan_figure, render_panels, s
 
 def _plan(verdict: str, poses: np.ndarray, predicted, score: float, now: float, candidate=None):
     return SimpleNamespace(verdict=verdict, improves=verdict == "improves", poses=poses, predicted=predicted,
-                           score=score, current_score=now, time_s=3.0, candidate=candidate)  # fmt: skip
+                           score=score, current_score=now, time_s=3.0, candidate=candidate)
 
 
 def _drag(x0: float, x1: float, y: float) -> np.ndarray:

@@ -62,7 +62,7 @@ def test_smallest_eigenvectors_match_eigh_where_well_posed():
         _covariances(x[..., :1] * torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)),
         torch.zeros(5, 3, 3, dtype=torch.float64),
         torch.eye(3, dtype=torch.float64).expand(5, 3, 3) * 2.5,
-    ])  # fmt: skip
+    ])
     assert not smallest_eigenvectors(degenerate)[1].any()
 
 

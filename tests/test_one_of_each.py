@@ -40,7 +40,7 @@ def test_predict_and_plan_turn_the_same_parameters_into_the_same_pose():
     store = None
     for _ in range(40):
         values = dict(x=rng.uniform(x0 + 0.02, x1 - 0.02), y=rng.uniform(y0 + 0.02, y1 - 0.02), yaw=rng.uniform(-3, 3),
-                      depth=0.02, attack=0.3, drag_length=0.1, drag_dz=0.0, curl=0.8, lift=0.03)  # fmt: skip
+                      depth=0.02, attack=0.3, drag_length=0.1, drag_dz=0.0, curl=0.8, lift=0.03)
         params = TrajectoryParams.from_dict("pds", values)
         req = predict_request(hm, params, density=2e5, seed=3)
         if store is None:  # the terrain both endpoints fill from the heightmap
@@ -87,7 +87,7 @@ def test_one_euler_to_quaternion_for_sapien_and_foxglove():
         w, x, y, z = q
         r = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
                       [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])  # fmt: skip
+                      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
         np.testing.assert_allclose(r, rotation_matrices(yaw, pitch, roll), atol=1e-12)
         assert q.xyzw == (x, y, z, w)
 

@@ -26,7 +26,7 @@ def test_eval_plan_runs_both_planners_from_the_same_bed(tmp_path, capsys):
     torch.manual_seed(0)
     ckpt = save_checkpoint(LGBND(), tmp_path / "m")
     code = main(["eval", "plan", "--checkpoint", str(ckpt), "--tasks", "hole", "--trials", "1", "--trajectories", "1",
-                 "--budget", "0.3", "--batch-size", "2", "--cubes", "500", "--out", str(tmp_path / "out")])  # fmt: skip
+                 "--budget", "0.3", "--batch-size", "2", "--cubes", "500", "--out", str(tmp_path / "out")])
     assert code == 0
     data = json.loads((tmp_path / "out" / "planning.json").read_text())
     curves = data["tasks"]["hole"]

@@ -112,7 +112,7 @@ def test_sampled_params_always_in_range(family):
     space = ParamSpace(family, ws)
     rng = np.random.default_rng(0)
     u = np.concatenate([rng.uniform(0, 1, (2000, space.dim)), rng.normal(0.5, 3.0, (2000, space.dim)),
-                        np.zeros((1, space.dim)), np.ones((1, space.dim))])  # fmt: skip
+                        np.zeros((1, space.dim)), np.ones((1, space.dim))])
     for ui in u:
         p = space.to_params(ui)  # TrajectoryParams validates every range
         assert ws.x_min <= p.values[0] <= ws.x_max and ws.y_min <= p.values[1] <= ws.y_max
@@ -186,7 +186,7 @@ def test_scoop_state_rules():
     dyn = SweepDynamics()
     pose = np.array([0.15, 0.24, 0.09, 0.0, -0.6, 0.0])
     res = plan_mppi(dyn, store, flat_target(), state="holding", budget=None, iterations=2, batch_size=8, seed=1,
-                    tool_pose=pose)  # fmt: skip
+                    tool_pose=pose)
     assert res.family == "dump" and res.params.family == "dump"
     for paths, carried in dyn.calls:
         assert carried is not None and np.array_equal(carried.pose, pose)
@@ -210,12 +210,12 @@ def test_tool_box_keeps_every_sampled_scoop_inside():
     # without the box, the same sampling lets scoops reach past it
     free = SweepDynamics()
     plan_mppi(free, store, flat_target(), budget=None, iterations=3, batch_size=16, seed=2,
-              workspace=Workspace(0.1, 0.4, 0.1, 0.4))  # fmt: skip
+              workspace=Workspace(0.1, 0.4, 0.1, 0.4))
     assert not all(ws.admits(p, free.scoop) for batch, _ in free.calls for p in batch)
     assert res.improves == (res.score < res.current_score)
     with pytest.raises(ValueError, match="tool box"):  # a box the scoop cannot fit in
         plan_mppi(dyn, store, flat_target(), budget=None, iterations=1, batch_size=4, seed=0,
-                  workspace=Workspace(0.2, 0.21, 0.2, 0.21, tool_box=(0.19, 0.22, 0.19, 0.22)))  # fmt: skip
+                  workspace=Workspace(0.2, 0.21, 0.2, 0.21, tool_box=(0.19, 0.22, 0.19, 0.22)))
     with pytest.raises(ValueError, match="tool_box"):
         Workspace(0, 1, 0, 1, tool_box=(1.0, 0.0, 0.0, 1.0))
 
@@ -358,7 +358,7 @@ def test_run_task_does_not_execute_doing_nothing():
 
     ex.execute = execute
     task = run_task(ex, target, lambda s, st, pose: plan_heuristic(s, target, state=st), max_trajectories=2,
-                    depth=0.03, density=2e5)  # fmt: skip
+                    depth=0.03, density=2e5)
     assert [p.verdict for p in task.plans] == ["no_improvement"] * 2 and calls == []
     assert task.l1 == [task.l1[0]] * 3 and task.states == ["empty"] * 3
 
@@ -445,7 +445,7 @@ def test_rollouts_whose_tool_never_reaches_material_are_skipped(model, small):
     dyn = ModelDynamics(model)
     grid = Grid.of(target)
     params = TrajectoryParams.from_dict("pds", dict(x=0.06, y=0.1, yaw=0.0, depth=0.02, attack=0.3, drag_length=0.06,
-                                                    drag_dz=0.0, curl=0.8, lift=0.03))  # fmt: skip
+                                                    drag_dz=0.0, curl=0.8, lift=0.03))
     digs = trajectory_poses(params, 0.06)
     in_the_air = digs + np.array([0, 0, 0.5, 0, 0, 0])
     off_the_bed = digs + np.array([3.0, 0, 0, 0, 0, 0])
@@ -512,7 +512,7 @@ def test_run_task_replans_and_records_l1():
 
     def planner(store, state, pose):
         return plan_mppi(SweepDynamics(), store, target, state=state, tool_pose=pose, budget=None, iterations=10,
-                         batch_size=96, seed=0)  # fmt: skip
+                         batch_size=96, seed=0)
 
     task = run_task(ex, target, planner, max_trajectories=3, depth=0.03, density=2e5)
     assert [p.family for p in task.plans] == ["pds", "dump", "pds"]
@@ -524,7 +524,7 @@ def test_run_task_with_the_model_executor(model, small):
     store, target = small
     store = TerrainStore(store.positions.copy())
     task = run_task(ModelExecutor(model, store), target, lambda s, st, pose: plan_heuristic(s, target, state=st),
-                    max_trajectories=1)  # fmt: skip
+                    max_trajectories=1)
     assert len(task.plans) == 1 and len(task.l1) == 2 and all(np.isfinite(task.l1))
     assert task.final.tool_pose is not None
 

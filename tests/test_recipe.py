@@ -13,7 +13,7 @@ from lgbnd.evaluation import RigidCarryDynamics, StaticDynamics, evaluate, evalu
 from lgbnd.features import Normalizer
 from lgbnd.tool import ScoopGeometry, carry, held_mask, rigid_carry, tool_particles
 from lgbnd.training import (TrainConfig, dilate, moving_mask, pushforward_batch, step_loss, train_dynamics,
-                            training_region, window_batch)  # fmt: skip
+                            training_region, window_batch)
 
 FIXTURE = Path(__file__).parent / "fixtures" / "tiny_sim"
 
@@ -39,7 +39,7 @@ def test_rigid_carry_moves_exactly_what_the_scoop_holds():
     assert (disp[50:] == 0).all()
     # torch and numpy agree, per-point poses broadcast
     t_held, t_disp = rigid_carry(torch.from_numpy(pts), torch.from_numpy(pose).expand(len(pts), 6),
-                                 torch.from_numpy(nxt).expand(len(pts), 6), geo)  # fmt: skip
+                                 torch.from_numpy(nxt).expand(len(pts), 6), geo)
     np.testing.assert_array_equal(t_held.numpy(), held)
     np.testing.assert_allclose(t_disp.numpy(), disp, atol=1e-15)
 
@@ -143,7 +143,7 @@ def test_pushforward_state_is_the_model_step_and_the_truth_one_frame_later():
 def test_the_new_recipe_trains_and_its_checkpoint_reloads(tmp_path):
     cfg = TrainConfig(data=str(FIXTURE), out=str(tmp_path / "run"), steps=12, batch=2, stats_batches=2,
                       shuffle_buffer=8, checkpoint_every=6, region="proposer", pushforward=0.5, noise=1e-3,
-                      loss_weighting="window", feature_floor=1e-3, gnn={"carry_prior": True})  # fmt: skip
+                      loss_weighting="window", feature_floor=1e-3, gnn={"carry_prior": True})
     from lgbnd.checkpoint import load_checkpoint
 
     model = load_checkpoint(train_dynamics(cfg, progress=False))

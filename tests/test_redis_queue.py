@@ -43,7 +43,7 @@ def prefix():
 def start_worker(url, prefix, worker_id, *extra, claim_idle=1.0, max_batch=4):
     cmd = [sys.executable, "-m", "lgbnd.worker_cli", "--redis", url, "--prefix", prefix, "--runner", "synthetic",
            "--model", "m", "--worker-id", worker_id, "--heartbeat-s", "0.2", "--claim-idle-s", str(claim_idle),
-           "--max-batch-size", str(max_batch), "--batch-window-ms", "20", *extra]  # fmt: skip
+           "--max-batch-size", str(max_batch), "--batch-window-ms", "20", *extra]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
 
@@ -167,7 +167,7 @@ def worker_thread(runner, cfg: WorkerConfig):
 def test_poison_job_goes_to_dead_letter(prefix):
     keys = Keys(prefix)
     cfg = WorkerConfig(URL, prefix, ("m",), max_batch_size=8, batch_window_ms=50, heartbeat_s=0.1,
-                       claim_idle_s=0.5, reclaim_every_s=0.2, max_deliveries=3)  # fmt: skip
+                       claim_idle_s=0.5, reclaim_every_s=0.2, max_deliveries=3)
     from lgbnd_service.redis_queue import synthetic_runner
 
 

@@ -358,7 +358,7 @@ def test_auth_and_queue_full(models_dir, tmp_path):
         async def flood():
             async with AsyncClient(u, api_key="s3cret", retries=0) as c:
                 return await asyncio.gather(*(c.predict(bed(), poses=drag(steps=4)) for _ in range(6)),
-                                            return_exceptions=True)  # fmt: skip
+                                            return_exceptions=True)
 
         results = asyncio.run(flood())
         full = [r for r in results if isinstance(r, ServiceUnavailable)]

@@ -30,7 +30,7 @@ B = {"X-API-Key": KEY_B}
 
 def hostile_settings(models_dir, **kw):
     base = dict(api_keys=(KEY_A, KEY_B), max_body_bytes=8_000_000, max_heightmap_cells=1_000_000,
-                max_output_values=2_000_000, max_plan_budget_s=2.0)  # fmt: skip
+                max_output_values=2_000_000, max_plan_budget_s=2.0)
     base.update(kw)
     return settings(models_dir, **base)
 
@@ -173,7 +173,7 @@ def test_work_is_bounded_by_the_declared_size(url, case):
     path, body = BOUNDED[case]
     payload = json.dumps(body()).encode()
     r, seconds, peak = _timed_peak(lambda: httpx.post(url + path, content=payload, headers={**A, "content-type": "application/json"},
-                                                      timeout=60))  # fmt: skip
+                                                      timeout=60))
     assert r.status_code < 500, r.text[:400]
     if r.status_code >= 400:
         assert_envelope(r)
@@ -214,7 +214,7 @@ def _raw(url: str, request: bytes) -> tuple[int, dict, bytes]:
 @pytest.mark.parametrize("length", [b"abc", b"-5", b"1, 2"])
 def test_bad_content_length_is_an_envelope(url, length):
     status, headers, body = _raw(url, b"POST /v1/predict HTTP/1.1\r\nHost: x\r\nX-API-Key: key-a\r\n"
-                                      b"Content-Type: application/json\r\nContent-Length: " + length + b"\r\n\r\n{}")  # fmt: skip
+                                      b"Content-Type: application/json\r\nContent-Length: " + length + b"\r\n\r\n{}")
     assert status == 400 and headers["content-type"].startswith("application/json"), (status, headers, body)
     assert json.loads(body)["field"] == "header"
 
@@ -223,7 +223,7 @@ def test_bad_content_length_is_an_envelope(url, length):
 def test_schema_states_exactly_one_of(url):
     schemas = httpx.get(url + "/openapi.json").json()["components"]["schemas"]
     for name, keys in (("TerrainMsg", [["heightmap"], ["cloud"]]), ("ArrayMsg", [["b64", "shape"], ["values"]]),
-                       ("PredictRequest", [["trajectory"], ["poses"]])):  # fmt: skip
+                       ("PredictRequest", [["trajectory"], ["poses"]])):
         assert [alt["required"] for alt in schemas[name]["oneOf"]] == keys, schemas[name]
     density = next(t for t in schemas["TerrainMsg"]["properties"]["density"]["anyOf"] if t.get("type") == "number")
     assert density["minimum"] >= 1e4 and density["maximum"] <= 1e7, density
@@ -263,7 +263,7 @@ def test_docs_behind_the_key(models_dir):
 def test_session_logs_stay_within_limits(models_dir, tmp_path):
     logs = tmp_path / "sessions"
     s = settings(models_dir, session_log_dir=logs, session_max_files=3, session_max_bytes=400_000,
-                 session_max_file_bytes=30_000, session_max_open=2)  # fmt: skip
+                 session_max_file_bytes=30_000, session_max_open=2)
     body = predict_request(bed(), poses=drag()).model_dump_json(exclude_none=True)
     headers = {"content-type": "application/json"}
     with running_server(s) as u:

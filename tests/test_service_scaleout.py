@@ -48,7 +48,7 @@ def prefix():
 def start_worker(url: str, prefix: str, models_dir, worker_id: str) -> subprocess.Popen:
     """``lgbnd worker`` (its module entry point) holding every checkpoint of ``models_dir``."""
     cmd = [sys.executable, "-m", "lgbnd.worker_cli", "--redis", url, "--prefix", prefix, "--models-dir", str(models_dir),
-           "--worker-id", worker_id, "--heartbeat-s", "0.2", "--batch-window-ms", "20", "--max-batch-size", "2"]  # fmt: skip
+           "--worker-id", worker_id, "--heartbeat-s", "0.2", "--batch-window-ms", "20", "--max-batch-size", "2"]
     env = dict(os.environ, PYTHONUNBUFFERED="1", LGBND_TORCH_THREADS="1")
     return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
 
@@ -122,7 +122,7 @@ def test_session_log_through_the_api_and_replay(models_dir, tmp_path):
         assert re.fullmatch(r"anon-[0-9a-f]{16}", generated), generated
         for evil in ("../escape", "a/b", "..", ".hidden", "x" * 200, "sp ace"):
             r = httpx.post(url + "/v1/predict", json={"terrain": body_terrain(hm), "poses": body["poses"]},
-                           headers={"X-Session-Id": evil}, timeout=60)  # fmt: skip
+                           headers={"X-Session-Id": evil}, timeout=60)
             assert r.status_code == 422 and r.json()["field"] == "X-Session-Id", (evil, r.text)
             assert "X-Session-Id" not in r.headers
     # the server finished every file on shutdown; nothing was written outside the folder
@@ -155,7 +155,7 @@ def test_session_log_through_the_api_and_replay(models_dir, tmp_path):
         "/tool/path": 6,  # poses of p1 and the bad request; of p1's, p2's and the plans' answers
         # both ends of every path; a plan that does nothing (whatever the checkpoint predicts) has no poses
         "/tf": 8 + 2 * sum(len(p.poses) > 1 for p in (plan, job_plan)),
-    }, counts  # fmt: skip
+    }, counts
     assert schemas["/lgbnd/predict/request"] == "lgbnd.Request" and schemas["/terrain/after/grid"] == "foxglove.Grid"
     assert schemas["/tool/path"] == "foxglove.PosesInFrame" and schemas["/tf"] == "foxglove.FrameTransform"
     reqs, resps = msgs["/lgbnd/predict/request"], msgs["/lgbnd/predict/response"]
@@ -176,7 +176,7 @@ def test_session_log_through_the_api_and_replay(models_dir, tmp_path):
     out = subprocess.run(
         [sys.executable, "-m", "lgbnd.cli", "replay", str(log), "--checkpoint", str(models_dir / "tiny"), "--json", "--strict"],
         cwd=ROOT, capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
+    )
     assert out.returncode == 0, out.stdout + out.stderr
     report = json.loads(out.stdout)
     assert [i["status"] for i in report["items"]] == ["compared", "compared", "logged-error"]
@@ -197,7 +197,7 @@ def test_redis_backend_two_workers_through_the_sdk(models_dir, prefix, tmp_path)
     with running_server(s) as url:
         # no worker yet: not ready, and predicts are refused with 503 + Retry-After
         r = wait_for(lambda: (lambda r: r.status_code == 503 and "no live worker" in r.json()["message"] and r)(readyz(url)),
-                     10, "/readyz to say there is no worker")  # fmt: skip
+                     10, "/readyz to say there is no worker")
         assert r.json()["queue_backend"] == "redis" and r.json()["workers"] == {} and int(r.headers["Retry-After"]) >= 1
         with Client(url, retries=0) as c, pytest.raises(ServiceUnavailable) as e:
             c.predict(hm, poses=paths[0])

@@ -88,7 +88,7 @@ def test_topics_and_counts_with_official_reader(session):
         "/terrain/before/grid": 3, "/terrain/before/points": 3,
         "/terrain/after/grid": 2, "/terrain/after/points": 3,  # heightmap surface x2 + one cloud
         "/tool/path": 2, "/tf": 4,
-    }  # fmt: skip
+    }
     assert schemas["/terrain/before/grid"] == "foxglove.Grid"
     assert schemas["/terrain/after/points"] == "foxglove.PointCloud"
     assert schemas["/tool/path"] == "foxglove.PosesInFrame" and schemas["/tf"] == "foxglove.FrameTransform"

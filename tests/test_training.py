@@ -18,7 +18,7 @@ FIXTURE = Path(__file__).parent / "fixtures" / "tiny_sim"
 
 def _cfg(tmp_path, name, steps, **kw):
     return TrainConfig(data=str(FIXTURE), out=str(tmp_path / name), steps=steps, batch=2, stats_batches=3,
-                       shuffle_buffer=16, checkpoint_every=10, **kw)  # fmt: skip
+                       shuffle_buffer=16, checkpoint_every=10, **kw)
 
 
 @pytest.fixture(scope="module")
@@ -68,7 +68,7 @@ def test_eval_and_cnn_commands_run_end_to_end(tmp_path, capsys):
     assert main(["train", "cnn", "--data", str(FIXTURE), "--out", str(tmp_path / "cnn"), "--steps", "3", "--batch", "2"]) == 0
     code = main(["eval", "--checkpoint", str(ckpt), "--data", str(FIXTURE), "--compare", "learned,geo:12,full",
                  "--horizon", "3", "--max-windows", "4", "--z-shift", "100", "--cnn", str(tmp_path / "cnn" / "final"),
-                 "--json", str(tmp_path / "r.json")])  # fmt: skip
+                 "--json", str(tmp_path / "r.json")])
     assert code == 0
     out = capsys.readouterr().out
     for label in ("no motion", "L-GBND", "Geo-12", "GBND", "z±100 m", "2-D CNN"):
@@ -94,7 +94,7 @@ def test_train_rejects_a_missing_dataset(tmp_path, capsys):
 def test_finetune_runs_and_reports_before_after(tmp_path, capsys):
     base = train_dynamics(_cfg(tmp_path, "base", 2), progress=False)
     code = main(["train", "finetune", "--base", str(base), "--data", str(FIXTURE), "--out", str(tmp_path / "ft"),
-                 "--steps", "3", "--batch", "2", "--horizon", "2", "--max-windows", "4"])  # fmt: skip
+                 "--steps", "3", "--batch", "2", "--horizon", "2", "--max-windows", "4"])
     assert code == 0
     out = capsys.readouterr().out
     assert "Chamfer" in out and "EMD" in out

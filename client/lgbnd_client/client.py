@@ -171,7 +171,7 @@ def to_prediction(r: PredictResponse) -> Prediction:
     return Prediction(
         r.model, _hm(r.heightmap), _cl(r.cloud), steps, poses_to_array(r.poses), np.asarray(r.roi_sizes, np.int64),
         r.num_particles, r.timing.model_dump(), r,
-    )  # fmt: skip
+    )
 
 
 def to_plan(r: PlanResult) -> Plan:
@@ -288,7 +288,7 @@ def plan_request(
 
 class _Base:
     def __init__(self, url: str, api_key: str | None, retries: int, backoff: float, max_backoff: float,
-                 session_id: str | None = None):  # fmt: skip
+                 session_id: str | None = None):
         self.url = url.rstrip("/")
         self.api_key = api_key
         self.retries = int(retries)
@@ -324,7 +324,7 @@ class Client(_Base):
 
     def __init__(self, url: str, api_key: str | None = None, *, timeout: float = 120.0, retries: int = 4,
                  backoff: float = 0.25, max_backoff: float = 8.0, transport: httpx.BaseTransport | None = None,
-                 session_id: str | None = None):  # fmt: skip
+                 session_id: str | None = None):
         super().__init__(url, api_key, retries, backoff, max_backoff, session_id)
         self._http = httpx.Client(timeout=timeout, transport=transport)
 
@@ -399,7 +399,7 @@ class AsyncClient(_Base):
 
     def __init__(self, url: str, api_key: str | None = None, *, timeout: float = 120.0, retries: int = 4,
                  backoff: float = 0.25, max_backoff: float = 8.0, transport: httpx.AsyncBaseTransport | None = None,
-                 session_id: str | None = None):  # fmt: skip
+                 session_id: str | None = None):
         super().__init__(url, api_key, retries, backoff, max_backoff, session_id)
         self._http = httpx.AsyncClient(timeout=timeout, transport=transport, limits=httpx.Limits(max_connections=256))
 

@@ -66,7 +66,7 @@ def _exactly_one(*keys: str, needs: dict[str, list[str]] | None = None) -> dict:
     not_null, null = {"not": {"type": "null"}}, {"type": "null"}
     return {"oneOf": [{"required": [k, *needs.get(k, [])],
                        "properties": {**{o: (not_null if o == k else null) for o in keys}, **{n: not_null for n in needs.get(k, [])}}}
-                      for k in keys]}  # fmt: skip
+                      for k in keys]}
 
 
 def _coord(default=..., **kw):
