@@ -2,8 +2,11 @@
 
 Data flows one way: terrain (``terrain``) and tool motion (``tool``, ``trajectory``)
 -> region of interest (``roi``) -> particle graph (``graph``, ``features``) -> GNN
-(``gnn``) -> localized step (``dynamics``) -> rollouts (``rollout``). Weights live in
-checkpoints (``checkpoint``); shared wire types in ``lgbnd_types``.
+(``gnn``) -> localized step (``dynamics``) -> rollouts (``rollout``) -> planning (``planner``:
+``plan_scene``, ``plan_result``, ``mppi``, ``plan_tasks``, ``heuristic``). Weights live in
+checkpoints (``checkpoint``, found by ``models_dir``); shared types in ``lgbnd_types``. The
+planning service (``lgbnd_service``, the ``service`` extra) builds on this package, never the
+other way round.
 """
 
 __version__ = "0.1.0"

@@ -48,6 +48,28 @@ class GraphInputs:
 
 
 @dataclass
+class TerrainNodes:
+    """The active terrain particles in the tool frame at t (``LGBND.prepare``, stage 2)."""
+
+    sample: torch.Tensor  # (n,) long
+    yaw: torch.Tensor  # (n,) rad, the tool yaw of each particle's sample
+    vel: torch.Tensor  # (n, H, 3) m per step, oldest first
+    now: torch.Tensor  # (n, 3) m
+    pos_hist: torch.Tensor  # (n, H+1, 3) m, positions at t-H .. t
+
+
+@dataclass
+class ToolNodes:
+    """The M tool particles of each of B samples in its tool frame at t (``LGBND.prepare``, stage 3)."""
+
+    world: torch.Tensor  # (B, H+2, M, 3) m, world positions at t-H .. t+1
+    pos_hist: torch.Tensor  # (B*M, H+1, 3) m, positions at t-H .. t
+    vel: torch.Tensor  # (B*M, H, 3) m per step
+    impulse: torch.Tensor  # (B*M, 3) m, the motion t -> t+1
+    sample: torch.Tensor  # (B*M,) long
+
+
+@dataclass
 class StepOutput:
     state: PackedState
     active: torch.Tensor  # row indices that were in the RoI
@@ -137,62 +159,88 @@ class LGBND(nn.Module):
     def prepare(
         self, state: PackedState, tool_poses: torch.Tensor, active_mask: torch.Tensor | None = None
     ) -> GraphInputs:
-        """Propose the RoI and build the normalised graph of one step.
+        """Propose the RoI and build the normalised graph of one step, in four named stages.
 
-        ``tool_poses`` is (B, H+2, 6) float64: poses at t-H .. t and the pose at t+1.
-        ``active_mask`` (N,) replaces the proposer (training uses the observed moving set).
+        ``state``: N terrain particles of B samples (positions in m, world frame; history in m
+        per 0.1 s step). ``tool_poses`` (B, H+2, 6) float64: each sample's tool pose (x, y, z in
+        m, yaw, pitch, roll in rad) at t-H .. t and at t+1. ``active_mask`` (N,) bool replaces the
+        proposer (training uses the observed moving set). Returns the graph of the n active
+        terrain particles followed by the B*M tool particles, with features in the tool frame
+        at t (:class:`GraphInputs`).
         """
-        cfg = self.gnn_config
-        h = cfg.history
+        h = self.gnn_config.history
         b = state.num_samples
         if tool_poses.shape != (b, h + 2, 6):
             raise ValueError(f"tool_poses must have shape ({b}, {h + 2}, 6), got {tuple(tool_poses.shape)}")
-        origin, yaw = tool_poses[:, h, :3], tool_poses[:, h, 3]
-        tool_world = tool_particles(self.tool_local, tool_poses)  # (B, H+2, M, 3)
-        tool_loc = to_local(tool_world, origin[:, None, None], yaw[:, None, None])
-        view = self.view(state, tool_poses)
-        local = view.local_pos
-        active = (self.proposer(view) if active_mask is None else active_mask).nonzero().squeeze(1)
+        view, active = self._active_set(state, tool_poses, active_mask)
+        terrain = self._terrain_nodes(state, view, active, tool_poses[:, h, 3])
+        tool = self._tool_nodes(tool_poses)
+        return self._graph_inputs(state, tool_poses, active, terrain, tool)
 
+    def _active_set(self, state: PackedState, tool_poses: torch.Tensor,
+                    active_mask: torch.Tensor | None) -> tuple[StepView, torch.Tensor]:
+        """Stage 1, the RoI: the proposer's view of the step and the (n,) row ids of active particles."""
+        view = self.view(state, tool_poses)
+        active = (self.proposer(view) if active_mask is None else active_mask).nonzero().squeeze(1)
+        return view, active
+
+    def _terrain_nodes(self, state: PackedState, view: StepView, active: torch.Tensor, yaw: torch.Tensor) -> TerrainNodes:
+        """Stage 2, the active terrain particles in the tool frame at t (``yaw`` (B,): each sample's tool yaw)."""
         t_sample = state.sample[active]
         t_yaw = yaw[t_sample]
         t_vel = vectors_to_local(state.hist[active], t_yaw[:, None])  # (n, H, 3)
-        t_now = local[active]
+        t_now = view.local_pos[active]
         behind = torch.flip(torch.cumsum(torch.flip(t_vel, [1]), 1), [1])  # sum of displacements since t-H+k
         t_pos_hist = torch.cat([t_now[:, None] - behind, t_now[:, None]], dim=1)  # (n, H+1, 3)
+        return TerrainNodes(t_sample, t_yaw, t_vel, t_now, t_pos_hist)
 
+    def _tool_nodes(self, tool_poses: torch.Tensor) -> ToolNodes:
+        """Stage 3, the scoop's surface particles of each sample in its tool frame at t."""
+        h = self.gnn_config.history
+        b = tool_poses.shape[0]
+        origin, yaw = tool_poses[:, h, :3], tool_poses[:, h, 3]
+        tool_world = tool_particles(self.tool_local, tool_poses)  # (B, H+2, M, 3)
+        tool_loc = to_local(tool_world, origin[:, None, None], yaw[:, None, None])
         m = tool_loc.shape[2]
         k_pos_hist = tool_loc[:, : h + 1].transpose(1, 2).reshape(b * m, h + 1, 3)
         k_vel = k_pos_hist[:, 1:] - k_pos_hist[:, :-1]
         k_impulse = (tool_loc[:, h + 1] - tool_loc[:, h]).reshape(b * m, 3)
-        k_sample = torch.arange(b, device=local.device).repeat_interleave(m)
+        k_sample = torch.arange(b, device=tool_loc.device).repeat_interleave(m)
+        return ToolNodes(tool_world, k_pos_hist, k_vel, k_impulse, k_sample)
 
-        n = active.shape[0]
-        pos_hist = torch.cat([t_pos_hist, k_pos_hist])
-        node_batch = torch.cat([t_sample, k_sample])
-        node_class = torch.cat(
-            [torch.full((n,), TERRAIN, device=local.device), torch.full((b * m,), TOOL, device=local.device)]
-        ).long()
+    def _graph_inputs(self, state: PackedState, tool_poses: torch.Tensor, active: torch.Tensor, terrain: TerrainNodes,
+                      tool: ToolNodes) -> GraphInputs:
+        """Stage 4, graph and features: k-NN edges within the radius (tool-tool dropped), surface
+        normals of the active set, node and edge features, normalised."""
+        cfg = self.gnn_config
+        h = cfg.history
+        device = terrain.now.device
+        n, bm = active.shape[0], tool.sample.shape[0]
+        pos_hist = torch.cat([terrain.pos_hist, tool.pos_hist])
+        node_batch = torch.cat([terrain.sample, tool.sample])
+        node_class = torch.cat([torch.full((n,), TERRAIN, device=device), torch.full((bm,), TOOL, device=device)]).long()
         is_tool = node_class == TOOL
         normals = z = None
         if cfg.node_features == "normals":  # one neighbour search for the graph and the normals
             (senders, receivers), terrain_neighbours = knn_graph_and_neighbours(
                 pos_hist[:, -1], node_batch, cfg.radius, cfg.k, is_tool, cfg.normal_radius, cfg.normal_k
             )
-            # terrain nodes come first, so the neighbours' ids index t_now as well
-            t_normals = estimate_normals(t_now, t_sample, cfg.normal_k, cfg.normal_radius, terrain_neighbours)
-            normals = torch.cat([t_normals, torch.zeros(b * m, 3, device=local.device)])
+            # terrain nodes come first, so the neighbours' ids index the terrain positions as well
+            t_normals = estimate_normals(terrain.now, terrain.sample, cfg.normal_k, cfg.normal_radius,
+                                         terrain_neighbours)
+            normals = torch.cat([t_normals, torch.zeros(bm, 3, device=device)])
         else:
             senders, receivers = knn_graph(pos_hist[:, -1], node_batch, cfg.radius, cfg.k, is_tool)
         if cfg.node_features == "z":
-            z = torch.cat([state.pos[active, 2], tool_world[:, h, :, 2].reshape(-1)]).float()
-        velocities = torch.cat([t_vel, k_vel])
-        impulse = torch.cat([torch.zeros(n, 3, device=local.device), k_impulse])
+            z = torch.cat([state.pos[active, 2], tool.world[:, h, :, 2].reshape(-1)]).float()
+        velocities = torch.cat([terrain.vel, tool.vel])
+        impulse = torch.cat([torch.zeros(n, 3, device=device), tool.impulse])
         features = node_features(velocities, impulse, cfg.node_features, normals, z)
-        prior = torch.zeros(n, 3, device=local.device)
+        prior = torch.zeros(n, 3, device=device)
+        t_yaw = terrain.yaw
         if cfg.carry_prior:
-            prior = carried_load_prior(state.pos[active], tool_poses[t_sample], t_yaw, h, self.scoop)
-            features = torch.cat([features, torch.cat([prior, torch.zeros(b * m, 3, device=local.device)])], dim=1)
+            prior = carried_load_prior(state.pos[active], tool_poses[terrain.sample], t_yaw, h, self.scoop)
+            features = torch.cat([features, torch.cat([prior, torch.zeros(bm, 3, device=device)])], dim=1)
         node_x = self.normalizers["node"].normalize(features)
         edge_x = self.normalizers["edge"].normalize(edge_features(pos_hist, senders, receivers))
         return GraphInputs(node_x, node_class, edge_x, senders, receivers, active, t_yaw, prior)
@@ -211,8 +259,15 @@ class LGBND(nn.Module):
 
     @torch.no_grad()
     def step(self, state: PackedState, tool_poses: torch.Tensor, active_mask: torch.Tensor | None = None) -> StepOutput:
-        """One step of every sample: ``tool_poses`` (B, H+2, 6) as in ``prepare``; ``active_mask``
-        (N,) replaces the proposer (training's push-forward step).
+        """One 0.1 s step of every sample (paper Alg. 1).
+
+        ``state``: N terrain particles of B samples, ``pos`` (N, 3) float64 m in the world frame,
+        ``hist`` (N, H, 3) float32 m per step (oldest first), ``sample`` (N,). ``tool_poses``
+        (B, H+2, 6) float64: each sample's tool pose at t-H .. t and t+1 (x, y, z in m; yaw,
+        pitch, roll in rad); the control is the motion t -> t+1. ``active_mask`` (N,) bool
+        replaces the proposer (training's push-forward step). Returns the state at t+1 (active
+        particles moved by the GNN's displacement, world frame, m; every other particle
+        bit-identical), the (n,) active row ids and the RoI size of each sample (B,).
 
         A step whose RoI is empty costs no graph and no GNN call; with no particle within the
         proposer's reach of any tool it costs no proposer call either (the tool in the air).

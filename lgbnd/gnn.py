@@ -182,7 +182,15 @@ class ParticleGNN(nn.Module):
         return nodes, run_mlp(self.edge_encoder, x, start=1)
 
     def forward(self, node_x, node_class, edge_x, senders, receivers):
-        """(N, F) node features, (N,) classes, (E, F_e) edge features, (E,) ids -> (N, 3)."""
+        """Normalised displacement of every node over one step.
+
+        ``node_x`` (N, F) float32 normalised node features (velocities in the tool frame, tool
+        impulse, surface normal: ``lgbnd.features.node_features``), ``node_class`` (N,) long
+        (TERRAIN / TOOL), ``edge_x`` (E, F_e) float32 normalised relative positions over the
+        history window, ``senders`` / ``receivers`` (E,) long node ids. Returns (N, 3) float32 in
+        the target normaliser's units (``LGBND.predict_displacement`` maps it to metres per
+        step in the tool frame); only the terrain rows are used.
+        """
         nodes, edges = self.encode(node_x, node_class, edge_x, senders, receivers)
         for block in self.rounds:
             nodes, edges = block(nodes, edges, senders, receivers)

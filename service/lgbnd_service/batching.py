@@ -3,8 +3,8 @@
 ``InProcessBatcher`` groups queued jobs of the same model into batches (at most
 ``max_batch_size`` jobs and ``max_batch_particles`` summed job costs, waiting at most
 ``max_wait_ms`` for more after the first) and hands each batch to a runner in one worker
-thread, off the event loop. A Redis Streams backend would implement the same interface:
-``submit`` XADDs the job and resolves the future from a reply stream.
+thread, off the event loop. ``lgbnd_service.redis_queue.RedisStreamsBackend`` implements the
+same interface over Redis Streams: ``submit`` XADDs the job and resolves the future from a reply stream.
 """
 
 from __future__ import annotations
