@@ -132,7 +132,7 @@ def _finite_or_none(v: float) -> float | None:
 class _ProgressDynamics:
     """Wraps planner dynamics: counts rollouts, tracks the best score, honours cancellation."""
 
-    def __init__(self, inner, job: "_Job", scorer):
+    def __init__(self, inner, job: "_PlanJobRecord", scorer):
         self.inner = inner
         self.scoop = inner.scoop
         self.model = getattr(inner, "model", None)
@@ -193,7 +193,7 @@ def plan_message(model: str, res, encoding: str) -> PlanResult:
 
 
 @dataclass
-class _Job:
+class _PlanJobRecord:
     id: str
     spec: PlanSpec
     state: str = "queued"
@@ -226,7 +226,7 @@ class PlanManager:
         self.registry = registry
         self.settings = settings
         self.hooks = hooks
-        self._jobs: collections.OrderedDict[str, _Job] = collections.OrderedDict()
+        self._jobs: collections.OrderedDict[str, _PlanJobRecord] = collections.OrderedDict()
         self._lock = threading.Lock()
         self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="lgbnd-plan")
         self._dynamics_by_model: dict[str, object] = {}  # model name -> lgbnd.planner.ModelDynamics (plan thread only)
@@ -239,13 +239,13 @@ class PlanManager:
     def active(self) -> int:
         return sum(j.state in ("queued", "running") for j in self._jobs.values())
 
-    def submit(self, spec: PlanSpec, owner: str | None = None) -> _Job:
+    def submit(self, spec: PlanSpec, owner: str | None = None) -> _PlanJobRecord:
         with self._lock:
             if self.active() >= self.settings.plan_queue_size:
                 if self.hooks:
                     self.hooks.dropped("plan_queue_full")
                 raise QueueFull(self.settings.retry_after_s)
-            job = _Job(uuid.uuid4().hex, spec, owner=owner)
+            job = _PlanJobRecord(uuid.uuid4().hex, spec, owner=owner)
             self._jobs[job.id] = job
             while len(self._jobs) > self.settings.plan_jobs_kept:  # forget the oldest finished jobs
                 old = next((k for k, j in self._jobs.items() if j.finished_at is not None), None)
@@ -255,20 +255,20 @@ class PlanManager:
         self._executor.submit(self._run, job)
         return job
 
-    def get(self, job_id: str, owner: str | None = None) -> _Job | None:
+    def get(self, job_id: str, owner: str | None = None) -> _PlanJobRecord | None:
         """The job, if ``owner`` created it: another key's job is indistinguishable from none."""
         job = self._jobs.get(job_id)
         if job is None or not hmac.compare_digest(job.owner or "", owner or ""):
             return None
         return job
 
-    def cancel(self, job_id: str, owner: str | None = None) -> _Job | None:
+    def cancel(self, job_id: str, owner: str | None = None) -> _PlanJobRecord | None:
         job = self.get(job_id, owner)
         if job is not None and job.finished_at is None:
             job.cancel_requested = True
         return job
 
-    async def wait(self, job: _Job) -> _Job:
+    async def wait(self, job: _PlanJobRecord) -> _PlanJobRecord:
         loop = asyncio.get_running_loop()
         fut = loop.create_future()
         with self._lock:
@@ -278,7 +278,7 @@ class PlanManager:
         await fut
         return job
 
-    def _finish(self, job: _Job, state: str) -> None:
+    def _finish(self, job: _PlanJobRecord, state: str) -> None:
         with self._lock:
             job.state = state
             job.finished_at = time.time()
@@ -297,7 +297,7 @@ class PlanManager:
             dyn = self._dynamics_by_model[name] = ModelDynamics(model)
         return dyn
 
-    def _run(self, job: _Job) -> None:
+    def _run(self, job: _PlanJobRecord) -> None:
         from lgbnd.planner import PlanningError, Scorer, Workspace, plan_mppi
         from lgbnd.terrain import TerrainStore
 

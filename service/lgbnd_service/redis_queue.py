@@ -460,7 +460,7 @@ class WorkerConfig:
 
 
 @dataclass
-class _Job:
+class _StreamEntry:
     model: str
     entry_id: str
     fields: dict
@@ -585,7 +585,7 @@ class Worker:
             self._process(jobs)
         return len(jobs)
 
-    def _read_batch(self) -> list[_Job]:
+    def _read_batch(self) -> list[_StreamEntry]:
         models = list(self.cfg.models)
         self._rr = (self._rr + 1) % len(models)
         models = models[self._rr :] + models[: self._rr]  # fairness between models
@@ -596,14 +596,14 @@ class Worker:
         key, entries = resp[0]
         key = key.decode() if isinstance(key, bytes) else key
         model = key[len(self.keys.jobs("")) :]
-        jobs = [_Job(model, _s(eid), f) for eid, f in entries]
+        jobs = [_StreamEntry(model, _s(eid), f) for eid, f in entries]
         # the batching window: poll without BLOCK (Redis times blocked reads out only at its
         # cron resolution, ~100 ms at hz 10, far coarser than a few-ms window)
         deadline = time.monotonic() + self.cfg.batch_window_ms / 1e3
         while len(jobs) < self.cfg.max_batch_size:
             more = self.r.xreadgroup(GROUP, self.cfg.worker_id, {key: ">"}, count=self.cfg.max_batch_size - len(jobs))
             if more and more[0][1]:
-                jobs += [_Job(model, _s(eid), f) for eid, f in more[0][1]]
+                jobs += [_StreamEntry(model, _s(eid), f) for eid, f in more[0][1]]
                 continue
             left = deadline - time.monotonic()
             if left <= 0:
@@ -611,7 +611,7 @@ class Worker:
             time.sleep(min(left, 0.001))
         return jobs
 
-    def _process(self, jobs: list[_Job]) -> None:
+    def _process(self, jobs: list[_StreamEntry]) -> None:
         model = jobs[0].model
         stream = self.keys.jobs(model)
         with self._lock:
@@ -643,12 +643,12 @@ class Worker:
             self._answer(stream, answers)
             # split by cost bound, run each sub-batch in one runner call
             for group in _split_by_cost(runnable, payloads, self.cfg.max_batch_cost):
-                self._run_group(stream, model, group)
+                self._run_and_answer(stream, model, group)
         finally:
             with self._lock:
                 self._inflight.pop(model, None)
 
-    def _run_group(self, stream: str, model: str, group: list[tuple[_Job, Any]]) -> None:
+    def _run_and_answer(self, stream: str, model: str, group: list[tuple[_StreamEntry, Any]]) -> None:
         try:
             results = self.runner(model, [p for _, p in group])
             if len(results) != len(group):
@@ -657,7 +657,7 @@ class Worker:
             self.stats["errors"] += 1
             if len(group) > 1:
                 for item in group:  # isolate the culprit
-                    self._run_group(stream, model, [item])
+                    self._run_and_answer(stream, model, [item])
             # a single failing job stays pending (not acked): redelivered after claim_idle_s,
             # dead-lettered after max_deliveries
             else:
@@ -670,7 +670,7 @@ class Worker:
         self.stats["jobs"] += len(group)
         self._answer(stream, [(j, r) for (j, _), r in zip(group, results)])
 
-    def _answer(self, stream: str, answers: list[tuple[_Job, Any]], dead: bool = False) -> None:
+    def _answer(self, stream: str, answers: list[tuple[_StreamEntry, Any]], dead: bool = False) -> None:
         """Store each result (first write wins), notify its API, acknowledge — in one round trip."""
         if not answers:
             return
@@ -693,9 +693,9 @@ class Worker:
         pipe.execute()
 
     # -- reclaim / trim -----------------------------------------------------------------------
-    def reclaim(self) -> list[_Job]:
+    def reclaim(self) -> list[_StreamEntry]:
         """Take over entries idle past ``claim_idle_s``; dead-letter the over-delivered; trim."""
-        claimed: list[_Job] = []
+        claimed: list[_StreamEntry] = []
         idle_ms = int(self.cfg.claim_idle_s * 1000)
         for m in self.cfg.models:
             stream = self.keys.jobs(m)
@@ -708,7 +708,7 @@ class Worker:
                 counts = {_s(p["message_id"]): int(p["times_delivered"]) for p in pend if _s(p["message_id"]) in ids}
                 dead = []
                 for eid, f in entries:
-                    job = _Job(m, _s(eid), f, counts.get(_s(eid), 1))
+                    job = _StreamEntry(m, _s(eid), f, counts.get(_s(eid), 1))
                     if job.deliveries > self.cfg.max_deliveries:
                         dead.append(job)
                     else:
@@ -742,7 +742,7 @@ def _s(v) -> str:
     return v.decode() if isinstance(v, bytes) else str(v)
 
 
-def _split_by_cost(jobs: list[_Job], payloads: list, bound: int):
+def _split_by_cost(jobs: list[_StreamEntry], payloads: list, bound: int):
     group, cost = [], 0
     for j, p in zip(jobs, payloads):
         c = int(j.fields.get(b"c", b"0") or 0)
