@@ -13,7 +13,6 @@ from pathlib import Path
 # numpy, torch and the model load lazily inside the subcommands: `lgbnd --help` stays fast
 from lgbnd_types import DENSITY_RANGE, FAMILIES, PRECISIONS, TerrainError, TrajectoryError, TrajectoryParams
 
-REPO_MODELS = Path(__file__).resolve().parent.parent / "models"
 SUBCOMMAND_MODULES = (
     "lgbnd.sim.cli_simulate",  # simulate
     "lgbnd.train_cli",  # train, eval
@@ -26,6 +25,14 @@ SUBCOMMAND_MODULES = (
 )
 
 
+# top-level modules an optional extra provides -> the extra (the core never imports them at module level)
+EXTRA_OF_MODULE = {
+    **dict.fromkeys(("lgbnd_service", "fastapi", "starlette", "uvicorn", "swagger_ui_bundle", "prometheus_client",
+                     "redis", "mcap", "mcap_protobuf", "foxglove_schemas_protobuf"), "service"),
+    "sapien": "sim",
+    "open3d": "pointcloud",
+}
+
 PLAUSIBLE_DEPTH = 0.08  # m, the deepest entry of the pds family (its `depth` range)
 
 
@@ -35,7 +42,7 @@ class CLIError(Exception):
 
 # -- option checking: every bad option is one line and exit status 2, before any work ----------
 ZERO_OK = {"--seed", "--seed-offset", "--shard-index", "--z-shift", "--budget", "--max-wait-ms", "--batch-window-ms",
-           "--friction"}  # numeric options for which 0 is meaningful  # fmt: skip
+           "--friction"}  # numeric options for which 0 is meaningful
 RANGES = {"--density": DENSITY_RANGE, "--port": (1, 65535)}
 
 
@@ -101,27 +108,15 @@ class Parser(argparse.ArgumentParser):
         return super().parse_known_args(args, namespace)
 
 
-def default_checkpoint() -> Path | None:
-    """The shipped checkpoint: the first folder in models/ holding a config.json."""
-    if REPO_MODELS.is_dir():
-        for d in sorted(REPO_MODELS.iterdir()):
-            if (d / "config.json").is_file():
-                return d
-    return None
-
-
 def _load_model(args):
-    import torch
-
-    from lgbnd.checkpoint import load_checkpoint
-    from lgbnd.dynamics import LGBND
+    from lgbnd.checkpoint import load_checkpoint, random_init_model
+    from lgbnd.models_dir import default_checkpoint
     from lgbnd.roi import RoIConfig
 
     path = Path(args.checkpoint) if args.checkpoint else default_checkpoint()
     if path is None:
         print("note: no trained checkpoint in models/ yet; using a randomly initialised (untrained) model", file=sys.stderr)
-        torch.manual_seed(args.seed)
-        model = LGBND()
+        model = random_init_model(args.seed)
     else:
         model = load_checkpoint(path)
     if args.roi:  # checked by roi_spec when parsed
@@ -175,7 +170,7 @@ def cmd_info(args) -> None:
         "gnn": model.gnn_config.to_dict(),
         "roi": model.roi_config.to_dict(),
         "scoop": model.scoop.to_dict(),
-    }, indent=2))  # fmt: skip
+    }, indent=2))
 
 
 def cmd_predict(args) -> None:
@@ -199,7 +194,7 @@ def cmd_predict(args) -> None:
     else:
         hm = load_heightmap(args.terrain) if args.terrain else default_bed()
         store = TerrainStore.from_heightmap(hm, depth=args.depth, density=args.density or model.fill_density,
-                                            history=model.history)  # fmt: skip
+                                            history=model.history)
     params = _parse_params(args.family, args.params or "", default_params(args.family, hm.extent))
     p = params.as_dict()
     surface = store.surface_height(p["x"], p["y"])
@@ -269,6 +264,13 @@ def main(argv: list[str] | None = None) -> int:
         status = args.func(args)  # a command may return its exit status (lgbnd plan: the verdict)
     except (CLIError, TerrainError, TrajectoryError, ValueError, FileNotFoundError, FloatingPointError) as e:
         print(f"lgbnd {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as e:
+        extra = EXTRA_OF_MODULE.get((e.name or "").partition(".")[0])
+        if extra is None:
+            raise
+        hint = f"pip install 'lgbnd[{extra}]'"
+        print(f"lgbnd {args.command}: error: needs the {extra!r} extra (no module {e.name!r}): {hint}", file=sys.stderr)
         return 2
     except BrokenPipeError:  # output piped into `head`
         sys.stderr.close()

@@ -31,7 +31,7 @@ from tqdm import tqdm
 
 from lgbnd.dynamics import LGBND, PackedState, StepOutput
 from lgbnd.sim.dataset import WindowReader
-from lgbnd.heightmap_cnn import Grid, HeightmapCNN, apply_change, step_inputs
+from lgbnd.heightmap_cnn import HeightmapCNN, apply_change, bed_grid, bed_heights, step_inputs
 from lgbnd.tool import ScoopGeometry, held_mask, rigid_carry
 
 MOVING = 1e-3  # m
@@ -92,8 +92,8 @@ def heightmap_l1(pred: np.ndarray, truth: np.ndarray, floor_z: float = 0.0, cell
 
 def heightmap_scores(pred_end, truth_start, truth_end, floor_z: float = 0.0) -> tuple[float, float]:
     """(heightmap L1, false motion), m, of particle positions (N, 3) on the 1.25 cm grid of the bed."""
-    grid = Grid.around(truth_start)
-    before, after, pred = grid.project(truth_start), grid.project(truth_end), grid.project(pred_end)
+    grid = bed_grid(truth_start)
+    before, after, pred = bed_heights(grid, truth_start), bed_heights(grid, truth_end), bed_heights(grid, pred_end)
     unchanged = np.abs(np.nan_to_num(after - before, nan=np.inf)) <= UNCHANGED
     return heightmap_l1(pred, after, floor_z), heightmap_l1(pred, after, floor_z, unchanged)
 
@@ -144,7 +144,7 @@ def evaluate(model: LGBND, windows: list[dict], name: str, batch: int = 8, progr
             torch.from_numpy(np.concatenate([(x[1 : h + 1] - x[:h]).transpose(1, 0, 2) for x in p]).astype(np.float32)).to(model.device),
             torch.repeat_interleave(torch.arange(len(group)), torch.tensor(n)).to(model.device),
             len(group),
-        )  # fmt: skip
+        )
         poses = torch.from_numpy(np.stack([w["tool_poses"] for w in group])).to(model.device)
         start = state.pos.cpu().numpy()
         for k in range(horizon):
@@ -228,7 +228,7 @@ def load_episodes(data_dir, max_episodes: int) -> list[dict]:
 
 @torch.no_grad()
 def evaluate_trajectories(model, episodes: list[dict], name: str, scoop: ScoopGeometry | None = None,
-                          progress: bool = False) -> TrajectoryResult:  # fmt: skip
+                          progress: bool = False) -> TrajectoryResult:
     """Roll every episode out from its first frame (zero history, the tool held still before it)."""
     scoop = scoop or getattr(model, "scoop", None) or ScoopGeometry()
     h = model.history
@@ -239,7 +239,7 @@ def evaluate_trajectories(model, episodes: list[dict], name: str, scoop: ScoopGe
         poses = np.concatenate([np.repeat(ep["tool_poses"][:1], h, axis=0), ep["tool_poses"]])
         n = p.shape[1]
         state = PackedState(torch.from_numpy(p[0]).to(model.device), torch.zeros(n, h, 3, device=model.device),
-                            torch.zeros(n, dtype=torch.long, device=model.device), 1)  # fmt: skip
+                            torch.zeros(n, dtype=torch.long, device=model.device), 1)
         poses_t = torch.from_numpy(poses)[None].to(model.device)
         for k in range(len(p) - 1):
             t0 = time.perf_counter()
@@ -281,7 +281,7 @@ def evaluate_trajectories(model, episodes: list[dict], name: str, scoop: ScoopGe
 def trajectory_table(results: list[TrajectoryResult]) -> str:
     modes = sorted({m for r in results for m in r.by_mode})
     head = ("| predictor | episodes | heightmap L1 (mm) | vs no motion | false motion (mm) | final error, moved (mm) | "
-            "scoop load held: pred / sim (right ones) | " + " | ".join(f"L1 {m}" for m in modes) + " | ms / step | RoI |")  # fmt: skip
+            "scoop load held: pred / sim (right ones) | " + " | ".join(f"L1 {m}" for m in modes) + " | ms / step | RoI |")
     rows = [head, "|" + "---|" * (9 + len(modes))]
     ref = results[0].heightmap_l1_mm if results else float("nan")
     for r in results:
@@ -297,7 +297,7 @@ def trajectory_table(results: list[TrajectoryResult]) -> str:
 def markdown_table(results: list[EvalResult], horizon: int) -> str:
     head = (f"| predictor | windows | 1-step all (mm) | 1-step moving mean / median (mm) | {horizon}-step all (mm) | "
             f"{horizon}-step moving mean / median (mm) | heightmap L1 (mm) | vs no motion | false motion (mm) | "
-            f"ms / sample-step | RoI | RoI recall |")  # fmt: skip
+            f"ms / sample-step | RoI | RoI recall |")
     rows = [head, "|" + "---|" * 12]
     ref = results[0].heightmap_l1_mm if results else float("nan")
     for r in results:
@@ -319,15 +319,15 @@ def evaluate_cnn(model: HeightmapCNN, windows: list[dict], name: str = "2-D CNN"
         p = w["positions"].astype(np.float64)
         poses = w["tool_poses"]
         dz = w.get("dz", 0.0)
-        grid = Grid.around(p[0])
-        maps = [grid.project(x) for x in p[: h + 1]]
+        grid = bed_grid(p[0])
+        maps = [bed_heights(grid, x) for x in p[: h + 1]]
         horizon = len(p) - h - 1
         for k in range(horizon):
             crops, ctrl, corner = step_inputs(np.stack(maps[-(h + 1) :]), poses[k : k + h + 2], grid, h)
             delta = model(torch.from_numpy(crops)[None], ctrl[None])[0].numpy()
             maps.append(apply_change(maps[-1], delta, corner))
             if k == 0:
-                l1_one.append(heightmap_l1(maps[-1], grid.project(p[h + 1]), dz) * 1000)
-        l1_roll.append(heightmap_l1(maps[-1], grid.project(p[-1]), dz) * 1000)
+                l1_one.append(heightmap_l1(maps[-1], bed_heights(grid, p[h + 1]), dz) * 1000)
+        l1_roll.append(heightmap_l1(maps[-1], bed_heights(grid, p[-1]), dz) * 1000)
     return {"name": name, "windows": len(windows), "one_step_heightmap_l1_mm": float(np.mean(l1_one)),
-            "heightmap_l1_mm": float(np.mean(l1_roll))}  # fmt: skip
+            "heightmap_l1_mm": float(np.mean(l1_roll))}

@@ -42,7 +42,7 @@ lane's middle, fixed attack / curl / lift) and is checked pose by pose against t
 workspace (``Workspace.admits``); its prediction and score are recomputed from the
 trajectory's actual tip line (its depth is relative to the store's surface height under
 the entry, as for every pds). The plan is the candidate with the best recomputed score
-if it beats doing nothing (``lgbnd.planner.beats_doing_nothing``), else doing nothing.
+if it beats doing nothing (``lgbnd.plan_scene.beats_doing_nothing``), else doing nothing.
 :func:`heuristic_candidates` hands the ranked candidates to MPPI as proposals.
 """
 
@@ -55,25 +55,22 @@ from typing import Iterator
 
 import numpy as np
 
-from lgbnd.planner import (
+from lgbnd.plan_result import Candidate, PlanDecision, decide
+from lgbnd.plan_scene import (
     DEFAULT_DEPTH,
-    Candidate,
-    Grid,
     PlanningError,
-    PlanResult,
     Scorer,
     Workspace,
     as_store,
     beats_doing_nothing,
     carried_particles,
     check_state,
-    decide,
     entry_surface,
 )
 from lgbnd.terrain import TerrainStore
 from lgbnd.tool import ScoopGeometry, tool_particles
 from lgbnd.trajectory import trajectory_poses
-from lgbnd_types import PDS_PARAMS, Heightmap, TrajectoryParams
+from lgbnd_types import PDS_PARAMS, Grid, Heightmap, TrajectoryParams
 
 YAWS = (0.0, math.pi, math.pi / 2, -math.pi / 2)  # direction d of _view: +x, -x, +y, -y
 GRADES = (-0.2, -0.1, 0.0, 0.1, 0.2)  # tip-line slope, metres of height per metre along the drag
@@ -108,7 +105,7 @@ def _footprint(scoop: ScoopGeometry, attack: float, curl: float, lift: float) ->
     spans exactly +-width/2; along it, the extent depends only on the pitch.
     """
     params = TrajectoryParams.from_dict("pds", dict(x=0.0, y=0.0, yaw=0.0, depth=0.0, attack=attack, drag_length=0.0,
-                                                    drag_dz=0.0, curl=curl, lift=lift))  # fmt: skip
+                                                    drag_dz=0.0, curl=curl, lift=lift))
     poses = trajectory_poses(params, 0.0)
     along = tool_particles(scoop.corner_points(), poses)[..., 0] - poses[:, :1]  # (T+1, 8)
     drag = along[poses[:, 4] == attack]
@@ -162,11 +159,11 @@ def plan_heuristic(
     empty_height: float | None = None,
     depth: float = DEFAULT_DEPTH,
     density: float | None = None,
-) -> PlanResult:
+) -> PlanDecision:
     """The baseline's next trajectory (pds when ``state='empty'``, dump when ``'holding'``), or doing nothing.
 
     ``held_volume`` (m^3) is what the scoop carries when dumping (default: half its
-    capacity). Other arguments as for :func:`lgbnd.planner.plan_mppi`.
+    capacity). Other arguments as for :func:`lgbnd.mppi.plan_mppi`.
     """
     t0 = time.perf_counter()
     s = _Setup(terrain, target, mask, state, scoop, workspace, tool_pose, empty_height, depth, density)
@@ -182,10 +179,10 @@ def plan_heuristic(
     if best is None:
         what = "axis-aligned scoop" if family == "pds" else "dump window"
         raise PlanningError(f"heuristic: no {what} keeps the tip in the workspace and the scoop in its tool box "
-                            "(is the terrain larger than the scoop?)")  # fmt: skip
+                            "(is the terrain larger than the scoop?)")
     ok = bool(beats_doing_nothing(family, np.array([best.score]), np.array([False]), s.current)[0])
     return decide("heuristic", family, s.state, s.grid, s.now, s.current, best, best if ok else None, rollouts=0,
-                  iterations=1, elapsed=time.perf_counter() - t0, history=[best.score], stopped_by="iterations")  # fmt: skip
+                  iterations=1, elapsed=time.perf_counter() - t0, history=[best.score], stopped_by="iterations")
 
 
 def heuristic_candidates(
@@ -263,10 +260,10 @@ def _ranked_scoops(s: _Setup, n_levels: int, attack: float, curl: float, lift: f
                 col_lo = np.minimum(a_idx + drag_lo, b_idx + end_lo)[None]
                 col_hi = np.maximum(b_idx + drag_hi, b_idx + end_hi)[None]
                 tip_ok &= (_inside(*_to_world(grid, d, centre - half_w, col_lo), ws.tool_box)
-                           & _inside(*_to_world(grid, d, centre + half_w, col_hi), ws.tool_box))  # fmt: skip
+                           & _inside(*_to_world(grid, d, centre + half_w, col_hi), ws.tool_box))
             dz = grades * (length - 1)  # extra depth gained over the drag
             ok = ((V <= s.capacity) & entry_ok[..., a_idx] & tip_ok[:, None, None, :]
-                  & (np.abs(dz) <= _SPEC["drag_dz"].high + 1e-12)[None, None, :, None])  # fmt: skip
+                  & (np.abs(dz) <= _SPEC["drag_dz"].high + 1e-12)[None, None, :, None])
             cand = np.where(ok, G, -np.inf)
             i = np.unravel_index(int(np.argmax(cand)), cand.shape)
             g = float(cand[i])
@@ -285,7 +282,7 @@ def _ranked_scoops(s: _Setup, n_levels: int, attack: float, curl: float, lift: f
             attack=attack, drag_length=min((b - a) * res, _SPEC["drag_length"].high),
             drag_dz=float(np.clip(drag_dz, _SPEC["drag_dz"].low, _SPEC["drag_dz"].high)),
             curl=curl, lift=lift,
-        )  # fmt: skip
+        )
         params = TrajectoryParams.from_dict("pds", values)
         if not ws.admits(trajectory_poses(params, surface), s.scoop):
             continue

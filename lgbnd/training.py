@@ -44,7 +44,7 @@ from lgbnd.features import Normalizer
 from lgbnd.frames import vectors_to_local
 from lgbnd.gnn import GNNConfig
 from lgbnd.graph import knn_graph
-from lgbnd.heightmap_cnn import CNNConfig, Grid, HeightmapCNN, _crop, step_inputs
+from lgbnd.heightmap_cnn import CNNConfig, HeightmapCNN, _crop, bed_grid, bed_heights, step_inputs
 from lgbnd.roi import LearnedRoI, RoIConfig
 from lgbnd.sim.dataset import WindowReader, dataset_density
 
@@ -269,7 +269,7 @@ def run_loop(cfg: TrainConfig, start: int, params, loss_fn, save, desc: str, pro
         done = step + 1
         if done % 10 == 0 or done == cfg.steps:
             _log_row(out / "train_log.csv", {"step": done, "loss": loss.item(), **metrics, "lr": _lr(cfg, step),
-                                             "elapsed_s": time.time() - t0})  # fmt: skip
+                                             "elapsed_s": time.time() - t0})
         if done % cfg.checkpoint_every == 0 or done == cfg.steps:
             save(out / f"step_{done}", done)
     return save(out / "final", cfg.steps)
@@ -296,7 +296,7 @@ def train_dynamics(cfg: TrainConfig, base: str | None = None, progress: bool = T
         if cfg.gnn and GNNConfig(**{**model.gnn_config.to_dict(), **cfg.gnn}) != model.gnn_config:
             # a new GNN on the base's proposer (train roi first, then the dynamics on its region)
             fresh = LGBND(GNNConfig(**{**model.gnn_config.to_dict(), **cfg.gnn}), model.roi_config, model.scoop,
-                          terrain_density=model.terrain_density)  # fmt: skip
+                          terrain_density=model.terrain_density)
             fresh.proposer.load_state_dict(model.proposer.state_dict())
             model = fresh.to(cfg.device).train()
     else:
@@ -326,7 +326,7 @@ def train_dynamics(cfg: TrainConfig, base: str | None = None, progress: bool = T
 
     # the proposer's training record travels with it (the model card reports both)
     proposer_extra = {k: v for src in (base, resume) if src for k, v in read_config(src)["extra"].items()
-                      if k in ("train_roi", "steps_roi")}  # fmt: skip
+                      if k in ("train_roi", "steps_roi")}
 
     def save(folder, steps):
         return save_checkpoint(model, folder, extra={**proposer_extra, "train": asdict(cfg), "steps": steps})
@@ -423,8 +423,8 @@ def cnn_batch(windows: list[dict], history: int):
     crops, ctrls, targets = [], [], []
     for w in windows:
         p = w["positions"].astype(np.float64)
-        grid = Grid.around(p[0])
-        maps = np.stack([grid.project(x) for x in p[: history + 2]])
+        grid = bed_grid(p[0])
+        maps = np.stack([bed_heights(grid, x) for x in p[: history + 2]])
         c, ctrl, corner = step_inputs(maps[: history + 1], w["tool_poses"][: history + 2], grid, history)
         before, after = (_crop(maps[i], corner) for i in (history, history + 1))
         crops.append(c)
@@ -442,7 +442,7 @@ def train_cnn(cfg: TrainConfig, progress: bool = True) -> Path:
     model = load_cnn(resume).train() if resume is not None else HeightmapCNN(CNNConfig()).train()
     h = model.config.history
     stream = shuffled_windows(WindowReader(cfg.data, history=h + 1, future=1, shuffle=True, seed=cfg.seed),
-                              cfg.shuffle_buffer, cfg.seed)  # fmt: skip
+                              cfg.shuffle_buffer, cfg.seed)
 
     def loss_fn():
         crops, ctrl, target, known = cnn_batch([next(stream) for _ in range(cfg.batch)], h)

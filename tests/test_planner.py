@@ -1,5 +1,6 @@
 """MPPI planner, heuristic baseline, task loop and the `lgbnd plan` CLI (fast)."""
 
+import dataclasses
 import time
 
 import numpy as np
@@ -11,15 +12,15 @@ from lgbnd.cli import main
 from lgbnd.heuristic import YAWS, heuristic_candidates, plan_heuristic
 from lgbnd.io import save_heightmap
 from lgbnd.planner import (
+    BatchPrediction,
     Candidate,
-    Grid,
     ModelDynamics,
     ModelExecutor,
     Observation,
     ParamSpace,
-    Prediction,
     Workspace,
     affordable_batch,
+    beats_doing_nothing,
     current_heightmap,
     describe,
     heightmap_l1,
@@ -33,7 +34,7 @@ from lgbnd.rollout import rollout
 from lgbnd.terrain import TerrainStore
 from lgbnd.tool import ScoopGeometry, held_mask, tool_particles
 from lgbnd.trajectory import trajectory_poses
-from lgbnd_types import FAMILIES, Heightmap, TrajectoryParams
+from lgbnd_types import FAMILIES, Grid, Heightmap, TrajectoryParams
 
 torch.set_num_threads(1)
 RES = 0.025
@@ -82,7 +83,7 @@ class SweepDynamics:
         now = current_heightmap(store, grid, carried)
         maps = np.stack([sweep(now, grid, p) for p in paths]).astype(np.float32)
         removed = np.nansum(np.maximum(now[None] - maps, 0), axis=(1, 2)) > 0
-        return Prediction(maps, removed, np.ones(len(paths), bool))
+        return BatchPrediction(maps, removed, np.ones(len(paths), bool))
 
 
 class SweepExecutor:
@@ -111,7 +112,7 @@ def test_sampled_params_always_in_range(family):
     space = ParamSpace(family, ws)
     rng = np.random.default_rng(0)
     u = np.concatenate([rng.uniform(0, 1, (2000, space.dim)), rng.normal(0.5, 3.0, (2000, space.dim)),
-                        np.zeros((1, space.dim)), np.ones((1, space.dim))])  # fmt: skip
+                        np.zeros((1, space.dim)), np.ones((1, space.dim))])
     for ui in u:
         p = space.to_params(ui)  # TrajectoryParams validates every range
         assert ws.x_min <= p.values[0] <= ws.x_max and ws.y_min <= p.values[1] <= ws.y_max
@@ -185,7 +186,7 @@ def test_scoop_state_rules():
     dyn = SweepDynamics()
     pose = np.array([0.15, 0.24, 0.09, 0.0, -0.6, 0.0])
     res = plan_mppi(dyn, store, flat_target(), state="holding", budget=None, iterations=2, batch_size=8, seed=1,
-                    tool_pose=pose)  # fmt: skip
+                    tool_pose=pose)
     assert res.family == "dump" and res.params.family == "dump"
     for paths, carried in dyn.calls:
         assert carried is not None and np.array_equal(carried.pose, pose)
@@ -209,12 +210,12 @@ def test_tool_box_keeps_every_sampled_scoop_inside():
     # without the box, the same sampling lets scoops reach past it
     free = SweepDynamics()
     plan_mppi(free, store, flat_target(), budget=None, iterations=3, batch_size=16, seed=2,
-              workspace=Workspace(0.1, 0.4, 0.1, 0.4))  # fmt: skip
+              workspace=Workspace(0.1, 0.4, 0.1, 0.4))
     assert not all(ws.admits(p, free.scoop) for batch, _ in free.calls for p in batch)
     assert res.improves == (res.score < res.current_score)
     with pytest.raises(ValueError, match="tool box"):  # a box the scoop cannot fit in
         plan_mppi(dyn, store, flat_target(), budget=None, iterations=1, batch_size=4, seed=0,
-                  workspace=Workspace(0.2, 0.21, 0.2, 0.21, tool_box=(0.19, 0.22, 0.19, 0.22)))  # fmt: skip
+                  workspace=Workspace(0.2, 0.21, 0.2, 0.21, tool_box=(0.19, 0.22, 0.19, 0.22)))
     with pytest.raises(ValueError, match="tool_box"):
         Workspace(0, 1, 0, 1, tool_box=(1.0, 0.0, 0.0, 1.0))
 
@@ -357,9 +358,36 @@ def test_run_task_does_not_execute_doing_nothing():
 
     ex.execute = execute
     task = run_task(ex, target, lambda s, st, pose: plan_heuristic(s, target, state=st), max_trajectories=2,
-                    depth=0.03, density=2e5)  # fmt: skip
+                    depth=0.03, density=2e5)
     assert [p.verdict for p in task.plans] == ["no_improvement"] * 2 and calls == []
     assert task.l1 == [task.l1[0]] * 3 and task.states == ["empty"] * 3
+
+
+def test_run_task_executes_only_a_plan_predicted_to_beat_doing_nothing():
+    """A plan that carries a trajectory but not the verdict "improves" is recorded, never executed."""
+    target = flat_target()
+    ex = SweepExecutor(toy_terrain())
+    calls = []
+    ex.execute = lambda poses, family: calls.append(family) or ex.observe()
+    scoop = plan_heuristic(ex.observe().terrain, target)
+    assert scoop.verdict == "improves"
+    rejected = dataclasses.replace(scoop, verdict="no_improvement")  # params kept: a planner's bug must not move the arm
+    task = run_task(ex, target, lambda *_: rejected, max_trajectories=2, depth=0.03, density=2e5)
+    assert calls == [] and task.l1 == [task.l1[0]] * 3
+
+
+def test_a_neutral_dump_is_executed_for_the_scoop_it_frees_and_says_so():
+    """The heuristic's dump onto unscored cells leaves the L1 as it is: executed (it frees the scoop), and its
+    verdict line says the L1 does not change; a dump predicted to raise the L1 or to keep the load is not."""
+    hm = flat_target()
+    mask = np.ones(hm.shape, bool)
+    mask[:, 14:] = False  # x >= 0.35 m: a spoil strip
+    dump = plan_heuristic(toy_store(hm), flat_target(), mask=mask, state="holding")
+    assert dump.improves and dump.gain == 0.0 and dump.state_after == "empty"
+    assert "empties the scoop without changing the L1" in describe(dump)[0]
+    assert not beats_doing_nothing("dump", np.array([0.01]), np.array([False]), 0.009)[0]  # raises the L1
+    assert not beats_doing_nothing("dump", np.array([0.009]), np.array([True]), 0.009)[0]  # keeps the load
+    assert not beats_doing_nothing("pds", np.array([0.009]), np.array([True]), 0.009)[0]  # a scoop must lower it
 
 
 def test_receding_horizon_warm_starts_from_the_last_plan_and_the_heuristic():
@@ -411,6 +439,39 @@ def test_model_dynamics_matches_rollout_and_is_deterministic(model, small):
     np.testing.assert_array_equal(ref.data, best.predicted.data)
 
 
+def test_rollouts_whose_tool_never_reaches_material_are_skipped(model, small):
+    """A path in the air or off the terrain costs no model call; its predicted terrain is the current one."""
+    store, target = small
+    dyn = ModelDynamics(model)
+    grid = Grid.of(target)
+    params = TrajectoryParams.from_dict("pds", dict(x=0.06, y=0.1, yaw=0.0, depth=0.02, attack=0.3, drag_length=0.06,
+                                                    drag_dz=0.0, curl=0.8, lift=0.03))
+    digs = trajectory_poses(params, 0.06)
+    in_the_air = digs + np.array([0, 0, 0.5, 0, 0, 0])
+    off_the_bed = digs + np.array([3.0, 0, 0, 0, 0, 0])
+    sizes = []
+    step = model.step
+    model.step = lambda state, poses, *a: sizes.append(state.num_samples) or step(state, poses, *a)
+    try:
+        pred = dyn.predict(store, [digs, in_the_air, off_the_bed], grid)
+    finally:
+        del model.step
+    assert pred.skipped.tolist() == [False, True, True] and pred.done.all() and set(sizes) == {1}
+    now = current_heightmap(store, grid)
+    for b in (1, 2):
+        np.testing.assert_array_equal(pred.heightmaps[b], now)
+        assert not pred.holding[b]
+    alone = ModelDynamics(model).predict(store, [digs], grid)
+    np.testing.assert_array_equal(pred.heightmaps[0], alone.heightmaps[0])
+    sizes.clear()
+    model.step = lambda state, poses, *a: sizes.append(state.num_samples) or step(state, poses, *a)
+    try:
+        none = dyn.predict(store, [in_the_air], grid, deadline=time.perf_counter() - 1)  # past deadline: still done
+    finally:
+        del model.step
+    assert sizes == [] and none.done.all() and none.skipped.all()
+
+
 # -- heuristic ---------------------------------------------------------------------------------
 @pytest.mark.parametrize("turn", range(4))
 def test_heuristic_removes_the_excess(turn):
@@ -451,7 +512,7 @@ def test_run_task_replans_and_records_l1():
 
     def planner(store, state, pose):
         return plan_mppi(SweepDynamics(), store, target, state=state, tool_pose=pose, budget=None, iterations=10,
-                         batch_size=96, seed=0)  # fmt: skip
+                         batch_size=96, seed=0)
 
     task = run_task(ex, target, planner, max_trajectories=3, depth=0.03, density=2e5)
     assert [p.family for p in task.plans] == ["pds", "dump", "pds"]
@@ -463,7 +524,7 @@ def test_run_task_with_the_model_executor(model, small):
     store, target = small
     store = TerrainStore(store.positions.copy())
     task = run_task(ModelExecutor(model, store), target, lambda s, st, pose: plan_heuristic(s, target, state=st),
-                    max_trajectories=1)  # fmt: skip
+                    max_trajectories=1)
     assert len(task.plans) == 1 and len(task.l1) == 2 and all(np.isfinite(task.l1))
     assert task.final.tool_pose is not None
 

@@ -12,6 +12,7 @@ import httpx
 import numpy as np
 
 from lgbnd_client.wire import (
+    SESSION_HEADER,
     ArrayMsg,
     Box2,
     CloudMsg,
@@ -22,11 +23,12 @@ from lgbnd_client.wire import (
     PlanRequest,
     PlanResult,
     Point2,
-    PoseMsg,
     PredictRequest,
     PredictResponse,
     TerrainMsg,
     TrajectoryMsg,
+    poses_to_array,
+    poses_to_msgs,
 )
 from lgbnd_types import Heightmap, ParticleCloud, Pose, TrajectoryParams
 
@@ -164,29 +166,25 @@ def _cl(msg: CloudMsg | None) -> ParticleCloud | None:
     return None if msg is None else msg.to_cloud()
 
 
-def _poses(ps: list[PoseMsg]) -> np.ndarray:
-    return np.array([[p.x, p.y, p.z, p.yaw, p.pitch, p.roll] for p in ps], np.float64).reshape(-1, 6)
-
-
 def to_prediction(r: PredictResponse) -> Prediction:
     steps = None if r.steps is None else [(_hm(s.heightmap), _cl(s.cloud)) for s in r.steps]
     return Prediction(
-        r.model, _hm(r.heightmap), _cl(r.cloud), steps, _poses(r.poses), np.asarray(r.roi_sizes, np.int64),
+        r.model, _hm(r.heightmap), _cl(r.cloud), steps, poses_to_array(r.poses), np.asarray(r.roi_sizes, np.int64),
         r.num_particles, r.timing.model_dump(), r,
-    )  # fmt: skip
+    )
 
 
 def to_plan(r: PlanResult) -> Plan:
     nan = float("nan")
     c = r.candidate
     candidate = None if c is None else Candidate(
-        TrajectoryParams.from_dict(c.trajectory.family, c.trajectory.params), _poses(c.poses), _hm(c.predicted), c.score)
+        TrajectoryParams.from_dict(c.trajectory.family, c.trajectory.params), poses_to_array(c.poses), _hm(c.predicted), c.score)
     return Plan(
         r.model,
         r.family,
         r.verdict,
         None if r.trajectory is None else TrajectoryParams.from_dict(r.trajectory.family, r.trajectory.params),
-        _poses(r.poses),
+        poses_to_array(r.poses),
         _hm(r.predicted),
         r.current_score if r.score is None else r.score,
         r.current_score,
@@ -229,16 +227,6 @@ def terrain_msg(terrain, encoding: str = "base64", fill_depth: float = 0.05, den
     raise TypeError(f"terrain must be a Heightmap, a ParticleCloud or an (N, 3) array, got {type(terrain).__name__}")
 
 
-def _pose_msgs(poses) -> list[PoseMsg]:
-    out = []
-    for p in poses:
-        if isinstance(p, Pose):
-            out.append(PoseMsg(x=p.x, y=p.y, z=p.z, yaw=p.yaw, pitch=p.pitch, roll=p.roll))
-        else:
-            out.append(PoseMsg.from_array(p))
-    return out
-
-
 def predict_request(
     terrain,
     trajectory: TrajectoryParams | None = None,
@@ -268,7 +256,7 @@ def predict_request(
         model=model,
         terrain=terrain_msg(terrain, encoding, fill_depth, density, seed),
         trajectory=traj,
-        poses=None if poses is None else _pose_msgs(poses),
+        poses=None if poses is None else poses_to_msgs(poses),
         output=OutputSpec(heightmap=heightmap, cloud=cloud, per_step=per_step, grid=spec, encoding=encoding,
                           cloud_dtype=cloud_dtype or positions_dtype(terrain)),
         timeout_s=timeout_s,
@@ -302,7 +290,7 @@ def plan_request(
         target=HeightmapMsg.from_heightmap(target, encoding),
         mask=None if mask is None else ArrayMsg.from_numpy(np.asarray(mask, np.uint8), encoding, dtype="uint8"),
         scoop=scoop,
-        tool_pose=None if tool_pose is None else _pose_msgs([tool_pose])[0],
+        tool_pose=None if tool_pose is None else poses_to_msgs([tool_pose])[0],
         budget_s=budget,
         batch_size=batch_size,
         iterations=iterations,
@@ -314,12 +302,11 @@ def plan_request(
 
 
 # -- clients ----------------------------------------------------------------------------
-SESSION_HEADER = "X-Session-Id"
 
 
 class _Base:
     def __init__(self, url: str, api_key: str | None, retries: int, backoff: float, max_backoff: float,
-                 session_id: str | None = None):  # fmt: skip
+                 session_id: str | None = None):
         self.url = url.rstrip("/")
         self.api_key = api_key
         self.retries = int(retries)
@@ -355,7 +342,7 @@ class Client(_Base):
 
     def __init__(self, url: str, api_key: str | None = None, *, timeout: float = 120.0, retries: int = 4,
                  backoff: float = 0.25, max_backoff: float = 8.0, transport: httpx.BaseTransport | None = None,
-                 session_id: str | None = None):  # fmt: skip
+                 session_id: str | None = None):
         super().__init__(url, api_key, retries, backoff, max_backoff, session_id)
         self._http = httpx.Client(timeout=timeout, transport=transport)
 
@@ -430,7 +417,7 @@ class AsyncClient(_Base):
 
     def __init__(self, url: str, api_key: str | None = None, *, timeout: float = 120.0, retries: int = 4,
                  backoff: float = 0.25, max_backoff: float = 8.0, transport: httpx.AsyncBaseTransport | None = None,
-                 session_id: str | None = None):  # fmt: skip
+                 session_id: str | None = None):
         super().__init__(url, api_key, retries, backoff, max_backoff, session_id)
         self._http = httpx.AsyncClient(timeout=timeout, transport=transport, limits=httpx.Limits(max_connections=256))
 

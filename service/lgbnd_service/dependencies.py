@@ -8,7 +8,7 @@ from typing import Annotated
 from fastapi import Depends, Header, HTTPException, Path, Request
 from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
 
-from lgbnd_client.client import SESSION_HEADER
+from lgbnd_client.wire import SESSION_HEADER
 from lgbnd_service.service import Service, given_key, key_owner
 
 _api_key = APIKeyHeader(name="X-API-Key", auto_error=False, description="API key (when the server has keys)")

@@ -12,7 +12,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from lgbnd_client.client import SESSION_HEADER
+from lgbnd_client.wire import SESSION_HEADER
 from lgbnd_client.wire import ErrorBody
 from lgbnd_service.batching import BackendUnavailable, QueueFull
 from lgbnd_service.engine import RequestError

@@ -101,10 +101,7 @@ def prepare_plan(req: PlanRequest, model_name: str, meta, settings: Settings) ->
     def box(b):
         return None if b is None else (b.x_min, b.x_max, b.y_min, b.y_max)
 
-    pose = None
-    if req.tool_pose is not None:
-        p = req.tool_pose
-        pose = np.array([p.x, p.y, p.z, p.yaw, p.pitch, p.roll], np.float64)
+    pose = None if req.tool_pose is None else req.tool_pose.to_array()
     return PlanSpec(
         model=model_name,
         positions=np.asarray(cloud.positions, np.float64),

@@ -19,7 +19,7 @@ import time
 
 import numpy as np
 
-from lgbnd_client.wire import CandidateMsg, HeightmapMsg, PlanResult, PoseMsg, TrajectoryMsg
+from lgbnd_client.wire import CandidateMsg, HeightmapMsg, PlanResult, TrajectoryMsg, poses_to_msgs
 from lgbnd_service.batching import PlanContext
 from lgbnd_service.models import ModelMeta, ModelRegistry
 from lgbnd_service.plans import PlanCancelled, PlanFailed, PlanSpec
@@ -129,7 +129,7 @@ def _finite_or_none(v: float) -> float | None:
 
 
 def plan_message(model: str, res, encoding: str) -> PlanResult:
-    """The wire form of an ``lgbnd.planner.PlanResult``."""
+    """The wire form of an ``lgbnd.plan_result.PlanDecision``."""
 
     def heightmap(hm):
         return None if hm is None else HeightmapMsg.from_heightmap(hm, encoding)
@@ -141,7 +141,7 @@ def plan_message(model: str, res, encoding: str) -> PlanResult:
         family=res.family,
         verdict=res.verdict,
         trajectory=None if res.params is None else TrajectoryMsg(family=res.family, params=res.params.as_dict()),
-        poses=[PoseMsg.from_array(p) for p in res.poses],
+        poses=poses_to_msgs(res.poses),
         predicted=heightmap(res.predicted),
         score=_finite_or_none(res.score),
         current_score=float(res.current_score),
@@ -154,7 +154,7 @@ def plan_message(model: str, res, encoding: str) -> PlanResult:
         state_after=res.state_after,
         candidate=None if c is None else CandidateMsg(
             trajectory=TrajectoryMsg(family=c.params.family, params=c.params.as_dict()),
-            poses=[PoseMsg.from_array(p) for p in c.poses], predicted=heightmap(c.predicted), score=float(c.score),
+            poses=poses_to_msgs(c.poses), predicted=heightmap(c.predicted), score=float(c.score),
             state_after=c.state_after),  # fmt: skip
         seed=res.seed,
     )

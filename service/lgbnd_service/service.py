@@ -12,7 +12,7 @@ import logging
 import anyio
 from fastapi import Request
 
-from lgbnd_client.client import SESSION_HEADER
+from lgbnd_client.wire import SESSION_HEADER
 from lgbnd_service.batching import BackendUnavailable, BatchBackend, InProcessBatcher
 from lgbnd_service.config import Settings
 from lgbnd_service.engine import RequestError

@@ -10,7 +10,7 @@ import anyio
 from fastapi import APIRouter, Depends, HTTPException, Request
 from fastapi.responses import JSONResponse, Response
 
-from lgbnd_client.client import SESSION_HEADER
+from lgbnd_client.wire import SESSION_HEADER
 from lgbnd_client.wire import PlanJob, PlanRequest, PlanResult
 from lgbnd_service.dependencies import JobId, Owner, ServiceDep, SessionHeader, require_key
 from lgbnd_service.errors import ERRORS, error_response

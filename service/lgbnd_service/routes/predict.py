@@ -9,7 +9,7 @@ import anyio
 from fastapi import APIRouter, Depends, HTTPException, Request
 from fastapi.responses import Response
 
-from lgbnd_client.client import SESSION_HEADER
+from lgbnd_client.wire import SESSION_HEADER
 from lgbnd_client.wire import PredictRequest, PredictResponse
 from lgbnd_service.dependencies import ServiceDep, SessionHeader, require_key
 from lgbnd_service.engine import RequestError, predict_response, prepare_predict
