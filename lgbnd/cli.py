@@ -235,7 +235,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--seed", type=int, default=0, help="seed for an untrained model")
         p.add_argument("--precision", choices=PRECISIONS, default="fp32",
                        help="GNN arithmetic: fp32 (exact) or bf16 (autocast; faster on AMX/GPU, rollouts drift, "
-                            "see bench/RESULTS.md)")  # fmt: skip
+                            "see bench/RESULTS.md)")
 
     info = sub.add_parser("info", help="describe a checkpoint")
     model_options(info)

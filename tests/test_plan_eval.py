@@ -63,14 +63,14 @@ def test_plan_summary_counts_executed_worse_and_correlation():
 
     def plan(verdict, before, predicted):
         return {"verdict": verdict, "before_l1_mm": before, "predicted_l1_mm": predicted, "rollouts": 8,
-                "iterations": 1, "seconds": 1.0, "family": "pds"}  # fmt: skip
+                "iterations": 1, "seconds": 1.0, "family": "pds"}
 
     # observed L1 per trajectory: 10 -> 9 (gain 1), unchanged (not executed), 9 -> 9.8 (0.8 worse), 9.8 -> 8.8
     trials = [{"l1": [10.0, 9.0, 9.0, 9.8, 8.8],
                "plans": [plan("improves", 10, 9), plan("no_improvement", 9, 9.5), plan("improves", 9, 8.5),
-                         plan("improves", 9.8, 8.6)]}]  # fmt: skip
+                         plan("improves", 9.8, 8.6)]}]
     text = "\n".join(plan_summary("mppi", trials))
-    assert "4 plans" in text and "3 executed, 1 not" in text
+    assert "4 plans" in text and "3 executed (3 predicted to lower the L1, 0 dumps" in text and "1 not" in text
     assert "1 left the terrain more than 0.5 mm worse (worst +0.80 mm)" in text
     # over the executed plans only: predicted gains 1, 0.5, 1.2 against observed 1, -0.8, 1
     assert "correlation 0.96" in text, text

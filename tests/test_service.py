@@ -417,7 +417,7 @@ def test_no_keys_means_auth_off(client):
 
 # -- torch-free model metadata ------------------------------------------------------------------
 @pytest.mark.parametrize("roi", [RoIConfig(kind="geo", diameter=0.09), RoIConfig(kind="full"), RoIConfig(kind="learned", crop=0.3)],
-                         ids=lambda r: r.kind)  # fmt: skip
+                         ids=lambda r: r.kind)
 def test_config_json_metadata_equals_the_loaded_model(roi, tmp_path):
     """What the API reads from config.json (no torch) is what the worker's loaded model says, for every proposer."""
     from lgbnd.checkpoint import load_checkpoint

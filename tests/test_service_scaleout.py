@@ -313,7 +313,7 @@ CLAIM_IDLE_S = 10.0
 
 def start_plan_worker(url: str, prefix: str, models_dir, worker_id: str, log) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "lgbnd.worker_cli", "--redis", url, "--prefix", prefix, "--models-dir", str(models_dir),
-           "--worker-id", worker_id, "--heartbeat-s", "0.2", "--claim-idle-s", str(CLAIM_IDLE_S), "--batch-window-ms", "5"]  # fmt: skip
+           "--worker-id", worker_id, "--heartbeat-s", "0.2", "--claim-idle-s", str(CLAIM_IDLE_S), "--batch-window-ms", "5"]
     env = dict(os.environ, PYTHONUNBUFFERED="1", LGBND_TORCH_THREADS="1")
     return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=log)
 
@@ -336,12 +336,12 @@ def test_plans_run_on_workers_survive_sigkill_and_match_inprocess(models_dir, pr
     api = subprocess.Popen([sys.executable, "-c", API_PROBE, "serve", "--queue", "redis", "--redis", REDIS_URL,
                             "--redis-prefix", prefix, "--models-dir", str(models_dir), "--port", str(port),
                             "--session-log-dir", "off", "--log-level", "warning"], cwd=tmp_path,
-                           env=api_env, stdout=subprocess.DEVNULL, stderr=api_log)  # fmt: skip
+                           env=api_env, stdout=subprocess.DEVNULL, stderr=api_log)
     logs = [tmp_path / f"w{i}.log" for i in range(2)]
     workers = [start_plan_worker(REDIS_URL, prefix, models_dir, f"{prefix}-w{i}", open(logs[i], "w")) for i in range(2)]
     url = f"http://127.0.0.1:{port}"
     predict_body = {"terrain": {"heightmap": json.loads(hm_msg(hm))}, "poses": [dict(zip("x y z yaw pitch roll".split(), map(float, p)))
-                    for p in drag()], "output": {"encoding": "list", "cloud": True}}  # fmt: skip
+                    for p in drag()], "output": {"encoding": "list", "cloud": True}}
     # deterministic: one iteration of a fresh runner's probe batch (2), and a budget that never cuts it short
     same_plan = plan_body(hm, budget=300.0, batch_size=2, iterations=1, seed=3)
     try:
@@ -356,7 +356,7 @@ def test_plans_run_on_workers_survive_sigkill_and_match_inprocess(models_dir, pr
         assert r.status_code == 202, r.text
         job_id = r.json()["id"]
         job = wait_for(lambda: (lambda j: (j["state"] != "queued" and j["progress"]["iterations"] >= 1 or j["state"]
-                       not in ("queued", "running")) and j)(plan_job(url, job_id)), 300, "progress from a worker")  # fmt: skip
+                       not in ("queued", "running")) and j)(plan_job(url, job_id)), 300, "progress from a worker")
         first = f"plan job {job_id} for model tiny: running\n"
         (runner,) = wait_for(lambda: [i for i, p in enumerate(logs) if first in p.read_text()], 10, "the worker's log")
         workers[runner].kill()  # SIGKILL mid-plan: no goodbye, its entry stays pending
@@ -364,7 +364,7 @@ def test_plans_run_on_workers_survive_sigkill_and_match_inprocess(models_dir, pr
         assert job["state"] == "running", job
         assert job["started_at"] >= job["created_at"] and job["progress"]["rollouts"] >= 1
         done = wait_for(lambda: (lambda j: j["state"] in ("done", "failed") and j)(plan_job(url, job_id)),
-                        420, "the plan to finish on the other worker", [workers[1 - runner]])  # fmt: skip
+                        420, "the plan to finish on the other worker", [workers[1 - runner]])
         assert done["state"] == "done", done
         assert done["result"]["verdict"] in ("improves", "no_improvement", "not_evaluated")
         other = logs[1 - runner].read_text()

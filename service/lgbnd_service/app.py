@@ -93,7 +93,7 @@ def mount_docs(app: FastAPI, require_auth: bool) -> None:
         return get_swagger_ui_html(openapi_url="/openapi.json", title=app.title + " - docs",
                                    swagger_js_url="/docs/assets/swagger-ui-bundle.js",
                                    swagger_css_url="/docs/assets/swagger-ui.css",
-                                   swagger_favicon_url="/docs/assets/favicon-32x32.png")  # fmt: skip
+                                   swagger_favicon_url="/docs/assets/favicon-32x32.png")
 
 
 def create_app(settings: Settings | None = None, backend: BatchBackend | None = None) -> FastAPI:

@@ -90,7 +90,7 @@ class BatchBackend(abc.ABC):
 
     @abc.abstractmethod
     def submit_plan(self, key: str, payload: Any, timeout_s: float, on_progress: Callable[[dict], None],
-                    job_id: str | None = None) -> Ticket:  # fmt: skip
+                    job_id: str | None = None) -> Ticket:
         """Enqueue a plan job: ``on_progress(dict)`` gets its reports, ``ticket.cancel()`` stops it;
         ``job_id``: the API's id of the job (so the workers' logs name it)."""
 
@@ -191,7 +191,7 @@ class InProcessBatcher(BatchBackend):
         return ticket
 
     def submit_plan(self, key: str, payload: Any, timeout_s: float, on_progress: Callable[[dict], None],
-                    job_id: str | None = None) -> Ticket:  # fmt: skip
+                    job_id: str | None = None) -> Ticket:
         if self.plan_runner is None:
             raise BackendUnavailable("this backend's runner does not run plans")
         loop = asyncio.get_running_loop()

@@ -58,7 +58,7 @@ class Panel:
 
 def render_panels(panels: Sequence[Panel], grid: Heightmap, *, path_xy: np.ndarray | None = None,
                   path_label: str = "planned tool path (tip)", path_style: str = "-", mask: np.ndarray | None = None,
-                  title: str = ""):  # fmt: skip
+                  title: str = ""):
     """A matplotlib Figure: one labelled panel per heightmap, heights in mm on one shared colour bar.
 
     Axes are world x / y in metres (+y up) over ``grid``'s extent; NaN cells (no material /
@@ -79,7 +79,7 @@ def render_panels(panels: Sequence[Panel], grid: Heightmap, *, path_xy: np.ndarr
     cmap = matplotlib.colormaps["viridis"].with_extremes(bad="0.6")
     x0, x1, y0, y1 = grid.extent
     fig, axes = plt.subplots(1, len(panels), figsize=(3.3 * len(panels) + 1.2, 3.9), squeeze=False,
-                             constrained_layout=True)  # fmt: skip
+                             constrained_layout=True)
     image = None
     for ax, panel in zip(axes[0], panels):
         ax.set_title(panel.label, fontsize=10)
@@ -89,13 +89,13 @@ def render_panels(panels: Sequence[Panel], grid: Heightmap, *, path_xy: np.ndarr
             ax.text(0.5, 0.5, panel.note or "n/a", ha="center", va="center", transform=ax.transAxes, wrap=True)
         else:
             image = ax.imshow(np.ma.masked_invalid(panel.data * 1e3), origin="lower", extent=(x0, x1, y0, y1),
-                              cmap=cmap, vmin=lo, vmax=hi, interpolation="nearest")  # fmt: skip
+                              cmap=cmap, vmin=lo, vmax=hi, interpolation="nearest")
         if panel.show_path and path_xy is not None and len(path_xy):
             ax.plot(path_xy[:, 0], path_xy[:, 1], path_style, color="red", lw=2, label=path_label)
             ax.plot(path_xy[:1, 0], path_xy[:1, 1], "o", color="red", ms=5)  # the entry point
         elif mask is not None and panel.data is not None:
             ax.contour(np.asarray(mask, float), levels=[0.5], colors="white", linewidths=1, linestyles="--",
-                       extent=(x0, x1, y0, y1), origin="lower")  # fmt: skip
+                       extent=(x0, x1, y0, y1), origin="lower")
         ax.set_xlim(x0, x1)  # the path is clipped to the grid
         ax.set_ylim(y0, y1)
     axes[0][0].set_ylabel("y (m)")
@@ -109,7 +109,7 @@ def render_panels(panels: Sequence[Panel], grid: Heightmap, *, path_xy: np.ndarr
 
 
 def plan_figure(plan, now: np.ndarray, target: Heightmap, mask: np.ndarray | None, after: np.ndarray | None,
-                observed_l1: float | None, executor: str):  # fmt: skip
+                observed_l1: float | None, executor: str):
     """The demo's figure for a plan (an ``lgbnd_client.Plan``): panels, path and title from its verdict."""
     path_style, path_label, path = "-", "planned tool path (tip)", plan.poses[:, :2]
     if plan.verdict == "improves":
@@ -122,15 +122,15 @@ def plan_figure(plan, now: np.ndarray, target: Heightmap, mask: np.ndarray | Non
     else:
         predicted = Panel("predicted", None, note="nothing evaluated\nwithin the budget")
     panels = [Panel(f"now\nL1 {plan.current_score * 1e3:.2f} mm", now, True), Panel("target (scored cells dashed)", target.data),
-              predicted]  # fmt: skip
+              predicted]
     if executor == "sapien":
         label = "observed after executing (SAPIEN)" if plan.improves else "observed (nothing executed)"
         panels.append(Panel(f"{label}\nL1 {observed_l1 * 1e3:.2f} mm", after, plan.improves))
     observed = "" if observed_l1 is None else f", observed {observed_l1 * 1e3:.2f} mm"
     title = (f"{verdict_sentence(plan)}\nL1 to target: now {plan.current_score * 1e3:.2f} mm, predicted "
-             f"{plan.score * 1e3:.2f} mm{observed}")  # fmt: skip
+             f"{plan.score * 1e3:.2f} mm{observed}")
     return render_panels(panels, target, path_xy=path, path_label=path_label, path_style=path_style, mask=mask,
-                         title=title)  # fmt: skip
+                         title=title)
 
 
 def verdict_sentence(plan) -> str:
@@ -156,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--batch-size", type=int, default=16, help="most trajectories per MPPI batch (sized to the time left)")
     ap.add_argument("--executor", choices=EXECUTORS, default="none",
                     help="sapien: plan on a bed of cubes and execute the plan in SAPIEN (about a minute more); "
-                    "none: plan on a synthetic heightmap, execute nothing (default)")  # fmt: skip
+                    "none: plan on a synthetic heightmap, execute nothing (default)")
     ap.add_argument("--seed", type=int, default=2_000_000, help="SAPIEN bed seed")
     ap.add_argument("--url", help="use a running service instead of starting one")
     args = ap.parse_args(argv)
@@ -181,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
         terrain = ParticleCloud(first.positions.astype(np.float32))
         box, tool_box = (ws.x_min, ws.x_max, ws.y_min, ws.y_max), ws.tool_box
         what = (f"terrain: SAPIEN bed, {len(first)} cubes; target: a hole {100 * 0.03:.0f} cm deep; "
-                f"{int(mask.sum())} scored cells (the +y strip is spoil)")  # fmt: skip
+                f"{int(mask.sum())} scored cells (the +y strip is spoil)")
     else:
         sim = None
         bed = synthetic_bed()
@@ -189,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
         terrain = bed
         box = tool_box = bed.extent  # the whole scoop stays on the bed
         what = (f"terrain: {bed.shape[1]}x{bed.shape[0]} heightmap at {bed.resolution * 100:g} cm; target: a bowl "
-                f"{(bed.data - target.data).max() * 100:.1f} cm deep; {int(mask.sum())} scored cells")  # fmt: skip
+                f"{(bed.data - target.data).max() * 100:.1f} cm deep; {int(mask.sum())} scored cells")
 
     def run(url: str) -> int:
         from lgbnd.planner import Scorer, carried_particles
@@ -201,9 +201,9 @@ def main(argv: list[str] | None = None) -> int:
             print(what)
             t0 = time.perf_counter()
             plan = c.plan(terrain, target, mask, budget=args.budget, batch_size=args.batch_size, seed=0, workspace=box,
-                          tool_box=tool_box)  # fmt: skip
+                          tool_box=tool_box)
             print(f"plan in {time.perf_counter() - t0:.2f} s round trip: {plan.rollouts} rollouts in {plan.iterations} "
-                  f"iteration(s) (batches {plan.batch_sizes}), stopped by {plan.stopped_by}")  # fmt: skip
+                  f"iteration(s) (batches {plan.batch_sizes}), stopped by {plan.stopped_by}")
             shown = plan.params or (plan.candidate.params if plan.candidate else None)
             if shown is not None:
                 print("trajectory:" if plan.params is not None else "best candidate (rejected, not executed):")
@@ -225,7 +225,7 @@ def main(argv: list[str] | None = None) -> int:
             print(verdict_sentence(plan))
             if observed is not None and plan.params is not None:
                 print(f"observed L1 to target after executing in SAPIEN: {observed * 1e3:.2f} mm "
-                      f"(predicted {plan.score * 1e3:.2f} mm, before {plan.current_score * 1e3:.2f} mm)")  # fmt: skip
+                      f"(predicted {plan.score * 1e3:.2f} mm, before {plan.current_score * 1e3:.2f} mm)")
             elif observed is not None:
                 print(f"nothing executed: the L1 to target stays {observed * 1e3:.2f} mm")
             fig = plan_figure(plan, now, target, mask, after, observed, executor)

@@ -40,6 +40,6 @@ def job_owner(request: Request, svc: ServiceDep) -> str | None:
 SessionHeader = Annotated[str | None, Header(
     alias=SESSION_HEADER,
     description="session to log this exchange to (MCAP file per session); letters, digits, '.', '_', '-'; "
-    "at most 128 characters. Without it the server starts a new session; the id is returned in X-Session-Id")]  # fmt: skip
+    "at most 128 characters. Without it the server starts a new session; the id is returned in X-Session-Id")]
 Owner = Annotated[str | None, Depends(job_owner)]
 JobId = Annotated[str, Path(pattern=r"^[0-9a-f]{32}$", description="job id from POST /v1/plan/jobs")]

@@ -28,9 +28,9 @@ ERRORS = {
 }
 # what an error without a named field is about: the URL, the framing, or the body
 DEFAULT_FIELD = {400: "body", 401: "header", 404: "path", 405: "path", 408: "timeout_s", 411: "header", 413: "body",
-                 415: "header", 422: "body", 499: "body", 500: "server", 503: "queue", 504: "timeout_s"}  # fmt: skip
+                 415: "header", 422: "body", 499: "body", 500: "server", 503: "queue", 504: "timeout_s"}
 HTTP_CODES = {400: "bad_request", 401: "unauthorized", 404: "not_found", 405: "method_not_allowed", 408: "timeout",
-              413: "body_too_large", 504: "timeout"}  # fmt: skip
+              413: "body_too_large", 504: "timeout"}
 # routes whose exchanges go to the session log -> the endpoint name in the log's topics
 LOGGED_ROUTES = {("POST", "/v1/predict"): "predict", ("POST", "/v1/plan"): "plan", ("POST", "/v1/plan/jobs"): "plan_job"}
 
@@ -44,7 +44,7 @@ def unavailable(exc: QueueFull) -> JSONResponse:
     """503 for a full (``queue``) or unreachable (``queue_backend``) job queue."""
     code, field = ("unavailable", "queue_backend") if isinstance(exc, BackendUnavailable) else ("queue_full", "queue")
     return error_response(503, code, str(exc), field, headers={"Retry-After": str(exc.retry_after)},
-                          retry_after_s=exc.retry_after)  # fmt: skip
+                          retry_after_s=exc.retry_after)
 
 
 def _validation_field(error: dict) -> str:
@@ -75,7 +75,7 @@ async def _logged(request: Request, resp: JSONResponse) -> JSONResponse:
 
 async def on_validation_error(request: Request, exc: RequestValidationError):
     errors = [{"loc": [str(p) for p in e.get("loc", ())], "msg": str(e.get("msg")), "type": str(e.get("type"))}
-              for e in exc.errors()]  # fmt: skip
+              for e in exc.errors()]
     first = exc.errors()[0] if exc.errors() else {}
     field = _validation_field(first)
     msg = f"{field}: {first.get('msg', 'invalid request')}"

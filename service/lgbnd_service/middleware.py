@@ -31,7 +31,7 @@ class BodyLimit:
                     return await error_response(413, "body_too_large", msg, "body")(scope, receive, send)
                 if n < 0:
                     return await error_response(400, "bad_request", "Content-Length: not a non-negative integer",
-                                                "header")(scope, receive, send)  # fmt: skip
+                                                "header")(scope, receive, send)
         seen = 0
         limit = self.max_bytes
 

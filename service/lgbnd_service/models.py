@@ -66,7 +66,7 @@ class ModelMeta:
                 raise ValueError(f"terrain.density must be a positive number of particles per m^3, got {density!r}")
             return cls(name, int(config["gnn"]["history"]), proposer_reach(config["roi"]),
                        float(density) if density else FALLBACK_DENSITY,
-                       {k: v for k, v in config.items() if k != "normalization"})  # fmt: skip
+                       {k: v for k, v in config.items() if k != "normalization"})
         except (KeyError, TypeError, ValueError) as e:
             raise ModelConfigError(f"model {name!r}: {CONFIG_FILE}: {type(e).__name__}: {e}") from None
 
@@ -74,12 +74,12 @@ class ModelMeta:
     def of_model(cls, name: str, model) -> "ModelMeta":
         """The metadata of a loaded ``lgbnd.dynamics.LGBND``."""
         config = {"gnn": model.gnn_config.to_dict(), "roi": model.roi_config.to_dict(), "scoop": model.scoop.to_dict(),
-                  "terrain": {"density": model.terrain_density}}  # fmt: skip
+                  "terrain": {"density": model.terrain_density}}
         return cls(name, int(model.history), model.proposer.reach, float(model.fill_density), config)
 
     def to_dict(self) -> dict:
         return {"name": self.name, "history": self.history, "reach": self.reach, "fill_density": self.fill_density,
-                "config": self.config}  # fmt: skip
+                "config": self.config}
 
 
 def read_model_config(path: Path) -> dict:
@@ -106,7 +106,7 @@ class ModelRegistry:
     """Maps names to checkpoint folders directly inside ``models_dir``; loads lazily, caches."""
 
     def __init__(self, models_dir: Path, default: str | None = None, allow_random_init: bool = True, seed: int = 0,
-                 remote_meta: Callable[[str], ModelMeta | None] | None = None):  # fmt: skip
+                 remote_meta: Callable[[str], ModelMeta | None] | None = None):
         """``remote_meta``: where a model without a config.json (random init) gets its metadata when
         this process does not load models (the workers publish theirs); None: load it here."""
         self.remote_meta = remote_meta

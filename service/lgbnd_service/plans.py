@@ -184,7 +184,7 @@ class PlanManager:
             spec.accepted_at = job.created_at
             # the budget, then the server's timeout for finding a worker, reclaiming a dead one's job, answering
             job.ticket = self.backend.submit_plan(spec.model, spec, spec.budget + self.settings.request_timeout_s,
-                                                  lambda p, j=job: self._progress(j, p), job_id=job.id)  # fmt: skip
+                                                  lambda p, j=job: self._progress(j, p), job_id=job.id)
             self._jobs[job.id] = job
             while len(self._jobs) > self.settings.plan_jobs_kept:  # forget the oldest finished jobs
                 old = next((k for k, j in self._jobs.items() if j.finished_at is not None), None)
@@ -217,7 +217,7 @@ class PlanManager:
         job.state = "running"
         job.started_at = report.get("started_at", job.started_at)
         job.progress = PlanProgress(**{k: report[k] for k in ("iterations", "rollouts", "best_score", "elapsed_s")
-                                       if k in report})  # fmt: skip
+                                       if k in report})
 
     def _finish(self, job: PlanJobState, fut: asyncio.Future) -> None:
         from lgbnd_service.jobcodec import RemoteJobError
@@ -240,7 +240,7 @@ class PlanManager:
             elif isinstance(e, TimeoutError):
                 job.error, job.error_status, job.error_field = (
                     f"plan: no result within {self.settings.request_timeout_s:g} s after the budget (no worker "
-                    "finished it)", 504, "budget_s")  # fmt: skip
+                    "finished it)", 504, "budget_s")
             elif isinstance(e, QueueFull):
                 job.error, job.error_status = f"plan: {e}", 503
             else:  # e.g. JobFailed (dead-lettered) or a worker's unexpected error

@@ -43,7 +43,7 @@ class ReplayReport:
 
     def to_dict(self) -> dict:
         return {"path": self.path, "identical": self.identical, "items": [asdict(i) for i in self.items],
-                "skipped": self.skipped}  # fmt: skip
+                "skipped": self.skipped}
 
 
 def _array(msg: dict | None) -> np.ndarray | None:
@@ -53,7 +53,7 @@ def _array(msg: dict | None) -> np.ndarray | None:
         dt = {"float32": "<f4", "float64": "<f8", "uint8": "u1"}[msg.get("dtype", "float32")]
         return np.frombuffer(base64.b64decode(msg["b64"]), dt).reshape(msg["shape"]).astype(np.float64)
     return np.array([[np.nan if v is None else v for v in row] if isinstance(row, list) else (np.nan if row is None else row)
-                     for row in msg["values"]], np.float64)  # fmt: skip
+                     for row in msg["values"]], np.float64)
 
 
 def _diff(a: np.ndarray | None, b: np.ndarray | None) -> float | None:

@@ -155,13 +155,13 @@ def plan_message(model: str, res, encoding: str) -> PlanResult:
         candidate=None if c is None else CandidateMsg(
             trajectory=TrajectoryMsg(family=c.params.family, params=c.params.as_dict()),
             poses=poses_to_msgs(c.poses), predicted=heightmap(c.predicted), score=float(c.score),
-            state_after=c.state_after),  # fmt: skip
+            state_after=c.state_after),
         seed=res.seed,
     )
 
 
 def predict_runner(models_dir, default: str | None = None, allow_random_init: bool = True,
-                   threads: int = 1) -> tuple[ModelRunner, list[str]]:  # fmt: skip
+                   threads: int = 1) -> tuple[ModelRunner, list[str]]:
     """The service's runner over a ``ModelRegistry`` of ``models_dir`` (for ``lgbnd worker``), and its models."""
     import torch
 

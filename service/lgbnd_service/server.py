@@ -37,14 +37,14 @@ def free_port(host: str = "127.0.0.1") -> int:
 
 @contextlib.contextmanager
 def running_server(settings: Settings, host: str = "127.0.0.1", port: int | None = None,
-                   log_level: str = "warning", startup_timeout: float = 60.0) -> Iterator[str]:  # fmt: skip
+                   log_level: str = "warning", startup_timeout: float = 60.0) -> Iterator[str]:
     """Serve ``create_app(settings)`` on ``host:port`` (a free port by default); yields the base URL."""
     import uvicorn
 
     port = port or free_port(host)
     app = create_app(settings)
     config = uvicorn.Config(app, host=host, port=port, log_level=log_level, lifespan="on", timeout_graceful_shutdown=2,
-                            http=EnvelopeH11Protocol)  # fmt: skip
+                            http=EnvelopeH11Protocol)
     server = uvicorn.Server(config)
     thread = threading.Thread(target=server.run, name="lgbnd-uvicorn", daemon=True)
     thread.start()

@@ -34,7 +34,7 @@ class Service:
         self.metrics = Metrics()
         self.in_process = backend is None and settings.queue_backend == "inprocess"  # models load in this process
         self.registry = ModelRegistry(settings.models_dir, settings.default_model, settings.allow_random_init,
-                                      remote_meta=None if self.in_process else self._worker_meta)  # fmt: skip
+                                      remote_meta=None if self.in_process else self._worker_meta)
         self.backend = backend or self._make_backend(settings)
         self.plans = PlanManager(self.backend, settings, self.metrics)
         self.load_error: str | None = None
@@ -82,7 +82,7 @@ class Service:
         return sid
 
     async def log_exchange(self, request: Request, endpoint: str, response, status: int, request_id: str | None = None,
-                           body: bytes | None = None) -> None:  # fmt: skip
+                           body: bytes | None = None) -> None:
         """Write one request / response pair to the session's MCAP file (off the event loop).
         ``response``: the JSON bytes sent, or a decoded body. A failing log never fails the request."""
         if self.sessions is None:
@@ -119,7 +119,7 @@ class Service:
         if published is None:
             return None
         return ModelMeta(name, int(published["history"]), published["reach"], float(published["fill_density"]),
-                         dict(published.get("config") or {}))  # fmt: skip
+                         dict(published.get("config") or {}))
 
     def startup(self) -> None:
         """Ready the default model: load it here (in-process), or read its metadata (the workers load it)."""

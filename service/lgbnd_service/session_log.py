@@ -368,7 +368,7 @@ class SessionLogManager:
 
     def __init__(self, directory: str | Path, idle_close_s: float = 300.0, max_open: int = 64,
                  max_files: int | None = 1000, max_bytes: int | None = 1 << 30, max_age_s: float | None = 7 * 86400.0,
-                 max_file_bytes: int | None = 64 << 20, **log_kwargs):  # fmt: skip
+                 max_file_bytes: int | None = 64 << 20, **log_kwargs):
         self.directory = Path(directory)
         self.directory.mkdir(parents=True, exist_ok=True)
         self.idle_close_s = idle_close_s

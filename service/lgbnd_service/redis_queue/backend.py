@@ -157,11 +157,11 @@ class RedisStreamsBackend(BatchBackend):
         return self._enqueue(self.keys.jobs(key), key, payload, cost, timeout_s, None)
 
     def submit_plan(self, key: str, payload: Any, timeout_s: float, on_progress: Callable[[dict], None],
-                    job_id: str | None = None) -> Ticket:  # fmt: skip
+                    job_id: str | None = None) -> Ticket:
         return self._enqueue(self.keys.plans(key), key, payload, 0, timeout_s, on_progress, job_id)
 
     def _enqueue(self, stream: str, key: str, payload: Any, cost: int, timeout_s: float, on_progress,
-                 job_id: str | None = None) -> Ticket:  # fmt: skip
+                 job_id: str | None = None) -> Ticket:
         if not self._connected:
             self.hooks.dropped("unavailable")
             raise BackendUnavailable(

@@ -77,7 +77,7 @@ class Worker:
     """
 
     def __init__(self, runner: Runner, config: WorkerConfig, decode_hook: Callable[[Any, dict], Any] | None = None,
-                 plan_runner: PlanRunner | None = None, log: Callable[[str], None] | None = None):  # fmt: skip
+                 plan_runner: PlanRunner | None = None, log: Callable[[str], None] | None = None):
         import redis
 
         if not config.models:
@@ -133,7 +133,7 @@ class Worker:
     def _beat(self) -> None:
         info = json.dumps({"models": list(self.cfg.models), "pid": os.getpid(), "host": socket.gethostname(),
                            "max_batch_size": self.cfg.max_batch_size, "plans": self.plan_runner is not None,
-                           "meta": self._meta, "time": time.time()})  # fmt: skip
+                           "meta": self._meta, "time": time.time()})
         pipe = self.r.pipeline(transaction=False)
         pipe.set(self.keys.worker(self.cfg.worker_id), info, px=int(self.cfg.worker_ttl_s * 1000))
         pipe.sadd(self.keys.workers, self.cfg.worker_id)
@@ -362,7 +362,7 @@ class Worker:
                 if dead:
                     self.stats["dead"] += len(dead)
                     err = [(j, JobFailed(f"job {j.id} failed on {j.deliveries - 1} deliveries; moved to the dead-letter "
-                                         f"stream {self.keys.dead(m)}", j.deliveries - 1)) for j in dead]  # fmt: skip
+                                         f"stream {self.keys.dead(m)}", j.deliveries - 1)) for j in dead]
                     self._answer(stream, err, dead=True)
             self.trim(stream)
         self.stats["reclaimed"] += len(claimed)
@@ -424,7 +424,7 @@ class _RedisPlanContext:
             return
         try:
             self.worker.r.xadd(reply, {"id": self.job.id, "progress": json.dumps(progress)},
-                               maxlen=self.worker.cfg.reply_maxlen, approximate=True)  # fmt: skip
+                               maxlen=self.worker.cfg.reply_maxlen, approximate=True)
         except Exception:  # noqa: BLE001 - a lost report is not worth failing the plan for
             pass
 

@@ -30,9 +30,9 @@ async def readyz(svc: ServiceDep):
         return error_response(503, "not_ready", backend.not_ready_reason(), "queue_backend",
                               headers={"Retry-After": str(svc.settings.retry_after_s)},
                               retry_after_s=svc.settings.retry_after_s, queue_backend=backend.name,
-                              **backend.describe())  # fmt: skip
+                              **backend.describe())
     return {"status": "ready", "model": svc.registry.default, "queue_depth": backend.depth(),
-            "queue_backend": backend.name, **backend.describe()}  # fmt: skip
+            "queue_backend": backend.name, **backend.describe()}
 
 
 @router.get("/metrics", response_class=PlainTextResponse)
