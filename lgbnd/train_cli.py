@@ -163,6 +163,8 @@ def cmd_eval_plan(args) -> None:
 
 
 def register(sub) -> None:
+    from lgbnd.cli import writable_file
+
     train = sub.add_parser("train", help="train the dynamics GNN, the RoI proposer or the 2-D CNN baseline")
     train.add_argument("what", choices=["dynamics", "roi", "cnn", "finetune"],
                        help="finetune: Chamfer + EMD on observed clouds without correspondences")
@@ -214,7 +216,7 @@ def register(sub) -> None:
     ev.add_argument("--z-shift", type=float, default=0.0, help="also evaluate with the scene shifted in z by U(-s, s)")
     ev.add_argument("--device", default="cpu")
     ev.add_argument("--threads", type=int, default=1)
-    ev.add_argument("--json", help="also write the results as JSON")
+    ev.add_argument("--json", type=writable_file, help="also write the results as JSON")
     plan = ev.add_argument_group("eval plan")
     plan.add_argument("--tasks", default="hole,moat")
     plan.add_argument("--planners", default="mppi,heuristic")

@@ -67,6 +67,7 @@ OPTION_ERRORS = [  # (argv, what the one line must name)
     (["simulate", "--episodes", "-1"], "--episodes"),
     (["train", "dynamics", "--out", "r", "--steps", "0"], "--steps"),
     (["eval", "--checkpoint", "c", "--z-shift", "-1"], "--z-shift"),
+    (["eval", "--checkpoint", "c", "--json", "/no/such/folder/eval.json"], "--json"),
     (["eval", "plan", "--checkpoint", "c", "--trials", "0"], "--trials"),
     (["serve", "--port", "0"], "--port"),
     (["serve", "--threads", "0"], "--threads"),
