@@ -23,7 +23,9 @@ from lgbnd.terrain import FALLBACK_DENSITY
 from lgbnd.tool import ScoopGeometry, rigid_carry, tool_particles
 from lgbnd_types import PRECISIONS
 
+
 def check_precision(precision: str) -> str:
+    """``precision`` if it is one of ``PRECISIONS``, else a ValueError naming them."""
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
     return precision
