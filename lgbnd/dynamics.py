@@ -9,6 +9,7 @@ sizes are concatenated, never padded.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import torch
@@ -159,6 +160,21 @@ class LGBND(nn.Module):
         if roi.kind == "learned" and self.roi_config.kind == "learned":
             other.proposer.load_state_dict(self.proposer.state_dict())
         return other
+
+    def with_precision(self, precision: str) -> "LGBND":
+        """This model in another arithmetic, sharing its weights (``self`` if it already runs in it).
+
+        A shallow copy, made once per precision, so that threads running different precisions
+        never change each other's model; its modules, parameters and buffers are this model's.
+        """
+        if check_precision(precision) == self.precision:
+            return self
+        variants = self.__dict__.setdefault("_precision_variants", {self.precision: self})  # shared by the copies
+        if precision not in variants:
+            other = copy.copy(self)
+            other.precision = precision
+            variants[precision] = other
+        return variants[precision]
 
     # -- the step ------------------------------------------------------------------
     def view(self, state: PackedState, tool_poses: torch.Tensor) -> StepView:

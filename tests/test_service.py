@@ -161,6 +161,27 @@ def test_survey_grid_scene_predicts_through_http_like_the_library(client, models
         assert np.abs(pred.poses - path).max() < 1e-3
 
 
+def test_precision_is_chosen_per_request_and_recorded(client, url, models_dir):
+    """bf16 runs the model's bf16 arithmetic (the library's answer in bf16, not fp32's) and says so;
+    fp32 stays the default; an unknown precision is a 422 naming the field."""
+    from lgbnd.checkpoint import load_checkpoint
+
+    hm, path = bed(), drag()
+    exact = client.predict(hm, poses=path, cloud=True)
+    low = client.predict(hm, poses=path, cloud=True, precision="bf16")
+    assert exact.raw.precision == "fp32" and low.raw.precision == "bf16"
+    model = load_checkpoint(models_dir / "tiny").with_precision("bf16")
+    store = TerrainStore(heightmap_to_particles(hm, 0.05, model.fill_density, seed=0).positions, history=model.history)
+    res = rollout(model, store, [path])
+    want = np.array(store.positions, np.float64)
+    want[res.ids[0]] = res.positions[0]
+    assert np.abs(low.cloud.positions - want).max() < 1e-5
+    assert np.abs(low.cloud.positions - exact.cloud.positions).max() > 1e-7  # not the fp32 answer
+    body = predict_request(hm, poses=path).model_dump(mode="json") | {"precision": "fp16"}
+    r = httpx.post(url + "/v1/predict", json=body)
+    assert r.status_code == 422 and r.json()["field"] == "precision", r.text
+
+
 def test_predict_trajectory_cloud_list_encoding(client):
     hm = bed()
     cloud = heightmap_to_particles(hm, 0.04, 5e5, seed=3)
@@ -200,6 +221,9 @@ def test_plan_round_trip_and_job(client, url):
     ws = (0.08, 0.16, 0.08, 0.16)
     plan = client.plan(hm, target, mask, budget=30.0, batch_size=2, iterations=1, seed=1, workspace=ws)
     assert plan.family == "pds" and plan.iterations == 1 and plan.batch_sizes == [2] and len(plan.score_history) == 1
+    assert plan.raw.precision == "fp32"
+    low = client.plan(hm, target, mask, budget=30.0, batch_size=2, iterations=1, seed=1, workspace=ws, precision="bf16")
+    assert low.raw.precision == "bf16" and low.rollouts == plan.rollouts
     assert plan.predicted.shape == hm.shape and plan.score <= plan.current_score  # never worse than doing nothing
     if plan.improves:
         assert plan.params.family == "pds" and plan.poses.shape[1] == 6 and plan.score < plan.current_score

@@ -243,8 +243,10 @@ def predict_request(
     seed: int = 0,
     timeout_s: float | None = None,
     cloud_dtype: str | None = None,
+    precision: str = "fp32",
 ) -> PredictRequest:
-    """``cloud_dtype``: of returned particle positions (None: ``positions_dtype(terrain)``)."""
+    """``cloud_dtype``: of returned particle positions (None: ``positions_dtype(terrain)``);
+    ``precision``: the GNN arithmetic, "fp32" (exact) or "bf16"."""
     traj = None
     if trajectory is not None:
         traj = TrajectoryMsg(family=trajectory.family, params=trajectory.as_dict())
@@ -259,6 +261,7 @@ def predict_request(
         poses=None if poses is None else poses_to_msgs(poses),
         output=OutputSpec(heightmap=heightmap, cloud=cloud, per_step=per_step, grid=spec, encoding=encoding,
                           cloud_dtype=cloud_dtype or positions_dtype(terrain)),
+        precision=precision,
         timeout_s=timeout_s,
     )
 
@@ -280,6 +283,7 @@ def plan_request(
     encoding: str = "base64",
     fill_depth: float = 0.05,
     density: float | None = None,
+    precision: str = "fp32",
 ) -> PlanRequest:
     def box(b):
         return None if b is None else Box2(x_min=b[0], x_max=b[1], y_min=b[2], y_max=b[3])
@@ -298,6 +302,7 @@ def plan_request(
         workspace=box(workspace),
         tool_box=box(tool_box),
         encoding=encoding,
+        precision=precision,
     )
 
 

@@ -27,7 +27,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from lgbnd_types import DENSITY_RANGE, MAX_COORD, MIN_RESOLUTION, Heightmap, ParticleCloud, Pose
+from lgbnd_types import DENSITY_RANGE, MAX_COORD, MIN_RESOLUTION, PRECISIONS, Heightmap, ParticleCloud, Pose
 
 API_VERSION = "v1"
 NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"  # model names: no '/', no '..' prefix
@@ -319,6 +319,10 @@ _EXAMPLE_PLAN = {
 
 
 # -- predict --------------------------------------------------------------------------
+PRECISION_DOC = ("GNN arithmetic: fp32 (exact) or bf16 (autocast matrix products: faster on AMX CPUs and GPUs, "
+                 "rollouts drift from fp32's)")
+
+
 class PredictRequest(_Model):
     model_config = ConfigDict(extra="forbid", strict=True,
                               json_schema_extra={"examples": [_EXAMPLE_PREDICT], **_exactly_one("trajectory", "poses")})
@@ -328,6 +332,7 @@ class PredictRequest(_Model):
     trajectory: TrajectoryMsg | None = None
     poses: list[PoseMsg] | None = Field(None, min_length=2, max_length=2000, description="explicit tool poses, one per step")
     output: OutputSpec = Field(default_factory=OutputSpec)
+    precision: Literal[PRECISIONS] = Field("fp32", description=PRECISION_DOC)
     timeout_s: float | None = Field(None, gt=0, le=600, allow_inf_nan=False, description="drop the request after this long")
 
     @model_validator(mode="after")
@@ -359,6 +364,7 @@ class PredictResponse(_Out):
     poses: list[PoseMsg] = Field(description="the tool poses that were executed (T+1)")
     roi_sizes: list[int] = Field(description="active (RoI) particles per step")
     num_particles: int
+    precision: Literal[PRECISIONS] = Field("fp32", description="the GNN arithmetic the prediction ran in")
     timing: Timing
 
 
@@ -394,6 +400,7 @@ class PlanRequest(_Model):
     tool_box: Box2 | None = Field(None, description="x-y box every point of the scoop must stay in during the motion, "
                                   "e.g. inside the bed's walls; samples that leave it are redrawn (default: no limit)")
     encoding: Literal["base64", "list"] = "base64"
+    precision: Literal[PRECISIONS] = Field("fp32", description=PRECISION_DOC)
 
 
 class PlanProgress(_Out):
@@ -440,6 +447,7 @@ class PlanResult(_Out):
     state_after: str = Field(description="predicted scoop state after the plan")
     candidate: CandidateMsg | None = Field(None, description="with verdict no_improvement: the best rejected trajectory")
     seed: int | None = None
+    precision: Literal[PRECISIONS] = Field("fp32", description="the GNN arithmetic the rollouts ran in")
 
 
 class PlanJob(_Out):

@@ -67,6 +67,7 @@ class PredictJob:
     per_step: bool = False
     encoding: str = "base64"
     cloud_dtype: str = "float32"  # of returned positions (float64 for survey-grid coordinates)
+    precision: str = "fp32"  # the GNN arithmetic (lgbnd_types.PRECISIONS)
     cost: int = 0  # particles in reach of the tool (what the batch bound counts)
     arrived: float = field(default_factory=time.perf_counter)
 
@@ -192,6 +193,7 @@ def prepare_predict(req: PredictRequest, model_name: str, model, settings: Setti
         per_step=out.per_step,
         encoding=out.encoding,
         cloud_dtype=out.cloud_dtype,
+        precision=req.precision,
         cost=reach_cost(cloud.positions, path, meta.reach),
     )
 
@@ -225,6 +227,7 @@ def predict_response(job: PredictJob, outcome: PredictOutcome, finished: float) 
         poses=poses_to_msgs(job.path),
         roi_sizes=outcome.roi_sizes,
         num_particles=len(job.positions),
+        precision=job.precision,
         timing=Timing(
             queue_ms=(outcome.started - job.arrived) * 1e3,
             model_ms=outcome.model_ms,
@@ -286,17 +289,20 @@ def run_predict_batch(model, jobs: list[PredictJob]) -> list[PredictOutcome | Ba
 
     If the batched call fails, every job is retried alone so that only the culprit fails.
     """
-    groups = [jobs] if model.proposer.reach is not None else [[j] for j in jobs]
+    by_precision: dict[str, list[PredictJob]] = {}
+    for j in jobs:  # one rollout per arithmetic: the jobs of a batch may ask for different ones
+        by_precision.setdefault(j.precision, []).append(j)
+    groups = list(by_precision.values()) if model.proposer.reach is not None else [[j] for j in jobs]
     results: list[PredictOutcome | BaseException] = []
     total = sum(j.cost for j in jobs)
     for group in groups:
         try:
-            outs: list = _run_merged_rollout(model, group)
+            outs: list = _run_merged_rollout(model.with_precision(group[0].precision), group)
         except Exception:
             outs = []
             for j in group:
                 try:
-                    outs.extend(_run_merged_rollout(model, [j]))
+                    outs.extend(_run_merged_rollout(model.with_precision(j.precision), [j]))
                 except Exception as e:  # noqa: BLE001 - reported to that request only
                     outs.append(e)
         for o in outs:

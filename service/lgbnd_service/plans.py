@@ -54,6 +54,7 @@ class PlanSpec:
     workspace: tuple[float, float, float, float] | None
     tool_box: tuple[float, float, float, float] | None
     encoding: str
+    precision: str = "fp32"  # the GNN arithmetic of the rollouts (lgbnd_types.PRECISIONS)
     accepted_at: float = 0.0  # unix time the API accepted the job: the budget counts from here (0: from the start)
 
 
@@ -117,6 +118,7 @@ def prepare_plan(req: PlanRequest, model_name: str, meta, settings: Settings) ->
         workspace=box(req.workspace),
         tool_box=box(req.tool_box),
         encoding=req.encoding,
+        precision=req.precision,
     )
 
 

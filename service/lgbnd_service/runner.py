@@ -32,7 +32,8 @@ class ModelRunner:
 
     def __init__(self, registry: ModelRegistry):
         self.registry = registry
-        self._dynamics_by_model: dict[str, object] = {}  # name -> lgbnd.planner.ModelDynamics (plan thread only)
+        # (name, precision) -> lgbnd.planner.ModelDynamics (plan thread only)
+        self._dynamics_by_model: dict[tuple[str, str], object] = {}
 
     def names(self) -> list[str]:
         return self.registry.names()
@@ -49,9 +50,10 @@ class ModelRunner:
         """One ModelDynamics per model, kept across plans: its cost estimate sizes the next plan's first batch."""
         from lgbnd.planner import ModelDynamics
 
-        dyn = self._dynamics_by_model.get(name)
+        key = (name, model.precision)
+        dyn = self._dynamics_by_model.get(key)
         if dyn is None or dyn.model is not model:
-            dyn = self._dynamics_by_model[name] = ModelDynamics(model)
+            dyn = self._dynamics_by_model[key] = ModelDynamics(model)
         return dyn
 
     def run_plan(self, name: str, spec: PlanSpec, context: PlanContext) -> str | BaseException:
@@ -64,7 +66,7 @@ class ModelRunner:
         context.report(progress)
         budget = max(0.0, spec.budget - max(0.0, started - spec.accepted_at)) if spec.accepted_at else spec.budget
         try:
-            model = self.registry.get(name)
+            model = self.registry.get(name).with_precision(spec.precision)
             store = TerrainStore(spec.positions, history=model.history, frame_id=spec.frame_id)
             scorer = Scorer.of(spec.target, spec.mask, store)
             dyn = _ProgressDynamics(self._dynamics(name, model), context, scorer, progress)
@@ -82,7 +84,7 @@ class ModelRunner:
                 tool_pose=spec.tool_pose,
                 heuristic_proposals=HEURISTIC_PROPOSALS,
             )
-            return plan_message(name, res, spec.encoding).model_dump_json()
+            return plan_message(name, res, spec.encoding, spec.precision).model_dump_json()
         except PlanCancelled as e:
             return e
         except (PlanningError, ValueError) as e:
@@ -128,7 +130,7 @@ def _finite_or_none(v: float) -> float | None:
     return float(v) if v is not None and math.isfinite(v) else None
 
 
-def plan_message(model: str, res, encoding: str) -> PlanResult:
+def plan_message(model: str, res, encoding: str, precision: str = "fp32") -> PlanResult:
     """The wire form of an ``lgbnd.plan_result.PlanDecision``."""
 
     def heightmap(hm):
@@ -157,6 +159,7 @@ def plan_message(model: str, res, encoding: str) -> PlanResult:
             poses=poses_to_msgs(c.poses), predicted=heightmap(c.predicted), score=float(c.score),
             state_after=c.state_after),
         seed=res.seed,
+        precision=precision,
     )
 
 
