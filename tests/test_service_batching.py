@@ -149,6 +149,22 @@ def test_engine_isolates_a_failing_job_and_matches_solo_runs():
     assert out[0].roi_sizes == solo.roi_sizes
 
 
+def test_engine_batch_of_mixed_precisions_answers_each_job_in_its_own(monkeypatch):
+    """Jobs asking for fp32 and bf16 share a batch: one rollout per precision, and every answer
+    goes back to its own job, in the order of the jobs."""
+    model = LGBND().eval()
+    hm = Heightmap(np.full((8, 8), 0.05, np.float32), 0.025)
+    pos = heightmap_to_particles(hm, 0.04, 5e5).positions
+    path = np.array([[0.08, 0.1, 0.04, 0.0, 0.3, 0.0], [0.09, 0.1, 0.038, 0.0, 0.3, 0.0]])
+    jobs = [_job(pos, path), _job(pos, path), _job(pos + [1.0, 0.0, 0.0], path + [1.0, 0, 0, 0, 0, 0])]
+    jobs[1].precision = "bf16"
+    out = run_predict_batch(model, jobs)
+    solo = [run_predict_batch(model, [j])[0] for j in jobs]
+    for got, want in zip(out, solo):
+        np.testing.assert_allclose(got.final, want.final, atol=1e-9)
+    assert np.abs(out[1].final - out[0].final).max() > 1e-7  # bf16's answer, not fp32's
+
+
 def test_engine_merges_into_one_rollout(monkeypatch):
     import lgbnd.rollout as lr
 

@@ -289,25 +289,26 @@ def run_predict_batch(model, jobs: list[PredictJob]) -> list[PredictOutcome | Ba
 
     If the batched call fails, every job is retried alone so that only the culprit fails.
     """
-    by_precision: dict[str, list[PredictJob]] = {}
-    for j in jobs:  # one rollout per arithmetic: the jobs of a batch may ask for different ones
-        by_precision.setdefault(j.precision, []).append(j)
-    groups = list(by_precision.values()) if model.proposer.reach is not None else [[j] for j in jobs]
-    results: list[PredictOutcome | BaseException] = []
+    by_precision: dict[str, list[int]] = {}
+    for i, j in enumerate(jobs):  # one rollout per arithmetic: the jobs of a batch may ask for different ones
+        by_precision.setdefault(j.precision, []).append(i)
+    groups = list(by_precision.values()) if model.proposer.reach is not None else [[i] for i in range(len(jobs))]
+    results: list[PredictOutcome | BaseException | None] = [None] * len(jobs)  # in the order of ``jobs``
     total = sum(j.cost for j in jobs)
     for group in groups:
+        variant = model.with_precision(jobs[group[0]].precision)
         try:
-            outs: list = _run_merged_rollout(model.with_precision(group[0].precision), group)
+            outs: list = _run_merged_rollout(variant, [jobs[i] for i in group])
         except Exception:
             outs = []
-            for j in group:
+            for i in group:
                 try:
-                    outs.extend(_run_merged_rollout(model.with_precision(j.precision), [j]))
+                    outs.extend(_run_merged_rollout(variant, [jobs[i]]))
                 except Exception as e:  # noqa: BLE001 - reported to that request only
                     outs.append(e)
-        for o in outs:
+        for i, o in zip(group, outs):
             if isinstance(o, PredictOutcome):
                 o.batch_size = len(jobs)
                 o.batch_particles = total
-        results.extend(outs)
+            results[i] = o
     return results
