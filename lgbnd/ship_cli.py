@@ -118,6 +118,12 @@ def cmd_ship(args) -> None:
             steps = extra.get({"train": "steps", "train_roi": "steps_roi", "finetune": "steps_finetune"}[key])
             lines.append(f"- {label}: {steps} steps, batch {cfg['batch']}, lr {cfg['lr']} -> {cfg['lr_final']}, "
                          f"seed {cfg['seed']}, data `{cfg['data']}`")
+    base = extra.get("base")
+    while base:  # a fine-tuned GNN: the runs it started from
+        cfg = base["train"]
+        lines.append(f"- dynamics, before it: fine-tuned from `{base['checkpoint']}` ({base['steps']} steps, batch "
+                     f"{cfg['batch']}, lr {cfg['lr']} -> {cfg['lr_final']}, data `{cfg['data']}`)")
+        base = base.get("base")
     for run in args.run_dir or []:
         wall = _wall_time(Path(run))
         if wall is not None:

@@ -289,6 +289,10 @@ def train_dynamics(cfg: TrainConfig, base: str | None = None, progress: bool = T
     reader = WindowReader(cfg.data, history=GNNConfig(**cfg.gnn).history + 1, future=future, shuffle=True, seed=cfg.seed)
     stream = shuffled_windows(reader, cfg.shuffle_buffer, cfg.seed)
     resume, start = _latest(out)
+    # fine-tuning: a base whose trained GNN is kept keeps the normalisers its weights were trained
+    # with (re-measuring them would shift every input under the trained weights)
+    keep_normalizers = resume is not None
+    base_gnn = None  # the base's extra when its trained GNN is fine-tuned here
     if resume is not None:
         model = load_checkpoint(resume, cfg.device).train()
     elif base is not None:
@@ -299,11 +303,14 @@ def train_dynamics(cfg: TrainConfig, base: str | None = None, progress: bool = T
                           terrain_density=model.terrain_density)
             fresh.proposer.load_state_dict(model.proposer.state_dict())
             model = fresh.to(cfg.device).train()
+        else:
+            keep_normalizers = "steps" in read_config(base)["extra"]
+            base_gnn = read_config(base)["extra"]
     else:
         model = LGBND(GNNConfig(**cfg.gnn), RoIConfig(**cfg.roi)).to(cfg.device).train()
     model.proposer.eval()
     h = model.history
-    if resume is None:
+    if not keep_normalizers:
         batches = [window_batch([next(stream) for _ in range(cfg.batch)], h, cfg.device) for _ in range(cfg.stats_batches)]
         model.normalizers = measure_normalizers(model, batches, cfg)
     if model.terrain_density is None:
@@ -324,9 +331,12 @@ def train_dynamics(cfg: TrainConfig, base: str | None = None, progress: bool = T
         loss = step_loss(model, g, target, state, cfg.loss_weighting)
         return loss, {"active_per_sample": g.active.shape[0] / cfg.batch, "pushforward": float(pushed)}
 
-    # the proposer's training record travels with it (the model card reports both)
+    # the proposer's training record travels with it, and a fine-tuned GNN's base with it (the card reports all)
     proposer_extra = {k: v for src in (base, resume) if src for k, v in read_config(src)["extra"].items()
-                      if k in ("train_roi", "steps_roi")}
+                      if k in ("train_roi", "steps_roi", "base")}
+    if base_gnn is not None and "steps" in base_gnn:
+        proposer_extra["base"] = {"checkpoint": str(base), "steps": base_gnn["steps"], "train": base_gnn["train"],
+                                  **({"base": base_gnn["base"]} if "base" in base_gnn else {})}
 
     def save(folder, steps):
         return save_checkpoint(model, folder, extra={**proposer_extra, "train": asdict(cfg), "steps": steps})

@@ -53,6 +53,25 @@ def test_training_resumes_from_its_last_checkpoint(tmp_path):
     assert (Path(cfg.out) / "step_30" / "config.json").is_file()
 
 
+def test_fine_tuning_a_trained_gnn_keeps_its_normalizers_and_records_its_base(tmp_path, windows):
+    base = train_dynamics(_cfg(tmp_path, "base", 20, lr=3e-3), progress=False)
+    tuned = train_dynamics(_cfg(tmp_path, "tuned", 10, lr=1e-3, seed=1), base=str(base), progress=False)
+    before, after = load_checkpoint(base), load_checkpoint(tuned)
+    for name in ("node", "edge", "target"):  # the base's weights were trained on these scales
+        assert np.array_equal(before.normalizers[name].std.numpy(), after.normalizers[name].std.numpy())
+    assert any(not np.array_equal(a.detach().numpy(), b.detach().numpy())
+               for a, b in zip(before.gnn.parameters(), after.gnn.parameters()))
+    extra = json.loads((Path(tuned) / "config.json").read_text())["extra"]
+    assert extra["base"]["checkpoint"] == str(base) and extra["base"]["steps"] == 20 and extra["steps"] == 10
+    models = tmp_path / "models"
+    assert main(["ship", "--checkpoint", str(tuned), "--name", "t", "--models-dir", str(models)]) == 0
+    card = (models / "t" / "MODEL_CARD.md").read_text()
+    assert "- dynamics: 10 steps" in card and f"fine-tuned from `{base}` (20 steps" in card
+    # a fresh GNN on a base's proposer still measures its own
+    fresh = train_dynamics(_cfg(tmp_path, "fresh", 1, seed=1, gnn={"hidden": 32}), base=str(base), progress=False)
+    assert "base" not in json.loads((Path(fresh) / "config.json").read_text())["extra"]
+
+
 def test_roi_training_improves_recall_or_loss(tmp_path):
     base = train_dynamics(_cfg(tmp_path, "d", 1), progress=False)
     out = train_roi(_cfg(tmp_path, "roi", 40, lr=3e-3), base=str(base), progress=False)
