@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 
 import torch
@@ -50,8 +51,12 @@ def save_checkpoint(model: LGBND, directory: str | Path, extra: dict | None = No
         "extra": extra or {},
     }
     tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    save_file(tensors, str(directory / WEIGHTS))
-    (directory / CONFIG).write_text(json.dumps(config, indent=2))
+    # each file lands whole (write, then rename) and the config last: a run killed mid-save leaves
+    # either the previous checkpoint or an incomplete folder that resuming skips, never a torn one
+    save_file(tensors, str(directory / (WEIGHTS + ".partial")))
+    os.replace(directory / (WEIGHTS + ".partial"), directory / WEIGHTS)
+    (directory / (CONFIG + ".partial")).write_text(json.dumps(config, indent=2))
+    os.replace(directory / (CONFIG + ".partial"), directory / CONFIG)
     return directory
 
 
