@@ -76,6 +76,7 @@ class BatchPrediction:
     holding: np.ndarray  # (B,) bool: the scoop holds material at the end of the path
     done: np.ndarray  # (B,) bool: finished before the deadline (rows of unfinished samples are meaningless)
     skipped: np.ndarray | None = None  # (B,) bool: the tool never reaches material; no model call, terrain as now
+    sample_steps: int = 0  # model steps taken, summed over the samples (what the batch cost)
 
 
 class Dynamics(Protocol):
@@ -145,6 +146,7 @@ class ModelDynamics:
         live = np.array([carrying or reaches_material(store, p, self.scoop, reach, self.contact_clearance)
                          for p in paths])
         done = ~live
+        sample_steps = 0
         moved_ids = [np.empty(0, np.int64)] * len(paths)
         moved_pos = [np.empty((0, 3))] * len(paths)
         if live.any():
@@ -152,7 +154,8 @@ class ModelDynamics:
             rolled = np.flatnonzero(live)
             t0 = time.perf_counter()
             result = rollout(self.model, store, [paths[b] for b in rolled], carried=held, deadline=deadline)
-            self._measure(time.perf_counter() - t0, int((result.active_counts >= 0).sum()))
+            sample_steps = int((result.active_counts >= 0).sum())
+            self._measure(time.perf_counter() - t0, sample_steps)
             for i, b in enumerate(rolled):
                 done[b], moved_ids[b], moved_pos[b] = result.done[i], result.ids[i], result.positions[i]
         ny, nx = grid.shape
@@ -168,7 +171,10 @@ class ModelDynamics:
             in_hand = held_mask(points, end, self.scoop)
             holding[b] = int(in_hand.sum()) >= self.hold_threshold
             maps[b] = grid.render(points[~in_hand])  # the terrain, as current_heightmap sees it: without the load
-        return BatchPrediction(maps, holding, done, ~live)
+        return BatchPrediction(maps, holding, done, ~live, sample_steps)
+
+    def close(self) -> None:
+        """Nothing to release in one process (:class:`lgbnd.sharded_dynamics.ShardedDynamics` stops its workers)."""
 
     def _measure(self, seconds: float, sample_steps: int) -> None:
         """Update the cost estimate the planner sizes its batches with."""

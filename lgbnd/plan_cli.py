@@ -88,7 +88,7 @@ def cmd_plan(args) -> int:
     from lgbnd.cli import CLIError, _load_model
     from lgbnd.heuristic import plan_heuristic
     from lgbnd.io import load_heightmap
-    from lgbnd.planner import ModelDynamics, as_store, describe, plan_mppi
+    from lgbnd.planner import as_store, describe, plan_mppi, planner_dynamics
     from lgbnd_types import boxes_overlap
 
     torch.set_num_threads(args.threads)
@@ -112,10 +112,15 @@ def cmd_plan(args) -> int:
     model, path = _load_model(args)
     store = as_store(terrain, args.depth, args.density or model.fill_density, history=model.history)
     if args.planner == "mppi":
-        print(f"model: {path if path else 'random init (untrained)'} ({model.precision}); terrain {len(store)} particles")
-        result = plan_mppi(ModelDynamics(model), store, target, mask=mask, state=args.state, budget=args.budget,
-                           batch_size=args.batch, seed=args.seed, iterations=args.iterations,
-                           temperature=args.temperature, heuristic_proposals=HEURISTIC_PROPOSALS)
+        print(f"model: {path if path else 'random init (untrained)'} ({model.precision}); terrain {len(store)} particles"
+              + (f"; batches sharded over {args.shards} processes" if args.shards > 1 else ""))
+        dynamics = planner_dynamics(model, args.shards)  # workers start here, before the budget's clock
+        try:
+            result = plan_mppi(dynamics, store, target, mask=mask, state=args.state, budget=args.budget,
+                               batch_size=args.batch, seed=args.seed, iterations=args.iterations,
+                               temperature=args.temperature, heuristic_proposals=HEURISTIC_PROPOSALS)
+        finally:
+            dynamics.close()
     else:
         result = plan_heuristic(store, target, mask=mask, state=args.state, scoop=model.scoop)
     for line in describe(result):
@@ -155,6 +160,9 @@ def register(sub) -> None:
     p.add_argument("--depth", type=float, default=0.05, help="fill depth below the surface, m")
     p.add_argument("--density", type=float, help="particles per m^3 (default: the model's training density)")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    p.add_argument("--shards", type=int, default=1,
+                   help="processes each MPPI batch is split over (this one + N-1 workers, one torch thread each); "
+                        "up to the number of cores")
     p.add_argument("--out", type=writable_file, help="write the predicted heightmap as a PNG")
     p.add_argument("--scale", type=int, default=8, help="PNG pixels per heightmap cell")
     p.set_defaults(func=cmd_plan)

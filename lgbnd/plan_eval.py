@@ -28,7 +28,7 @@ from lgbnd.beds import TASKS
 from lgbnd.beds import cut as dig_cut
 from lgbnd.dynamics import LGBND
 from lgbnd.heuristic import plan_heuristic
-from lgbnd.planner import ModelDynamics, Workspace, plan_mppi, receding_horizon, run_task
+from lgbnd.planner import Dynamics, ModelDynamics, Workspace, plan_mppi, planner_dynamics, receding_horizon, run_task
 from lgbnd.sim.executor import SimExecutor, flat_bed_config
 from lgbnd_types import Heightmap
 
@@ -65,6 +65,7 @@ class TrialSettings:
     iterations: int | None = None  # MPPI iterations per plan (None: until the budget)
     seed: int = 2_000_000  # bed seeds, disjoint from training and held-out seeds
     cubes: int = 3200
+    shards: int = 1  # processes each MPPI batch is split over (lgbnd.sharded_dynamics)
 
 
 def _bed(seed: int, settings: TrialSettings, history: int) -> SimExecutor:
@@ -91,10 +92,10 @@ def workspaces(executor: SimExecutor, target: Heightmap) -> dict[str, Workspace]
 
 
 def make_planner(name: str, model: LGBND, target: Heightmap, spaces: dict[str, Workspace], settings: TrialSettings,
-                 seed: int):
+                 seed: int, dynamics: Dynamics | None = None):
     mask = task_mask(target)
     if name == "mppi":
-        return receding_horizon(ModelDynamics(model), target, mask=mask, workspaces=spaces, seed=seed,
+        return receding_horizon(dynamics or ModelDynamics(model), target, mask=mask, workspaces=spaces, seed=seed,
                                 budget=settings.budget, batch_size=settings.batch, iterations=settings.iterations)
     if name == "heuristic":
         return lambda store, state, pose: plan_heuristic(
@@ -107,8 +108,12 @@ def run_trial(model: LGBND, task: str, planner: str, settings: TrialSettings, in
     """One trial: the observed L1 (mm) before the first trajectory and after each, and what was planned."""
     ex = _bed(settings.seed + index, settings, model.history)
     target = task_target(task, _surface(ex), ex.half_side)
-    plan = make_planner(planner, model, target, workspaces(ex, target), settings, index)
-    result = run_task(ex, target, plan, mask=task_mask(target), max_trajectories=settings.trajectories)
+    dynamics = planner_dynamics(model, settings.shards if planner == "mppi" else 1)
+    try:
+        plan = make_planner(planner, model, target, workspaces(ex, target), settings, index, dynamics)
+        result = run_task(ex, target, plan, mask=task_mask(target), max_trajectories=settings.trajectories)
+    finally:
+        dynamics.close()
     plans = [{"family": p.family, "verdict": p.verdict, "executed": p.improves, "predicted_l1_mm": p.score * 1000,
               "before_l1_mm": p.current_score * 1000, "predicted_gain_mm": p.gain * 1000, "rollouts": p.rollouts,
               "iterations": p.iterations, "seconds": p.elapsed} for p in result.plans]
@@ -175,8 +180,12 @@ def batch_sweep(model: LGBND, batches: list[int], budget: float, settings: Trial
         ex = _bed(settings.seed, settings, model.history)
         target = task_target("hole", _surface(ex), ex.half_side)
         mask = task_mask(target)
-        plan = plan_mppi(ModelDynamics(model), ex.observe().terrain, target, mask=mask, budget=budget, batch_size=b,
-                         seed=0, workspace=workspaces(ex, target)["empty"])
+        dynamics = planner_dynamics(model, settings.shards)
+        try:
+            plan = plan_mppi(dynamics, ex.observe().terrain, target, mask=mask, budget=budget, batch_size=b,
+                             seed=0, workspace=workspaces(ex, target)["empty"])
+        finally:
+            dynamics.close()
         result = run_task(ex, target, lambda *_: plan, mask=mask, max_trajectories=1)
         rows.append({"batch": b, "budget_s": budget, "rollouts": plan.rollouts, "iterations": plan.iterations,
                      "batch_sizes": plan.batch_sizes, "verdict": plan.verdict, "predicted_l1_mm": plan.score * 1000,
@@ -234,7 +243,9 @@ def write_report(results: dict, sweep: list[dict], out_dir: Path, machine: str, 
     out_dir.mkdir(parents=True, exist_ok=True)
     its = "until the budget" if settings.iterations is None else f"{settings.iterations} iterations"
     lines = ["# Closed-loop planning in SAPIEN", "", f"machine: {machine}", "",
-             f"MPPI: batch {settings.batch}, {its}, budget {settings.budget:g} s per plan; {settings.cubes} cubes per bed; "
+             f"MPPI: batch {settings.batch}, {its}, budget {settings.budget:g} s per plan"
+             + (f", each batch split over {settings.shards} processes" if settings.shards > 1 else "")
+             + f"; {settings.cubes} cubes per bed; "
              f"spoil strip y >= {SPOIL_Y} m not scored.", ""]
     for task, by_planner in results.items():
         lines += [f"## {task}: L1 to target (mm) after each trajectory, median [IQR]", ""]

@@ -7,6 +7,7 @@ The code lives along its seams:
 * :mod:`lgbnd.plan_result`: what a planner returns (:class:`PlanDecision`: a trajectory
   predicted to beat doing nothing, or doing nothing) and its description in words;
 * :mod:`lgbnd.mppi`: MPPI over trajectory-family parameters with the model as dynamics;
+* :mod:`lgbnd.sharded_dynamics`: the same dynamics with each batch split over processes;
 * :mod:`lgbnd.plan_tasks`: executors and the multi-step task loop (plan, execute, observe);
 * :mod:`lgbnd.heuristic`: the DP baseline planner.
 """
@@ -43,6 +44,7 @@ from lgbnd.plan_scene import (
     scored_cells,
 )
 from lgbnd.plan_tasks import Executor, ModelExecutor, Observation, Planner, TaskResult, receding_horizon, run_task
+from lgbnd.sharded_dynamics import ShardedDynamics, planner_dynamics
 
 __all__ = [
     "COST_SAFETY",
@@ -64,6 +66,7 @@ __all__ = [
     "Planner",
     "PlanningError",
     "Scorer",
+    "ShardedDynamics",
     "TaskResult",
     "Workspace",
     "affordable_batch",
@@ -80,6 +83,7 @@ __all__ = [
     "interleave",
     "mppi_update",
     "plan_mppi",
+    "planner_dynamics",
     "receding_horizon",
     "run_task",
     "scored_cells",

@@ -149,7 +149,7 @@ def cmd_eval_plan(args) -> None:
         raise ValueError("lgbnd eval plan needs --checkpoint (no shipped checkpoint in models/)")
     model = load_checkpoint(path, args.device)
     settings = TrialSettings(trials=args.trials, trajectories=args.trajectories, budget=args.budget,
-                             batch=args.batch_size, iterations=args.iterations, cubes=args.cubes)
+                             batch=args.batch_size, iterations=args.iterations, cubes=args.cubes, shards=args.shards)
     results = run_trials(model, args.tasks.split(","), args.planners.split(","), settings, workers=args.workers,
                          checkpoint=path, device=args.device)
     from lgbnd.machine import describe_machine
@@ -230,5 +230,7 @@ def register(sub) -> None:
                       help="budgets (s) of that sweep, comma-separated (default 1)")
     plan.add_argument("--cubes", type=int, default=3200, help="cubes per bed")
     plan.add_argument("--workers", type=int, default=1, help="processes running trials side by side (1 thread each)")
+    plan.add_argument("--shards", type=int, default=1,
+                      help="processes each MPPI batch is split over, within a trial (lgbnd plan --shards)")
     plan.add_argument("--out", default="bench", help="folder for PLANNING.md, planning.json, planning_l1.png")
     ev.set_defaults(func=cmd_eval)
