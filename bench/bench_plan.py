@@ -8,7 +8,11 @@ plus a line describing the machine. Timing does not depend on training; the L1 o
 randomly initialised model (the default until a checkpoint ships) is not meaningful.
 
     python bench/bench_plan.py [--budget 1] [--max-batch 256] [--side 0.3] [--threads 1] [--device cpu|cuda]
-                               [--checkpoint DIR] [--repeats 1]
+                               [--checkpoint DIR] [--repeats 1] [--shards 1,2]
+
+``--shards 1,2`` plans each batch size once per shard count, alternating, with each MPPI batch
+split over that many processes (``lgbnd.sharded_dynamics``; workers started before timing), and
+adds the rollout ratio to one process: the speed-up a plan gets from the machine's other cores.
 """
 
 from __future__ import annotations
@@ -21,7 +25,7 @@ import torch
 
 from lgbnd.dynamics import LGBND
 from lgbnd.machine import describe_machine
-from lgbnd.planner import ModelDynamics, plan_mppi
+from lgbnd.planner import planner_dynamics, plan_mppi
 from lgbnd.terrain import TerrainStore
 from lgbnd_types import Heightmap
 
@@ -56,6 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--checkpoint", help="checkpoint folder (default: a random-init model)")
     ap.add_argument("--repeats", type=int, default=1, help="plans per batch size (seeds 0..R-1), averaged")
     ap.add_argument("--warmup", type=int, default=1, help="untimed warm-up plans")
+    ap.add_argument("--shards", default="1", help="comma-separated process counts per MPPI batch, compared side by side")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     if args.checkpoint:
@@ -66,28 +71,43 @@ def main(argv: list[str] | None = None) -> int:
         torch.manual_seed(0)
         model, label = LGBND(), "random init"
     model = model.to(args.device).eval()
-    dyn = ModelDynamics(model)
+    shard_counts = [int(v) for v in args.shards.split(",")]
+    dyns = {k: planner_dynamics(model, k) for k in shard_counts}
     store, target, mask = task(args.side, args.density)
     batches = [2**i for i in range(args.max_batch.bit_length()) if 2**i <= args.max_batch]
-    for _ in range(args.warmup):
-        plan_mppi(dyn, store, target, mask=mask, budget=None, iterations=1, batch_size=2, seed=0)
-    rollouts, l1 = [], []
+    for dyn in dyns.values():
+        for _ in range(args.warmup):
+            plan_mppi(dyn, store, target, mask=mask, budget=None, iterations=1, batch_size=2, seed=0)
+    rollouts = {k: [] for k in shard_counts}
+    l1 = {k: [] for k in shard_counts}
     for b in batches:
-        runs = [plan_mppi(dyn, store, target, mask=mask, budget=args.budget, batch_size=b, seed=s)
-                for s in range(args.repeats)]
-        rollouts.append(np.mean([r.rollouts for r in runs]))
-        best = [r.score if r.improves else r.candidate.score for r in runs if r.evaluated]  # best predicted, kept or not
-        scores = [v for v in best if np.isfinite(v)]
-        l1.append(np.mean(scores) if scores else float("nan"))
-        print(f"  batch {b}: {rollouts[-1]:.0f} rollouts (batches {runs[0].batch_sizes}), L1 {l1[-1] * 1e3:.2f}e-3 m, "
-              f"verdicts {[r.verdict for r in runs]}", file=sys.stderr)
-    now = runs[0].current_score
+        runs = {k: [] for k in shard_counts}
+        for s in range(args.repeats):  # shard counts take turns, so load changes hit them alike
+            for k, dyn in dyns.items():
+                runs[k].append(plan_mppi(dyn, store, target, mask=mask, budget=args.budget, batch_size=b, seed=s))
+        for k in shard_counts:
+            rollouts[k].append(np.mean([r.rollouts for r in runs[k]]))
+            best = [r.score if r.improves else r.candidate.score for r in runs[k] if r.evaluated]  # best predicted
+            scores = [v for v in best if np.isfinite(v)]
+            l1[k].append(np.mean(scores) if scores else float("nan"))
+            print(f"  batch {b}, {k} shard(s): {rollouts[k][-1]:.1f} rollouts (batches {runs[k][0].batch_sizes}), "
+                  f"L1 {l1[k][-1] * 1e3:.2f}e-3 m, verdicts {[r.verdict for r in runs[k]]}", file=sys.stderr)
+    for dyn in dyns.values():
+        dyn.close()
+    now = runs[shard_counts[0]][0].current_score
     print(f"Planning with a {args.budget:g} s budget, L-GBND ({label}), {len(store)} particles, "
-          f"{target.shape[1]}x{target.shape[0]} target, L1 now {now * 1e3:.2f}e-3 m\n")
+          f"{target.shape[1]}x{target.shape[0]} target, L1 now {now * 1e3:.2f}e-3 m, {args.repeats} plan(s) per cell\n")
     print("| Batch | " + " | ".join(str(b) for b in batches) + " |")
     print("|---|" + "---|" * len(batches))
-    print("| # rollouts | " + " | ".join(f"{r:.0f}" for r in rollouts) + " |")
-    print("| L1 (1e-3 m) | " + " | ".join("-" if not np.isfinite(v) else f"{v * 1e3:.2f}" for v in l1) + " |")
+    for k in shard_counts:
+        tag = f", {k} processes" if len(shard_counts) > 1 else ""
+        print(f"| # rollouts{tag} | " + " | ".join(f"{r:.1f}" for r in rollouts[k]) + " |")
+        print(f"| L1 (1e-3 m){tag} | " + " | ".join("-" if not np.isfinite(v) else f"{v * 1e3:.2f}" for v in l1[k]) + " |")
+    one = shard_counts[0]
+    for k in shard_counts[1:]:
+        ratio = [a / c if c > 0 else float("nan") for a, c in zip(rollouts[k], rollouts[one])]
+        print(f"| rollouts, {k} vs {one} processes | " + " | ".join("-" if not np.isfinite(r) else f"{r:.2f}x"
+                                                                   for r in ratio) + " |")
     print()
     print("machine: " + describe_machine(args.device))
     return 0
