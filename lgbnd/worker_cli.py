@@ -36,7 +36,8 @@ def cmd_worker(args) -> None:
 
         settings = Settings.from_env()
         models_dir = Path(args.models_dir) if args.models_dir else settings.models_dir
-        runner, names = predict_runner(models_dir, allow_random_init=settings.allow_random_init, threads=args.threads)
+        runner, names = predict_runner(models_dir, allow_random_init=settings.allow_random_init, threads=args.threads,
+                                       plan_shards=args.plan_shards)
         unknown = [m for m in models if m not in names]
         if unknown:
             raise ValueError(f"--model: {unknown} not in {models_dir} (available: {names})")
@@ -68,7 +69,10 @@ def cmd_worker(args) -> None:
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
     print(f"lgbnd worker {cfg.worker_id}: models {list(cfg.models)} on {args.prefix}@{_safe(args.redis)}", file=sys.stderr, flush=True)
-    worker.run_forever()
+    try:
+        worker.run_forever()
+    finally:
+        getattr(runner, "close", lambda: None)()
     print(f"lgbnd worker {cfg.worker_id}: stopped ({worker.stats})", file=sys.stderr, flush=True)
 
 
@@ -92,6 +96,8 @@ def register(subparsers) -> None:
     p.add_argument("--claim-idle-s", type=float, default=10.0, help="reclaim a dead worker's jobs after this idle time")
     p.add_argument("--max-deliveries", type=int, default=3, help="dead-letter a job after this many failed deliveries")
     p.add_argument("--threads", type=int, default=int(os.environ.get("LGBND_TORCH_THREADS", 1)), help="torch CPU threads")
+    p.add_argument("--plan-shards", type=int, default=int(os.environ.get("LGBND_PLAN_SHARDS", 1)),
+                   help="processes each plan's MPPI batches are split over (env LGBND_PLAN_SHARDS)")
     p.add_argument("--worker-id", help="consumer name (default: host-pid-random)")
     p.set_defaults(func=cmd_worker)
 

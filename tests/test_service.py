@@ -378,6 +378,21 @@ BAD_PLAN = {
 }
 
 
+def test_plans_sharded_over_processes_answer_as_one_process(models_dir):
+    """LGBND_PLAN_SHARDS=2: every MPPI batch is split over a worker process, started with the server."""
+    hm = bed()
+    target = Heightmap(hm.data - 0.01, RES)
+    kw = dict(budget=30.0, batch_size=4, iterations=2, seed=5, workspace=(0.08, 0.16, 0.08, 0.16))
+    plans = []
+    for shards in (1, 2):  # fresh servers: both plans start with the same probe batch
+        with running_server(settings(models_dir, plan_shards=shards)) as u, Client(u) as c:
+            plans.append(c.plan(hm, target, **kw))
+    one, two = plans
+    assert (two.verdict, two.rollouts, two.batch_sizes, two.params) == (one.verdict, one.rollouts, one.batch_sizes,
+                                                                       one.params)
+    assert abs(two.score - one.score) < 1e-6 and two.stopped_by == one.stopped_by == "iterations"
+
+
 @pytest.mark.parametrize("case", list(BAD_PLAN))
 def test_bad_plan_input(url, case):
     mutate, field = BAD_PLAN[case]

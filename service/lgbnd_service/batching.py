@@ -170,6 +170,9 @@ class InProcessBatcher(BatchBackend):
         self._plan_executor.shutdown(wait=False, cancel_futures=True)
         if self._own_executor:
             self._executor.shutdown(wait=False, cancel_futures=True)
+        close = getattr(self.runner, "close", None)  # e.g. the planner's worker processes
+        if close is not None:
+            close()
 
     @property
     def ready(self) -> bool:

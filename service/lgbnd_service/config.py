@@ -53,6 +53,7 @@ class Settings(BaseSettings):
     max_plan_batch: int = 1024
     plan_queue_size: int = 8
     plan_jobs_kept: int = 256
+    plan_shards: int = Field(1, ge=1)  # processes each plan's MPPI batches are split over (in-process backend)
     # auth: keys from LGBND_API_KEYS (comma separated) and/or the file LGBND_API_KEYS_FILE (one per line)
     api_keys: Annotated[tuple[str, ...], NoDecode] = ()
     api_keys_file: Path | None = None

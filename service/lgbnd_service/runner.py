@@ -30,9 +30,10 @@ HEURISTIC_PROPOSALS = 8  # the heuristic's best candidates, rolled out first in 
 class ModelRunner:
     """Runs predict batches and plans on the models of a ``ModelRegistry`` (loaded on first use)."""
 
-    def __init__(self, registry: ModelRegistry):
+    def __init__(self, registry: ModelRegistry, plan_shards: int = 1):
         self.registry = registry
-        # (name, precision) -> lgbnd.planner.ModelDynamics (plan thread only)
+        self.plan_shards = int(plan_shards)  # processes each plan's MPPI batches are split over
+        # (name, precision) -> lgbnd.planner.ModelDynamics / ShardedDynamics (plan thread only)
         self._dynamics_by_model: dict[tuple[str, str], object] = {}
 
     def names(self) -> list[str]:
@@ -47,14 +48,28 @@ class ModelRunner:
         return run_predict_batch(self.registry.get(model), payloads)
 
     def _dynamics(self, name: str, model):
-        """One ModelDynamics per model, kept across plans: its cost estimate sizes the next plan's first batch."""
-        from lgbnd.planner import ModelDynamics
+        """One planner dynamics per model, kept across plans: its cost estimate sizes the next plan's first
+        batch, and with ``plan_shards > 1`` its worker processes serve every plan."""
+        from lgbnd.planner import planner_dynamics
 
         key = (name, model.precision)
         dyn = self._dynamics_by_model.get(key)
         if dyn is None or dyn.model is not model:
-            dyn = self._dynamics_by_model[key] = ModelDynamics(model)
+            if dyn is not None:
+                dyn.close()
+            dyn = self._dynamics_by_model[key] = planner_dynamics(model, self.plan_shards)
         return dyn
+
+    def prepare_plans(self, name: str | None = None) -> None:
+        """Start the planner's worker processes for a model now, so no plan's budget pays for them."""
+        model = self.registry.get(name)
+        self._dynamics(name or self.registry.default, model)
+
+    def close(self) -> None:
+        """Stop the planner's worker processes."""
+        for dyn in self._dynamics_by_model.values():
+            dyn.close()
+        self._dynamics_by_model.clear()
 
     def run_plan(self, name: str, spec: PlanSpec, context: PlanContext) -> str | BaseException:
         """The plan's ``PlanResult`` JSON, or the ``PlanFailed`` / ``PlanCancelled`` to answer with."""
@@ -164,12 +179,13 @@ def plan_message(model: str, res, encoding: str, precision: str = "fp32") -> Pla
 
 
 def predict_runner(models_dir, default: str | None = None, allow_random_init: bool = True,
-                   threads: int = 1) -> tuple[ModelRunner, list[str]]:
+                   threads: int = 1, plan_shards: int = 1) -> tuple[ModelRunner, list[str]]:
     """The service's runner over a ``ModelRegistry`` of ``models_dir`` (for ``lgbnd worker``), and its models."""
     import torch
 
     torch.set_num_threads(threads)
-    runner = ModelRunner(ModelRegistry(models_dir, default=default, allow_random_init=allow_random_init))
+    runner = ModelRunner(ModelRegistry(models_dir, default=default, allow_random_init=allow_random_init),
+                         plan_shards=plan_shards)
     return runner, runner.names()
 
 

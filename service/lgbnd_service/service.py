@@ -53,7 +53,7 @@ class Service:
                 hooks=self.metrics,
             )
         return InProcessBatcher(
-            ModelRunner(self.registry),
+            ModelRunner(self.registry, plan_shards=settings.plan_shards),
             max_batch_size=settings.max_batch_size if settings.batching else 1,
             max_wait_ms=settings.max_wait_ms,
             max_batch_particles=settings.max_batch_particles,
@@ -129,6 +129,8 @@ class Service:
 
                 torch.set_num_threads(max(1, self.settings.torch_threads))
                 self.registry.get(None)
+                if self.settings.plan_shards > 1:
+                    self.backend.runner.prepare_plans(None)
             else:
                 self.registry.meta(None)
         except BackendUnavailable:  # random init: its metadata comes with the first worker's heartbeat
