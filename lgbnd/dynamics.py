@@ -109,6 +109,9 @@ def carried_load_prior(pos: torch.Tensor, tool_poses: torch.Tensor, yaw: torch.T
     return vectors_to_local(carried.float(), yaw)
 
 
+MOVING_STEP = 1e-3  # m per 0.1 s step: a particle that moved more than this is still in motion
+
+
 class LGBND(nn.Module):
     """RoI proposer + particle GNN + tool geometry + normalisation statistics."""
 
@@ -135,9 +138,13 @@ class LGBND(nn.Module):
             "target": Normalizer(torch.zeros(3), torch.full((3,), 0.005)),  # ~0.5 cm per step
         }
         self.register_buffer("tool_local", torch.from_numpy(self.scoop.surface_points()), persistent=False)
+        self.scoop_radius = float(torch.from_numpy(self.scoop.corner_points()).norm(dim=1).max())  # m, from the tip
         # PRECISIONS: "bf16" autocasts the GNN's matrix products (AMX CPUs, GPUs); layer norms, sums
         # and positions stay float32/64. Not part of a checkpoint; measured in bench/bench_precision.py.
         self.precision = "fp32"
+        # contact gate: a sample with nothing in reach of its scoop and nothing in motion is a quiet step
+        # (no proposer, no GNN); off only to measure what it changes (bench/RESULTS.md)
+        self.contact_gate = True
 
     @property
     def history(self) -> int:
@@ -155,7 +162,7 @@ class LGBND(nn.Module):
     def with_proposer(self, roi: RoIConfig) -> "LGBND":
         """The same dynamics with another RoI proposer (for Geo-X / full-graph comparisons)."""
         other = LGBND(self.gnn_config, roi, self.scoop, self.normalizers, self.terrain_density).to(self.device)
-        other.precision = self.precision
+        other.precision, other.contact_gate = self.precision, self.contact_gate
         other.gnn.load_state_dict(self.gnn.state_dict())
         if roi.kind == "learned" and self.roi_config.kind == "learned":
             other.proposer.load_state_dict(self.proposer.state_dict())
@@ -301,14 +308,22 @@ class LGBND(nn.Module):
         bit-identical), the (n,) active row ids and the RoI size of each sample (B,).
 
         A step whose RoI is empty costs no graph and no GNN call; with no particle within the
-        proposer's reach of any tool it costs no proposer call either (the tool in the air).
+        proposer's reach of any tool it costs no proposer call either (the tool in the air). With
+        the contact gate on (``contact_gate``), a sample with no particle within contact reach of
+        its scoop and none in motion (:meth:`live_samples`) keeps every particle where it is.
         """
         if active_mask is None:
             view = self.view(state, tool_poses)
             reach = self.proposer.reach
             if reach is not None and not bool((view.local_pos[:, :2].square().sum(1) <= reach**2).any()):
                 return self.quiet_step(state)
-            active_mask = self.proposer(view)
+            if self.contact_gate:
+                live = self.live_samples(view, state, tool_poses)
+                if not bool(live.any()):
+                    return self.quiet_step(state)
+                active_mask = self.proposer(view) & live[state.sample]
+            else:
+                active_mask = self.proposer(view)
         if not bool(active_mask.any()):
             return self.quiet_step(state)
         g = self.prepare(state, tool_poses, active_mask)
@@ -319,6 +334,25 @@ class LGBND(nn.Module):
         hist[g.active, -1] = disp.float()
         counts = torch.bincount(state.sample[g.active], minlength=state.num_samples)
         return StepOutput(PackedState(pos, hist, state.sample, state.num_samples), g.active, counts)
+
+    def live_samples(self, view: StepView, state: PackedState, tool_poses: torch.Tensor) -> torch.Tensor:
+        """(B,) bool: whether anything can move in each sample's step.
+
+        Something can when a terrain particle lies within contact reach of the scoop during the
+        step: the graph radius (no tool edge is longer) beyond a sphere around the tip at t that
+        holds the whole scoop, grown by how far the step moves and turns it; or when a particle is
+        still in motion (moved more than ``MOVING_STEP`` in the last step). Otherwise the graph
+        would carry no tool information and no motion, and whatever the GNN predicted would be
+        false motion.
+        """
+        h = self.history
+        now, nxt = tool_poses[:, h], tool_poses[:, h + 1]
+        r = self.scoop_radius
+        sweep = (nxt[:, :3] - now[:, :3]).norm(dim=1) + r * (nxt[:, 3:] - now[:, 3:]).abs().sum(1)
+        reach = (r + self.gnn_config.radius + sweep).to(view.local_pos.dtype)
+        near = view.local_pos.square().sum(1) <= reach[state.sample].square()
+        moving = state.hist[:, -1].square().sum(1) > MOVING_STEP**2
+        return torch.bincount(state.sample[near | moving], minlength=state.num_samples) > 0
 
     @staticmethod
     def quiet_step(state: PackedState) -> StepOutput:

@@ -175,3 +175,52 @@ def test_a_tool_out_of_reach_moves_nothing_and_calls_no_network(store, kind, mon
     assert calls == [] and out.active.numel() == 0 and out.active_per_sample.tolist() == [0]
     assert torch.equal(out.state.pos, pos)
     assert torch.equal(out.state.hist[:, :-1], hist[:, 1:]) and (out.state.hist[:, -1] == 0).all()
+
+
+def _in_the_air(path: np.ndarray, dz: float = 0.5) -> np.ndarray:
+    return path + np.array([0, 0, dz, 0, 0, 0])
+
+
+def test_the_contact_gate_keeps_a_scoop_in_the_air_from_moving_anything(store, monkeypatch):
+    """Above the bed (but within the proposer's x-y reach) the scoop moves nothing and costs no network call."""
+    from pathlib import Path
+
+    from lgbnd.checkpoint import load_checkpoint
+
+    model = load_checkpoint(Path(__file__).parents[1] / "models" / "lgbnd-sapien-v1").eval()  # the shipped proposer
+    path = _in_the_air(scoop_path(steps=4))
+    model.contact_gate = False
+    ungated = rollout(model, store, [path])
+    assert (ungated.active_counts[0] > 0).all()  # the proposer alone hands the GNN particles to move
+    model.contact_gate = True
+    calls = []
+    monkeypatch.setattr(model.gnn, "forward", lambda *a: calls.append("gnn"))
+    gated = rollout(model, store, [path])
+    assert calls == [] and (gated.active_counts[0] == 0).all()
+    np.testing.assert_array_equal(gated.positions[0], store.positions[gated.ids[0]])
+
+
+def test_the_contact_gate_changes_nothing_in_contact_and_gates_samples_one_by_one(store):
+    model = random_model("learned")
+    dig = scoop_path(steps=4)
+    model.contact_gate = False
+    alone = rollout(model, store, [dig])
+    model.contact_gate = True
+    mixed = rollout(model, store, [dig, _in_the_air(dig)])
+    assert np.array_equal(mixed.ids[0], alone.ids[0])
+    np.testing.assert_allclose(mixed.positions[0], alone.positions[0], rtol=0, atol=1e-7)
+    assert (mixed.active_counts[0] == alone.active_counts[0]).all() and (mixed.active_counts[1] == 0).all()
+    np.testing.assert_array_equal(mixed.positions[1], store.positions[mixed.ids[1]])
+
+
+def test_particles_in_motion_keep_a_step_live_with_the_scoop_away(store):
+    model = random_model("learned")
+    path = _in_the_air(scoop_path(steps=2))
+    pos = torch.from_numpy(store.positions)
+    still = torch.zeros(len(pos), model.history, 3)
+    falling = still.clone()
+    falling[:5, -1, 2] = -0.01  # five particles fell 1 cm in the last step
+    poses = torch.from_numpy(np.stack([path[0]] * model.history + list(path[:2])))[None]
+    for hist, live in ((still, False), (falling, True)):
+        state = PackedState(pos, hist, torch.zeros(len(pos), dtype=torch.long), 1)
+        assert model.live_samples(model.view(state, poses), state, poses).tolist() == [live]
