@@ -17,6 +17,13 @@ bound they set at this CPU's measured GEMM rate; plus the GNN's forward+backward
 training batch.
 
     python bench/bench_step.py --fast-path --threads 1 [--checkpoint DIR] [--batches 1,16,256]
+
+``--in-the-air``: the same mid-drag windows with the scoop lifted above the bed (10, 20 and 50
+cm; still within the learned proposer's x-y reach), the contact gate off and on, interleaved:
+ms per sample-step, RoI per sample and the largest particle displacement (motion out of contact
+is false motion).
+
+    python bench/bench_step.py --in-the-air --threads 1 [--checkpoint DIR] [--batches 1,16]
 """
 
 from __future__ import annotations
@@ -259,6 +266,36 @@ def fast_path_table(checkpoint: str, batches: list[int], min_seconds: float) -> 
           f"{np.median(t_old) / np.median(t_new):.2f}x (median of 10, interleaved)")
 
 
+def in_the_air_table(checkpoint: str, batches: list[int], min_seconds: float, lifts=(0.1, 0.2, 0.5)) -> None:
+    """Steps with the scoop above the bed: the contact gate off and on, interleaved."""
+    model = load_checkpoint(checkpoint).eval()
+    store = terrain(0.5, 0.024)
+    base = mid_drag_windows(store, max(batches), model.history, np.random.default_rng(0))
+    print(f"\n## Steps with the scoop in the air: {checkpoint}, {len(store)} particles, mid-drag windows lifted\n")
+    print("| lift (cm) | batch | gate | RoI / sample | ms / sample-step | largest displacement (mm) |")
+    print("|---|---|---|---|---|---|")
+    for lift in lifts:
+        windows = base + np.array([0, 0, lift, 0, 0, 0])
+        for b in batches:
+            ids = [working_set(store, w[-2:], model.proposer.reach) for w in windows[:b]]
+            state = _pack([store.positions[i] for i in ids], [store.history(i) for i in ids], "cpu")
+            win = torch.from_numpy(windows[:b])
+            times = {False: [], True: []}
+            out = {}
+            start = time.perf_counter()
+            while len(times[True]) < 3 or (time.perf_counter() - start < min_seconds and len(times[True]) < 200):
+                for gate in (False, True):
+                    model.contact_gate = gate
+                    t0 = time.perf_counter()
+                    out[gate] = model.step(state, win)
+                    times[gate].append(time.perf_counter() - t0)
+            for gate in (False, True):
+                moved = float((out[gate].state.pos - state.pos).abs().max()) * 1e3
+                print(f"| {lift * 100:.0f} | {b} | {'on' if gate else 'off'} | {out[gate].active.shape[0] / b:.0f} | "
+                      f"{1e3 * np.median(times[gate][1:]) / b:.3f} | {moved:.2f} |", flush=True)
+    model.contact_gate = True
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -269,10 +306,15 @@ def main() -> None:
     ap.add_argument("--node-budget", type=int, default=1_600_000, help="skip full-graph cells with more nodes")
     ap.add_argument("--scale-one", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--fast-path", action="store_true", help="today's step vs the current one (see above)")
-    ap.add_argument("--checkpoint", default="models/lgbnd-sapien-v1", help="for --fast-path")
-    ap.add_argument("--batches", default="1,16,256", help="for --fast-path")
+    ap.add_argument("--checkpoint", default="models/lgbnd-sapien-v1", help="for --fast-path and --in-the-air")
+    ap.add_argument("--batches", default="1,16,256", help="for --fast-path and --in-the-air")
+    ap.add_argument("--in-the-air", action="store_true", help="steps with the scoop above the bed, contact gate off/on")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    if args.in_the_air:
+        print(f"machine: {describe_machine('cpu')}")
+        in_the_air_table(args.checkpoint, [int(b) for b in args.batches.split(",")], args.min_seconds)
+        return
     if args.fast_path:
         print(f"machine: {describe_machine('cpu')}")
         fast_path_table(args.checkpoint, [int(b) for b in args.batches.split(",")], args.min_seconds)
