@@ -14,9 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lgbnd_types import FAMILIES, Grid, Heightmap, TrajectoryParams
-
-VERDICTS = ("improves", "no_improvement", "not_evaluated")
+from lgbnd_types import FAMILIES, Grid, Heightmap, PlanVerdict, TrajectoryParams
 
 
 @dataclass
@@ -31,7 +29,7 @@ class Candidate:
 
 
 @dataclass
-class PlanDecision:
+class PlanDecision(PlanVerdict):
     """What to do next, and why: never worse than doing nothing.
 
     ``verdict`` is ``"improves"`` when a trajectory is predicted to beat doing nothing
@@ -45,7 +43,7 @@ class PlanDecision:
 
     planner: str  # "mppi" | "heuristic"
     family: str  # "pds" | "dump": the family that was searched
-    verdict: str  # one of VERDICTS
+    verdict: str  # one of lgbnd_types.VERDICTS
     params: TrajectoryParams | None  # the trajectory to execute; None = do nothing
     poses: np.ndarray  # (T+1, 6) tool poses, one per 0.1 s step; (0, 6) = do nothing
     predicted: Heightmap  # predicted terrain after executing the plan, on the target's grid
@@ -67,20 +65,6 @@ class PlanDecision:
         """The time budget ended the search (before a requested iteration count was reached)."""
         return self.stopped_by == "budget"
 
-    @property
-    def evaluated(self) -> bool:
-        """At least one candidate was scored (for MPPI: at least one rollout finished)."""
-        return self.verdict != "not_evaluated"
-
-    @property
-    def improves(self) -> bool:
-        """The plan is a trajectory predicted to beat doing nothing."""
-        return self.verdict == "improves"
-
-    @property
-    def gain(self) -> float:
-        """Predicted drop of the L1 to the target (m), >= 0 (0 when doing nothing)."""
-        return float(self.current_score - self.score)
 
 
 def decide(planner: str, family: str, state: str, grid: Grid, now: np.ndarray, current_score: float,

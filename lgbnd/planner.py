@@ -25,7 +25,7 @@ from lgbnd.mppi import (
     mppi_update,
     plan_mppi,
 )
-from lgbnd.plan_result import VERDICTS, Candidate, PlanDecision, decide, describe, verdict_line
+from lgbnd.plan_result import Candidate, PlanDecision, decide, describe, verdict_line
 from lgbnd.plan_scene import (
     DEFAULT_DEPTH,
     STATE_FAMILY,
@@ -45,6 +45,7 @@ from lgbnd.plan_scene import (
 )
 from lgbnd.plan_tasks import Executor, ModelExecutor, Observation, Planner, TaskResult, receding_horizon, run_task
 from lgbnd.sharded_dynamics import ShardedDynamics, planner_dynamics
+from lgbnd_types import VERDICTS
 
 __all__ = [
     "COST_SAFETY",

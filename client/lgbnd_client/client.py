@@ -30,7 +30,7 @@ from lgbnd_client.wire import (
     poses_to_array,
     poses_to_msgs,
 )
-from lgbnd_types import Heightmap, ParticleCloud, Pose, TrajectoryParams
+from lgbnd_types import Heightmap, ParticleCloud, PlanVerdict, Pose, TrajectoryParams
 
 
 # -- errors -------------------------------------------------------------------------
@@ -126,7 +126,7 @@ class Candidate:
 
 
 @dataclass
-class Plan:
+class Plan(PlanVerdict):
     """A plan from the service. Unless ``verdict == "improves"`` it is to do nothing:
     ``params`` is None, ``poses`` is empty (0, 6) and ``predicted`` is the terrain now."""
 
@@ -147,15 +147,6 @@ class Plan:
     state_after: str
     candidate: Candidate | None  # the best rejected trajectory (verdict "no_improvement")
     raw: PlanResult = field(repr=False)
-
-    @property
-    def improves(self) -> bool:
-        return self.verdict == "improves"
-
-    @property
-    def gain(self) -> float:
-        """Predicted drop of the L1 to the target (m); 0 when doing nothing."""
-        return float(self.current_score - self.score)
 
 
 def _hm(msg: HeightmapMsg | None) -> Heightmap | None:

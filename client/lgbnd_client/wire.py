@@ -27,7 +27,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from lgbnd_types import DENSITY_RANGE, MAX_COORD, MIN_RESOLUTION, PRECISIONS, Heightmap, ParticleCloud, Pose
+from lgbnd_types import DENSITY_RANGE, MAX_COORD, MIN_RESOLUTION, PRECISIONS, VERDICTS, Heightmap, ParticleCloud, Pose
 
 API_VERSION = "v1"
 NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"  # model names: no '/', no '..' prefix
@@ -410,7 +410,7 @@ class PlanProgress(_Out):
     elapsed_s: float = 0.0
 
 
-Verdict = Literal["improves", "no_improvement", "not_evaluated"]
+Verdict = Literal[VERDICTS]
 
 
 class CandidateMsg(_Out):

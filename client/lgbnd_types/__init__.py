@@ -33,9 +33,12 @@ from lgbnd_types.trajectory import (
     euler_to_quaternion,
     param_bounds,
 )
+from lgbnd_types.verdict import VERDICTS, PlanVerdict
 
 __all__ = [
     "PRECISIONS",
+    "VERDICTS",
+    "PlanVerdict",
     "DENSITY_RANGE",
     "ENTRY_RADIUS",
     "MAX_COORD",
