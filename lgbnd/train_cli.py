@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 from pathlib import Path
 
@@ -104,7 +105,13 @@ def cmd_eval(args) -> None:
     baselines = [("no motion", StaticDynamics(first.history)), ("rigid carry", RigidCarryDynamics(first.history, first.scoop))]
     predictors = list(baselines)
     for path in checkpoints:
-        predictors += list(_proposer_variants(load_checkpoint(path, args.device), path, args.compare))
+        for label, m in _proposer_variants(load_checkpoint(path, args.device), path, args.compare):
+            if args.contact_gate in ("on", "both"):
+                predictors.append((label, m))
+            if args.contact_gate in ("off", "both"):  # what the gate changes (lgbnd.dynamics.LGBND.live_samples)
+                ungated = copy.copy(m)
+                ungated.contact_gate = False
+                predictors.append((f"{label} ungated", ungated))
     report: dict = {"data": data, "horizon": args.horizon}
     if args.horizon > 0:
         windows = load_windows(data, first.history, args.horizon, args.max_windows, args.stride)
@@ -214,6 +221,9 @@ def register(sub) -> None:
     ev.add_argument("--stride", type=int, default=5, help="frames between window starts")
     ev.add_argument("--batch", type=int, default=8)
     ev.add_argument("--z-shift", type=float, default=0.0, help="also evaluate with the scene shifted in z by U(-s, s)")
+    ev.add_argument("--contact-gate", choices=("on", "off", "both"), default="on",
+                    help="the model's contact gate (a step with nothing in reach of the scoop and nothing moving "
+                         "moves nothing); both: a row each")
     ev.add_argument("--device", default="cpu")
     ev.add_argument("--threads", type=int, default=1)
     ev.add_argument("--json", type=writable_file, help="also write the results as JSON")

@@ -172,3 +172,12 @@ def test_ship_writes_the_card_and_stamps_the_density(tmp_path, capsys):
     assert load_checkpoint(models / "m").terrain_density == density
     card = (models / "m" / "MODEL_CARD.md").read_text()
     assert card.startswith("# m") and card.count("## Particle density") == 1
+
+
+def test_eval_scores_the_contact_gate_on_and_off(tmp_path, capsys):
+    ckpt = train_dynamics(_cfg(tmp_path, "g", 2), progress=False)
+    code = main(["eval", "--checkpoint", str(ckpt), "--data", str(FIXTURE), "--horizon", "2", "--max-windows", "3",
+                 "--contact-gate", "both", "--json", str(tmp_path / "g.json")])
+    assert code == 0
+    names = [r["name"] for r in json.loads((tmp_path / "g.json").read_text())["windows"]]
+    assert names == ["no motion", "rigid carry", "g L-GBND", "g L-GBND ungated"]
