@@ -35,7 +35,24 @@ def checkpoint_dirs(root: Path) -> list[Path]:
     return [d for d in sorted(root.iterdir()) if d.is_dir() and (d / "config.json").is_file()]
 
 
+DEFAULT_FILE = "DEFAULT"  # models/DEFAULT: one line, the folder name of the default checkpoint
+
+
+def default_name(root: Path, names: list[str]) -> str | None:
+    """The default among ``names`` (checkpoint folders of ``root``): the one ``root/DEFAULT`` names,
+    else the first; None when there are none. A DEFAULT naming no checkpoint is an error, not a guess."""
+    marker = Path(root) / DEFAULT_FILE
+    if marker.is_file():
+        name = marker.read_text().strip()
+        if name not in names:
+            raise FileNotFoundError(f"{marker} names {name!r}, which is not a checkpoint folder there ({names})")
+        return name
+    return names[0] if names else None
+
+
 def default_checkpoint(root: Path | None = None) -> Path | None:
-    """The shipped checkpoint: the first checkpoint folder in ``root`` (default :func:`models_dir`)."""
-    found = checkpoint_dirs(models_dir() if root is None else root)
-    return found[0] if found else None
+    """The shipped checkpoint: the folder ``DEFAULT`` names in ``root`` (default :func:`models_dir`),
+    else the first checkpoint folder there."""
+    root = models_dir() if root is None else Path(root)
+    name = default_name(root, [d.name for d in checkpoint_dirs(root)])
+    return None if name is None else root / name

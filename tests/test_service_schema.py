@@ -61,3 +61,21 @@ def test_served_schema_is_the_tested_one(served):
     import httpx
 
     assert httpx.get(served + "/openapi.json").json()["paths"].keys() == schema.raw_schema["paths"].keys()
+
+
+def test_models_default_file_names_the_default_checkpoint(tmp_path):
+    from lgbnd.models_dir import default_checkpoint
+    from lgbnd_service.models import ModelRegistry
+
+    for name in ("a-model", "b-model"):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "config.json").write_text("{}")
+    assert default_checkpoint(tmp_path) == tmp_path / "a-model"  # no DEFAULT: the first by name
+    assert ModelRegistry(tmp_path).default == "a-model"
+    (tmp_path / "DEFAULT").write_text("b-model\n")
+    assert default_checkpoint(tmp_path) == tmp_path / "b-model"
+    assert ModelRegistry(tmp_path).default == "b-model"
+    assert ModelRegistry(tmp_path, default="a-model").default == "a-model"  # an explicit choice wins
+    (tmp_path / "DEFAULT").write_text("c-model")
+    with pytest.raises(FileNotFoundError, match="c-model"):
+        default_checkpoint(tmp_path)

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+from lgbnd.models_dir import default_name
 from lgbnd.terrain import FALLBACK_DENSITY
 from lgbnd_client.wire import NAME_PATTERN
 
@@ -131,7 +132,8 @@ class ModelRegistry:
             self.validate_name(default)
             if default not in self._entries:
                 raise UnknownModel(default, self.names())
-        self.default = default or next(iter(self._entries))
+        self.default = default or default_name(self.models_dir, [n for n, e in self._entries.items() if e.path]) \
+            or next(iter(self._entries))
 
     def names(self) -> list[str]:
         return list(self._entries)
