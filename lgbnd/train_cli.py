@@ -58,6 +58,8 @@ def _finetune(cfg, args):
 
     if not args.base:
         raise ValueError("train finetune needs --base, the pretrained checkpoint")
+    if args.horizon < 1:
+        raise ValueError(f"train finetune: --horizon must be >= 1 rollout step, got {args.horizon}")
     final = finetune(cfg, args.base, horizon=args.horizon)
     base = load_checkpoint(args.base)
     windows = load_windows(args.eval_data or cfg.data, base.history, args.horizon, args.max_windows, stride=5)
