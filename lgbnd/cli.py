@@ -42,7 +42,7 @@ class CLIError(Exception):
 
 # -- option checking: every bad option is one line and exit status 2, before any work ----------
 ZERO_OK = {"--seed", "--seed-offset", "--shard-index", "--z-shift", "--budget", "--max-wait-ms", "--batch-window-ms",
-           "--friction", "--horizon", "--episodes"}  # numeric options for which 0 is meaningful (eval: none of those)
+           "--friction", "--horizon", "--episodes"}  # numeric options for which 0 is meaningful (eval: 0 skips that part)
 RANGES = {"--density": DENSITY_RANGE, "--port": (1, 65535)}
 
 
