@@ -28,7 +28,7 @@ from lgbnd.beds import TASKS
 from lgbnd.beds import cut as dig_cut
 from lgbnd.dynamics import LGBND
 from lgbnd.heuristic import plan_heuristic
-from lgbnd.planner import Dynamics, ModelDynamics, Workspace, plan_mppi, planner_dynamics, receding_horizon, run_task
+from lgbnd.planner import Dynamics, Workspace, plan_mppi, planner_dynamics, receding_horizon, run_task
 from lgbnd.sim.executor import SimExecutor, flat_bed_config
 from lgbnd_types import Heightmap
 
@@ -92,10 +92,10 @@ def workspaces(executor: SimExecutor, target: Heightmap) -> dict[str, Workspace]
 
 
 def make_planner(name: str, model: LGBND, target: Heightmap, spaces: dict[str, Workspace], settings: TrialSettings,
-                 seed: int, dynamics: Dynamics | None = None):
+                 seed: int, dynamics: Dynamics):
     mask = task_mask(target)
     if name == "mppi":
-        return receding_horizon(dynamics or ModelDynamics(model), target, mask=mask, workspaces=spaces, seed=seed,
+        return receding_horizon(dynamics, target, mask=mask, workspaces=spaces, seed=seed,
                                 budget=settings.budget, batch_size=settings.batch, iterations=settings.iterations)
     if name == "heuristic":
         return lambda store, state, pose: plan_heuristic(

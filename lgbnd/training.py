@@ -303,9 +303,8 @@ def train_dynamics(cfg: TrainConfig, base: str | None = None, progress: bool = T
                           terrain_density=model.terrain_density)
             fresh.proposer.load_state_dict(model.proposer.state_dict())
             model = fresh.to(cfg.device).train()
-        else:
-            keep_normalizers = "steps" in read_config(base)["extra"]
-            base_gnn = read_config(base)["extra"]
+        elif "steps" in (extra := read_config(base)["extra"]):  # the base's GNN was trained: fine-tune it
+            keep_normalizers, base_gnn = True, extra
     else:
         model = LGBND(GNNConfig(**cfg.gnn), RoIConfig(**cfg.roi)).to(cfg.device).train()
     model.proposer.eval()
@@ -334,7 +333,7 @@ def train_dynamics(cfg: TrainConfig, base: str | None = None, progress: bool = T
     # the proposer's training record travels with it, and a fine-tuned GNN's base with it (the card reports all)
     proposer_extra = {k: v for src in (base, resume) if src for k, v in read_config(src)["extra"].items()
                       if k in ("train_roi", "steps_roi", "base")}
-    if base_gnn is not None and "steps" in base_gnn:
+    if base_gnn is not None:
         proposer_extra["base"] = {"checkpoint": str(base), "steps": base_gnn["steps"], "train": base_gnn["train"],
                                   **({"base": base_gnn["base"]} if "base" in base_gnn else {})}
 
