@@ -20,7 +20,7 @@ from lgbnd.dynamics import LGBND
 from lgbnd.features import Normalizer
 from lgbnd.gnn import GNNConfig
 from lgbnd.roi import RoIConfig
-from lgbnd.tool import ScoopGeometry
+from lgbnd.tool import PlateCollision, ScoopGeometry
 
 FORMAT = "lgbnd-checkpoint"
 VERSION = 1
@@ -50,6 +50,8 @@ def save_checkpoint(model: LGBND, directory: str | Path, extra: dict | None = No
         "terrain": {"density": model.terrain_density},
         "extra": extra or {},
     }
+    if model.plate_collision is not None:
+        config["plate_collision"] = model.plate_collision.to_dict()
     tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     # each file lands whole (write, then rename) and the config last: a run killed mid-save leaves
     # either the previous checkpoint or an incomplete folder that resuming skips, never a torn one
@@ -95,6 +97,7 @@ def load_checkpoint(directory: str | Path, device: str | torch.device = "cpu") -
             ScoopGeometry(**config["scoop"]),
             {k: Normalizer.from_dict(v) for k, v in config["normalization"].items()},
             terrain_density(config),
+            PlateCollision(**config["plate_collision"]) if "plate_collision" in config else None,
         )
     except (KeyError, TypeError, ValueError) as e:
         raise CheckpointError(f"{directory / CONFIG}: invalid settings ({e})") from None

@@ -21,7 +21,7 @@ from lgbnd.gnn import TERRAIN, TOOL, GNNConfig, ParticleGNN
 from lgbnd.graph import knn_graph, knn_graph_and_neighbours
 from lgbnd.roi import CONTROL_DIM, RoIConfig, StepView, build_proposer
 from lgbnd.terrain import FALLBACK_DENSITY
-from lgbnd.tool import ScoopGeometry, rigid_carry, tool_particles
+from lgbnd.tool import PlateCollision, ScoopGeometry, from_tool_frame, push_out_of_plates, rigid_carry, to_tool_frame, tool_particles
 from lgbnd_types import PRECISIONS
 
 
@@ -122,6 +122,7 @@ class LGBND(nn.Module):
         scoop: ScoopGeometry | None = None,
         normalizers: dict[str, Normalizer] | None = None,
         terrain_density: float | None = None,
+        plate_collision: PlateCollision | None = None,
     ):
         super().__init__()
         # particles per m^3 of the training terrain (lgbnd.terrain.surface_density); heightmaps
@@ -145,6 +146,9 @@ class LGBND(nn.Module):
         # contact gate: a sample with nothing in reach of its scoop and nothing in motion is a quiet step
         # (no proposer, no GNN); off only to measure what it changes (bench/RESULTS.md)
         self.contact_gate = True
+        # the scoop's plates as solids: what a step moves into a plate is pushed back out (None: off;
+        # checkpoints from before it have none)
+        self.plate_collision = plate_collision
 
     @property
     def history(self) -> int:
@@ -161,7 +165,8 @@ class LGBND(nn.Module):
 
     def with_proposer(self, roi: RoIConfig) -> "LGBND":
         """The same dynamics with another RoI proposer (for Geo-X / full-graph comparisons)."""
-        other = LGBND(self.gnn_config, roi, self.scoop, self.normalizers, self.terrain_density).to(self.device)
+        other = LGBND(self.gnn_config, roi, self.scoop, self.normalizers, self.terrain_density,
+                      self.plate_collision).to(self.device)
         other.precision, other.contact_gate = self.precision, self.contact_gate
         other.gnn.load_state_dict(self.gnn.state_dict())
         if roi.kind == "learned" and self.roi_config.kind == "learned":
@@ -325,7 +330,7 @@ class LGBND(nn.Module):
             else:
                 active_mask = self.proposer(view)
         if not bool(active_mask.any()):
-            return self.quiet_step(state)
+            return self.collide(state, self.quiet_step(state), tool_poses)
         g = self.prepare(state, tool_poses, active_mask)
         disp = vectors_to_world(self.predict_displacement(g).double(), g.yaw.double())
         pos = state.pos.clone()
@@ -333,7 +338,34 @@ class LGBND(nn.Module):
         hist = torch.cat([state.hist[:, 1:], torch.zeros_like(state.hist[:, :1])], dim=1)
         hist[g.active, -1] = disp.float()
         counts = torch.bincount(state.sample[g.active], minlength=state.num_samples)
-        return StepOutput(PackedState(pos, hist, state.sample, state.num_samples), g.active, counts)
+        return self.collide(state, StepOutput(PackedState(pos, hist, state.sample, state.num_samples), g.active, counts),
+                            tool_poses)
+
+    def collide(self, before: PackedState, out: StepOutput, tool_poses: torch.Tensor) -> StepOutput:
+        """``out`` with every particle that the step left inside one of the scoop's plates pushed
+        back out to the side it came from (``lgbnd.tool.push_out_of_plates``), its history updated
+        to the displacement it made; ``out`` itself when ``plate_collision`` is off or nothing is inside.
+        Only particles near the scoop at t+1 are tested."""
+        if self.plate_collision is None:
+            return out
+        h = self.history
+        now, nxt = tool_poses[:, h], tool_poses[:, h + 1]
+        state = out.state
+        reach = self.scoop_radius + self.plate_collision.plate_thickness + self.plate_collision.clearance
+        near = ((state.pos - nxt[state.sample, :3]).square().sum(1) <= reach**2).nonzero().squeeze(1)
+        if near.numel() == 0:
+            return out
+        s = before.sample[near]
+        after = to_tool_frame(state.pos[near], nxt[s])
+        pushed = push_out_of_plates(after, to_tool_frame(before.pos[near], now[s]), self.scoop, self.plate_collision)
+        inside = (pushed != after).any(1)
+        if not bool(inside.any()):
+            return out
+        ids = near[inside]
+        pos, hist = state.pos.clone(), state.hist.clone()
+        pos[ids] = from_tool_frame(pushed[inside], nxt[s[inside]])
+        hist[ids, -1] = (pos[ids] - before.pos[ids]).float()
+        return StepOutput(PackedState(pos, hist, state.sample, state.num_samples), out.active, out.active_per_sample)
 
     def live_samples(self, view: StepView, state: PackedState, tool_poses: torch.Tensor) -> torch.Tensor:
         """(B,) bool: whether anything can move in each sample's step.

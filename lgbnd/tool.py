@@ -157,3 +157,52 @@ def rigid_carry(points, pose_now, pose_next, geometry: ScoopGeometry):
     held = inside_bucket(local, geometry, HELD_MARGIN, HEAP_MARGIN)
     moved = from_tool_frame(local, pose_next) - points
     return held, moved * held[..., None]
+
+
+@dataclass(frozen=True)
+class PlateCollision:
+    """The scoop as a solid for terrain particles: its plates' thickness (they lie below / outside
+    the surface points, as in the simulator's tool boxes) and the clearance a particle's centre
+    keeps from a plate (half a particle: in the simulator's episodes no cube centre comes closer
+    than 6 mm to a plate, bench/RESULTS.md)."""
+
+    plate_thickness: float = 0.004  # m, SimConfig.plate_thickness
+    clearance: float = 0.00625  # m, half the simulator's 1.25 cm cube
+
+    def __post_init__(self) -> None:
+        for name in ("plate_thickness", "clearance"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"plate collision {name} must be >= 0 m, got {v}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def plates(self, geometry: ScoopGeometry) -> list[tuple[int, float, float, tuple]]:
+        """Each plate grown by the clearance: (normal axis, solid interval lo, hi along it, and
+        ((axis, lo, hi), (axis, lo, hi)) its extent along the other two), tool frame, m."""
+        L, W, H, t, c = geometry.length, geometry.width, geometry.wall_height, self.plate_thickness, self.clearance
+        across, up = (1, -W / 2 - t - c, W / 2 + t + c), (2, -t - c, H + t / 2 + c)
+        along = (0, -L - t - c, c)
+        return [
+            (2, -t - c, c, (along, across)),  # bottom
+            (0, -L - t - c, -L + c, (across, up)),  # back
+            (1, W / 2 - c, W / 2 + t + c, (along, up)),  # left
+            (1, -W / 2 - t - c, -W / 2 + c, (along, up)),  # right
+        ]
+
+
+def push_out_of_plates(local, local_before, geometry: ScoopGeometry, collision: PlateCollision):
+    """Tool-frame points (n, 3) that end a step inside a plate (grown by the clearance) moved out
+    along its normal, to the side they were on before the step (``local_before``, the same points
+    in the tool frame before it): a plate is solid, nothing passes through it. numpy or torch.
+    """
+    out = local.clone() if _torch_tensor(local) else np.array(local, copy=True)
+    for axis, lo, hi, extent in collision.plates(geometry):
+        inside = (out[:, axis] > lo) & (out[:, axis] < hi)
+        for a, elo, ehi in extent:
+            inside = inside & (out[:, a] > elo) & (out[:, a] < ehi)
+        below = local_before[:, axis] < (lo + hi) / 2
+        out[inside & below, axis] = lo
+        out[inside & ~below, axis] = hi
+    return out

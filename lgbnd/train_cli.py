@@ -89,6 +89,20 @@ def _proposer_variants(model, path, compare: str | None):
         yield f"{_run_name(path)} {roi.name}", (model.with_proposer(roi) if roi != model.roi_config else model)
 
 
+def _collision_variants(label: str, model, choice: str):
+    """(label, model) with the scoop's plates solid or not (``--plate-collision``): "checkpoint" as
+    the checkpoint says; "on" also for checkpoints from before it, with the simulator's plates."""
+    from lgbnd.tool import PlateCollision
+
+    if choice == "checkpoint":
+        yield label, model
+        return
+    for on in (False, True) if choice == "both" else (choice == "on",):
+        variant = copy.copy(model)
+        variant.plate_collision = (model.plate_collision or PlateCollision()) if on else None
+        yield (f"{label} {'solid plates' if on else 'no collision'}" if choice == "both" else label), variant
+
+
 def cmd_eval(args) -> None:
     if args.what == "plan":
         return cmd_eval_plan(args)
@@ -108,12 +122,13 @@ def cmd_eval(args) -> None:
     predictors = list(baselines)
     for path in checkpoints:
         for label, m in _proposer_variants(load_checkpoint(path, args.device), path, args.compare):
-            if args.contact_gate in ("on", "both"):
-                predictors.append((label, m))
-            if args.contact_gate in ("off", "both"):  # what the gate changes (lgbnd.dynamics.LGBND.live_samples)
-                ungated = copy.copy(m)
-                ungated.contact_gate = False
-                predictors.append((f"{label} ungated", ungated))
+            for label, m in _collision_variants(label, m, args.plate_collision):
+                if args.contact_gate in ("on", "both"):
+                    predictors.append((label, m))
+                if args.contact_gate in ("off", "both"):  # what the gate changes (lgbnd.dynamics.LGBND.live_samples)
+                    ungated = copy.copy(m)
+                    ungated.contact_gate = False
+                    predictors.append((f"{label} ungated", ungated))
     report: dict = {"data": data, "horizon": args.horizon}
     if args.horizon > 0:
         windows = load_windows(data, first.history, args.horizon, args.max_windows, args.stride)
@@ -223,6 +238,10 @@ def register(sub) -> None:
     ev.add_argument("--stride", type=int, default=5, help="frames between window starts")
     ev.add_argument("--batch", type=int, default=8)
     ev.add_argument("--z-shift", type=float, default=0.0, help="also evaluate with the scene shifted in z by U(-s, s)")
+    ev.add_argument("--plate-collision", choices=("checkpoint", "on", "off", "both"), default="checkpoint",
+                    help="the scoop's plates as solids (what a step moves into one is pushed back out): as the "
+                         "checkpoint says, on (the simulator's plates for checkpoints without them), off, or both: "
+                         "a row each")
     ev.add_argument("--contact-gate", choices=("on", "off", "both"), default="on",
                     help="the model's contact gate (a step with nothing in reach of the scoop and nothing moving "
                          "moves nothing); both: a row each")

@@ -46,7 +46,7 @@ from lgbnd.gnn import GNNConfig
 from lgbnd.graph import knn_graph
 from lgbnd.heightmap_cnn import CNNConfig, HeightmapCNN, _crop, bed_grid, bed_heights, step_inputs
 from lgbnd.roi import LearnedRoI, RoIConfig
-from lgbnd.sim.dataset import WindowReader, dataset_density
+from lgbnd.sim.dataset import WindowReader, dataset_density, dataset_plate_collision
 
 
 @dataclass
@@ -300,7 +300,7 @@ def train_dynamics(cfg: TrainConfig, base: str | None = None, progress: bool = T
         if cfg.gnn and GNNConfig(**{**model.gnn_config.to_dict(), **cfg.gnn}) != model.gnn_config:
             # a new GNN on the base's proposer (train roi first, then the dynamics on its region)
             fresh = LGBND(GNNConfig(**{**model.gnn_config.to_dict(), **cfg.gnn}), model.roi_config, model.scoop,
-                          terrain_density=model.terrain_density)
+                          terrain_density=model.terrain_density, plate_collision=model.plate_collision)
             fresh.proposer.load_state_dict(model.proposer.state_dict())
             model = fresh.to(cfg.device).train()
         elif "steps" in (extra := read_config(base)["extra"]):  # the base's GNN was trained: fine-tune it
@@ -314,6 +314,8 @@ def train_dynamics(cfg: TrainConfig, base: str | None = None, progress: bool = T
         model.normalizers = measure_normalizers(model, batches, cfg)
     if model.terrain_density is None:
         model.terrain_density = dataset_density(cfg.data)
+    if model.plate_collision is None:  # the simulator's solid plates, in the push-forward steps and after
+        model.plate_collision = dataset_plate_collision(cfg.data)
     rng = random.Random(cfg.seed + start)
 
     def loss_fn():

@@ -29,6 +29,7 @@ from typing import Iterator
 import numpy as np
 
 from lgbnd.terrain import surface_density
+from lgbnd.tool import PlateCollision
 
 FORMAT = "lgbnd-sim-dataset/1"
 HELDOUT_SEED_OFFSET = 1_000_000  # training beds use seeds below this, held-out beds at or above it
@@ -245,3 +246,14 @@ def dataset_density(data_dir: str | os.PathLike, max_episodes: int = 50) -> floa
     if not values:
         raise ValueError(f"{data_dir}: no episodes to measure the particle density on")
     return float(np.median(values))
+
+
+def dataset_plate_collision(data_dir: str | os.PathLike) -> PlateCollision | None:
+    """The simulator's scoop plates as a dynamics model should treat them: ``SimConfig``'s plate
+    thickness and half its cube edge as the clearance, from ``dataset.json``; None where the
+    dataset does not record them."""
+    try:
+        config = json.loads((Path(data_dir) / "dataset.json").read_text())["config"]
+        return PlateCollision(float(config["plate_thickness"]), float(config["material"]["cube_size"]) / 2)
+    except (OSError, KeyError, TypeError, ValueError):
+        return None
