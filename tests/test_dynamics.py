@@ -224,3 +224,58 @@ def test_particles_in_motion_keep_a_step_live_with_the_scoop_away(store):
     for hist, live in ((still, False), (falling, True)):
         state = PackedState(pos, hist, torch.zeros(len(pos), dtype=torch.long), 1)
         assert model.live_samples(model.view(state, poses), state, poses).tolist() == [live]
+
+
+def test_points_end_a_step_outside_the_plates_on_the_side_they_came_from():
+    from lgbnd.tool import PlateCollision, ScoopGeometry, push_out_of_plates
+
+    g, c = ScoopGeometry(), PlateCollision(plate_thickness=0.004, clearance=0.006)
+    before = np.array([
+        [-0.04, 0.0, -0.02],  # below the bottom plate ...
+        [-0.04, 0.0, 0.02],  # ... and inside the bucket, both ending 1 mm from the plate
+        [-0.04, 0.0, -0.02],  # swept past by the plate: below before, inside after
+        [-0.04, 0.06, 0.02],  # outside the left wall
+        [-0.12, 0.0, 0.02],  # behind the back wall
+        [0.05, 0.0, 0.02],  # in front of the opening: untouched
+    ])
+    after = np.array([
+        [-0.04, 0.0, -0.001],
+        [-0.04, 0.0, 0.001],
+        [-0.04, 0.0, 0.003],
+        [-0.04, 0.043, 0.02],
+        [-0.083, 0.0, 0.02],
+        [0.02, 0.0, 0.02],
+    ])
+    out = push_out_of_plates(after, before, g, c)
+    np.testing.assert_allclose(out[:, 2][:3], [-0.010, 0.006, -0.010], atol=1e-12)
+    assert out[3, 1] == pytest.approx(0.04 + 0.004 + 0.006) and out[4, 0] == pytest.approx(-0.08 - 0.004 - 0.006)
+    np.testing.assert_array_equal(out[5], after[5])
+    np.testing.assert_array_equal(np.delete(out, [0, 1, 2], 0)[:, 2], np.delete(after, [0, 1, 2], 0)[:, 2])
+    torch_out = push_out_of_plates(torch.from_numpy(after), torch.from_numpy(before), g, c)
+    np.testing.assert_array_equal(torch_out.numpy(), out)
+
+
+def test_a_step_never_leaves_a_particle_inside_a_plate(store):
+    """With the plates solid, no particle near the scoop ends a step inside one; without, some do."""
+    from lgbnd.tool import PlateCollision, to_tool_frame
+
+    model = random_model("full")
+    path = scoop_path(steps=4)
+    collision = PlateCollision()
+
+    def inside(positions, pose):
+        local = to_tool_frame(positions, pose)
+        for axis, lo, hi, extent in collision.plates(model.scoop):
+            m = (local[:, axis] > lo + 1e-9) & (local[:, axis] < hi - 1e-9)
+            for a, elo, ehi in extent:
+                m &= (local[:, a] > elo + 1e-9) & (local[:, a] < ehi - 1e-9)
+            if m.any():
+                return True
+        return False
+
+    free = rollout(model, store, [path], record=[True])
+    model.plate_collision = collision
+    solid = rollout(model, store, [path], record=[True])
+    assert len(solid.steps[0]) == len(path) - 1
+    assert any(inside(p, pose) for p, pose in zip(free.steps[0], path[1:]))
+    assert not any(inside(p, pose) for p, pose in zip(solid.steps[0], path[1:]))

@@ -11,6 +11,7 @@ from lgbnd.checkpoint import load_checkpoint
 from lgbnd.cli import main
 from lgbnd.evaluation import load_windows
 from lgbnd.sim.dataset import dataset_density
+from lgbnd.tool import PlateCollision
 from lgbnd.training import TrainConfig, dynamics_loss, train_dynamics, train_roi
 
 FIXTURE = Path(__file__).parent / "fixtures" / "tiny_sim"
@@ -40,6 +41,10 @@ def test_dynamics_training_lowers_the_loss_and_reloads_identically(tmp_path, win
     # the training terrain's particle density is measured and kept (the fixture records 600 of 900 cubes)
     assert trained.terrain_density == dataset_density(FIXTURE)
     assert 0.5e5 < trained.terrain_density < 3e5
+    # ... and so are the simulator's solid plates: its plate thickness, half its cube as the clearance
+    sim = json.loads((FIXTURE / "dataset.json").read_text())["config"]
+    assert trained.plate_collision == again.plate_collision == PlateCollision(
+        sim["plate_thickness"], sim["material"]["cube_size"] / 2)
 
 
 def test_training_resumes_from_its_last_checkpoint(tmp_path):
@@ -181,3 +186,16 @@ def test_eval_scores_the_contact_gate_on_and_off(tmp_path, capsys):
     assert code == 0
     names = [r["name"] for r in json.loads((tmp_path / "g.json").read_text())["windows"]]
     assert names == ["no motion", "rigid carry", "g L-GBND", "g L-GBND ungated"]
+
+
+def test_a_checkpoint_from_before_plate_collision_loads_without_it_and_eval_can_add_it(tmp_path, capsys):
+    ckpt = Path(train_dynamics(_cfg(tmp_path, "p", 2), progress=False))
+    config = json.loads((ckpt / "config.json").read_text())
+    del config["plate_collision"]
+    (ckpt / "config.json").write_text(json.dumps(config))
+    assert load_checkpoint(ckpt).plate_collision is None
+    code = main(["eval", "--checkpoint", str(ckpt), "--data", str(FIXTURE), "--horizon", "0", "--episodes", "2",
+                 "--plate-collision", "both", "--json", str(tmp_path / "p.json")])
+    assert code == 0
+    rows = json.loads((tmp_path / "p.json").read_text())["trajectories"]
+    assert [r["name"] for r in rows] == ["no motion", "rigid carry", "p L-GBND no collision", "p L-GBND solid plates"]
