@@ -103,6 +103,8 @@ def cmd_ship(args) -> None:
     lines += ["## Model", "", f"- GNN: `{json.dumps(model.gnn_config.to_dict())}`",
               f"- RoI proposer: `{json.dumps(model.roi_config.to_dict())}`",
               f"- scoop: `{json.dumps(model.scoop.to_dict())}`",
+              "- plate collision (the scoop's plates are solid; a step pushes what it moves into one back out): "
+              + (f"`{json.dumps(model.plate_collision.to_dict())}`" if model.plate_collision else "off"),
               f"- parameters: {sum(p.numel() for p in model.parameters()):,}", ""]
     lines += ["## Data", ""]
     if totals:

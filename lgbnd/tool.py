@@ -192,6 +192,9 @@ class PlateCollision:
         ]
 
 
+PUSH_PAST = 1e-6  # m
+
+
 def push_out_of_plates(local, local_before, geometry: ScoopGeometry, collision: PlateCollision):
     """Tool-frame points (n, 3) that end a step inside a plate (grown by the clearance) moved out
     along its normal, to the side they were on before the step (``local_before``, the same points
@@ -203,6 +206,8 @@ def push_out_of_plates(local, local_before, geometry: ScoopGeometry, collision: 
         for a, elo, ehi in extent:
             inside = inside & (out[:, a] > elo) & (out[:, a] < ehi)
         below = local_before[:, axis] < (lo + hi) / 2
-        out[inside & below, axis] = lo
-        out[inside & ~below, axis] = hi
+        # just past the face: a point pushed onto another plate's edge must not sit on it, where
+        # rounding (e.g. of a scene 100 m up) would decide whether that plate pushes it too
+        out[inside & below, axis] = lo - PUSH_PAST
+        out[inside & ~below, axis] = hi + PUSH_PAST
     return out

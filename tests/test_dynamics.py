@@ -25,7 +25,11 @@ def _rotate(points: np.ndarray, angle: float) -> np.ndarray:
 def test_translation_invariance(store, kind, carry_prior, shift):
     # Two steps: the invariance is a property of each step; over long rollouts an untrained
     # model is chaotic and float64 rounding of the shift (1e-14 m) can flip a k-NN near-tie.
+    from lgbnd.tool import PlateCollision
+
     model = random_model(kind, carry_prior=carry_prior)
+    if carry_prior:  # as shipped: the carried-load prior and solid plates
+        model.plate_collision = PlateCollision()
     shift = np.array(shift)
     path = scoop_path(steps=2)
     base = rollout(model, store, [path])
@@ -247,8 +251,8 @@ def test_points_end_a_step_outside_the_plates_on_the_side_they_came_from():
         [0.02, 0.0, 0.02],
     ])
     out = push_out_of_plates(after, before, g, c)
-    np.testing.assert_allclose(out[:, 2][:3], [-0.010, 0.006, -0.010], atol=1e-12)
-    assert out[3, 1] == pytest.approx(0.04 + 0.004 + 0.006) and out[4, 0] == pytest.approx(-0.08 - 0.004 - 0.006)
+    np.testing.assert_allclose(out[:, 2][:3], [-0.010, 0.006, -0.010], atol=2e-6)
+    assert out[3, 1] == pytest.approx(0.05, abs=2e-6) and out[4, 0] == pytest.approx(-0.09, abs=2e-6)
     np.testing.assert_array_equal(out[5], after[5])
     np.testing.assert_array_equal(np.delete(out, [0, 1, 2], 0)[:, 2], np.delete(after, [0, 1, 2], 0)[:, 2])
     torch_out = push_out_of_plates(torch.from_numpy(after), torch.from_numpy(before), g, c)
