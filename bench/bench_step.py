@@ -213,6 +213,7 @@ def fast_path_table(checkpoint: str, batches: list[int], min_seconds: float) -> 
     set against the fast path's best step time.
     """
     model = load_checkpoint(checkpoint).eval()
+    model.plate_collision = None  # the frozen step predates it: compare the same step
     store = terrain(0.5, 0.024)
     windows = mid_drag_windows(store, max(batches), model.history, np.random.default_rng(0))
     rate = gemm_rate(model.gnn_config.hidden)
