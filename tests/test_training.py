@@ -165,7 +165,8 @@ def test_ship_writes_the_card_and_stamps_the_density(tmp_path, capsys):
     assert main(["ship", "--checkpoint", str(ckpt), "--name", "m", "--models-dir", str(models)]) == 0
     density = dataset_density(FIXTURE)
     assert load_checkpoint(models / "m").terrain_density == density
-    assert "## Particle density" in (models / "m" / "MODEL_CARD.md").read_text()
+    card = (models / "m" / "MODEL_CARD.md").read_text()
+    assert "## Particle density" in card and '"plate_thickness": 0.004, "clearance": 0.00625' in card
     # a checkpoint from before the record: measured and stamped in place, the card's other text kept
     config = json.loads((models / "m" / "config.json").read_text())
     config.pop("terrain")
