@@ -3,7 +3,8 @@
 For every sample: express its particles in the tool frame at time t, ask the RoI
 proposer which terrain particles may move, build the k-NN subgraph of those particles
 and the tool, predict their displacements with the GNN and write them back. Particles
-outside the RoI are not touched at all (bit-identical). Samples with different RoI
+outside the RoI are not touched at all (bit-identical), except where the scoop's plates,
+solid when the checkpoint says so, push them out of the way. Samples with different RoI
 sizes are concatenated, never padded.
 """
 
@@ -21,7 +22,8 @@ from lgbnd.gnn import TERRAIN, TOOL, GNNConfig, ParticleGNN
 from lgbnd.graph import knn_graph, knn_graph_and_neighbours
 from lgbnd.roi import CONTROL_DIM, RoIConfig, StepView, build_proposer
 from lgbnd.terrain import FALLBACK_DENSITY
-from lgbnd.tool import PlateCollision, ScoopGeometry, from_tool_frame, push_out_of_plates, rigid_carry, to_tool_frame, tool_particles
+from lgbnd.tool import (PlateCollision, ScoopGeometry, from_tool_frame, push_out_of_plates, rigid_carry, to_tool_frame,
+                        tool_particles)
 from lgbnd_types import PRECISIONS
 
 
@@ -310,7 +312,8 @@ class LGBND(nn.Module):
         pitch, roll in rad); the control is the motion t -> t+1. ``active_mask`` (N,) bool
         replaces the proposer (training's push-forward step). Returns the state at t+1 (active
         particles moved by the GNN's displacement, world frame, m; every other particle
-        bit-identical), the (n,) active row ids and the RoI size of each sample (B,).
+        bit-identical unless a plate pushes it, :meth:`collide`), the (n,) active row ids and the
+        RoI size of each sample (B,).
 
         A step whose RoI is empty costs no graph and no GNN call; with no particle within the
         proposer's reach of any tool it costs no proposer call either (the tool in the air). With

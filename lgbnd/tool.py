@@ -192,7 +192,7 @@ class PlateCollision:
         ]
 
 
-PUSH_PAST = 1e-6  # m
+PUSH_PAST = 1e-6  # m: how far past a plate's face a pushed point lands
 
 
 def push_out_of_plates(local, local_before, geometry: ScoopGeometry, collision: PlateCollision):
