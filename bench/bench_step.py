@@ -40,6 +40,7 @@ import numpy as np
 import torch
 
 from lgbnd.checkpoint import load_checkpoint
+from lgbnd.models_dir import default_checkpoint
 from lgbnd.dynamics import LGBND
 from lgbnd.machine import describe_machine
 from lgbnd.gnn import GNNConfig
@@ -307,7 +308,8 @@ def main() -> None:
     ap.add_argument("--node-budget", type=int, default=1_600_000, help="skip full-graph cells with more nodes")
     ap.add_argument("--scale-one", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--fast-path", action="store_true", help="today's step vs the current one (see above)")
-    ap.add_argument("--checkpoint", default="models/lgbnd-sapien-v1", help="for --fast-path and --in-the-air")
+    ap.add_argument("--checkpoint", default=str(default_checkpoint()),
+                    help="for --fast-path and --in-the-air (default: the shipped default checkpoint)")
     ap.add_argument("--batches", default="1,16,256", help="for --fast-path and --in-the-air")
     ap.add_argument("--in-the-air", action="store_true", help="steps with the scoop above the bed, contact gate off/on")
     args = ap.parse_args()
