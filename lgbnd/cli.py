@@ -94,6 +94,12 @@ def writable_file(text: str) -> str:
     return text
 
 
+def existing_file(text: str) -> str:
+    if not Path(text).expanduser().is_file():
+        raise argparse.ArgumentTypeError(f"no file {text!r}")
+    return text
+
+
 class Parser(argparse.ArgumentParser):
     """argparse with one-line errors (exit 2) and checked numeric options (``checked_number``),
     for every subcommand's options, argument groups included."""

@@ -18,7 +18,7 @@ size varies.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -193,6 +193,30 @@ def batch_sweep(model: LGBND, batches: list[int], budget: float, settings: Trial
     return rows
 
 
+SAME_BEDS = ("trials", "trajectories", "seed", "cubes")  # settings that make two runs' trials the same trials
+
+
+def merge_runs(results: dict, earlier: dict, settings: TrialSettings) -> dict:
+    """``results`` plus the planners of an ``earlier`` run's planning.json it lacks, task by task.
+
+    The earlier run must have played the same trials on the same beds (:data:`SAME_BEDS`); a
+    planner without rollouts (the heuristic) gives the same trials on any machine, so an MPPI
+    rerun can be set next to it without replaying it.
+    """
+    theirs = earlier.get("settings")
+    if theirs is None:
+        raise ValueError("the earlier planning.json records no settings (written before --merge existed); rerun it")
+    mine = asdict(settings)
+    differ = [k for k in SAME_BEDS if theirs.get(k) != mine[k]]
+    if differ:
+        raise ValueError("the earlier run played other trials: " + ", ".join(f"{k} {theirs.get(k)} vs {mine[k]}" for k in differ))
+    merged = {task: dict(by_planner) for task, by_planner in results.items()}
+    for task, by_planner in merged.items():
+        for planner, trials in earlier["tasks"].get(task, {}).items():
+            by_planner.setdefault(planner, trials)
+    return merged
+
+
 def summarise(trials: list[dict]) -> list[tuple[float, float, float]]:
     """(median, q25, q75) of the observed L1 per trajectory index."""
     a = np.array([t["l1"] for t in trials])
@@ -268,7 +292,8 @@ def write_report(results: dict, sweep: list[dict], out_dir: Path, machine: str, 
                          f"{r['predicted_l1_mm']:.2f} | {r['observed_l1_mm']:.2f} | {r['start_l1_mm']:.2f} |")
     report = out_dir / "PLANNING.md"
     report.write_text("\n".join(lines) + "\n")
-    (out_dir / "planning.json").write_text(json.dumps({"tasks": results, "batch_sweep": sweep}, indent=1))
+    (out_dir / "planning.json").write_text(json.dumps({"settings": asdict(settings), "tasks": results,
+                                                       "batch_sweep": sweep}, indent=1))
     _plot(results, out_dir / "planning_l1.png")
     return report
 

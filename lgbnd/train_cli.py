@@ -165,7 +165,7 @@ def cmd_eval_plan(args) -> None:
 
     from lgbnd.checkpoint import load_checkpoint
     from lgbnd.models_dir import default_checkpoint
-    from lgbnd.plan_eval import TrialSettings, batch_sweep, run_trials, write_report
+    from lgbnd.plan_eval import TrialSettings, batch_sweep, merge_runs, run_trials, write_report
 
     torch.set_num_threads(args.threads)
     path = (args.checkpoint or [None])[0] or default_checkpoint()
@@ -174,8 +174,13 @@ def cmd_eval_plan(args) -> None:
     model = load_checkpoint(path, args.device)
     settings = TrialSettings(trials=args.trials, trajectories=args.trajectories, budget=args.budget,
                              batch=args.batch_size, iterations=args.iterations, cubes=args.cubes, shards=args.shards)
+    earlier = json.loads(Path(args.merge).read_text()) if args.merge else None
+    if earlier is not None:
+        merge_runs({}, earlier, settings)  # refuse a run of other trials before hours of planning
     results = run_trials(model, args.tasks.split(","), args.planners.split(","), settings, workers=args.workers,
                          checkpoint=path, device=args.device)
+    if earlier is not None:
+        results = merge_runs(results, earlier, settings)
     from lgbnd.machine import describe_machine
 
     report = write_report(results, [], Path(args.out), describe_machine(args.device), settings)  # kept if the sweep fails
@@ -187,7 +192,7 @@ def cmd_eval_plan(args) -> None:
 
 
 def register(sub) -> None:
-    from lgbnd.cli import writable_file
+    from lgbnd.cli import existing_file, writable_file
 
     train = sub.add_parser("train", help="train the dynamics GNN, the RoI proposer or the 2-D CNN baseline")
     train.add_argument("what", choices=["dynamics", "roi", "cnn", "finetune"],
@@ -264,4 +269,7 @@ def register(sub) -> None:
     plan.add_argument("--shards", type=int, default=1,
                       help="processes each MPPI batch is split over, within a trial (lgbnd plan --shards)")
     plan.add_argument("--out", default="bench", help="folder for PLANNING.md, planning.json, planning_l1.png")
+    plan.add_argument("--merge", type=existing_file, metavar="PLANNING_JSON",
+                      help="add the planners of an earlier run of the same trials (its planning.json) that this "
+                           "run does not play, e.g. the heuristic's, which uses no model time")
     ev.set_defaults(func=cmd_eval)

@@ -74,3 +74,26 @@ def test_plan_summary_counts_executed_worse_and_correlation():
     assert "1 left the terrain more than 0.5 mm worse (worst +0.80 mm)" in text
     # over the executed plans only: predicted gains 1, 0.5, 1.2 against observed 1, -0.8, 1
     assert "correlation 0.96" in text, text
+
+
+def test_eval_plan_merges_an_earlier_run_of_the_same_trials(tmp_path, capsys):
+    import torch
+
+    torch.manual_seed(0)
+    ckpt = save_checkpoint(LGBND(), tmp_path / "m")
+    common = ["eval", "plan", "--checkpoint", str(ckpt), "--tasks", "hole", "--trials", "1", "--trajectories", "1",
+              "--budget", "0.3", "--batch-size", "2", "--cubes", "500"]
+    assert main(common + ["--planners", "heuristic", "--out", str(tmp_path / "h")]) == 0
+    earlier = json.loads((tmp_path / "h" / "planning.json").read_text())
+    assert earlier["settings"]["trials"] == 1 and set(earlier["tasks"]["hole"]) == {"heuristic"}
+    assert main(common + ["--planners", "mppi", "--merge", str(tmp_path / "h" / "planning.json"),
+                          "--out", str(tmp_path / "both")]) == 0
+    both = json.loads((tmp_path / "both" / "planning.json").read_text())["tasks"]["hole"]
+    assert set(both) == {"mppi", "heuristic"} and both["heuristic"] == earlier["tasks"]["hole"]["heuristic"]
+    assert both["mppi"][0]["l1"][0] == both["heuristic"][0]["l1"][0]  # the same bed
+    capsys.readouterr()
+    # other trials (here another bed size) are refused before any planning, in one line
+    assert main(common[:-1] + ["400", "--planners", "mppi", "--merge", str(tmp_path / "h" / "planning.json"),
+                               "--out", str(tmp_path / "x")]) == 2
+    assert "the earlier run played other trials: cubes 500 vs 400" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
