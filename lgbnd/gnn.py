@@ -180,8 +180,16 @@ class ParticleGNN(nn.Module):
         w_receiver, w_sender = first.weight[:, f_edge : f_edge + c], first.weight[:, f_edge + c :]
         per_pair = (F.linear(emb, w_receiver, first.bias)[:, None] + F.linear(emb, w_sender)[None]).flatten(0, 1)
         pair = node_class.index_select(0, receivers) * NUM_CLASSES + node_class.index_select(0, senders)
-        x = torch.addmm(per_pair.index_select(0, pair), edge_x, first.weight[:, :f_edge].t())
-        return nodes, run_mlp(self.edge_encoder, x, start=1)
+        w_edge = first.weight[:, :f_edge].t()
+        if torch.is_grad_enabled():
+            x = torch.addmm(per_pair.index_select(0, pair), edge_x, w_edge)
+            return nodes, run_mlp(self.edge_encoder, x, start=1)
+        # inference: EDGE_CHUNK edges at a time, so the MLP's temporaries stay in cache
+        edges = edge_x.new_empty(edge_x.shape[0], first.weight.shape[0])
+        for lo in range(0, edge_x.shape[0], EDGE_CHUNK):
+            x = torch.addmm(per_pair.index_select(0, pair[lo : lo + EDGE_CHUNK]), edge_x[lo : lo + EDGE_CHUNK], w_edge)
+            edges[lo : lo + EDGE_CHUNK] = run_mlp(self.edge_encoder, x, start=1)
+        return nodes, edges
 
     def forward(self, node_x, node_class, edge_x, senders, receivers):
         """Normalised displacement of every node over one step.

@@ -186,9 +186,13 @@ class ModelDynamics:
 
 # -- the sampling space -----------------------------------------------------------------
 class ParamSpace:
-    """Affine map between normalised u in [0, 1]^D and a family's parameters."""
+    """Affine map between normalised u in [0, 1]^D and a family's parameters.
 
-    def __init__(self, family: str, workspace: Workspace):
+    ``ranges`` ({name: (low, high)}) narrows named parameters inside their valid range, e.g.
+    to the motions a model was trained on (``lgbnd.sim.episode.trained_envelope``).
+    """
+
+    def __init__(self, family: str, workspace: Workspace, ranges: dict[str, tuple[float, float]] | None = None):
         if family not in FAMILIES:
             raise PlanningError(f"unknown trajectory family {family!r}; expected one of {sorted(FAMILIES)}")
         specs = FAMILIES[family]
@@ -198,6 +202,14 @@ class ParamSpace:
         self.high = np.array([s.high for s in specs], np.float64)
         self.low[:2] = workspace.x_min, workspace.y_min
         self.high[:2] = workspace.x_max, workspace.y_max
+        for name, (lo, hi) in (ranges or {}).items():
+            if name not in self.names[2:]:
+                raise PlanningError(f"{family} has no parameter {name!r} to narrow; expected one of {self.names[2:]}")
+            i = self.names.index(name)
+            lo, hi = max(float(lo), self.low[i]), min(float(hi), self.high[i])
+            if not lo <= hi:
+                raise PlanningError(f"{family} {name} range ({lo}, {hi}) lies outside [{specs[i].low}, {specs[i].high}]")
+            self.low[i], self.high[i] = lo, hi
         self.periodic = np.array([n == "yaw" for n in self.names])
         self.workspace = workspace
 
@@ -216,11 +228,14 @@ class ParamSpace:
     def to_params(self, u: np.ndarray) -> TrajectoryParams:
         return TrajectoryParams(self.family, tuple(self.to_values(u)))
 
-    def to_u(self, params: TrajectoryParams) -> np.ndarray | None:
-        """The normalised point of ``params`` (None: another family, or outside this space's ranges)."""
+    def to_u(self, params: TrajectoryParams, project: bool = False) -> np.ndarray | None:
+        """The normalised point of ``params`` (None: another family, or outside this space's ranges;
+        with ``project``, values outside the ranges are first clipped onto them)."""
         if params.family != self.family:
             return None
         v = np.asarray(params.values, np.float64)
+        if project:
+            v = np.where(self.periodic, v, np.clip(v, self.low, self.high))
         span = np.where(self.high > self.low, self.high - self.low, 1.0)
         u = (v - self.low) / span
         if np.any(~self.periodic & ((u < -1e-9) | (u > 1 + 1e-9))):
@@ -229,10 +244,10 @@ class ParamSpace:
 
     def proposals(self, params: Sequence[TrajectoryParams], path_of: Callable[[np.ndarray], np.ndarray],
                   admits: Callable[[np.ndarray], bool]) -> tuple[np.ndarray, list[np.ndarray]]:
-        """The given trajectories that lie in this space and whose path ``admits``: (u, paths)."""
+        """The given trajectories, clipped onto this space's ranges, whose path ``admits``: (u, paths)."""
         rows, paths = [], []
         for p in params:
-            u = self.to_u(p)
+            u = self.to_u(p, project=True)
             if u is not None:
                 path = path_of(u)
                 if admits(path):
@@ -343,6 +358,7 @@ def plan_mppi(
     density: float | None = None,
     proposals: Sequence[TrajectoryParams] = (),
     heuristic_proposals: int = 0,
+    param_ranges: dict[str, dict[str, tuple[float, float]]] | None = None,
 ) -> PlanDecision:
     """Plan the next trajectory with MPPI (paper Alg. 2); see the module docstring.
 
@@ -358,6 +374,8 @@ def plan_mppi(
     the random samples (a probe batch of 2 holds one of each); ``heuristic_proposals`` adds that many
     of the heuristic's best DP candidates (:func:`lgbnd.heuristic.heuristic_candidates`)
     after them, so the model ranks the heuristic's open-loop guesses next to its own samples.
+    ``param_ranges`` ({family: {name: (low, high)}}) narrows the search (:class:`ParamSpace`),
+    e.g. to the motions the model was trained on; proposals are clipped into it.
     """
     t0 = time.perf_counter()
     state = check_state(state)
@@ -377,7 +395,7 @@ def plan_mppi(
     store = as_store(terrain, depth, density or getattr(model, "fill_density", None), history=getattr(model, "history", 3))
     scorer = Scorer.of(target, mask, store, empty_height)
     grid = scorer.grid
-    space = ParamSpace(STATE_FAMILY[state], workspace or Workspace.of(target))
+    space = ParamSpace(STATE_FAMILY[state], workspace or Workspace.of(target), (param_ranges or {}).get(STATE_FAMILY[state]))
     carried = carried_particles(store, state, tool_pose, dynamics.scoop)
     now, current_score = scorer.now(store, carried)
     sized = deadline is not None and hasattr(dynamics, "sample_step_seconds")  # the dynamics measures its cost

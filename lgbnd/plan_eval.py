@@ -66,6 +66,27 @@ class TrialSettings:
     seed: int = 2_000_000  # bed seeds, disjoint from training and held-out seeds
     cubes: int = 3200
     shards: int = 1  # processes each MPPI batch is split over (lgbnd.sharded_dynamics)
+    envelope: str = "full"  # MPPI's search box: "full" (every valid motion) or "trained" (the data's motions)
+
+    def __post_init__(self) -> None:
+        if self.envelope not in ENVELOPES:
+            raise ValueError(f"envelope must be one of {ENVELOPES}, got {self.envelope!r}")
+
+    def planner_label(self, planner: str) -> str:
+        """The planner's name in the results: MPPI searching the trained envelope is told apart."""
+        return "mppi (trained envelope)" if planner == "mppi" and self.envelope == "trained" else planner
+
+
+ENVELOPES = ("full", "trained")
+
+
+def param_ranges(envelope: str) -> dict | None:
+    """MPPI's ``param_ranges`` for an envelope: None for the full space, else the generator's motions."""
+    if envelope == "full":
+        return None
+    from lgbnd.sim.episode import trained_envelope
+
+    return trained_envelope()
 
 
 def _bed(seed: int, settings: TrialSettings, history: int) -> SimExecutor:
@@ -96,7 +117,8 @@ def make_planner(name: str, model: LGBND, target: Heightmap, spaces: dict[str, W
     mask = task_mask(target)
     if name == "mppi":
         return receding_horizon(dynamics, target, mask=mask, workspaces=spaces, seed=seed,
-                                budget=settings.budget, batch_size=settings.batch, iterations=settings.iterations)
+                                budget=settings.budget, batch_size=settings.batch, iterations=settings.iterations,
+                                param_ranges=param_ranges(settings.envelope))
     if name == "heuristic":
         return lambda store, state, pose: plan_heuristic(
             store, target, mask=mask, state=state, tool_pose=pose, workspace=spaces[state], scoop=model.scoop
@@ -170,7 +192,8 @@ def run_trials(model: LGBND, tasks: list[str], planners: list[str], settings: Tr
                 done[futures[fut]] = fut.result()
                 bar.update()
     bar.close()
-    return {t: {p: [done[(t, p, i)] for i in range(settings.trials)] for p in planners} for t in tasks}
+    return {t: {settings.planner_label(p): [done[(t, p, i)] for i in range(settings.trials)] for p in planners}
+            for t in tasks}
 
 
 def batch_sweep(model: LGBND, batches: list[int], budget: float, settings: TrialSettings) -> list[dict]:
@@ -183,7 +206,8 @@ def batch_sweep(model: LGBND, batches: list[int], budget: float, settings: Trial
         dynamics = planner_dynamics(model, settings.shards)
         try:
             plan = plan_mppi(dynamics, ex.observe().terrain, target, mask=mask, budget=budget, batch_size=b,
-                             seed=0, workspace=workspaces(ex, target)["empty"])
+                             seed=0, workspace=workspaces(ex, target)["empty"],
+                             param_ranges=param_ranges(settings.envelope))
         finally:
             dynamics.close()
         result = run_task(ex, target, lambda *_: plan, mask=mask, max_trajectories=1)
@@ -269,6 +293,7 @@ def write_report(results: dict, sweep: list[dict], out_dir: Path, machine: str, 
     lines = ["# Closed-loop planning in SAPIEN", "", f"machine: {machine}", "",
              f"MPPI: batch {settings.batch}, {its}, budget {settings.budget:g} s per plan"
              + (f", each batch split over {settings.shards} processes" if settings.shards > 1 else "")
+             + (", searching only the motions of the training data (trained envelope)" if settings.envelope == "trained" else "")
              + f"; {settings.cubes} cubes per bed; "
              f"spoil strip y >= {SPOIL_Y} m not scored.", ""]
     for task, by_planner in results.items():

@@ -18,6 +18,7 @@ from lgbnd.planner import (
     ModelExecutor,
     Observation,
     ParamSpace,
+    PlanningError,
     Workspace,
     affordable_batch,
     beats_doing_nothing,
@@ -119,6 +120,39 @@ def test_sampled_params_always_in_range(family):
     costs = rng.uniform(0, 1, len(u))
     mean, std = mppi_update(space.clamp(u), costs, 0.1, space.periodic, 0.02, 0.5)
     assert np.all((mean >= 0) & (mean <= 1)) and np.all((std >= 0.02) & (std <= 0.5))
+
+
+def test_param_ranges_narrow_the_search_and_clip_proposals():
+    from lgbnd.sim.episode import trained_envelope
+
+    envelope = trained_envelope()
+    ws = Workspace(0.1, 0.4, -0.2, 0.3)
+    space = ParamSpace("pds", ws, envelope["pds"])
+    rng = np.random.default_rng(0)
+    for ui in rng.uniform(0, 1, (500, space.dim)):
+        p = space.to_params(ui)
+        for name, (lo, hi) in envelope["pds"].items():
+            assert lo - 1e-12 <= p[name] <= hi + 1e-12, name
+    assert space.to_params(np.ones(space.dim))["depth"] == pytest.approx(0.045)
+    # a proposal from outside (the heuristic's 1.2 rad curl, 5 cm lift) is clipped onto the box
+    outside = TrajectoryParams.from_dict("pds", dict(x=0.2, y=0.0, yaw=0.0, depth=0.03, attack=0.2, drag_length=0.08,
+                                                     drag_dz=0.0, curl=1.2, lift=0.05))
+    assert space.to_u(outside) is None
+    clipped = space.to_params(space.to_u(outside, project=True))
+    assert clipped["curl"] == pytest.approx(1.1) and clipped["lift"] == pytest.approx(0.04)
+    assert clipped["depth"] == pytest.approx(0.03) and clipped["yaw"] == pytest.approx(0.0)
+    with pytest.raises(PlanningError, match="no parameter 'height'"):
+        ParamSpace("pds", ws, {"height": (0.0, 1.0)})
+    with pytest.raises(PlanningError, match="outside"):
+        ParamSpace("pds", ws, {"depth": (0.5, 0.6)})
+    # MPPI rolls out only motions inside the ranges, proposals included
+    store = toy_store(toy_terrain())
+    dyn = SweepDynamics()
+    plan_mppi(dyn, store, flat_target(), budget=None, iterations=2, batch_size=6, seed=0, heuristic_proposals=2,
+              param_ranges=envelope)
+    paths = [p for batch, _ in dyn.calls for p in batch]
+    lowest = min(float(p[:, 2].min()) for p in paths)  # the toy surface lies at 0.05 m or above
+    assert len(paths) == 12 and lowest >= 0.05 - 0.045 - 0.01 - 1e-9  # envelope depth + drag_dz (full: 12 cm)
 
 
 def test_mppi_update_weights_favour_low_cost():

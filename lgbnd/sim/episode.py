@@ -422,6 +422,25 @@ class Bed:
 # ----------------------------------------------------------------------------- sampling
 
 
+# The motions the generator samples (lgbnd-sim/1); a model trained on its episodes has seen no others.
+SCOOP_RANGES = {"depth": (0.02, 0.045), "attack": (0.1, 0.5), "drag_length": (0.04, 0.11), "drag_dz": (-0.01, 0.01),
+                "lift": (0.02, 0.04)}
+SCOOP_CURL_OVER_ATTACK = (0.25, 0.6)  # a scoop's curl is its attack plus this much (rad)
+PUSH_RANGES = {"depth": (0.008, 0.03), "attack": (0.0, 0.3), "drag_length": (0.04, 0.20), "drag_dz": (-0.01, 0.01),
+               "lift": (0.0, 0.03)}  # curl 0
+DUMP_HEIGHT = (0.05, 0.12)  # m; pitches: the carry pitch the scoop ends with, then poured to up to 1.6 rad
+
+
+def trained_envelope() -> dict[str, dict[str, tuple[float, float]]]:
+    """Per trajectory family, the box of parameter values the generator's episodes span (scoops and
+    pushes together for ``pds``): where a model trained on them is interpolating. Parameters not
+    named (entry point, yaw, the dump's pitches) span their whole range in the data."""
+    pds = {k: (min(SCOOP_RANGES[k][0], PUSH_RANGES[k][0]), max(SCOOP_RANGES[k][1], PUSH_RANGES[k][1]))
+           for k in SCOOP_RANGES}
+    pds["curl"] = (0.0, SCOOP_RANGES["attack"][1] + SCOOP_CURL_OVER_ATTACK[1])
+    return {"pds": pds, "dump": {"height": DUMP_HEIGHT}}
+
+
 def _uniform(rng: np.random.Generator, lo: float, hi: float) -> float:
     return float(rng.uniform(lo, hi))
 
@@ -440,19 +459,22 @@ def propose(mode: str, rng: np.random.Generator, bed: Bed, pos: np.ndarray, carr
         if mode == "dump":
             pre = float(np.clip(carry_pitch, -1.6, 0.0))
             post_hi = min(1.6, pre + (cfg.max_steps - 6) * 0.04)
-            values = dict(x=x, y=y, height=_uniform(rng, 0.05, 0.12), yaw=yaw, pre_pitch=pre,
+            values = dict(x=x, y=y, height=_uniform(rng, *DUMP_HEIGHT), yaw=yaw, pre_pitch=pre,
                           post_pitch=_uniform(rng, min(0.6, post_hi), post_hi))
             params = TrajectoryParams.from_dict("dump", values)
         else:
             if mode == "scoop":
-                attack = _uniform(rng, 0.1, 0.5)
-                values = dict(x=x, y=y, yaw=yaw, depth=_uniform(rng, 0.02, 0.045), attack=attack,
-                              drag_length=_uniform(rng, 0.04, 0.11), drag_dz=_uniform(rng, -0.01, 0.01),
-                              curl=_uniform(rng, attack + 0.25, attack + 0.6), lift=_uniform(rng, 0.02, 0.04))
+                r = SCOOP_RANGES
+                attack = _uniform(rng, *r["attack"])
+                values = dict(x=x, y=y, yaw=yaw, depth=_uniform(rng, *r["depth"]), attack=attack,
+                              drag_length=_uniform(rng, *r["drag_length"]), drag_dz=_uniform(rng, *r["drag_dz"]),
+                              curl=_uniform(rng, attack + SCOOP_CURL_OVER_ATTACK[0], attack + SCOOP_CURL_OVER_ATTACK[1]),
+                              lift=_uniform(rng, *r["lift"]))
             else:  # push
-                values = dict(x=x, y=y, yaw=yaw, depth=_uniform(rng, 0.008, 0.03), attack=_uniform(rng, 0.0, 0.3),
-                              drag_length=_uniform(rng, 0.04, 0.20), drag_dz=_uniform(rng, -0.01, 0.01),
-                              curl=0.0, lift=_uniform(rng, 0.0, 0.03))
+                r = PUSH_RANGES
+                values = dict(x=x, y=y, yaw=yaw, depth=_uniform(rng, *r["depth"]), attack=_uniform(rng, *r["attack"]),
+                              drag_length=_uniform(rng, *r["drag_length"]), drag_dz=_uniform(rng, *r["drag_dz"]),
+                              curl=0.0, lift=_uniform(rng, *r["lift"]))
             params = TrajectoryParams.from_dict("pds", values)
         # footprint of the whole motion relative to the entry point, then an entry point that keeps it in the bed
         foot = bed.tool_extremes(trajectory_poses(params, 0.0))[:, :2]
