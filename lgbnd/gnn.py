@@ -185,11 +185,13 @@ class ParticleGNN(nn.Module):
             x = torch.addmm(per_pair.index_select(0, pair), edge_x, w_edge)
             return nodes, run_mlp(self.edge_encoder, x, start=1)
         # inference: EDGE_CHUNK edges at a time, so the MLP's temporaries stay in cache
-        edges = edge_x.new_empty(edge_x.shape[0], first.weight.shape[0])
+        parts = []
         for lo in range(0, edge_x.shape[0], EDGE_CHUNK):
             x = torch.addmm(per_pair.index_select(0, pair[lo : lo + EDGE_CHUNK]), edge_x[lo : lo + EDGE_CHUNK], w_edge)
-            edges[lo : lo + EDGE_CHUNK] = run_mlp(self.edge_encoder, x, start=1)
-        return nodes, edges
+            parts.append(run_mlp(self.edge_encoder, x, start=1))
+        if not parts:
+            return nodes, run_mlp(self.edge_encoder, torch.addmm(per_pair.index_select(0, pair), edge_x, w_edge), start=1)
+        return nodes, torch.cat(parts) if len(parts) > 1 else parts[0]
 
     def forward(self, node_x, node_class, edge_x, senders, receivers):
         """Normalised displacement of every node over one step.
