@@ -37,7 +37,9 @@ from lgbnd.models_dir import default_checkpoint
 from lgbnd.mppi import ModelDynamics, ParamSpace, plan_mppi
 from lgbnd.plan_eval import WORSE_MM, TrialSettings, _bed, _surface, task_mask, task_target, workspaces
 from lgbnd.plan_scene import STATE_FAMILY, Scorer, carried_particles, entry_surface
+from lgbnd.sim.episode import trained_envelope
 from lgbnd.trajectory import trajectory_poses
+from lgbnd_types import FAMILIES
 
 
 def _paths(space: ParamSpace, scoop, store, scorer: Scorer, carried, params_list) -> list:
@@ -148,6 +150,13 @@ def rules() -> dict:
     }
 
 
+def in_envelope(family: str, values) -> bool:
+    """Whether a trajectory's parameters lie in the box the generator's episodes span."""
+    box = trained_envelope()[family]
+    names = [s.name for s in FAMILIES[family]]
+    return all(box[n][0] - 1e-9 <= v <= box[n][1] + 1e-9 for n, v in zip(names, values) if n in box)
+
+
 def report(trials: list[dict]) -> None:
     rows = [(d, r) for t in trials for d in t["decisions"] for r in d["candidates"]]
     pred = np.array([r["predicted_gain_mm"] for _, r in rows])
@@ -157,6 +166,34 @@ def report(trials: list[dict]) -> None:
     if len(rows) > 2:
         print(f"correlation with the observed gain: nominal predicted {np.corrcoef(pred, obs)[0, 1]:.2f}, "
               f"mean of jittered {np.corrcoef(jm, obs)[0, 1]:.2f}")
+    repeats = [r["observed_gains_mm"] for _, r in rows if len(r["observed_gains_mm"]) >= 2]
+    if repeats:
+        diff = np.array([g[0] - g[1] for g in repeats])
+        every = np.concatenate([np.array(g) for g in repeats])
+        print(f"the same plan executed twice from the same saved state: gains differ by {np.abs(diff).mean():.2f} mm "
+              f"on average (largest {np.abs(diff).max():.2f}), {diff.std() / np.sqrt(2):.2f} mm std per execution; "
+              f"{int((every < -WORSE_MM).sum())} of {every.size} executions left the terrain more than {WORSE_MM} mm worse")
+    print("\n| candidates | n | predicted gain, mean (mm) | observed gain, mean (mm) | correlation | "
+          "predicted > 0 | observed > 0 |")
+    print("|---|---|---|---|---|---|---|")
+    for name, keep in (("MPPI's best plans", lambda r: r["source"].startswith("mppi")),
+                       ("the heuristic's best candidate", lambda r: r["source"].startswith("heuristic"))):
+        sel = [r for _, r in rows if keep(r)]
+        if len(sel) < 3:
+            continue
+        p = np.array([r["predicted_gain_mm"] for r in sel])
+        o = np.array([r["observed_gain_mm"] for r in sel])
+        print(f"| {name} | {len(sel)} | {p.mean():+.2f} | {o.mean():+.2f} | {np.corrcoef(p, o)[0, 1]:.2f} | "
+              f"{int((p > 0).sum())} | {int((o > 0).sum())} |")
+    print("\n| candidates | inside the trained envelope | n | mean abs(observed - predicted gain) (mm) | "
+          "mean observed - predicted (mm) |")
+    print("|---|---|---|---|---|")
+    for name, prefix in (("MPPI's best plans", "mppi"), ("the heuristic's best candidate", "heuristic")):
+        for inside in (True, False):
+            sel = [r for d, r in rows if r["source"].startswith(prefix) and in_envelope(d["family"], r["params"]) == inside]
+            if sel:
+                err = np.array([r["observed_gain_mm"] - r["predicted_gain_mm"] for r in sel])
+                print(f"| {name} | {'yes' if inside else 'no'} | {len(sel)} | {np.abs(err).mean():.2f} | {err.mean():+.2f} |")
     print("\n| rule | decisions acted on | observed gain of the pick, mean (mm) | picks > 0.5 mm worse | "
           "sum of observed gains (mm) |")
     print("|---|---|---|---|---|")
