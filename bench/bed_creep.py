@@ -25,7 +25,7 @@ import numpy as np
 
 from lgbnd.heuristic import heuristic_candidates
 from lgbnd.machine import describe_machine
-from lgbnd.plan_eval import SPOIL_Y, TrialSettings, _surface, task_mask, task_target, workspaces
+from lgbnd.plan_eval import SPOIL_Y, TrialSettings, bed_surface, task_mask, task_target, workspaces
 from lgbnd.plan_scene import Scorer, carried_particles, entry_surface
 from lgbnd.sim.executor import SimExecutor, flat_bed_config
 from lgbnd.tool import ScoopGeometry, tool_particles
@@ -59,7 +59,7 @@ def wake_cycles(ex: SimExecutor, wakes: int, max_frames: int) -> list[tuple[int,
 
 def scoop_bands(ex: SimExecutor, scoop: ScoopGeometry) -> list[tuple[int, float, float]]:
     """(cells, mean height change (m), change of the task L1 they make (m)) per band of :data:`BANDS`."""
-    target = task_target("hole", _surface(ex), ex.half_side)
+    target = task_target("hole", bed_surface(ex), ex.half_side)
     store = ex.observe().terrain
     scorer = Scorer.of(target, task_mask(target), store)
     params = heuristic_candidates(store, target, mask=task_mask(target), scoop=scoop,

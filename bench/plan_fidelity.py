@@ -35,7 +35,7 @@ from lgbnd.heuristic import heuristic_candidates
 from lgbnd.machine import describe_machine
 from lgbnd.models_dir import default_checkpoint
 from lgbnd.mppi import ModelDynamics, ParamSpace, plan_mppi
-from lgbnd.plan_eval import WORSE_MM, TrialSettings, _bed, _surface, task_mask, task_target, workspaces
+from lgbnd.plan_eval import WORSE_MM, TrialSettings, bed_surface, task_mask, task_target, trial_bed, workspaces
 from lgbnd.plan_scene import STATE_FAMILY, Scorer, carried_particles, entry_surface
 from lgbnd.sim.episode import trained_envelope
 from lgbnd.trajectory import trajectory_poses
@@ -119,8 +119,8 @@ def trial(job) -> dict:
     torch.set_num_threads(1)
     model = load_checkpoint(args.checkpoint)
     settings = TrialSettings(cubes=args.cubes)
-    ex = _bed(settings.seed + index, settings, model.history)
-    target = task_target(task, _surface(ex), ex.half_side)
+    ex = trial_bed(settings.seed + index, settings, model.history)
+    target = task_target(task, bed_surface(ex), ex.half_side)
     mask = task_mask(target)
     spaces = workspaces(ex, target)
     scorer = Scorer.of(target, mask, ex.observe().terrain)

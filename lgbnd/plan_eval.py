@@ -89,11 +89,11 @@ def param_ranges(envelope: str) -> dict | None:
     return trained_envelope()
 
 
-def _bed(seed: int, settings: TrialSettings, history: int) -> SimExecutor:
+def trial_bed(seed: int, settings: TrialSettings, history: int) -> SimExecutor:
     return SimExecutor(seed, flat_bed_config(n_cubes=settings.cubes), history=history)
 
 
-def _surface(executor: SimExecutor) -> float:
+def bed_surface(executor: SimExecutor) -> float:
     """Typical height of the flat bed's top: the median cell of its max-z heightmap."""
     grid = task_target("hole", 0.0, executor.half_side)
     return float(np.nanmedian(executor.observe().terrain.heightmap(grid.resolution, grid.origin, grid.shape).data))
@@ -128,8 +128,8 @@ def make_planner(name: str, model: LGBND, target: Heightmap, spaces: dict[str, W
 
 def run_trial(model: LGBND, task: str, planner: str, settings: TrialSettings, index: int) -> dict:
     """One trial: the observed L1 (mm) before the first trajectory and after each, and what was planned."""
-    ex = _bed(settings.seed + index, settings, model.history)
-    target = task_target(task, _surface(ex), ex.half_side)
+    ex = trial_bed(settings.seed + index, settings, model.history)
+    target = task_target(task, bed_surface(ex), ex.half_side)
     dynamics = planner_dynamics(model, settings.shards if planner == "mppi" else 1)
     try:
         plan = make_planner(planner, model, target, workspaces(ex, target), settings, index, dynamics)
@@ -200,8 +200,8 @@ def batch_sweep(model: LGBND, batches: list[int], budget: float, settings: Trial
     """Rollouts in ``budget`` and the L1 after executing the chosen trajectory, per batch size."""
     rows = []
     for b in batches:
-        ex = _bed(settings.seed, settings, model.history)
-        target = task_target("hole", _surface(ex), ex.half_side)
+        ex = trial_bed(settings.seed, settings, model.history)
+        target = task_target("hole", bed_surface(ex), ex.half_side)
         mask = task_mask(target)
         dynamics = planner_dynamics(model, settings.shards)
         try:
