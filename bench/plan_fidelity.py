@@ -37,7 +37,7 @@ from lgbnd.models_dir import default_checkpoint
 from lgbnd.mppi import ModelDynamics, ParamSpace, plan_mppi
 from lgbnd.plan_eval import WORSE_MM, TrialSettings, bed_surface, task_mask, task_target, trial_bed, workspaces
 from lgbnd.plan_scene import STATE_FAMILY, Scorer, carried_particles, entry_surface
-from lgbnd.sim.episode import trained_envelope
+from lgbnd.sim.episode import trained_motions
 from lgbnd.trajectory import trajectory_poses
 from lgbnd_types import FAMILIES
 
@@ -150,9 +150,9 @@ def rules() -> dict:
     }
 
 
-def in_envelope(family: str, values) -> bool:
+def in_trained_motions(family: str, values) -> bool:
     """Whether a trajectory's parameters lie in the box the generator's episodes span."""
-    box = trained_envelope()[family]
+    box = trained_motions()[family]
     names = [s.name for s in FAMILIES[family]]
     return all(box[n][0] - 1e-9 <= v <= box[n][1] + 1e-9 for n, v in zip(names, values) if n in box)
 
@@ -185,12 +185,12 @@ def report(trials: list[dict]) -> None:
         o = np.array([r["observed_gain_mm"] for r in sel])
         print(f"| {name} | {len(sel)} | {p.mean():+.2f} | {o.mean():+.2f} | {np.corrcoef(p, o)[0, 1]:.2f} | "
               f"{int((p > 0).sum())} | {int((o > 0).sum())} |")
-    print("\n| candidates | inside the trained envelope | n | mean abs(observed - predicted gain) (mm) | "
+    print("\n| candidates | inside the trained motions | n | mean abs(observed - predicted gain) (mm) | "
           "mean observed - predicted (mm) |")
     print("|---|---|---|---|---|")
     for name, prefix in (("MPPI's best plans", "mppi"), ("the heuristic's best candidate", "heuristic")):
         for inside in (True, False):
-            sel = [r for d, r in rows if r["source"].startswith(prefix) and in_envelope(d["family"], r["params"]) == inside]
+            sel = [r for d, r in rows if r["source"].startswith(prefix) and in_trained_motions(d["family"], r["params"]) == inside]
             if sel:
                 err = np.array([r["observed_gain_mm"] - r["predicted_gain_mm"] for r in sel])
                 print(f"| {name} | {'yes' if inside else 'no'} | {len(sel)} | {np.abs(err).mean():.2f} | {err.mean():+.2f} |")

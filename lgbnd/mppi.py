@@ -189,7 +189,7 @@ class ParamSpace:
     """Affine map between normalised u in [0, 1]^D and a family's parameters.
 
     ``ranges`` ({name: (low, high)}) narrows named parameters inside their valid range, e.g.
-    to the motions a model was trained on (``lgbnd.sim.episode.trained_envelope``).
+    to the motions a model was trained on (``lgbnd.sim.episode.trained_motions``).
     """
 
     def __init__(self, family: str, workspace: Workspace, ranges: dict[str, tuple[float, float]] | None = None):

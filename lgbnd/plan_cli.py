@@ -88,7 +88,7 @@ def cmd_plan(args) -> int:
     from lgbnd.cli import CLIError, _load_model
     from lgbnd.heuristic import plan_heuristic
     from lgbnd.io import load_heightmap
-    from lgbnd.planner import as_store, describe, plan_mppi, planner_dynamics
+    from lgbnd.planner import as_store, describe, motion_ranges, plan_mppi, planner_dynamics
     from lgbnd_types import boxes_overlap
 
     torch.set_num_threads(args.threads)
@@ -113,12 +113,14 @@ def cmd_plan(args) -> int:
     store = as_store(terrain, args.depth, args.density or model.fill_density, history=model.history)
     if args.planner == "mppi":
         print(f"model: {path if path else 'random init (untrained)'} ({model.precision}); terrain {len(store)} particles"
-              + (f"; batches sharded over {args.shards} processes" if args.shards > 1 else ""))
+              + (f"; batches sharded over {args.shards} processes" if args.shards > 1 else "")
+              + ("; searching all motions, not only the trained ones" if args.motions == "all" else ""))
         dynamics = planner_dynamics(model, args.shards)  # workers start here, before the budget's clock
         try:
             result = plan_mppi(dynamics, store, target, mask=mask, state=args.state, budget=args.budget,
                                batch_size=args.batch, seed=args.seed, iterations=args.iterations,
-                               temperature=args.temperature, heuristic_proposals=HEURISTIC_PROPOSALS)
+                               temperature=args.temperature, heuristic_proposals=HEURISTIC_PROPOSALS,
+                               param_ranges=motion_ranges(args.motions))
         finally:
             dynamics.close()
     else:
@@ -138,7 +140,7 @@ def cmd_plan(args) -> int:
 
 def register(sub) -> None:
     from lgbnd.cli import roi_spec, writable_file
-    from lgbnd_types import PRECISIONS
+    from lgbnd_types import MOTIONS, PRECISIONS
 
     p = sub.add_parser("plan", help="plan the next trajectory towards a target heightmap",
                        description="Exit status: 0 improves, 1 no improving trajectory (do nothing), "
@@ -155,6 +157,10 @@ def register(sub) -> None:
     p.add_argument("--state", choices=("empty", "holding"), default="empty", help="scoop state now")
     p.add_argument("--mask", help="cells that matter: .npy bool array or .npz with 'mask', target-shaped")
     p.add_argument("--planner", choices=("mppi", "heuristic"), default="mppi")
+    p.add_argument("--motions", choices=MOTIONS, default="trained",
+                   help="MPPI's search box: only the depths, drags, curls, lifts and dump heights of the simulator's "
+                        "training episodes, where the model's predictions hold (trained, the default), or every "
+                        "valid motion (all)")
     p.add_argument("--temperature", type=float, default=None,
                    help="MPPI lambda in metres of mean L1 (default: set per iteration from the batch's costs)")
     p.add_argument("--depth", type=float, default=0.05, help="fill depth below the surface, m")

@@ -28,7 +28,8 @@ from lgbnd.beds import TASKS
 from lgbnd.beds import cut as dig_cut
 from lgbnd.dynamics import LGBND
 from lgbnd.heuristic import plan_heuristic
-from lgbnd.planner import Dynamics, Workspace, plan_mppi, planner_dynamics, receding_horizon, run_task
+from lgbnd.planner import (Dynamics, Workspace, motion_ranges, plan_mppi, planner_dynamics, receding_horizon,
+                           run_task)
 from lgbnd.sim.executor import SimExecutor, flat_bed_config
 from lgbnd_types import Heightmap
 
@@ -66,27 +67,14 @@ class TrialSettings:
     seed: int = 2_000_000  # bed seeds, disjoint from training and held-out seeds
     cubes: int = 3200
     shards: int = 1  # processes each MPPI batch is split over (lgbnd.sharded_dynamics)
-    envelope: str = "full"  # MPPI's search box: "full" (every valid motion) or "trained" (the data's motions)
+    motions: str = "trained"  # MPPI's search box: "trained" (the training episodes' motions) or "all" (every valid one)
 
     def __post_init__(self) -> None:
-        if self.envelope not in ENVELOPES:
-            raise ValueError(f"envelope must be one of {ENVELOPES}, got {self.envelope!r}")
+        motion_ranges(self.motions)  # a clear error for an unknown choice, before any trial
 
     def planner_label(self, planner: str) -> str:
-        """The planner's name in the results: MPPI searching the trained envelope is told apart."""
-        return "mppi (trained envelope)" if planner == "mppi" and self.envelope == "trained" else planner
-
-
-ENVELOPES = ("full", "trained")
-
-
-def param_ranges(envelope: str) -> dict | None:
-    """MPPI's ``param_ranges`` for an envelope: None for the full space, else the generator's motions."""
-    if envelope == "full":
-        return None
-    from lgbnd.sim.episode import trained_envelope
-
-    return trained_envelope()
+        """The planner's name in the results: MPPI searching all motions (not the default) is told apart."""
+        return "mppi (all motions)" if planner == "mppi" and self.motions == "all" else planner
 
 
 def trial_bed(seed: int, settings: TrialSettings, history: int) -> SimExecutor:
@@ -118,7 +106,7 @@ def make_planner(name: str, model: LGBND, target: Heightmap, spaces: dict[str, W
     if name == "mppi":
         return receding_horizon(dynamics, target, mask=mask, workspaces=spaces, seed=seed,
                                 budget=settings.budget, batch_size=settings.batch, iterations=settings.iterations,
-                                param_ranges=param_ranges(settings.envelope))
+                                param_ranges=motion_ranges(settings.motions))
     if name == "heuristic":
         return lambda store, state, pose: plan_heuristic(
             store, target, mask=mask, state=state, tool_pose=pose, workspace=spaces[state], scoop=model.scoop
@@ -207,7 +195,7 @@ def batch_sweep(model: LGBND, batches: list[int], budget: float, settings: Trial
         try:
             plan = plan_mppi(dynamics, ex.observe().terrain, target, mask=mask, budget=budget, batch_size=b,
                              seed=0, workspace=workspaces(ex, target)["empty"],
-                             param_ranges=param_ranges(settings.envelope))
+                             param_ranges=motion_ranges(settings.motions))
         finally:
             dynamics.close()
         result = run_task(ex, target, lambda *_: plan, mask=mask, max_trajectories=1)
@@ -223,9 +211,10 @@ SAME_BEDS = ("trials", "trajectories", "seed", "cubes")  # settings that make tw
 def merge_runs(results: dict, earlier: dict, settings: TrialSettings) -> dict:
     """``results`` plus the planners of an ``earlier`` run's planning.json it lacks, task by task.
 
-    The earlier run must have played the same trials on the same beds (:data:`SAME_BEDS`); a
-    planner without rollouts (the heuristic) gives the same trials on any machine, so an MPPI
-    rerun can be set next to it without replaying it.
+    The earlier run must have played the same trials (:data:`SAME_BEDS`) on the same kind of
+    machine: a planner without rollouts (the heuristic) then gives the same trials again, so an
+    MPPI rerun can be set next to it without replaying it. (PhysX's arithmetic differs between
+    CPUs: the same seed builds a slightly different bed on another processor.)
     """
     theirs = earlier.get("settings")
     if theirs is None:
@@ -293,7 +282,8 @@ def write_report(results: dict, sweep: list[dict], out_dir: Path, machine: str, 
     lines = ["# Closed-loop planning in SAPIEN", "", f"machine: {machine}", "",
              f"MPPI: batch {settings.batch}, {its}, budget {settings.budget:g} s per plan"
              + (f", each batch split over {settings.shards} processes" if settings.shards > 1 else "")
-             + (", searching only the motions of the training data (trained envelope)" if settings.envelope == "trained" else "")
+             + (", searching only the motions of the training episodes" if settings.motions == "trained"
+                else ", searching all motions")
              + f"; {settings.cubes} cubes per bed; "
              f"spoil strip y >= {SPOIL_Y} m not scored.", ""]
     for task, by_planner in results.items():

@@ -24,7 +24,7 @@ import numpy as np
 from lgbnd.rollout import held_ids
 from lgbnd.terrain import FALLBACK_DENSITY, TerrainStore
 from lgbnd.tool import ScoopGeometry, tool_particles
-from lgbnd_types import Grid, Heightmap
+from lgbnd_types import MOTIONS, Grid, Heightmap
 
 STATES = ("empty", "holding")
 STATE_FAMILY = {"empty": "pds", "holding": "dump"}
@@ -113,6 +113,19 @@ def beats_doing_nothing(family: str, scores: np.ndarray, holding_after: np.ndarr
         return finite & ~np.asarray(holding_after, bool) & (np.where(finite, scores, np.inf) <= current_score)
     return finite & (np.where(finite, scores, np.inf) < current_score)
 
+
+
+def motion_ranges(motions: str) -> dict[str, dict[str, tuple[float, float]]] | None:
+    """``plan_mppi``'s ``param_ranges`` for a ``motions`` choice (``lgbnd_types.MOTIONS``): None for
+    all, else the box of motions the simulator's training episodes span
+    (``lgbnd.sim.episode.trained_motions``; every checkpoint so far was trained on them)."""
+    if motions not in MOTIONS:
+        raise PlanningError(f"motions must be one of {MOTIONS}, got {motions!r}", field="motions")
+    if motions == "all":
+        return None
+    from lgbnd.sim.episode import trained_motions
+
+    return trained_motions()
 
 
 @dataclass(frozen=True)

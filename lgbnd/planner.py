@@ -41,6 +41,7 @@ from lgbnd.plan_scene import (
     current_heightmap,
     entry_surface,
     heightmap_l1,
+    motion_ranges,
     scored_cells,
 )
 from lgbnd.plan_tasks import Executor, ModelExecutor, Observation, Planner, TaskResult, receding_horizon, run_task
@@ -82,6 +83,7 @@ __all__ = [
     "entry_surface",
     "heightmap_l1",
     "interleave",
+    "motion_ranges",
     "mppi_update",
     "plan_mppi",
     "planner_dynamics",

@@ -174,7 +174,7 @@ def cmd_eval_plan(args) -> None:
     model = load_checkpoint(path, args.device)
     settings = TrialSettings(trials=args.trials, trajectories=args.trajectories, budget=args.budget,
                              batch=args.batch_size, iterations=args.iterations, cubes=args.cubes, shards=args.shards,
-                             envelope=args.envelope)
+                             motions=args.motions)
     earlier = json.loads(Path(args.merge).read_text()) if args.merge else None
     if earlier is not None:
         merge_runs({}, earlier, settings)  # refuse a run of other trials before hours of planning
@@ -194,6 +194,7 @@ def cmd_eval_plan(args) -> None:
 
 def register(sub) -> None:
     from lgbnd.cli import existing_file, writable_file
+    from lgbnd_types import MOTIONS
 
     train = sub.add_parser("train", help="train the dynamics GNN, the RoI proposer or the 2-D CNN baseline")
     train.add_argument("what", choices=["dynamics", "roi", "cnn", "finetune"],
@@ -270,10 +271,10 @@ def register(sub) -> None:
     plan.add_argument("--shards", type=int, default=1,
                       help="processes each MPPI batch is split over, within a trial (lgbnd plan --shards)")
     plan.add_argument("--out", default="bench", help="folder for PLANNING.md, planning.json, planning_l1.png")
-    plan.add_argument("--envelope", choices=("full", "trained"), default="full",
-                      help="MPPI's search box: every valid motion (full), or only the scoop, push and dump "
-                           "parameters the simulator's training episodes span (trained)")
+    plan.add_argument("--motions", choices=MOTIONS, default="trained",
+                      help="MPPI's search box: only the scoop, push and dump parameters the simulator's training "
+                           "episodes span (trained, the default), or every valid motion (all)")
     plan.add_argument("--merge", type=existing_file, metavar="PLANNING_JSON",
-                      help="add the planners of an earlier run of the same trials (its planning.json) that this "
-                           "run does not play, e.g. the heuristic's, which uses no model time")
+                      help="add the planners of an earlier run of the same trials on this kind of machine (its "
+                           "planning.json) that this run does not play, e.g. the heuristic's, which uses no model time")
     ev.set_defaults(func=cmd_eval)

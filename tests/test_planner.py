@@ -123,15 +123,15 @@ def test_sampled_params_always_in_range(family):
 
 
 def test_param_ranges_narrow_the_search_and_clip_proposals():
-    from lgbnd.sim.episode import trained_envelope
+    from lgbnd.sim.episode import trained_motions
 
-    envelope = trained_envelope()
+    motions = trained_motions()
     ws = Workspace(0.1, 0.4, -0.2, 0.3)
-    space = ParamSpace("pds", ws, envelope["pds"])
+    space = ParamSpace("pds", ws, motions["pds"])
     rng = np.random.default_rng(0)
     for ui in rng.uniform(0, 1, (500, space.dim)):
         p = space.to_params(ui)
-        for name, (lo, hi) in envelope["pds"].items():
+        for name, (lo, hi) in motions["pds"].items():
             assert lo - 1e-12 <= p[name] <= hi + 1e-12, name
     assert space.to_params(np.ones(space.dim))["depth"] == pytest.approx(0.045)
     # a proposal from outside (the heuristic's 1.2 rad curl, 5 cm lift) is clipped onto the box
@@ -149,10 +149,10 @@ def test_param_ranges_narrow_the_search_and_clip_proposals():
     store = toy_store(toy_terrain())
     dyn = SweepDynamics()
     plan_mppi(dyn, store, flat_target(), budget=None, iterations=2, batch_size=6, seed=0, heuristic_proposals=2,
-              param_ranges=envelope)
+              param_ranges=motions)
     paths = [p for batch, _ in dyn.calls for p in batch]
     lowest = min(float(p[:, 2].min()) for p in paths)  # the toy surface lies at 0.05 m or above
-    assert len(paths) == 12 and lowest >= 0.05 - 0.045 - 0.01 - 1e-9  # envelope depth + drag_dz (full: 12 cm)
+    assert len(paths) == 12 and lowest >= 0.05 - 0.045 - 0.01 - 1e-9  # trained depth + drag_dz (all: 12 cm)
 
 
 def test_mppi_update_weights_favour_low_cost():

@@ -213,6 +213,26 @@ def test_concurrent_predicts_are_batched(url, models_dir):
     np.testing.assert_allclose(preds[2].heightmap.data, direct(models_dir, hm, paths[2]), atol=1e-5, equal_nan=True)
 
 
+def test_plan_searches_the_trained_motions_by_default_and_says_so(client, url):
+    """motions="trained" (the default) keeps MPPI inside the motions of the training episodes, "all"
+    searches every valid motion; both are echoed; an unknown choice is a 422 naming the field."""
+    from lgbnd.sim.episode import trained_motions
+
+    hm = bed()
+    target = Heightmap(hm.data - 0.01, RES)
+    ws = (0.08, 0.16, 0.08, 0.16)
+    every = client.plan(hm, target, budget=30.0, batch_size=3, iterations=1, seed=2, workspace=ws, motions="all")
+    assert every.raw.motions == "all"
+    plan = client.plan(hm, target, budget=30.0, batch_size=3, iterations=1, seed=2, workspace=ws)
+    assert plan.raw.motions == "trained" and plan.rollouts > 0
+    shown = plan.params if plan.improves else plan.candidate.params
+    for name, (lo, hi) in trained_motions()["pds"].items():
+        assert lo - 1e-9 <= shown[name] <= hi + 1e-9, name
+    body = plan_request(hm, target, iterations=1).model_dump(mode="json") | {"motions": "wide"}
+    r = httpx.post(url + "/v1/plan", json=body)
+    assert r.status_code == 422 and r.json()["field"] == "motions", r.text
+
+
 def test_plan_round_trip_and_job(client, url):
     hm = bed()
     target = Heightmap(hm.data - 0.01, RES)

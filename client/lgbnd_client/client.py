@@ -275,6 +275,7 @@ def plan_request(
     fill_depth: float = 0.05,
     density: float | None = None,
     precision: str = "fp32",
+    motions: str = "trained",
 ) -> PlanRequest:
     def box(b):
         return None if b is None else Box2(x_min=b[0], x_max=b[1], y_min=b[2], y_max=b[3])
@@ -294,6 +295,7 @@ def plan_request(
         tool_box=box(tool_box),
         encoding=encoding,
         precision=precision,
+        motions=motions,
     )
 
 

@@ -27,7 +27,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from lgbnd_types import DENSITY_RANGE, MAX_COORD, MIN_RESOLUTION, PRECISIONS, VERDICTS, Heightmap, ParticleCloud, Pose
+from lgbnd_types import DENSITY_RANGE, MAX_COORD, MIN_RESOLUTION, MOTIONS, PRECISIONS, VERDICTS, Heightmap, ParticleCloud, Pose
 
 API_VERSION = "v1"
 NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"  # model names: no '/', no '..' prefix
@@ -321,6 +321,9 @@ _EXAMPLE_PLAN = {
 # -- predict --------------------------------------------------------------------------
 PRECISION_DOC = ("GNN arithmetic: fp32 (exact) or bf16 (autocast matrix products: faster on AMX CPUs and GPUs, "
                  "rollouts drift from fp32's)")
+MOTIONS_DOC = ("motions MPPI searches: trained (the default: only the depths, drags, curls, lifts and dump heights "
+               "of the simulator's training episodes, where the model's predictions hold) or all (every valid "
+               "scoop and dump)")
 
 
 class PredictRequest(_Model):
@@ -401,6 +404,7 @@ class PlanRequest(_Model):
                                   "e.g. inside the bed's walls; samples that leave it are redrawn (default: no limit)")
     encoding: Literal["base64", "list"] = "base64"
     precision: Literal[PRECISIONS] = Field("fp32", description=PRECISION_DOC)
+    motions: Literal[MOTIONS] = Field("trained", description=MOTIONS_DOC)
 
 
 class PlanProgress(_Out):
@@ -448,6 +452,7 @@ class PlanResult(_Out):
     candidate: CandidateMsg | None = Field(None, description="with verdict no_improvement: the best rejected trajectory")
     seed: int | None = None
     precision: Literal[PRECISIONS] = Field("fp32", description="the GNN arithmetic the rollouts ran in")
+    motions: Literal[MOTIONS] = Field("trained", description="the motions MPPI searched")
 
 
 class PlanJob(_Out):

@@ -3,6 +3,9 @@
 # The model's arithmetic: "fp32" (exact, the default) or "bf16" (autocast matrix products;
 # lgbnd.dynamics.LGBND.precision). A runtime choice, recorded with every result.
 PRECISIONS = ("fp32", "bf16")
+# What MPPI searches: "all" (every valid motion of lgbnd_types.FAMILIES) or "trained" (only the
+# motions the simulator's training episodes span, where the model is interpolating). Recorded with every plan.
+MOTIONS = ("all", "trained")
 
 from lgbnd_types.terrain import (
     DENSITY_RANGE,
@@ -36,6 +39,7 @@ from lgbnd_types.trajectory import (
 from lgbnd_types.verdict import VERDICTS, PlanVerdict
 
 __all__ = [
+    "MOTIONS",
     "PRECISIONS",
     "VERDICTS",
     "PlanVerdict",

@@ -431,7 +431,7 @@ PUSH_RANGES = {"depth": (0.008, 0.03), "attack": (0.0, 0.3), "drag_length": (0.0
 DUMP_HEIGHT = (0.05, 0.12)  # m; pitches: the carry pitch the scoop ends with, then poured to up to 1.6 rad
 
 
-def trained_envelope() -> dict[str, dict[str, tuple[float, float]]]:
+def trained_motions() -> dict[str, dict[str, tuple[float, float]]]:
     """Per trajectory family, the box of parameter values the generator's episodes span (scoops and
     pushes together for ``pds``): where a model trained on them is interpolating. Parameters not
     named (entry point, yaw, the dump's pitches) span their whole range in the data."""

@@ -55,6 +55,7 @@ class PlanSpec:
     tool_box: tuple[float, float, float, float] | None
     encoding: str
     precision: str = "fp32"  # the GNN arithmetic of the rollouts (lgbnd_types.PRECISIONS)
+    motions: str = "trained"  # the motions MPPI searches (lgbnd_types.MOTIONS)
     accepted_at: float = 0.0  # unix time the API accepted the job: the budget counts from here (0: from the start)
 
 
@@ -119,6 +120,7 @@ def prepare_plan(req: PlanRequest, model_name: str, meta, settings: Settings) ->
         tool_box=box(req.tool_box),
         encoding=req.encoding,
         precision=req.precision,
+        motions=req.motions,
     )
 
 

@@ -73,7 +73,7 @@ class ModelRunner:
 
     def run_plan(self, name: str, spec: PlanSpec, context: PlanContext) -> str | BaseException:
         """The plan's ``PlanResult`` JSON, or the ``PlanFailed`` / ``PlanCancelled`` to answer with."""
-        from lgbnd.planner import PlanningError, Scorer, Workspace, plan_mppi
+        from lgbnd.planner import PlanningError, Scorer, Workspace, motion_ranges, plan_mppi
         from lgbnd.terrain import TerrainStore
 
         started = time.time()
@@ -98,8 +98,9 @@ class ModelRunner:
                 workspace=Workspace(*(spec.workspace or spec.target.extent), tool_box=spec.tool_box),
                 tool_pose=spec.tool_pose,
                 heuristic_proposals=HEURISTIC_PROPOSALS,
+                param_ranges=motion_ranges(spec.motions),
             )
-            return plan_message(name, res, spec.encoding, spec.precision).model_dump_json()
+            return plan_message(name, res, spec.encoding, spec.precision, spec.motions).model_dump_json()
         except PlanCancelled as e:
             return e
         except (PlanningError, ValueError) as e:
@@ -145,7 +146,7 @@ def _finite_or_none(v: float) -> float | None:
     return float(v) if v is not None and math.isfinite(v) else None
 
 
-def plan_message(model: str, res, encoding: str, precision: str = "fp32") -> PlanResult:
+def plan_message(model: str, res, encoding: str, precision: str = "fp32", motions: str = "trained") -> PlanResult:
     """The wire form of an ``lgbnd.plan_result.PlanDecision``."""
 
     def heightmap(hm):
@@ -175,6 +176,7 @@ def plan_message(model: str, res, encoding: str, precision: str = "fp32") -> Pla
             state_after=c.state_after),
         seed=res.seed,
         precision=precision,
+        motions=motions,
     )
 
 
