@@ -7,7 +7,8 @@ state (``unpack`` between them), and each candidate's observed gain is set next 
 model predicted for it:
 
 * candidates: the best plan of ``--mppi-runs`` MPPI plans (different seeds, ``--budget`` s
-  each, the closed loop's proposals) and the heuristic's ``--heuristic`` best DP candidates;
+  each, the closed loop's proposals, every valid motion: ``plan_mppi``'s own default, as every
+  closed loop before ``--motions trained``) and the heuristic's ``--heuristic`` best DP candidates;
 * for each, the model's predicted gain of the plan itself and of ``--perturbations`` copies
   with its normalised parameters jittered by ``N(0, --sigma)`` (a plan whose gain vanishes
   a centimetre away is a plan the model cannot be trusted on);
@@ -61,7 +62,8 @@ def restore(ex, snapshot: tuple) -> None:
     ex.bed.tool_pose, ex.bed.sim_seconds, ex.tool_pose, ex.holding = (snapshot[1].copy(), *snapshot[2:])
 
 
-def decision(model, dyn, ex, target, mask, spaces, scorer, args, rng, seed) -> tuple[dict, object]:
+def decision(model, dyn, ex, target, mask, spaces, scorer, args, rng, seed) -> dict:
+    """One decision: every candidate executed from the saved state, then the task goes on with MPPI's plan."""
     obs = ex.observe()
     store, state = obs.terrain, "holding" if obs.holding else "empty"
     family = STATE_FAMILY[state]
@@ -110,8 +112,7 @@ def decision(model, dyn, ex, target, mask, spaces, scorer, args, rng, seed) -> t
     restore(ex, snapshot)
     if plans[0].improves:
         ex.execute(plans[0].poses, family)
-    return {"family": family, "now_mm": now * 1000, "nominal_improves": bool(plans[0].improves),
-            "candidates": rows}, plans[0]
+    return {"family": family, "now_mm": now * 1000, "nominal_improves": bool(plans[0].improves), "candidates": rows}
 
 
 def trial(job) -> dict:
@@ -129,8 +130,7 @@ def trial(job) -> dict:
     decisions = []
     t0 = time.time()
     for k in range(args.trajectories):
-        d, _ = decision(model, dyn, ex, target, mask, spaces, scorer, args, rng, seed=1000 * index + 10 * k)
-        decisions.append(d)
+        decisions.append(decision(model, dyn, ex, target, mask, spaces, scorer, args, rng, seed=1000 * index + 10 * k))
     return {"task": task, "trial": index, "decisions": decisions, "seconds": time.time() - t0}
 
 
