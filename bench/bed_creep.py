@@ -10,8 +10,8 @@ contact wakes it; this measures what it does then:
    cubes) sinks each time;
 2. ``scoop``: the heuristic's best scoop for the hole task executed as the closed loop does
    (``lgbnd.sim.executor.SimExecutor``): the height change and the change of the task's L1
-   on the scored cells, in bands of x-y distance from where the scoop passed (its corners). A localized model moves
-   nothing far from the tool; whatever the far cells do is outside any model's reach.
+   on the scored cells, in bands of x-y distance from where the scoop passed (its corners). A
+   localized model moves nothing far from the tool; whatever the far cells do is outside its reach.
 
     python bench/bed_creep.py --beds 2 [--sleep-threshold 0.005] [--wakes 4]
 """
@@ -26,10 +26,9 @@ import numpy as np
 from lgbnd.heuristic import heuristic_candidates
 from lgbnd.machine import describe_machine
 from lgbnd.plan_eval import SPOIL_Y, TrialSettings, bed_surface, task_mask, task_target, workspaces
-from lgbnd.plan_scene import Scorer, carried_particles, entry_surface
+from lgbnd.plan_scene import Scorer, carried_particles, tool_path
 from lgbnd.sim.executor import SimExecutor, flat_bed_config
 from lgbnd.tool import ScoopGeometry, tool_particles
-from lgbnd.trajectory import trajectory_poses
 
 BANDS = ((0.0, 0.03), (0.03, 0.10), (0.10, 1.0))  # m (x-y) from the nearest point the scoop passes over
 
@@ -64,7 +63,7 @@ def scoop_bands(ex: SimExecutor, scoop: ScoopGeometry) -> list[tuple[int, float,
     scorer = Scorer.of(target, task_mask(target), store)
     params = heuristic_candidates(store, target, mask=task_mask(target), scoop=scoop,
                                   workspace=workspaces(ex, target)["empty"], limit=1)[0]
-    poses = trajectory_poses(params, entry_surface(store, params.values[0], params.values[1], scorer.empty_height))
+    poses = tool_path(store, params, scorer.empty_height)
     before = scorer.now(store)[0]
     obs = ex.execute(poses, "pds")
     state = "holding" if obs.holding else "empty"

@@ -26,8 +26,7 @@ from bench_plan import task  # noqa: E402  (the bench's bumpy bed and dig-a-pit 
 
 from lgbnd.checkpoint import load_checkpoint  # noqa: E402
 from lgbnd.machine import describe_machine  # noqa: E402
-from lgbnd.planner import ModelDynamics, ParamSpace, Scorer, Workspace, draw_samples, entry_surface  # noqa: E402
-from lgbnd.trajectory import trajectory_poses  # noqa: E402
+from lgbnd.planner import ModelDynamics, ParamSpace, Scorer, Workspace, draw_samples, tool_path  # noqa: E402
 
 
 def spearman(a: np.ndarray, b: np.ndarray) -> float:
@@ -42,8 +41,7 @@ def scoop_paths(store, target, mask, scoop, n: int, seed: int) -> tuple[list[np.
     fallback = float(np.nanmedian(now))
 
     def path_of(u):
-        p = space.to_params(u)
-        return trajectory_poses(p, entry_surface(store, p.values[0], p.values[1], fallback))
+        return tool_path(store, space.to_params(u), fallback)
 
     _, paths = draw_samples(np.random.default_rng(seed), space, None, n, path_of,
                             lambda poses: space.workspace.admits(poses, scoop))

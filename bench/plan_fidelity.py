@@ -37,9 +37,8 @@ from lgbnd.machine import describe_machine
 from lgbnd.models_dir import default_checkpoint
 from lgbnd.mppi import ModelDynamics, ParamSpace, plan_mppi
 from lgbnd.plan_eval import WORSE_MM, TrialSettings, bed_surface, task_mask, task_target, trial_bed, workspaces
-from lgbnd.plan_scene import STATE_FAMILY, Scorer, carried_particles, entry_surface
+from lgbnd.plan_scene import STATE_FAMILY, Scorer, carried_particles, tool_path
 from lgbnd.sim.episode import trained_motions
-from lgbnd.trajectory import trajectory_poses
 from lgbnd_types import FAMILIES
 
 
@@ -47,7 +46,7 @@ def _paths(space: ParamSpace, scoop, store, scorer: Scorer, carried, params_list
     """Each trajectory's tool path (as plan_mppi builds it), None where it leaves the workspace."""
     out = []
     for p in params_list:
-        poses = trajectory_poses(p, entry_surface(store, p.values[0], p.values[1], scorer.empty_height, carried))
+        poses = tool_path(store, p, scorer.empty_height, carried)
         out.append(poses if space.workspace.admits(poses, scoop) else None)
     return out
 

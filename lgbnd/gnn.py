@@ -181,17 +181,16 @@ class ParticleGNN(nn.Module):
         per_pair = (F.linear(emb, w_receiver, first.bias)[:, None] + F.linear(emb, w_sender)[None]).flatten(0, 1)
         pair = node_class.index_select(0, receivers) * NUM_CLASSES + node_class.index_select(0, senders)
         w_edge = first.weight[:, :f_edge].t()
-        if torch.is_grad_enabled():
-            x = torch.addmm(per_pair.index_select(0, pair), edge_x, w_edge)
-            return nodes, run_mlp(self.edge_encoder, x, start=1)
+
+        def edge_latents(part: slice) -> torch.Tensor:
+            x = torch.addmm(per_pair.index_select(0, pair[part]), edge_x[part], w_edge)
+            return run_mlp(self.edge_encoder, x, start=1)
+
+        e = edge_x.shape[0]
+        if torch.is_grad_enabled() or e <= EDGE_CHUNK:
+            return nodes, edge_latents(slice(None))
         # inference: EDGE_CHUNK edges at a time, so the MLP's temporaries stay in cache
-        parts = []
-        for lo in range(0, edge_x.shape[0], EDGE_CHUNK):
-            x = torch.addmm(per_pair.index_select(0, pair[lo : lo + EDGE_CHUNK]), edge_x[lo : lo + EDGE_CHUNK], w_edge)
-            parts.append(run_mlp(self.edge_encoder, x, start=1))
-        if not parts:
-            return nodes, run_mlp(self.edge_encoder, torch.addmm(per_pair.index_select(0, pair), edge_x, w_edge), start=1)
-        return nodes, torch.cat(parts) if len(parts) > 1 else parts[0]
+        return nodes, torch.cat([edge_latents(slice(lo, lo + EDGE_CHUNK)) for lo in range(0, e, EDGE_CHUNK)])
 
     def forward(self, node_x, node_class, edge_x, senders, receivers):
         """Normalised displacement of every node over one step.

@@ -66,6 +66,7 @@ from lgbnd.plan_scene import (
     carried_particles,
     check_state,
     entry_surface,
+    tool_path,
 )
 from lgbnd.terrain import TerrainStore
 from lgbnd.tool import ScoopGeometry, tool_particles
@@ -174,8 +175,8 @@ def plan_heuristic(
         predicted = np.where(np.isnan(s.now) & (pred <= s.floor), np.nan, pred).astype(np.float32)
         score = float(s.scorer.l1(predicted))
         if best is None or score < best.score:
-            z = entry_surface(s.store, params.values[0], params.values[1], s.floor, s.carried)
-            best = Candidate(params, trajectory_poses(params, z), s.grid.heightmap(predicted), score, state_after)
+            best = Candidate(params, tool_path(s.store, params, s.floor, s.carried), s.grid.heightmap(predicted), score,
+                             state_after)
     if best is None:
         what = "axis-aligned scoop" if family == "pds" else "dump window"
         raise PlanningError(f"heuristic: no {what} keeps the tip in the workspace and the scoop in its tool box "
@@ -325,7 +326,7 @@ def _ranked_dumps(s: _Setup, volume: float):
             break
         x, y = float(cx[iy, ix]), float(cy[iy, ix])
         params = TrajectoryParams.from_dict("dump", dict(x=x, y=y, height=DUMP_HEIGHT, yaw=0.0, pre_pitch=-0.6, post_pitch=1.2))
-        if ws.admits(trajectory_poses(params, entry_surface(s.store, x, y, s.floor, s.carried)), s.scoop):
+        if ws.admits(tool_path(s.store, params, s.floor, s.carried), s.scoop):
             out = h.copy()
             out[iy : iy + w, ix : ix + w] += lift
             yield params, out

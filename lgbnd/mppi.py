@@ -58,12 +58,11 @@ from lgbnd.plan_scene import (
     beats_doing_nothing,
     carried_particles,
     check_state,
-    entry_surface,
+    tool_path,
 )
 from lgbnd.rollout import rollout, working_set
 from lgbnd.terrain import TerrainStore
 from lgbnd.tool import ScoopGeometry, held_mask, tool_particles
-from lgbnd.trajectory import trajectory_poses
 from lgbnd_types import FAMILIES, Grid, Heightmap, TrajectoryParams
 
 
@@ -401,8 +400,7 @@ def plan_mppi(
     sized = deadline is not None and hasattr(dynamics, "sample_step_seconds")  # the dynamics measures its cost
 
     def path_of(u_row: np.ndarray) -> np.ndarray:
-        params = space.to_params(u_row)
-        return trajectory_poses(params, entry_surface(store, params.values[0], params.values[1], scorer.empty_height, carried))
+        return tool_path(store, space.to_params(u_row), scorer.empty_height, carried)
 
     def admits(poses: np.ndarray) -> bool:
         return space.workspace.admits(poses, dynamics.scoop)

@@ -24,7 +24,8 @@ import numpy as np
 from lgbnd.rollout import held_ids
 from lgbnd.terrain import FALLBACK_DENSITY, TerrainStore
 from lgbnd.tool import ScoopGeometry, tool_particles
-from lgbnd_types import MOTIONS, Grid, Heightmap
+from lgbnd.trajectory import trajectory_poses
+from lgbnd_types import MOTIONS, Grid, Heightmap, TrajectoryParams
 
 STATES = ("empty", "holding")
 STATE_FAMILY = {"empty": "pds", "holding": "dump"}
@@ -227,3 +228,9 @@ def entry_surface(store: TerrainStore, x: float, y: float, fallback: float, carr
     as the score counts an empty cell."""
     z = store.surface_height(x, y, exclude=None if carried is None else carried.ids)
     return z if math.isfinite(z) else float(fallback)
+
+
+def tool_path(store: TerrainStore, params: TrajectoryParams, fallback: float, carried: Carried | None = None) -> np.ndarray:
+    """(T+1, 6) tool poses of ``params``, entering the surface under its x-y (:func:`entry_surface`)."""
+    x, y = params.values[0], params.values[1]
+    return trajectory_poses(params, entry_surface(store, x, y, fallback, carried))

@@ -43,6 +43,7 @@ from lgbnd.plan_scene import (
     heightmap_l1,
     motion_ranges,
     scored_cells,
+    tool_path,
 )
 from lgbnd.plan_tasks import Executor, ModelExecutor, Observation, Planner, TaskResult, receding_horizon, run_task
 from lgbnd.sharded_dynamics import ShardedDynamics, planner_dynamics
@@ -90,5 +91,6 @@ __all__ = [
     "receding_horizon",
     "run_task",
     "scored_cells",
+    "tool_path",
     "verdict_line",
 ]
