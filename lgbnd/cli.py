@@ -41,9 +41,10 @@ class CLIError(Exception):
 
 
 # -- option checking: every bad option is one line and exit status 2, before any work ----------
+# numeric options for which 0 is meaningful (eval: 0 skips that part; no heuristic proposals)
 ZERO_OK = {"--seed", "--seed-offset", "--shard-index", "--z-shift", "--budget", "--max-wait-ms", "--batch-window-ms",
-           "--friction", "--horizon", "--episodes"}  # numeric options for which 0 is meaningful (eval: 0 skips that part)
-RANGES = {"--density": DENSITY_RANGE, "--port": (1, 65535)}
+           "--friction", "--horizon", "--episodes", "--heuristic-proposals", "--excess-share"}
+RANGES = {"--density": DENSITY_RANGE, "--port": (1, 65535), "--excess-share": (0.0, 1.0)}
 
 
 def checked_number(kind, option: str):

@@ -11,7 +11,8 @@ of iterations is done, and returns the best trajectory seen if it beats doing no
 
 Sampling happens in a normalised space ``u in [0, 1]^D`` that maps linearly onto each
 parameter's valid range (x and y onto the workspace box). Iteration 0 samples ``u``
-uniformly, taking turns with any ``proposals`` (given trajectories); later
+uniformly (with an :class:`ExcessPrior`, part of the scoops are centred on terrain
+that stands above the target), taking turns with any ``proposals`` (given trajectories); later
 iterations sample ``N(mean, std)`` and clip to [0, 1], except yaw, which wraps around
 (it is periodic). A sample whose tip leaves the workspace at any pose, or whose scoop
 leaves the workspace's ``tool_box``, is redrawn (:func:`draw_samples`) before anything
@@ -26,9 +27,9 @@ is rolled out. After each iteration, with costs ``c_i``::
 ``lambda = (median c - min c) / 5`` (so a median sample weighs e^-5 of the best one),
 which keeps the update meaningful whatever the scale of the task's L1.
 
-Budgets: with a budget and dynamics that measure their own cost
-(``ModelDynamics.sample_step_seconds``), every batch is sized to finish in the time
-left (:func:`affordable_batch`; the first batch of a fresh dynamics is a probe of
+Budgets: with a budget and dynamics that measure their own cost (``step_cost``, a
+:class:`StepCost` kept apart for dumps and scoops), every batch is sized to finish in the
+time left (:func:`affordable_batch`; the first batch of each kind is a probe of
 :data:`PROBE_BATCH`). The L-GBND adapter also checks the deadline before every model
 step. A sample whose path has not finished when the deadline passes is dropped (its
 cost is +inf and it does not count as a rollout), so a plan returns within about one
@@ -115,6 +116,33 @@ def reaches_material(store: TerrainStore, path: np.ndarray, scoop: ScoopGeometry
     return float(store.positions[ids, 2].max()) > lowest - clearance
 
 
+class StepCost:
+    """Measured model time per sample and step, the estimate the planner sizes its batches with.
+
+    Paths that carry material (dumps) and paths that do not (scoops, pushes) are kept
+    apart: a dump's steps move a few held particles and cost a fraction of a scoop's, and
+    one estimate for both sized the first scoop batch after a dump several times too large,
+    so the deadline dropped it unfinished (0-3 rollouts in a 10 s plan instead of 7-9).
+    """
+
+    def __init__(self, seconds: float | None = None):
+        self._mean: dict[bool, float] = {} if seconds is None else {False: seconds, True: seconds}
+
+    def seconds(self, carrying: bool) -> float | None:
+        """The estimate for paths that carry material or not; None before the first measurement."""
+        return self._mean.get(bool(carrying))
+
+    def measure(self, carrying: bool, seconds: float, sample_steps: int) -> None:
+        """Fold in one batch: ``seconds`` of wall time for ``sample_steps`` model steps (running mean)."""
+        if sample_steps > 0:
+            per, old = seconds / sample_steps, self._mean.get(bool(carrying))
+            self._mean[bool(carrying)] = per if old is None else 0.5 * (old + per)
+
+
+def is_carrying(carried: Carried | None) -> bool:
+    return carried is not None and np.asarray(carried.ids).size > 0
+
+
 class ModelDynamics:
     """The L-GBND model as planner dynamics: batched localized rollouts with a deadline.
 
@@ -134,13 +162,13 @@ class ModelDynamics:
         self.scoop = model.scoop
         self.hold_threshold = int(hold_threshold)
         self.contact_clearance = float(model.gnn_config.radius)  # farther than this, a tool particle has no edge
-        self.sample_step_seconds: float | None = None  # measured model time per sample and step (running mean)
+        self.step_cost = StepCost()
 
     def predict(self, store, paths, grid, *, carried=None, deadline=None) -> BatchPrediction:
         if not paths:
             raise PlanningError("predict needs at least one tool path")
         paths = [np.asarray(p, np.float64) for p in paths]
-        carrying = carried is not None and np.asarray(carried.ids).size > 0
+        carrying = is_carrying(carried)
         reach = self.model.proposer.reach
         live = np.array([carrying or reaches_material(store, p, self.scoop, reach, self.contact_clearance)
                          for p in paths])
@@ -154,7 +182,7 @@ class ModelDynamics:
             t0 = time.perf_counter()
             result = rollout(self.model, store, [paths[b] for b in rolled], carried=held, deadline=deadline)
             sample_steps = int((result.active_counts >= 0).sum())
-            self._measure(time.perf_counter() - t0, sample_steps)
+            self.step_cost.measure(carrying, time.perf_counter() - t0, sample_steps)
             for i, b in enumerate(rolled):
                 done[b], moved_ids[b], moved_pos[b] = result.done[i], result.ids[i], result.positions[i]
         ny, nx = grid.shape
@@ -174,13 +202,6 @@ class ModelDynamics:
 
     def close(self) -> None:
         """Nothing to release in one process (:class:`lgbnd.sharded_dynamics.ShardedDynamics` stops its workers)."""
-
-    def _measure(self, seconds: float, sample_steps: int) -> None:
-        """Update the cost estimate the planner sizes its batches with."""
-        if sample_steps > 0:
-            per = seconds / sample_steps
-            old = self.sample_step_seconds
-            self.sample_step_seconds = per if old is None else 0.5 * (old + per)
 
 
 # -- the sampling space -----------------------------------------------------------------
@@ -255,6 +276,54 @@ class ParamSpace:
         return np.array(rows).reshape(len(rows), self.dim), paths
 
 
+@dataclass(frozen=True)
+class ExcessPrior:
+    """Where the first iteration's scoops dig: drags centred on cells that stand above the target.
+
+    A uniform entry point mostly scoops where the terrain already matches the target (a
+    6 cm hole is a tenth of a 34 cm bed), so a small budget rarely finds a scoop that
+    helps. For a ``share`` of the uniform samples this draws a cell with probability
+    proportional to its excess (terrain minus target, scored cells only), a point inside
+    it, and moves the entry point so that the sampled drag's midpoint lands there; the
+    other parameters stay uniform, and the rest of the batch stays uniform everywhere.
+    """
+
+    centres: np.ndarray  # (K, 2) x-y of the cells above the target
+    weights: np.ndarray  # (K,) their excess, normalised to sum 1
+    cell: float  # cell size, m
+    share: float  # fraction of uniform samples placed this way
+
+    @classmethod
+    def of(cls, scorer: Scorer, now: np.ndarray, share: float = 0.75, floor: float = 1e-3) -> "ExcessPrior | None":
+        """The prior for terrain ``now`` (on ``scorer``'s grid); None when no cell stands ``floor`` m above the target."""
+        if share <= 0:
+            return None
+        heights = np.where(np.isfinite(now), now, scorer.empty_height)
+        excess = np.where(scorer.cells, heights - scorer.target.data, 0.0)
+        excess = np.where(np.isfinite(excess) & (excess > floor), excess, 0.0)
+        if not excess.any():
+            return None
+        xs, ys = scorer.target.cell_centers()
+        iy, ix = np.nonzero(excess)
+        w = excess[iy, ix].astype(np.float64)
+        return cls(np.stack([xs[ix], ys[iy]], 1), w / w.sum(), float(scorer.target.resolution), float(share))
+
+    def place(self, rng: np.random.Generator, u: np.ndarray, space: ParamSpace) -> np.ndarray:
+        """``u`` (B, D) of the pds family with a ``share`` of its rows' entry points moved onto the excess."""
+        rows = np.flatnonzero(rng.random(len(u)) < self.share)
+        if rows.size == 0:
+            return u
+        u = u.copy()
+        mid = self.centres[rng.choice(len(self.weights), rows.size, p=self.weights)]
+        mid = mid + rng.uniform(-self.cell / 2, self.cell / 2, mid.shape)
+        v = space.to_values(u[rows])
+        yaw, drag = v[:, space.names.index("yaw")], v[:, space.names.index("drag_length")]
+        entry = mid - 0.5 * drag[:, None] * np.stack([np.cos(yaw), np.sin(yaw)], 1)
+        span = np.where(space.high[:2] > space.low[:2], space.high[:2] - space.low[:2], 1.0)
+        u[rows, :2] = np.clip((entry - space.low[:2]) / span, 0.0, 1.0)
+        return u
+
+
 def draw_samples(
     rng: np.random.Generator,
     space: ParamSpace,
@@ -263,9 +332,11 @@ def draw_samples(
     path_of: Callable[[np.ndarray], np.ndarray],
     admits: Callable[[np.ndarray], bool],
     rounds: int = 20,
+    prior: ExcessPrior | None = None,
 ) -> tuple[np.ndarray, list[np.ndarray]]:
     """Up to ``n`` samples u (uniform, or ``N(mean, std)`` clipped) whose tool path ``admits``.
 
+    A ``prior`` (pds only) places part of the uniform samples' scoops on the excess.
     Rejected samples are redrawn, ``n`` at a time, for at most ``rounds`` rounds; the
     batch is smaller when fewer were found, and an error when none was.
     """
@@ -274,6 +345,8 @@ def draw_samples(
     for _ in range(rounds):
         if distribution is None:
             u = rng.uniform(0.0, 1.0, (n, space.dim))
+            if prior is not None and space.family == "pds":
+                u = prior.place(rng, u, space)
         else:
             mean, std = distribution
             u = space.clamp(mean + std * rng.standard_normal((n, space.dim)))
@@ -312,6 +385,12 @@ def mppi_update(
 
 # -- MPPI -------------------------------------------------------------------------------
 PROBE_BATCH = 2  # first batch when the dynamics has no cost estimate yet
+# What the CLI, the service and the closed loop use (bench/RESULTS.md, "Scoops aimed at the excess"): the
+# heuristic's DP candidates, rolled out first, took most of a 10 s budget's 7-9 rollouts and lost to
+# uniform samples (hole 8.42 vs 7.11 mm), so none by default; the excess prior doubled the predicted gain
+# of a first plan (1.02 vs 0.47 mm).
+HEURISTIC_PROPOSALS = 0
+EXCESS_SHARE = 0.75
 COST_SAFETY = 1.25  # a batch is sized to finish in remaining time / COST_SAFETY
 
 
@@ -358,6 +437,7 @@ def plan_mppi(
     proposals: Sequence[TrajectoryParams] = (),
     heuristic_proposals: int = 0,
     param_ranges: dict[str, dict[str, tuple[float, float]]] | None = None,
+    excess_share: float = 0.0,
 ) -> PlanDecision:
     """Plan the next trajectory with MPPI (paper Alg. 2); see the module docstring.
 
@@ -374,7 +454,9 @@ def plan_mppi(
     of the heuristic's best DP candidates (:func:`lgbnd.heuristic.heuristic_candidates`)
     after them, so the model ranks the heuristic's open-loop guesses next to its own samples.
     ``param_ranges`` ({family: {name: (low, high)}}) narrows the search (:class:`ParamSpace`),
-    e.g. to the motions the model was trained on; proposals are clipped into it.
+    e.g. to the motions the model was trained on; proposals are clipped into it. ``excess_share``
+    of the first iteration's random scoops dig where the terrain stands above the target
+    (:class:`ExcessPrior`; 0: all uniform).
     """
     t0 = time.perf_counter()
     state = check_state(state)
@@ -386,6 +468,8 @@ def plan_mppi(
         raise PlanningError(f"iterations must be >= 1, got {iterations}")
     if int(batch_size) < 1:
         raise PlanningError(f"batch size must be >= 1, got {batch_size}")
+    if not (math.isfinite(excess_share) and 0.0 <= excess_share <= 1.0):
+        raise PlanningError(f"excess_share must be between 0 and 1, got {excess_share}")
     if temperature is not None and not (math.isfinite(temperature) and temperature > 0):
         raise PlanningError(f"temperature (lambda) must be positive, got {temperature}")
     batch_size = int(batch_size)
@@ -397,7 +481,7 @@ def plan_mppi(
     space = ParamSpace(STATE_FAMILY[state], workspace or Workspace.of(target), (param_ranges or {}).get(STATE_FAMILY[state]))
     carried = carried_particles(store, state, tool_pose, dynamics.scoop)
     now, current_score = scorer.now(store, carried)
-    sized = deadline is not None and hasattr(dynamics, "sample_step_seconds")  # the dynamics measures its cost
+    sized = deadline is not None and hasattr(dynamics, "step_cost")  # the dynamics measures its cost
 
     def path_of(u_row: np.ndarray) -> np.ndarray:
         return tool_path(store, space.to_params(u_row), scorer.empty_height, carried)
@@ -412,6 +496,7 @@ def plan_mppi(
             store, target, mask=mask, state=state, scoop=dynamics.scoop, workspace=space.workspace, tool_pose=tool_pose,
             limit=int(heuristic_proposals), empty_height=scorer.empty_height)
     proposed_u, proposed_paths = space.proposals(proposals, path_of, admits)
+    prior = ExcessPrior.of(scorer, now, excess_share) if space.family == "pds" else None
     if seed is None:
         seed = int(np.random.SeedSequence().entropy % (2**63))
     rng = np.random.default_rng(seed)
@@ -429,13 +514,15 @@ def plan_mppi(
         if deadline is not None and time.perf_counter() >= deadline:
             stopped_by = "budget"
             break
-        u, paths = draw_samples(rng, space, None if iteration == 0 else (mean, std), batch_size, path_of, admits)
+        u, paths = draw_samples(rng, space, None if iteration == 0 else (mean, std), batch_size, path_of, admits,
+                                prior=prior)
         if iteration == 0 and proposed_paths:  # proposals next to random samples: p0, r0, p1, r1, ..., then the rest
             order = interleave(len(proposed_paths), len(paths))[:batch_size]
             pool_u, pool_paths = np.concatenate([proposed_u, u]), proposed_paths + paths
             u, paths = pool_u[order], [pool_paths[i] for i in order]
         if sized:
-            n = affordable_batch([len(p) - 1 for p in paths], deadline - time.perf_counter(), dynamics.sample_step_seconds)
+            n = affordable_batch([len(p) - 1 for p in paths], deadline - time.perf_counter(),
+                                 dynamics.step_cost.seconds(is_carrying(carried)))
             u, paths = u[:n], paths[:n]
         iteration += 1
         batch_sizes.append(len(paths))

@@ -79,7 +79,6 @@ def _read_heightmap(load, path: str, option: str):
 
 
 EXIT_STATUS = {"improves": 0, "no_improvement": 1, "not_evaluated": 3}
-HEURISTIC_PROPOSALS = 8  # the heuristic's best candidates, rolled out first
 
 
 def cmd_plan(args) -> int:
@@ -88,7 +87,7 @@ def cmd_plan(args) -> int:
     from lgbnd.cli import CLIError, _load_model
     from lgbnd.heuristic import plan_heuristic
     from lgbnd.io import load_heightmap
-    from lgbnd.planner import as_store, describe, motion_ranges, plan_mppi, planner_dynamics
+    from lgbnd.planner import EXCESS_SHARE, HEURISTIC_PROPOSALS, as_store, describe, motion_ranges, plan_mppi, planner_dynamics
     from lgbnd_types import boxes_overlap
 
     torch.set_num_threads(args.threads)
@@ -120,6 +119,7 @@ def cmd_plan(args) -> int:
             result = plan_mppi(dynamics, store, target, mask=mask, state=args.state, budget=args.budget,
                                batch_size=args.batch, seed=args.seed, iterations=args.iterations,
                                temperature=args.temperature, heuristic_proposals=HEURISTIC_PROPOSALS,
+                               excess_share=EXCESS_SHARE,
                                param_ranges=motion_ranges(args.motions))
         finally:
             dynamics.close()

@@ -28,8 +28,8 @@ from lgbnd.beds import TASKS
 from lgbnd.beds import cut as dig_cut
 from lgbnd.dynamics import LGBND
 from lgbnd.heuristic import plan_heuristic
-from lgbnd.planner import (Dynamics, Workspace, motion_ranges, plan_mppi, planner_dynamics, receding_horizon,
-                           run_task)
+from lgbnd.planner import (EXCESS_SHARE, HEURISTIC_PROPOSALS, Dynamics, Workspace, motion_ranges, plan_mppi, planner_dynamics,
+                           receding_horizon, run_task)
 from lgbnd.sim.executor import SimExecutor, flat_bed_config
 from lgbnd_types import Heightmap
 
@@ -68,6 +68,8 @@ class TrialSettings:
     cubes: int = 3200
     shards: int = 1  # processes each MPPI batch is split over (lgbnd.sharded_dynamics)
     motions: str = "trained"  # MPPI's search box: "trained" (the training episodes' motions) or "all" (every valid one)
+    heuristic_proposals: int = HEURISTIC_PROPOSALS  # the heuristic's candidates in each MPPI plan's first batch
+    excess_share: float = EXCESS_SHARE  # share of MPPI's first random scoops centred on terrain above the target
 
     def __post_init__(self) -> None:
         motion_ranges(self.motions)  # a clear error for an unknown choice, before any trial
@@ -106,7 +108,8 @@ def make_planner(name: str, model: LGBND, target: Heightmap, spaces: dict[str, W
     if name == "mppi":
         return receding_horizon(dynamics, target, mask=mask, workspaces=spaces, seed=seed,
                                 budget=settings.budget, batch_size=settings.batch, iterations=settings.iterations,
-                                param_ranges=motion_ranges(settings.motions))
+                                param_ranges=motion_ranges(settings.motions),
+                                heuristic_proposals=settings.heuristic_proposals, excess_share=settings.excess_share)
     if name == "heuristic":
         return lambda store, state, pose: plan_heuristic(
             store, target, mask=mask, state=state, tool_pose=pose, workspace=spaces[state], scoop=model.scoop
@@ -126,7 +129,8 @@ def run_trial(model: LGBND, task: str, planner: str, settings: TrialSettings, in
         dynamics.close()
     plans = [{"family": p.family, "verdict": p.verdict, "executed": p.improves, "predicted_l1_mm": p.score * 1000,
               "before_l1_mm": p.current_score * 1000, "predicted_gain_mm": p.gain * 1000, "rollouts": p.rollouts,
-              "iterations": p.iterations, "seconds": p.elapsed} for p in result.plans]
+              "iterations": p.iterations, "batch_sizes": p.batch_sizes, "stopped_by": p.stopped_by,
+              "truncated_batch": p.truncated_batch, "seconds": p.elapsed} for p in result.plans]
     return {"l1": [v * 1000 for v in result.l1], "plans": plans}
 
 
@@ -284,6 +288,8 @@ def write_report(results: dict, sweep: list[dict], out_dir: Path, machine: str, 
              + (f", each batch split over {settings.shards} processes" if settings.shards > 1 else "")
              + (", searching only the motions of the training episodes" if settings.motions == "trained"
                 else ", searching all motions")
+             + f", {settings.excess_share:g} of the first random scoops centred on the excess"
+             + f", {settings.heuristic_proposals} heuristic proposals"
              + f"; {settings.cubes} cubes per bed; "
              f"spoil strip y >= {SPOIL_Y} m not scored.", ""]
     for task, by_planner in results.items():

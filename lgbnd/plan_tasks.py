@@ -14,7 +14,7 @@ from typing import Callable, Protocol
 import numpy as np
 
 from lgbnd.dynamics import LGBND
-from lgbnd.mppi import Dynamics, plan_mppi
+from lgbnd.mppi import EXCESS_SHARE, HEURISTIC_PROPOSALS, Dynamics, plan_mppi
 from lgbnd.plan_result import PlanDecision
 from lgbnd.plan_scene import (
     DEFAULT_DEPTH,
@@ -134,16 +134,18 @@ def run_task(
 
 
 def receding_horizon(dynamics: Dynamics, target: Heightmap, *, mask: np.ndarray | None = None,
-                     workspaces: dict[str, Workspace] | None = None, heuristic_proposals: int = 8,
-                     seed: int = 0, **mppi_options) -> Planner:
+                     workspaces: dict[str, Workspace] | None = None, heuristic_proposals: int = HEURISTIC_PROPOSALS,
+                     excess_share: float = EXCESS_SHARE, seed: int = 0, **mppi_options) -> Planner:
     """An MPPI planner for :func:`run_task` that warm-starts each plan.
 
     Every plan's first batch holds, before the random samples: the last plan of the same
     family in this task (receding horizon: the next scoop is often next to the last one)
     and the ``heuristic_proposals`` best candidates of the heuristic's DP
     (:func:`lgbnd.heuristic.heuristic_candidates`), so the model ranks the heuristic's
-    open-loop volume guesses next to MPPI's own samples. ``workspaces`` maps a scoop state
-    to its :class:`Workspace`; ``mppi_options`` go to :func:`plan_mppi` (budget, batch_size, ...).
+    open-loop volume guesses next to MPPI's own samples; ``excess_share`` of its random
+    scoops are centred on terrain above the target (:class:`lgbnd.mppi.ExcessPrior`).
+    ``workspaces`` maps a scoop state to its :class:`Workspace`; ``mppi_options`` go to
+    :func:`plan_mppi` (budget, batch_size, ...).
     """
     last: dict[str, TrajectoryParams] = {}
     count = iter(range(1 << 30))
@@ -153,7 +155,7 @@ def receding_horizon(dynamics: Dynamics, target: Heightmap, *, mask: np.ndarray 
         family = STATE_FAMILY[check_state(state)]
         result = plan_mppi(dynamics, store, target, mask=mask, state=state, tool_pose=tool_pose, workspace=ws,
                            proposals=[last[family]] if family in last else [], heuristic_proposals=heuristic_proposals,
-                           seed=seed * 1000 + next(count), **mppi_options)
+                           excess_share=excess_share, seed=seed * 1000 + next(count), **mppi_options)
         if result.params is not None:
             last[family] = result.params
         return result

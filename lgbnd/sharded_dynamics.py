@@ -26,7 +26,7 @@ from typing import Sequence
 import numpy as np
 
 from lgbnd.dynamics import LGBND
-from lgbnd.mppi import BatchPrediction, ModelDynamics
+from lgbnd.mppi import BatchPrediction, ModelDynamics, StepCost, is_carrying
 
 _WORKER: ModelDynamics | None = None
 
@@ -75,7 +75,7 @@ class ShardedDynamics:
         self.scoop = model.scoop
         self.shards = int(shards)
         self._local = ModelDynamics(model, hold_threshold)
-        self.sample_step_seconds: float | None = None  # wall time per sample-step of the whole batch (all shards)
+        self.step_cost = StepCost()  # wall time per sample-step of the whole batch (all shards)
         self._pool = None
         if self.shards > 1:
             self._pool = ProcessPoolExecutor(self.shards - 1, mp_context=mp.get_context("spawn"),
@@ -101,10 +101,7 @@ class ShardedDynamics:
             skipped=np.concatenate([p.skipped for p in preds]),
             sample_steps=sum(p.sample_steps for p in preds),
         )
-        if pred.sample_steps > 0:
-            per = (time.perf_counter() - t0) / pred.sample_steps
-            old = self.sample_step_seconds
-            self.sample_step_seconds = per if old is None else 0.5 * (old + per)
+        self.step_cost.measure(is_carrying(carried), time.perf_counter() - t0, pred.sample_steps)
         return pred
 
     def close(self) -> None:

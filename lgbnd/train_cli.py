@@ -172,9 +172,11 @@ def cmd_eval_plan(args) -> None:
     if path is None:
         raise ValueError("lgbnd eval plan needs --checkpoint (no shipped checkpoint in models/)")
     model = load_checkpoint(path, args.device)
+    search = {k: v for k, v in (("heuristic_proposals", args.heuristic_proposals), ("excess_share", args.excess_share))
+              if v is not None}  # unset: TrialSettings' defaults, the planner's own
     settings = TrialSettings(trials=args.trials, trajectories=args.trajectories, budget=args.budget,
                              batch=args.batch_size, iterations=args.iterations, cubes=args.cubes, shards=args.shards,
-                             motions=args.motions)
+                             motions=args.motions, **search)
     earlier = json.loads(Path(args.merge).read_text()) if args.merge else None
     if earlier is not None:
         merge_runs({}, earlier, settings)  # refuse a run of other trials before hours of planning
@@ -274,6 +276,12 @@ def register(sub) -> None:
     plan.add_argument("--motions", choices=MOTIONS, default="trained",
                       help="MPPI's search box: only the scoop, push and dump parameters the simulator's training "
                            "episodes span (trained, the default), or every valid motion (all)")
+    plan.add_argument("--heuristic-proposals", type=int, metavar="N",
+                      help="the heuristic's best N candidates rolled out in each MPPI plan's first batch, next to "
+                           "MPPI's own samples (default: lgbnd.mppi.HEURISTIC_PROPOSALS, none)")
+    plan.add_argument("--excess-share", type=float, metavar="F",
+                      help="share of each MPPI scoop plan's first random samples whose drag is centred on a cell "
+                           "standing above the target (default: lgbnd.mppi.EXCESS_SHARE; 0: all uniform)")
     plan.add_argument("--merge", type=existing_file, metavar="PLANNING_JSON",
                       help="add the planners of an earlier run of the same trials on this kind of machine (its "
                            "planning.json) that this run does not play, e.g. the heuristic's, which uses no model time")

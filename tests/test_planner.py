@@ -14,11 +14,14 @@ from lgbnd.io import save_heightmap
 from lgbnd.planner import (
     BatchPrediction,
     Candidate,
+    ExcessPrior,
     ModelDynamics,
     ModelExecutor,
     Observation,
     ParamSpace,
     PlanningError,
+    Scorer,
+    StepCost,
     Workspace,
     affordable_batch,
     beats_doing_nothing,
@@ -198,6 +201,30 @@ def test_mppi_finds_the_dig_where_the_excess_is():
     np.testing.assert_allclose(truth, res.predicted.data, atol=1e-6)
 
 
+def test_excess_prior_centres_the_first_scoops_on_the_excess():
+    store, target = toy_store(toy_terrain()), flat_target()
+    scorer = Scorer.of(target, None, store)
+    now, _ = scorer.now(store)
+    prior = ExcessPrior.of(scorer, now, share=1.0)
+    xs, ys = target.cell_centers()
+    mound = {(round(x, 4), round(y, 4)) for x in xs[MOUND[1]] for y in ys[MOUND[0]]}
+    assert {(round(x, 4), round(y, 4)) for x, y in prior.centres} == mound  # only the cells above the target
+    assert ExcessPrior.of(scorer, now, share=0.0) is None
+    assert ExcessPrior.of(scorer, target.data.copy(), share=1.0) is None  # nothing to dig
+    space = ParamSpace("pds", Workspace.of(target))
+    rng = np.random.default_rng(0)
+    u = prior.place(rng, rng.uniform(0, 1, (500, space.dim)), space)
+    v = np.array([space.to_values(row) for row in u])
+    mid = v[:, :2] + 0.5 * v[:, 5:6] * np.stack([np.cos(v[:, 2]), np.sin(v[:, 2])], 1)
+    inside = ((mid[:, 0] >= xs[4] - RES) & (mid[:, 0] <= xs[8] + RES) & (mid[:, 1] >= ys[8] - RES)
+              & (mid[:, 1] <= ys[10] + RES))
+    assert inside.mean() > 0.9  # the rest had their entry clipped onto the workspace
+    # a one-batch plan finds an improving scoop far more often with the prior
+    found = {share: sum(plan_mppi(SweepDynamics(), store, target, budget=None, iterations=1, batch_size=4, seed=s,
+                                  excess_share=share).improves for s in range(12)) for share in (0.0, 1.0)}
+    assert found[1.0] >= 8 and found[1.0] >= found[0.0] + 5, found  # measured: 9 vs 2
+
+
 def test_mppi_deterministic_for_seed_and_iterations():
     store = toy_store(toy_terrain())
     a = plan_mppi(SweepDynamics(), store, flat_target(), budget=None, iterations=3, batch_size=16, seed=7)
@@ -342,7 +369,7 @@ class TimedSweep(SweepDynamics):
 
     def __init__(self, sample_step_seconds):
         super().__init__()
-        self.sample_step_seconds = sample_step_seconds
+        self.step_cost = StepCost(sample_step_seconds)
 
 
 def test_batches_are_sized_to_the_budget():
@@ -625,3 +652,36 @@ def test_model_dynamics_carries_held_material_to_the_dump(model, small):
     moved = rollout(model, store, [path], carried=(carried.ids, carried.pose))
     load = moved.positions[0][-carried.ids.size :]  # carried particles come last
     assert np.abs(load[:, :2].mean(0) - 0.15).max() < 0.06 and held_mask(load, path[-1], model.scoop).all()
+
+
+def test_step_cost_keeps_dumps_and_scoops_apart():
+    cost = StepCost()
+    assert cost.seconds(carrying=False) is None and cost.seconds(carrying=True) is None
+    cost.measure(True, 0.2, 40)  # a dump: a few held particles, 5 ms per step
+    assert cost.seconds(carrying=True) == pytest.approx(0.005) and cost.seconds(carrying=False) is None
+    cost.measure(False, 1.2, 40)  # a scoop: 30 ms per step
+    cost.measure(False, 0.8, 40)
+    assert cost.seconds(carrying=False) == pytest.approx(0.025)  # running mean of the scoops only
+    assert cost.seconds(carrying=True) == pytest.approx(0.005)
+    cost.measure(True, 1.0, 0)  # a batch that took no model step says nothing
+    assert cost.seconds(carrying=True) == pytest.approx(0.005)
+    assert StepCost(0.002).seconds(carrying=True) == StepCost(0.002).seconds(carrying=False) == 0.002
+
+
+def test_model_dynamics_measures_dumps_and_scoops_apart(model, small):
+    from lgbnd.planner import carried_particles
+
+    store, target = small
+    grid = Grid.of(target)
+    dyn = ModelDynamics(model)
+    scoop = TrajectoryParams.from_dict("pds", dict(x=0.1, y=0.15, yaw=0.0, depth=0.02, attack=0.3, drag_length=0.08,
+                                                   drag_dz=0.0, curl=0.8, lift=0.03))
+    dyn.predict(store, [trajectory_poses(scoop, 0.05)], grid)
+    assert dyn.step_cost.seconds(carrying=False) > 0 and dyn.step_cost.seconds(carrying=True) is None
+    pose = np.array([0.05, 0.05, 0.12, 0.0, -0.3, 0.0])
+    held = tool_particles(np.array([[-0.04, 0.0, 0.01], [-0.03, 0.0, 0.01], [-0.05, 0.01, 0.01]]), pose)
+    store = TerrainStore(np.concatenate([store.positions, held]))
+    dump = TrajectoryParams.from_dict("dump", dict(x=0.15, y=0.15, height=0.05, yaw=0.0, pre_pitch=-0.3, post_pitch=0.1))
+    scoop_seconds = dyn.step_cost.seconds(carrying=False)
+    dyn.predict(store, [trajectory_poses(dump, 0.05)], grid, carried=carried_particles(store, "holding", pose, model.scoop))
+    assert dyn.step_cost.seconds(carrying=True) > 0 and dyn.step_cost.seconds(carrying=False) == scoop_seconds

@@ -64,7 +64,7 @@ def test_sharded_predictions_equal_one_process_in_the_batch_order(model, sharded
     assert two.done.all() and two.holding.tolist() == one.holding.tolist()
     assert two.sample_steps == one.sample_steps == sum(len(p) - 1 for p in paths[:5])
     np.testing.assert_allclose(two.heightmaps, one.heightmaps, atol=1e-6, equal_nan=True)
-    assert sharded.sample_step_seconds is not None and sharded.sample_step_seconds > 0
+    assert sharded.step_cost.seconds(carrying=False) > 0 and sharded.step_cost.seconds(carrying=True) is None
 
 
 def test_a_passed_deadline_stops_every_shard(sharded, scene):

@@ -24,8 +24,6 @@ from lgbnd_service.batching import PlanContext
 from lgbnd_service.models import ModelMeta, ModelRegistry
 from lgbnd_service.plans import PlanCancelled, PlanFailed, PlanSpec
 
-HEURISTIC_PROPOSALS = 8  # the heuristic's best candidates, rolled out first in every plan
-
 
 class ModelRunner:
     """Runs predict batches and plans on the models of a ``ModelRegistry`` (loaded on first use)."""
@@ -73,7 +71,7 @@ class ModelRunner:
 
     def run_plan(self, name: str, spec: PlanSpec, context: PlanContext) -> str | BaseException:
         """The plan's ``PlanResult`` JSON, or the ``PlanFailed`` / ``PlanCancelled`` to answer with."""
-        from lgbnd.planner import PlanningError, Scorer, Workspace, motion_ranges, plan_mppi
+        from lgbnd.planner import EXCESS_SHARE, HEURISTIC_PROPOSALS, PlanningError, Scorer, Workspace, motion_ranges, plan_mppi
         from lgbnd.terrain import TerrainStore
 
         started = time.time()
@@ -98,6 +96,7 @@ class ModelRunner:
                 workspace=Workspace(*(spec.workspace or spec.target.extent), tool_box=spec.tool_box),
                 tool_pose=spec.tool_pose,
                 heuristic_proposals=HEURISTIC_PROPOSALS,
+                excess_share=EXCESS_SHARE,
                 param_ranges=motion_ranges(spec.motions),
             )
             return plan_message(name, res, spec.encoding, spec.precision, spec.motions).model_dump_json()
@@ -121,9 +120,9 @@ class _ProgressDynamics:
         self.progress = progress
 
     @property
-    def sample_step_seconds(self):
+    def step_cost(self):
         """The inner dynamics' cost estimate (the planner sizes its batches with it)."""
-        return self.inner.sample_step_seconds
+        return self.inner.step_cost
 
     def predict(self, store, paths, grid, **kw):
         if self.context.cancelled():
