@@ -30,14 +30,11 @@ def bed_range(text: str) -> list[int]:
 
 
 def run(task: str, beds: list[int], settings: list[dict], seeds: int, budget: float, batch: int) -> list[dict]:
-    import torch
-
     from lgbnd.checkpoint import load_checkpoint
     from lgbnd.models_dir import default_checkpoint
     from lgbnd.plan_eval import TrialSettings, bed_surface, task_mask, task_target, trial_bed, workspaces
     from lgbnd.planner import motion_ranges, plan_mppi, planner_dynamics
 
-    torch.set_num_threads(1)
     model = load_checkpoint(default_checkpoint(), "cpu")
     trial = TrialSettings()
     rows = []
@@ -88,8 +85,11 @@ def main() -> None:
     if args.report:
         rows = [r for path in args.report for r in json.loads(path.read_text())]
     else:
+        import torch
+
         from lgbnd.machine import describe_machine
 
+        torch.set_num_threads(1)  # one process per core
         print(describe_machine("cpu"))
         rows = run(args.task, args.beds, [json.loads(s) for s in args.settings], args.seeds, args.budget, args.batch)
         if args.json:

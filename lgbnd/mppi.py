@@ -120,9 +120,10 @@ class StepCost:
     """Measured model time per sample and step, the estimate the planner sizes its batches with.
 
     Paths that carry material (dumps) and paths that do not (scoops, pushes) are kept
-    apart: a dump's steps move a few held particles and cost a fraction of a scoop's, and
-    one estimate for both sized the first scoop batch after a dump several times too large,
-    so the deadline dropped it unfinished (0-3 rollouts in a 10 s plan instead of 7-9).
+    apart: a dump's steps move a few held particles and cost about half a scoop's (a 10 s
+    plan finished 10-15 dump rollouts against 6-7 scoop rollouts on a 2-core AMD EPYC). One
+    estimate for both sized the first scoop batch after a dump too large, and the deadline
+    drops a batch's unfinished samples.
     """
 
     def __init__(self, seconds: float | None = None):
