@@ -295,7 +295,7 @@ class ExcessPrior:
     share: float  # fraction of uniform samples placed this way
 
     @classmethod
-    def of(cls, scorer: Scorer, now: np.ndarray, share: float = 0.75, floor: float = 1e-3) -> "ExcessPrior | None":
+    def of(cls, scorer: Scorer, now: np.ndarray, share: float, floor: float = 1e-3) -> "ExcessPrior | None":
         """The prior for terrain ``now`` (on ``scorer``'s grid); None when no cell stands ``floor`` m above the target."""
         if share <= 0:
             return None
