@@ -28,8 +28,8 @@ from lgbnd.beds import TASKS
 from lgbnd.beds import cut as dig_cut
 from lgbnd.dynamics import LGBND
 from lgbnd.heuristic import plan_heuristic
-from lgbnd.planner import (EXCESS_SHARE, HEURISTIC_PROPOSALS, Dynamics, Workspace, motion_ranges, plan_mppi, planner_dynamics,
-                           receding_horizon, run_task)
+from lgbnd.planner import (EXCESS_SHARE, HEURISTIC_PROPOSALS, Dynamics, Workspace, motion_ranges, plan_mppi,
+                           planner_dynamics, receding_horizon, run_task)
 from lgbnd.sim.executor import SimExecutor, flat_bed_config
 from lgbnd_types import Heightmap
 

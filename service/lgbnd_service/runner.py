@@ -71,7 +71,8 @@ class ModelRunner:
 
     def run_plan(self, name: str, spec: PlanSpec, context: PlanContext) -> str | BaseException:
         """The plan's ``PlanResult`` JSON, or the ``PlanFailed`` / ``PlanCancelled`` to answer with."""
-        from lgbnd.planner import EXCESS_SHARE, HEURISTIC_PROPOSALS, PlanningError, Scorer, Workspace, motion_ranges, plan_mppi
+        from lgbnd.planner import (EXCESS_SHARE, HEURISTIC_PROPOSALS, PlanningError, Scorer, Workspace, motion_ranges,
+                                   plan_mppi)
         from lgbnd.terrain import TerrainStore
 
         started = time.time()
