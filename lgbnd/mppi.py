@@ -59,6 +59,7 @@ from lgbnd.plan_scene import (
     beats_doing_nothing,
     carried_particles,
     check_state,
+    is_carrying,
     tool_path,
 )
 from lgbnd.rollout import rollout, working_set
@@ -138,10 +139,6 @@ class StepCost:
         if sample_steps > 0:
             per, old = seconds / sample_steps, self._mean.get(bool(carrying))
             self._mean[bool(carrying)] = per if old is None else 0.5 * (old + per)
-
-
-def is_carrying(carried: Carried | None) -> bool:
-    return carried is not None and np.asarray(carried.ids).size > 0
 
 
 class ModelDynamics:

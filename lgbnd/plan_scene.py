@@ -137,6 +137,11 @@ class Carried:
     pose: np.ndarray  # (6,)
 
 
+def is_carrying(carried: Carried | None) -> bool:
+    """Whether ``carried`` holds any particle (None: nothing held)."""
+    return carried is not None and np.asarray(carried.ids).size > 0
+
+
 
 # -- the workspace ----------------------------------------------------------------------
 def _check_box(name: str, vals: tuple[float, float, float, float]) -> None:
@@ -214,7 +219,7 @@ def carried_particles(store: TerrainStore, state: str, tool_pose, scoop: ScoopGe
 def current_heightmap(store: TerrainStore, grid: Grid, carried: Carried | None = None) -> np.ndarray:
     """The store's heightmap on ``grid``, ignoring particles held in the scoop."""
     ids = store.crop(grid.lo, grid.hi)
-    if carried is not None and carried.ids.size:
+    if is_carrying(carried):
         ids = np.setdiff1d(ids, carried.ids, assume_unique=True)
     return grid.render(store.positions[ids]) if ids.size else np.full(grid.shape, np.nan, np.float32)
 

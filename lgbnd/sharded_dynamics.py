@@ -26,7 +26,8 @@ from typing import Sequence
 import numpy as np
 
 from lgbnd.dynamics import LGBND
-from lgbnd.mppi import BatchPrediction, ModelDynamics, StepCost, is_carrying
+from lgbnd.mppi import BatchPrediction, ModelDynamics, StepCost
+from lgbnd.plan_scene import is_carrying
 
 _WORKER: ModelDynamics | None = None
 
