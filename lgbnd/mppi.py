@@ -436,6 +436,7 @@ def plan_mppi(
     heuristic_proposals: int = 0,
     param_ranges: dict[str, dict[str, tuple[float, float]]] | None = None,
     excess_share: float = 0.0,
+    min_gain: float = 0.0,
 ) -> PlanDecision:
     """Plan the next trajectory with MPPI (paper Alg. 2); see the module docstring.
 
@@ -454,7 +455,9 @@ def plan_mppi(
     ``param_ranges`` ({family: {name: (low, high)}}) narrows the search (:class:`ParamSpace`),
     e.g. to the motions the model was trained on; proposals are clipped into it. ``excess_share``
     of the first iteration's random scoops dig where the terrain stands above the target
-    (:class:`ExcessPrior`; 0: all uniform).
+    (:class:`ExcessPrior`; 0: all uniform). A scoop is executed only when it is predicted to
+    lower the L1 by more than ``min_gain`` (m; :func:`beats_doing_nothing`; a margin that
+    trades a lower final L1 for fewer scoops that make things worse, bench/RESULTS.md).
     """
     t0 = time.perf_counter()
     state = check_state(state)
@@ -468,6 +471,8 @@ def plan_mppi(
         raise PlanningError(f"batch size must be >= 1, got {batch_size}")
     if not (math.isfinite(excess_share) and 0.0 <= excess_share <= 1.0):
         raise PlanningError(f"excess_share must be between 0 and 1, got {excess_share}")
+    if not (math.isfinite(min_gain) and min_gain >= 0.0):
+        raise PlanningError(f"min_gain must be a non-negative number of metres, got {min_gain}")
     if temperature is not None and not (math.isfinite(temperature) and temperature > 0):
         raise PlanningError(f"temperature (lambda) must be positive, got {temperature}")
     batch_size = int(batch_size)
@@ -534,7 +539,7 @@ def plan_mppi(
         finite = np.isfinite(costs)
         history.append(float(costs[finite].min()) if finite.any() else float("nan"))
         if finite.any():
-            ok = beats_doing_nothing(space.family, costs, pred.holding, current_score)
+            ok = beats_doing_nothing(space.family, costs, pred.holding, current_score, min_gain)
 
             def candidate(i: int) -> Candidate:
                 return Candidate(space.to_params(u[i]), paths[i], grid.heightmap(pred.heightmaps[i].copy()),

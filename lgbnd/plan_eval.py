@@ -8,8 +8,10 @@ Dug material has to go somewhere: a *spoil strip* along the bed's +y side (``y >
 SPOIL_Y``) is left out of the score, and dumps aim there (the dump workspace). Scoops
 enter anywhere inside the bed; every tool point of every motion stays inside the bed's
 walls (the planners' ``tool_box``). MPPI plans with :func:`lgbnd.planner.receding_horizon`:
-each plan's first batch holds the task's last plan of its family and the heuristic's best
-candidates. A plan that does not beat doing nothing is not executed. The score after each trajectory is the
+each plan's first batch holds the task's last plan of its family (and, with
+``--heuristic-proposals N``, the heuristic's N best candidates), and most of its random scoops
+aim at terrain above the target (``--excess-share``). A plan that does not beat doing nothing is
+not executed. The score after each trajectory is the
 mean |observed - target| height over the scored cells (mm). Also: for a fixed budget,
 rollouts evaluated and the L1 reached after one executed trajectory as the MPPI batch
 size varies.
@@ -70,9 +72,14 @@ class TrialSettings:
     motions: str = "trained"  # MPPI's search box: "trained" (the training episodes' motions) or "all" (every valid one)
     heuristic_proposals: int = HEURISTIC_PROPOSALS  # the heuristic's candidates in each MPPI plan's first batch
     excess_share: float = EXCESS_SHARE  # share of MPPI's first random scoops centred on terrain above the target
+    min_gain: float = 0.0  # m: the predicted gain an MPPI scoop must exceed to be executed
 
-    def __post_init__(self) -> None:
-        motion_ranges(self.motions)  # a clear error for an unknown choice, before any trial
+    def __post_init__(self) -> None:  # clear errors for bad choices, before any trial
+        motion_ranges(self.motions)
+        if not 0.0 <= self.excess_share <= 1.0:
+            raise ValueError(f"the excess share must be between 0 and 1, got {self.excess_share}")
+        if not self.min_gain >= 0.0:
+            raise ValueError(f"the minimum scoop gain must be >= 0, got {self.min_gain * 1e3:g} mm")
 
     def planner_label(self, planner: str) -> str:
         """The planner's name in the results: MPPI searching all motions (not the default) is told apart."""
@@ -109,7 +116,8 @@ def make_planner(name: str, model: LGBND, target: Heightmap, spaces: dict[str, W
         return receding_horizon(dynamics, target, mask=mask, workspaces=spaces, seed=seed,
                                 budget=settings.budget, batch_size=settings.batch, iterations=settings.iterations,
                                 param_ranges=motion_ranges(settings.motions),
-                                heuristic_proposals=settings.heuristic_proposals, excess_share=settings.excess_share)
+                                heuristic_proposals=settings.heuristic_proposals, excess_share=settings.excess_share,
+                                min_gain=settings.min_gain)
     if name == "heuristic":
         return lambda store, state, pose: plan_heuristic(
             store, target, mask=mask, state=state, tool_pose=pose, workspace=spaces[state], scoop=model.scoop
@@ -290,6 +298,8 @@ def write_report(results: dict, sweep: list[dict], out_dir: Path, machine: str, 
                 else ", searching all motions")
              + f", {settings.excess_share:g} of the first random scoops centred on the excess"
              + f", {settings.heuristic_proposals} heuristic proposals"
+             + (f", scoops executed when predicted to gain more than {settings.min_gain * 1e3:g} mm"
+                if settings.min_gain > 0 else "")
              + f"; {settings.cubes} cubes per bed; "
              f"spoil strip y >= {SPOIL_Y} m not scored.", ""]
     for task, by_planner in results.items():

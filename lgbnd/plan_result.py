@@ -98,6 +98,8 @@ def verdict_line(verdict: str, current_score: float, score: float, seconds: floa
                 f"{score * 1e3:.2f} mm, now {now:.2f} mm)")
     if verdict == "no_improvement":
         best = "" if candidate_score is None else f"; best candidate predicted {candidate_score * 1e3:.2f} mm"
+        if candidate_score is not None and candidate_score < current_score and family != "dump":
+            best += ", a gain too small to trust"  # below the planner's min_gain margin
         return f"verdict: no improving plan found in {seconds:.1f} s: do nothing (L1 now {now:.2f} mm{best})"
     return (f"verdict: not evaluated: no rollout finished within {seconds:.1f} s: do nothing (L1 now {now:.2f} mm); "
             "give a larger budget")

@@ -101,18 +101,20 @@ class Scorer:
 
 
 
-def beats_doing_nothing(family: str, scores: np.ndarray, holding_after: np.ndarray, current_score: float) -> np.ndarray:
+def beats_doing_nothing(family: str, scores: np.ndarray, holding_after: np.ndarray, current_score: float,
+                        min_gain: float = 0.0) -> np.ndarray:
     """Which candidates are better than doing nothing (the rule both planners use).
 
-    A scoop (pds) must lower the L1 below ``current_score``. A dump must empty the scoop
-    without raising the L1 (dumping on a spoil area leaves the score as it is, and frees
-    the scoop for the next scoop). NaN scores (not evaluated) never qualify.
+    A scoop (pds) must lower the L1 below ``current_score`` by more than ``min_gain`` (m;
+    a margin for the model's error on small gains). A dump must empty the scoop without
+    raising the L1 (dumping on a spoil area leaves the score as it is, and frees the scoop
+    for the next scoop). NaN scores (not evaluated) never qualify.
     """
     scores = np.asarray(scores, np.float64)
     finite = np.isfinite(scores)
     if family == "dump":
         return finite & ~np.asarray(holding_after, bool) & (np.where(finite, scores, np.inf) <= current_score)
-    return finite & (np.where(finite, scores, np.inf) < current_score)
+    return finite & (np.where(finite, scores, np.inf) < current_score - min_gain)
 
 
 

@@ -135,7 +135,8 @@ def run_task(
 
 def receding_horizon(dynamics: Dynamics, target: Heightmap, *, mask: np.ndarray | None = None,
                      workspaces: dict[str, Workspace] | None = None, heuristic_proposals: int = HEURISTIC_PROPOSALS,
-                     excess_share: float = EXCESS_SHARE, seed: int = 0, **mppi_options) -> Planner:
+                     excess_share: float = EXCESS_SHARE, min_gain: float = 0.0, seed: int = 0,
+                     **mppi_options) -> Planner:
     """An MPPI planner for :func:`run_task` that warm-starts each plan.
 
     Every plan's first batch holds, before the random samples: the last plan of the same
@@ -143,7 +144,8 @@ def receding_horizon(dynamics: Dynamics, target: Heightmap, *, mask: np.ndarray 
     and the ``heuristic_proposals`` best candidates of the heuristic's DP
     (:func:`lgbnd.heuristic.heuristic_candidates`), so the model ranks the heuristic's
     open-loop volume guesses next to MPPI's own samples; ``excess_share`` of its random
-    scoops are centred on terrain above the target (:class:`lgbnd.mppi.ExcessPrior`).
+    scoops are centred on terrain above the target (:class:`lgbnd.mppi.ExcessPrior`), and a
+    scoop is executed only when predicted to gain more than ``min_gain`` (m).
     ``workspaces`` maps a scoop state to its :class:`Workspace`; ``mppi_options`` go to
     :func:`plan_mppi` (budget, batch_size, ...).
     """
@@ -155,10 +157,10 @@ def receding_horizon(dynamics: Dynamics, target: Heightmap, *, mask: np.ndarray 
         family = STATE_FAMILY[check_state(state)]
         result = plan_mppi(dynamics, store, target, mask=mask, state=state, tool_pose=tool_pose, workspace=ws,
                            proposals=[last[family]] if family in last else [], heuristic_proposals=heuristic_proposals,
-                           excess_share=excess_share, seed=seed * 1000 + next(count), **mppi_options)
+                           excess_share=excess_share, min_gain=min_gain, seed=seed * 1000 + next(count),
+                           **mppi_options)
         if result.params is not None:
             last[family] = result.params
         return result
 
     return plan
-

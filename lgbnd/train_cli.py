@@ -172,8 +172,9 @@ def cmd_eval_plan(args) -> None:
     if path is None:
         raise ValueError("lgbnd eval plan needs --checkpoint (no shipped checkpoint in models/)")
     model = load_checkpoint(path, args.device)
-    search = {k: v for k, v in (("heuristic_proposals", args.heuristic_proposals), ("excess_share", args.excess_share))
-              if v is not None}  # unset: TrialSettings' defaults, the planner's own
+    min_gain = None if args.min_gain is None else args.min_gain * 1e-3
+    search = {k: v for k, v in (("heuristic_proposals", args.heuristic_proposals), ("excess_share", args.excess_share),
+                                ("min_gain", min_gain)) if v is not None}  # unset: TrialSettings' defaults, the planner's
     settings = TrialSettings(trials=args.trials, trajectories=args.trajectories, budget=args.budget,
                              batch=args.batch_size, iterations=args.iterations, cubes=args.cubes, shards=args.shards,
                              motions=args.motions, **search)
@@ -282,6 +283,9 @@ def register(sub) -> None:
     plan.add_argument("--excess-share", type=float, metavar="F",
                       help="share of each MPPI scoop plan's first random samples whose drag is centred on a cell "
                            "standing above the target (default: lgbnd.mppi.EXCESS_SHARE; 0: all uniform)")
+    plan.add_argument("--min-gain", type=float, metavar="MM",
+                      help="an MPPI scoop is executed only when predicted to lower the L1 by more than this "
+                           "(mm; default 0: any predicted gain)")
     plan.add_argument("--merge", type=existing_file, metavar="PLANNING_JSON",
                       help="add the planners of an earlier run of the same trials on this kind of machine (its "
                            "planning.json) that this run does not play, e.g. the heuristic's, which uses no model time")

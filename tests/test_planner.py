@@ -465,6 +465,23 @@ def test_receding_horizon_warm_starts_from_the_last_plan_and_the_heuristic():
     assert third[0][0] == pytest.approx(first_plan["x"]) and third[0][1] == pytest.approx(first_plan["y"])
 
 
+def test_a_scoop_must_beat_doing_nothing_by_the_margin():
+    store, target = toy_store(toy_terrain()), flat_target()
+    free = plan_mppi(SweepDynamics(), store, target, budget=None, iterations=2, batch_size=16, seed=3)
+    assert free.improves and free.gain > 0
+    # the same search (min_gain changes no sample) with a margin just above the best gain found: do nothing
+    held = plan_mppi(SweepDynamics(), store, target, budget=None, iterations=2, batch_size=16, seed=3,
+                     min_gain=free.gain + 1e-6)
+    assert held.verdict == "no_improvement" and held.params is None
+    assert held.candidate.score == pytest.approx(free.score)
+    assert "a gain too small to trust" in describe(held)[0]
+    assert plan_mppi(SweepDynamics(), store, target, budget=None, iterations=2, batch_size=16, seed=3,
+                     min_gain=free.gain - 1e-6).params == free.params
+    assert beats_doing_nothing("dump", np.array([0.009]), np.array([False]), 0.009, min_gain=1.0)[0]  # dumps: as before
+    with pytest.raises(PlanningError, match="min_gain"):
+        plan_mppi(SweepDynamics(), store, target, budget=None, iterations=1, min_gain=-1e-3)
+
+
 # -- MPPI with the real (random-init) L-GBND model -----------------------------------------------
 @pytest.fixture(scope="module")
 def model():
