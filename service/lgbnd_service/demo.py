@@ -138,8 +138,7 @@ def verdict_sentence(plan) -> str:
     from lgbnd.planner import verdict_line
 
     c = plan.candidate
-    return verdict_line(plan.verdict, plan.current_score, plan.score, plan.time_s, None if c is None else c.score,
-                        plan.family)
+    return verdict_line(plan.verdict, plan.current_score, plan.score, plan.time_s, None if c is None else c.score)
 
 
 def _sapien_available() -> bool:
