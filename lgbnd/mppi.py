@@ -456,8 +456,8 @@ def plan_mppi(
     e.g. to the motions the model was trained on; proposals are clipped into it. ``excess_share``
     of the first iteration's random scoops dig where the terrain stands above the target
     (:class:`ExcessPrior`; 0: all uniform). A scoop is executed only when it is predicted to
-    lower the L1 by more than ``min_gain`` (m; :func:`beats_doing_nothing`; a margin that
-    trades a lower final L1 for fewer scoops that make things worse, bench/RESULTS.md).
+    lower the L1 by more than ``min_gain`` (m; :func:`beats_doing_nothing`). In closed loop a
+    0.3 mm margin gave fewer scoops that made things worse but a higher final L1 (bench/RESULTS.md).
     """
     t0 = time.perf_counter()
     state = check_state(state)

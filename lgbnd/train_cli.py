@@ -174,7 +174,7 @@ def cmd_eval_plan(args) -> None:
     model = load_checkpoint(path, args.device)
     min_gain = None if args.min_gain is None else args.min_gain * 1e-3
     search = {k: v for k, v in (("heuristic_proposals", args.heuristic_proposals), ("excess_share", args.excess_share),
-                                ("min_gain", min_gain)) if v is not None}  # unset: TrialSettings' defaults, the planner's
+                                ("min_gain", min_gain)) if v is not None}  # unset: TrialSettings' defaults
     settings = TrialSettings(trials=args.trials, trajectories=args.trajectories, budget=args.budget,
                              batch=args.batch_size, iterations=args.iterations, cubes=args.cubes, shards=args.shards,
                              motions=args.motions, **search)
