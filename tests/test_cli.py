@@ -72,6 +72,8 @@ OPTION_ERRORS = [  # (argv, what the one line must name)
     (["eval", "--checkpoint", "c", "--z-shift", "-1"], "--z-shift"),
     (["eval", "--checkpoint", "c", "--json", "/no/such/folder/eval.json"], "--json"),
     (["eval", "plan", "--checkpoint", "c", "--trials", "0"], "--trials"),
+    (["eval", "plan", "--checkpoint", "c", "--min-gain", "-0.1"], "--min-gain"),
+    (["eval", "plan", "--checkpoint", "c", "--excess-share", "1.5"], "--excess-share"),
     (["serve", "--port", "0"], "--port"),
     (["serve", "--threads", "0"], "--threads"),
     (["serve", "--max-wait-ms", "inf"], "--max-wait-ms"),
