@@ -412,6 +412,14 @@ def interleave(n_first: int, n_second: int) -> np.ndarray:
     return np.array(out + a[k:] + b[k:], np.int64)
 
 
+def check_search(excess_share: float, min_gain: float) -> None:
+    """A clear error for an ``excess_share`` outside 0..1 or a negative ``min_gain`` (:func:`plan_mppi`)."""
+    if not (math.isfinite(excess_share) and 0.0 <= excess_share <= 1.0):
+        raise PlanningError(f"excess_share must be between 0 and 1, got {excess_share}")
+    if not (math.isfinite(min_gain) and min_gain >= 0.0):
+        raise PlanningError(f"min_gain must be a non-negative number of metres, got {min_gain}")
+
+
 def plan_mppi(
     dynamics: Dynamics,
     terrain: TerrainStore | Heightmap,
@@ -469,10 +477,7 @@ def plan_mppi(
         raise PlanningError(f"iterations must be >= 1, got {iterations}")
     if int(batch_size) < 1:
         raise PlanningError(f"batch size must be >= 1, got {batch_size}")
-    if not (math.isfinite(excess_share) and 0.0 <= excess_share <= 1.0):
-        raise PlanningError(f"excess_share must be between 0 and 1, got {excess_share}")
-    if not (math.isfinite(min_gain) and min_gain >= 0.0):
-        raise PlanningError(f"min_gain must be a non-negative number of metres, got {min_gain}")
+    check_search(excess_share, min_gain)
     if temperature is not None and not (math.isfinite(temperature) and temperature > 0):
         raise PlanningError(f"temperature (lambda) must be positive, got {temperature}")
     batch_size = int(batch_size)

@@ -30,6 +30,7 @@ from lgbnd.beds import TASKS
 from lgbnd.beds import cut as dig_cut
 from lgbnd.dynamics import LGBND
 from lgbnd.heuristic import plan_heuristic
+from lgbnd.mppi import check_search
 from lgbnd.planner import (EXCESS_SHARE, HEURISTIC_PROPOSALS, Dynamics, Workspace, motion_ranges, plan_mppi,
                            planner_dynamics, receding_horizon, run_task)
 from lgbnd.sim.executor import SimExecutor, flat_bed_config
@@ -76,10 +77,7 @@ class TrialSettings:
 
     def __post_init__(self) -> None:  # clear errors for bad choices, before any trial
         motion_ranges(self.motions)
-        if not 0.0 <= self.excess_share <= 1.0:
-            raise ValueError(f"the excess share must be between 0 and 1, got {self.excess_share}")
-        if not self.min_gain >= 0.0:
-            raise ValueError(f"the minimum scoop gain must be >= 0, got {self.min_gain * 1e3:g} mm")
+        check_search(self.excess_share, self.min_gain)
 
     def planner_label(self, planner: str) -> str:
         """The planner's name in the results: MPPI searching all motions (not the default) is told apart."""
