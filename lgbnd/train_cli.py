@@ -202,7 +202,8 @@ def register(sub) -> None:
     train = sub.add_parser("train", help="train the dynamics GNN, the RoI proposer or the 2-D CNN baseline")
     train.add_argument("what", choices=["dynamics", "roi", "cnn", "finetune"],
                        help="finetune: Chamfer + EMD on observed clouds without correspondences")
-    train.add_argument("--data", help="dataset folder (default: $LGBND_DATA_DIR or ~/.cache/lgbnd/data, /train)")
+    train.add_argument("--data", help="dataset folder, or several joined by ':' and read as one "
+                                      "(default: $LGBND_DATA_DIR or ~/.cache/lgbnd/data, /train)")
     train.add_argument("--out", required=True, help="run folder: checkpoints step_N/, final/, train_log.csv")
     train.add_argument("--base", help="start from this checkpoint (roi: the dynamics checkpoint to extend)")
     train.add_argument("--steps", type=int, default=2000)

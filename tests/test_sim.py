@@ -14,8 +14,8 @@ from lgbnd.sim.terrain_gen import TerrainGenError, TerrainParams, diamond_square
 pytest.importorskip("sapien")
 
 from lgbnd.sim import cli_simulate  # noqa: E402
-from lgbnd.sim.dataset import WindowReader, build_manifest, write_shard  # noqa: E402
-from lgbnd.sim.episode import SimConfig, SimConfigError, run_bed, scoop_boxes  # noqa: E402
+from lgbnd.sim.dataset import WindowReader, build_manifest, dataset_plate_collision, write_shard  # noqa: E402
+from lgbnd.sim.episode import REVISIT_OFFSET, REVISIT_YAW, SimConfig, SimConfigError, run_bed, scoop_boxes  # noqa: E402
 from lgbnd.tool import ScoopGeometry, rotation_matrices  # noqa: E402
 from lgbnd_types import euler_to_quaternion  # noqa: E402
 
@@ -124,6 +124,44 @@ def test_manifest_and_reader_agree(tiny_bed, tmp_path):
     assert w["episode"] == "train-0000011-0"
 
 
+def test_revisits_cut_into_the_last_cut_and_draw_nothing_when_off(tiny_bed):
+    cfg, (_, eps) = tiny_bed
+    assert not any(e["stats"]["revisit"] for e in eps)
+    cfg3 = SimConfig(**(TINY | dict(episodes_per_bed=3)))
+    # with revisits off, a longer run replays the same first episodes: the option draws no random numbers
+    _, eps_off = run_bed(11, cfg3)
+    assert all(np.array_equal(a["positions"], b["positions"]) for a, b in zip(eps, eps_off))
+    _, eps_on = run_bed(11, SimConfig(**(TINY | dict(episodes_per_bed=4, p_revisit=1.0))))
+    assert np.array_equal(eps_on[0]["positions"], eps_off[0]["positions"])  # the first cut has nothing to revisit
+    revisits, last_cut = 0, None
+    for e in eps_on:
+        p = e["params"]
+        if e["stats"]["revisit"]:
+            revisits += 1
+            assert abs(p["x"] - last_cut["x"]) <= REVISIT_OFFSET and abs(p["y"] - last_cut["y"]) <= REVISIT_OFFSET
+            assert abs(np.angle(np.exp(1j * (p["yaw"] - last_cut["yaw"])))) <= REVISIT_YAW + 1e-9
+        if e["mode"] != "dump":
+            last_cut = p
+    assert revisits >= 1 and not eps_on[0]["stats"]["revisit"]
+
+
+def test_reader_joins_dataset_folders(tiny_bed, tmp_path):
+    cfg, (info, eps) = tiny_bed
+    a, b = tmp_path / "a", tmp_path / "b"
+    for folder, thickness in ((a, 0.004), (b, 0.004)):
+        write_shard(folder, "train", info, eps)
+        build_manifest(folder)
+        (folder / "dataset.json").write_text(json.dumps({"config": SimConfig(**TINY, plate_thickness=thickness).to_dict()}))
+    one, both = WindowReader(a, history=2), WindowReader(f"{a}:{b}", history=2)
+    assert len(both) == 2 * len(one) == 2 * len(list(one))
+    assert dataset_plate_collision(f"{a}:{b}") == dataset_plate_collision(a)
+    (b / "dataset.json").write_text(json.dumps({"config": SimConfig(**TINY, plate_thickness=0.003).to_dict()}))
+    with pytest.raises(ValueError, match="different scoop plates"):
+        dataset_plate_collision(f"{a}:{b}")
+    with pytest.raises(FileNotFoundError, match="manifest"):
+        WindowReader(f"{a}:{tmp_path / 'none'}")
+
+
 def test_cli_runs_resumes_and_rejects_bad_options(tmp_path, capsys):
     out = tmp_path / "ds"
     common = ["--out", str(out), "--cubes", "350", "--bed-side", "0.26", "--episodes-per-bed", "1",
@@ -134,6 +172,15 @@ def test_cli_runs_resumes_and_rejects_bad_options(tmp_path, capsys):
     capsys.readouterr()
     assert cli_simulate.main(["--episodes", "1"] + common) == 0  # resume: nothing left to do
     assert "1 already done, 0 to run" in capsys.readouterr().err
+    # data made before a SimConfig field existed resume as if made with its default
+    ds = json.loads((out / "dataset.json").read_text())
+    del ds["config"]["p_revisit"]
+    (out / "dataset.json").write_text(json.dumps(ds))
+    assert cli_simulate.main(["--episodes", "1"] + common) == 0
+    assert cli_simulate.main(["--episodes", "1", "--revisit", "0.5"] + common) == 2
+    assert "p_revisit" in capsys.readouterr().err
+    assert cli_simulate.main(["--episodes", "1", "--revisit", "1.5", "--out", str(tmp_path / "y")] + common[2:]) == 2
+    assert "--revisit must be in [0, 1]" in capsys.readouterr().err
     assert cli_simulate.main(["--episodes", "0"] + common) == 2
     assert cli_simulate.main(["--episodes", "1"] + common + ["--cubes", "351"]) == 2
     assert "different settings" in capsys.readouterr().err

@@ -75,6 +75,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dt", type=float, default=d.dt, help=f"physics step, s (default {d.dt})")
     p.add_argument("--position-iterations", type=int, default=d.position_iterations,
                    help=f"PhysX solver position iterations (default {d.position_iterations})")
+    p.add_argument("--revisit", type=float, default=d.p_revisit, metavar="P",
+                   help="probability that a scoop or push starts next to the last one's entry and cuts into what "
+                        f"it dug, as a planner digging a hole does (default {d.p_revisit:g})")
     p.add_argument("--no-heightmaps", action="store_true", help="do not store per-frame heightmaps")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--manifest-only", action="store_true", help="only rebuild manifest.json from finished shards")
@@ -98,7 +101,7 @@ def config_from_args(args) -> SimConfig:
     cfg = SimConfig(material=mat, scoop=ScoopGeometry(), n_cubes=args.cubes, bed_side=args.bed_side,
                     amplitude_range=tuple(args.amplitude), roughness_range=tuple(args.roughness),
                     dt=args.dt, position_iterations=args.position_iterations, episodes_per_bed=args.episodes_per_bed,
-                    max_steps=args.max_steps, n_tracked=args.tracked,
+                    max_steps=args.max_steps, n_tracked=args.tracked, p_revisit=args.revisit,
                     heightmap_resolution=0.0 if args.no_heightmaps else SimConfig().heightmap_resolution)
     cfg.validate()
     return cfg
@@ -137,6 +140,10 @@ def _check_dataset_file(out: Path, split: str, offset: int, cfg: SimConfig) -> N
     want = {"format": FORMAT, "split": split, "seed_offset": offset, "config": json.loads(json.dumps(cfg.to_dict()))}
     if path.exists():
         have = json.loads(path.read_text())
+        try:  # a field added to SimConfig after the data were made reads as its default
+            have["config"] = json.loads(json.dumps(SimConfig.from_dict(have["config"]).to_dict()))
+        except (KeyError, TypeError):
+            pass
         if have != want:
             diff = sorted(k for k in set(have) | set(want) if have.get(k) != want.get(k))
             detail = ""

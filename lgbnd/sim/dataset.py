@@ -165,8 +165,19 @@ def build_manifest(out_dir: Path) -> dict:
     return manifest
 
 
+def data_dirs(data: str | os.PathLike) -> list[Path]:
+    """The dataset folders that ``data`` names: one folder, or several joined by ``os.pathsep``
+    (``:`` on Linux, as in ``PATH``), read as one dataset."""
+    parts = [p for p in str(data).split(os.pathsep) if p] if isinstance(data, str) else [data]
+    if not parts:
+        raise ValueError("no dataset folder given")
+    return [Path(p).expanduser() for p in parts]
+
+
 class WindowReader:
     """Yields training windows of H history + n future frames, one shard in memory at a time.
+
+    ``data_dir`` is one dataset folder or several (``data_dirs``).
 
     Each window is a dict: ``positions`` (H+n, N, 3) float32, ``tool_poses`` (H+n, 6)
     float64, ``heightmaps`` (H+n, ny, nx) when present and requested, ``history`` H,
@@ -178,11 +189,13 @@ class WindowReader:
                  include_flagged: bool = False, heightmaps: bool = False, shuffle: bool = False, seed: int = 0):
         if history < 1 or future < 1 or stride < 1:
             raise ValueError(f"history, future and stride must be >= 1, got {history}, {future}, {stride}")
-        self.data_dir = Path(data_dir)
-        mpath = self.data_dir / "manifest.json"
-        if not mpath.exists():
-            raise FileNotFoundError(f"no manifest.json in {self.data_dir} (run `lgbnd simulate --out {self.data_dir}` first)")
-        self.manifest = json.loads(mpath.read_text())
+        self.data_dir = data_dir
+        self.shards = []  # (folder, manifest entry), every folder's shards in order
+        for folder in data_dirs(data_dir):
+            mpath = folder / "manifest.json"
+            if not mpath.exists():
+                raise FileNotFoundError(f"no manifest.json in {folder} (run `lgbnd simulate --out {folder}` first)")
+            self.shards += [(folder, shard) for shard in json.loads(mpath.read_text())["shards"]]
         self.history, self.future, self.stride = history, future, stride
         self.include_flagged, self.heightmaps = include_flagged, heightmaps
         self.shuffle, self.seed = shuffle, seed
@@ -195,20 +208,20 @@ class WindowReader:
         return range(0, n_frames - (self.history + self.future) + 1, self.stride)
 
     def __len__(self) -> int:
-        return sum(len(self._starts(e["n_frames"])) for s in self.manifest["shards"] for e in self._episodes(s))
+        return sum(len(self._starts(e["n_frames"])) for _, s in self.shards for e in self._episodes(s))
 
     def episodes(self) -> Iterator[tuple[dict, dict[str, np.ndarray]]]:
         """(episode metadata, arrays) for every kept episode, shard by shard."""
-        shards = list(self.manifest["shards"])
+        shards = list(self.shards)
         rng = np.random.default_rng([self.seed, self._epoch])
         if self.shuffle:
             shards = [shards[i] for i in rng.permutation(len(shards))]
             self._epoch += 1
-        for shard in shards:
+        for folder, shard in shards:
             eps = self._episodes(shard)
             if not eps:
                 continue
-            with np.load(self.data_dir / shard["file"]) as z:
+            with np.load(folder / shard["file"]) as z:
                 for e in eps:
                     k = e["index"]
                     arrays = {"positions": z[f"e{k}_positions"], "tool_poses": z[f"e{k}_tool_poses"]}
@@ -253,7 +266,12 @@ def dataset_plate_collision(data_dir: str | os.PathLike) -> PlateCollision | Non
     thickness and half its cube edge as the clearance, from ``dataset.json``; None where the
     dataset does not record them."""
     try:
-        config = json.loads((Path(data_dir) / "dataset.json").read_text())["config"]
-        return PlateCollision(float(config["plate_thickness"]), float(config["material"]["cube_size"]) / 2)
+        found = set()
+        for folder in data_dirs(data_dir):
+            config = json.loads((folder / "dataset.json").read_text())["config"]
+            found.add(PlateCollision(float(config["plate_thickness"]), float(config["material"]["cube_size"]) / 2))
     except (OSError, KeyError, TypeError, ValueError):
         return None
+    if len(found) > 1:
+        raise ValueError(f"{data_dir}: the datasets were simulated with different scoop plates or cubes: {sorted(map(str, found))}")
+    return found.pop()

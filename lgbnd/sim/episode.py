@@ -96,6 +96,9 @@ class SimConfig:
     n_tracked: int = 3000  # farthest-point-sampled cube centres recorded
     heightmap_resolution: float = 0.01  # m; 0 disables per-frame heightmaps
     p_scoop: float = 0.6  # when not dumping: scoop with this probability, else push
+    # a scoop or push starts next to the last scoop or push's entry with this probability, cutting
+    # into the ground it dug (as a planner digging a hole does); 0 draws nothing, so beds stay as they were
+    p_revisit: float = 0.0
     min_held: int = 8  # cubes in the scoop needed before a dump
     # quality filters
     flung_speed: float = 3.0  # m/s, any cube faster than this between frames
@@ -117,6 +120,7 @@ class SimConfig:
         _check(8 <= self.max_steps <= 200, f"--max-steps must be in [8, 200], got {self.max_steps}")
         _check(1 <= self.n_tracked, f"--tracked must be positive, got {self.n_tracked}")
         _check(0 <= self.p_scoop <= 1, f"p_scoop must be in [0, 1], got {self.p_scoop}")
+        _check(0 <= self.p_revisit <= 1, f"--revisit must be in [0, 1], got {self.p_revisit}")
         _check(self.heightmap_resolution >= 0, f"heightmap resolution must be >= 0, got {self.heightmap_resolution}")
         need = 2 * (self.wall_margin + self.scoop.length + 0.02)
         _check(self.bed_side >= need, f"--bed-side {self.bed_side} m is too small for the scoop (needs >= {need:.2f} m)")
@@ -445,17 +449,26 @@ def _uniform(rng: np.random.Generator, lo: float, hi: float) -> float:
     return float(rng.uniform(lo, hi))
 
 
+REVISIT_OFFSET = 0.04  # m, a revisiting entry point lies within this of the last scoop's, per axis
+REVISIT_YAW = 0.75  # rad, and its heading within this of that scoop's
+
+
 def propose(mode: str, rng: np.random.Generator, bed: Bed, pos: np.ndarray, carry_pitch: float = 0.0,
-            avoid_xy: np.ndarray | None = None, tries: int = 200) -> tuple[TrajectoryParams, np.ndarray, float] | None:
+            avoid_xy: np.ndarray | None = None, near: tuple[float, float, float] | None = None,
+            tries: int = 200) -> tuple[TrajectoryParams, np.ndarray, float] | None:
     """Sample parameters for ``mode`` (scoop / push / dump) whose whole motion stays in the bed.
 
-    Returns (params, poses, surface_z) or None when no valid sample was found.
+    ``near`` (x, y, yaw of an earlier scoop or push's entry) keeps a scoop or push's entry point and heading
+    close to it. Returns (params, poses, surface_z) or None when no valid sample was found.
     """
     cfg = bed.cfg
     lim = cfg.bed_side / 2 - cfg.wall_margin
     for _ in range(tries):
         x, y = 0.0, 0.0  # placed below, once the footprint of the motion is known
-        yaw = _uniform(rng, -math.pi, math.pi)
+        if near is not None:
+            yaw = float(np.angle(np.exp(1j * (near[2] + _uniform(rng, -REVISIT_YAW, REVISIT_YAW)))))
+        else:
+            yaw = _uniform(rng, -math.pi, math.pi)
         if mode == "dump":
             pre = float(np.clip(carry_pitch, -1.6, 0.0))
             post_hi = min(1.6, pre + (cfg.max_steps - 6) * 0.04)
@@ -481,7 +494,12 @@ def propose(mode: str, rng: np.random.Generator, bed: Bed, pos: np.ndarray, carr
         lo, hi = -lim - foot.min(axis=0), lim - foot.max(axis=0)
         if np.any(lo > hi):
             continue
-        x, y = (float(v) for v in rng.uniform(lo, hi))
+        if near is not None:
+            x, y = (float(near[i] + rng.uniform(-REVISIT_OFFSET, REVISIT_OFFSET)) for i in range(2))
+            if not (lo[0] <= x <= hi[0] and lo[1] <= y <= hi[1]):
+                continue
+        else:
+            x, y = (float(v) for v in rng.uniform(lo, hi))
         if mode == "dump" and avoid_xy is not None and math.hypot(x - avoid_xy[0], y - avoid_xy[1]) < 0.10:
             continue
         values["x"], values["y"] = x, y
@@ -549,6 +567,7 @@ def run_bed(seed: int, cfg: SimConfig) -> tuple[dict, list[dict]]:
     held = 0
     carry_pitch = 0.0
     last_xy = None
+    last_cut = None  # (x, y, yaw) of the last scoop or push's entry
     for k in range(cfg.episodes_per_bed):
         t0 = time.perf_counter()
         pos = bed.positions()
@@ -556,7 +575,13 @@ def run_bed(seed: int, cfg: SimConfig) -> tuple[dict, list[dict]]:
             mode = "dump"
         else:
             mode = "scoop" if rng.uniform() < cfg.p_scoop else "push"
-        prop = propose(mode, rng, bed, pos, carry_pitch=carry_pitch, avoid_xy=last_xy)
+        near = None
+        if mode != "dump" and cfg.p_revisit > 0 and last_cut is not None and rng.uniform() < cfg.p_revisit:
+            near = last_cut
+        prop = propose(mode, rng, bed, pos, carry_pitch=carry_pitch, avoid_xy=last_xy, near=near)
+        if prop is None and near is not None:  # no valid motion next to that cut: anywhere
+            near = None
+            prop = propose(mode, rng, bed, pos, carry_pitch=carry_pitch, avoid_xy=last_xy)
         if prop is None and mode != "push":  # e.g. a shallow spot: fall back to a push
             mode = "push"
             prop = propose(mode, rng, bed, pos)
@@ -573,6 +598,8 @@ def run_bed(seed: int, cfg: SimConfig) -> tuple[dict, list[dict]]:
         held = int(inside_scoop(frames_all[-1].astype(np.float64), poses[-1], cfg.scoop).sum())
         carry_pitch = float(poses[-1][4])
         last_xy = poses[-1][:2].copy()
+        if mode != "dump":
+            last_cut = (params["x"], params["y"], params["yaw"])
         hm = None
         if cfg.heightmap_resolution > 0:
             res = cfg.heightmap_resolution
@@ -597,7 +624,7 @@ def run_bed(seed: int, cfg: SimConfig) -> tuple[dict, list[dict]]:
             "tool_poses": poses.astype(np.float64),
             "tracked_idx": tracked.astype(np.int32),
             "heightmaps": hm,
-            "stats": {**q, "held_after": held, "n_frames": int(len(poses)), "wall_s": round(time.perf_counter() - t0, 3),
+            "stats": {**q, "held_after": held, "revisit": near is not None, "n_frames": int(len(poses)), "wall_s": round(time.perf_counter() - t0, 3),
                       "ok": not reasons, "reasons": reasons},
         })
     bed_info["wall_s"] = round(time.perf_counter() - t_start, 3)
