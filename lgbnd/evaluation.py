@@ -208,7 +208,7 @@ class TrajectoryResult:
     load_right: float  # ... predicted and held in the simulator too (the right ones)
     ms_per_sample_step: float
     mean_roi: float
-    by_mode: dict  # mode -> mean heightmap L1 (mm)
+    by_mode: dict  # mode (+ " revisit" for a cut into the last cut) -> mean heightmap L1 (mm)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -218,7 +218,8 @@ def load_episodes(data_dir, max_episodes: int) -> list[dict]:
     """Up to ``max_episodes`` kept episodes: metadata plus ``positions`` (T+1, N, 3), ``tool_poses`` (T+1, 6)."""
     out = []
     for meta, arrays in WindowReader(data_dir).episodes():
-        out.append({"id": meta["id"], "mode": meta["mode"], "family": meta["family"], **arrays})
+        out.append({"id": meta["id"], "mode": meta["mode"], "family": meta["family"],
+                    "revisit": bool(meta.get("revisit", False)), **arrays})
         if len(out) >= max_episodes:
             break
     if not out:
@@ -252,7 +253,8 @@ def evaluate_trajectories(model, episodes: list[dict], name: str, scoop: ScoopGe
         hm, false = heightmap_scores(pred, p[0], p[-1])
         l1.append(hm * 1000)
         fm.append(false * 1000)
-        by_mode.setdefault(ep["mode"], []).append(hm * 1000)
+        # a cut into the last cut (``lgbnd simulate --revisit``) is scored apart: it is what a planner digging a hole asks
+        by_mode.setdefault(ep["mode"] + (" revisit" if ep.get("revisit") else ""), []).append(hm * 1000)
         moved = np.linalg.norm(p[-1] - p[0], axis=1) > MOVING
         if moved.any():
             final_err.append(np.linalg.norm(pred[moved] - p[-1][moved], axis=1).mean() * 1000)

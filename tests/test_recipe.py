@@ -168,6 +168,11 @@ def test_baselines_on_windows_and_whole_trajectories():
     moved = [np.linalg.norm(e["positions"][-1] - e["positions"][0], axis=1) for e in episodes]
     assert t_still.final_moving_mm == pytest.approx(np.mean([m[m > 1e-3].mean() * 1000 for m in moved]), rel=1e-5)
     assert t_still.steps == sum(len(e["positions"]) - 1 for e in episodes)
+    # a cut into the last cut is scored apart from the other cuts of its mode
+    assert not any(e["revisit"] for e in episodes)
+    marked = [dict(e, revisit=True) if i == 0 else e for i, e in enumerate(episodes)]
+    t_marked = evaluate_trajectories(StaticDynamics(3), marked, "still")
+    assert f"{episodes[0]['mode']} revisit" in t_marked.by_mode and t_marked.heightmap_l1_mm == t_still.heightmap_l1_mm
 
 
 def test_the_dynamics_checkpoint_keeps_its_proposers_training_record(tmp_path):
