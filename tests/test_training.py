@@ -167,6 +167,12 @@ def test_ship_writes_the_card_and_stamps_the_density(tmp_path, capsys):
     assert load_checkpoint(models / "m").terrain_density == density
     card = (models / "m" / "MODEL_CARD.md").read_text()
     assert "## Particle density" in card and '"plate_thickness": 0.004, "clearance": 0.00625' in card
+    # trained on two folders read as one: the card counts both
+    one = json.loads((FIXTURE / "manifest.json").read_text())["totals"]
+    assert main(["ship", "--checkpoint", str(ckpt), "--name", "m2", "--models-dir", str(models),
+                 "--data", f"{FIXTURE}:{FIXTURE}"]) == 0
+    card2 = (models / "m2" / "MODEL_CARD.md").read_text()
+    assert f"- {2 * one['episodes']} simulated episodes on {2 * one['beds']} beds ({2 * one['ok']} used" in card2
     # a checkpoint from before the record: measured and stamped in place, the card's other text kept
     config = json.loads((models / "m" / "config.json").read_text())
     config.pop("terrain")
