@@ -167,7 +167,7 @@ def build_manifest(out_dir: Path) -> dict:
 
 def data_dirs(data: str | os.PathLike) -> list[Path]:
     """The dataset folders that ``data`` names: one folder, or several joined by ``os.pathsep``
-    (``:`` on Linux, as in ``PATH``), read as one dataset."""
+    (``:`` on Linux, as in ``PATH``), read as one dataset; a folder named twice weighs twice."""
     parts = [p for p in str(data).split(os.pathsep) if p] if isinstance(data, str) else [data]
     if not parts:
         raise ValueError("no dataset folder given")
