@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 
@@ -139,7 +140,7 @@ def test_revisits_cut_into_the_last_cut_and_draw_nothing_when_off(tiny_bed):
         if e["stats"]["revisit"]:
             revisits += 1
             assert abs(p["x"] - last_cut["x"]) <= REVISIT_OFFSET and abs(p["y"] - last_cut["y"]) <= REVISIT_OFFSET
-            assert abs(np.angle(np.exp(1j * (p["yaw"] - last_cut["yaw"])))) <= REVISIT_YAW + 1e-9
+            assert abs(math.remainder(p["yaw"] - last_cut["yaw"], 2 * math.pi)) <= REVISIT_YAW + 1e-9
         if e["mode"] != "dump":
             last_cut = p
     assert revisits >= 1 and not eps_on[0]["stats"]["revisit"]

@@ -449,8 +449,8 @@ def _uniform(rng: np.random.Generator, lo: float, hi: float) -> float:
     return float(rng.uniform(lo, hi))
 
 
-REVISIT_OFFSET = 0.04  # m, a revisiting entry point lies within this of the last scoop's, per axis
-REVISIT_YAW = 0.75  # rad, and its heading within this of that scoop's
+REVISIT_OFFSET = 0.04  # m, a revisiting entry point lies within this of the last cut's, per axis
+REVISIT_YAW = 0.75  # rad, and its heading within this of that cut's
 
 
 def propose(mode: str, rng: np.random.Generator, bed: Bed, pos: np.ndarray, carry_pitch: float = 0.0,
@@ -466,7 +466,7 @@ def propose(mode: str, rng: np.random.Generator, bed: Bed, pos: np.ndarray, carr
     for _ in range(tries):
         x, y = 0.0, 0.0  # placed below, once the footprint of the motion is known
         if near is not None:
-            yaw = float(np.angle(np.exp(1j * (near[2] + _uniform(rng, -REVISIT_YAW, REVISIT_YAW)))))
+            yaw = float(np.angle(np.exp(1j * (near[2] + _uniform(rng, -REVISIT_YAW, REVISIT_YAW)))))  # in (-pi, pi]
         else:
             yaw = _uniform(rng, -math.pi, math.pi)
         if mode == "dump":
