@@ -149,10 +149,10 @@ def test_revisits_cut_into_the_last_cut_and_draw_nothing_when_off(tiny_bed):
 def test_reader_joins_dataset_folders(tiny_bed, tmp_path):
     cfg, (info, eps) = tiny_bed
     a, b = tmp_path / "a", tmp_path / "b"
-    for folder, thickness in ((a, 0.004), (b, 0.004)):
+    for folder in (a, b):
         write_shard(folder, "train", info, eps)
         build_manifest(folder)
-        (folder / "dataset.json").write_text(json.dumps({"config": SimConfig(**TINY, plate_thickness=thickness).to_dict()}))
+        (folder / "dataset.json").write_text(json.dumps({"config": SimConfig(**TINY).to_dict()}))
     one, both = WindowReader(a, history=2), WindowReader(f"{a}:{b}", history=2)
     assert len(both) == 2 * len(one) == 2 * len(list(one))
     assert dataset_plate_collision(f"{a}:{b}") == dataset_plate_collision(a)
