@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import json
 import shutil
+from collections import Counter
 from pathlib import Path
 
 
@@ -49,16 +50,15 @@ def _eval_sections(report: dict | list) -> list[str]:
 
 
 def _joined_totals(totals: list[dict]) -> dict:
-    """Manifest totals of several dataset folders read as one (counts add up)."""
-    if len(totals) == 1:
-        return totals[0]
-    out: dict = {}
-    for t in totals:
-        for k in ("episodes", "beds", "ok", "flagged", "frames"):
-            out[k] = out.get(k, 0) + t.get(k, 0)
-        for mode, n in (t.get("by_mode") or {}).items():
-            out.setdefault("by_mode", {})[mode] = out.get("by_mode", {}).get(mode, 0) + n
-    return out
+    """Manifest totals of several dataset folders read as one (counts add up; {} when none has any)."""
+    present = [t for t in totals if t]
+    if len(present) <= 1:
+        return present[0] if present else {}
+    counts, by_mode = Counter(), Counter()
+    for t in present:
+        counts.update({k: t.get(k, 0) for k in ("episodes", "beds", "ok", "flagged", "frames")})
+        by_mode.update(t.get("by_mode") or {})
+    return {**counts, "by_mode": dict(by_mode)}
 
 
 DENSITY_HEADING = "## Particle density"
