@@ -214,24 +214,22 @@ class LGBND(nn.Module):
         b = state.num_samples
         if tool_poses.shape != (b, h + 2, 6):
             raise ValueError(f"tool_poses must have shape ({b}, {h + 2}, 6), got {tuple(tool_poses.shape)}")
-        view, active = self._active_set(state, tool_poses, active_mask)
-        terrain = self._terrain_nodes(state, view, active, tool_poses[:, h, 3])
+        active = self._active_set(state, tool_poses, active_mask)
+        terrain = self._terrain_nodes(state, active, tool_poses[:, h])
         tool = self._tool_nodes(tool_poses)
         return self._graph_inputs(state, tool_poses, active, terrain, tool)
 
-    def _active_set(self, state: PackedState, tool_poses: torch.Tensor,
-                    active_mask: torch.Tensor | None) -> tuple[StepView, torch.Tensor]:
-        """Stage 1, the RoI: the proposer's view of the step and the (n,) row ids of active particles."""
-        view = self.view(state, tool_poses)
-        active = (self.proposer(view) if active_mask is None else active_mask).nonzero().squeeze(1)
-        return view, active
+    def _active_set(self, state: PackedState, tool_poses: torch.Tensor, active_mask: torch.Tensor | None) -> torch.Tensor:
+        """Stage 1, the RoI: the (n,) row ids of active particles (the proposer's, unless ``active_mask`` is given)."""
+        mask = self.proposer(self.view(state, tool_poses)) if active_mask is None else active_mask
+        return mask.nonzero().squeeze(1)
 
-    def _terrain_nodes(self, state: PackedState, view: StepView, active: torch.Tensor, yaw: torch.Tensor) -> TerrainNodes:
-        """Stage 2, the active terrain particles in the tool frame at t (``yaw`` (B,): each sample's tool yaw)."""
+    def _terrain_nodes(self, state: PackedState, active: torch.Tensor, pose: torch.Tensor) -> TerrainNodes:
+        """Stage 2, the active terrain particles in the tool frame at t (``pose`` (B, 6): each sample's tool pose at t)."""
         t_sample = state.sample[active]
-        t_yaw = yaw[t_sample]
+        t_yaw = pose[t_sample, 3]
         t_vel = vectors_to_local(state.hist[active], t_yaw[:, None])  # (n, H, 3)
-        t_now = view.local_pos[active]
+        t_now = to_local(state.pos[active], pose[t_sample, :3], t_yaw)  # as in ``view``, for the active rows only
         behind = torch.flip(torch.cumsum(torch.flip(t_vel, [1]), 1), [1])  # sum of displacements since t-H+k
         t_pos_hist = torch.cat([t_now[:, None] - behind, t_now[:, None]], dim=1)  # (n, H+1, 3)
         return TerrainNodes(t_sample, t_yaw, t_vel, t_now, t_pos_hist)
@@ -291,7 +289,7 @@ class LGBND(nn.Module):
         """The GNN's raw output for each active terrain particle: the normalised (residual) displacement,
         (n_terrain, 3) float32 whatever ``precision``."""
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=check_precision(self.precision) == "bf16"):
-            out = self.gnn(g.node_x, g.node_class, g.edge_x, g.senders, g.receivers)[: g.active.shape[0]]
+            out = self.gnn(g.node_x, g.node_class, g.edge_x, g.senders, g.receivers, outputs=g.active.shape[0])
         return out.float()
 
     def normalized_target(self, g: GraphInputs, displacement: torch.Tensor) -> torch.Tensor:

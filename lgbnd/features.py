@@ -24,8 +24,32 @@ _EIGEN_GAP = 1e-4
 _ORIENTATION_MARGIN = 1e-5
 
 
+# the six distinct entries of a symmetric 3 x 3 matrix, (xx, xy, xz, yy, yz, zz), as (row, column)
+# pairs, and where each of the nine entries finds its value among them
+_UPPER_ROWS, _UPPER_COLS = torch.tensor([0, 0, 0, 1, 1, 2]), torch.tensor([0, 1, 2, 1, 2, 2])
+_FULL_FROM_UPPER = torch.tensor([0, 1, 2, 1, 3, 4, 2, 4, 5])
+
+
+def _outer_upper(v: torch.Tensor) -> torch.Tensor:
+    """(n, 3) -> (n, 6): the distinct entries of each row's outer product v v^T (measured: two column
+    gathers and one product beat broadcasting to (n, 3, 3) 2.5x)."""
+    return v.index_select(1, _UPPER_ROWS.to(v.device)) * v.index_select(1, _UPPER_COLS.to(v.device))
+
+
+def _norm3(v: torch.Tensor, dim: int) -> torch.Tensor:
+    """Euclidean norm over a dimension of size 3, written out (``Tensor.norm`` is slow on such short rows)."""
+    x, y, z = v.unbind(dim)
+    return torch.sqrt(x * x + y * y + z * z)
+
+
 def smallest_eigenvectors(cov: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(n, 3, 3) symmetric float64 -> ((n, 3) unit eigenvectors of the smallest eigenvalue, (n,) well-posed).
+    """(n, 3, 3) symmetric float64 -> ((n, 3) unit eigenvectors of the smallest eigenvalue, (n,) well-posed)."""
+    return _smallest_eigenvectors(cov.reshape(-1, 9)[:, [0, 1, 2, 4, 5, 8]])
+
+
+def _smallest_eigenvectors(upper: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(n, 6) distinct entries (xx, xy, xz, yy, yz, zz) of symmetric float64 matrices -> ((n, 3) unit
+    eigenvectors of the smallest eigenvalue, (n,) well-posed).
 
     Closed form: the eigenvalues from the trigonometric solution of the characteristic cubic,
     the eigenvector as the largest cross product of two rows of ``cov - lambda_min I``, then one
@@ -33,7 +57,7 @@ def smallest_eigenvectors(cov: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor
     False where the gap between the two smallest eigenvalues is below ``_EIGEN_GAP`` times the
     largest (collinear, duplicate or isotropic points); there the vector is arbitrary.
     """
-    a00, a01, a02, _, a11, a12, _, _, a22 = cov.reshape(-1, 9).t().contiguous()  # (n,) each
+    a00, a01, a02, a11, a12, a22 = upper.t().contiguous()  # (n,) each
     q = (a00 + a11 + a22) / 3
     d00, d11, d22 = a00 - q, a11 - q, a22 - q
     p = torch.sqrt((d00 * d00 + d11 * d11 + d22 * d22 + 2 * (a01 * a01 + a02 * a02 + a12 * a12)) / 6)
@@ -55,7 +79,7 @@ def smallest_eigenvectors(cov: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor
             torch.stack([r11 * r22 - a12 * a12, a12 * a02 - a01 * r22, a01 * a12 - r11 * a02]),  # row 1 x row 2
         ):
             best = torch.where((c * c).sum(0) > (best * best).sum(0), c, best)
-        return best / best.norm(dim=0).clamp_min(torch.finfo(cov.dtype).tiny)
+        return best / _norm3(best, 0).clamp_min(torch.finfo(upper.dtype).tiny)
 
     v0, v1, v2 = null_vector(smallest)
     rayleigh = a00 * v0 * v0 + a11 * v1 * v1 + a22 * v2 * v2 + 2 * (a01 * v0 * v1 + a02 * v0 * v2 + a12 * v1 * v2)
@@ -84,16 +108,16 @@ def estimate_normals(
     centroid = pos.clone().index_add_(0, receivers, pos.index_select(0, senders)) / count[:, None]
     rel_self = pos - centroid
     rel = pos.index_select(0, senders) - centroid.index_select(0, receivers)
-    cov = rel_self[:, :, None] * rel_self[:, None, :]
-    cov = cov.index_add_(0, receivers, rel[:, :, None] * rel[:, None, :]) / count[:, None, None]
+    cov = _outer_upper(rel_self).index_add_(0, receivers, _outer_upper(rel)) / count[:, None]  # (n, 6)
     cov = cov.double()
-    normal, exact = smallest_eigenvectors(cov)
+    normal, exact = _smallest_eigenvectors(cov)
     normal = normal.to(pos.dtype)
     facing = (normal * rel_self).sum(-1)
-    exact &= facing.abs() > _ORIENTATION_MARGIN * rel_self.norm(dim=-1)
+    exact &= facing.abs() > _ORIENTATION_MARGIN * _norm3(rel_self, 1)
     ill_posed = (~exact & (count >= 4)).nonzero().squeeze(1)
     if ill_posed.numel():
-        normal[ill_posed] = torch.linalg.eigh(cov[ill_posed])[1][:, :, 0].to(pos.dtype)
+        full = cov[ill_posed].index_select(1, _FULL_FROM_UPPER.to(cov.device)).reshape(-1, 3, 3)
+        normal[ill_posed] = torch.linalg.eigh(full)[1][:, :, 0].to(pos.dtype)
         facing[ill_posed] = (normal[ill_posed] * rel_self[ill_posed]).sum(-1)
     normal = normal * torch.where(facing < 0, -1.0, 1.0).to(pos.dtype)[:, None]
     return torch.where((count >= 4)[:, None], normal, torch.zeros_like(normal))
@@ -123,7 +147,7 @@ def edge_features(pos_history: torch.Tensor, senders: torch.Tensor, receivers: t
     """(N, H+1, 3) positions, (E,) ids -> (E, 3(H+1)+1): receiver-minus-sender positions over the
     history window, plus their current distance."""
     rel = pos_history.index_select(0, receivers) - pos_history.index_select(0, senders)  # (E, H+1, 3)
-    return torch.cat([rel.flatten(1), rel[:, -1].norm(dim=-1, keepdim=True)], dim=1)
+    return torch.cat([rel.flatten(1), _norm3(rel[:, -1], 1)[:, None]], dim=1)
 
 
 @dataclass

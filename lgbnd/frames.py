@@ -10,25 +10,27 @@ from __future__ import annotations
 import torch
 
 
-def yaw_rotation(yaw: torch.Tensor) -> torch.Tensor:
-    """(B,) -> (B, 3, 3) rotations about z."""
-    c, s = torch.cos(yaw), torch.sin(yaw)
-    zero, one = torch.zeros_like(yaw), torch.ones_like(yaw)
-    return torch.stack([c, -s, zero, s, c, zero, zero, zero, one], dim=-1).reshape(yaw.shape + (3, 3))
+def _rotate_xy(v: torch.Tensor, c: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+    """(..., 3) vectors turned about z by the angle of cosine ``c`` and sine ``s`` (broadcasting).
+
+    Written out per component: a batched (..., 3, 3) product costs ~10x more here.
+    """
+    x, y = v[..., 0], v[..., 1]
+    return torch.stack([c * x - s * y, s * x + c * y, v[..., 2]], dim=-1)
 
 
 def to_local(points: torch.Tensor, origin: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
     """World points (..., 3) -> tool frame; ``origin`` (..., 3) and ``yaw`` (...) broadcast per point."""
-    rel = (points.double() - origin.double()).unsqueeze(-1)
-    return (yaw_rotation(yaw.double()).transpose(-1, -2) @ rel).squeeze(-1).float()
+    yaw = yaw.double()
+    return _rotate_xy(points.double() - origin.double(), torch.cos(yaw), -torch.sin(yaw)).float()
 
 
 def vectors_to_local(vectors: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
     """Rotate free vectors (displacements) into the tool frame; yaw broadcasts over leading dims."""
-    rot = yaw_rotation(yaw.to(vectors.dtype)).transpose(-1, -2)
-    return (rot @ vectors.unsqueeze(-1)).squeeze(-1)
+    yaw = yaw.to(vectors.dtype)
+    return _rotate_xy(vectors, torch.cos(yaw), -torch.sin(yaw))
 
 
 def vectors_to_world(vectors: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
-    rot = yaw_rotation(yaw.to(vectors.dtype))
-    return (rot @ vectors.unsqueeze(-1)).squeeze(-1)
+    yaw = yaw.to(vectors.dtype)
+    return _rotate_xy(vectors, torch.cos(yaw), torch.sin(yaw))

@@ -114,39 +114,49 @@ class InteractionRound(nn.Module):
         self.edge_update = mlp(3 * hidden, hidden, hidden, layers)
         self.node_update = mlp(2 * hidden, hidden, hidden, layers)
 
-    def edge_messages(self, edges, at_receiver, at_sender, senders, receivers) -> torch.Tensor:
+    def edge_messages(self, edges, w_edge, at_receiver, at_sender, senders, receivers) -> torch.Tensor:
         """(e, h) edges of a slice -> (e, h) edge-MLP outputs (the residual is the caller's).
 
         The first edge layer acts on [edge, receiver, sender]; its node blocks were applied
         per node (``at_receiver`` / ``at_sender``, (N, h)) and are gathered here, the same
         product at a fraction of the cost (E >> N); the layer's bias is in ``at_receiver``.
+        ``w_edge`` (h, h) is the edge block, transposed; the product is added in the GEMM.
         """
-        x = torch.mm(edges, self.edge_update[0].weight[:, : edges.shape[1]].t())
-        x += at_receiver.index_select(0, receivers)
+        x = at_receiver.index_select(0, receivers)
         x += at_sender.index_select(0, senders)
-        return run_mlp(self.edge_update, x, start=1)
+        if torch.is_grad_enabled() or torch.is_autocast_enabled(x.device.type):  # in-place ops are not autocast
+            return run_mlp(self.edge_update, torch.addmm(x, edges, w_edge), start=1)
+        return run_mlp(self.edge_update, x.addmm_(edges, w_edge), start=1)
 
-    def forward(self, nodes, edges, senders, receivers):
+    def forward(self, nodes, edges, senders, receivers, outputs: int | None = None):
         """(N, h) nodes, (E, h) edges, (E,) sender / receiver ids -> updated (nodes, edges).
 
+        ``outputs``: only the first ``outputs`` nodes are wanted after this round (the last one),
+        so only the edges into them are updated and summed and only they are updated; ``receivers``
+        must then be sorted (the graph builders' order), which makes those edges a prefix.
         Under ``torch.no_grad`` the edges are updated in place, ``EDGE_CHUNK`` at a time.
         """
         h = nodes.shape[1]
+        if outputs is not None:
+            kept = int(torch.searchsorted(receivers, outputs))  # edges into nodes < outputs
+            edges, senders, receivers = edges[:kept], senders[:kept], receivers[:kept]
         first = self.edge_update[0]
         w = first.weight
-        at_receiver = F.linear(nodes, w[:, h : 2 * h], first.bias)
+        wanted = nodes if outputs is None else nodes[:outputs]
+        at_receiver = F.linear(wanted, w[:, h : 2 * h], first.bias)
         at_sender = F.linear(nodes, w[:, 2 * h :])
-        incoming = torch.zeros_like(nodes)
+        incoming = torch.zeros_like(wanted)
         if torch.is_grad_enabled():
-            edges = edges + self.edge_messages(edges, at_receiver, at_sender, senders, receivers)
+            edges = edges + self.edge_messages(edges, w[:, :h].t(), at_receiver, at_sender, senders, receivers)
             incoming.index_add_(0, receivers, edges)
         else:
+            w_edge = w[:, :h].t().contiguous()  # measured: the GEMM is faster on a dense operand
             for lo in range(0, edges.shape[0], EDGE_CHUNK):
                 part, send, recv = edges[lo : lo + EDGE_CHUNK], senders[lo : lo + EDGE_CHUNK], receivers[lo : lo + EDGE_CHUNK]
-                part += self.edge_messages(part, at_receiver, at_sender, send, recv)
+                part += self.edge_messages(part, w_edge, at_receiver, at_sender, send, recv)
                 incoming.index_add_(0, recv, part)
-        nodes = nodes + run_mlp(self.node_update, torch.cat([nodes, incoming], dim=1))
-        return nodes, edges
+        wanted = wanted + run_mlp(self.node_update, torch.cat([wanted, incoming], dim=1))
+        return wanted, edges
 
 
 class ParticleGNN(nn.Module):
@@ -192,17 +202,21 @@ class ParticleGNN(nn.Module):
         # inference: EDGE_CHUNK edges at a time, so the MLP's temporaries stay in cache
         return nodes, torch.cat([edge_latents(slice(lo, lo + EDGE_CHUNK)) for lo in range(0, e, EDGE_CHUNK)])
 
-    def forward(self, node_x, node_class, edge_x, senders, receivers):
-        """Normalised displacement of every node over one step.
+    def forward(self, node_x, node_class, edge_x, senders, receivers, outputs: int | None = None):
+        """Normalised displacement of every node over one step (of the first ``outputs`` nodes if given).
 
         ``node_x`` (N, F) float32 normalised node features (velocities in the tool frame, tool
         impulse, surface normal: ``lgbnd.features.node_features``), ``node_class`` (N,) long
         (TERRAIN / TOOL), ``edge_x`` (E, F_e) float32 normalised relative positions over the
         history window, ``senders`` / ``receivers`` (E,) long node ids. Returns (N, 3) float32 in
         the target normaliser's units (``LGBND.predict_displacement`` maps it to metres per
-        step in the tool frame); only the terrain rows are used.
+        step in the tool frame). Only the terrain rows are used: with ``outputs`` = the number of
+        terrain nodes (which come first; ``receivers`` sorted) the last round and the decoder skip
+        what only the tool rows need, (outputs, 3) with the same values.
         """
         nodes, edges = self.encode(node_x, node_class, edge_x, senders, receivers)
-        for block in self.rounds:
-            nodes, edges = block(nodes, edges, senders, receivers)
-        return run_mlp(self.decoder, nodes)
+        prune = outputs is not None and not bool((receivers[1:] < receivers[:-1]).any())  # else no prefix: all
+        last = len(self.rounds) - 1
+        for i, block in enumerate(self.rounds):
+            nodes, edges = block(nodes, edges, senders, receivers, outputs if prune and i == last else None)
+        return run_mlp(self.decoder, nodes[:outputs])

@@ -14,10 +14,45 @@ from torch.nn import functional as F
 
 from lgbnd.dynamics import LGBND, GraphInputs, PackedState, StepOutput, carried_load_prior
 from lgbnd.features import edge_features, node_features
-from lgbnd.frames import to_local, vectors_to_local, vectors_to_world
 from lgbnd.gnn import TERRAIN, TOOL, ParticleGNN
 from lgbnd.graph import knn_graph
+from lgbnd.roi import CONTROL_DIM, StepView
 from lgbnd.tool import tool_particles
+
+
+def _yaw_rotation(yaw: torch.Tensor) -> torch.Tensor:
+    c, s = torch.cos(yaw), torch.sin(yaw)
+    zero, one = torch.zeros_like(yaw), torch.ones_like(yaw)
+    return torch.stack([c, -s, zero, s, c, zero, zero, zero, one], dim=-1).reshape(yaw.shape + (3, 3))
+
+
+def to_local(points: torch.Tensor, origin: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
+    """Today's ``lgbnd.frames.to_local`` (batched 3 x 3 products)."""
+    rel = (points.double() - origin.double()).unsqueeze(-1)
+    return (_yaw_rotation(yaw.double()).transpose(-1, -2) @ rel).squeeze(-1).float()
+
+
+def vectors_to_local(vectors: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
+    rot = _yaw_rotation(yaw.to(vectors.dtype)).transpose(-1, -2)
+    return (rot @ vectors.unsqueeze(-1)).squeeze(-1)
+
+
+def vectors_to_world(vectors: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
+    rot = _yaw_rotation(yaw.to(vectors.dtype))
+    return (rot @ vectors.unsqueeze(-1)).squeeze(-1)
+
+
+def reference_view(model: LGBND, state: PackedState, tool_poses: torch.Tensor) -> StepView:
+    """Today's ``LGBND.view``."""
+    h = model.history
+    pose_t, pose_next = tool_poses[:, h], tool_poses[:, h + 1]
+    local = to_local(state.pos, pose_t[state.sample, :3], pose_t[state.sample, 3])
+    dpos = vectors_to_local((pose_next[:, :3] - pose_t[:, :3]).float(), pose_t[:, 3])
+    d = (pose_next[:, 3:] - pose_t[:, 3:]).float()
+    control = torch.stack([dpos[:, 0], dpos[:, 1], dpos[:, 2], d[:, 0], pose_t[:, 4].float(), d[:, 1],
+                           pose_t[:, 5].float(), d[:, 2]], dim=1)
+    assert control.shape[1] == CONTROL_DIM
+    return StepView(local, state.sample, state.num_samples, control)
 
 
 def reference_estimate_normals(pos: torch.Tensor, batch: torch.Tensor, k: int, radius: float) -> torch.Tensor:
@@ -71,7 +106,7 @@ def reference_prepare(model: LGBND, state: PackedState, tool_poses: torch.Tensor
     origin, yaw = tool_poses[:, h, :3], tool_poses[:, h, 3]
     tool_world = tool_particles(model.tool_local, tool_poses)
     tool_loc = to_local(tool_world, origin[:, None, None], yaw[:, None, None])
-    view = model.view(state, tool_poses)
+    view = reference_view(model, state, tool_poses)
     local = view.local_pos
     active = (model.proposer(view) if active_mask is None else active_mask).nonzero().squeeze(1)
 

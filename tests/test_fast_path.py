@@ -170,6 +170,34 @@ def test_gnn_matches_reference_with_gradients(monkeypatch, chunk):
         assert_close(grads[0][name], ref, rtol=1e-4)
 
 
+def test_gnn_outputs_skips_only_what_the_tool_rows_need():
+    """``outputs=n`` (the terrain rows) gives the first n rows of the full forward, with the same
+    gradients, and falls back to the full computation when the receivers are not sorted."""
+    model = random_model("geo", diameter=0.12, seed=5)
+    state, windows = _batch(model, 3)
+    with torch.no_grad():
+        g = model.prepare(state, windows)
+    n = g.active.shape[0]
+    assert int((g.receivers >= n).sum()) > 0  # some edges go into tool nodes: there is something to skip
+    args = (g.node_x, g.node_class, g.edge_x, g.senders, g.receivers)
+    shuffled = torch.randperm(g.senders.shape[0], generator=torch.Generator().manual_seed(0))
+    unsorted = (g.node_x, g.node_class, g.edge_x[shuffled], g.senders[shuffled], g.receivers[shuffled])
+    with torch.no_grad():
+        full = model.gnn(*args)
+        assert model.gnn(*args, outputs=n).shape == (n, 3)
+        assert_close(model.gnn(*args, outputs=n), full[:n], RTOL_RANDOM)
+        assert_close(model.gnn(*unsorted, outputs=n), full[:n], RTOL_RANDOM)
+    model.train()
+    grads = []
+    for outputs in (None, n):
+        model.zero_grad()
+        out = model.gnn(*args, outputs=outputs)[:n]
+        (out.square().mean() + out[:, 0].sum()).backward()
+        grads.append({k: p.grad.clone() for k, p in model.gnn.named_parameters()})
+    for name, ref in grads[0].items():
+        assert_close(grads[1][name], ref, rtol=1e-4)
+
+
 def test_bf16_is_opt_in_and_close_to_fp32():
     """precision="bf16" really runs the GNN's products in bfloat16 (different rounding from fp32,
     the fused fp32 kernel bypassed) and stays within bf16's error on one step; fp32 is the default."""
