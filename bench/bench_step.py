@@ -18,6 +18,12 @@ training batch.
 
     python bench/bench_step.py --fast-path --threads 1 [--checkpoint DIR] [--batches 1,16,256]
 
+``--allocator ROUNDS``: the current step in fresh processes with glibc keeping freed memory
+(``lgbnd.machine.keep_freed_memory``, the default) and returning it (``LGBND_KEEP_FREED_MEMORY=0``),
+alternated: ms per sample-step and page faults per step.
+
+    python bench/bench_step.py --allocator 4 --threads 1 [--batches 1,16] [--steps 10]
+
 ``--in-the-air``: the same mid-drag windows with the scoop lifted above the bed (10, 20 and 50
 cm; still within the learned proposer's x-y reach), the contact gate off and on, interleaved:
 ms per sample-step, RoI per sample and the largest particle displacement (motion out of contact
@@ -298,6 +304,49 @@ def in_the_air_table(checkpoint: str, batches: list[int], min_seconds: float, li
     model.contact_gate = True
 
 
+def allocator_one(checkpoint: str, batches: list[int], calls: int) -> dict:
+    """Median ms per sample-step of the current step at each batch, and page faults per step, in this process."""
+    model = load_checkpoint(checkpoint).eval()
+    store = terrain(0.5, 0.024)
+    windows = mid_drag_windows(store, max(batches), model.history, np.random.default_rng(0))
+    out = {}
+    for b in batches:
+        ids = [working_set(store, w[-2:], model.proposer.reach) for w in windows[:b]]
+        state = _pack([store.positions[i] for i in ids], [store.history(i) for i in ids], "cpu")
+        win = torch.from_numpy(windows[:b])
+        model.step(state, win)
+        faults, times = resource.getrusage(resource.RUSAGE_SELF).ru_minflt, []
+        for _ in range(calls):
+            t0 = time.perf_counter()
+            model.step(state, win)
+            times.append(time.perf_counter() - t0)
+        faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults) / calls
+        out[str(b)] = {"ms": 1e3 * float(np.median(times)) / b, "faults": faults}
+    return out
+
+
+def allocator_table(checkpoint: str, batches: list[int], rounds: int, calls: int) -> None:
+    """The step with glibc keeping freed memory (``lgbnd.machine.keep_freed_memory``) and without:
+    fresh processes, alternated ``rounds`` times (the setting is per process)."""
+    runs = {"kept": [], "returned": []}
+    for _ in range(rounds):
+        for name, flag in (("kept", "1"), ("returned", "0")):
+            cmd = [sys.executable, __file__, "--allocator-one", "--checkpoint", checkpoint, "--threads", "1",
+                   "--batches", ",".join(map(str, batches)), "--steps", str(calls)]
+            env = {**os.environ, "LGBND_KEEP_FREED_MEMORY": flag}
+            runs[name].append(json.loads(subprocess.run(cmd, env=env, capture_output=True, text=True, check=True).stdout))
+    print(f"\n## Freed memory kept by the allocator vs returned: {checkpoint}, mid-drag windows, "
+          f"{rounds} processes each, alternated, {calls} steps per process\n")
+    print("| batch | returned (glibc default): ms / sample-step | page faults / step | kept: ms / sample-step | "
+          "page faults / step | speed-up |")
+    print("|---|---|---|---|---|---|")
+    for b in map(str, batches):
+        ms = {k: float(np.median([r[b]["ms"] for r in v])) for k, v in runs.items()}
+        faults = {k: float(np.median([r[b]["faults"] for r in v])) for k, v in runs.items()}
+        print(f"| {b} | {ms['returned']:.2f} | {faults['returned']:.0f} | {ms['kept']:.2f} | {faults['kept']:.0f} | "
+              f"{ms['returned'] / ms['kept']:.2f}x |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -312,8 +361,18 @@ def main() -> None:
                     help="for --fast-path and --in-the-air (default: the shipped default checkpoint)")
     ap.add_argument("--batches", default="1,16,256", help="for --fast-path and --in-the-air")
     ap.add_argument("--in-the-air", action="store_true", help="steps with the scoop above the bed, contact gate off/on")
+    ap.add_argument("--allocator", type=int, metavar="ROUNDS",
+                    help="the step with freed memory kept by glibc and without, ROUNDS processes each")
+    ap.add_argument("--allocator-one", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    if args.allocator_one:
+        print(json.dumps(allocator_one(args.checkpoint, [int(b) for b in args.batches.split(",")], args.steps)))
+        return
+    if args.allocator:
+        print(f"machine: {describe_machine('cpu')}")
+        allocator_table(args.checkpoint, [int(b) for b in args.batches.split(",")], args.allocator, args.steps)
+        return
     if args.in_the_air:
         print(f"machine: {describe_machine('cpu')}")
         in_the_air_table(args.checkpoint, [int(b) for b in args.batches.split(",")], args.min_seconds)

@@ -19,6 +19,7 @@ from safetensors.torch import load_file, save_file
 from lgbnd.dynamics import LGBND
 from lgbnd.features import Normalizer
 from lgbnd.gnn import GNNConfig
+from lgbnd.machine import keep_freed_memory
 from lgbnd.roi import RoIConfig
 from lgbnd.tool import PlateCollision, ScoopGeometry
 
@@ -88,6 +89,7 @@ def terrain_density(config: dict) -> float | None:
 
 
 def load_checkpoint(directory: str | Path, device: str | torch.device = "cpu") -> LGBND:
+    keep_freed_memory()  # every process that runs a model loads one: the step's allocations stop page-faulting
     directory = Path(directory)
     config = read_config(directory)
     try:
