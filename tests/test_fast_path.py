@@ -7,6 +7,9 @@ fast path as close or closer, so there the two fp32 results are allowed 2e-6 apa
 fast path must be as near to fp64 as the reference.
 """
 
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -217,3 +220,34 @@ def test_bf16_is_opt_in_and_close_to_fp32():
     model.precision = "fp16"
     with pytest.raises(ValueError, match="precision must be one of"):
         model.step(state, windows)
+
+
+_FAULTS_PER_STEP = """
+import resource, sys
+sys.path.insert(0, {tests!r})
+from lgbnd.checkpoint import load_checkpoint
+from lgbnd.machine import keep_freed_memory
+from test_fast_path import SHIPPED, _batch
+model = load_checkpoint(SHIPPED).eval()  # sets the allocator unless LGBND_KEEP_FREED_MEMORY=0
+state, windows = _batch(model, 1)
+model.step(state, windows)
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(5):
+    model.step(state, windows)
+print(keep_freed_memory(), (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 5)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's allocator")
+def test_kept_freed_memory_stops_the_steps_page_faults():
+    """Loading a checkpoint has glibc keep freed blocks, so a repeated step stops faulting its tensors'
+    memory in; LGBND_KEEP_FREED_MEMORY=0 leaves the allocator alone."""
+    code = _FAULTS_PER_STEP.format(tests=str(ROOT / "tests"))
+    runs = {}
+    for flag in ("1", "0"):
+        out = subprocess.run([sys.executable, "-c", code], env={**os.environ, "LGBND_KEEP_FREED_MEMORY": flag},
+                             capture_output=True, text=True, check=True, cwd=ROOT).stdout.split()
+        runs[flag] = (out[0] == "True", float(out[1]))
+    assert runs["1"][0] and not runs["0"][0]
+    assert runs["0"][1] > 200  # glibc's default hands the step's blocks back and faults them in again
+    assert runs["1"][1] < 0.2 * runs["0"][1], runs
