@@ -24,6 +24,11 @@ alternated: ms per sample-step and page faults per step.
 
     python bench/bench_step.py --allocator 4 --threads 1 [--batches 1,16] [--steps 10]
 
+``--rollouts SCOOPS``: planner-style scoop rollouts (drawn as MPPI draws them, on bench_plan's 40 cm
+bed) with today's step and the current one, alternated: seconds per rollout at the first ``--batches``.
+
+    python bench/bench_step.py --rollouts 32 --threads 1 --batches 16 [--repeats 2]
+
 ``--in-the-air``: the same mid-drag windows with the scoop lifted above the bed (10, 20 and 50
 cm; still within the learned proposer's x-y reach), the contact gate off and on, interleaved:
 ms per sample-step, RoI per sample and the largest particle displacement (motion out of contact
@@ -35,6 +40,7 @@ is false motion).
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import os
 import resource
@@ -304,6 +310,40 @@ def in_the_air_table(checkpoint: str, batches: list[int], min_seconds: float, li
     model.contact_gate = True
 
 
+def rollout_table(checkpoint: str, scoops: int, batch: int, side: float, repeats: int) -> None:
+    """Planner-style scoop rollouts (``bench_precision``'s draws on ``bench_plan``'s bed), today's step
+    (``lgbnd.reference``, patched into a copy of the model) against the current one, alternated."""
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from bench_plan import task
+    from bench_precision import scoop_paths
+    from lgbnd.rollout import rollout
+
+    model = load_checkpoint(checkpoint).eval()
+    model.plate_collision = None  # the frozen step predates it: compare the same step
+    old = copy.copy(model)
+    old.step = lambda state, poses, active_mask=None: reference_step(model, state, poses)
+    store, target, mask = task(side, model.fill_density, 0)
+    paths, _ = scoop_paths(store, target, mask, model.scoop, scoops, 0)
+    steps = np.array([len(p) - 1 for p in paths])
+    rollout(model, store, paths[:2])  # warm-up
+    seconds = {"today": [], "current": []}
+    for r in range(repeats):
+        for name, m in (("today", old), ("current", model)) if r % 2 == 0 else (("current", model), ("today", old)):
+            t0 = time.perf_counter()
+            for lo in range(0, len(paths), batch):
+                rollout(m, store, paths[lo : lo + batch])
+            seconds[name].append(time.perf_counter() - t0)
+    print(f"\n## Scoop rollouts, today's step vs the current: {checkpoint}, {len(store)} particles, {len(paths)} "
+          f"planner-style scoops ({np.median(steps):.0f} steps median, {steps.min()}-{steps.max()}), batch {batch}, "
+          f"{repeats} alternated runs\n")
+    print("| step | s per rollout (median run) | ms per sample-step | speed-up |")
+    print("|---|---|---|---|")
+    per = {k: float(np.median(v)) / len(paths) for k, v in seconds.items()}
+    for name in ("today", "current"):
+        print(f"| {name} | {per[name]:.3f} | {1e3 * per[name] * len(paths) / steps.sum():.2f} | "
+              f"{per['today'] / per[name]:.2f}x |")
+
+
 def allocator_one(checkpoint: str, batches: list[int], calls: int) -> dict:
     """Median ms per sample-step of the current step at each batch, and page faults per step, in this process."""
     model = load_checkpoint(checkpoint).eval()
@@ -364,10 +404,16 @@ def main() -> None:
     ap.add_argument("--allocator", type=int, metavar="ROUNDS",
                     help="the step with freed memory kept by glibc and without, ROUNDS processes each")
     ap.add_argument("--allocator-one", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--rollouts", type=int, metavar="SCOOPS", help="planner-style scoop rollouts, today's step vs the current")
+    ap.add_argument("--repeats", type=int, default=2, help="for --rollouts: alternated runs of each")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if args.allocator_one:
         print(json.dumps(allocator_one(args.checkpoint, [int(b) for b in args.batches.split(",")], args.steps)))
+        return
+    if args.rollouts:
+        print(f"machine: {describe_machine('cpu')}")
+        rollout_table(args.checkpoint, args.rollouts, int(args.batches.split(",")[0]), 0.4, args.repeats)
         return
     if args.allocator:
         print(f"machine: {describe_machine('cpu')}")
