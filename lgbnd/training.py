@@ -45,6 +45,7 @@ from lgbnd.frames import vectors_to_local
 from lgbnd.gnn import GNNConfig
 from lgbnd.graph import knn_graph
 from lgbnd.heightmap_cnn import CNNConfig, HeightmapCNN, _crop, bed_grid, bed_heights, step_inputs
+from lgbnd.machine import keep_freed_memory
 from lgbnd.roi import LearnedRoI, RoIConfig
 from lgbnd.sim.dataset import WindowReader, dataset_density, dataset_plate_collision
 
@@ -251,6 +252,7 @@ def run_loop(cfg: TrainConfig, start: int, params, loss_fn, save, desc: str, pro
     ``save(folder, steps)`` writes a checkpoint. Returns the final checkpoint ``out/final``.
     """
     out = Path(cfg.out)
+    keep_freed_memory()  # a model trained from scratch loads no checkpoint, which would set it
     opt = torch.optim.Adam(params, lr=_lr(cfg, start))
     t0 = time.time()
     bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps, desc=desc, disable=not progress)
