@@ -200,8 +200,10 @@ def _to_graph(parts: list[tuple[np.ndarray, np.ndarray]], device) -> tuple[torch
         empty = torch.empty(0, dtype=torch.long, device=device)
         return empty, empty
     s, r = np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
-    order = np.argsort(r, kind="stable")  # group by receiver, keep distance order
-    return torch.from_numpy(s[order]).to(device), torch.from_numpy(r[order]).to(device)
+    if r.size > 1 and not bool((r[1:] >= r[:-1]).all()):  # parts in receiver order need no sort
+        order = np.argsort(r, kind="stable")  # group by receiver, keep distance order
+        s, r = s[order], r[order]
+    return torch.from_numpy(s).to(device), torch.from_numpy(r).to(device)
 
 
 def _knn_kdtree(pos, batch, radius, k, is_tool):
