@@ -1,0 +1,102 @@
+"""The step of an earlier commit against the current one, in one process, call by call.
+
+On shared machines the speed of one configuration drifts by 30% within minutes, so two processes
+run one after the other cannot resolve a 10% change. This checks out ``--base`` into a temporary
+git worktree, copies its ``lgbnd`` package in as ``lgbnd_base`` (imports renamed), loads the same
+checkpoint with both and alternates their steps on bench_step's mid-drag windows. Prints the CPU
+time per sample-step of each (``time.thread_time``, medians), the median and quartiles of the
+per-pair ratios, and the largest difference of their displacements. Both share this process's
+allocator setting (``lgbnd.machine.keep_freed_memory``; ``bench_step.py --allocator`` measures it).
+
+    python bench/bench_commits.py --base 56e49b2 [--batches 1,16] [--pairs 12] [--checkpoint DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "bench"))
+
+from bench_step import mid_drag_windows, terrain  # noqa: E402
+from lgbnd.checkpoint import load_checkpoint  # noqa: E402
+from lgbnd.machine import describe_machine  # noqa: E402
+from lgbnd.models_dir import default_checkpoint  # noqa: E402
+from lgbnd.rollout import _pack, working_set  # noqa: E402
+
+
+def import_base(commit: str, into: Path):
+    """The ``lgbnd`` package of ``commit`` as the module ``lgbnd_base`` (its own imports renamed)."""
+    tree = into / "tree"
+    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "-q", str(tree), commit], check=True)
+    try:
+        package = into / "lgbnd_base"
+        shutil.copytree(tree / "lgbnd", package)
+    finally:
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], check=True)
+    for path in package.rglob("*.py"):
+        text = path.read_text()
+        text = re.sub(r"\blgbnd\.(?=[a-z_])", "lgbnd_base.", text)
+        text = re.sub(r"\bfrom lgbnd import\b", "from lgbnd_base import", text)
+        path.write_text(text)
+    sys.path.insert(0, str(into))
+    import lgbnd_base.checkpoint
+    import lgbnd_base.rollout
+
+    return lgbnd_base
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--base", required=True, help="the earlier commit")
+    ap.add_argument("--checkpoint", default=str(default_checkpoint()))
+    ap.add_argument("--batches", default="1,16")
+    ap.add_argument("--pairs", type=int, default=12)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    with tempfile.TemporaryDirectory() as tmp:
+        base = import_base(args.base, Path(tmp))
+        current = load_checkpoint(args.checkpoint).eval()
+        earlier = base.checkpoint.load_checkpoint(args.checkpoint).eval()
+        print(f"machine: {describe_machine('cpu')}")
+        print(f"\n## The step at {args.base} vs the current one: {args.checkpoint}, mid-drag windows, "
+              f"{args.pairs} alternated pairs, CPU time\n")
+        print("| batch | RoI / sample | base (ms / sample-step) | current (ms / sample-step) | speed-up (median pair) | "
+              "quartiles | max rel. difference |")
+        print("|---|---|---|---|---|---|---|")
+        store = terrain(0.5, 0.024)
+        for b in [int(x) for x in args.batches.split(",")]:
+            windows = mid_drag_windows(store, b, current.history, np.random.default_rng(0))
+            ids = [working_set(store, w[-2:], current.proposer.reach) for w in windows]
+            state = _pack([store.positions[i] for i in ids], [store.history(i) for i in ids], "cpu")
+            old_state = base.rollout._pack([store.positions[i] for i in ids], [store.history(i) for i in ids], "cpu")
+            win = torch.from_numpy(windows)
+            new_out, old_out = current.step(state, win), earlier.step(old_state, win)  # also the warm-up
+            d_new, d_old = new_out.state.pos - state.pos, old_out.state.pos - old_state.pos
+            diff = float((d_new - d_old).abs().max() / d_old.abs().max())
+            times = {"base": [], "current": []}
+            for i in range(args.pairs):
+                runs = (("base", earlier, old_state), ("current", current, state))
+                for name, model, s in runs if i % 2 else runs[::-1]:
+                    t0 = time.thread_time()
+                    model.step(s, win)
+                    times[name].append(time.thread_time() - t0)
+            ratio = np.array(times["base"]) / np.array(times["current"])
+            ms = {k: 1e3 * float(np.median(v)) / b for k, v in times.items()}
+            print(f"| {b} | {new_out.active.shape[0] / b:.0f} | {ms['base']:.2f} | {ms['current']:.2f} | "
+                  f"{np.median(ratio):.2f}x | [{np.percentile(ratio, 25):.2f}, {np.percentile(ratio, 75):.2f}] | "
+                  f"{diff:.1e} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
