@@ -345,7 +345,7 @@ def rollout_table(checkpoint: str, scoops: int, batch: int, side: float, repeats
 
 
 def allocator_one(checkpoint: str, batches: list[int], calls: int) -> dict:
-    """Median ms per sample-step of the current step at each batch, and page faults per step, in this process."""
+    """Median CPU ms per sample-step of the current step at each batch, and page faults per step, in this process."""
     model = load_checkpoint(checkpoint).eval()
     store = terrain(0.5, 0.024)
     windows = mid_drag_windows(store, max(batches), model.history, np.random.default_rng(0))
@@ -357,9 +357,9 @@ def allocator_one(checkpoint: str, batches: list[int], calls: int) -> dict:
         model.step(state, win)
         faults, times = resource.getrusage(resource.RUSAGE_SELF).ru_minflt, []
         for _ in range(calls):
-            t0 = time.perf_counter()
+            t0 = time.thread_time()  # CPU time, system time (the page faults) included
             model.step(state, win)
-            times.append(time.perf_counter() - t0)
+            times.append(time.thread_time() - t0)
         faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults) / calls
         out[str(b)] = {"ms": 1e3 * float(np.median(times)) / b, "faults": faults}
     return out
@@ -377,7 +377,7 @@ def allocator_table(checkpoint: str, batches: list[int], rounds: int, calls: int
             runs[name].append(json.loads(subprocess.run(cmd, env=env, capture_output=True, text=True, check=True).stdout))
     print(f"\n## Freed memory kept by the allocator vs returned: {checkpoint}, mid-drag windows, "
           f"{rounds} processes each, alternated, {calls} steps per process\n")
-    print("| batch | returned (glibc default): ms / sample-step | page faults / step | kept: ms / sample-step | "
+    print("| batch | returned (glibc default): CPU ms / sample-step | page faults / step | kept: CPU ms / sample-step | "
           "page faults / step | speed-up |")
     print("|---|---|---|---|---|---|")
     for b in map(str, batches):
