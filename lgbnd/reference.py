@@ -2,7 +2,8 @@
 
 A verbatim copy of the computation as it stood before the CPU fast path (issue 12):
 fancy-index gathers and ``torch.cat`` in the GNN, a separate kNN search for the surface
-normals, and ``torch.linalg.eigh`` for their eigenvectors. It reads the same parameters as
+normals, ``torch.linalg.eigh`` for their eigenvectors, and tool-frame rotations as batched
+3 x 3 products. It reads the same parameters as
 the live model (a ``ParticleGNN`` / ``LGBND``), so both can run on one checkpoint side by
 side. Nothing in the library calls it; do not optimise it.
 """
