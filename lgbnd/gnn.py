@@ -14,6 +14,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from lgbnd.features import NODE_FEATURE_MODES, edge_feature_dim, node_feature_dim
+from lgbnd.fused import kernels_for
 
 NUM_CLASSES = 2  # 0 = terrain, 1 = tool
 TERRAIN, TOOL = 0, 1
@@ -85,13 +86,13 @@ def linear(x: torch.Tensor, layer: nn.Linear, relu: bool) -> torch.Tensor:
     return torch.relu_(x) if relu else x
 
 
-def run_mlp(layers: nn.Sequential, x: torch.Tensor, start: int = 0) -> torch.Tensor:
-    """``layers[start:](x)`` for an ``mlp``: each Linear fused with the ReLU after it.
+def run_mlp(layers: nn.Sequential, x: torch.Tensor, start: int = 0, stop: int | None = None) -> torch.Tensor:
+    """``layers[start:stop](x)`` for an ``mlp``: each Linear fused with the ReLU after it.
 
     With ``start`` = 1, ``x`` is the (rows, hidden) output of the first Linear, computed by the
     caller; it must then be a fresh tensor (its ReLU runs in place).
     """
-    mods = list(layers)
+    mods = list(layers)[:stop]
     i = start
     while i < len(mods):
         layer = mods[i]
@@ -152,10 +153,20 @@ class InteractionRound(nn.Module):
             incoming.index_add_(0, receivers, edges)
         else:
             w_edge = w[:, :h].t().contiguous()
+            kernels = kernels_for(edges)
+            norm = self.edge_update[-1]
             for lo in range(0, edges.shape[0], EDGE_CHUNK):
                 part, send, recv = edges[lo : lo + EDGE_CHUNK], senders[lo : lo + EDGE_CHUNK], receivers[lo : lo + EDGE_CHUNK]
-                part += self.edge_messages(part, w_edge, at_receiver, at_sender, send, recv)
-                incoming.index_add_(0, recv, part)
+                if kernels is None:
+                    part += self.edge_messages(part, w_edge, at_receiver, at_sender, send, recv)
+                    incoming.index_add_(0, recv, part)
+                    continue
+                # the same round with its memory passes fused (lgbnd.fused): first layer, its gathers and
+                # ReLU; the middle layers; the layer norm, residual and scatter into the receivers
+                x = torch.mm(part, w_edge)
+                kernels.gather_add_relu(x, at_receiver, recv, at_sender, send)
+                x = run_mlp(self.edge_update, x, start=2, stop=-1)
+                kernels.layer_norm_residual_scatter(x, norm.weight, norm.bias, norm.eps, part, recv, incoming)
         wanted = wanted + run_mlp(self.node_update, torch.cat([wanted, incoming], dim=1))
         return wanted, edges
 

@@ -251,3 +251,28 @@ def test_kept_freed_memory_stops_the_steps_page_faults():
     assert runs["1"][0] and not runs["0"][0]
     assert runs["0"][1] > 200  # glibc's default hands the step's blocks back and faults them in again
     assert runs["1"][1] < 0.2 * runs["0"][1], runs
+
+
+def test_fused_round_matches_the_eager_round(monkeypatch):
+    """The fused CPU kernels (lgbnd.fused) give the eager round's result within float rounding; without
+    them (no compiler, or LGBND_FUSED_KERNELS=0) the eager round runs. CI has g++ and ninja: built there."""
+    import lgbnd.gnn
+    from lgbnd.fused import edge_kernels
+
+    if edge_kernels() is None:
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail("the fused GNN kernels did not build (g++ and ninja are on the CI machine)")
+        pytest.skip("no compiler here: the eager round is the only one")
+    model = load_checkpoint(SHIPPED).eval()
+    state, windows = _batch(model, 4)
+    with torch.no_grad():
+        g = model.prepare(state, windows)
+        args = (g.node_x, g.node_class, g.edge_x, g.senders, g.receivers)
+        fused = model.gnn(*args, outputs=g.active.shape[0])
+        monkeypatch.setattr(lgbnd.gnn, "EDGE_CHUNK", 100)  # several slices, each scattering into shared receivers
+        sliced = model.gnn(*args, outputs=g.active.shape[0])
+        monkeypatch.setattr(lgbnd.gnn, "kernels_for", lambda x: None)
+        eager = model.gnn(*args, outputs=g.active.shape[0])
+    assert not torch.equal(fused, eager)  # really another computation
+    assert_close(fused, eager)
+    assert_close(sliced, eager)
