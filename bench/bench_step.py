@@ -29,6 +29,11 @@ bed) with today's step and the current one, alternated: seconds per rollout at t
 
     python bench/bench_step.py --rollouts 32 --threads 1 --batches 16 [--repeats 2]
 
+``--fused PAIRS``: the GNN with the fused CPU kernels (``lgbnd.fused``) and with the eager round,
+alternated: CPU ms per sample, the per-pair ratio and the output difference.
+
+    python bench/bench_step.py --fused 12 --threads 1 --batches 1,16
+
 ``--in-the-air``: the same mid-drag windows with the scoop lifted above the bed (10, 20 and 50
 cm; still within the learned proposer's x-y reach), the contact gate off and on, interleaved:
 ms per sample-step, RoI per sample and the largest particle displacement (motion out of contact
@@ -344,6 +349,38 @@ def rollout_table(checkpoint: str, scoops: int, batch: int, side: float, repeats
               f"{per['today'] / per[name]:.2f}x |")
 
 
+def fused_table(checkpoint: str, batches: list[int], pairs: int) -> None:
+    """The GNN with the fused CPU kernels (``lgbnd.fused``) and with the eager round, alternated (CPU time)."""
+    import lgbnd.gnn
+
+    fused = lgbnd.gnn.kernels_for
+    model = load_checkpoint(checkpoint).eval()
+    store = terrain(0.5, 0.024)
+    windows = mid_drag_windows(store, max(batches), model.history, np.random.default_rng(0))
+    print(f"\n## The GNN's round fused vs eager: {checkpoint}, mid-drag windows, {pairs} alternated pairs, CPU time\n")
+    print("| batch | eager (GNN ms / sample) | fused | speed-up (median pair) | quartiles | max rel. difference |")
+    print("|---|---|---|---|---|---|")
+    for b in batches:
+        ids = [working_set(store, w[-2:], model.proposer.reach) for w in windows[:b]]
+        state = _pack([store.positions[i] for i in ids], [store.history(i) for i in ids], "cpu")
+        with torch.no_grad():
+            g = model.prepare(state, torch.from_numpy(windows[:b]))
+            args = (g.node_x, g.node_class, g.edge_x, g.senders, g.receivers)
+            outs, times = {}, {"eager": [], "fused": []}
+            for i in range(pairs + 1):  # the first pair warms up
+                for name in ("eager", "fused") if i % 2 else ("fused", "eager"):
+                    lgbnd.gnn.kernels_for = fused if name == "fused" else (lambda x: None)
+                    t0 = time.thread_time()
+                    outs[name] = model.gnn(*args, outputs=g.active.shape[0])
+                    if i:
+                        times[name].append(time.thread_time() - t0)
+        lgbnd.gnn.kernels_for = fused
+        ratio = np.array(times["eager"]) / np.array(times["fused"])
+        diff = float((outs["fused"] - outs["eager"]).abs().max() / outs["eager"].abs().max())
+        print(f"| {b} | {1e3 * np.median(times['eager']) / b:.2f} | {1e3 * np.median(times['fused']) / b:.2f} | "
+              f"{np.median(ratio):.2f}x | [{np.percentile(ratio, 25):.2f}, {np.percentile(ratio, 75):.2f}] | {diff:.1e} |")
+
+
 def allocator_one(checkpoint: str, batches: list[int], calls: int) -> dict:
     """Median CPU ms per sample-step of the current step at each batch, and page faults per step, in this process."""
     model = load_checkpoint(checkpoint).eval()
@@ -406,10 +443,15 @@ def main() -> None:
     ap.add_argument("--allocator-one", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--rollouts", type=int, metavar="SCOOPS", help="planner-style scoop rollouts, today's step vs the current")
     ap.add_argument("--repeats", type=int, default=2, help="for --rollouts: alternated runs of each")
+    ap.add_argument("--fused", type=int, metavar="PAIRS", help="the GNN with the fused CPU kernels vs the eager round")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if args.allocator_one:
         print(json.dumps(allocator_one(args.checkpoint, [int(b) for b in args.batches.split(",")], args.steps)))
+        return
+    if args.fused:
+        print(f"machine: {describe_machine('cpu')}")
+        fused_table(args.checkpoint, [int(b) for b in args.batches.split(",")], args.fused)
         return
     if args.rollouts:
         print(f"machine: {describe_machine('cpu')}")
