@@ -19,6 +19,7 @@ import logging
 import os
 import platform
 import shutil
+import threading
 
 import torch
 
@@ -95,6 +96,7 @@ void layer_norm_residual_scatter(torch::Tensor y, torch::Tensor weight, torch::T
 
 _kernels = None
 _loaded = False
+_lock = threading.Lock()
 
 
 def _cpu_kind() -> str:
@@ -116,7 +118,14 @@ def edge_kernels():
     global _kernels, _loaded
     if _loaded:
         return _kernels
-    _loaded = True
+    with _lock:  # service threads may ask at once: one builds, the others wait for it
+        if not _loaded:
+            _kernels = _build()
+            _loaded = True
+    return _kernels
+
+
+def _build():
     if os.environ.get("LGBND_FUSED_KERNELS", "1") == "0":
         return None
     missing = [tool for tool in ("g++", "ninja") if shutil.which(tool) is None]
@@ -126,14 +135,13 @@ def edge_kernels():
     try:
         from torch.utils.cpp_extension import load_inline
 
-        _kernels = load_inline(
+        return load_inline(
             f"lgbnd_fused_{_cpu_kind()}", cpp_sources=_SOURCE,
             functions=["gather_add_relu", "layer_norm_residual_scatter"],
             extra_cflags=["-O3", "-march=native", "-fopenmp-simd"], verbose=False)
     except Exception as e:  # a failed build leaves the eager round: same results, slower
         log.warning("fused GNN kernels could not be built (%s): the eager round runs", e)
-        _kernels = None
-    return _kernels
+        return None
 
 
 def kernels_for(x: torch.Tensor):
