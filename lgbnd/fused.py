@@ -4,7 +4,7 @@ A message-passing round over a slice of edges is three 64-wide GEMMs (oneDNN, ne
 rate) and, between them, passes over the (edges, hidden) tensors: two gathers, their sum, a ReLU,
 the layer norm, the residual and the scatter into the receivers. Two C++ loops do those in two
 passes (``gather_add_relu`` after the first GEMM, ``layer_norm_residual_scatter`` after the last);
-measured 1.28x per round, within 2e-7 of the eager round (bench/RESULTS.md).
+measured: the GNN 1.18-1.24x faster, within 3.4e-7 of the eager round (bench/RESULTS.md).
 
 The loops are compiled on first use with ``torch.utils.cpp_extension.load_inline`` (g++ and
 ninja; about a minute once, then cached on disk per CPU kind) and used only for float32 CPU
