@@ -28,11 +28,10 @@ import torch
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "bench"))
 
-from bench_step import mid_drag_windows, terrain  # noqa: E402
+from bench_step import mid_drag_windows, packed_windows, terrain  # noqa: E402
 from lgbnd.checkpoint import load_checkpoint  # noqa: E402
 from lgbnd.machine import describe_machine  # noqa: E402
 from lgbnd.models_dir import default_checkpoint  # noqa: E402
-from lgbnd.rollout import _pack, working_set  # noqa: E402
 
 
 def import_base(commit: str, into: Path):
@@ -51,7 +50,7 @@ def import_base(commit: str, into: Path):
         path.write_text(text)
     sys.path.insert(0, str(into))
     import lgbnd_base.checkpoint
-    import lgbnd_base.rollout
+    import lgbnd_base.dynamics
 
     return lgbnd_base
 
@@ -77,9 +76,8 @@ def main() -> None:
         store = terrain(0.5, 0.024)
         for b in [int(x) for x in args.batches.split(",")]:
             windows = mid_drag_windows(store, b, current.history, np.random.default_rng(0))
-            ids = [working_set(store, w[-2:], current.proposer.reach) for w in windows]
-            state = _pack([store.positions[i] for i in ids], [store.history(i) for i in ids], "cpu")
-            old_state = base.rollout._pack([store.positions[i] for i in ids], [store.history(i) for i in ids], "cpu")
+            state = packed_windows(store, windows, current.proposer.reach)
+            old_state = base.dynamics.PackedState(state.pos, state.hist, state.sample, state.num_samples)
             win = torch.from_numpy(windows)
             new_out, old_out = current.step(state, win), earlier.step(old_state, win)  # also the warm-up
             d_new, d_old = new_out.state.pos - state.pos, old_out.state.pos - old_state.pos

@@ -58,7 +58,7 @@ import torch
 
 from lgbnd.checkpoint import load_checkpoint
 from lgbnd.models_dir import default_checkpoint
-from lgbnd.dynamics import LGBND
+from lgbnd.dynamics import LGBND, PackedState
 from lgbnd.machine import describe_machine
 from lgbnd.gnn import GNNConfig
 from lgbnd.reference import reference_gnn_forward, reference_step
@@ -96,6 +96,12 @@ def mid_drag_windows(store: TerrainStore, count: int, history: int, rng: np.rand
         t = np.arange(-history, 2)[:, None]
         out[i] = np.r_[xy, z, yaw, 0.3, 0.0][None] + t * np.array([0.01 * np.cos(yaw), 0.01 * np.sin(yaw), 0, 0, 0, 0])
     return out
+
+
+def packed_windows(store: TerrainStore, windows: np.ndarray, reach: float | None) -> PackedState:
+    """The working sets of pose windows (each one's last two poses) packed as one batch."""
+    ids = [working_set(store, w[-2:], reach) for w in windows]
+    return _pack([store.positions[i] for i in ids], [store.history(i) for i in ids], "cpu")
 
 
 def time_call(fn, min_seconds: float, max_repeats: int = 50) -> float:
@@ -242,8 +248,7 @@ def fast_path_table(checkpoint: str, batches: list[int], min_seconds: float) -> 
           "fast path, best (ms / sample) | GNN GEMM MFLOP / sample | FLOP bound (ms / sample) | best / bound | max rel. difference |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for b in batches:
-        ids = [working_set(store, w[-2:], model.proposer.reach) for w in windows[:b]]
-        state = _pack([store.positions[i] for i in ids], [store.history(i) for i in ids], "cpu")
+        state = packed_windows(store, windows[:b], model.proposer.reach)
         win = torch.from_numpy(windows[:b])
         with torch.no_grad():
             g = model.prepare(state, win)
@@ -263,8 +268,7 @@ def fast_path_table(checkpoint: str, batches: list[int], min_seconds: float) -> 
         print(f"| {b} | {g.active.shape[0] / b:.0f} | {n:.0f} / {e:.0f} | {ms_old:.2f} | {ms_new:.2f} | {ms_old / ms_new:.2f}x | "
               f"{best:.2f} | {flops / 1e6:.0f} | {bound:.2f} | {best / bound:.2f}x | {diff:.1e} |", flush=True)
     train_batch = 4
-    state_ids = [working_set(store, w[-2:], model.proposer.reach) for w in windows[:train_batch]]
-    state = _pack([store.positions[i] for i in state_ids], [store.history(i) for i in state_ids], "cpu")
+    state = packed_windows(store, windows[:train_batch], model.proposer.reach)
     with torch.no_grad():
         g = model.prepare(state, torch.from_numpy(windows[:train_batch]))
     args = (g.node_x, g.node_class, g.edge_x, g.senders, g.receivers)
@@ -296,8 +300,7 @@ def in_the_air_table(checkpoint: str, batches: list[int], min_seconds: float, li
     for lift in lifts:
         windows = base + np.array([0, 0, lift, 0, 0, 0])
         for b in batches:
-            ids = [working_set(store, w[-2:], model.proposer.reach) for w in windows[:b]]
-            state = _pack([store.positions[i] for i in ids], [store.history(i) for i in ids], "cpu")
+            state = packed_windows(store, windows[:b], model.proposer.reach)
             win = torch.from_numpy(windows[:b])
             times = {False: [], True: []}
             out = {}
@@ -361,8 +364,7 @@ def fused_table(checkpoint: str, batches: list[int], pairs: int) -> None:
     print("| batch | eager (GNN ms / sample) | fused | speed-up (median pair) | quartiles | max rel. difference |")
     print("|---|---|---|---|---|---|")
     for b in batches:
-        ids = [working_set(store, w[-2:], model.proposer.reach) for w in windows[:b]]
-        state = _pack([store.positions[i] for i in ids], [store.history(i) for i in ids], "cpu")
+        state = packed_windows(store, windows[:b], model.proposer.reach)
         with torch.no_grad():
             g = model.prepare(state, torch.from_numpy(windows[:b]))
             args = (g.node_x, g.node_class, g.edge_x, g.senders, g.receivers)
@@ -388,8 +390,7 @@ def allocator_one(checkpoint: str, batches: list[int], calls: int) -> dict:
     windows = mid_drag_windows(store, max(batches), model.history, np.random.default_rng(0))
     out = {}
     for b in batches:
-        ids = [working_set(store, w[-2:], model.proposer.reach) for w in windows[:b]]
-        state = _pack([store.positions[i] for i in ids], [store.history(i) for i in ids], "cpu")
+        state = packed_windows(store, windows[:b], model.proposer.reach)
         win = torch.from_numpy(windows[:b])
         model.step(state, win)
         faults, times = resource.getrusage(resource.RUSAGE_SELF).ru_minflt, []
