@@ -98,6 +98,13 @@ def mid_drag_windows(store: TerrainStore, count: int, history: int, rng: np.rand
     return out
 
 
+def mid_drag_bench(checkpoint: str, count: int) -> tuple[LGBND, TerrainStore, np.ndarray]:
+    """The checkpoint's model (eval), bench_step's bed and ``count`` mid-drag windows on it (seed 0)."""
+    model = load_checkpoint(checkpoint).eval()
+    store = terrain(0.5, 0.024)
+    return model, store, mid_drag_windows(store, count, model.history, np.random.default_rng(0))
+
+
 def packed_windows(store: TerrainStore, windows: np.ndarray, reach: float | None) -> PackedState:
     """The working sets of pose windows (each one's last two poses) packed as one batch."""
     ids = [working_set(store, w[-2:], reach) for w in windows]
@@ -236,10 +243,8 @@ def fast_path_table(checkpoint: str, batches: list[int], min_seconds: float) -> 
     Times are medians (ratios of medians); the FLOP bound uses the best GEMM time, so it is
     set against the fast path's best step time.
     """
-    model = load_checkpoint(checkpoint).eval()
+    model, store, windows = mid_drag_bench(checkpoint, max(batches))
     model.plate_collision = None  # the frozen step predates it: compare the same step
-    store = terrain(0.5, 0.024)
-    windows = mid_drag_windows(store, max(batches), model.history, np.random.default_rng(0))
     rate = gemm_rate(model.gnn_config.hidden)
     print(f"\n## Fast path vs today's step: {checkpoint}, {len(store)} particles, mid-drag windows\n")
     print(f"fp32 GEMM rate at ({8192}, {model.gnn_config.hidden}) x ({model.gnn_config.hidden}, {model.gnn_config.hidden}): "
@@ -291,9 +296,7 @@ def fast_path_table(checkpoint: str, batches: list[int], min_seconds: float) -> 
 
 def in_the_air_table(checkpoint: str, batches: list[int], min_seconds: float, lifts=(0.1, 0.2, 0.5)) -> None:
     """Steps with the scoop above the bed: the contact gate off and on, interleaved."""
-    model = load_checkpoint(checkpoint).eval()
-    store = terrain(0.5, 0.024)
-    base = mid_drag_windows(store, max(batches), model.history, np.random.default_rng(0))
+    model, store, base = mid_drag_bench(checkpoint, max(batches))
     print(f"\n## Steps with the scoop in the air: {checkpoint}, {len(store)} particles, mid-drag windows lifted\n")
     print("| lift (cm) | batch | gate | RoI / sample | ms / sample-step | largest displacement (mm) |")
     print("|---|---|---|---|---|---|")
@@ -357,9 +360,7 @@ def fused_table(checkpoint: str, batches: list[int], pairs: int) -> None:
     import lgbnd.gnn
 
     fused = lgbnd.gnn.kernels_for
-    model = load_checkpoint(checkpoint).eval()
-    store = terrain(0.5, 0.024)
-    windows = mid_drag_windows(store, max(batches), model.history, np.random.default_rng(0))
+    model, store, windows = mid_drag_bench(checkpoint, max(batches))
     print(f"\n## The GNN's round fused vs eager: {checkpoint}, mid-drag windows, {pairs} alternated pairs, CPU time\n")
     print("| batch | eager (GNN ms / sample) | fused | speed-up (median pair) | quartiles | max rel. difference |")
     print("|---|---|---|---|---|---|")
@@ -385,9 +386,7 @@ def fused_table(checkpoint: str, batches: list[int], pairs: int) -> None:
 
 def allocator_one(checkpoint: str, batches: list[int], calls: int) -> dict:
     """Median CPU ms per sample-step of the current step at each batch, and page faults per step, in this process."""
-    model = load_checkpoint(checkpoint).eval()
-    store = terrain(0.5, 0.024)
-    windows = mid_drag_windows(store, max(batches), model.history, np.random.default_rng(0))
+    model, store, windows = mid_drag_bench(checkpoint, max(batches))
     out = {}
     for b in batches:
         state = packed_windows(store, windows[:b], model.proposer.reach)
@@ -447,29 +446,22 @@ def main() -> None:
     ap.add_argument("--fused", type=int, metavar="PAIRS", help="the GNN with the fused CPU kernels vs the eager round")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    batches = [int(b) for b in args.batches.split(",")]
     if args.allocator_one:
-        print(json.dumps(allocator_one(args.checkpoint, [int(b) for b in args.batches.split(",")], args.steps)))
+        print(json.dumps(allocator_one(args.checkpoint, batches, args.steps)))
         return
-    if args.fused:
-        print(f"machine: {describe_machine('cpu')}")
-        fused_table(args.checkpoint, [int(b) for b in args.batches.split(",")], args.fused)
-        return
-    if args.rollouts:
-        print(f"machine: {describe_machine('cpu')}")
-        rollout_table(args.checkpoint, args.rollouts, int(args.batches.split(",")[0]), 0.4, args.repeats)
-        return
-    if args.allocator:
-        print(f"machine: {describe_machine('cpu')}")
-        allocator_table(args.checkpoint, [int(b) for b in args.batches.split(",")], args.allocator, args.steps)
-        return
-    if args.in_the_air:
-        print(f"machine: {describe_machine('cpu')}")
-        in_the_air_table(args.checkpoint, [int(b) for b in args.batches.split(",")], args.min_seconds)
-        return
-    if args.fast_path:
-        print(f"machine: {describe_machine('cpu')}")
-        fast_path_table(args.checkpoint, [int(b) for b in args.batches.split(",")], args.min_seconds)
-        return
+    checkpoint_tables = (  # (option given, its table on the checkpoint), the first one given runs
+        (args.fused, lambda: fused_table(args.checkpoint, batches, args.fused)),
+        (args.rollouts, lambda: rollout_table(args.checkpoint, args.rollouts, batches[0], 0.4, args.repeats)),
+        (args.allocator, lambda: allocator_table(args.checkpoint, batches, args.allocator, args.steps)),
+        (args.in_the_air, lambda: in_the_air_table(args.checkpoint, batches, args.min_seconds)),
+        (args.fast_path, lambda: fast_path_table(args.checkpoint, batches, args.min_seconds)),
+    )
+    for given, table in checkpoint_tables:
+        if given:
+            print(f"machine: {describe_machine('cpu')}")
+            table()
+            return
     if args.scale_one:
         print(json.dumps(scale_one(args.scale_one, args.device, args.steps)))
         return
