@@ -71,6 +71,7 @@ def mlp(d_in: int, hidden: int, d_out: int, layers: int, layer_norm: bool = True
 
 
 EDGE_CHUNK = 8192  # edges per slice of an inference round: its (chunk, hidden) temporaries stay in L2
+FUSED_WIDTH = 64  # the hidden width lgbnd.fused's whole-MLP kernel is written for
 # oneDNN's linear with the bias and ReLU in its epilogue (no separate passes over the output);
 # inference only (no autograd formula). Measured bit-identical to addmm + relu_ on this CPU.
 _ONEDNN_LINEAR = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
@@ -107,6 +108,27 @@ def run_mlp(layers: nn.Sequential, x: torch.Tensor, start: int = 0, stop: int | 
             x = F.layer_norm(x, layer.normalized_shape, layer.weight, layer.bias, layer.eps)
         i += 1
     return x
+
+
+def fused_mlp(kernels, layers: nn.Sequential, x, w_first, table_a, index_a, table_b=None, index_b=None,
+              out=None, residual=None, incoming=None) -> torch.Tensor:
+    """``layers`` (an ``mlp`` ending in its layer norm) over the rows of ``x`` in one fused pass
+    (``lgbnd.fused``'s ``mlp_rows``): the first layer is ``x @ w_first + table_a[index_a]
+    (+ table_b[index_b])``, its bias in ``table_a``. Writes ``out`` (a new (rows, h) tensor if
+    None, else in place; ``residual`` (rows, h) is added, and may be ``out``) and, with
+    ``incoming``, sums the result into ``incoming[index_a]``. Returns ``out``.
+    """
+    hidden = [m for m in list(layers)[2:-1] if isinstance(m, nn.Linear)]
+    norm = layers[-1]
+    if out is None:
+        out = x.new_empty(x.shape[0], norm.normalized_shape[0])
+    none = x.new_empty(0)
+    kernels.mlp_rows(x.contiguous(), w_first, table_a, index_a.contiguous(), none if table_b is None else table_b,
+                     index_a.new_empty(0) if index_b is None else index_b,
+                     [m.weight.t().contiguous() for m in hidden], [m.bias for m in hidden],
+                     norm.weight, norm.bias, norm.eps, out, none if residual is None else residual,
+                     none if incoming is None else incoming)
+    return out
 
 
 class InteractionRound(nn.Module):
@@ -155,6 +177,11 @@ class InteractionRound(nn.Module):
             w_edge = w[:, :h].t().contiguous()
             kernels = kernels_for(edges)
             norm = self.edge_update[-1]
+            if kernels is not None and kernels.has_mlp_rows() and h == FUSED_WIDTH:
+                # the whole edge MLP, residual and scatter in one pass over the edges (lgbnd.fused)
+                fused_mlp(kernels, self.edge_update, edges, w_edge, at_receiver, receivers, at_sender, senders,
+                          out=edges, residual=edges, incoming=incoming)
+                return self.update_nodes(wanted, incoming), edges
             for lo in range(0, edges.shape[0], EDGE_CHUNK):
                 part, send, recv = edges[lo : lo + EDGE_CHUNK], senders[lo : lo + EDGE_CHUNK], receivers[lo : lo + EDGE_CHUNK]
                 if kernels is None:
@@ -167,8 +194,21 @@ class InteractionRound(nn.Module):
                 kernels.gather_add_relu(x, at_receiver, recv, at_sender, send)
                 x = run_mlp(self.edge_update, x, start=2, stop=-1)
                 kernels.layer_norm_residual_scatter(x, norm.weight, norm.bias, norm.eps, part, recv, incoming)
-        wanted = wanted + run_mlp(self.node_update, torch.cat([wanted, incoming], dim=1))
-        return wanted, edges
+        return self.update_nodes(wanted, incoming), edges
+
+    def update_nodes(self, nodes, incoming) -> torch.Tensor:
+        """(n, h) nodes and their (n, h) summed incoming edges -> (n, h) updated nodes (with the residual)."""
+        if torch.is_grad_enabled() or torch.is_autocast_enabled(nodes.device.type):  # in-place ops are not autocast
+            return nodes + run_mlp(self.node_update, torch.cat([nodes, incoming], dim=1))
+        # the first layer's two column blocks as two products: no (n, 2h) concatenation
+        first, h = self.node_update[0], nodes.shape[1]
+        at_node = torch.addmm(first.bias, nodes, first.weight[:, :h].t())
+        kernels = kernels_for(nodes)
+        if kernels is not None and kernels.has_mlp_rows() and h == FUSED_WIDTH:
+            rows = torch.arange(nodes.shape[0], device=nodes.device)
+            return fused_mlp(kernels, self.node_update, incoming, first.weight[:, h:].t().contiguous(), at_node, rows,
+                             residual=nodes)
+        return nodes + run_mlp(self.node_update, at_node.addmm_(incoming, first.weight[:, h:].t()), start=1)
 
 
 class ParticleGNN(nn.Module):
@@ -195,8 +235,15 @@ class ParticleGNN(nn.Module):
         c, f_node, f_edge = emb.shape[1], node_x.shape[1], edge_x.shape[1]
         first = self.node_encoder[0]
         per_class = F.linear(emb, first.weight[:, f_node:], first.bias)  # (C, h)
-        x = torch.addmm(per_class.index_select(0, node_class), node_x, first.weight[:, :f_node].t())
-        nodes = run_mlp(self.node_encoder, x, start=1)
+        kernels = kernels_for(node_x)
+        # the fused kernel reads up to FUSED_WIDTH input features
+        fused = (kernels is not None and kernels.has_mlp_rows() and first.weight.shape[0] == FUSED_WIDTH
+                 and max(f_node, f_edge) <= FUSED_WIDTH)
+        if fused:
+            nodes = fused_mlp(kernels, self.node_encoder, node_x, first.weight[:, :f_node].t().contiguous(), per_class, node_class)
+        else:
+            x = torch.addmm(per_class.index_select(0, node_class), node_x, first.weight[:, :f_node].t())
+            nodes = run_mlp(self.node_encoder, x, start=1)
 
         first = self.edge_encoder[0]
         w_receiver, w_sender = first.weight[:, f_edge : f_edge + c], first.weight[:, f_edge + c :]
@@ -208,6 +255,8 @@ class ParticleGNN(nn.Module):
             x = torch.addmm(per_pair.index_select(0, pair[part]), edge_x[part], w_edge)
             return run_mlp(self.edge_encoder, x, start=1)
 
+        if fused:
+            return nodes, fused_mlp(kernels, self.edge_encoder, edge_x, w_edge.contiguous(), per_pair, pair)
         e = edge_x.shape[0]
         if torch.is_grad_enabled() or e <= EDGE_CHUNK:
             return nodes, edge_latents(slice(None))

@@ -241,15 +241,16 @@ print(keep_freed_memory(), (resource.getrusage(resource.RUSAGE_SELF).ru_minflt -
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's allocator")
 def test_kept_freed_memory_stops_the_steps_page_faults():
     """Loading a checkpoint has glibc keep freed blocks, so a repeated step stops faulting its tensors'
-    memory in; LGBND_KEEP_FREED_MEMORY=0 leaves the allocator alone."""
+    memory in; LGBND_KEEP_FREED_MEMORY=0 leaves the allocator alone. Measured on the eager round (the
+    fused kernels off), whose (edges, hidden) temporaries are the allocator's hardest case."""
     code = _FAULTS_PER_STEP.format(tests=str(ROOT / "tests"))
     runs = {}
     for flag in ("1", "0"):
-        out = subprocess.run([sys.executable, "-c", code], env={**os.environ, "LGBND_KEEP_FREED_MEMORY": flag},
+        out = subprocess.run([sys.executable, "-c", code], env={**os.environ, "LGBND_KEEP_FREED_MEMORY": flag, "LGBND_FUSED_KERNELS": "0"},
                              capture_output=True, text=True, check=True, cwd=ROOT).stdout.split()
         runs[flag] = (out[0] == "True", float(out[1]))
     assert runs["1"][0] and not runs["0"][0]
-    assert runs["0"][1] > 200  # glibc's default hands the step's blocks back and faults them in again
+    assert runs["0"][1] > 200, runs  # glibc's default hands the step's blocks back and faults them in again
     assert runs["1"][1] < 0.2 * runs["0"][1], runs
 
 
@@ -268,11 +269,15 @@ def test_fused_round_matches_the_eager_round(monkeypatch):
     with torch.no_grad():
         g = model.prepare(state, windows)
         args = (g.node_x, g.node_class, g.edge_x, g.senders, g.receivers)
-        fused = model.gnn(*args, outputs=g.active.shape[0])
+        fused = model.gnn(*args, outputs=g.active.shape[0])  # whole MLPs in one pass, where AVX-512 is
+        monkeypatch.setattr(lgbnd.gnn, "FUSED_WIDTH", 0)  # no whole-MLP kernel: the two loops around oneDNN
+        two_loops = model.gnn(*args, outputs=g.active.shape[0])
         monkeypatch.setattr(lgbnd.gnn, "EDGE_CHUNK", 100)  # several slices, each scattering into shared receivers
         sliced = model.gnn(*args, outputs=g.active.shape[0])
         monkeypatch.setattr(lgbnd.gnn, "kernels_for", lambda x: None)
         eager = model.gnn(*args, outputs=g.active.shape[0])
-    assert not torch.equal(fused, eager)  # really another computation
-    assert_close(fused, eager)
-    assert_close(sliced, eager)
+    if edge_kernels().has_mlp_rows():
+        assert not torch.equal(fused, two_loops)  # really another computation
+    for other in (fused, two_loops, sliced):
+        assert not torch.equal(other, eager)
+        assert_close(other, eager)
