@@ -107,33 +107,30 @@ constexpr int64_t H = 64, ROWS = 4, BLOCK = 32;
 
 // acc[r] += sum_k in[r][k] * w[k][:] for the block's ROWS rows (in: ROWS x k_dim, w: k_dim x 64)
 static inline void block_gemm(const float* in, int64_t k_dim, const float* w, __m512 acc[ROWS][4]) {
-  // the accumulators are locals, not the array: gcc otherwise stores the array back every iteration
-  __m512 a00 = acc[0][0], a01 = acc[0][1], a02 = acc[0][2], a03 = acc[0][3];
-  __m512 a10 = acc[1][0], a11 = acc[1][1], a12 = acc[1][2], a13 = acc[1][3];
-  __m512 a20 = acc[2][0], a21 = acc[2][1], a22 = acc[2][2], a23 = acc[2][3];
-  __m512 a30 = acc[3][0], a31 = acc[3][1], a32 = acc[3][2], a33 = acc[3][3];
-  const float *i0 = in, *i1 = in + k_dim, *i2 = in + 2 * k_dim, *i3 = in + 3 * k_dim;
+  // a local copy of the accumulators (registers after unrolling): gcc stores an array it was given
+  // back to memory in every iteration
+  __m512 c[ROWS][4];
+  #pragma GCC unroll 8
+  for (int64_t r = 0; r < ROWS; ++r) {
+    #pragma GCC unroll 4
+    for (int q = 0; q < 4; ++q) c[r][q] = acc[r][q];
+  }
   for (int64_t k = 0; k < k_dim; ++k) {
     const float* wk = w + k * H;
     const __m512 w0 = _mm512_loadu_ps(wk), w1 = _mm512_loadu_ps(wk + 16);
     const __m512 w2 = _mm512_loadu_ps(wk + 32), w3 = _mm512_loadu_ps(wk + 48);
-    __m512 v = _mm512_set1_ps(i0[k]);
-    a00 = _mm512_fmadd_ps(v, w0, a00); a01 = _mm512_fmadd_ps(v, w1, a01);
-    a02 = _mm512_fmadd_ps(v, w2, a02); a03 = _mm512_fmadd_ps(v, w3, a03);
-    v = _mm512_set1_ps(i1[k]);
-    a10 = _mm512_fmadd_ps(v, w0, a10); a11 = _mm512_fmadd_ps(v, w1, a11);
-    a12 = _mm512_fmadd_ps(v, w2, a12); a13 = _mm512_fmadd_ps(v, w3, a13);
-    v = _mm512_set1_ps(i2[k]);
-    a20 = _mm512_fmadd_ps(v, w0, a20); a21 = _mm512_fmadd_ps(v, w1, a21);
-    a22 = _mm512_fmadd_ps(v, w2, a22); a23 = _mm512_fmadd_ps(v, w3, a23);
-    v = _mm512_set1_ps(i3[k]);
-    a30 = _mm512_fmadd_ps(v, w0, a30); a31 = _mm512_fmadd_ps(v, w1, a31);
-    a32 = _mm512_fmadd_ps(v, w2, a32); a33 = _mm512_fmadd_ps(v, w3, a33);
+    #pragma GCC unroll 8
+    for (int64_t r = 0; r < ROWS; ++r) {
+      const __m512 v = _mm512_set1_ps(in[r * k_dim + k]);
+      c[r][0] = _mm512_fmadd_ps(v, w0, c[r][0]); c[r][1] = _mm512_fmadd_ps(v, w1, c[r][1]);
+      c[r][2] = _mm512_fmadd_ps(v, w2, c[r][2]); c[r][3] = _mm512_fmadd_ps(v, w3, c[r][3]);
+    }
   }
-  acc[0][0] = a00; acc[0][1] = a01; acc[0][2] = a02; acc[0][3] = a03;
-  acc[1][0] = a10; acc[1][1] = a11; acc[1][2] = a12; acc[1][3] = a13;
-  acc[2][0] = a20; acc[2][1] = a21; acc[2][2] = a22; acc[2][3] = a23;
-  acc[3][0] = a30; acc[3][1] = a31; acc[3][2] = a32; acc[3][3] = a33;
+  #pragma GCC unroll 8
+  for (int64_t r = 0; r < ROWS; ++r) {
+    #pragma GCC unroll 4
+    for (int q = 0; q < 4; ++q) acc[r][q] = c[r][q];
+  }
 }
 
 bool has_mlp_rows() { return true; }

@@ -164,7 +164,10 @@ class LearnedRoI(RoIProposer):
         """g~ as (B, S, S) heights in the tool frame (rows along y, columns along x)."""
         hm = self.render(view)
         emb = self.control_encoder(view.control)[:, :, None, None].expand(-1, -1, hm.shape[2], hm.shape[3])
-        return self.unet(torch.cat([hm, emb], dim=1))[:, 0] + self.prior
+        x = torch.cat([hm, emb], dim=1)
+        if not torch.is_grad_enabled():  # oneDNN's convolutions run 1.6x faster on channels-last inputs here
+            x = x.contiguous(memory_format=torch.channels_last)
+        return self.unet(x)[:, 0] + self.prior
 
     def lookup(self, depth: torch.Tensor, view: StepView) -> torch.Tensor:
         cfg = self.config
