@@ -18,6 +18,7 @@ from torch import nn
 
 from lgbnd.features import Normalizer, edge_features, estimate_normals, node_features
 from lgbnd.frames import to_local, vectors_to_local, vectors_to_world
+from lgbnd.fused import bf16_matmuls
 from lgbnd.gnn import TERRAIN, TOOL, GNNConfig, ParticleGNN
 from lgbnd.graph import knn_graph, knn_graph_and_neighbours
 from lgbnd.roi import CONTROL_DIM, RoIConfig, StepView, build_proposer
@@ -287,9 +288,18 @@ class LGBND(nn.Module):
 
     def predict_normalized(self, g: GraphInputs) -> torch.Tensor:
         """The GNN's raw output for each active terrain particle: the normalised (residual) displacement,
-        (n_terrain, 3) float32 whatever ``precision``."""
-        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=check_precision(self.precision) == "bf16"):
-            out = self.gnn(g.node_x, g.node_class, g.edge_x, g.senders, g.receivers, outputs=g.active.shape[0])
+        (n_terrain, 3) float32 whatever ``precision``.
+
+        bf16: on a CPU with AMX the fused MLP kernels take bfloat16 GEMM inputs and keep the rest
+        float32 (``lgbnd.fused.bf16_matmuls``); elsewhere torch's bf16 autocast runs the GNN."""
+        args = (g.node_x, g.node_class, g.edge_x, g.senders, g.receivers)
+        bf16 = check_precision(self.precision) == "bf16"
+        kernels = self.gnn.fused_kernels(g.node_x) if bf16 else None
+        if kernels is not None and kernels.has_mlp_rows_bf16():
+            with bf16_matmuls():
+                return self.gnn(*args, outputs=g.active.shape[0])
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=bf16):
+            out = self.gnn(*args, outputs=g.active.shape[0])
         return out.float()
 
     def normalized_target(self, g: GraphInputs, displacement: torch.Tensor) -> torch.Tensor:

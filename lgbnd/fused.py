@@ -14,6 +14,8 @@ with the same results within float rounding.
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import hashlib
 import logging
 import os
@@ -96,14 +98,86 @@ void layer_norm_residual_scatter(torch::Tensor y, torch::Tensor weight, torch::T
   }
 }
 
-// A whole MLP of the GNN (hidden width 64) over rows, ROWS at a time, with every intermediate in
-// registers or L1: out[i] = residual[i] (if given) + layer_norm(mlp(x[i])), where the first layer is
+// A whole MLP of the GNN (hidden width 64) over rows, with every intermediate in registers or L1:
+// out[i] = residual[i] (if given) + layer_norm(mlp(x[i])), where the first layer is
 // relu(x[i] @ w_first + table_a[index_a[i]] (+ table_b[index_b[i]])), then each (weights[l], biases[l])
 // (transposed, (64, 64)) with a ReLU between them; if incoming is given, incoming[index_a[i]] += out[i].
-// The GEMMs are AVX-512 FMA loops: the (rows, 64) tensors between layers never reach memory.
+// mlp_rows: float32 AVX-512 FMA loops. mlp_rows_bf16: the GEMMs on AMX tiles with bfloat16 inputs
+// (float32 sums; the gathers, biases, layer norm, residual and scatter stay float32).
 #if defined(__AVX512F__)
 #include <immintrin.h>
 constexpr int64_t H = 64, ROWS = 4, BLOCK = 32;
+
+struct Mlp {  // the arguments, checked, as pointers
+  int64_t rows, k_dim;
+  const float *x, *w_first, *ta, *tb, *g, *beta, *res;
+  const int64_t *ia, *ib;
+  float *out, *inc;
+  std::vector<const float*> w, b;
+  float eps;
+};
+
+static Mlp unpack(torch::Tensor& x, torch::Tensor& w_first, torch::Tensor& table_a, torch::Tensor& index_a,
+                  torch::Tensor& table_b, torch::Tensor& index_b, std::vector<torch::Tensor>& weights,
+                  std::vector<torch::Tensor>& biases, torch::Tensor& ln_weight, torch::Tensor& ln_bias, double eps,
+                  torch::Tensor& out, torch::Tensor& residual, torch::Tensor& incoming) {
+  check(x, torch::kFloat, 2); check(w_first, torch::kFloat, 2); check(table_a, torch::kFloat, 2);
+  check(index_a, torch::kLong, 1); check(ln_weight, torch::kFloat, 1); check(ln_bias, torch::kFloat, 1);
+  check(out, torch::kFloat, 2);
+  Mlp m;
+  m.rows = x.size(0); m.k_dim = x.size(1); m.eps = (float)eps;
+  TORCH_CHECK(m.k_dim <= H && w_first.size(0) == m.k_dim && w_first.size(1) == H && table_a.size(1) == H &&
+              index_a.size(0) == m.rows && out.size(0) == m.rows && out.size(1) == H && ln_weight.size(0) == H &&
+              ln_bias.size(0) == H && weights.size() == biases.size() && !weights.empty(), "mlp_rows: shapes differ");
+  m.tb = nullptr; m.ib = nullptr; m.res = nullptr; m.inc = nullptr;
+  if (table_b.numel() > 0) {
+    check(table_b, torch::kFloat, 2); check(index_b, torch::kLong, 1);
+    TORCH_CHECK(table_b.size(1) == H && index_b.size(0) == m.rows, "mlp_rows: shapes differ");
+    m.tb = table_b.data_ptr<float>(); m.ib = index_b.data_ptr<int64_t>();
+  }
+  if (residual.numel() > 0) {
+    check(residual, torch::kFloat, 2); TORCH_CHECK(residual.sizes() == out.sizes(), "mlp_rows: shapes differ");
+    m.res = residual.data_ptr<float>();
+  }
+  if (incoming.numel() > 0) {
+    check(incoming, torch::kFloat, 2); TORCH_CHECK(incoming.size(1) == H, "mlp_rows: shapes differ");
+    m.inc = incoming.data_ptr<float>();
+  }
+  for (size_t l = 0; l < weights.size(); ++l) {
+    check(weights[l], torch::kFloat, 2); check(biases[l], torch::kFloat, 1);
+    TORCH_CHECK(weights[l].size(0) == H && weights[l].size(1) == H && biases[l].size(0) == H, "mlp_rows: shapes differ");
+    m.w.push_back(weights[l].data_ptr<float>()); m.b.push_back(biases[l].data_ptr<float>());
+  }
+  m.x = x.data_ptr<float>(); m.w_first = w_first.data_ptr<float>();
+  m.ta = table_a.data_ptr<float>(); m.ia = index_a.data_ptr<int64_t>();
+  m.g = ln_weight.data_ptr<float>(); m.beta = ln_bias.data_ptr<float>(); m.out = out.data_ptr<float>();
+  return m;
+}
+
+// the first layer's epilogue for row i: relu(v + table_a[index_a[i]] (+ table_b[index_b[i]])), 16 columns at q
+static inline __m512 first_epilogue(const Mlp& m, int64_t i, int q, __m512 v) {
+  v = _mm512_add_ps(v, _mm512_loadu_ps(m.ta + m.ia[i] * H + 16 * q));
+  if (m.tb) v = _mm512_add_ps(v, _mm512_loadu_ps(m.tb + m.ib[i] * H + 16 * q));
+  return _mm512_max_ps(v, _mm512_setzero_ps());
+}
+
+// the last layer's epilogue for row i (its 64 outputs in y): layer norm, residual, store, scatter
+static inline void finish_row(const Mlp& m, int64_t i, const __m512 y[4]) {
+  const float mean = _mm512_reduce_add_ps(_mm512_add_ps(_mm512_add_ps(y[0], y[1]), _mm512_add_ps(y[2], y[3]))) / H;
+  const __m512 mu = _mm512_set1_ps(mean);
+  __m512 sq = _mm512_setzero_ps();
+  for (int q = 0; q < 4; ++q) { const __m512 d = _mm512_sub_ps(y[q], mu); sq = _mm512_fmadd_ps(d, d, sq); }
+  const __m512 rstd = _mm512_set1_ps(1.f / std::sqrt(_mm512_reduce_add_ps(sq) / H + m.eps));
+  float* o = m.out + i * H;
+  float* dst = m.inc ? m.inc + m.ia[i] * H : nullptr;
+  for (int q = 0; q < 4; ++q) {
+    __m512 v = _mm512_add_ps(_mm512_mul_ps(_mm512_mul_ps(_mm512_sub_ps(y[q], mu), rstd),
+                                           _mm512_loadu_ps(m.g + 16 * q)), _mm512_loadu_ps(m.beta + 16 * q));
+    if (m.res) v = _mm512_add_ps(_mm512_loadu_ps(m.res + i * H + 16 * q), v);  // read before out's row is written
+    _mm512_storeu_ps(o + 16 * q, v);
+    if (dst) _mm512_storeu_ps(dst + 16 * q, _mm512_add_ps(_mm512_loadu_ps(dst + 16 * q), v));
+  }
+}
 
 // acc[r] += sum_k in[r][k] * w[k][:] for the block's ROWS rows (in: ROWS x k_dim, w: k_dim x 64)
 static inline void block_gemm(const float* in, int64_t k_dim, const float* w, __m512 acc[ROWS][4]) {
@@ -139,92 +213,191 @@ void mlp_rows(torch::Tensor x, torch::Tensor w_first, torch::Tensor table_a, tor
               torch::Tensor table_b, torch::Tensor index_b, std::vector<torch::Tensor> weights,
               std::vector<torch::Tensor> biases, torch::Tensor ln_weight, torch::Tensor ln_bias, double eps,
               torch::Tensor out, torch::Tensor residual, torch::Tensor incoming) {
-  check(x, torch::kFloat, 2); check(w_first, torch::kFloat, 2); check(table_a, torch::kFloat, 2);
-  check(index_a, torch::kLong, 1); check(ln_weight, torch::kFloat, 1); check(ln_bias, torch::kFloat, 1);
-  check(out, torch::kFloat, 2);
-  const int64_t rows = x.size(0), k_dim = x.size(1);
-  const bool two = table_b.numel() > 0, scatter = incoming.numel() > 0, added = residual.numel() > 0;
-  TORCH_CHECK(k_dim <= H && w_first.size(0) == k_dim && w_first.size(1) == H && table_a.size(1) == H &&
-              index_a.size(0) == rows && out.size(0) == rows && out.size(1) == H && ln_weight.size(0) == H &&
-              ln_bias.size(0) == H && weights.size() == biases.size() && !weights.empty(), "mlp_rows: shapes differ");
-  if (two) { check(table_b, torch::kFloat, 2); check(index_b, torch::kLong, 1);
-             TORCH_CHECK(table_b.size(1) == H && index_b.size(0) == rows, "mlp_rows: shapes differ"); }
-  if (added) { check(residual, torch::kFloat, 2); TORCH_CHECK(residual.sizes() == out.sizes(), "mlp_rows: shapes differ"); }
-  if (scatter) { check(incoming, torch::kFloat, 2); TORCH_CHECK(incoming.size(1) == H, "mlp_rows: shapes differ"); }
-  std::vector<const float*> w, b;
-  for (size_t l = 0; l < weights.size(); ++l) {
-    check(weights[l], torch::kFloat, 2); check(biases[l], torch::kFloat, 1);
-    TORCH_CHECK(weights[l].size(0) == H && weights[l].size(1) == H && biases[l].size(0) == H, "mlp_rows: shapes differ");
-    w.push_back(weights[l].data_ptr<float>()); b.push_back(biases[l].data_ptr<float>());
-  }
-  const float* xp = x.data_ptr<float>(); const float* wf = w_first.data_ptr<float>();
-  const float* ta = table_a.data_ptr<float>(); const int64_t* ia = index_a.data_ptr<int64_t>();
-  const float* tb = two ? table_b.data_ptr<float>() : nullptr;
-  const int64_t* ib = two ? index_b.data_ptr<int64_t>() : nullptr;
-  const float* g = ln_weight.data_ptr<float>(); const float* beta = ln_bias.data_ptr<float>();
-  const float* rp = added ? residual.data_ptr<float>() : nullptr;
-  float* op = out.data_ptr<float>(); float* ip = scatter ? incoming.data_ptr<float>() : nullptr;
-  const int64_t last = (int64_t)w.size() - 1;
+  const Mlp m = unpack(x, w_first, table_a, index_a, table_b, index_b, weights, biases, ln_weight, ln_bias, eps,
+                       out, residual, incoming);
+  const int64_t last = (int64_t)m.w.size() - 1, k_dim = m.k_dim;
   // BLOCK rows go through one layer before the next, so each layer's weights (16 KB) are loaded
   // into L1 once per block, not once per ROWS rows; the block's two buffers (16 KB) stay there too
   alignas(64) float in[BLOCK * H];
   alignas(64) float hid[BLOCK * H];
   __m512 acc[ROWS][4];
-  for (int64_t b0 = 0; b0 < rows; b0 += BLOCK) {
-    const int64_t n = std::min(BLOCK, rows - b0);
-    std::memcpy(in, xp + b0 * k_dim, n * k_dim * sizeof(float));
+  for (int64_t b0 = 0; b0 < m.rows; b0 += BLOCK) {
+    const int64_t n = std::min(BLOCK, m.rows - b0);
+    std::memcpy(in, m.x + b0 * k_dim, n * k_dim * sizeof(float));
     std::memset(in + n * k_dim, 0, (BLOCK - n) * k_dim * sizeof(float));
     for (int64_t r0 = 0; r0 < n; r0 += ROWS) {
       for (int64_t r = 0; r < ROWS; ++r) for (int q = 0; q < 4; ++q) acc[r][q] = _mm512_setzero_ps();
-      block_gemm(in + r0 * k_dim, k_dim, wf, acc);
+      block_gemm(in + r0 * k_dim, k_dim, m.w_first, acc);
       for (int64_t r = 0; r < ROWS; ++r) {
         const int64_t i = b0 + std::min(r0 + r, n - 1);  // rows past the end repeat the last one, unused
-        const float* a = ta + ia[i] * H;
-        for (int q = 0; q < 4; ++q) {
-          __m512 v = _mm512_add_ps(acc[r][q], _mm512_loadu_ps(a + 16 * q));
-          if (two) v = _mm512_add_ps(v, _mm512_loadu_ps(tb + ib[i] * H + 16 * q));
-          _mm512_store_ps(hid + (r0 + r) * H + 16 * q, _mm512_max_ps(v, _mm512_setzero_ps()));
-        }
+        for (int q = 0; q < 4; ++q) _mm512_store_ps(hid + (r0 + r) * H + 16 * q, first_epilogue(m, i, q, acc[r][q]));
       }
     }
     for (int64_t l = 0; l <= last; ++l) {
       for (int64_t r0 = 0; r0 < n; r0 += ROWS) {
-        for (int64_t r = 0; r < ROWS; ++r) for (int q = 0; q < 4; ++q) acc[r][q] = _mm512_loadu_ps(b[l] + 16 * q);
-        block_gemm(hid + r0 * H, H, w[l], acc);
+        for (int64_t r = 0; r < ROWS; ++r) for (int q = 0; q < 4; ++q) acc[r][q] = _mm512_loadu_ps(m.b[l] + 16 * q);
+        block_gemm(hid + r0 * H, H, m.w[l], acc);
         if (l < last) {  // each ROWS-row slice depends only on itself: overwritten in place
           for (int64_t r = 0; r < ROWS; ++r) for (int q = 0; q < 4; ++q)
             _mm512_store_ps(hid + (r0 + r) * H + 16 * q, _mm512_max_ps(acc[r][q], _mm512_setzero_ps()));
           continue;
         }
-        for (int64_t r = 0; r < std::min(ROWS, n - r0); ++r) {
-          const int64_t i = b0 + r0 + r;
-          const float mean = _mm512_reduce_add_ps(_mm512_add_ps(_mm512_add_ps(acc[r][0], acc[r][1]),
-                                                                _mm512_add_ps(acc[r][2], acc[r][3]))) / H;
-          const __m512 m = _mm512_set1_ps(mean);
-          __m512 sq = _mm512_setzero_ps();
-          for (int q = 0; q < 4; ++q) { const __m512 d = _mm512_sub_ps(acc[r][q], m); sq = _mm512_fmadd_ps(d, d, sq); }
-          const __m512 rstd = _mm512_set1_ps(1.f / std::sqrt(_mm512_reduce_add_ps(sq) / H + (float)eps));
-          float* o = op + i * H;
-          float* dst = scatter ? ip + ia[i] * H : nullptr;
-          for (int q = 0; q < 4; ++q) {
-            __m512 v = _mm512_add_ps(_mm512_mul_ps(_mm512_mul_ps(_mm512_sub_ps(acc[r][q], m), rstd),
-                                                   _mm512_loadu_ps(g + 16 * q)), _mm512_loadu_ps(beta + 16 * q));
-            if (added) v = _mm512_add_ps(_mm512_loadu_ps(rp + i * H + 16 * q), v);  // read before out's row is written
-            _mm512_storeu_ps(o + 16 * q, v);
-            if (scatter) _mm512_storeu_ps(dst + 16 * q, _mm512_add_ps(_mm512_loadu_ps(dst + 16 * q), v));
-          }
-        }
+        for (int64_t r = 0; r < std::min(ROWS, n - r0); ++r) finish_row(m, b0 + r0 + r, acc[r]);
       }
     }
   }
 }
+
+#if defined(__AMX_TILE__) && defined(__AMX_BF16__) && defined(__AVX512BF16__)
+#include <sys/syscall.h>
+#include <unistd.h>
+constexpr int64_t TILE = 16;  // rows per AMX tile
+
+static bool amx_permitted() {  // Linux hands out the tile registers' state on request, once per process
+  static const bool ok = syscall(SYS_arch_prctl, 0x1023 /* ARCH_REQ_XCOMP_PERM */, 18 /* XTILEDATA */) == 0;
+  return ok;
+}
+
+bool has_mlp_rows_bf16() { return amx_permitted(); }
+
+static inline uint16_t to_bf16(float f) {  // round to nearest even, as the AVX-512 conversions do
+  uint32_t u; std::memcpy(&u, &f, 4);
+  return (uint16_t)((u + 0x7fff + ((u >> 16) & 1)) >> 16);
+}
+
+// w (64 x 64, float32) as AMX B tiles: for each 32-row K slice and 16-column N slice, 16 rows of
+// (k, k + 1) pairs
+static void pack_b(const float* w, uint16_t* packed) {
+  for (int64_t kb = 0; kb < 2; ++kb)
+    for (int64_t nb = 0; nb < 4; ++nb)
+      for (int64_t p = 0; p < 16; ++p)
+        for (int64_t j = 0; j < 16; ++j)
+          for (int64_t t = 0; t < 2; ++t)
+            packed[(((kb * 4 + nb) * 16 + p) * 16 + j) * 2 + t] = to_bf16(w[(kb * 32 + 2 * p + t) * H + nb * 16 + j]);
+}
+
+// the four C tiles (16 x 64 float32) += a (16 x 64 bf16, row stride 64) @ packed
+static inline void tile_dots(const uint16_t* a, const uint16_t* packed) {
+  _tile_loadd(4, a, 2 * H);
+  _tile_loadd(5, a + 32, 2 * H);
+  const uint16_t* b0 = packed;
+  const uint16_t* b1 = packed + 4 * 512;
+  _tile_loadd(6, b0, 64); _tile_dpbf16ps(0, 4, 6);
+  _tile_loadd(7, b0 + 512, 64); _tile_dpbf16ps(1, 4, 7);
+  _tile_loadd(6, b0 + 1024, 64); _tile_dpbf16ps(2, 4, 6);
+  _tile_loadd(7, b0 + 1536, 64); _tile_dpbf16ps(3, 4, 7);
+  _tile_loadd(6, b1, 64); _tile_dpbf16ps(0, 5, 6);
+  _tile_loadd(7, b1 + 512, 64); _tile_dpbf16ps(1, 5, 7);
+  _tile_loadd(6, b1 + 1024, 64); _tile_dpbf16ps(2, 5, 6);
+  _tile_loadd(7, b1 + 1536, 64); _tile_dpbf16ps(3, 5, 7);
+}
+
+// c (16 x 64 float32, row stride 64) = (a_hi + a_lo) @ packed: each activation as a bfloat16 and the
+// bfloat16 of its remainder (16 of float32's 24 mantissa bits; the weights keep bfloat16's 8), so the
+// rounding of the activations, which grows along a rollout, mostly cancels; the tile units have time for
+// the second product (the epilogues, not the dots, set the pace)
+static inline void tile_gemm(const uint16_t* a_hi, const uint16_t* a_lo, const uint16_t* packed, float* c) {
+  _tile_zero(0); _tile_zero(1); _tile_zero(2); _tile_zero(3);
+  tile_dots(a_hi, packed);
+  tile_dots(a_lo, packed);
+  _tile_stored(0, c, 4 * H); _tile_stored(1, c + 16, 4 * H); _tile_stored(2, c + 32, 4 * H); _tile_stored(3, c + 48, 4 * H);
+}
+
+// 32 values (v0: the first 16, v1: the next) as bfloat16 in hi and the bfloat16 of their remainders in lo
+static inline void store_split(uint16_t* hi, uint16_t* lo, __m512 v0, __m512 v1) {
+  const __m512bh h = _mm512_cvtne2ps_pbh(v1, v0);
+  _mm512_store_si512((__m512i*)hi, (__m512i)h);
+  // the rounded values back in float32: a bfloat16 is the top half of a float32's bits
+  const __m512i bits = (__m512i)h;
+  const __m512 h0 = _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(_mm512_castsi512_si256(bits)), 16));
+  const __m512 h1 = _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(_mm512_extracti64x4_epi64(bits, 1)), 16));
+  _mm512_store_si512((__m512i*)lo, (__m512i)_mm512_cvtne2ps_pbh(_mm512_sub_ps(v1, h1), _mm512_sub_ps(v0, h0)));
+}
+
+struct TileConfig { uint8_t palette, start_row, reserved[14]; uint16_t colsb[16]; uint8_t rows[16]; };
+
+void mlp_rows_bf16(torch::Tensor x, torch::Tensor w_first, torch::Tensor table_a, torch::Tensor index_a,
+                   torch::Tensor table_b, torch::Tensor index_b, std::vector<torch::Tensor> weights,
+                   std::vector<torch::Tensor> biases, torch::Tensor ln_weight, torch::Tensor ln_bias, double eps,
+                   torch::Tensor out, torch::Tensor residual, torch::Tensor incoming) {
+  TORCH_CHECK(amx_permitted(), "mlp_rows_bf16: the kernel did not grant this process AMX");
+  const Mlp m = unpack(x, w_first, table_a, index_a, table_b, index_b, weights, biases, ln_weight, ln_bias, eps,
+                       out, residual, incoming);
+  const int64_t last = (int64_t)m.w.size() - 1, k_dim = m.k_dim;
+  std::vector<uint16_t> packed((m.w.size() + 1) * 2 * 4 * 512);  // every layer's B tiles
+  if (k_dim == H) pack_b(m.w_first, packed.data());
+  for (size_t l = 0; l < m.w.size(); ++l) pack_b(m.w[l], packed.data() + (l + 1) * 4096);
+  TileConfig cfg = {};
+  cfg.palette = 1;
+  for (int t = 0; t < 8; ++t) { cfg.rows[t] = TILE; cfg.colsb[t] = 64; }
+  _tile_loadconfig(&cfg);
+  alignas(64) uint16_t a[TILE * H], a_lo[TILE * H];
+  alignas(64) float c[TILE * H];
+  alignas(64) float in[TILE * H];
+  __m512 y[4], acc[ROWS][4];
+  for (int64_t b0 = 0; b0 < m.rows; b0 += TILE) {
+    const int64_t n = std::min(TILE, m.rows - b0);
+    // the next tile's gathered rows, requested now: without the FMA loops' work to hide behind,
+    // their misses (the tables outgrow L2 at large batches) would stall the epilogue
+    for (int64_t i = b0 + TILE; i < std::min(b0 + 2 * TILE, m.rows); ++i)
+      for (int q = 0; q < 4; ++q) {
+        _mm_prefetch((const char*)(m.ta + m.ia[i] * H + 16 * q), _MM_HINT_T0);
+        if (m.tb) _mm_prefetch((const char*)(m.tb + m.ib[i] * H + 16 * q), _MM_HINT_T0);
+      }
+    if (k_dim < H) {  // an encoder's few input features: float32 FMA, cheap, and the inputs keep their precision
+      std::memcpy(in, m.x + b0 * k_dim, n * k_dim * sizeof(float));
+      std::memset(in + n * k_dim, 0, (TILE - n) * k_dim * sizeof(float));
+      for (int64_t r0 = 0; r0 < TILE; r0 += ROWS) {
+        for (int64_t r = 0; r < ROWS; ++r) for (int q = 0; q < 4; ++q) acc[r][q] = _mm512_setzero_ps();
+        block_gemm(in + r0 * k_dim, k_dim, m.w_first, acc);
+        for (int64_t r = 0; r < ROWS; ++r) for (int q = 0; q < 4; ++q) _mm512_store_ps(c + (r0 + r) * H + 16 * q, acc[r][q]);
+      }
+    } else {
+      for (int64_t r = 0; r < TILE; ++r) {  // the rows as bf16, zero past the last row
+        for (int q = 0; q < 4; ++q) y[q] = r < n ? _mm512_loadu_ps(m.x + (b0 + r) * H + 16 * q) : _mm512_setzero_ps();
+        store_split(a + r * H, a_lo + r * H, y[0], y[1]); store_split(a + r * H + 32, a_lo + r * H + 32, y[2], y[3]);
+      }
+      tile_gemm(a, a_lo, packed.data(), c);
+    }
+    for (int64_t r = 0; r < TILE; ++r) {
+      const int64_t i = b0 + std::min(r, n - 1);  // rows past the end repeat the last one, unused
+      for (int q = 0; q < 4; ++q) y[q] = first_epilogue(m, i, q, _mm512_load_ps(c + r * H + 16 * q));
+      store_split(a + r * H, a_lo + r * H, y[0], y[1]); store_split(a + r * H + 32, a_lo + r * H + 32, y[2], y[3]);
+    }
+    for (int64_t l = 0; l <= last; ++l) {
+      tile_gemm(a, a_lo, packed.data() + (l + 1) * 4096, c);
+      for (int64_t r = 0; r < (l < last ? TILE : n); ++r) {
+        for (int q = 0; q < 4; ++q) y[q] = _mm512_add_ps(_mm512_load_ps(c + r * H + 16 * q), _mm512_loadu_ps(m.b[l] + 16 * q));
+        if (l == last) { finish_row(m, b0 + r, y); continue; }
+        const __m512 zero = _mm512_setzero_ps();
+        store_split(a + r * H, a_lo + r * H, _mm512_max_ps(y[0], zero), _mm512_max_ps(y[1], zero));
+        store_split(a + r * H + 32, a_lo + r * H + 32, _mm512_max_ps(y[2], zero), _mm512_max_ps(y[3], zero));
+      }
+    }
+  }
+  _tile_release();
+}
+#else
+bool has_mlp_rows_bf16() { return false; }
+void mlp_rows_bf16(torch::Tensor, torch::Tensor, torch::Tensor, torch::Tensor, torch::Tensor, torch::Tensor,
+                   std::vector<torch::Tensor>, std::vector<torch::Tensor>, torch::Tensor, torch::Tensor, double,
+                   torch::Tensor, torch::Tensor, torch::Tensor) {
+  TORCH_CHECK(false, "mlp_rows_bf16 needs AMX (this CPU or build has none)");
+}
+#endif
 #else
 bool has_mlp_rows() { return false; }
+bool has_mlp_rows_bf16() { return false; }
 
 void mlp_rows(torch::Tensor, torch::Tensor, torch::Tensor, torch::Tensor, torch::Tensor, torch::Tensor,
               std::vector<torch::Tensor>, std::vector<torch::Tensor>, torch::Tensor, torch::Tensor, double,
               torch::Tensor, torch::Tensor, torch::Tensor) {
   TORCH_CHECK(false, "mlp_rows needs AVX-512 (this build has none)");
+}
+void mlp_rows_bf16(torch::Tensor, torch::Tensor, torch::Tensor, torch::Tensor, torch::Tensor, torch::Tensor,
+                   std::vector<torch::Tensor>, std::vector<torch::Tensor>, torch::Tensor, torch::Tensor, double,
+                   torch::Tensor, torch::Tensor, torch::Tensor) {
+  TORCH_CHECK(false, "mlp_rows_bf16 needs AMX (this build has none)");
 }
 #endif
 """
@@ -272,11 +445,31 @@ def _build():
 
         return load_inline(
             f"lgbnd_fused_{_cpu_kind()}", cpp_sources=_SOURCE,
-            functions=["gather_add_relu", "layer_norm_residual_scatter", "has_mlp_rows", "mlp_rows"],
+            functions=["gather_add_relu", "layer_norm_residual_scatter", "has_mlp_rows", "mlp_rows",
+                       "has_mlp_rows_bf16", "mlp_rows_bf16"],
             extra_cflags=["-O3", "-march=native", "-fopenmp-simd"], verbose=False)
     except Exception as e:  # a failed build leaves the eager round: same results, slower
         log.warning("fused GNN kernels could not be built (%s): the eager round runs", e)
         return None
+
+
+_BF16 = contextvars.ContextVar("lgbnd_bf16_matmuls", default=False)
+
+
+@contextlib.contextmanager
+def bf16_matmuls():
+    """Within it (this thread / task), ``mlp_kernel`` is the AMX one: the fused MLPs' GEMMs take
+    bfloat16 inputs (float32 sums; gathers, biases, layer norms, residuals and scatters stay float32)."""
+    token = _BF16.set(True)
+    try:
+        yield
+    finally:
+        _BF16.reset(token)
+
+
+def mlp_kernel(kernels):
+    """``kernels.mlp_rows``, or ``mlp_rows_bf16`` inside ``bf16_matmuls``."""
+    return kernels.mlp_rows_bf16 if _BF16.get() else kernels.mlp_rows
 
 
 def kernels_for(x: torch.Tensor):

@@ -14,7 +14,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from lgbnd.features import NODE_FEATURE_MODES, edge_feature_dim, node_feature_dim
-from lgbnd.fused import kernels_for
+from lgbnd.fused import kernels_for, mlp_kernel
 
 NUM_CLASSES = 2  # 0 = terrain, 1 = tool
 TERRAIN, TOOL = 0, 1
@@ -123,7 +123,7 @@ def fused_mlp(kernels, layers: nn.Sequential, x, w_first, table_a, index_a, tabl
     if out is None:
         out = x.new_empty(x.shape[0], norm.normalized_shape[0])
     none = x.new_empty(0)
-    kernels.mlp_rows(x.contiguous(), w_first, table_a, index_a.contiguous(), none if table_b is None else table_b,
+    mlp_kernel(kernels)(x.contiguous(), w_first, table_a, index_a.contiguous(), none if table_b is None else table_b,
                      index_a.new_empty(0) if index_b is None else index_b,
                      [m.weight.t().contiguous() for m in hidden], [m.bias for m in hidden],
                      norm.weight, norm.bias, norm.eps, out, none if residual is None else residual,
@@ -224,6 +224,15 @@ class ParticleGNN(nn.Module):
         self.rounds = nn.ModuleList(InteractionRound(h, layers) for _ in range(config.rounds))
         self.decoder = mlp(h, h, 3, layers, layer_norm=False)
 
+    def fused_kernels(self, x: torch.Tensor):
+        """``lgbnd.fused``'s kernels when every MLP but the decoder runs as one fused pass on inputs
+        like ``x`` (float32 CPU inference, AVX-512, hidden width and input features <= FUSED_WIDTH), else None."""
+        kernels = kernels_for(x)
+        cfg = self.config
+        if kernels is None or not kernels.has_mlp_rows() or cfg.hidden != FUSED_WIDTH:
+            return None
+        return kernels if max(cfg.node_in, cfg.edge_in) <= FUSED_WIDTH else None
+
     def encode(self, node_x, node_class, edge_x, senders, receivers) -> tuple[torch.Tensor, torch.Tensor]:
         """(N, F) node and (E, F_e) edge features -> (N, h) node and (E, h) edge latents.
 
@@ -235,11 +244,8 @@ class ParticleGNN(nn.Module):
         c, f_node, f_edge = emb.shape[1], node_x.shape[1], edge_x.shape[1]
         first = self.node_encoder[0]
         per_class = F.linear(emb, first.weight[:, f_node:], first.bias)  # (C, h)
-        kernels = kernels_for(node_x)
-        # the fused kernel reads up to FUSED_WIDTH input features
-        fused = (kernels is not None and kernels.has_mlp_rows() and first.weight.shape[0] == FUSED_WIDTH
-                 and max(f_node, f_edge) <= FUSED_WIDTH)
-        if fused:
+        kernels = self.fused_kernels(node_x)
+        if kernels is not None:
             nodes = fused_mlp(kernels, self.node_encoder, node_x, first.weight[:, :f_node].t().contiguous(), per_class, node_class)
         else:
             x = torch.addmm(per_class.index_select(0, node_class), node_x, first.weight[:, :f_node].t())
@@ -255,7 +261,7 @@ class ParticleGNN(nn.Module):
             x = torch.addmm(per_pair.index_select(0, pair[part]), edge_x[part], w_edge)
             return run_mlp(self.edge_encoder, x, start=1)
 
-        if fused:
+        if kernels is not None:
             return nodes, fused_mlp(kernels, self.edge_encoder, edge_x, w_edge.contiguous(), per_pair, pair)
         e = edge_x.shape[0]
         if torch.is_grad_enabled() or e <= EDGE_CHUNK:

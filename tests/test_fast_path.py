@@ -222,6 +222,29 @@ def test_bf16_is_opt_in_and_close_to_fp32():
         model.step(state, windows)
 
 
+def test_bf16_on_amx_runs_the_fused_tile_kernel_closer_than_autocast(monkeypatch):
+    """On a CPU with AMX, bf16 runs the fused MLPs with bfloat16 tile products (lgbnd.fused.mlp_rows_bf16):
+    one step is nearer fp32 than torch's bf16 autocast of the same GNN, and really another computation."""
+    import lgbnd.gnn
+    from lgbnd.fused import edge_kernels
+
+    kernels = edge_kernels()
+    if kernels is None or not kernels.has_mlp_rows_bf16():
+        pytest.skip("no AMX on this CPU (or no compiler): bf16 runs as torch autocast")
+    model = load_checkpoint(SHIPPED).eval()
+    state, windows = _batch(model, 4)
+    moved = {}
+    for name, precision in (("fp32", "fp32"), ("tiles", "bf16"), ("autocast", "bf16")):
+        if name == "autocast":  # no fused kernels: predict_normalized falls back to autocast
+            monkeypatch.setattr(lgbnd.gnn, "kernels_for", lambda x: None)
+        model.precision = precision
+        out = model.step(state, windows)
+        moved[name] = out.state.pos - state.pos
+    scale = moved["fp32"].abs().max().item()
+    err = {k: (moved[k] - moved["fp32"]).abs().max().item() for k in ("tiles", "autocast")}
+    assert 1e-6 * scale < err["tiles"] < err["autocast"] <= 0.03 * scale, (err, scale)
+
+
 _FAULTS_PER_STEP = """
 import resource, sys
 sys.path.insert(0, {tests!r})
