@@ -1,17 +1,20 @@
-"""Fused CPU kernels for the GNN's inference round: the memory passes eager PyTorch cannot merge.
+"""Fused CPU kernels for the GNN's inference: whole MLPs in one pass over their rows.
 
-A message-passing round over a slice of edges is three 64-wide GEMMs (oneDNN, near this CPU's
-rate) and, between them, passes over the (edges, hidden) tensors: two gathers, their sum, a ReLU,
-the layer norm, the residual and the scatter into the receivers. Two C++ loops do those in two
-passes (``gather_add_relu`` after the first GEMM, ``layer_norm_residual_scatter`` after the last);
-measured: the GNN 1.18-1.24x faster, within 3.4e-7 of the eager round (bench/RESULTS.md).
+Each of the GNN's 64-wide MLPs (the two encoders, every round's edge and node updates) is three
+GEMMs with passes over (rows, hidden) tensors between them: gathers, biases, ReLUs, the layer norm,
+the residual, the scatter into the receivers. ``mlp_rows`` runs a whole MLP 32 rows at a time
+with every intermediate in registers or L1, its GEMMs as AVX-512 FMA loops; nothing between the
+layers reaches memory. ``mlp_rows_bf16`` is the same MLP on AMX tiles (``precision="bf16"``):
+bfloat16 weights, activations split into a bfloat16 and the bfloat16 of its remainder, float32
+sums, everything else float32. Where AVX-512 is missing, two smaller loops (``gather_add_relu``,
+``layer_norm_residual_scatter``) fuse the round's passes around oneDNN's GEMMs instead.
+Measured in bench/RESULTS.md.
 
-The loops are compiled on first use with ``torch.utils.cpp_extension.load_inline`` (g++ and
-ninja; about a minute once, then cached on disk per CPU kind) and used only for float32 CPU
-inference. Without a compiler, or with ``LGBND_FUSED_KERNELS=0``, the eager round runs instead,
-with the same results within float rounding.
+The kernels are compiled on first use with ``torch.utils.cpp_extension.load_inline`` (g++ and
+ninja, ``-march=native``; about half a minute once, then cached on disk per CPU kind) and used only
+for float32 CPU inference. Without a compiler, or with ``LGBND_FUSED_KERNELS=0``, the eager
+GNN runs instead, with the same results within float rounding.
 """
-
 from __future__ import annotations
 
 import contextlib

@@ -319,8 +319,8 @@ _EXAMPLE_PLAN = {
 
 
 # -- predict --------------------------------------------------------------------------
-PRECISION_DOC = ("GNN arithmetic: fp32 (exact) or bf16 (autocast matrix products: faster on AMX CPUs and GPUs, "
-                 "rollouts drift from fp32's)")
+PRECISION_DOC = ("GNN arithmetic: fp32 (exact) or bf16 (bfloat16 matrix products: AMX tiles on CPUs that have them, "
+                 "autocast elsewhere; faster, rollouts drift slightly from fp32's)")
 MOTIONS_DOC = ("motions MPPI searches: trained (the default: only the depths, drags, curls, lifts and dump heights "
                "of the simulator's training episodes, where the model's predictions hold) or all (every valid "
                "scoop and dump)")
