@@ -110,6 +110,13 @@ def run_mlp(layers: nn.Sequential, x: torch.Tensor, start: int = 0, stop: int | 
     return x
 
 
+def mlp_kernels(x: torch.Tensor, hidden: int):
+    """``lgbnd.fused``'s kernels when its whole-MLP pass may run on ``x`` (float32 CPU inference,
+    AVX-512, hidden width FUSED_WIDTH), else None."""
+    kernels = kernels_for(x)
+    return kernels if kernels is not None and kernels.has_mlp_rows() and hidden == FUSED_WIDTH else None
+
+
 def fused_mlp(kernels, layers: nn.Sequential, x, w_first, table_a, index_a, table_b=None, index_b=None,
               out=None, residual=None, incoming=None) -> torch.Tensor:
     """``layers`` (an ``mlp`` ending in its layer norm) over the rows of ``x`` in one fused pass
@@ -175,13 +182,14 @@ class InteractionRound(nn.Module):
             incoming.index_add_(0, receivers, edges)
         else:
             w_edge = w[:, :h].t().contiguous()
-            kernels = kernels_for(edges)
-            norm = self.edge_update[-1]
-            if kernels is not None and kernels.has_mlp_rows() and h == FUSED_WIDTH:
+            whole = mlp_kernels(edges, h)
+            if whole is not None:
                 # the whole edge MLP, residual and scatter in one pass over the edges (lgbnd.fused)
-                fused_mlp(kernels, self.edge_update, edges, w_edge, at_receiver, receivers, at_sender, senders,
+                fused_mlp(whole, self.edge_update, edges, w_edge, at_receiver, receivers, at_sender, senders,
                           out=edges, residual=edges, incoming=incoming)
                 return self.update_nodes(wanted, incoming), edges
+            kernels = kernels_for(edges)
+            norm = self.edge_update[-1]
             for lo in range(0, edges.shape[0], EDGE_CHUNK):
                 part, send, recv = edges[lo : lo + EDGE_CHUNK], senders[lo : lo + EDGE_CHUNK], receivers[lo : lo + EDGE_CHUNK]
                 if kernels is None:
@@ -203,8 +211,8 @@ class InteractionRound(nn.Module):
         # the first layer's two column blocks as two products: no (n, 2h) concatenation
         first, h = self.node_update[0], nodes.shape[1]
         at_node = torch.addmm(first.bias, nodes, first.weight[:, :h].t())
-        kernels = kernels_for(nodes)
-        if kernels is not None and kernels.has_mlp_rows() and h == FUSED_WIDTH:
+        kernels = mlp_kernels(nodes, h)
+        if kernels is not None:
             rows = torch.arange(nodes.shape[0], device=nodes.device)
             return fused_mlp(kernels, self.node_update, incoming, first.weight[:, h:].t().contiguous(), at_node, rows,
                              residual=nodes)
@@ -227,11 +235,8 @@ class ParticleGNN(nn.Module):
     def fused_kernels(self, x: torch.Tensor):
         """``lgbnd.fused``'s kernels when every MLP but the decoder runs as one fused pass on inputs
         like ``x`` (float32 CPU inference, AVX-512, hidden width and input features <= FUSED_WIDTH), else None."""
-        kernels = kernels_for(x)
         cfg = self.config
-        if kernels is None or not kernels.has_mlp_rows() or cfg.hidden != FUSED_WIDTH:
-            return None
-        return kernels if max(cfg.node_in, cfg.edge_in) <= FUSED_WIDTH else None
+        return mlp_kernels(x, cfg.hidden) if max(cfg.node_in, cfg.edge_in) <= FUSED_WIDTH else None
 
     def encode(self, node_x, node_class, edge_x, senders, receivers) -> tuple[torch.Tensor, torch.Tensor]:
         """(N, F) node and (E, F_e) edge features -> (N, h) node and (E, h) edge latents.
