@@ -403,6 +403,111 @@ void mlp_rows_bf16(torch::Tensor, torch::Tensor, torch::Tensor, torch::Tensor, t
   TORCH_CHECK(false, "mlp_rows_bf16 needs AMX (this build has none)");
 }
 #endif
+// The step's two neighbour graphs on packed, shifted float64 points whose first n_terrain rows are
+// terrain and the rest tool (lgbnd.graph.knn_graph_and_neighbours' CPU contract): a uniform grid of
+// cells as wide as the larger radius, each query scanning its 27 cells and keeping its nearest in a
+// sorted array (ties by index). Returns {graph senders, graph receivers, neighbour senders,
+// neighbour receivers}, each graph in receiver order and each receiver's edges in distance order;
+// an empty list when the grid would have more than max_cells cells (the caller then uses KD-trees).
+struct Nearest {  // the (up to) k nearest candidates seen so far, ascending by (distance^2, index)
+  int64_t k, n = 0;
+  double d2[16]; int64_t id[16];
+  explicit Nearest(int64_t k_) : k(k_) {}
+  void offer(double d, int64_t j) {
+    if (n == k && (d > d2[n - 1] || (d == d2[n - 1] && j > id[n - 1]))) return;
+    int64_t at = n < k ? n++ : n - 1;
+    while (at > 0 && (d2[at - 1] > d || (d2[at - 1] == d && id[at - 1] > j))) { d2[at] = d2[at - 1]; id[at] = id[at - 1]; --at; }
+    d2[at] = d; id[at] = j;
+  }
+};
+
+std::vector<torch::Tensor> knn_step_graphs(torch::Tensor points, int64_t n_terrain, double radius, int64_t k,
+                                           double neighbour_radius, int64_t neighbour_k, int64_t max_cells) {
+  check(points, torch::kDouble, 2);
+  TORCH_CHECK(points.size(1) == 3 && n_terrain >= 0 && n_terrain <= points.size(0) && k >= 1 && k <= 16 &&
+              neighbour_k >= 1 && neighbour_k <= 16 && radius > 0 && neighbour_radius > 0, "knn_step_graphs: bad arguments");
+  const int64_t n = points.size(0);
+  const double* p = points.data_ptr<double>();
+  const double wide = std::max(radius, neighbour_radius), bound = 1 + 1e-12;
+  // the comparisons lgbnd.graph makes on cKDTree's distances: d < r * (1 + 1e-12)
+  const double r_graph = radius * bound, r_normal = neighbour_radius * bound, r_wide = wide * bound;
+  double lo[3] = {0, 0, 0}, hi[3] = {0, 0, 0};
+  for (int64_t i = 0; i < n; ++i)
+    for (int a = 0; a < 3; ++a) {
+      const double v = p[i * 3 + a];
+      if (i == 0 || v < lo[a]) lo[a] = v;
+      if (i == 0 || v > hi[a]) hi[a] = v;
+    }
+  int64_t dims[3];
+  double cells = 1;
+  for (int a = 0; a < 3; ++a) { dims[a] = (int64_t)std::floor((hi[a] - lo[a]) / wide) + 1; cells *= (double)dims[a]; }
+  if (n == 0 || cells > (double)max_cells) return {};
+  const int64_t n_cells = dims[0] * dims[1] * dims[2];
+  std::vector<int64_t> cell_of(n);
+  std::vector<int64_t> coord(3 * n);
+  for (int64_t i = 0; i < n; ++i) {
+    for (int a = 0; a < 3; ++a)
+      coord[3 * i + a] = std::min<int64_t>(dims[a] - 1, (int64_t)std::floor((p[i * 3 + a] - lo[a]) / wide));
+    cell_of[i] = (coord[3 * i] * dims[1] + coord[3 * i + 1]) * dims[2] + coord[3 * i + 2];
+  }
+  // counting sort of each kind's points by cell: start[kind][c] .. start[kind][c + 1] in order[kind]
+  std::vector<int64_t> start[2], order[2];
+  for (int kind = 0; kind < 2; ++kind) {
+    const int64_t b = kind ? n_terrain : 0, e = kind ? n : n_terrain;
+    start[kind].assign(n_cells + 1, 0);
+    for (int64_t i = b; i < e; ++i) ++start[kind][cell_of[i] + 1];
+    for (int64_t c = 0; c < n_cells; ++c) start[kind][c + 1] += start[kind][c];
+    order[kind].resize(e - b);
+    std::vector<int64_t> fill(start[kind].begin(), start[kind].end() - 1);
+    for (int64_t i = b; i < e; ++i) order[kind][fill[cell_of[i]]++] = i;
+  }
+  auto scan = [&](int64_t i, int kind, double reach, Nearest& best) {
+    const double x = p[i * 3], y = p[i * 3 + 1], z = p[i * 3 + 2];
+    const double reach2 = reach * reach * 1.0000001;  // a coarse prefilter; the exact test is on the distance
+    for (int64_t cx = std::max<int64_t>(0, coord[3 * i] - 1); cx <= std::min(dims[0] - 1, coord[3 * i] + 1); ++cx)
+      for (int64_t cy = std::max<int64_t>(0, coord[3 * i + 1] - 1); cy <= std::min(dims[1] - 1, coord[3 * i + 1] + 1); ++cy)
+        for (int64_t cz = std::max<int64_t>(0, coord[3 * i + 2] - 1); cz <= std::min(dims[2] - 1, coord[3 * i + 2] + 1); ++cz) {
+          const int64_t c = (cx * dims[1] + cy) * dims[2] + cz;
+          for (int64_t t = start[kind][c]; t < start[kind][c + 1]; ++t) {
+            const int64_t j = order[kind][t];
+            if (j == i) continue;
+            const double dx = p[j * 3] - x, dy = p[j * 3 + 1] - y, dz = p[j * 3 + 2] - z;
+            const double d2 = dx * dx + dy * dy + dz * dz;
+            if (d2 <= reach2 && std::sqrt(d2) < reach) best.offer(d2, j);
+          }
+        }
+  };
+  std::vector<int64_t> g_send, g_recv, n_send, n_recv;
+  g_send.reserve(n * k); g_recv.reserve(n * k); n_send.reserve(n_terrain * neighbour_k); n_recv.reserve(n_terrain * neighbour_k);
+  const int64_t wide_k = std::max(k, neighbour_k);
+  for (int64_t i = 0; i < n_terrain; ++i) {
+    Nearest terrain(wide_k), tool(k);
+    scan(i, 0, r_wide, terrain);
+    scan(i, 1, r_graph, tool);
+    int64_t used = 0;
+    for (int64_t t = 0; t < terrain.n && used < neighbour_k; ++t)
+      if (std::sqrt(terrain.d2[t]) < r_normal) { n_send.push_back(terrain.id[t]); n_recv.push_back(i); ++used; }
+    // the k nearest of the terrain's (within radius) and the tool's, terrain first on equal distances
+    int64_t a = 0, b = 0, taken = 0, a_n = 0;
+    while (a_n < terrain.n && a_n < k && std::sqrt(terrain.d2[a_n]) < r_graph) ++a_n;
+    while (taken < k && (a < a_n || b < tool.n)) {
+      const bool from_terrain = b >= tool.n || (a < a_n && terrain.d2[a] <= tool.d2[b]);
+      g_send.push_back(from_terrain ? terrain.id[a++] : tool.id[b++]); g_recv.push_back(i); ++taken;
+    }
+  }
+  for (int64_t i = n_terrain; i < n; ++i) {  // tool receivers hear terrain only
+    Nearest terrain(k);
+    scan(i, 0, r_graph, terrain);
+    for (int64_t t = 0; t < terrain.n; ++t) { g_send.push_back(terrain.id[t]); g_recv.push_back(i); }
+  }
+  auto tensor = [](const std::vector<int64_t>& v) {
+    torch::Tensor t = torch::empty({(int64_t)v.size()}, torch::kLong);
+    std::memcpy(t.data_ptr<int64_t>(), v.data(), v.size() * sizeof(int64_t));
+    return t;
+  };
+  return {tensor(g_send), tensor(g_recv), tensor(n_send), tensor(n_recv)};
+}
+
 """
 
 _kernels = None
@@ -449,7 +554,7 @@ def _build():
         return load_inline(
             f"lgbnd_fused_{_cpu_kind()}", cpp_sources=_SOURCE,
             functions=["gather_add_relu", "layer_norm_residual_scatter", "has_mlp_rows", "mlp_rows",
-                       "has_mlp_rows_bf16", "mlp_rows_bf16"],
+                       "has_mlp_rows_bf16", "mlp_rows_bf16", "knn_step_graphs"],
             extra_cflags=["-O3", "-march=native", "-fopenmp-simd"], verbose=False)
     except Exception as e:  # a failed build leaves the eager round: same results, slower
         log.warning("fused GNN kernels could not be built (%s): the eager round runs", e)

@@ -20,9 +20,12 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
+from lgbnd.fused import edge_kernels
+
 DENSE_MAX_SAMPLE = 2048  # on GPU, "auto" uses per-sample distance matrices when no sample is larger
 _DENSE_CHUNK = 8_000_000  # distance-matrix entries computed at once (bounds memory)
 _CANDIDATES_PER_CHUNK = 4_000_000  # candidate pairs expanded at once (bounds memory)
+_GRID_MAX_CELLS = 1 << 22  # the C++ grid search's limit (its cell tables); sparser point sets use KD-trees
 
 _OFFSETS = torch.tensor(list(itertools.product((-1, 0, 1), repeat=3)), dtype=torch.long)
 
@@ -247,6 +250,13 @@ def knn_graph_and_neighbours(
     shifted = _packed_coordinates(pos, batch, max(radius, neighbour_radius))
     tool_np = is_tool.detach().cpu().numpy()
     terrain_ids, tool_ids = np.flatnonzero(~tool_np), np.flatnonzero(tool_np)
+    kernels = edge_kernels()
+    if kernels is not None and not tool_np[: terrain_ids.size].any() and max(k, neighbour_k) <= 16:
+        # terrain first, then tool (the step's layout): one grid search in C++ answers all three queries
+        found = kernels.knn_step_graphs(torch.from_numpy(shifted), terrain_ids.size, radius, k, neighbour_radius,
+                                        neighbour_k, _GRID_MAX_CELLS)
+        if found:
+            return (found[0], found[1]), (found[2], found[3])
     terrain_tree = cKDTree(shifted[terrain_ids]) if terrain_ids.size else None
     wide = max(radius, neighbour_radius)
     send, dist, valid = _query(shifted, terrain_ids, terrain_ids, max(k, neighbour_k), wide, terrain_tree)

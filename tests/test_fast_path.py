@@ -108,6 +108,34 @@ def test_one_search_gives_both_graphs():
         assert len(ns) > 3 * len(terrain)
 
 
+def test_the_grid_search_gives_the_kd_trees_graphs(monkeypatch):
+    """With the step's layout (terrain first, then tool), lgbnd.fused's C++ grid search answers
+    knn_graph_and_neighbours: the same graphs, edge for edge, as the KD-tree path."""
+    import lgbnd.graph
+    from lgbnd.fused import edge_kernels
+
+    if edge_kernels() is None:
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail("the fused kernels did not build (g++ and ninja are on the CI machine)")
+        pytest.skip("no compiler here: the KD-tree path is the only one")
+    rng = np.random.default_rng(4)
+    batch = torch.from_numpy(np.r_[np.repeat(np.arange(3), 280), np.repeat(np.arange(3), 40)])
+    pos = torch.from_numpy(rng.uniform(0, 0.12, (960, 3))).float()
+    is_tool = torch.arange(960) >= 840
+    for (radius, k), (n_radius, n_k), tool in [((0.03, 8), (0.03, 12), is_tool), ((0.02, 10), (0.035, 6), is_tool),
+                                               ((0.03, 8), (0.03, 12), torch.zeros(960, dtype=torch.bool))]:
+        shifted = lgbnd.graph._packed_coordinates(pos, batch, max(radius, n_radius))
+        assert len(edge_kernels().knn_step_graphs(torch.from_numpy(shifted), int((~tool).sum()), radius, k,
+                                                  n_radius, n_k, 1 << 22)) == 4  # the grid search ran
+        grid = knn_graph_and_neighbours(pos, batch, radius, k, tool, n_radius, n_k)
+        with monkeypatch.context() as m:
+            m.setattr(lgbnd.graph, "edge_kernels", lambda: None)
+            trees = knn_graph_and_neighbours(pos, batch, radius, k, tool, n_radius, n_k)
+        assert len(grid[0][0]) > 4 * 840 and len(grid[1][0]) > 3 * 840
+        for ours, theirs in zip(grid, trees):
+            torch.testing.assert_close(ours, theirs, rtol=0, atol=0)
+
+
 def _windows(store: TerrainStore, count: int, history: int) -> np.ndarray:
     """(count, H+2, 6) windows of scoops dragging through the bed at different spots and headings."""
     out = []
