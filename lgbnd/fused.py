@@ -8,7 +8,8 @@ layers reaches memory. ``mlp_rows_bf16`` is the same MLP on AMX tiles (``precisi
 bfloat16 weights, activations split into a bfloat16 and the bfloat16 of its remainder, float32
 sums, everything else float32. Where AVX-512 is missing, two smaller loops (``gather_add_relu``,
 ``layer_norm_residual_scatter``) fuse the round's passes around oneDNN's GEMMs instead.
-Measured in bench/RESULTS.md.
+``knn_step_graphs`` is the step's neighbour search (``lgbnd.graph.knn_graph_and_neighbours``), built
+here so that one compiled module serves the step. Measured in bench/RESULTS.md.
 
 The kernels are compiled on first use with ``torch.utils.cpp_extension.load_inline`` (g++ and
 ninja, ``-march=native``; about half a minute once, then cached on disk per CPU kind) and used only

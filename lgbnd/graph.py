@@ -9,7 +9,9 @@ Three builders give the same graph (up to ties in distance): scipy's KD-tree ove
 samples at once (each shifted far from the others; fastest on CPU, measured 11 ms vs
 54 ms dense and 135 ms voxel hash for 16 samples of 400 nodes), per-sample distance
 matrices stacked in chunks (for GPUs, samples up to ``DENSE_MAX_SAMPLE`` nodes), and a
-vectorised voxel-hash search in torch (GPUs, larger samples).
+vectorised voxel-hash search in torch (GPUs, larger samples). The step's own pair of graphs
+(``knn_graph_and_neighbours``) comes on CPU from one C++ grid search (``lgbnd.fused``), twice as
+fast as the KD-trees and edge for edge their graphs; the KD-trees are its fallback.
 """
 
 from __future__ import annotations
