@@ -18,7 +18,7 @@ from safetensors.torch import load_file, save_file
 
 from lgbnd.dynamics import LGBND
 from lgbnd.features import Normalizer
-from lgbnd.fused import edge_kernels
+from lgbnd.fused import cpu_kernels
 from lgbnd.gnn import GNNConfig
 from lgbnd.machine import keep_freed_memory
 from lgbnd.roi import RoIConfig
@@ -92,7 +92,7 @@ def terrain_density(config: dict) -> float | None:
 def load_checkpoint(directory: str | Path, device: str | torch.device = "cpu") -> LGBND:
     keep_freed_memory()  # every process that runs a model loads one: the step's allocations stop page-faulting
     if torch.device(device).type == "cpu":
-        edge_kernels()  # built (once per machine, about a minute) or loaded here, not in the first step
+        cpu_kernels()  # built (once per machine, about a minute) or loaded here, not in the first step
     directory = Path(directory)
     config = read_config(directory)
     try:

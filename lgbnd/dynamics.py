@@ -143,8 +143,9 @@ class LGBND(nn.Module):
         }
         self.register_buffer("tool_local", torch.from_numpy(self.scoop.surface_points()), persistent=False)
         self.scoop_radius = float(torch.from_numpy(self.scoop.corner_points()).norm(dim=1).max())  # m, from the tip
-        # PRECISIONS: "bf16" runs the GNN's matrix products in bfloat16 (AMX tiles via lgbnd.fused on CPUs
-        # that have them, autocast elsewhere); layer norms, sums and positions stay float32/64. Not part of a checkpoint; measured in bench/bench_precision.py.
+        # PRECISIONS: "bf16" runs the GNN's matrix products in bfloat16 (AMX tiles via lgbnd.fused on
+        # CPUs that have them, autocast elsewhere); layer norms, sums and positions stay float32/64.
+        # Not part of a checkpoint; measured in bench/bench_precision.py.
         self.precision = "fp32"
         # contact gate: a sample with nothing in reach of its scoop and nothing in motion is a quiet step
         # (no proposer, no GNN); off only to measure what it changes (bench/RESULTS.md)

@@ -41,7 +41,7 @@ _SOURCE = r"""
 // x[i] = relu(x[i] + at_receiver[receivers[i]] + at_sender[senders[i]]), in place
 static void check(const torch::Tensor& t, c10::ScalarType type, int64_t dims) {
   TORCH_CHECK(t.device().is_cpu() && t.scalar_type() == type && t.dim() == dims && t.is_contiguous(),
-              "fused GNN kernels need contiguous CPU tensors of the expected type");
+              "compiled CPU kernels need contiguous CPU tensors of the expected type");
 }
 
 void gather_add_relu(torch::Tensor x, torch::Tensor at_receiver, torch::Tensor receivers,
@@ -528,9 +528,9 @@ def _cpu_kind() -> str:
     return hashlib.sha1(described.encode()).hexdigest()[:10]
 
 
-def edge_kernels():
-    """The compiled kernels (``gather_add_relu``, ``layer_norm_residual_scatter``), or None when they
-    are switched off or cannot be built here; built once per process (the first call compiles or
+def cpu_kernels():
+    """The compiled module (``mlp_rows``, ``mlp_rows_bf16``, ``knn_step_graphs``, the two round loops),
+    or None when it is switched off or cannot be built here; built once per process (the first call compiles or
     loads them from the disk cache, later calls are free)."""
     global _kernels, _loaded
     if _loaded:
@@ -547,7 +547,7 @@ def _build():
         return None
     missing = [tool for tool in ("g++", "ninja") if shutil.which(tool) is None]
     if missing or not platform.system() == "Linux":
-        log.info("fused GNN kernels off (no %s): the eager round runs", ", ".join(missing) or "Linux")
+        log.info("compiled CPU kernels off (no %s): the eager GNN and KD-trees run", ", ".join(missing) or "Linux")
         return None
     try:
         from torch.utils.cpp_extension import load_inline
@@ -558,7 +558,7 @@ def _build():
                        "has_mlp_rows_bf16", "mlp_rows_bf16", "knn_step_graphs"],
             extra_cflags=["-O3", "-march=native", "-fopenmp-simd"], verbose=False)
     except Exception as e:  # a failed build leaves the eager round: same results, slower
-        log.warning("fused GNN kernels could not be built (%s): the eager round runs", e)
+        log.warning("compiled CPU kernels could not be built (%s): the eager GNN and KD-trees run", e)
         return None
 
 
@@ -585,4 +585,4 @@ def kernels_for(x: torch.Tensor):
     """The kernels when the fused round may run on ``x`` (float32 CPU inference outside autocast), else None."""
     if x.device.type != "cpu" or x.dtype != torch.float32 or torch.is_grad_enabled() or torch.is_autocast_enabled("cpu"):
         return None
-    return edge_kernels()
+    return cpu_kernels()

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from lgbnd.fused import edge_kernels
+from lgbnd.fused import cpu_kernels
 
 DENSE_MAX_SAMPLE = 2048  # on GPU, "auto" uses per-sample distance matrices when no sample is larger
 _DENSE_CHUNK = 8_000_000  # distance-matrix entries computed at once (bounds memory)
@@ -252,7 +252,7 @@ def knn_graph_and_neighbours(
     shifted = _packed_coordinates(pos, batch, max(radius, neighbour_radius))
     tool_np = is_tool.detach().cpu().numpy()
     terrain_ids, tool_ids = np.flatnonzero(~tool_np), np.flatnonzero(tool_np)
-    kernels = edge_kernels()
+    kernels = cpu_kernels()
     if kernels is not None and not tool_np[: terrain_ids.size].any() and max(k, neighbour_k) <= 16:
         # terrain first, then tool (the step's layout): one grid search in C++ answers all three queries
         found = kernels.knn_step_graphs(torch.from_numpy(shifted), terrain_ids.size, radius, k, neighbour_radius,

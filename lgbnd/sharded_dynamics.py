@@ -26,7 +26,7 @@ from typing import Sequence
 import numpy as np
 
 from lgbnd.dynamics import LGBND
-from lgbnd.fused import edge_kernels
+from lgbnd.fused import cpu_kernels
 from lgbnd.machine import keep_freed_memory
 from lgbnd.mppi import BatchPrediction, ModelDynamics, StepCost
 from lgbnd.plan_scene import is_carrying
@@ -40,7 +40,7 @@ def _init_worker(model: LGBND, hold_threshold: int) -> None:
 
     torch.set_num_threads(1)
     keep_freed_memory()  # what loading a checkpoint sets up in the parent: the allocator, the fused kernels
-    edge_kernels()
+    cpu_kernels()
     _WORKER = ModelDynamics(model.eval(), hold_threshold)
 
 

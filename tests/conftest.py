@@ -3,14 +3,14 @@ import pytest
 import torch
 
 from lgbnd.dynamics import LGBND
-from lgbnd.fused import edge_kernels
+from lgbnd.fused import cpu_kernels
 from lgbnd.gnn import GNNConfig
 from lgbnd.roi import RoIConfig
 from lgbnd.terrain import TerrainStore
 from lgbnd_types import Heightmap
 
 torch.set_num_threads(1)
-edge_kernels()  # built (or loaded from the disk cache) before any test times a subprocess
+cpu_kernels()  # built (or loaded from the disk cache) before any test times a subprocess
 
 
 def bumpy_heightmap(n: int = 16, res: float = 0.025, seed: int = 0) -> Heightmap:

@@ -112,9 +112,9 @@ def test_the_grid_search_gives_the_kd_trees_graphs(monkeypatch):
     """With the step's layout (terrain first, then tool), lgbnd.fused's C++ grid search answers
     knn_graph_and_neighbours: the same graphs, edge for edge, as the KD-tree path."""
     import lgbnd.graph
-    from lgbnd.fused import edge_kernels
+    from lgbnd.fused import cpu_kernels
 
-    if edge_kernels() is None:
+    if cpu_kernels() is None:
         if os.environ.get("CI", "").lower() == "true":
             pytest.fail("the fused kernels did not build (g++ and ninja are on the CI machine)")
         pytest.skip("no compiler here: the KD-tree path is the only one")
@@ -125,11 +125,11 @@ def test_the_grid_search_gives_the_kd_trees_graphs(monkeypatch):
     for (radius, k), (n_radius, n_k), tool in [((0.03, 8), (0.03, 12), is_tool), ((0.02, 10), (0.035, 6), is_tool),
                                                ((0.03, 8), (0.03, 12), torch.zeros(960, dtype=torch.bool))]:
         shifted = lgbnd.graph._packed_coordinates(pos, batch, max(radius, n_radius))
-        assert len(edge_kernels().knn_step_graphs(torch.from_numpy(shifted), int((~tool).sum()), radius, k,
+        assert len(cpu_kernels().knn_step_graphs(torch.from_numpy(shifted), int((~tool).sum()), radius, k,
                                                   n_radius, n_k, 1 << 22)) == 4  # the grid search ran
         grid = knn_graph_and_neighbours(pos, batch, radius, k, tool, n_radius, n_k)
         with monkeypatch.context() as m:
-            m.setattr(lgbnd.graph, "edge_kernels", lambda: None)
+            m.setattr(lgbnd.graph, "cpu_kernels", lambda: None)
             trees = knn_graph_and_neighbours(pos, batch, radius, k, tool, n_radius, n_k)
         assert len(grid[0][0]) > 4 * 840 and len(grid[1][0]) > 3 * 840
         for ours, theirs in zip(grid, trees):
@@ -254,9 +254,9 @@ def test_bf16_on_amx_runs_the_fused_tile_kernel_closer_than_autocast(monkeypatch
     """On a CPU with AMX, bf16 runs the fused MLPs with bfloat16 tile products (lgbnd.fused.mlp_rows_bf16):
     one step is nearer fp32 than torch's bf16 autocast of the same GNN, and really another computation."""
     import lgbnd.gnn
-    from lgbnd.fused import edge_kernels
+    from lgbnd.fused import cpu_kernels
 
-    kernels = edge_kernels()
+    kernels = cpu_kernels()
     if kernels is None or not kernels.has_mlp_rows_bf16():
         pytest.skip("no AMX on this CPU (or no compiler): bf16 runs as torch autocast")
     model = load_checkpoint(SHIPPED).eval()
@@ -297,8 +297,9 @@ def test_kept_freed_memory_stops_the_steps_page_faults():
     code = _FAULTS_PER_STEP.format(tests=str(ROOT / "tests"))
     runs = {}
     for flag in ("1", "0"):
-        out = subprocess.run([sys.executable, "-c", code], env={**os.environ, "LGBND_KEEP_FREED_MEMORY": flag, "LGBND_FUSED_KERNELS": "0"},
-                             capture_output=True, text=True, check=True, cwd=ROOT).stdout.split()
+        env = {**os.environ, "LGBND_KEEP_FREED_MEMORY": flag, "LGBND_FUSED_KERNELS": "0"}
+        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True,
+                             cwd=ROOT).stdout.split()
         runs[flag] = (out[0] == "True", float(out[1]))
     assert runs["1"][0] and not runs["0"][0]
     assert runs["0"][1] > 200, runs  # glibc's default hands the step's blocks back and faults them in again
@@ -309,11 +310,11 @@ def test_fused_round_matches_the_eager_round(monkeypatch):
     """The fused CPU kernels (lgbnd.fused) give the eager round's result within float rounding; without
     them (no compiler, or LGBND_FUSED_KERNELS=0) the eager round runs. CI has g++ and ninja: built there."""
     import lgbnd.gnn
-    from lgbnd.fused import edge_kernels
+    from lgbnd.fused import cpu_kernels
 
-    if edge_kernels() is None:
+    if cpu_kernels() is None:
         if os.environ.get("CI", "").lower() == "true":
-            pytest.fail("the fused GNN kernels did not build (g++ and ninja are on the CI machine)")
+            pytest.fail("the compiled CPU kernels did not build (g++ and ninja are on the CI machine)")
         pytest.skip("no compiler here: the eager round is the only one")
     model = load_checkpoint(SHIPPED).eval()
     state, windows = _batch(model, 4)
@@ -327,7 +328,7 @@ def test_fused_round_matches_the_eager_round(monkeypatch):
         sliced = model.gnn(*args, outputs=g.active.shape[0])
         monkeypatch.setattr(lgbnd.gnn, "kernels_for", lambda x: None)
         eager = model.gnn(*args, outputs=g.active.shape[0])
-    if edge_kernels().has_mlp_rows():
+    if cpu_kernels().has_mlp_rows():
         assert not torch.equal(fused, two_loops)  # really another computation
     for other in (fused, two_loops, sliced):
         assert not torch.equal(other, eager)
