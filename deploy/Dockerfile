@@ -31,6 +31,13 @@ RUN if ! command -v python3 >/dev/null 2>&1 || ! python3 -c "import venv, ensure
 RUN if [ -n "$TORCH_INDEX_URL" ]; then pip install "$TORCH_SPEC" --index-url "$TORCH_INDEX_URL"; \
     else pip install "$TORCH_SPEC"; fi
 
+# the compiled CPU kernels (lgbnd/fused.py: the GNN's fused MLPs, 1.8-2x the eager GNN, and the step's
+# neighbour search) need g++ and ninja; CPU_KERNELS=0 leaves them out (the eager GNN runs, a smaller image)
+ARG CPU_KERNELS=1
+RUN if [ "$CPU_KERNELS" = "1" ]; then \
+        apt-get update && apt-get install -y --no-install-recommends g++ ninja-build && rm -rf /var/lib/apt/lists/*; \
+    fi
+
 WORKDIR /app
 # dependencies first (cached while only the code changes)
 COPY client/pyproject.toml client/pyproject.toml
@@ -45,6 +52,11 @@ RUN pip install ./client && pip install ".${EXTRAS}" && lgbnd --help >/dev/null
 RUN useradd --create-home --uid 10001 lgbnd && mkdir -p /var/lib/lgbnd/sessions && chown -R lgbnd /var/lib/lgbnd
 USER lgbnd
 ENV LGBND_SESSION_LOG_DIR=/var/lib/lgbnd/sessions
+# built here for the build machine's CPU kind; a container on another CPU kind builds its own at the
+# first checkpoint load (about half a minute; the kernels are compiled for the CPU they run on)
+RUN if [ "$CPU_KERNELS" = "1" ]; then \
+        python -c "from lgbnd.fused import cpu_kernels; print('compiled CPU kernels:', 'built' if cpu_kernels() else 'off')"; \
+    fi
 EXPOSE 8000
 # the worker runs the same image with: lgbnd worker --redis $LGBND_REDIS_URL
 CMD ["lgbnd", "serve", "--host", "0.0.0.0", "--port", "8000"]

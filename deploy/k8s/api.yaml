@@ -29,7 +29,7 @@ spec:
             failureThreshold: 2
           livenessProbe:
             httpGet: {path: /healthz, port: http}
-            initialDelaySeconds: 20
+            initialDelaySeconds: 60   # room for a first start to compile the CPU kernels (deploy/Dockerfile)
             periodSeconds: 10
             failureThreshold: 3
           resources:
