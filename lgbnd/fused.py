@@ -1,4 +1,4 @@
-"""Fused CPU kernels for the GNN's inference: whole MLPs in one pass over their rows.
+"""Compiled CPU kernels for the step: each of the GNN's MLPs in one pass over its rows, and the neighbour search.
 
 Each of the GNN's 64-wide MLPs (the two encoders, every round's edge and node updates) is three
 GEMMs with passes over (rows, hidden) tensors between them: gathers, biases, ReLUs, the layer norm,
@@ -16,6 +16,7 @@ ninja, ``-march=native``; about half a minute once, then cached on disk per CPU 
 for float32 CPU inference. Without a compiler, or with ``LGBND_FUSED_KERNELS=0``, the eager
 GNN runs instead, with the same results within float rounding.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -297,9 +298,8 @@ static inline void tile_dots(const uint16_t* a, const uint16_t* packed) {
 }
 
 // c (16 x 64 float32, row stride 64) = (a_hi + a_lo) @ packed: each activation as a bfloat16 and the
-// bfloat16 of its remainder (16 of float32's 24 mantissa bits; the weights keep bfloat16's 8), so the
-// rounding of the activations, which grows along a rollout, mostly cancels; the tile units have time for
-// the second product (the epilogues, not the dots, set the pace)
+// bfloat16 of its remainder (16 of float32's 24 mantissa bits; the weights keep bfloat16's 8). Measured
+// over planner-style scoops: cost ranking 0.992 against fp32, 0.989 with a_hi alone (bench/RESULTS.md)
 static inline void tile_gemm(const uint16_t* a_hi, const uint16_t* a_lo, const uint16_t* packed, float* c) {
   _tile_zero(0); _tile_zero(1); _tile_zero(2); _tile_zero(3);
   tile_dots(a_hi, packed);
@@ -324,7 +324,7 @@ void mlp_rows_bf16(torch::Tensor x, torch::Tensor w_first, torch::Tensor table_a
                    torch::Tensor table_b, torch::Tensor index_b, std::vector<torch::Tensor> weights,
                    std::vector<torch::Tensor> biases, torch::Tensor ln_weight, torch::Tensor ln_bias, double eps,
                    torch::Tensor out, torch::Tensor residual, torch::Tensor incoming) {
-  TORCH_CHECK(amx_permitted(), "mlp_rows_bf16: the kernel did not grant this process AMX");
+  TORCH_CHECK(amx_permitted(), "mlp_rows_bf16: Linux did not grant this process AMX");
   const Mlp m = unpack(x, w_first, table_a, index_a, table_b, index_b, weights, biases, ln_weight, ln_bias, eps,
                        out, residual, incoming);
   const int64_t last = (int64_t)m.w.size() - 1, k_dim = m.k_dim;
@@ -341,13 +341,6 @@ void mlp_rows_bf16(torch::Tensor x, torch::Tensor w_first, torch::Tensor table_a
   __m512 y[4], acc[ROWS][4];
   for (int64_t b0 = 0; b0 < m.rows; b0 += TILE) {
     const int64_t n = std::min(TILE, m.rows - b0);
-    // the next tile's gathered rows, requested now: without the FMA loops' work to hide behind,
-    // their misses (the tables outgrow L2 at large batches) would stall the epilogue
-    for (int64_t i = b0 + TILE; i < std::min(b0 + 2 * TILE, m.rows); ++i)
-      for (int q = 0; q < 4; ++q) {
-        _mm_prefetch((const char*)(m.ta + m.ia[i] * H + 16 * q), _MM_HINT_T0);
-        if (m.tb) _mm_prefetch((const char*)(m.tb + m.ib[i] * H + 16 * q), _MM_HINT_T0);
-      }
     if (k_dim < H) {  // an encoder's few input features: float32 FMA, cheap, and the inputs keep their precision
       std::memcpy(in, m.x + b0 * k_dim, n * k_dim * sizeof(float));
       std::memset(in + n * k_dim, 0, (TILE - n) * k_dim * sizeof(float));
@@ -404,6 +397,7 @@ void mlp_rows_bf16(torch::Tensor, torch::Tensor, torch::Tensor, torch::Tensor, t
   TORCH_CHECK(false, "mlp_rows_bf16 needs AMX (this build has none)");
 }
 #endif
+
 // The step's two neighbour graphs on packed, shifted float64 points whose first n_terrain rows are
 // terrain and the rest tool (lgbnd.graph.knn_graph_and_neighbours' CPU contract): a uniform grid of
 // cells as wide as the larger radius, each query scanning its 27 cells and keeping its nearest in a
