@@ -32,10 +32,14 @@ RUN if [ -n "$TORCH_INDEX_URL" ]; then pip install "$TORCH_SPEC" --index-url "$T
     else pip install "$TORCH_SPEC"; fi
 
 # the compiled CPU kernels (lgbnd/fused.py: the GNN's fused MLPs, 1.8-2x the eager GNN, and the step's
-# neighbour search) need g++ and ninja; CPU_KERNELS=0 leaves them out (the eager GNN runs, a smaller image)
+# neighbour search) need g++, ninja and the Python headers; CPU_KERNELS=0 leaves them out (the eager
+# GNN runs; a smaller image)
 ARG CPU_KERNELS=1
 RUN if [ "$CPU_KERNELS" = "1" ]; then \
-        apt-get update && apt-get install -y --no-install-recommends g++ ninja-build && rm -rf /var/lib/apt/lists/*; \
+        apt-get update && apt-get install -y --no-install-recommends g++ ninja-build \
+        && (python3 -c "import os, sys, sysconfig; sys.exit(not os.path.exists(sysconfig.get_paths()['include'] + '/Python.h'))" \
+            || apt-get install -y --no-install-recommends python3-dev) \
+        && rm -rf /var/lib/apt/lists/*; \
     fi
 
 WORKDIR /app
