@@ -108,16 +108,24 @@ def test_one_search_gives_both_graphs():
         assert len(ns) > 3 * len(terrain)
 
 
+def _compiled_kernels(otherwise: str):
+    """lgbnd.fused's compiled module; the test fails without it under CI=true (g++ and ninja are on the CI
+    machine) and is skipped elsewhere, where ``otherwise`` is the only path."""
+    from lgbnd.fused import cpu_kernels
+
+    kernels = cpu_kernels()
+    if kernels is None:
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail("the compiled CPU kernels did not build (g++ and ninja are on the CI machine)")
+        pytest.skip(f"no compiler here: {otherwise} is the only one")
+    return kernels
+
+
 def test_the_grid_search_gives_the_kd_trees_graphs(monkeypatch):
     """With the step's layout (terrain first, then tool), lgbnd.fused's C++ grid search answers
     knn_graph_and_neighbours: the same graphs, edge for edge, as the KD-tree path."""
     import lgbnd.graph
-    from lgbnd.fused import cpu_kernels
-
-    if cpu_kernels() is None:
-        if os.environ.get("CI", "").lower() == "true":
-            pytest.fail("the fused kernels did not build (g++ and ninja are on the CI machine)")
-        pytest.skip("no compiler here: the KD-tree path is the only one")
+    kernels = _compiled_kernels("the KD-tree path")
     rng = np.random.default_rng(4)
     batch = torch.from_numpy(np.r_[np.repeat(np.arange(3), 280), np.repeat(np.arange(3), 40)])
     pos = torch.from_numpy(rng.uniform(0, 0.12, (960, 3))).float()
@@ -125,8 +133,8 @@ def test_the_grid_search_gives_the_kd_trees_graphs(monkeypatch):
     for (radius, k), (n_radius, n_k), tool in [((0.03, 8), (0.03, 12), is_tool), ((0.02, 10), (0.035, 6), is_tool),
                                                ((0.03, 8), (0.03, 12), torch.zeros(960, dtype=torch.bool))]:
         shifted = lgbnd.graph._packed_coordinates(pos, batch, max(radius, n_radius))
-        assert len(cpu_kernels().knn_step_graphs(torch.from_numpy(shifted), int((~tool).sum()), radius, k,
-                                                  n_radius, n_k, 1 << 22)) == 4  # the grid search ran
+        assert len(kernels.knn_step_graphs(torch.from_numpy(shifted), int((~tool).sum()), radius, k,
+                                           n_radius, n_k, 1 << 22)) == 4  # the grid search ran
         grid = knn_graph_and_neighbours(pos, batch, radius, k, tool, n_radius, n_k)
         with monkeypatch.context() as m:
             m.setattr(lgbnd.graph, "cpu_kernels", lambda: None)
@@ -310,12 +318,7 @@ def test_fused_round_matches_the_eager_round(monkeypatch):
     """The fused CPU kernels (lgbnd.fused) give the eager round's result within float rounding; without
     them (no compiler, or LGBND_FUSED_KERNELS=0) the eager round runs. CI has g++ and ninja: built there."""
     import lgbnd.gnn
-    from lgbnd.fused import cpu_kernels
-
-    if cpu_kernels() is None:
-        if os.environ.get("CI", "").lower() == "true":
-            pytest.fail("the compiled CPU kernels did not build (g++ and ninja are on the CI machine)")
-        pytest.skip("no compiler here: the eager round is the only one")
+    kernels = _compiled_kernels("the eager round")
     model = load_checkpoint(SHIPPED).eval()
     state, windows = _batch(model, 4)
     with torch.no_grad():
@@ -328,7 +331,7 @@ def test_fused_round_matches_the_eager_round(monkeypatch):
         sliced = model.gnn(*args, outputs=g.active.shape[0])
         monkeypatch.setattr(lgbnd.gnn, "kernels_for", lambda x: None)
         eager = model.gnn(*args, outputs=g.active.shape[0])
-    if cpu_kernels().has_mlp_rows():
+    if kernels.has_mlp_rows():
         assert not torch.equal(fused, two_loops)  # really another computation
     for other in (fused, two_loops, sliced):
         assert not torch.equal(other, eager)
