@@ -120,7 +120,7 @@ def mlp_kernels(x: torch.Tensor, hidden: int):
 def fused_mlp(kernels, layers: nn.Sequential, x, w_first, table_a, index_a, table_b=None, index_b=None,
               out=None, residual=None, incoming=None) -> torch.Tensor:
     """``layers`` (an ``mlp`` ending in its layer norm) over the rows of ``x`` in one fused pass
-    (``lgbnd.fused``'s ``mlp_rows``): the first layer is ``x @ w_first + table_a[index_a]
+    (``lgbnd.fused``'s ``mlp_rows``; ``mlp_rows_bf16`` inside ``bf16_matmuls``): the first layer is ``x @ w_first + table_a[index_a]
     (+ table_b[index_b])``, its bias in ``table_a``. Writes ``out`` (a new (rows, h) tensor if
     None, else in place; ``residual`` (rows, h) is added, and may be ``out``) and, with
     ``incoming``, sums the result into ``incoming[index_a]``. Returns ``out``.
@@ -131,10 +131,10 @@ def fused_mlp(kernels, layers: nn.Sequential, x, w_first, table_a, index_a, tabl
         out = x.new_empty(x.shape[0], norm.normalized_shape[0])
     none = x.new_empty(0)
     mlp_kernel(kernels)(x.contiguous(), w_first, table_a, index_a.contiguous(), none if table_b is None else table_b,
-                     index_a.new_empty(0) if index_b is None else index_b,
-                     [m.weight.t().contiguous() for m in hidden], [m.bias for m in hidden],
-                     norm.weight, norm.bias, norm.eps, out, none if residual is None else residual,
-                     none if incoming is None else incoming)
+                        index_a.new_empty(0) if index_b is None else index_b,
+                        [m.weight.t().contiguous() for m in hidden], [m.bias for m in hidden],
+                        norm.weight, norm.bias, norm.eps, out, none if residual is None else residual,
+                        none if incoming is None else incoming)
     return out
 
 
