@@ -576,7 +576,7 @@ def mlp_kernel(kernels):
 
 
 def kernels_for(x: torch.Tensor):
-    """The kernels when the fused round may run on ``x`` (float32 CPU inference outside autocast), else None."""
+    """The compiled module when its GNN kernels may run on ``x`` (float32 CPU inference outside autocast), else None."""
     if x.device.type != "cpu" or x.dtype != torch.float32 or torch.is_grad_enabled() or torch.is_autocast_enabled("cpu"):
         return None
     return cpu_kernels()

@@ -120,10 +120,12 @@ def mlp_kernels(x: torch.Tensor, hidden: int):
 def fused_mlp(kernels, layers: nn.Sequential, x, w_first, table_a, index_a, table_b=None, index_b=None,
               out=None, residual=None, incoming=None) -> torch.Tensor:
     """``layers`` (an ``mlp`` ending in its layer norm) over the rows of ``x`` in one fused pass
-    (``lgbnd.fused``'s ``mlp_rows``; ``mlp_rows_bf16`` inside ``bf16_matmuls``): the first layer is ``x @ w_first + table_a[index_a]
-    (+ table_b[index_b])``, its bias in ``table_a``. Writes ``out`` (a new (rows, h) tensor if
-    None, else in place; ``residual`` (rows, h) is added, and may be ``out``) and, with
-    ``incoming``, sums the result into ``incoming[index_a]``. Returns ``out``.
+    (``lgbnd.fused``'s ``mlp_rows``; ``mlp_rows_bf16`` inside ``bf16_matmuls``).
+
+    The first layer is ``x @ w_first + table_a[index_a] (+ table_b[index_b])``, its bias in
+    ``table_a``. Writes ``out`` (a new (rows, h) tensor if None, else in place; ``residual``
+    (rows, h) is added, and may be ``out``) and, with ``incoming``, sums the result into
+    ``incoming[index_a]``. Returns ``out``.
     """
     hidden = [m for m in list(layers)[2:-1] if isinstance(m, nn.Linear)]
     norm = layers[-1]
