@@ -2,12 +2,13 @@
 
 Each of the GNN's 64-wide MLPs (the two encoders, every round's edge and node updates) is three
 GEMMs with passes over (rows, hidden) tensors between them: gathers, biases, ReLUs, the layer norm,
-the residual, the scatter into the receivers. ``mlp_rows`` runs a whole MLP 32 rows at a time
-with every intermediate in registers or L1, its GEMMs as AVX-512 FMA loops; nothing between the
-layers reaches memory. ``mlp_rows_bf16`` is the same MLP on AMX tiles (``precision="bf16"``):
-bfloat16 weights, activations split into a bfloat16 and the bfloat16 of its remainder, float32
-sums, everything else float32. Where AVX-512 is missing, two smaller loops (``gather_add_relu``,
-``layer_norm_residual_scatter``) fuse the round's passes around oneDNN's GEMMs instead.
+the residual, the scatter into the receivers. ``mlp_rows`` runs a whole MLP a block of rows at a
+time with every intermediate in registers or L1, its GEMMs as FMA loops (AVX-512, else AVX2;
+``mlp_rows_avx2`` is the AVX2 one on either); nothing between the layers reaches memory.
+``mlp_rows_bf16`` is the same MLP on AMX tiles (``precision="bf16"``): bfloat16 weights,
+activations split into a bfloat16 and the bfloat16 of its remainder, float32 sums, everything
+else float32. Without AVX2, two smaller loops (``gather_add_relu``, ``layer_norm_residual_scatter``)
+fuse the round's passes around oneDNN's GEMMs instead.
 ``knn_step_graphs`` is the step's neighbour search (``lgbnd.graph.knn_graph_and_neighbours``), built
 here so that one compiled module serves the step. Measured in bench/RESULTS.md.
 
@@ -107,11 +108,9 @@ void layer_norm_residual_scatter(torch::Tensor y, torch::Tensor weight, torch::T
 // out[i] = residual[i] (if given) + layer_norm(mlp(x[i])), where the first layer is
 // relu(x[i] @ w_first + table_a[index_a[i]] (+ table_b[index_b[i]])), then each (weights[l], biases[l])
 // (transposed, (64, 64)) with a ReLU between them; if incoming is given, incoming[index_a[i]] += out[i].
-// mlp_rows: float32 AVX-512 FMA loops. mlp_rows_bf16: the GEMMs on AMX tiles with bfloat16 inputs
-// (float32 sums; the gathers, biases, layer norm, residual and scatter stay float32).
-#if defined(__AVX512F__)
-#include <immintrin.h>
-constexpr int64_t H = 64, ROWS = 4, BLOCK = 32;
+// mlp_rows: float32 FMA loops (AVX-512, else AVX2). mlp_rows_bf16: the GEMMs on AMX tiles with
+// bfloat16 inputs (float32 sums; the gathers, biases, layer norm, residual and scatter stay float32).
+constexpr int64_t H = 64;
 
 struct Mlp {  // the arguments, checked, as pointers
   int64_t rows, k_dim;
@@ -158,6 +157,14 @@ static Mlp unpack(torch::Tensor& x, torch::Tensor& w_first, torch::Tensor& table
   m.g = ln_weight.data_ptr<float>(); m.beta = ln_bias.data_ptr<float>(); m.out = out.data_ptr<float>();
   return m;
 }
+
+#if defined(__AVX2__) || defined(__AVX512F__)
+#include <immintrin.h>
+#endif
+
+#if defined(__AVX512F__)
+namespace avx512 {
+constexpr int64_t ROWS = 4, BLOCK = 32;
 
 // the first layer's epilogue for row i: relu(v + table_a[index_a[i]] (+ table_b[index_b[i]])), 16 columns at q
 static inline __m512 first_epilogue(const Mlp& m, int64_t i, int q, __m512 v) {
@@ -212,14 +219,7 @@ static inline void block_gemm(const float* in, int64_t k_dim, const float* w, __
   }
 }
 
-bool has_mlp_rows() { return true; }
-
-void mlp_rows(torch::Tensor x, torch::Tensor w_first, torch::Tensor table_a, torch::Tensor index_a,
-              torch::Tensor table_b, torch::Tensor index_b, std::vector<torch::Tensor> weights,
-              std::vector<torch::Tensor> biases, torch::Tensor ln_weight, torch::Tensor ln_bias, double eps,
-              torch::Tensor out, torch::Tensor residual, torch::Tensor incoming) {
-  const Mlp m = unpack(x, w_first, table_a, index_a, table_b, index_b, weights, biases, ln_weight, ln_bias, eps,
-                       out, residual, incoming);
+void run(const Mlp& m) {
   const int64_t last = (int64_t)m.w.size() - 1, k_dim = m.k_dim;
   // BLOCK rows go through one layer before the next, so each layer's weights (16 KB) are loaded
   // into L1 once per block, not once per ROWS rows; the block's two buffers (16 KB) stay there too
@@ -253,9 +253,145 @@ void mlp_rows(torch::Tensor x, torch::Tensor w_first, torch::Tensor table_a, tor
   }
 }
 
-#if defined(__AMX_TILE__) && defined(__AMX_BF16__) && defined(__AVX512BF16__)
+}  // namespace avx512
+#endif
+
+#if defined(__AVX2__) && defined(__FMA__)
+namespace avx2 {
+// AVX2 has 16 vector registers of 8 floats, too few for a row's 64 accumulators: the GEMMs go
+// ROWS rows x 16 columns at a time (2 * ROWS accumulators, two weight vectors, one broadcast), each
+// layer into an L1 buffer whose epilogue (ReLU, or layer norm etc.) follows row by row
+constexpr int64_t ROWS = 6, BLOCK = 36, COLS = 16;
+
+static inline float sum8(__m256 v) {
+  __m128 s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
+  s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+  return _mm_cvtss_f32(_mm_add_ss(s, _mm_movehdup_ps(s)));
+}
+
+// out[r] (+)= in[r] @ w for ROWS rows (in: row stride k_dim; w: k_dim x 64; out: row stride 64 and holding
+// what the products add to), then ReLU if relu
+static inline void block_gemm(const float* in, int64_t k_dim, const float* w, float* out, bool relu) {
+  const __m256 zero = _mm256_setzero_ps();
+  for (int64_t ct = 0; ct < H; ct += COLS) {
+    __m256 c[ROWS][2];
+    #pragma GCC unroll 8
+    for (int64_t r = 0; r < ROWS; ++r) {
+      c[r][0] = _mm256_load_ps(out + r * H + ct); c[r][1] = _mm256_load_ps(out + r * H + ct + 8);
+    }
+    for (int64_t k = 0; k < k_dim; ++k) {
+      const __m256 w0 = _mm256_loadu_ps(w + k * H + ct), w1 = _mm256_loadu_ps(w + k * H + ct + 8);
+      #pragma GCC unroll 8
+      for (int64_t r = 0; r < ROWS; ++r) {
+        const __m256 v = _mm256_broadcast_ss(in + r * k_dim + k);
+        c[r][0] = _mm256_fmadd_ps(v, w0, c[r][0]); c[r][1] = _mm256_fmadd_ps(v, w1, c[r][1]);
+      }
+    }
+    #pragma GCC unroll 8
+    for (int64_t r = 0; r < ROWS; ++r) {
+      if (relu) { c[r][0] = _mm256_max_ps(c[r][0], zero); c[r][1] = _mm256_max_ps(c[r][1], zero); }
+      _mm256_store_ps(out + r * H + ct, c[r][0]); _mm256_store_ps(out + r * H + ct + 8, c[r][1]);
+    }
+  }
+}
+
+// the last layer's epilogue for row i (its 64 outputs at y): layer norm, residual, store, scatter
+static inline void finish_row(const Mlp& m, int64_t i, const float* y) {
+  __m256 v[8], s = _mm256_setzero_ps(), sq = _mm256_setzero_ps();
+  for (int q = 0; q < 8; ++q) { v[q] = _mm256_load_ps(y + 8 * q); s = _mm256_add_ps(s, v[q]); }
+  const __m256 mu = _mm256_set1_ps(sum8(s) / H);
+  for (int q = 0; q < 8; ++q) { const __m256 d = _mm256_sub_ps(v[q], mu); sq = _mm256_fmadd_ps(d, d, sq); }
+  const __m256 rstd = _mm256_set1_ps(1.f / std::sqrt(sum8(sq) / H + m.eps));
+  float* o = m.out + i * H;
+  float* dst = m.inc ? m.inc + m.ia[i] * H : nullptr;
+  for (int q = 0; q < 8; ++q) {
+    __m256 u = _mm256_add_ps(_mm256_mul_ps(_mm256_mul_ps(_mm256_sub_ps(v[q], mu), rstd),
+                                           _mm256_loadu_ps(m.g + 8 * q)), _mm256_loadu_ps(m.beta + 8 * q));
+    if (m.res) u = _mm256_add_ps(_mm256_loadu_ps(m.res + i * H + 8 * q), u);  // read before out's row is written
+    _mm256_storeu_ps(o + 8 * q, u);
+    if (dst) _mm256_storeu_ps(dst + 8 * q, _mm256_add_ps(_mm256_loadu_ps(dst + 8 * q), u));
+  }
+}
+
+void run(const Mlp& m) {
+  const int64_t last = (int64_t)m.w.size() - 1, k_dim = m.k_dim;
+  alignas(32) float tail[BLOCK * H];  // the last block's inputs, zero past its last row
+  alignas(32) float buf[2][BLOCK * H];
+  for (int64_t b0 = 0; b0 < m.rows; b0 += BLOCK) {
+    const int64_t n = std::min(BLOCK, m.rows - b0), groups = (n + ROWS - 1) / ROWS * ROWS;
+    const float* in = m.x + b0 * k_dim;
+    if (n < groups) {
+      std::memcpy(tail, in, n * k_dim * sizeof(float));
+      std::memset(tail + n * k_dim, 0, (groups - n) * k_dim * sizeof(float));
+      in = tail;
+    }
+    float* y = buf[0];
+    std::memset(y, 0, groups * H * sizeof(float));
+    for (int64_t r0 = 0; r0 < groups; r0 += ROWS) block_gemm(in + r0 * k_dim, k_dim, m.w_first, y + r0 * H, false);
+    for (int64_t r = 0; r < groups; ++r) {  // the first layer's epilogue: its gathered rows (its bias in table_a), ReLU
+      const int64_t i = b0 + std::min(r, n - 1);  // rows past the end repeat the last one, unused
+      const float* a = m.ta + m.ia[i] * H;
+      const float* b = m.tb ? m.tb + m.ib[i] * H : nullptr;
+      for (int q = 0; q < 8; ++q) {
+        __m256 v = _mm256_add_ps(_mm256_load_ps(y + r * H + 8 * q), _mm256_loadu_ps(a + 8 * q));
+        if (b) v = _mm256_add_ps(v, _mm256_loadu_ps(b + 8 * q));
+        _mm256_store_ps(y + r * H + 8 * q, _mm256_max_ps(v, _mm256_setzero_ps()));
+      }
+    }
+    for (int64_t l = 0; l <= last; ++l) {
+      float* next = y == buf[0] ? buf[1] : buf[0];
+      for (int64_t r = 0; r < groups; ++r) std::memcpy(next + r * H, m.b[l], H * sizeof(float));
+      for (int64_t r0 = 0; r0 < groups; r0 += ROWS) block_gemm(y + r0 * H, H, m.w[l], next + r0 * H, l < last);
+      y = next;
+    }
+    for (int64_t r = 0; r < n; ++r) finish_row(m, b0 + r, y + r * H);
+  }
+}
+}  // namespace avx2
+#endif
+
+bool has_mlp_rows() {
+#if defined(__AVX512F__) || (defined(__AVX2__) && defined(__FMA__))
+  return true;
+#else
+  return false;
+#endif
+}
+
+// the AVX-512 kernel where the build has it, else the AVX2 one
+void mlp_rows(torch::Tensor x, torch::Tensor w_first, torch::Tensor table_a, torch::Tensor index_a,
+              torch::Tensor table_b, torch::Tensor index_b, std::vector<torch::Tensor> weights,
+              std::vector<torch::Tensor> biases, torch::Tensor ln_weight, torch::Tensor ln_bias, double eps,
+              torch::Tensor out, torch::Tensor residual, torch::Tensor incoming) {
+  const Mlp m = unpack(x, w_first, table_a, index_a, table_b, index_b, weights, biases, ln_weight, ln_bias, eps,
+                       out, residual, incoming);
+#if defined(__AVX512F__)
+  avx512::run(m);
+#elif defined(__AVX2__) && defined(__FMA__)
+  avx2::run(m);
+#else
+  TORCH_CHECK(false, "mlp_rows needs AVX-512 or AVX2 with FMA (this build has neither)");
+#endif
+}
+
+// the AVX2 kernel on any CPU that has it (AVX-512 ones too), so that tests and benchmarks reach it there
+void mlp_rows_avx2(torch::Tensor x, torch::Tensor w_first, torch::Tensor table_a, torch::Tensor index_a,
+                   torch::Tensor table_b, torch::Tensor index_b, std::vector<torch::Tensor> weights,
+                   std::vector<torch::Tensor> biases, torch::Tensor ln_weight, torch::Tensor ln_bias, double eps,
+                   torch::Tensor out, torch::Tensor residual, torch::Tensor incoming) {
+  const Mlp m = unpack(x, w_first, table_a, index_a, table_b, index_b, weights, biases, ln_weight, ln_bias, eps,
+                       out, residual, incoming);
+#if defined(__AVX2__) && defined(__FMA__)
+  avx2::run(m);
+#else
+  TORCH_CHECK(false, "mlp_rows_avx2 needs AVX2 with FMA (this build has none)");
+#endif
+}
+
+#if defined(__AVX512F__) && defined(__AMX_TILE__) && defined(__AMX_BF16__) && defined(__AVX512BF16__)
 #include <sys/syscall.h>
 #include <unistd.h>
+using avx512::ROWS, avx512::block_gemm, avx512::first_epilogue, avx512::finish_row;
 constexpr int64_t TILE = 16;  // rows per AMX tile
 
 static bool amx_permitted() {  // Linux hands out the tile registers' state on request, once per process
@@ -380,21 +516,6 @@ void mlp_rows_bf16(torch::Tensor, torch::Tensor, torch::Tensor, torch::Tensor, t
                    std::vector<torch::Tensor>, std::vector<torch::Tensor>, torch::Tensor, torch::Tensor, double,
                    torch::Tensor, torch::Tensor, torch::Tensor) {
   TORCH_CHECK(false, "mlp_rows_bf16 needs AMX (this CPU or build has none)");
-}
-#endif
-#else
-bool has_mlp_rows() { return false; }
-bool has_mlp_rows_bf16() { return false; }
-
-void mlp_rows(torch::Tensor, torch::Tensor, torch::Tensor, torch::Tensor, torch::Tensor, torch::Tensor,
-              std::vector<torch::Tensor>, std::vector<torch::Tensor>, torch::Tensor, torch::Tensor, double,
-              torch::Tensor, torch::Tensor, torch::Tensor) {
-  TORCH_CHECK(false, "mlp_rows needs AVX-512 (this build has none)");
-}
-void mlp_rows_bf16(torch::Tensor, torch::Tensor, torch::Tensor, torch::Tensor, torch::Tensor, torch::Tensor,
-                   std::vector<torch::Tensor>, std::vector<torch::Tensor>, torch::Tensor, torch::Tensor, double,
-                   torch::Tensor, torch::Tensor, torch::Tensor) {
-  TORCH_CHECK(false, "mlp_rows_bf16 needs AMX (this build has none)");
 }
 #endif
 
@@ -523,7 +644,7 @@ def _cpu_kind() -> str:
 
 
 def cpu_kernels():
-    """The compiled module (``mlp_rows``, ``mlp_rows_bf16``, ``knn_step_graphs``, the two round loops),
+    """The compiled module (``mlp_rows``, ``mlp_rows_avx2``, ``mlp_rows_bf16``, ``knn_step_graphs``, the two round loops),
     or None when it is switched off or cannot be built here; built once per process (the first call compiles or
     loads them from the disk cache, later calls are free)."""
     global _kernels, _loaded
@@ -548,7 +669,7 @@ def _build():
 
         return load_inline(
             f"lgbnd_fused_{_cpu_kind()}", cpp_sources=_SOURCE,
-            functions=["gather_add_relu", "layer_norm_residual_scatter", "has_mlp_rows", "mlp_rows",
+            functions=["gather_add_relu", "layer_norm_residual_scatter", "has_mlp_rows", "mlp_rows", "mlp_rows_avx2",
                        "has_mlp_rows_bf16", "mlp_rows_bf16", "knn_step_graphs"],
             extra_cflags=["-O3", "-march=native", "-fopenmp-simd"], verbose=False)
     except Exception as e:  # a failed build leaves the eager round: same results, slower

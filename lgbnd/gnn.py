@@ -112,7 +112,7 @@ def run_mlp(layers: nn.Sequential, x: torch.Tensor, start: int = 0, stop: int | 
 
 def mlp_kernels(x: torch.Tensor, hidden: int):
     """``lgbnd.fused``'s kernels when its whole-MLP pass may run on ``x`` (float32 CPU inference,
-    AVX-512, hidden width FUSED_WIDTH), else None."""
+    AVX-512 or AVX2, hidden width FUSED_WIDTH), else None."""
     kernels = kernels_for(x)
     return kernels if kernels is not None and kernels.has_mlp_rows() and hidden == FUSED_WIDTH else None
 
@@ -236,7 +236,7 @@ class ParticleGNN(nn.Module):
 
     def fused_kernels(self, x: torch.Tensor):
         """``lgbnd.fused``'s kernels when every MLP but the decoder runs as one fused pass on inputs
-        like ``x`` (float32 CPU inference, AVX-512, hidden width and input features <= FUSED_WIDTH), else None."""
+        like ``x`` (float32 CPU inference, AVX-512 or AVX2, hidden width and input features <= FUSED_WIDTH), else None."""
         cfg = self.config
         return mlp_kernels(x, cfg.hidden) if max(cfg.node_in, cfg.edge_in) <= FUSED_WIDTH else None
 

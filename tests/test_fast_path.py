@@ -108,6 +108,18 @@ def test_one_search_gives_both_graphs():
         assert len(ns) > 3 * len(terrain)
 
 
+def _cpu_flags() -> set[str]:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return set(next((line for line in f if line.startswith("flags")), "").split())
+    except OSError:
+        return set()
+
+
+_CPU_HAS_AVX2 = {"avx2", "fma"} <= _cpu_flags()  # lgbnd.fused's builds are -march=native
+_CPU_HAS_AVX512 = "avx512f" in _cpu_flags()
+
+
 def _compiled_kernels(otherwise: str):
     """lgbnd.fused's compiled module; the test fails without it under CI=true (g++ and ninja are on the CI
     machine) and is skipped elsewhere, where ``otherwise`` is the only path."""
@@ -324,7 +336,10 @@ def test_fused_round_matches_the_eager_round(monkeypatch):
     with torch.no_grad():
         g = model.prepare(state, windows)
         args = (g.node_x, g.node_class, g.edge_x, g.senders, g.receivers)
-        fused = model.gnn(*args, outputs=g.active.shape[0])  # whole MLPs in one pass, where AVX-512 is
+        fused = model.gnn(*args, outputs=g.active.shape[0])  # whole MLPs in one pass, where AVX-512 or AVX2 is
+        with monkeypatch.context() as patch:  # the AVX2 kernel, also where the default is the AVX-512 one
+            patch.setattr(lgbnd.gnn, "mlp_kernel", lambda kernels: kernels.mlp_rows_avx2)
+            avx2 = model.gnn(*args, outputs=g.active.shape[0]) if _CPU_HAS_AVX2 else None
         monkeypatch.setattr(lgbnd.gnn, "FUSED_WIDTH", 0)  # no whole-MLP kernel: the two loops around oneDNN
         two_loops = model.gnn(*args, outputs=g.active.shape[0])
         monkeypatch.setattr(lgbnd.gnn, "EDGE_CHUNK", 100)  # several slices, each scattering into shared receivers
@@ -333,6 +348,8 @@ def test_fused_round_matches_the_eager_round(monkeypatch):
         eager = model.gnn(*args, outputs=g.active.shape[0])
     if kernels.has_mlp_rows():
         assert not torch.equal(fused, two_loops)  # really another computation
-    for other in (fused, two_loops, sliced):
+    if _CPU_HAS_AVX512:
+        assert not torch.equal(fused, avx2)
+    for other in (fused, two_loops, sliced) + ((avx2,) if _CPU_HAS_AVX2 else ()):
         assert not torch.equal(other, eager)
         assert_close(other, eager)
