@@ -241,8 +241,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--roi", type=roi_spec, help="override the RoI proposer: learned | full | geo:DIAMETER_CM")
         p.add_argument("--seed", type=int, default=0, help="seed for an untrained model")
         p.add_argument("--precision", choices=PRECISIONS, default="fp32",
-                       help="GNN arithmetic: fp32 (exact) or bf16 (AMX tiles / autocast; faster, rollouts drift, "
-                            "see bench/RESULTS.md)")
+                       help="GNN arithmetic: fp32 (exact) or bf16 (AMX tiles / autocast; faster where the CPU has "
+                            "AMX or AVX-512 BF16, much slower where it has neither; rollouts drift; see bench/RESULTS.md)")
 
     info = sub.add_parser("info", help="describe a checkpoint")
     model_options(info)

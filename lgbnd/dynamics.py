@@ -11,6 +11,7 @@ sizes are concatenated, never padded.
 from __future__ import annotations
 
 import copy
+import logging
 from dataclasses import dataclass
 
 import torch
@@ -21,6 +22,7 @@ from lgbnd.frames import to_local, vectors_to_local, vectors_to_world
 from lgbnd.fused import bf16_matmuls
 from lgbnd.gnn import TERRAIN, TOOL, GNNConfig, ParticleGNN
 from lgbnd.graph import knn_graph, knn_graph_and_neighbours
+from lgbnd.machine import cpu_multiplies_bf16
 from lgbnd.roi import CONTROL_DIM, RoIConfig, StepView, build_proposer
 from lgbnd.terrain import FALLBACK_DENSITY
 from lgbnd.tool import (PlateCollision, ScoopGeometry, from_tool_frame, push_out_of_plates, rigid_carry, to_tool_frame,
@@ -28,11 +30,24 @@ from lgbnd.tool import (PlateCollision, ScoopGeometry, from_tool_frame, push_out
 from lgbnd_types import PRECISIONS
 
 
+log = logging.getLogger(__name__)
+_warned_emulated_bf16 = False
+
+
 def check_precision(precision: str) -> str:
     """``precision`` if it is one of ``PRECISIONS``, else a ValueError naming them."""
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
     return precision
+
+
+def warn_if_bf16_is_emulated() -> None:
+    """Once per process, a warning when bf16 runs on a CPU without bfloat16 instructions (slower than fp32)."""
+    global _warned_emulated_bf16
+    if not _warned_emulated_bf16 and not cpu_multiplies_bf16():
+        _warned_emulated_bf16 = True
+        log.warning("precision bf16 on a CPU without AMX or AVX-512 BF16: torch emulates bfloat16, which is slower "
+                    "than fp32 (15x on an AVX2 EPYC, bench/RESULTS.md); use fp32 here")
 
 
 @dataclass
@@ -295,6 +310,8 @@ class LGBND(nn.Module):
         float32 (``lgbnd.fused.bf16_matmuls``); elsewhere torch's bf16 autocast runs the GNN."""
         args = (g.node_x, g.node_class, g.edge_x, g.senders, g.receivers)
         bf16 = check_precision(self.precision) == "bf16"
+        if bf16 and self.device.type == "cpu":
+            warn_if_bf16_is_emulated()
         kernels = self.gnn.fused_kernels(g.node_x) if bf16 else None
         if kernels is not None and kernels.has_mlp_rows_bf16():
             with bf16_matmuls():

@@ -22,6 +22,21 @@ def describe_machine(device: str = "cpu") -> str:
             f"with {torch.get_num_threads()} thread(s), GPU: {gpu}, load average {os.getloadavg()[0]:.1f}")
 
 
+def cpu_flags() -> frozenset[str]:
+    """The CPU's feature flags as Linux lists them (/proc/cpuinfo); empty where there is none."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return frozenset(next((line for line in f if line.startswith("flags")), "").split(":", 1)[-1].split())
+    except OSError:
+        return frozenset()
+
+
+def cpu_multiplies_bf16() -> bool:
+    """Whether this CPU has bfloat16 dot products (AMX or AVX-512 BF16). Without them torch emulates
+    bfloat16 and ``precision="bf16"`` is slower than fp32: 15x on an AVX2 EPYC (bench/RESULTS.md)."""
+    return bool({"amx_bf16", "avx512_bf16"} & cpu_flags())
+
+
 # glibc mallopt parameters
 _M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
 _allocator_tuned: bool | None = None

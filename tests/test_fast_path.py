@@ -20,6 +20,7 @@ from conftest import bumpy_heightmap, random_model, scoop_path
 from lgbnd.checkpoint import load_checkpoint
 from lgbnd.features import estimate_normals, smallest_eigenvectors
 from lgbnd.graph import knn_graph, knn_graph_and_neighbours
+from lgbnd.machine import cpu_flags
 from lgbnd.reference import reference_estimate_normals, reference_gnn_forward, reference_prepare, reference_step
 from lgbnd.rollout import _pack, working_set
 from lgbnd.terrain import TerrainStore
@@ -108,16 +109,8 @@ def test_one_search_gives_both_graphs():
         assert len(ns) > 3 * len(terrain)
 
 
-def _cpu_flags() -> set[str]:
-    try:
-        with open("/proc/cpuinfo") as f:
-            return set(next((line for line in f if line.startswith("flags")), "").split())
-    except OSError:
-        return set()
-
-
-_CPU_HAS_AVX2 = {"avx2", "fma"} <= _cpu_flags()  # lgbnd.fused's builds are -march=native
-_CPU_HAS_AVX512 = "avx512f" in _cpu_flags()
+_CPU_HAS_AVX2 = {"avx2", "fma"} <= cpu_flags()  # lgbnd.fused's builds are -march=native
+_CPU_HAS_AVX512 = "avx512f" in cpu_flags()
 
 
 def _compiled_kernels(otherwise: str):
@@ -268,6 +261,24 @@ def test_bf16_is_opt_in_and_close_to_fp32():
     model.precision = "fp16"
     with pytest.raises(ValueError, match="precision must be one of"):
         model.step(state, windows)
+
+
+@pytest.mark.parametrize("native", [False, True])
+def test_bf16_on_a_cpu_without_bfloat16_instructions_warns_once(monkeypatch, caplog, native):
+    """Emulated bfloat16 is many times slower than fp32 (bench/RESULTS.md): the first bf16 step on such a
+    CPU says so in the log, later ones stay quiet; where the CPU has AMX or AVX-512 BF16 nothing is said."""
+    import lgbnd.dynamics
+
+    monkeypatch.setattr(lgbnd.dynamics, "cpu_multiplies_bf16", lambda: native)
+    monkeypatch.setattr(lgbnd.dynamics, "_warned_emulated_bf16", False)
+    model = random_model("geo", diameter=0.12, seed=4)
+    state, windows = _batch(model, 1)
+    model.precision = "bf16"
+    with caplog.at_level("WARNING", logger="lgbnd.dynamics"):
+        model.step(state, windows)
+        model.step(state, windows)
+    warned = [r for r in caplog.records if "slower than fp32" in r.getMessage()]
+    assert len(warned) == (0 if native else 1)
 
 
 def test_bf16_on_amx_runs_the_fused_tile_kernel_closer_than_autocast(monkeypatch):
