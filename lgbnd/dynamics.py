@@ -47,7 +47,7 @@ def warn_if_bf16_is_emulated() -> None:
     if not _warned_emulated_bf16 and not cpu_multiplies_bf16():
         _warned_emulated_bf16 = True
         log.warning("precision bf16 on a CPU without AMX or AVX-512 BF16: torch emulates bfloat16, which is slower "
-                    "than fp32 (15x on an AVX2 EPYC, bench/RESULTS.md); use fp32 here")
+                    "than fp32 (10-15x on an AVX2 EPYC, bench/RESULTS.md); use fp32 here")
 
 
 @dataclass

@@ -320,7 +320,8 @@ _EXAMPLE_PLAN = {
 
 # -- predict --------------------------------------------------------------------------
 PRECISION_DOC = ("GNN arithmetic: fp32 (exact) or bf16 (bfloat16 matrix products: AMX tiles on CPUs that have them, "
-                 "autocast elsewhere; faster, rollouts drift slightly from fp32's)")
+                 "autocast elsewhere; faster on AMX or AVX-512 BF16 CPUs and GPUs, many times slower on CPUs with "
+                 "neither; rollouts drift slightly from fp32's)")
 MOTIONS_DOC = ("motions MPPI searches: trained (the default: only the depths, drags, curls, lifts and dump heights "
                "of the simulator's training episodes, where the model's predictions hold) or all (every valid "
                "scoop and dump)")
