@@ -259,8 +259,9 @@ void run(const Mlp& m) {
 #if defined(__AVX2__) && defined(__FMA__)
 namespace avx2 {
 // AVX2 has 16 vector registers of 8 floats, too few for a row's 64 accumulators: the GEMMs go
-// ROWS rows x 16 columns at a time (2 * ROWS accumulators, two weight vectors, one broadcast), each
-// layer into an L1 buffer whose epilogue (ReLU, or layer norm etc.) follows row by row
+// ROWS rows x 16 columns at a time (2 * ROWS accumulators, two weight vectors, one broadcast) with
+// the bias, gathers and ReLU applied in registers, each layer into an L1 buffer; the last layer's
+// epilogue (layer norm, residual, scatter) needs whole rows and follows from that buffer row by row
 constexpr int64_t ROWS = 6, BLOCK = 36, COLS = 16;
 
 static inline float sum8(__m256 v) {
@@ -269,16 +270,16 @@ static inline float sum8(__m256 v) {
   return _mm_cvtss_f32(_mm_add_ss(s, _mm_movehdup_ps(s)));
 }
 
-// out[r] (+)= in[r] @ w for ROWS rows (in: row stride k_dim; w: k_dim x 64; out: row stride 64 and holding
-// what the products add to), then ReLU if relu
-static inline void block_gemm(const float* in, int64_t k_dim, const float* w, float* out, bool relu) {
+// out[r] = in[r] @ w + bias (zero if null) + add_a[r] + add_b[r] (those given), then ReLU if relu, for ROWS
+// rows (in: row stride k_dim; w: k_dim x 64; out: row stride 64)
+static inline void block_gemm(const float* in, int64_t k_dim, const float* w, const float* bias,
+                              const float* const* add_a, const float* const* add_b, bool relu, float* out) {
   const __m256 zero = _mm256_setzero_ps();
   for (int64_t ct = 0; ct < H; ct += COLS) {
+    const __m256 init0 = bias ? _mm256_loadu_ps(bias + ct) : zero, init1 = bias ? _mm256_loadu_ps(bias + ct + 8) : zero;
     __m256 c[ROWS][2];
     #pragma GCC unroll 8
-    for (int64_t r = 0; r < ROWS; ++r) {
-      c[r][0] = _mm256_load_ps(out + r * H + ct); c[r][1] = _mm256_load_ps(out + r * H + ct + 8);
-    }
+    for (int64_t r = 0; r < ROWS; ++r) { c[r][0] = init0; c[r][1] = init1; }
     for (int64_t k = 0; k < k_dim; ++k) {
       const __m256 w0 = _mm256_loadu_ps(w + k * H + ct), w1 = _mm256_loadu_ps(w + k * H + ct + 8);
       #pragma GCC unroll 8
@@ -289,6 +290,12 @@ static inline void block_gemm(const float* in, int64_t k_dim, const float* w, fl
     }
     #pragma GCC unroll 8
     for (int64_t r = 0; r < ROWS; ++r) {
+      if (add_a) {
+        c[r][0] = _mm256_add_ps(c[r][0], _mm256_loadu_ps(add_a[r] + ct)); c[r][1] = _mm256_add_ps(c[r][1], _mm256_loadu_ps(add_a[r] + ct + 8));
+      }
+      if (add_b) {
+        c[r][0] = _mm256_add_ps(c[r][0], _mm256_loadu_ps(add_b[r] + ct)); c[r][1] = _mm256_add_ps(c[r][1], _mm256_loadu_ps(add_b[r] + ct + 8));
+      }
       if (relu) { c[r][0] = _mm256_max_ps(c[r][0], zero); c[r][1] = _mm256_max_ps(c[r][1], zero); }
       _mm256_store_ps(out + r * H + ct, c[r][0]); _mm256_store_ps(out + r * H + ct + 8, c[r][1]);
     }
@@ -326,22 +333,20 @@ void run(const Mlp& m) {
       in = tail;
     }
     float* y = buf[0];
-    std::memset(y, 0, groups * H * sizeof(float));
-    for (int64_t r0 = 0; r0 < groups; r0 += ROWS) block_gemm(in + r0 * k_dim, k_dim, m.w_first, y + r0 * H, false);
-    for (int64_t r = 0; r < groups; ++r) {  // the first layer's epilogue: its gathered rows (its bias in table_a), ReLU
-      const int64_t i = b0 + std::min(r, n - 1);  // rows past the end repeat the last one, unused
-      const float* a = m.ta + m.ia[i] * H;
-      const float* b = m.tb ? m.tb + m.ib[i] * H : nullptr;
-      for (int q = 0; q < 8; ++q) {
-        __m256 v = _mm256_add_ps(_mm256_load_ps(y + r * H + 8 * q), _mm256_loadu_ps(a + 8 * q));
-        if (b) v = _mm256_add_ps(v, _mm256_loadu_ps(b + 8 * q));
-        _mm256_store_ps(y + r * H + 8 * q, _mm256_max_ps(v, _mm256_setzero_ps()));
+    for (int64_t r0 = 0; r0 < groups; r0 += ROWS) {  // the first layer adds its gathered rows (its bias in table_a)
+      const float* a[ROWS];
+      const float* b[ROWS];
+      for (int64_t r = 0; r < ROWS; ++r) {
+        const int64_t i = b0 + std::min(r0 + r, n - 1);  // rows past the end repeat the last one, unused
+        a[r] = m.ta + m.ia[i] * H;
+        b[r] = m.tb ? m.tb + m.ib[i] * H : nullptr;
       }
+      block_gemm(in + r0 * k_dim, k_dim, m.w_first, nullptr, a, m.tb ? b : nullptr, true, y + r0 * H);
     }
     for (int64_t l = 0; l <= last; ++l) {
       float* next = y == buf[0] ? buf[1] : buf[0];
-      for (int64_t r = 0; r < groups; ++r) std::memcpy(next + r * H, m.b[l], H * sizeof(float));
-      for (int64_t r0 = 0; r0 < groups; r0 += ROWS) block_gemm(y + r0 * H, H, m.w[l], next + r0 * H, l < last);
+      for (int64_t r0 = 0; r0 < groups; r0 += ROWS)
+        block_gemm(y + r0 * H, H, m.w[l], m.b[l], nullptr, nullptr, l < last, next + r0 * H);
       y = next;
     }
     for (int64_t r = 0; r < n; ++r) finish_row(m, b0 + r, y + r * H);
