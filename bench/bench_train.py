@@ -5,8 +5,12 @@ push-forward, window weighting, Adam) on the same windows of a dataset, alternat
 weights and seed. "Today's" is the frozen pre-issue-12 step (``reference_prepare`` and
 ``reference_gnn_forward``, patched into a copy of the model); the current one is the library as it
 is. Prints steps/s of each, their ratio, and both loss curves side by side (exact mode: they agree).
+``--bf16`` adds a third: the current step with the model's ``precision="bf16"`` (the push-forward
+step and the loss's forward; with gradients that is torch's bfloat16 autocast, the backward
+following it), and how far its losses drift from fp32's. On a CPU without AMX or AVX-512 BF16
+autocast emulates bfloat16 (``lgbnd.machine.cpu_multiplies_bf16``): expect it slower.
 
-    python bench/bench_train.py --data ~/.cache/lgbnd/data/train [--steps 30] [--batch 8]
+    python bench/bench_train.py --data ~/.cache/lgbnd/data/train [--steps 30] [--batch 8] [--bf16]
 """
 
 from __future__ import annotations
@@ -45,7 +49,7 @@ def todays(model: LGBND) -> LGBND:
 
 def training_step(model: LGBND, opt: torch.optim.Optimizer, windows: list[dict], cfg: TrainConfig, pushed: bool,
                   seed: int) -> float:
-    """``train_dynamics``'s step on ``windows``; the noise is drawn from ``seed`` so both models see the same."""
+    """``train_dynamics``'s step on ``windows``; the noise is drawn from ``seed`` so all models see the same."""
     torch.manual_seed(seed)
     if pushed:
         state, poses, nxt = pushforward_batch(model, windows, cfg, cfg.noise)
@@ -67,6 +71,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=30)
     parser.add_argument("--batch", type=int, default=8)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--bf16", action="store_true", help="also the current step with precision bf16")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     checkpoint = args.checkpoint or str(default_checkpoint())
@@ -75,32 +80,37 @@ def main() -> None:
                       noise=5e-4, pushforward=0.5, loss_weighting="window")
     new = load_checkpoint(checkpoint).train()
     new.proposer.eval()
-    old = todays(new)
-    opts = {name: torch.optim.Adam(m.gnn.parameters(), lr=cfg.lr) for name, m in (("today", old), ("current", new))}
+    models = {"today": todays(new), "current": new}
+    if args.bf16:
+        models["current, bf16"] = copy.deepcopy(new)
+        models["current, bf16"].precision = "bf16"
+    opts = {name: torch.optim.Adam(m.gnn.parameters(), lr=cfg.lr) for name, m in models.items()}
     stream = shuffled_windows(WindowReader(args.data, history=new.history + 1, future=2, shuffle=True, seed=0), 256, 0)
     rng = random.Random(0)
     print(describe_machine())
     print(f"\n## Training step, today's code vs the current: {checkpoint}, batch {args.batch}, v3 recipe\n")
-    times = {"today": [], "current": []}
-    losses = {"today": [], "current": []}
+    times = {name: [] for name in models}
+    losses = {name: [] for name in models}
     for step in range(args.steps + 1):  # step 0 warms up
         windows = [next(stream) for _ in range(args.batch)]
         pushed = rng.random() < cfg.pushforward
-        for name, model in (("today", old), ("current", new)) if step % 2 else (("current", new), ("today", old)):
+        order = list(models) if step % 2 else list(models)[::-1]
+        for name in order:
             t0 = time.perf_counter()
-            loss = training_step(model, opts[name], windows, cfg, pushed, seed=step)
+            loss = training_step(models[name], opts[name], windows, cfg, pushed, seed=step)
             if step:
                 times[name].append(time.perf_counter() - t0)
                 losses[name].append(loss)
     ms = {k: 1e3 * float(np.median(v)) for k, v in times.items()}
     print("| code | ms / step (median) | steps / s | speed-up |")
     print("|---|---|---|---|")
-    for name in ("today", "current"):
+    for name in models:
         print(f"| {name} | {ms[name]:.1f} | {1e3 / ms[name]:.2f} | {ms['today'] / ms[name]:.2f}x |")
-    rel = [abs(a - b) / abs(a) for a, b in zip(losses["today"], losses["current"])]
-    print(f"\nloss, today vs current, step 1 / {len(rel) // 2} / {len(rel)}: "
-          + " / ".join(f"{losses['today'][i]:.6f} vs {losses['current'][i]:.6f}" for i in (0, len(rel) // 2 - 1, len(rel) - 1))
-          + f"; largest relative difference {max(rel):.1e}")
+    for name in list(models)[1:]:
+        rel = [abs(a - b) / abs(a) for a, b in zip(losses["today"], losses[name])]
+        print(f"\nloss, today vs {name}, step 1 / {len(rel) // 2} / {len(rel)}: "
+              + " / ".join(f"{losses['today'][i]:.6f} vs {losses[name][i]:.6f}" for i in (0, len(rel) // 2 - 1, len(rel) - 1))
+              + f"; largest relative difference {max(rel):.1e}")
 
 
 if __name__ == "__main__":
