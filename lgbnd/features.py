@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import torch
 
+from lgbnd.fused import cpu_kernels
 from lgbnd.graph import knn_graph
 
 NODE_FEATURE_MODES = ("normals", "none", "z")
@@ -86,6 +87,22 @@ def _smallest_eigenvectors(upper: torch.Tensor) -> tuple[torch.Tensor, torch.Ten
     return null_vector(rayleigh).t(), well_posed
 
 
+def neighbourhood_moments(pos: torch.Tensor, senders: torch.Tensor, receivers: torch.Tensor):
+    """(N, 3) points and their neighbour graph -> ((N,) 1 + neighbour count, (N, 3) offset of each point from
+    its neighbourhood's centroid (itself included), (N, 6) that neighbourhood's covariance as
+    (xx, xy, xz, yy, yz, zz)). One compiled pass on CPU float32 (``lgbnd.fused``, the same values)."""
+    kernels = cpu_kernels()
+    if kernels is not None and pos.device.type == "cpu" and pos.dtype == torch.float32:
+        return tuple(kernels.neighbourhood_moments(pos.contiguous(), senders.contiguous(), receivers.contiguous()))
+    count = torch.ones(pos.shape[0], device=pos.device, dtype=pos.dtype).index_add_(
+        0, receivers, torch.ones_like(receivers, dtype=pos.dtype)
+    )
+    centroid = pos.clone().index_add_(0, receivers, pos.index_select(0, senders)) / count[:, None]
+    rel_self = pos - centroid
+    rel = pos.index_select(0, senders) - centroid.index_select(0, receivers)
+    return count, rel_self, _outer_upper(rel_self).index_add_(0, receivers, _outer_upper(rel)) / count[:, None]
+
+
 def estimate_normals(
     pos: torch.Tensor, batch: torch.Tensor, k: int, radius: float, neighbours: tuple[torch.Tensor, torch.Tensor] | None = None
 ) -> torch.Tensor:
@@ -100,15 +117,8 @@ def estimate_normals(
     The eigenvectors are closed-form (``smallest_eigenvectors``); ill-posed rows go to eigh.
     """
     pos = pos.detach()  # a feature of the input geometry; eigh has no stable gradient anyway
-    n = pos.shape[0]
     senders, receivers = knn_graph(pos, batch, radius, k) if neighbours is None else neighbours
-    count = torch.ones(n, device=pos.device, dtype=pos.dtype).index_add_(
-        0, receivers, torch.ones_like(receivers, dtype=pos.dtype)
-    )
-    centroid = pos.clone().index_add_(0, receivers, pos.index_select(0, senders)) / count[:, None]
-    rel_self = pos - centroid
-    rel = pos.index_select(0, senders) - centroid.index_select(0, receivers)
-    cov = _outer_upper(rel_self).index_add_(0, receivers, _outer_upper(rel)) / count[:, None]  # (n, 6)
+    count, rel_self, cov = neighbourhood_moments(pos, senders, receivers)
     cov = cov.double()
     normal, exact = _smallest_eigenvectors(cov)
     normal = normal.to(pos.dtype)

@@ -9,8 +9,9 @@ time with every intermediate in registers or L1, its GEMMs as FMA loops (AVX-512
 activations split into a bfloat16 and the bfloat16 of its remainder, float32 sums, everything
 else float32. Without AVX2, two smaller loops (``gather_add_relu``, ``layer_norm_residual_scatter``)
 fuse the round's passes around oneDNN's GEMMs instead.
-``knn_step_graphs`` is the step's neighbour search (``lgbnd.graph.knn_graph_and_neighbours``), built
-here so that one compiled module serves the step. Measured in bench/RESULTS.md.
+``knn_step_graphs`` is the step's neighbour search (``lgbnd.graph.knn_graph_and_neighbours``) and
+``neighbourhood_moments`` the sums behind its surface normals (``lgbnd.features.estimate_normals``),
+built here so that one compiled module serves the step. Measured in bench/RESULTS.md.
 
 The kernels are compiled on first use with ``torch.utils.cpp_extension.load_inline`` (g++ and
 ninja, ``-march=native``; about half a minute once, then cached on disk per CPU kind) and used only
@@ -524,6 +525,46 @@ void mlp_rows_bf16(torch::Tensor, torch::Tensor, torch::Tensor, torch::Tensor, t
 }
 #endif
 
+// Each point's neighbourhood moments for lgbnd.features.estimate_normals, as its torch code computes
+// them (float32, index_add_'s order, no fused multiply-adds; measured bit-identical): count = 1 + the
+// number of its neighbours, centroid = (point + sum of neighbours) / count, rel_self = point -
+// centroid, cov = (rel_self rel_self^T + sum of (neighbour - centroid)(neighbour - centroid)^T) / count
+// as (xx, xy, xz, yy, yz, zz). Returns {count (n,), rel_self (n, 3), cov (n, 6)}.
+__attribute__((optimize("fp-contract=off")))
+std::vector<torch::Tensor> neighbourhood_moments(torch::Tensor pos, torch::Tensor senders, torch::Tensor receivers) {
+  check(pos, torch::kFloat, 2); check(senders, torch::kLong, 1); check(receivers, torch::kLong, 1);
+  TORCH_CHECK(pos.size(1) == 3 && senders.size(0) == receivers.size(0), "neighbourhood_moments: shapes differ");
+  const int64_t n = pos.size(0), e = senders.size(0);
+  const float* p = pos.data_ptr<float>();
+  const int64_t* snd = senders.data_ptr<int64_t>();
+  const int64_t* rcv = receivers.data_ptr<int64_t>();
+  for (int64_t j = 0; j < e; ++j)
+    TORCH_CHECK(snd[j] >= 0 && snd[j] < n && rcv[j] >= 0 && rcv[j] < n, "neighbourhood_moments: id out of range");
+  torch::Tensor count = torch::ones({n}, torch::kFloat), rel_self = torch::empty({n, 3}, torch::kFloat);
+  torch::Tensor cov = torch::empty({n, 6}, torch::kFloat);
+  float* cnt = count.data_ptr<float>();
+  float* rs = rel_self.data_ptr<float>();
+  float* cv = cov.data_ptr<float>();
+  std::vector<float> centroid(p, p + 3 * n);
+  for (int64_t j = 0; j < e; ++j) {
+    cnt[rcv[j]] += 1.f;
+    for (int a = 0; a < 3; ++a) centroid[3 * rcv[j] + a] += p[3 * snd[j] + a];
+  }
+  static const int row[6] = {0, 0, 0, 1, 1, 2}, col[6] = {0, 1, 2, 1, 2, 2};
+  for (int64_t i = 0; i < n; ++i) {
+    for (int a = 0; a < 3; ++a) { centroid[3 * i + a] /= cnt[i]; rs[3 * i + a] = p[3 * i + a] - centroid[3 * i + a]; }
+    for (int q = 0; q < 6; ++q) cv[6 * i + q] = rs[3 * i + row[q]] * rs[3 * i + col[q]];
+  }
+  for (int64_t j = 0; j < e; ++j) {
+    float d[3];
+    for (int a = 0; a < 3; ++a) d[a] = p[3 * snd[j] + a] - centroid[3 * rcv[j] + a];
+    for (int q = 0; q < 6; ++q) cv[6 * rcv[j] + q] += d[row[q]] * d[col[q]];
+  }
+  for (int64_t i = 0; i < n; ++i)
+    for (int q = 0; q < 6; ++q) cv[6 * i + q] /= cnt[i];
+  return {count, rel_self, cov};
+}
+
 // The step's two neighbour graphs on packed, shifted float64 points whose first n_terrain rows are
 // terrain and the rest tool (lgbnd.graph.knn_graph_and_neighbours' CPU contract): a uniform grid of
 // cells as wide as the larger radius, each query scanning its 27 cells and keeping its nearest in a
@@ -649,7 +690,8 @@ def _cpu_kind() -> str:
 
 
 def cpu_kernels():
-    """The compiled module (``mlp_rows``, ``mlp_rows_avx2``, ``mlp_rows_bf16``, ``knn_step_graphs``, the two round loops),
+    """The compiled module (``mlp_rows``, ``mlp_rows_avx2``, ``mlp_rows_bf16``, ``knn_step_graphs``,
+    ``neighbourhood_moments``, the two round loops),
     or None when it is switched off or cannot be built here; built once per process (the first call compiles or
     loads them from the disk cache, later calls are free)."""
     global _kernels, _loaded
@@ -675,7 +717,7 @@ def _build():
         return load_inline(
             f"lgbnd_fused_{_cpu_kind()}", cpp_sources=_SOURCE,
             functions=["gather_add_relu", "layer_norm_residual_scatter", "has_mlp_rows", "mlp_rows", "mlp_rows_avx2",
-                       "has_mlp_rows_bf16", "mlp_rows_bf16", "knn_step_graphs"],
+                       "has_mlp_rows_bf16", "mlp_rows_bf16", "knn_step_graphs", "neighbourhood_moments"],
             extra_cflags=["-O3", "-march=native", "-fopenmp-simd"], verbose=False)
     except Exception as e:  # a failed build leaves the eager round: same results, slower
         log.warning("compiled CPU kernels could not be built (%s): the eager GNN and KD-trees run", e)

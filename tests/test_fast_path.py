@@ -126,6 +126,28 @@ def _compiled_kernels(otherwise: str):
     return kernels
 
 
+def test_the_compiled_neighbourhood_moments_are_the_torch_ones(monkeypatch):
+    """lgbnd.fused's one-pass sums behind the normals give exactly the torch code's values (the same float32
+    operations in index_add_'s order), for a step's graph and for a shuffled, unsorted one."""
+    import lgbnd.features
+    from lgbnd.features import neighbourhood_moments
+
+    _compiled_kernels("the torch code")
+    rng = np.random.default_rng(5)
+    pos = torch.from_numpy(rng.uniform(0, 0.1, (900, 3))).float()
+    batch = torch.from_numpy(np.repeat(np.arange(3), 300))
+    senders, receivers = knn_graph(pos, batch, 0.03, 12)
+    shuffled = torch.from_numpy(rng.permutation(senders.shape[0]))
+    for graph in ((senders, receivers), (senders[shuffled], receivers[shuffled])):
+        compiled = neighbourhood_moments(pos, *graph)
+        with monkeypatch.context() as patch:
+            patch.setattr(lgbnd.features, "cpu_kernels", lambda: None)
+            torch_code = neighbourhood_moments(pos, *graph)
+        assert compiled[0].max() > 5  # real neighbourhoods
+        for a, b in zip(compiled, torch_code):
+            assert torch.equal(a, b)
+
+
 def test_the_grid_search_gives_the_kd_trees_graphs(monkeypatch):
     """With the step's layout (terrain first, then tool), lgbnd.fused's C++ grid search answers
     knn_graph_and_neighbours: the same graphs, edge for edge, as the KD-tree path."""
