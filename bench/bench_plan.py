@@ -90,8 +90,9 @@ def main(argv: list[str] | None = None) -> int:
             best = [r.score if r.improves else r.candidate.score for r in runs[k] if r.evaluated]  # best predicted
             scores = [v for v in best if np.isfinite(v)]
             l1[k].append(np.mean(scores) if scores else float("nan"))
+            l1_text = f"{l1[k][-1] * 1e3:.2f}e-3 m" if np.isfinite(l1[k][-1]) else "none (no rollout finished)"
             print(f"  batch {b}, {k} shard(s): {rollouts[k][-1]:.1f} rollouts (batches {runs[k][0].batch_sizes}), "
-                  f"L1 {l1[k][-1] * 1e3:.2f}e-3 m, verdicts {[r.verdict for r in runs[k]]}", file=sys.stderr)
+                  f"L1 {l1_text}, verdicts {[r.verdict for r in runs[k]]}", file=sys.stderr)
     for dyn in dyns.values():
         dyn.close()
     now = runs[shard_counts[0]][0].current_score
