@@ -59,6 +59,9 @@ class PlanDecision(PlanVerdict):
     state_after: str = "empty"  # predicted scoop state after the plan
     candidate: Candidate | None = None  # the best evaluated trajectory when it was rejected (verdict no_improvement)
     seed: int | None = None
+    # verdict not_evaluated: about how long one rollout of the shortest trajectory drawn takes here (s, the
+    # measured step cost times its steps), the least budget that could evaluate one; None when unknown
+    rollout_s: float | None = None
 
     @property
     def budget_exhausted(self) -> bool:
@@ -83,7 +86,8 @@ def decide(planner: str, family: str, state: str, grid: Grid, now: np.ndarray, c
 
 
 def verdict_line(verdict: str, current_score: float, score: float, seconds: float,
-                 candidate_score: float | None = None, family: str | None = None) -> str:
+                 candidate_score: float | None = None, family: str | None = None,
+                 rollout_s: float | None = None) -> str:
     """One sentence a person can act on: what a plan is predicted to do, or why it does nothing (scores in m).
 
     A dump that empties the scoop where no scored cell changes (a spoil area) leaves the L1
@@ -101,14 +105,16 @@ def verdict_line(verdict: str, current_score: float, score: float, seconds: floa
         if candidate_score is not None and candidate_score < current_score and family != "dump":
             best += ", a gain too small to trust"  # below the planner's min_gain margin
         return f"verdict: no improving plan found in {seconds:.1f} s: do nothing (L1 now {now:.2f} mm{best})"
-    return (f"verdict: not evaluated: no rollout finished within {seconds:.1f} s: do nothing (L1 now {now:.2f} mm); "
-            "give a larger budget")
+    larger = "give a larger budget" if rollout_s is None else \
+        f"give a budget above {rollout_s:.1f} s (one rollout takes about that here)"
+    return f"verdict: not evaluated: no rollout finished within {seconds:.1f} s: do nothing (L1 now {now:.2f} mm); {larger}"
 
 
 def describe(plan: PlanDecision) -> list[str]:
     """Human-readable lines: the verdict, the trajectory with units (if any), rollouts, time."""
     candidate_score = None if plan.candidate is None else plan.candidate.score
-    lines = [verdict_line(plan.verdict, plan.current_score, plan.score, plan.elapsed, candidate_score, plan.family)]
+    lines = [verdict_line(plan.verdict, plan.current_score, plan.score, plan.elapsed, candidate_score, plan.family,
+                          plan.rollout_s)]
     shown = plan.params if plan.params is not None else (plan.candidate.params if plan.candidate else None)
     if shown is not None:
         specs = {s.name: s for s in FAMILIES[shown.family]}

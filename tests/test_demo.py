@@ -7,9 +7,9 @@ import numpy as np
 from lgbnd_service.demo import Panel, hole_target, plan_figure, render_panels, synthetic_bed
 
 
-def _plan(verdict: str, poses: np.ndarray, predicted, score: float, now: float, candidate=None):
+def _plan(verdict: str, poses: np.ndarray, predicted, score: float, now: float, candidate=None, rollout_s=None):
     return SimpleNamespace(verdict=verdict, improves=verdict == "improves", poses=poses, predicted=predicted,
-                           score=score, current_score=now, time_s=3.0, candidate=candidate)
+                           score=score, current_score=now, time_s=3.0, candidate=candidate, rollout_s=rollout_s)
 
 
 def _drag(x0: float, x1: float, y: float) -> np.ndarray:
@@ -57,9 +57,10 @@ def test_a_rejected_plan_says_so_and_shows_what_was_rejected():
     assert "observed 8.50 mm" in fig._suptitle.get_text()
     dashed = [line for line in panels[2].get_lines() if len(line.get_xdata()) == 11]
     assert dashed and dashed[0].get_linestyle() == "--"
-    nothing = _plan("not_evaluated", np.empty((0, 6)), SimpleNamespace(data=bed.data), 0.0085, 0.0085)
+    nothing = _plan("not_evaluated", np.empty((0, 6)), SimpleNamespace(data=bed.data), 0.0085, 0.0085, rollout_s=4.25)
     fig = plan_figure(nothing, bed.data, target, mask, None, None, "none")
     assert "not evaluated" in fig._suptitle.get_text()
+    assert "give a budget above 4.2 s" in fig._suptitle.get_text()  # what the worker measured one rollout needs
     assert fig.axes[2].texts and "nothing evaluated" in fig.axes[2].texts[0].get_text()
 
 

@@ -306,6 +306,22 @@ def test_a_plan_with_no_finished_rollout_is_not_evaluated(model, small):
     assert describe(res)[0].startswith("verdict: not evaluated")
 
 
+def test_a_plan_too_short_for_one_rollout_says_what_budget_would_do(model, small):
+    """When the budget ends the only rollout, the plan says how long one takes here (the dynamics' measured
+    step cost times the shortest drawn trajectory's steps), so the caller knows what budget to give."""
+    store, target = small
+    dynamics = ModelDynamics(model)
+    dynamics.step_cost = StepCost(seconds=0.5)  # as measured by a slow machine's earlier plans
+    res = plan_mppi(dynamics, store, target, budget=0.05, batch_size=4, seed=0)
+    assert res.verdict == "not_evaluated" and res.rollouts == 0 and res.batch_sizes == [1]
+    per_step = dynamics.step_cost.seconds(False)
+    assert res.rollout_s is not None and res.rollout_s > res.elapsed and res.rollout_s >= 10 * per_step
+    assert f"give a budget above {res.rollout_s:.1f} s" in describe(res)[0]
+    # with no time for a single step, nothing was measured: the plan says only that the budget was too short
+    nothing = plan_mppi(ModelDynamics(model), store, target, budget=0.0, batch_size=4, seed=0)
+    assert nothing.rollout_s is None and describe(nothing)[0].endswith("give a larger budget")
+
+
 def test_mppi_and_heuristic_report_the_same_l1_now():
     store = toy_store(toy_terrain())
     mask = np.zeros((N, N), bool)

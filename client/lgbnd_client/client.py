@@ -146,6 +146,7 @@ class Plan(PlanVerdict):
     stopped_by: str
     state_after: str
     candidate: Candidate | None  # the best rejected trajectory (verdict "no_improvement")
+    rollout_s: float | None  # verdict "not_evaluated": about how long one rollout takes on the worker, s
     raw: PlanResult = field(repr=False)
 
 
@@ -187,6 +188,7 @@ def to_plan(r: PlanResult) -> Plan:
         r.stopped_by,
         r.state_after,
         candidate,
+        r.rollout_s,
         r,
     )
 

@@ -452,6 +452,9 @@ class PlanResult(_Out):
     state_after: str = Field(description="predicted scoop state after the plan")
     candidate: CandidateMsg | None = Field(None, description="with verdict no_improvement: the best rejected trajectory")
     seed: int | None = None
+    rollout_s: float | None = Field(None, description="with verdict not_evaluated: about how long one rollout of the "
+                                    "shortest trajectory drawn takes on this worker, s (its measured step time x that "
+                                    "trajectory's steps), the least budget that could evaluate one; None when unknown")
     precision: Literal[PRECISIONS] = Field("fp32", description="the GNN arithmetic the rollouts ran in")
     motions: Literal[MOTIONS] = Field("trained", description="the motions MPPI searched")
 

@@ -138,7 +138,8 @@ def verdict_sentence(plan) -> str:
     from lgbnd.planner import verdict_line
 
     c = plan.candidate
-    return verdict_line(plan.verdict, plan.current_score, plan.score, plan.time_s, None if c is None else c.score)
+    return verdict_line(plan.verdict, plan.current_score, plan.score, plan.time_s, None if c is None else c.score,
+                        rollout_s=plan.rollout_s)
 
 
 def _sapien_available() -> bool:

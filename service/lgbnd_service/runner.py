@@ -175,6 +175,7 @@ def plan_message(model: str, res, encoding: str, precision: str = "fp32", motion
             poses=poses_to_msgs(c.poses), predicted=heightmap(c.predicted), score=float(c.score),
             state_after=c.state_after),
         seed=res.seed,
+        rollout_s=res.rollout_s,
         precision=precision,
         motions=motions,
     )
