@@ -562,9 +562,9 @@ def plan_mppi(
             mean, std = mppi_update(u, ranked, temperature, space.periodic, min_std, max_std)
         if truncated:
             break
-    rollout_s = None  # nothing evaluated: what one rollout would have needed, where the dynamics measured it
-    if best is None and sized and iteration and dynamics.step_cost.seconds(is_carrying(carried)) is not None:
-        rollout_s = dynamics.step_cost.seconds(is_carrying(carried)) * min(len(p) - 1 for p in paths)
+    # nothing evaluated: what one rollout would have needed, where the dynamics measured its step cost
+    per_step = dynamics.step_cost.seconds(is_carrying(carried)) if sized else None
+    rollout_s = per_step * min(len(p) - 1 for p in paths) if best is None and iteration and per_step else None
     return decide("mppi", space.family, state, grid, now, current_score, best, accepted, rollouts=rollouts,
                   iterations=iteration, elapsed=time.perf_counter() - t0, history=history, batch_sizes=batch_sizes,
                   stopped_by=stopped_by, truncated_batch=truncated, seed=seed, rollout_s=rollout_s)

@@ -57,10 +57,10 @@ def test_a_rejected_plan_says_so_and_shows_what_was_rejected():
     assert "observed 8.50 mm" in fig._suptitle.get_text()
     dashed = [line for line in panels[2].get_lines() if len(line.get_xdata()) == 11]
     assert dashed and dashed[0].get_linestyle() == "--"
-    nothing = _plan("not_evaluated", np.empty((0, 6)), SimpleNamespace(data=bed.data), 0.0085, 0.0085, rollout_s=4.25)
+    nothing = _plan("not_evaluated", np.empty((0, 6)), SimpleNamespace(data=bed.data), 0.0085, 0.0085, rollout_s=4.31)
     fig = plan_figure(nothing, bed.data, target, mask, None, None, "none")
     assert "not evaluated" in fig._suptitle.get_text()
-    assert "give a budget above 4.2 s" in fig._suptitle.get_text()  # what the worker measured one rollout needs
+    assert "give a budget above 4.3 s" in fig._suptitle.get_text()  # what the worker measured one rollout needs
     assert fig.axes[2].texts and "nothing evaluated" in fig.axes[2].texts[0].get_text()
 
 
