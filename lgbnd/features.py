@@ -56,8 +56,13 @@ def _smallest_eigenvectors(upper: torch.Tensor) -> tuple[torch.Tensor, torch.Ten
     the eigenvector as the largest cross product of two rows of ``cov - lambda_min I``, then one
     Rayleigh-quotient refinement of lambda_min and the cross product again. ``well_posed`` is
     False where the gap between the two smallest eigenvalues is below ``_EIGEN_GAP`` times the
-    largest (collinear, duplicate or isotropic points); there the vector is arbitrary.
+    largest (collinear, duplicate or isotropic points); there the vector is arbitrary. On CPU one
+    compiled loop (``lgbnd.fused``) does the same operations row by row.
     """
+    kernels = cpu_kernels()
+    if kernels is not None and upper.device.type == "cpu" and upper.dtype == torch.float64:
+        vectors, well_posed = kernels.smallest_eigenvectors(upper.contiguous(), _EIGEN_GAP)
+        return vectors, well_posed
     a00, a01, a02, a11, a12, a22 = upper.t().contiguous()  # (n,) each
     q = (a00 + a11 + a22) / 3
     d00, d11, d22 = a00 - q, a11 - q, a22 - q

@@ -10,8 +10,9 @@ activations split into a bfloat16 and the bfloat16 of its remainder, float32 sum
 else float32. Without AVX2, two smaller loops (``gather_add_relu``, ``layer_norm_residual_scatter``)
 fuse the round's passes around oneDNN's GEMMs instead.
 ``knn_step_graphs`` is the step's neighbour search (``lgbnd.graph.knn_graph_and_neighbours``) and
-``neighbourhood_moments`` the sums behind its surface normals (``lgbnd.features.estimate_normals``),
-built here so that one compiled module serves the step. Measured in bench/RESULTS.md.
+``neighbourhood_moments`` and ``smallest_eigenvectors`` the sums and the closed-form eigenvectors
+behind its surface normals (``lgbnd.features.estimate_normals``), built here so that one compiled
+module serves the step. Measured in bench/RESULTS.md.
 
 The kernels are compiled on first use with ``torch.utils.cpp_extension.load_inline`` (g++ and
 ninja, ``-march=native``; about half a minute once, then cached on disk per CPU kind) and used only
@@ -39,6 +40,7 @@ _SOURCE = r"""
 #include <algorithm>
 #include <cmath>
 #include <cstring>
+#include <limits>
 #include <vector>
 
 // x[i] = relu(x[i] + at_receiver[receivers[i]] + at_sender[senders[i]]), in place
@@ -565,6 +567,64 @@ std::vector<torch::Tensor> neighbourhood_moments(torch::Tensor pos, torch::Tenso
   return {count, rel_self, cov};
 }
 
+// lgbnd.features._smallest_eigenvectors' closed form, row by row in float64 with the torch code's
+// operations in its order (no fused multiply-adds; acos and cos are the C library's): for each
+// symmetric 3 x 3 matrix given as (xx, xy, xz, yy, yz, zz), the unit eigenvector of its smallest
+// eigenvalue and whether that eigenvalue is well separated (gap above gap_ratio x the largest).
+// Returns {vectors (n, 3), well_posed (n,)}.
+__attribute__((optimize("fp-contract=off")))
+static void null_vector(const double* a, double lam, double* v) {
+  const double a00 = a[0], a01 = a[1], a02 = a[2], a11 = a[3], a12 = a[4], a22 = a[5];
+  const double r00 = a00 - lam, r11 = a11 - lam, r22 = a22 - lam;
+  const double c[3][3] = {
+      {a01 * a12 - a02 * r11, a02 * a01 - r00 * a12, r00 * r11 - a01 * a01},  // row 0 x row 1
+      {a01 * r22 - a02 * a12, a02 * a02 - r00 * r22, r00 * a12 - a01 * a02},  // row 0 x row 2
+      {r11 * r22 - a12 * a12, a12 * a02 - a01 * r22, a01 * a12 - r11 * a02}};  // row 1 x row 2
+  int best = 0;
+  double best_sq = c[0][0] * c[0][0] + c[0][1] * c[0][1] + c[0][2] * c[0][2];
+  for (int t = 1; t < 3; ++t) {
+    const double sq = c[t][0] * c[t][0] + c[t][1] * c[t][1] + c[t][2] * c[t][2];
+    if (sq > best_sq) { best = t; best_sq = sq; }
+  }
+  const double norm = std::max(std::sqrt(c[best][0] * c[best][0] + c[best][1] * c[best][1] + c[best][2] * c[best][2]),
+                               std::numeric_limits<double>::min());
+  for (int i = 0; i < 3; ++i) v[i] = c[best][i] / norm;
+}
+
+__attribute__((optimize("fp-contract=off")))
+std::vector<torch::Tensor> smallest_eigenvectors(torch::Tensor upper, double gap_ratio) {
+  check(upper, torch::kDouble, 2);
+  TORCH_CHECK(upper.size(1) == 6, "smallest_eigenvectors: rows of 6 entries expected");
+  const int64_t n = upper.size(0);
+  const double* u = upper.data_ptr<double>();
+  torch::Tensor vectors = torch::empty({n, 3}, torch::kDouble), well_posed = torch::empty({n}, torch::kBool);
+  double* out = vectors.data_ptr<double>();
+  bool* ok = well_posed.data_ptr<bool>();
+  const double third = 2 * M_PI / 3;
+  for (int64_t i = 0; i < n; ++i) {
+    const double* a = u + 6 * i;
+    const double a00 = a[0], a01 = a[1], a02 = a[2], a11 = a[3], a12 = a[4], a22 = a[5];
+    const double q = (a00 + a11 + a22) / 3;
+    const double d00 = a00 - q, d11 = a11 - q, d22 = a22 - q;
+    const double p = std::sqrt((d00 * d00 + d11 * d11 + d22 * d22 + 2 * (a01 * a01 + a02 * a02 + a12 * a12)) / 6);
+    const double inv_p = 1 / (p > 0 ? p : 1.0);
+    const double b00 = d00 * inv_p, b11 = d11 * inv_p, b22 = d22 * inv_p, b01 = a01 * inv_p, b02 = a02 * inv_p,
+                 b12 = a12 * inv_p;
+    const double det_b = b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02);
+    const double phi = std::acos(std::min(1.0, std::max(-1.0, det_b / 2))) / 3;
+    const double largest = q + 2 * p * std::cos(phi);
+    const double smallest = q + 2 * p * std::cos(phi + third);
+    const double middle = 3 * q - largest - smallest;
+    ok[i] = middle - smallest > gap_ratio * largest;
+    double v[3];
+    null_vector(a, smallest, v);
+    const double rayleigh = a00 * v[0] * v[0] + a11 * v[1] * v[1] + a22 * v[2] * v[2] +
+                            2 * (a01 * v[0] * v[1] + a02 * v[0] * v[2] + a12 * v[1] * v[2]);
+    null_vector(a, rayleigh, out + 3 * i);
+  }
+  return {vectors, well_posed};
+}
+
 // The step's two neighbour graphs on packed, shifted float64 points whose first n_terrain rows are
 // terrain and the rest tool (lgbnd.graph.knn_graph_and_neighbours' CPU contract): a uniform grid of
 // cells as wide as the larger radius, each query scanning its 27 cells and keeping its nearest in a
@@ -691,7 +751,7 @@ def _cpu_kind() -> str:
 
 def cpu_kernels():
     """The compiled module (``mlp_rows``, ``mlp_rows_avx2``, ``mlp_rows_bf16``, ``knn_step_graphs``,
-    ``neighbourhood_moments``, the two round loops),
+    ``neighbourhood_moments``, ``smallest_eigenvectors``, the two round loops),
     or None when it is switched off or cannot be built here; built once per process (the first call compiles or
     loads them from the disk cache, later calls are free)."""
     global _kernels, _loaded
@@ -717,7 +777,7 @@ def _build():
         return load_inline(
             f"lgbnd_fused_{_cpu_kind()}", cpp_sources=_SOURCE,
             functions=["gather_add_relu", "layer_norm_residual_scatter", "has_mlp_rows", "mlp_rows", "mlp_rows_avx2",
-                       "has_mlp_rows_bf16", "mlp_rows_bf16", "knn_step_graphs", "neighbourhood_moments"],
+                       "has_mlp_rows_bf16", "mlp_rows_bf16", "knn_step_graphs", "neighbourhood_moments", "smallest_eigenvectors"],
             extra_cflags=["-O3", "-march=native", "-fopenmp-simd"], verbose=False)
     except Exception as e:  # a failed build leaves the eager round: same results, slower
         log.warning("compiled CPU kernels could not be built (%s): the eager GNN and KD-trees run", e)

@@ -148,6 +148,28 @@ def test_the_compiled_neighbourhood_moments_are_the_torch_ones(monkeypatch):
             assert torch.equal(a, b)
 
 
+def test_the_compiled_eigenvectors_are_the_torch_ones(monkeypatch):
+    """lgbnd.fused's closed-form eigenvectors do the torch code's operations row by row: the same
+    well-posed flags and vectors within one float64 rounding (acos and cos differ by an ulp), also on
+    degenerate rows (zero, isotropic, collinear)."""
+    import lgbnd.features
+    from lgbnd.features import _smallest_eigenvectors
+
+    _compiled_kernels("the torch code")
+    rng = np.random.default_rng(6)
+    pts = torch.from_numpy(rng.normal(size=(2000, 13, 3)) * np.array([1.0, 0.7, 0.05]))
+    rel = pts - pts.mean(1, keepdim=True)
+    cov = torch.einsum("nki,nkj->nij", rel, rel) / 13
+    line = torch.outer(torch.tensor([1.0, 2.0, 0.5]), torch.tensor([1.0, 2.0, 0.5]))
+    cov = torch.cat([cov, torch.zeros(1, 3, 3), torch.eye(3)[None], line[None]])
+    upper = cov.reshape(-1, 9)[:, [0, 1, 2, 4, 5, 8]].contiguous()
+    compiled = _smallest_eigenvectors(upper)
+    monkeypatch.setattr(lgbnd.features, "cpu_kernels", lambda: None)
+    torch_code = _smallest_eigenvectors(upper)
+    assert torch.equal(compiled[1], torch_code[1]) and not compiled[1][-3:].any() and compiled[1][:-3].all()
+    torch.testing.assert_close(compiled[0], torch_code[0], rtol=0, atol=1e-15)
+
+
 def test_the_grid_search_gives_the_kd_trees_graphs(monkeypatch):
     """With the step's layout (terrain first, then tool), lgbnd.fused's C++ grid search answers
     knn_graph_and_neighbours: the same graphs, edge for edge, as the KD-tree path."""
