@@ -61,8 +61,7 @@ def _smallest_eigenvectors(upper: torch.Tensor) -> tuple[torch.Tensor, torch.Ten
     """
     kernels = cpu_kernels()
     if kernels is not None and upper.device.type == "cpu" and upper.dtype == torch.float64:
-        vectors, well_posed = kernels.smallest_eigenvectors(upper.contiguous(), _EIGEN_GAP)
-        return vectors, well_posed
+        return tuple(kernels.smallest_eigenvectors(upper.contiguous(), _EIGEN_GAP))
     a00, a01, a02, a11, a12, a22 = upper.t().contiguous()  # (n,) each
     q = (a00 + a11 + a22) / 3
     d00, d11, d22 = a00 - q, a11 - q, a22 - q

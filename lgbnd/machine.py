@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ctypes
+import functools
 import os
 import platform
 import sys
@@ -22,6 +23,7 @@ def describe_machine(device: str = "cpu") -> str:
             f"with {torch.get_num_threads()} thread(s), GPU: {gpu}, load average {os.getloadavg()[0]:.1f}")
 
 
+@functools.cache  # read once per process: bf16 steps ask on every call
 def cpu_flags() -> frozenset[str]:
     """The CPU's feature flags as Linux lists them (/proc/cpuinfo); empty where there is none."""
     try:
