@@ -9,6 +9,13 @@ per-pair ratios, and the largest difference of their displacements. Both share t
 allocator setting (``lgbnd.machine.keep_freed_memory``; ``bench_step.py --allocator`` measures it).
 
     python bench/bench_commits.py --base 56e49b2 [--batches 1,16] [--pairs 12] [--checkpoint DIR]
+
+``--rollouts SCOOPS``: instead of repeating one step, whole rollouts of planner-style scoops
+(``bench_step.py --rollouts``'s, on bench_plan's bed), ``--batches`` at a time, alternated per pair,
+each pair on scoops of its own. A repeated step sees the same shapes at every call; in planning
+the RoI, and with it every row count, changes at each step and no two scoops are alike, so what a
+per-shape cache (oneDNN's primitives) costs shows only here. Rollouts amplify rounding: a last-bit
+difference in one step can move some particles by centimetres at the end of a scoop.
 """
 
 from __future__ import annotations
@@ -61,6 +68,7 @@ def main() -> None:
     ap.add_argument("--checkpoint", default=str(default_checkpoint()))
     ap.add_argument("--batches", default="1,16")
     ap.add_argument("--pairs", type=int, default=12)
+    ap.add_argument("--rollouts", type=int, default=0, help="planner-style scoops per pair (0: repeated steps)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as tmp:
@@ -68,6 +76,9 @@ def main() -> None:
         current = load_checkpoint(args.checkpoint).eval()
         earlier = base.checkpoint.load_checkpoint(args.checkpoint).eval()
         print(f"machine: {describe_machine('cpu')}")
+        if args.rollouts:
+            rollout_pairs(base, earlier, current, args)
+            return
         print(f"\n## The step at {args.base} vs the current one: {args.checkpoint}, mid-drag windows, "
               f"{args.pairs} alternated pairs, CPU time\n")
         print("| batch | RoI / sample | base (ms / sample-step) | current (ms / sample-step) | speed-up (median pair) | "
@@ -94,6 +105,39 @@ def main() -> None:
             print(f"| {b} | {new_out.active.shape[0] / b:.0f} | {ms['base']:.2f} | {ms['current']:.2f} | "
                   f"{np.median(ratio):.2f}x | [{np.percentile(ratio, 25):.2f}, {np.percentile(ratio, 75):.2f}] | "
                   f"{diff:.1e} |", flush=True)
+
+
+def rollout_pairs(base, earlier, current, args) -> None:
+    """Seconds per rollout of ``args.rollouts`` planner-style scoops at each of ``args.batches``, alternated."""
+    from bench_plan import task
+    from bench_precision import scoop_paths
+    from lgbnd.rollout import rollout
+
+    import lgbnd_base.rollout  # a rollout only reads the store: both use the same one
+
+    store, target, mask = task(0.4, current.fill_density, 0)
+    draws = [scoop_paths(store, target, mask, current.scoop, args.rollouts, seed)[0] for seed in range(args.pairs + 1)]
+    steps = np.array([len(p) - 1 for paths in draws[1:] for p in paths])
+    print(f"\n## Rollouts at {args.base} vs the current code: {args.checkpoint}, {args.rollouts} planner-style scoops "
+          f"per pair ({np.median(steps):.0f} steps median, {steps.min()}-{steps.max()}), {args.pairs} alternated pairs "
+          f"and a warm-up pair, CPU time\n")
+    print("| batch | base (s / rollout) | current (s / rollout) | speed-up (median pair) | quartiles | "
+          "max difference of the final positions (m) |")
+    print("|---|---|---|---|---|---|")
+    runs = (("base", earlier, lgbnd_base.rollout.rollout), ("current", current, rollout))
+    for b in [int(x) for x in args.batches.split(",")]:
+        times, finals = {"base": [], "current": []}, {}
+        for i, paths in enumerate(draws):  # pair 0 warms up
+            for name, model, run in runs if i % 2 else runs[::-1]:
+                t0 = time.thread_time()
+                finals[name] = [p for lo in range(0, len(paths), b) for p in run(model, store, paths[lo : lo + b]).positions]
+                if i:
+                    times[name].append((time.thread_time() - t0) / len(paths))
+        diff = max(float(np.abs(a - c).max()) for a, c in zip(finals["base"], finals["current"]))
+        ratio = np.array(times["base"]) / np.array(times["current"])
+        s = {k: float(np.median(v)) for k, v in times.items()}
+        print(f"| {b} | {s['base']:.3f} | {s['current']:.3f} | {np.median(ratio):.2f}x | "
+              f"[{np.percentile(ratio, 25):.2f}, {np.percentile(ratio, 75):.2f}] | {diff:.1e} |", flush=True)
 
 
 if __name__ == "__main__":

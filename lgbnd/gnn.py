@@ -72,17 +72,14 @@ def mlp(d_in: int, hidden: int, d_out: int, layers: int, layer_norm: bool = True
 
 EDGE_CHUNK = 8192  # edges per slice of an inference round: its (chunk, hidden) temporaries stay in L2
 FUSED_WIDTH = 64  # the hidden width lgbnd.fused's whole-MLP kernel is written for
-# oneDNN's linear with the bias and ReLU in its epilogue (no separate passes over the output);
-# inference only (no autograd formula). Measured bit-identical to addmm + relu_ on this CPU.
-_ONEDNN_LINEAR = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
 
 
 def linear(x: torch.Tensor, layer: nn.Linear, relu: bool) -> torch.Tensor:
-    """(rows, in) -> (rows, out): ``layer(x)``, then ReLU if ``relu``."""
-    fused = _ONEDNN_LINEAR and x.device.type == "cpu" and x.dtype == torch.float32
-    # the fused op has no autocast rule: under bf16 autocast it would silently run in float32
-    if fused and not torch.is_grad_enabled() and not torch.is_autocast_enabled("cpu"):
-        return torch.ops.mkldnn._linear_pointwise(x, layer.weight, layer.bias, "relu" if relu else "none", [], "")
+    """(rows, in) -> (rows, out): ``layer(x)``, then ReLU if ``relu``.
+
+    Not oneDNN's fused linear + ReLU: it builds a new primitive for every new row count (0.9
+    against 0.06 ms for 300 rows here), and a rollout's row counts change at every step.
+    """
     x = torch.addmm(layer.bias, x, layer.weight.t())
     return torch.relu_(x) if relu else x
 
