@@ -8,7 +8,7 @@ time with every intermediate in registers or L1, its GEMMs as FMA loops (AVX-512
 ``mlp_rows_bf16`` is the same MLP on AMX tiles (``precision="bf16"``): bfloat16 weights,
 activations split into a bfloat16 and the bfloat16 of its remainder, float32 sums, everything
 else float32. Without AVX2, two smaller loops (``gather_add_relu``, ``layer_norm_residual_scatter``)
-fuse the round's passes around oneDNN's GEMMs instead.
+fuse the round's passes around torch's GEMMs instead.
 ``knn_step_graphs`` is the step's neighbour search (``lgbnd.graph.knn_graph_and_neighbours``) and
 ``neighbourhood_moments`` and ``smallest_eigenvectors`` the sums and the closed-form eigenvectors
 behind its surface normals (``lgbnd.features.estimate_normals``), built here so that one compiled

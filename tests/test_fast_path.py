@@ -258,6 +258,19 @@ def test_gnn_matches_reference_with_gradients(monkeypatch, chunk):
         assert_close(grads[0][name], ref, rtol=1e-4)
 
 
+def test_the_decoder_is_the_eager_module_bit_for_bit():
+    """The inference decoder (``run_mlp``) gives exactly what ``nn.Sequential`` gives, at every row
+    count: oneDNN's fused linear, used here before, differed in the last bit for the 3-wide output
+    layer (and rebuilt its primitive for every new row count)."""
+    from lgbnd.gnn import run_mlp
+
+    decoder = load_checkpoint(SHIPPED).gnn.decoder
+    with torch.no_grad():
+        for rows in (1, 7, 300, 301, 2049):
+            x = torch.randn(rows, decoder[0].in_features, generator=torch.Generator().manual_seed(rows))
+            assert torch.equal(run_mlp(decoder, x), decoder(x))
+
+
 def test_gnn_outputs_skips_only_what_the_tool_rows_need():
     """``outputs=n`` (the terrain rows) gives the first n rows of the full forward, with the same
     gradients, and falls back to the full computation when the receivers are not sorted."""
