@@ -28,9 +28,10 @@ is rolled out. After each iteration, with costs ``c_i``::
 which keeps the update meaningful whatever the scale of the task's L1.
 
 Budgets: with a budget and dynamics that measure their own cost (``step_cost``, a
-:class:`StepCost` kept apart for dumps and scoops), every batch is sized to finish in the
-time left (:func:`affordable_batch`; the first batch of each kind is a probe of
-:data:`PROBE_BATCH`). The L-GBND adapter also checks the deadline before every model
+:class:`StepCost` kept apart for dumps and scoops, per process; ``shards``, the processes a
+batch is split over), every batch holds the drawn paths that fit in the time left
+(:func:`affordable_batch`, which passes over paths too long to finish; the first batch of each
+kind is a probe of :data:`PROBE_BATCH`). The L-GBND adapter also checks the deadline before every model
 step. A sample whose path has not finished when the deadline passes is dropped (its
 cost is +inf and it does not count as a rollout), so a plan returns within about one
 batched model step of its budget. The result always says how many rollouts, iterations
@@ -118,7 +119,7 @@ def reaches_material(store: TerrainStore, path: np.ndarray, scoop: ScoopGeometry
 
 
 class StepCost:
-    """Measured model time per sample and step, the estimate the planner sizes its batches with.
+    """Measured model time per sample and step in one process, the estimate the planner sizes its batches with.
 
     Paths that carry material (dumps) and paths that do not (scoops, pushes) are kept
     apart: a dump's steps move a few held particles and cost about half a scoop's (a 10 s
@@ -161,6 +162,7 @@ class ModelDynamics:
         self.hold_threshold = int(hold_threshold)
         self.contact_clearance = float(model.gnn_config.radius)  # farther than this, a tool particle has no edge
         self.step_cost = StepCost()
+        self.shards = 1  # one process rolls out the whole batch
 
     def predict(self, store, paths, grid, *, carried=None, deadline=None) -> BatchPrediction:
         if not paths:
@@ -392,16 +394,28 @@ EXCESS_SHARE = 0.75
 COST_SAFETY = 1.25  # a batch is sized to finish in remaining time / COST_SAFETY
 
 
-def affordable_batch(steps: Sequence[int], remaining: float, sample_step_seconds: float | None) -> int:
-    """How many of the drawn paths (their step counts, in order) to roll out in ``remaining`` seconds.
+def affordable_batch(steps: Sequence[int], remaining: float, sample_step_seconds: float | None,
+                     shards: int = 1) -> np.ndarray:
+    """Which of the drawn paths (their step counts, in drawn order) to roll out in ``remaining`` seconds: their indices.
 
-    With no cost estimate yet (``None``) a probe of :data:`PROBE_BATCH`; otherwise the longest
-    prefix whose predicted cost (``sample_step_seconds`` per sample and step) fits, at least one.
+    With no cost estimate yet (``None``) a probe: the first :data:`PROBE_BATCH` (at least one per
+    shard). Otherwise every path, in drawn order, that still fits: a batch is predicted to take
+    ``sample_step_seconds`` (per sample and step in one process) times its busiest shard's steps,
+    about max(total / ``shards``, longest path), times :data:`COST_SAFETY`. A path too long for the
+    time left is passed over rather than started, since the deadline would drop it unfinished; so a
+    tight budget evaluates the shorter of its draws. When none fits, the shortest alone: the one most
+    likely to finish, and a new measurement of the cost.
     """
+    steps = np.asarray(steps, np.float64)
     if sample_step_seconds is None:
-        return min(len(steps), PROBE_BATCH)
-    cost = np.cumsum(np.asarray(steps, np.float64)) * sample_step_seconds * COST_SAFETY
-    return max(1, int((cost <= remaining).sum()))
+        return np.arange(min(len(steps), max(PROBE_BATCH, shards)))
+    budget = remaining / (sample_step_seconds * COST_SAFETY)  # in steps of the busiest shard
+    kept, total, longest = [], 0.0, 0.0
+    for i, s in enumerate(steps):
+        if max((total + s) / shards, longest, s) <= budget:
+            kept.append(i)
+            total, longest = total + s, max(longest, s)
+    return np.array(kept, np.int64) if kept else np.array([int(np.argmin(steps))], np.int64)
 
 
 def interleave(n_first: int, n_second: int) -> np.ndarray:
@@ -490,6 +504,7 @@ def plan_mppi(
     carried = carried_particles(store, state, tool_pose, dynamics.scoop)
     now, current_score = scorer.now(store, carried)
     sized = deadline is not None and hasattr(dynamics, "step_cost")  # the dynamics measures its cost
+    shards = int(getattr(dynamics, "shards", 1))  # processes a batch is split over
 
     def path_of(u_row: np.ndarray) -> np.ndarray:
         return tool_path(store, space.to_params(u_row), scorer.empty_height, carried)
@@ -529,9 +544,9 @@ def plan_mppi(
             pool_u, pool_paths = np.concatenate([proposed_u, u]), proposed_paths + paths
             u, paths = pool_u[order], [pool_paths[i] for i in order]
         if sized:
-            n = affordable_batch([len(p) - 1 for p in paths], deadline - time.perf_counter(),
-                                 dynamics.step_cost.seconds(is_carrying(carried)))
-            u, paths = u[:n], paths[:n]
+            chosen = affordable_batch([len(p) - 1 for p in paths], deadline - time.perf_counter(),
+                                      dynamics.step_cost.seconds(is_carrying(carried)), shards)
+            u, paths = u[chosen], [paths[i] for i in chosen]
         iteration += 1
         batch_sizes.append(len(paths))
         pred = dynamics.predict(store, paths, grid, carried=carried, deadline=deadline)

@@ -80,7 +80,7 @@ class ShardedDynamics:
         self.scoop = model.scoop
         self.shards = int(shards)
         self._local = ModelDynamics(model, hold_threshold)
-        self.step_cost = StepCost()  # wall time per sample-step of the whole batch (all shards)
+        self.step_cost = StepCost()  # per sample-step in one process: a batch's wall time over its busiest shard's steps
         self._pool = None
         if self.shards > 1:
             self._pool = ProcessPoolExecutor(self.shards - 1, mp_context=mp.get_context("spawn"),
@@ -106,7 +106,7 @@ class ShardedDynamics:
             skipped=np.concatenate([p.skipped for p in preds]),
             sample_steps=sum(p.sample_steps for p in preds),
         )
-        self.step_cost.measure(is_carrying(carried), time.perf_counter() - t0, pred.sample_steps)
+        self.step_cost.measure(is_carrying(carried), time.perf_counter() - t0, max(p.sample_steps for p in preds))
         return pred
 
     def close(self) -> None:

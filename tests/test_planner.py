@@ -374,10 +374,19 @@ def test_the_tip_stays_in_the_workspace_without_a_tool_box():
 
 
 def test_affordable_batch_fits_the_time_left():
-    assert affordable_batch([40, 40, 40], 10.0, None) == 2  # no estimate yet: a probe
-    assert affordable_batch([40, 40, 40, 40], 1.0, 0.005) == 4  # 4 * 40 * 5 ms * 1.25 = 1 s
-    assert affordable_batch([40, 40, 40, 40], 0.5, 0.005) == 2
-    assert affordable_batch([40, 40], 0.01, 0.005) == 1  # always at least one
+    def chosen(*args, **kw):
+        return affordable_batch(*args, **kw).tolist()
+
+    assert chosen([40, 40, 40], 10.0, None) == [0, 1]  # no estimate yet: a probe
+    assert chosen([40, 40, 40], 10.0, None, shards=3) == [0, 1, 2]  # at least one per shard
+    assert chosen([40, 40, 40, 40], 1.0, 0.005) == [0, 1, 2, 3]  # 4 * 40 * 5 ms * 1.25 = 1 s
+    assert chosen([40, 40, 40, 40], 0.5, 0.005) == [0, 1]
+    # a path too long for the time left is passed over, not started and dropped at the deadline
+    assert chosen([100, 20, 20], 0.5, 0.005) == [1, 2]
+    # two shards: each takes half of the steps, but one path cannot be split
+    assert chosen([40, 40, 40, 40], 0.5, 0.005, shards=2) == [0, 1, 2, 3]
+    assert chosen([100, 10, 30], 0.5, 0.005, shards=2) == [1, 2]
+    assert chosen([50, 30, 40], 0.01, 0.005) == [1]  # nothing fits: the shortest alone
 
 
 class TimedSweep(SweepDynamics):

@@ -125,6 +125,11 @@ class _ProgressDynamics:
         """The inner dynamics' cost estimate (the planner sizes its batches with it)."""
         return self.inner.step_cost
 
+    @property
+    def shards(self) -> int:
+        """The processes the inner dynamics splits a batch over (the planner sizes its batches with it)."""
+        return int(getattr(self.inner, "shards", 1))
+
     def predict(self, store, paths, grid, **kw):
         if self.context.cancelled():
             raise PlanCancelled("the plan was cancelled")
