@@ -403,8 +403,7 @@ def affordable_batch(steps: Sequence[int], remaining: float, sample_step_seconds
     ``sample_step_seconds`` (per sample and step in one process) times its busiest shard's steps,
     about max(total / ``shards``, longest path), times :data:`COST_SAFETY`. A path too long for the
     time left is passed over rather than started, since the deadline would drop it unfinished; so a
-    tight budget evaluates the shorter of its draws. When none fits, the shortest alone: the one most
-    likely to finish, and a new measurement of the cost.
+    tight budget evaluates the shorter of its draws. None may fit (an empty array).
     """
     steps = np.asarray(steps, np.float64)
     if sample_step_seconds is None:
@@ -415,7 +414,7 @@ def affordable_batch(steps: Sequence[int], remaining: float, sample_step_seconds
         if max((total + s) / shards, longest, s) <= budget:
             kept.append(i)
             total, longest = total + s, max(longest, s)
-    return np.array(kept, np.int64) if kept else np.array([int(np.argmin(steps))], np.int64)
+    return np.array(kept, np.int64)
 
 
 def interleave(n_first: int, n_second: int) -> np.ndarray:
@@ -544,8 +543,14 @@ def plan_mppi(
             pool_u, pool_paths = np.concatenate([proposed_u, u]), proposed_paths + paths
             u, paths = pool_u[order], [pool_paths[i] for i in order]
         if sized:
-            chosen = affordable_batch([len(p) - 1 for p in paths], deadline - time.perf_counter(),
-                                      dynamics.step_cost.seconds(is_carrying(carried)), shards)
+            steps = [len(p) - 1 for p in paths]
+            chosen = affordable_batch(steps, deadline - time.perf_counter(), dynamics.step_cost.seconds(is_carrying(carried)),
+                                      shards)
+            if chosen.size == 0:
+                if best is not None:  # what was evaluated is the answer: return now, not at the deadline
+                    stopped_by = "budget"
+                    break
+                chosen = np.array([int(np.argmin(steps))])  # nothing yet: the shortest may finish, and is measured
             u, paths = u[chosen], [paths[i] for i in chosen]
         iteration += 1
         batch_sizes.append(len(paths))

@@ -386,7 +386,7 @@ def test_affordable_batch_fits_the_time_left():
     # two shards: each takes half of the steps, but one path cannot be split
     assert chosen([40, 40, 40, 40], 0.5, 0.005, shards=2) == [0, 1, 2, 3]
     assert chosen([100, 10, 30], 0.5, 0.005, shards=2) == [1, 2]
-    assert chosen([50, 30, 40], 0.01, 0.005) == [1]  # nothing fits: the shortest alone
+    assert chosen([50, 30, 40], 0.01, 0.005) == []  # nothing fits
 
 
 class TimedSweep(SweepDynamics):
@@ -410,6 +410,24 @@ def test_batches_are_sized_to_the_budget():
     assert len(fresh.calls[0][0]) == 2
     fixed = TimedSweep(0.002)  # no budget: the batch size asked for
     assert plan_mppi(fixed, store, flat_target(), budget=None, iterations=1, batch_size=64, seed=0).batch_sizes == [64]
+
+
+class SlowSweep(TimedSweep):
+    """The scripted truth, taking the time its estimate says (it sleeps ``sample_step_seconds`` per path step)."""
+
+    def predict(self, store, paths, grid, *, carried=None, deadline=None):
+        time.sleep(self.step_cost.seconds(False) * sum(len(p) - 1 for p in paths))
+        return super().predict(store, paths, grid, carried=carried, deadline=deadline)
+
+
+def test_a_plan_returns_when_nothing_more_fits_in_its_budget():
+    """Once something is evaluated, a plan stops when no drawn path fits in the time left, rather than
+    start one the deadline would drop; every path it started finished."""
+    store = toy_store(toy_terrain())
+    dyn = SlowSweep(0.004)  # pds paths of 40-80 steps: 0.16-0.32 s each
+    res = plan_mppi(dyn, store, flat_target(), budget=1.0, batch_size=8, seed=0)
+    assert res.rollouts == sum(res.batch_sizes) > 0 and not res.truncated_batch
+    assert res.stopped_by == "budget" and res.elapsed < 1.0
 
 
 def test_proposals_are_rolled_out_first_and_can_win():
