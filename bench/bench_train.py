@@ -30,7 +30,7 @@ from lgbnd.machine import describe_machine
 from lgbnd.models_dir import default_checkpoint
 from lgbnd.reference import reference_gnn_forward, reference_prepare, reference_view
 from lgbnd.sim.dataset import WindowReader
-from lgbnd.training import TrainConfig, dynamics_targets, pushforward_batch, shuffled_windows, step_loss, window_batch
+from lgbnd.training import TrainConfig, adam, dynamics_targets, pushforward_batch, shuffled_windows, step_loss, window_batch
 
 
 def todays(model: LGBND) -> LGBND:
@@ -84,7 +84,9 @@ def main() -> None:
     if args.bf16:
         models["current, bf16"] = copy.deepcopy(new)
         models["current, bf16"].precision = "bf16"
-    opts = {name: torch.optim.Adam(m.gnn.parameters(), lr=cfg.lr) for name, m in models.items()}
+    # today's per-tensor Adam (torch's CPU default) against the training loop's
+    opts = {name: torch.optim.Adam(m.gnn.parameters(), lr=cfg.lr, foreach=False) if name == "today" else adam(m.gnn.parameters(), cfg.lr)
+            for name, m in models.items()}
     stream = shuffled_windows(WindowReader(args.data, history=new.history + 1, future=2, shuffle=True, seed=0), 256, 0)
     rng = random.Random(0)
     print(describe_machine())

@@ -12,7 +12,7 @@ from lgbnd.cli import main
 from lgbnd.evaluation import load_windows
 from lgbnd.sim.dataset import dataset_density
 from lgbnd.tool import PlateCollision
-from lgbnd.training import TrainConfig, dynamics_loss, train_dynamics, train_roi
+from lgbnd.training import TrainConfig, adam, dynamics_loss, train_dynamics, train_roi
 
 FIXTURE = Path(__file__).parent / "fixtures" / "tiny_sim"
 
@@ -206,3 +206,23 @@ def test_a_checkpoint_from_before_plate_collision_loads_without_it_and_eval_can_
     assert code == 0
     rows = json.loads((tmp_path / "p.json").read_text())["trajectories"]
     assert [r["name"] for r in rows] == ["no motion", "rigid carry", "p L-GBND no collision", "p L-GBND solid plates"]
+
+
+def test_the_training_optimiser_is_torchs_per_tensor_adam_bit_for_bit():
+    """``adam`` (multi-tensor, for speed) takes the very steps of the per-tensor loop torch runs on a CPU by default."""
+    import torch
+
+    from lgbnd.gnn import GNNConfig, ParticleGNN
+
+    torch.manual_seed(0)
+    gnn = ParticleGNN(GNNConfig())
+    fast, slow = ([p.detach().clone().requires_grad_(True) for p in gnn.parameters()] for _ in range(2))
+    opt_fast, opt_slow = adam(fast, 1e-3), torch.optim.Adam(slow, lr=1e-3, foreach=False)
+    for _ in range(5):
+        grads = [torch.randn_like(p) for p in fast]
+        for params, opt in ((fast, opt_fast), (slow, opt_slow)):
+            for p, g in zip(params, grads):
+                p.grad = g.clone()
+            opt.step()
+    assert all(torch.equal(a, b) for a, b in zip(fast, slow))
+    assert not all(torch.equal(a, p) for a, p in zip(fast, gnn.parameters()))  # the steps moved the weights
