@@ -25,7 +25,8 @@ alternated: ms per sample-step and page faults per step.
     python bench/bench_step.py --allocator 4 --threads 1 [--batches 1,16] [--steps 10]
 
 ``--rollouts SCOOPS``: planner-style scoop rollouts (drawn as MPPI draws them, on bench_plan's 40 cm
-bed) with today's step and the current one, alternated: seconds per rollout at the first ``--batches``.
+bed) with today's step and the current one, alternated: seconds per rollout at the first ``--batches``,
+and the floor the GNN's matrix products set at this CPU's GEMM rate.
 
     python bench/bench_step.py --rollouts 32 --threads 1 --batches 16 [--repeats 2]
 
@@ -353,6 +354,24 @@ def rollout_table(checkpoint: str, scoops: int, batch: int, side: float, repeats
     for name in ("today", "current"):
         print(f"| {name} | {per[name]:.3f} | {1e3 * per[name] * len(paths) / steps.sum():.2f} | "
               f"{per['today'] / per[name]:.2f}x |")
+    # the floor under the GNN's share: its matrix products at this machine's GEMM rate
+    flops = []
+    forward = model.gnn.forward
+
+    def counted(node_x, node_class, edge_x, senders, receivers, outputs=None):
+        flops.append(gnn_gemm_flops(model.gnn_config, node_x.shape[0], senders.shape[0]))
+        return forward(node_x, node_class, edge_x, senders, receivers, outputs)
+
+    model.gnn.forward = counted
+    for lo in range(0, len(paths), batch):
+        rollout(model, store, paths[lo : lo + batch])
+    del model.gnn.forward
+    rate = gemm_rate(model.gnn_config.hidden)
+    per_rollout = sum(flops) / len(paths)
+    print(f"\nThe GNN's matrix products: {per_rollout / 1e9:.1f} GFLOP per rollout (every round on every row; the last "
+          f"round's pruning saves a few %), {per_rollout / rate:.3f} s per rollout at this machine's fp32 GEMM rate "
+          f"({rate / 1e9:.0f} GFLOP/s, (8192, {model.gnn_config.hidden}) x ({model.gnn_config.hidden}, "
+          f"{model.gnn_config.hidden}), best of 30): the floor under the current step's GNN")
 
 
 def fused_table(checkpoint: str, batches: list[int], pairs: int) -> None:

@@ -29,9 +29,9 @@ which keeps the update meaningful whatever the scale of the task's L1.
 
 Budgets: with a budget and dynamics that measure their own cost (``step_cost``, a
 :class:`StepCost` kept apart for dumps and scoops, per process; ``shards``, the processes a
-batch is split over), every batch holds the drawn paths that fit in the time left
-(:func:`affordable_batch`, which passes over paths too long to finish; the first batch of each
-kind is a probe of :data:`PROBE_BATCH`). The L-GBND adapter also checks the deadline before every model
+batch is split over), every batch holds the first paths of at least :data:`FIT_POOL` draws that
+fit in the time left (:func:`affordable_batch`, which passes over paths too long to finish; the
+first batch of each kind is a probe of :data:`PROBE_BATCH`). The L-GBND adapter also checks the deadline before every model
 step. A sample whose path has not finished when the deadline passes is dropped (its
 cost is +inf and it does not count as a rollout), so a plan returns within about one
 batched model step of its budget. The result always says how many rollouts, iterations
@@ -392,28 +392,37 @@ PROBE_BATCH = 2  # first batch when the dynamics has no cost estimate yet
 HEURISTIC_PROPOSALS = 0
 EXCESS_SHARE = 0.75
 COST_SAFETY = 1.25  # a batch is sized to finish in remaining time / COST_SAFETY
+FIT_POOL = 16  # with a budget, each batch is chosen from at least this many draws: a tight one finds paths that fit
 
 
 def affordable_batch(steps: Sequence[int], remaining: float, sample_step_seconds: float | None,
-                     shards: int = 1) -> np.ndarray:
-    """Which of the drawn paths (their step counts, in drawn order) to roll out in ``remaining`` seconds: their indices.
+                     shards: int = 1, limit: int | None = None) -> np.ndarray:
+    """Which of the drawn paths (their step counts, in drawn order) to roll out in ``remaining`` seconds: their
+    indices, at most ``limit``.
 
     With no cost estimate yet (``None``) a probe: the first :data:`PROBE_BATCH` (at least one per
-    shard). Otherwise every path, in drawn order, that still fits: a batch is predicted to take
+    shard). Otherwise each path, in drawn order, that still fits: a batch is predicted to take
     ``sample_step_seconds`` (per sample and step in one process) times its busiest shard's steps,
     about max(total / ``shards``, longest path), times :data:`COST_SAFETY`. A path too long for the
     time left is passed over rather than started, since the deadline would drop it unfinished; so a
-    tight budget evaluates the shorter of its draws. None may fit (an empty array).
+    tight budget evaluates the shorter of its draws. When none fits with the margin, the shortest
+    alone if it fits without it (the estimate is mostly pessimistic: it often finishes); else none
+    (an empty array).
     """
     steps = np.asarray(steps, np.float64)
+    limit = len(steps) if limit is None else int(limit)
     if sample_step_seconds is None:
-        return np.arange(min(len(steps), max(PROBE_BATCH, shards)))
+        return np.arange(min(len(steps), limit, max(PROBE_BATCH, shards)))
     budget = remaining / (sample_step_seconds * COST_SAFETY)  # in steps of the busiest shard
     kept, total, longest = [], 0.0, 0.0
     for i, s in enumerate(steps):
+        if len(kept) == limit:
+            break
         if max((total + s) / shards, longest, s) <= budget:
             kept.append(i)
             total, longest = total + s, max(longest, s)
+    if not kept and steps.size and steps.min() * sample_step_seconds <= remaining:
+        kept = [int(np.argmin(steps))]
     return np.array(kept, np.int64)
 
 
@@ -536,16 +545,17 @@ def plan_mppi(
         if deadline is not None and time.perf_counter() >= deadline:
             stopped_by = "budget"
             break
-        u, paths = draw_samples(rng, space, None if iteration == 0 else (mean, std), batch_size, path_of, admits,
+        drawn = max(batch_size, FIT_POOL) if sized else batch_size
+        u, paths = draw_samples(rng, space, None if iteration == 0 else (mean, std), drawn, path_of, admits,
                                 prior=prior)
         if iteration == 0 and proposed_paths:  # proposals next to random samples: p0, r0, p1, r1, ..., then the rest
-            order = interleave(len(proposed_paths), len(paths))[:batch_size]
+            order = interleave(len(proposed_paths), len(paths))[:drawn]
             pool_u, pool_paths = np.concatenate([proposed_u, u]), proposed_paths + paths
             u, paths = pool_u[order], [pool_paths[i] for i in order]
         if sized:
             steps = [len(p) - 1 for p in paths]
             chosen = affordable_batch(steps, deadline - time.perf_counter(), dynamics.step_cost.seconds(is_carrying(carried)),
-                                      shards)
+                                      shards, batch_size)
             if chosen.size == 0:
                 if best is not None:  # what was evaluated is the answer: return now, not at the deadline
                     stopped_by = "budget"

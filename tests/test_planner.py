@@ -386,6 +386,7 @@ def test_affordable_batch_fits_the_time_left():
     # two shards: each takes half of the steps, but one path cannot be split
     assert chosen([40, 40, 40, 40], 0.5, 0.005, shards=2) == [0, 1, 2, 3]
     assert chosen([100, 10, 30], 0.5, 0.005, shards=2) == [1, 2]
+    assert chosen([50, 30, 40], 0.16, 0.005) == [1]  # none fits with the margin: the shortest, which fits without it
     assert chosen([50, 30, 40], 0.01, 0.005) == []  # nothing fits
 
 
@@ -413,10 +414,10 @@ def test_batches_are_sized_to_the_budget():
 
 
 class SlowSweep(TimedSweep):
-    """The scripted truth, taking the time its estimate says (it sleeps ``sample_step_seconds`` per path step)."""
+    """The scripted truth, taking 80% of the time its (pessimistic) estimate says, per path step."""
 
     def predict(self, store, paths, grid, *, carried=None, deadline=None):
-        time.sleep(self.step_cost.seconds(False) * sum(len(p) - 1 for p in paths))
+        time.sleep(0.8 * self.step_cost.seconds(False) * sum(len(p) - 1 for p in paths))
         return super().predict(store, paths, grid, carried=carried, deadline=deadline)
 
 
