@@ -31,11 +31,11 @@ Budgets: with a budget and dynamics that measure their own cost (``step_cost``, 
 :class:`StepCost` kept apart for dumps and scoops, per process; ``shards``, the processes a
 batch is split over), every batch holds the first paths of at least :data:`FIT_POOL` draws that
 fit in the time left (:func:`affordable_batch`, which passes over paths too long to finish; the
-first batch of each kind is a probe of :data:`PROBE_BATCH`). The L-GBND adapter also checks the deadline before every model
-step. A sample whose path has not finished when the deadline passes is dropped (its
-cost is +inf and it does not count as a rollout), so a plan returns within about one
-batched model step of its budget. The result always says how many rollouts, iterations
-and which batch sizes it used.
+first batch of each kind is a probe of :data:`PROBE_BATCH`). The L-GBND adapter also checks the
+deadline before every model step. A sample whose path has not finished when the deadline passes
+is dropped (its cost is +inf and it does not count as a rollout), so a plan returns within about
+one batched model step of its budget. The result always says how many rollouts, iterations and
+which batch sizes it used.
 """
 
 from __future__ import annotations

@@ -422,8 +422,8 @@ class SlowSweep(TimedSweep):
 
 
 def test_a_plan_returns_when_nothing_more_fits_in_its_budget():
-    """Once something is evaluated, a plan stops when no drawn path fits in the time left, rather than
-    start one the deadline would drop; every path it started finished."""
+    """Once something is evaluated, a plan stops when not even the shortest of its draws fits in the time
+    left, rather than start one the deadline would drop; every path it started finished."""
     store = toy_store(toy_terrain())
     dyn = SlowSweep(0.004)  # pds paths of 40-80 steps: 0.16-0.32 s each
     res = plan_mppi(dyn, store, flat_target(), budget=1.0, batch_size=8, seed=0)
