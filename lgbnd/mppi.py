@@ -396,7 +396,7 @@ FIT_POOL = 16  # with a budget, each batch is chosen from at least this many dra
 
 
 def affordable_batch(steps: Sequence[int], remaining: float, sample_step_seconds: float | None,
-                     shards: int = 1, limit: int | None = None) -> np.ndarray:
+                     shards: int = 1, limit: int | None = None, at_least_one: bool = False) -> np.ndarray:
     """Which of the drawn paths (their step counts, in drawn order) to roll out in ``remaining`` seconds: their
     indices, at most ``limit``.
 
@@ -406,8 +406,8 @@ def affordable_batch(steps: Sequence[int], remaining: float, sample_step_seconds
     about max(total / ``shards``, longest path), times :data:`COST_SAFETY`. A path too long for the
     time left is passed over rather than started, since the deadline would drop it unfinished; so a
     tight budget evaluates the shorter of its draws. When none fits with the margin, the shortest
-    alone if it fits without it (the estimate is mostly pessimistic: it often finishes); else none
-    (an empty array).
+    alone if it fits without it (the estimate is mostly pessimistic: it often finishes) or if
+    ``at_least_one`` (nothing evaluated yet: it may finish, and is measured); else none (an empty array).
     """
     steps = np.asarray(steps, np.float64)
     limit = len(steps) if limit is None else int(limit)
@@ -421,7 +421,7 @@ def affordable_batch(steps: Sequence[int], remaining: float, sample_step_seconds
         if max((total + s) / shards, longest, s) <= budget:
             kept.append(i)
             total, longest = total + s, max(longest, s)
-    if not kept and steps.size and steps.min() * sample_step_seconds <= remaining:
+    if not kept and steps.size and (at_least_one or steps.min() * sample_step_seconds <= remaining):
         kept = [int(np.argmin(steps))]
     return np.array(kept, np.int64)
 
@@ -555,12 +555,10 @@ def plan_mppi(
         if sized:
             steps = [len(p) - 1 for p in paths]
             chosen = affordable_batch(steps, deadline - time.perf_counter(), dynamics.step_cost.seconds(is_carrying(carried)),
-                                      shards, batch_size)
-            if chosen.size == 0:
-                if best is not None:  # what was evaluated is the answer: return now, not at the deadline
-                    stopped_by = "budget"
-                    break
-                chosen = np.array([int(np.argmin(steps))])  # nothing yet: the shortest may finish, and is measured
+                                      shards, batch_size, at_least_one=best is None)
+            if chosen.size == 0:  # what was evaluated is the answer: return now, not at the deadline
+                stopped_by = "budget"
+                break
             u, paths = u[chosen], [paths[i] for i in chosen]
         iteration += 1
         batch_sizes.append(len(paths))

@@ -388,6 +388,7 @@ def test_affordable_batch_fits_the_time_left():
     assert chosen([100, 10, 30], 0.5, 0.005, shards=2) == [1, 2]
     assert chosen([50, 30, 40], 0.16, 0.005) == [1]  # none fits with the margin: the shortest, which fits without it
     assert chosen([50, 30, 40], 0.01, 0.005) == []  # nothing fits
+    assert chosen([50, 30, 40], 0.01, 0.005, at_least_one=True) == [1]  # nothing evaluated yet: the shortest anyway
 
 
 class TimedSweep(SweepDynamics):
