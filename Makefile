@@ -15,8 +15,8 @@ $(STAMP): pyproject.toml client/pyproject.toml
 	$(PY) -m pip install -qq --upgrade pip
 	$(PY) -m pip install -qq torch==2.13.0
 	$(PY) -m pip install -qq -e ./client -e '.[service,sim,pointcloud,test]'
-	@# the compiled CPU kernels (lgbnd/fused.py): built once here (about a minute), not in a first step
-	$(PY) -c "from lgbnd.fused import cpu_kernels; print('compiled CPU kernels:', 'built' if cpu_kernels() else 'off, the eager GNN runs')"
+	@# the compiled CPU kernels (lgbnd/model/fused.py): built once here (about a minute), not in a first step
+	$(PY) -c "from lgbnd.model.fused import cpu_kernels; print('compiled CPU kernels:', 'built' if cpu_kernels() else 'off, the eager GNN runs')"
 	touch $(STAMP)
 
 setup: $(STAMP)

@@ -23,12 +23,12 @@ import time
 
 import numpy as np
 
-from lgbnd.heuristic import heuristic_candidates
-from lgbnd.machine import describe_machine
-from lgbnd.plan_eval import SPOIL_Y, TrialSettings, bed_surface, task_mask, task_target, workspaces
-from lgbnd.plan_scene import Scorer, carried_particles, tool_path
+from lgbnd.plan.heuristic import heuristic_candidates
+from lgbnd.model.machine import describe_machine
+from lgbnd.learn.closed_loop import SPOIL_Y, TrialSettings, bed_surface, task_mask, task_target, workspaces
+from lgbnd.plan.scene import Scorer, carried_particles, tool_path
 from lgbnd.sim.executor import SimExecutor, flat_bed_config
-from lgbnd.tool import ScoopGeometry, tool_particles
+from lgbnd.model.tool import ScoopGeometry, tool_particles
 
 BANDS = ((0.0, 0.03), (0.03, 0.10), (0.10, 1.0))  # m (x-y) from the nearest point the scoop passes over
 

@@ -6,7 +6,7 @@ git worktree, copies its ``lgbnd`` package in as ``lgbnd_base`` (imports renamed
 checkpoint with both and alternates their steps on bench_step's mid-drag windows. Prints the CPU
 time per sample-step of each (``time.thread_time``, medians), the median and quartiles of the
 per-pair ratios, and the largest difference of their displacements. Both share this process's
-allocator setting (``lgbnd.machine.keep_freed_memory``; ``bench_step.py --allocator`` measures it).
+allocator setting (``lgbnd.model.machine.keep_freed_memory``; ``bench_step.py --allocator`` measures it).
 
     python bench/bench_commits.py --base 56e49b2 [--batches 1,16] [--pairs 12] [--checkpoint DIR]
 
@@ -36,9 +36,9 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "bench"))
 
 from bench_step import mid_drag_windows, packed_windows, terrain  # noqa: E402
-from lgbnd.checkpoint import load_checkpoint  # noqa: E402
-from lgbnd.machine import describe_machine  # noqa: E402
-from lgbnd.models_dir import default_checkpoint  # noqa: E402
+from lgbnd.model.checkpoint import load_checkpoint  # noqa: E402
+from lgbnd.model.machine import describe_machine  # noqa: E402
+from lgbnd.model.models_dir import default_checkpoint  # noqa: E402
 
 
 def import_base(commit: str, into: Path):
@@ -111,7 +111,7 @@ def rollout_pairs(base, earlier, current, args) -> None:
     """Seconds per rollout of ``args.rollouts`` planner-style scoops at each of ``args.batches``, alternated."""
     from bench_plan import task
     from bench_precision import scoop_paths
-    from lgbnd.rollout import rollout
+    from lgbnd.model.rollout import rollout
 
     import lgbnd_base.rollout  # a rollout only reads the store: both use the same one
 

@@ -24,11 +24,11 @@ import numpy as np
 import torch
 
 from bench_step import mid_drag_windows, terrain, time_call
-from lgbnd.checkpoint import load_checkpoint
-from lgbnd.machine import describe_machine
-from lgbnd.roi import RoIConfig
-from lgbnd.rollout import _pack, rollout, working_set
-from lgbnd.trajectory import sample_params, trajectory_poses
+from lgbnd.model.checkpoint import load_checkpoint
+from lgbnd.model.machine import describe_machine
+from lgbnd.model.roi import RoIConfig
+from lgbnd.model.rollout import _pack, rollout, working_set
+from lgbnd.model.trajectory import sample_params, trajectory_poses
 
 PROPOSERS = {"L-GBND": None, "Geo-12": RoIConfig(kind="geo", diameter=0.12), "GBND": RoIConfig(kind="full")}
 

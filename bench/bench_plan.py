@@ -1,6 +1,6 @@
 """Planning benchmark: the paper's Table III shape (rollouts and L1 within a fixed budget vs batch size).
 
-For each batch size, one MPPI plan (``lgbnd.planner.plan_mppi`` with the L-GBND model) on
+For each batch size, one MPPI plan (``lgbnd.plan.plan_mppi`` with the L-GBND model) on
 a small terrain towards a "dig a pit" target, with a fixed time budget (``batch_size`` is the
 most per batch: batches are sized to the time left); prints the number of rollouts that
 finished and the best predicted L1 to the target (kept or rejected), as a markdown table,
@@ -11,7 +11,7 @@ randomly initialised model (the default until a checkpoint ships) is not meaning
                                [--checkpoint DIR] [--repeats 1] [--shards 1,2]
 
 ``--shards 1,2`` plans each batch size once per shard count, alternating, with each MPPI batch
-split over that many processes (``lgbnd.sharded_dynamics``; workers started before timing), and
+split over that many processes (``lgbnd.plan.sharded``; workers started before timing), and
 adds the rollout ratio to one process: the speed-up a plan gets from the machine's other cores.
 """
 
@@ -23,10 +23,10 @@ import sys
 import numpy as np
 import torch
 
-from lgbnd.dynamics import LGBND
-from lgbnd.machine import describe_machine
-from lgbnd.planner import planner_dynamics, plan_mppi
-from lgbnd.terrain import TerrainStore
+from lgbnd.model.dynamics import LGBND
+from lgbnd.model.machine import describe_machine
+from lgbnd.plan import planner_dynamics, plan_mppi
+from lgbnd.model.terrain import TerrainStore
 from lgbnd_types import Heightmap
 
 RES = 0.025
@@ -64,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     if args.checkpoint:
-        from lgbnd.checkpoint import load_checkpoint
+        from lgbnd.model.checkpoint import load_checkpoint
 
         model, label = load_checkpoint(args.checkpoint), args.checkpoint
     else:

@@ -24,9 +24,9 @@ import torch
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from bench_plan import task  # noqa: E402  (the bench's bumpy bed and dig-a-pit target)
 
-from lgbnd.checkpoint import load_checkpoint  # noqa: E402
-from lgbnd.machine import describe_machine  # noqa: E402
-from lgbnd.planner import ModelDynamics, ParamSpace, Scorer, Workspace, draw_samples, tool_path  # noqa: E402
+from lgbnd.model.checkpoint import load_checkpoint  # noqa: E402
+from lgbnd.model.machine import describe_machine  # noqa: E402
+from lgbnd.plan import ModelDynamics, ParamSpace, Scorer, Workspace, draw_samples, tool_path  # noqa: E402
 
 
 def spearman(a: np.ndarray, b: np.ndarray) -> float:
@@ -112,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.scoops > 0:
         compare_scoops(model, args)
     if args.data:
-        from lgbnd.evaluation import evaluate, load_windows
+        from lgbnd.learn.evaluation import evaluate, load_windows
 
         windows = load_windows(args.data, model.history, 10, args.windows, stride=8)
         print(f"\n10-step windows against the simulator ({len(windows)} windows of {args.data})\n")

@@ -71,7 +71,7 @@ async def measure(backend, args, label):
 def start_workers(n, args, prefix):
     procs = []
     for i in range(n):
-        cmd = [sys.executable, "-m", "lgbnd.worker_cli", "--redis", args.redis, "--prefix", prefix, "--runner", "synthetic",
+        cmd = [sys.executable, "-m", "lgbnd_service.commands.worker", "--redis", args.redis, "--prefix", prefix, "--runner", "synthetic",
                "--model", "m", "--max-batch-size", str(args.max_batch), "--batch-window-ms", str(args.window_ms)]
         procs.append(subprocess.Popen(cmd, cwd=ROOT, stderr=subprocess.DEVNULL))
     return procs

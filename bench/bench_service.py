@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from lgbnd.machine import describe_machine
+from lgbnd.model.machine import describe_machine
 
 
 def bed(n: int = 14, res: float = 0.025):
@@ -92,9 +92,9 @@ def direct_times(hm, steps: int, n: int) -> tuple[list[float], int]:
     """The same request done in-process with the library: terrain -> store -> rollout -> heightmap."""
     import torch
 
-    from lgbnd.dynamics import LGBND
-    from lgbnd.rollout import rollout
-    from lgbnd.terrain import TerrainStore
+    from lgbnd.model.dynamics import LGBND
+    from lgbnd.model.rollout import rollout
+    from lgbnd.model.terrain import TerrainStore
     from lgbnd_types import heightmap_to_particles
 
     torch.set_num_threads(1)

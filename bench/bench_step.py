@@ -10,7 +10,7 @@ on terrains of 3k, 100k, 1M and 10M particles.
 
     python bench/bench_step.py [--quick] [--threads 2] [--device cpu|cuda]
 
-``--fast-path``: instead, today's step (``lgbnd.reference``, frozen) against the current one
+``--fast-path``: instead, today's step (``lgbnd.model.reference``, frozen) against the current one
 on a checkpoint (default the shipped one), interleaved in one run: per sample-step ms at
 batch 1/16/256, their ratio, the largest output difference, the GNN's GEMM FLOPs and the
 bound they set at this CPU's measured GEMM rate; plus the GNN's forward+backward at a
@@ -19,7 +19,7 @@ training batch.
     python bench/bench_step.py --fast-path --threads 1 [--checkpoint DIR] [--batches 1,16,256]
 
 ``--allocator ROUNDS``: the current step in fresh processes with glibc keeping freed memory
-(``lgbnd.machine.keep_freed_memory``, the default) and returning it (``LGBND_KEEP_FREED_MEMORY=0``),
+(``lgbnd.model.machine.keep_freed_memory``, the default) and returning it (``LGBND_KEEP_FREED_MEMORY=0``),
 alternated: ms per sample-step and page faults per step.
 
     python bench/bench_step.py --allocator 4 --threads 1 [--batches 1,16] [--steps 10]
@@ -30,7 +30,7 @@ and the floor the GNN's matrix products set at this CPU's GEMM rate.
 
     python bench/bench_step.py --rollouts 32 --threads 1 --batches 16 [--repeats 2]
 
-``--fused PAIRS``: the GNN with the fused CPU kernels (``lgbnd.fused``) and with the eager round,
+``--fused PAIRS``: the GNN with the fused CPU kernels (``lgbnd.model.fused``) and with the eager round,
 alternated: CPU ms per sample, the per-pair ratio and the output difference.
 
     python bench/bench_step.py --fused 12 --threads 1 --batches 1,16
@@ -57,15 +57,15 @@ import time
 import numpy as np
 import torch
 
-from lgbnd.checkpoint import load_checkpoint
-from lgbnd.models_dir import default_checkpoint
-from lgbnd.dynamics import LGBND, PackedState
-from lgbnd.machine import describe_machine
-from lgbnd.gnn import GNNConfig
-from lgbnd.reference import reference_gnn_forward, reference_step
-from lgbnd.roi import RoIConfig
-from lgbnd.rollout import _pack, step_store, working_set
-from lgbnd.terrain import TerrainStore
+from lgbnd.model.checkpoint import load_checkpoint
+from lgbnd.model.models_dir import default_checkpoint
+from lgbnd.model.dynamics import LGBND, PackedState
+from lgbnd.model.machine import describe_machine
+from lgbnd.model.gnn import GNNConfig
+from lgbnd.model.reference import reference_gnn_forward, reference_step
+from lgbnd.model.roi import RoIConfig
+from lgbnd.model.rollout import _pack, step_store, working_set
+from lgbnd.model.terrain import TerrainStore
 from lgbnd_types import Heightmap
 
 METHODS = [
@@ -324,11 +324,11 @@ def in_the_air_table(checkpoint: str, batches: list[int], min_seconds: float, li
 
 def rollout_table(checkpoint: str, scoops: int, batch: int, side: float, repeats: int) -> None:
     """Planner-style scoop rollouts (``bench_precision``'s draws on ``bench_plan``'s bed), today's step
-    (``lgbnd.reference``, patched into a copy of the model) against the current one, alternated."""
+    (``lgbnd.model.reference``, patched into a copy of the model) against the current one, alternated."""
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     from bench_plan import task
     from bench_precision import scoop_paths
-    from lgbnd.rollout import rollout
+    from lgbnd.model.rollout import rollout
 
     model = load_checkpoint(checkpoint).eval()
     model.plate_collision = None  # the frozen step predates it: compare the same step
@@ -375,10 +375,10 @@ def rollout_table(checkpoint: str, scoops: int, batch: int, side: float, repeats
 
 
 def fused_table(checkpoint: str, batches: list[int], pairs: int) -> None:
-    """The GNN with the fused CPU kernels (``lgbnd.fused``) and with the eager round, alternated (CPU time)."""
-    import lgbnd.gnn
+    """The GNN with the fused CPU kernels (``lgbnd.model.fused``) and with the eager round, alternated (CPU time)."""
+    import lgbnd.model.gnn
 
-    fused = lgbnd.gnn.kernels_for
+    fused = lgbnd.model.gnn.kernels_for
     model, store, windows = mid_drag_bench(checkpoint, max(batches))
     print(f"\n## The GNN's round fused vs eager: {checkpoint}, mid-drag windows, {pairs} alternated pairs, CPU time\n")
     print("| batch | eager (GNN ms / sample) | fused | speed-up (median pair) | quartiles | max rel. difference |")
@@ -391,12 +391,12 @@ def fused_table(checkpoint: str, batches: list[int], pairs: int) -> None:
             outs, times = {}, {"eager": [], "fused": []}
             for i in range(pairs + 1):  # the first pair warms up
                 for name in ("eager", "fused") if i % 2 else ("fused", "eager"):
-                    lgbnd.gnn.kernels_for = fused if name == "fused" else (lambda x: None)
+                    lgbnd.model.gnn.kernels_for = fused if name == "fused" else (lambda x: None)
                     t0 = time.thread_time()
                     outs[name] = model.gnn(*args, outputs=g.active.shape[0])
                     if i:
                         times[name].append(time.thread_time() - t0)
-        lgbnd.gnn.kernels_for = fused
+        lgbnd.model.gnn.kernels_for = fused
         ratio = np.array(times["eager"]) / np.array(times["fused"])
         diff = float((outs["fused"] - outs["eager"]).abs().max() / outs["eager"].abs().max())
         print(f"| {b} | {1e3 * np.median(times['eager']) / b:.2f} | {1e3 * np.median(times['fused']) / b:.2f} | "
@@ -422,7 +422,7 @@ def allocator_one(checkpoint: str, batches: list[int], calls: int) -> dict:
 
 
 def allocator_table(checkpoint: str, batches: list[int], rounds: int, calls: int) -> None:
-    """The step with glibc keeping freed memory (``lgbnd.machine.keep_freed_memory``) and without:
+    """The step with glibc keeping freed memory (``lgbnd.model.machine.keep_freed_memory``) and without:
     fresh processes, alternated ``rounds`` times (the setting is per process)."""
     runs = {"kept": [], "returned": []}
     for _ in range(rounds):

@@ -1,6 +1,6 @@
-"""Training speed: one dynamics training step with today's code (``lgbnd.reference``) and the current one.
+"""Training speed: one dynamics training step with today's code (``lgbnd.model.reference``) and the current one.
 
-Both run the shipped recipe's loss (``lgbnd.training.train_dynamics``'s: the proposer's region, noise,
+Both run the shipped recipe's loss (``lgbnd.learn.training.train_dynamics``'s: the proposer's region, noise,
 push-forward, window weighting, Adam) on the same windows of a dataset, alternately, from the same
 weights and seed. "Today's" is the frozen pre-issue-12 step (``reference_prepare`` and
 ``reference_gnn_forward``, patched into a copy of the model); the current one is the library as it
@@ -8,7 +8,7 @@ is. Prints steps/s of each, their ratio, and both loss curves side by side (exac
 ``--bf16`` adds a third: the current step with the model's ``precision="bf16"`` (the push-forward
 step and the loss's forward; with gradients that is torch's bfloat16 autocast, the backward
 following it), and how far its losses drift from fp32's. On a CPU without AMX or AVX-512 BF16
-autocast emulates bfloat16 (``lgbnd.machine.cpu_multiplies_bf16``): expect it slower.
+autocast emulates bfloat16 (``lgbnd.model.machine.cpu_multiplies_bf16``): expect it slower.
 
     python bench/bench_train.py --data ~/.cache/lgbnd/data/train [--steps 30] [--batch 8] [--bf16]
 """
@@ -24,13 +24,13 @@ import types
 import numpy as np
 import torch
 
-from lgbnd.checkpoint import load_checkpoint
-from lgbnd.dynamics import LGBND
-from lgbnd.machine import describe_machine
-from lgbnd.models_dir import default_checkpoint
-from lgbnd.reference import reference_gnn_forward, reference_prepare, reference_view
+from lgbnd.model.checkpoint import load_checkpoint
+from lgbnd.model.dynamics import LGBND
+from lgbnd.model.machine import describe_machine
+from lgbnd.model.models_dir import default_checkpoint
+from lgbnd.model.reference import reference_gnn_forward, reference_prepare, reference_view
 from lgbnd.sim.dataset import WindowReader
-from lgbnd.training import TrainConfig, adam, dynamics_targets, pushforward_batch, shuffled_windows, step_loss, window_batch
+from lgbnd.learn.training import TrainConfig, adam, dynamics_targets, pushforward_batch, shuffled_windows, step_loss, window_batch
 
 
 def todays(model: LGBND) -> LGBND:

@@ -31,13 +31,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from lgbnd.checkpoint import load_checkpoint
-from lgbnd.heuristic import heuristic_candidates
-from lgbnd.machine import describe_machine
-from lgbnd.models_dir import default_checkpoint
-from lgbnd.mppi import ModelDynamics, ParamSpace, plan_mppi
-from lgbnd.plan_eval import WORSE_MM, TrialSettings, bed_surface, task_mask, task_target, trial_bed, workspaces
-from lgbnd.plan_scene import STATE_FAMILY, Scorer, carried_particles, tool_path
+from lgbnd.model.checkpoint import load_checkpoint
+from lgbnd.plan.heuristic import heuristic_candidates
+from lgbnd.model.machine import describe_machine
+from lgbnd.model.models_dir import default_checkpoint
+from lgbnd.plan.mppi import ModelDynamics, ParamSpace, plan_mppi
+from lgbnd.learn.closed_loop import WORSE_MM, TrialSettings, bed_surface, task_mask, task_target, trial_bed, workspaces
+from lgbnd.plan.scene import STATE_FAMILY, Scorer, carried_particles, tool_path
 from lgbnd.sim.episode import trained_motions
 from lgbnd_types import FAMILIES
 

@@ -30,10 +30,10 @@ def bed_range(text: str) -> list[int]:
 
 
 def run(task: str, beds: list[int], settings: list[dict], seeds: int, budget: float, batch: int) -> list[dict]:
-    from lgbnd.checkpoint import load_checkpoint
-    from lgbnd.models_dir import default_checkpoint
-    from lgbnd.plan_eval import TrialSettings, bed_surface, task_mask, task_target, trial_bed, workspaces
-    from lgbnd.planner import motion_ranges, plan_mppi, planner_dynamics
+    from lgbnd.model.checkpoint import load_checkpoint
+    from lgbnd.model.models_dir import default_checkpoint
+    from lgbnd.learn.closed_loop import TrialSettings, bed_surface, task_mask, task_target, trial_bed, workspaces
+    from lgbnd.plan import motion_ranges, plan_mppi, planner_dynamics
 
     model = load_checkpoint(default_checkpoint(), "cpu")
     trial = TrialSettings()
@@ -46,7 +46,7 @@ def run(task: str, beds: list[int], settings: list[dict], seeds: int, budget: fl
 
         def plan(seed: int, budget: float, **options):
             return plan_mppi(dynamics, store, target, mask=mask, budget=budget, batch_size=batch, seed=seed,
-                             workspace=space, param_ranges=motion_ranges(trial.motions), **options)
+                             workspace=space, param_ranges=motion_ranges(trial.motions, model.trained_motions), **options)
 
         plan(10_000, 3.0)  # the cost estimate, as later plans of a closed loop have it
         for seed in range(seeds):
@@ -87,7 +87,7 @@ def main() -> None:
     else:
         import torch
 
-        from lgbnd.machine import describe_machine
+        from lgbnd.model.machine import describe_machine
 
         torch.set_num_threads(1)  # one process per core
         print(describe_machine("cpu"))

@@ -1,6 +1,6 @@
 """How close the simulator lets a cube's centre come to each plate of the scoop.
 
-The evidence behind ``lgbnd.tool.PlateCollision``: for every second frame of up to N episodes,
+The evidence behind ``lgbnd.model.tool.PlateCollision``: for every second frame of up to N episodes,
 cube centres in the tool frame near the bottom plate (inside its footprint), near a side wall and
 near the back wall (within the bucket's height), binned by their signed distance (mm) from the
 plate's inner face (negative: outside the bucket). A bin that stays empty is where no cube goes.
@@ -14,9 +14,9 @@ import argparse
 
 import numpy as np
 
-from lgbnd.evaluation import load_episodes
+from lgbnd.learn.evaluation import load_episodes
 from lgbnd.sim.dataset import default_data_dir
-from lgbnd.tool import ScoopGeometry, to_tool_frame
+from lgbnd.model.tool import ScoopGeometry, to_tool_frame
 
 
 def signed_distances(episodes: list[dict], g: ScoopGeometry, band: float = 0.015) -> dict[str, np.ndarray]:

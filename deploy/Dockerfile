@@ -31,7 +31,7 @@ RUN if ! command -v python3 >/dev/null 2>&1 || ! python3 -c "import venv, ensure
 RUN if [ -n "$TORCH_INDEX_URL" ]; then pip install "$TORCH_SPEC" --index-url "$TORCH_INDEX_URL"; \
     else pip install "$TORCH_SPEC"; fi
 
-# the compiled CPU kernels (lgbnd/fused.py: the GNN's fused MLPs, 1.8-2x the eager GNN, and the step's
+# the compiled CPU kernels (lgbnd/model/fused.py: the GNN's fused MLPs, 1.8-2x the eager GNN, and the step's
 # neighbour search) need g++, ninja and the Python headers; CPU_KERNELS=0 leaves them out (the eager
 # GNN runs; a smaller image)
 ARG CPU_KERNELS=1
@@ -59,7 +59,7 @@ ENV LGBND_SESSION_LOG_DIR=/var/lib/lgbnd/sessions
 # built here for the build machine's CPU kind; a container on another CPU kind builds its own at the
 # first checkpoint load (about half a minute; the kernels are compiled for the CPU they run on)
 RUN if [ "$CPU_KERNELS" = "1" ]; then \
-        python -c "from lgbnd.fused import cpu_kernels; print('compiled CPU kernels:', 'built' if cpu_kernels() else 'off')"; \
+        python -c "from lgbnd.model.fused import cpu_kernels; print('compiled CPU kernels:', 'built' if cpu_kernels() else 'off')"; \
     fi
 EXPOSE 8000
 # the worker runs the same image with: lgbnd worker --redis $LGBND_REDIS_URL

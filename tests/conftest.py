@@ -2,11 +2,11 @@ import numpy as np
 import pytest
 import torch
 
-from lgbnd.dynamics import LGBND
-from lgbnd.fused import cpu_kernels
-from lgbnd.gnn import GNNConfig
-from lgbnd.roi import RoIConfig
-from lgbnd.terrain import TerrainStore
+from lgbnd.model.dynamics import LGBND
+from lgbnd.model.fused import cpu_kernels
+from lgbnd.model.gnn import GNNConfig
+from lgbnd.model.roi import RoIConfig
+from lgbnd.model.terrain import TerrainStore
 from lgbnd_types import Heightmap
 
 torch.set_num_threads(1)

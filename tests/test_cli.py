@@ -11,7 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lgbnd.cli import default_params, main
+from lgbnd.cli import build_parser, main
+from lgbnd.cli.predict import default_params
 from lgbnd.io import load_heightmap, save_heightmap
 from lgbnd_types import Heightmap
 
@@ -135,10 +136,14 @@ def test_families_and_info(capsys):
 
 
 def test_help_starts_without_torch():
+    """`lgbnd --help` lists the service's commands (entry points) without importing torch or FastAPI."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
-    code = "import sys; from lgbnd.cli import build_parser; build_parser(); print('torch' in sys.modules)"
+    code = ("import sys; from lgbnd.cli import build_parser; p, _ = build_parser(); p.format_help(); "
+            "print(sorted(m for m in ('torch', 'fastapi', 'uvicorn') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True).stdout
-    assert out.strip() == "False", "importing the CLI pulls in torch: `lgbnd --help` pays seconds for nothing"
+    assert out.strip() == "[]", f"`lgbnd --help` imports {out.strip()}: seconds paid for nothing"
+    help_text = build_parser()[0].format_help()
+    assert all(name in help_text for name in ("serve", "worker", "replay", "predict", "plan")), help_text
 
 
 def test_replay_says_what_it_skipped(capsys, tmp_path):

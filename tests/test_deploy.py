@@ -111,7 +111,7 @@ def test_deployments_services_config_fit_together():
 def _parse_cli(argv: list[str]):
     from lgbnd.cli import build_parser
 
-    return build_parser().parse_args(argv)
+    return build_parser()[0].parse_args(argv)
 
 
 def _dockerfile():

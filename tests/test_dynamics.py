@@ -5,9 +5,9 @@ import pytest
 import torch
 
 from conftest import random_model, scoop_path
-from lgbnd.dynamics import PackedState
-from lgbnd.rollout import execute, rollout
-from lgbnd.terrain import TerrainStore
+from lgbnd.model.dynamics import PackedState
+from lgbnd.model.rollout import execute, rollout
+from lgbnd.model.terrain import TerrainStore
 
 
 def _shifted_store(store: TerrainStore, shift: np.ndarray) -> TerrainStore:
@@ -25,7 +25,7 @@ def _rotate(points: np.ndarray, angle: float) -> np.ndarray:
 def test_translation_invariance(store, kind, carry_prior, shift):
     # Two steps: the invariance is a property of each step; over long rollouts an untrained
     # model is chaotic and float64 rounding of the shift (1e-14 m) can flip a k-NN near-tie.
-    from lgbnd.tool import PlateCollision
+    from lgbnd.model.tool import PlateCollision
 
     model = random_model(kind, carry_prior=carry_prior)
     if carry_prior:  # as shipped: the carried-load prior and solid plates
@@ -189,7 +189,7 @@ def test_the_contact_gate_keeps_a_scoop_in_the_air_from_moving_anything(store, m
     """Above the bed (but within the proposer's x-y reach) the scoop moves nothing and costs no network call."""
     from pathlib import Path
 
-    from lgbnd.checkpoint import load_checkpoint
+    from lgbnd.model.checkpoint import load_checkpoint
 
     model = load_checkpoint(Path(__file__).parents[1] / "models" / "lgbnd-sapien-v1").eval()  # the shipped proposer
     path = _in_the_air(scoop_path(steps=4))
@@ -231,7 +231,7 @@ def test_particles_in_motion_keep_a_step_live_with_the_scoop_away(store):
 
 
 def test_points_end_a_step_outside_the_plates_on_the_side_they_came_from():
-    from lgbnd.tool import PlateCollision, ScoopGeometry, push_out_of_plates
+    from lgbnd.model.tool import PlateCollision, ScoopGeometry, push_out_of_plates
 
     g, c = ScoopGeometry(), PlateCollision(plate_thickness=0.004, clearance=0.006)
     before = np.array([
@@ -261,7 +261,7 @@ def test_points_end_a_step_outside_the_plates_on_the_side_they_came_from():
 
 def test_a_step_never_leaves_a_particle_inside_a_plate(store):
     """With the plates solid, no particle near the scoop ends a step inside one; without, some do."""
-    from lgbnd.tool import PlateCollision, to_tool_frame
+    from lgbnd.model.tool import PlateCollision, to_tool_frame
 
     model = random_model("full")
     path = scoop_path(steps=4)

@@ -1,4 +1,4 @@
-"""The CPU fast path (issue 12) computes today's step: tested against the frozen copy in lgbnd.reference.
+"""The CPU fast path (issue 12) computes today's step: tested against the frozen copy in lgbnd.model.reference.
 
 "Within 1e-6" below means max |new - reference| <= 1e-6 * max |reference| over the tensor.
 That holds on the shipped checkpoint (measured 1e-7..4e-7). Random untrained models sit at
@@ -17,13 +17,13 @@ import pytest
 import torch
 
 from conftest import bumpy_heightmap, random_model, scoop_path
-from lgbnd.checkpoint import load_checkpoint
-from lgbnd.features import estimate_normals, smallest_eigenvectors
-from lgbnd.graph import knn_graph, knn_graph_and_neighbours
-from lgbnd.machine import cpu_flags
-from lgbnd.reference import reference_estimate_normals, reference_gnn_forward, reference_prepare, reference_step
-from lgbnd.rollout import _pack, working_set
-from lgbnd.terrain import TerrainStore
+from lgbnd.model.checkpoint import load_checkpoint
+from lgbnd.model.features import estimate_normals, smallest_eigenvectors
+from lgbnd.model.graph import knn_graph, knn_graph_and_neighbours
+from lgbnd.model.machine import cpu_flags
+from lgbnd.model.reference import reference_estimate_normals, reference_gnn_forward, reference_prepare, reference_step
+from lgbnd.model.rollout import _pack, working_set
+from lgbnd.model.terrain import TerrainStore
 
 ROOT = Path(__file__).resolve().parent.parent
 LEGACY = ROOT / "tests" / "fixtures" / "lgbnd-sapien-v0"  # saved by the code before the fast path and the v1 recipe
@@ -109,14 +109,14 @@ def test_one_search_gives_both_graphs():
         assert len(ns) > 3 * len(terrain)
 
 
-_CPU_HAS_AVX2 = {"avx2", "fma"} <= cpu_flags()  # lgbnd.fused's builds are -march=native
+_CPU_HAS_AVX2 = {"avx2", "fma"} <= cpu_flags()  # lgbnd.model.fused's builds are -march=native
 _CPU_HAS_AVX512 = "avx512f" in cpu_flags()
 
 
 def _compiled_kernels(otherwise: str):
-    """lgbnd.fused's compiled module; the test fails without it under CI=true (g++ and ninja are on the CI
+    """lgbnd.model.fused's compiled module; the test fails without it under CI=true (g++ and ninja are on the CI
     machine) and is skipped elsewhere, where ``otherwise`` is the only path."""
-    from lgbnd.fused import cpu_kernels
+    from lgbnd.model.fused import cpu_kernels
 
     kernels = cpu_kernels()
     if kernels is None:
@@ -127,10 +127,10 @@ def _compiled_kernels(otherwise: str):
 
 
 def test_the_compiled_neighbourhood_moments_are_the_torch_ones(monkeypatch):
-    """lgbnd.fused's one-pass sums behind the normals give exactly the torch code's values (the same float32
+    """lgbnd.model.fused's one-pass sums behind the normals give exactly the torch code's values (the same float32
     operations in index_add_'s order), for a step's graph and for a shuffled, unsorted one."""
-    import lgbnd.features
-    from lgbnd.features import neighbourhood_moments
+    import lgbnd.model.features
+    from lgbnd.model.features import neighbourhood_moments
 
     _compiled_kernels("the torch code")
     rng = np.random.default_rng(5)
@@ -141,7 +141,7 @@ def test_the_compiled_neighbourhood_moments_are_the_torch_ones(monkeypatch):
     for graph in ((senders, receivers), (senders[shuffled], receivers[shuffled])):
         compiled = neighbourhood_moments(pos, *graph)
         with monkeypatch.context() as patch:
-            patch.setattr(lgbnd.features, "cpu_kernels", lambda: None)
+            patch.setattr(lgbnd.model.features, "cpu_kernels", lambda: None)
             torch_code = neighbourhood_moments(pos, *graph)
         assert compiled[0].max() > 5  # real neighbourhoods
         for a, b in zip(compiled, torch_code):
@@ -149,11 +149,11 @@ def test_the_compiled_neighbourhood_moments_are_the_torch_ones(monkeypatch):
 
 
 def test_the_compiled_eigenvectors_are_the_torch_ones(monkeypatch):
-    """lgbnd.fused's closed-form eigenvectors do the torch code's operations row by row: the same
+    """lgbnd.model.fused's closed-form eigenvectors do the torch code's operations row by row: the same
     well-posed flags and vectors within one float64 rounding (acos and cos differ by an ulp), also on
     degenerate rows (zero, isotropic, collinear)."""
-    import lgbnd.features
-    from lgbnd.features import _smallest_eigenvectors
+    import lgbnd.model.features
+    from lgbnd.model.features import _smallest_eigenvectors
 
     _compiled_kernels("the torch code")
     rng = np.random.default_rng(6)
@@ -164,16 +164,16 @@ def test_the_compiled_eigenvectors_are_the_torch_ones(monkeypatch):
     cov = torch.cat([cov, torch.zeros(1, 3, 3), torch.eye(3)[None], line[None]])
     upper = cov.reshape(-1, 9)[:, [0, 1, 2, 4, 5, 8]].contiguous()
     compiled = _smallest_eigenvectors(upper)
-    monkeypatch.setattr(lgbnd.features, "cpu_kernels", lambda: None)
+    monkeypatch.setattr(lgbnd.model.features, "cpu_kernels", lambda: None)
     torch_code = _smallest_eigenvectors(upper)
     assert torch.equal(compiled[1], torch_code[1]) and not compiled[1][-3:].any() and compiled[1][:-3].all()
     torch.testing.assert_close(compiled[0], torch_code[0], rtol=0, atol=1e-15)
 
 
 def test_the_grid_search_gives_the_kd_trees_graphs(monkeypatch):
-    """With the step's layout (terrain first, then tool), lgbnd.fused's C++ grid search answers
+    """With the step's layout (terrain first, then tool), lgbnd.model.fused's C++ grid search answers
     knn_graph_and_neighbours: the same graphs, edge for edge, as the KD-tree path."""
-    import lgbnd.graph
+    import lgbnd.model.graph
     kernels = _compiled_kernels("the KD-tree path")
     rng = np.random.default_rng(4)
     batch = torch.from_numpy(np.r_[np.repeat(np.arange(3), 280), np.repeat(np.arange(3), 40)])
@@ -181,12 +181,12 @@ def test_the_grid_search_gives_the_kd_trees_graphs(monkeypatch):
     is_tool = torch.arange(960) >= 840
     for (radius, k), (n_radius, n_k), tool in [((0.03, 8), (0.03, 12), is_tool), ((0.02, 10), (0.035, 6), is_tool),
                                                ((0.03, 8), (0.03, 12), torch.zeros(960, dtype=torch.bool))]:
-        shifted = lgbnd.graph._packed_coordinates(pos, batch, max(radius, n_radius))
+        shifted = lgbnd.model.graph._packed_coordinates(pos, batch, max(radius, n_radius))
         assert len(kernels.knn_step_graphs(torch.from_numpy(shifted), int((~tool).sum()), radius, k,
                                            n_radius, n_k, 1 << 22)) == 4  # the grid search ran
         grid = knn_graph_and_neighbours(pos, batch, radius, k, tool, n_radius, n_k)
         with monkeypatch.context() as m:
-            m.setattr(lgbnd.graph, "cpu_kernels", lambda: None)
+            m.setattr(lgbnd.model.graph, "cpu_kernels", lambda: None)
             trees = knn_graph_and_neighbours(pos, batch, radius, k, tool, n_radius, n_k)
         assert len(grid[0][0]) > 4 * 840 and len(grid[1][0]) > 3 * 840
         for ours, theirs in zip(grid, trees):
@@ -230,10 +230,10 @@ def test_step_matches_todays_step(model_name):
 
 @pytest.mark.parametrize("chunk", [None, 100])  # the whole edge set at once, and in slices
 def test_gnn_matches_reference_with_gradients(monkeypatch, chunk):
-    import lgbnd.gnn
+    import lgbnd.model.gnn
 
     if chunk:
-        monkeypatch.setattr(lgbnd.gnn, "EDGE_CHUNK", chunk)
+        monkeypatch.setattr(lgbnd.model.gnn, "EDGE_CHUNK", chunk)
     model = random_model("geo", diameter=0.12, seed=4)
     state, windows = _batch(model, 3)
     with torch.no_grad():
@@ -262,7 +262,7 @@ def test_the_decoder_is_the_eager_module_bit_for_bit():
     """The inference decoder (``run_mlp``) gives exactly what ``nn.Sequential`` gives, at every row
     count: oneDNN's fused linear, used here before, differed in the last bit for the 3-wide output
     layer (and rebuilt its primitive for every new row count)."""
-    from lgbnd.gnn import run_mlp
+    from lgbnd.model.gnn import run_mlp
 
     decoder = load_checkpoint(SHIPPED).gnn.decoder
     with torch.no_grad():
@@ -324,14 +324,14 @@ def test_bf16_is_opt_in_and_close_to_fp32():
 def test_bf16_on_a_cpu_without_bfloat16_instructions_warns_once(monkeypatch, caplog, native):
     """Emulated bfloat16 is many times slower than fp32 (bench/RESULTS.md): the first bf16 step on such a
     CPU says so in the log, later ones stay quiet; where the CPU has AMX or AVX-512 BF16 nothing is said."""
-    import lgbnd.dynamics
+    import lgbnd.model.dynamics
 
-    monkeypatch.setattr(lgbnd.dynamics, "cpu_multiplies_bf16", lambda: native)
-    monkeypatch.setattr(lgbnd.dynamics, "_warned_emulated_bf16", False)
+    monkeypatch.setattr(lgbnd.model.dynamics, "cpu_multiplies_bf16", lambda: native)
+    monkeypatch.setattr(lgbnd.model.dynamics, "_warned_emulated_bf16", False)
     model = random_model("geo", diameter=0.12, seed=4)
     state, windows = _batch(model, 1)
     model.precision = "bf16"
-    with caplog.at_level("WARNING", logger="lgbnd.dynamics"):
+    with caplog.at_level("WARNING", logger="lgbnd.model.dynamics"):
         model.step(state, windows)
         model.step(state, windows)
     warned = [r for r in caplog.records if "slower than fp32" in r.getMessage()]
@@ -339,10 +339,10 @@ def test_bf16_on_a_cpu_without_bfloat16_instructions_warns_once(monkeypatch, cap
 
 
 def test_bf16_on_amx_runs_the_fused_tile_kernel_closer_than_autocast(monkeypatch):
-    """On a CPU with AMX, bf16 runs the fused MLPs with bfloat16 tile products (lgbnd.fused.mlp_rows_bf16):
+    """On a CPU with AMX, bf16 runs the fused MLPs with bfloat16 tile products (lgbnd.model.fused.mlp_rows_bf16):
     one step is nearer fp32 than torch's bf16 autocast of the same GNN, and really another computation."""
-    import lgbnd.gnn
-    from lgbnd.fused import cpu_kernels
+    import lgbnd.model.gnn
+    from lgbnd.model.fused import cpu_kernels
 
     kernels = cpu_kernels()
     if kernels is None or not kernels.has_mlp_rows_bf16():
@@ -352,7 +352,7 @@ def test_bf16_on_amx_runs_the_fused_tile_kernel_closer_than_autocast(monkeypatch
     moved = {}
     for name, precision in (("fp32", "fp32"), ("tiles", "bf16"), ("autocast", "bf16")):
         if name == "autocast":  # no fused kernels: predict_normalized falls back to autocast
-            monkeypatch.setattr(lgbnd.gnn, "kernels_for", lambda x: None)
+            monkeypatch.setattr(lgbnd.model.gnn, "kernels_for", lambda x: None)
         model.precision = precision
         out = model.step(state, windows)
         moved[name] = out.state.pos - state.pos
@@ -364,8 +364,8 @@ def test_bf16_on_amx_runs_the_fused_tile_kernel_closer_than_autocast(monkeypatch
 _FAULTS_PER_STEP = """
 import resource, sys
 sys.path.insert(0, {tests!r})
-from lgbnd.checkpoint import load_checkpoint
-from lgbnd.machine import keep_freed_memory
+from lgbnd.model.checkpoint import load_checkpoint
+from lgbnd.model.machine import keep_freed_memory
 from test_fast_path import SHIPPED, _batch
 model = load_checkpoint(SHIPPED).eval()  # sets the allocator unless LGBND_KEEP_FREED_MEMORY=0
 state, windows = _batch(model, 1)
@@ -395,9 +395,9 @@ def test_kept_freed_memory_stops_the_steps_page_faults():
 
 
 def test_fused_round_matches_the_eager_round(monkeypatch):
-    """The fused CPU kernels (lgbnd.fused) give the eager round's result within float rounding; without
+    """The fused CPU kernels (lgbnd.model.fused) give the eager round's result within float rounding; without
     them (no compiler, or LGBND_FUSED_KERNELS=0) the eager round runs. CI has g++ and ninja: built there."""
-    import lgbnd.gnn
+    import lgbnd.model.gnn
     kernels = _compiled_kernels("the eager round")
     model = load_checkpoint(SHIPPED).eval()
     state, windows = _batch(model, 4)
@@ -406,13 +406,13 @@ def test_fused_round_matches_the_eager_round(monkeypatch):
         args = (g.node_x, g.node_class, g.edge_x, g.senders, g.receivers)
         fused = model.gnn(*args, outputs=g.active.shape[0])  # whole MLPs in one pass, where AVX-512 or AVX2 is
         with monkeypatch.context() as patch:  # the AVX2 kernel, also where the default is the AVX-512 one
-            patch.setattr(lgbnd.gnn, "mlp_kernel", lambda kernels: kernels.mlp_rows_avx2)
+            patch.setattr(lgbnd.model.gnn, "mlp_kernel", lambda kernels: kernels.mlp_rows_avx2)
             avx2 = model.gnn(*args, outputs=g.active.shape[0]) if _CPU_HAS_AVX2 else None
-        monkeypatch.setattr(lgbnd.gnn, "FUSED_WIDTH", 0)  # no whole-MLP kernel: the two loops around oneDNN
+        monkeypatch.setattr(lgbnd.model.gnn, "FUSED_WIDTH", 0)  # no whole-MLP kernel: the two loops around oneDNN
         two_loops = model.gnn(*args, outputs=g.active.shape[0])
-        monkeypatch.setattr(lgbnd.gnn, "EDGE_CHUNK", 100)  # several slices, each scattering into shared receivers
+        monkeypatch.setattr(lgbnd.model.gnn, "EDGE_CHUNK", 100)  # several slices, each scattering into shared receivers
         sliced = model.gnn(*args, outputs=g.active.shape[0])
-        monkeypatch.setattr(lgbnd.gnn, "kernels_for", lambda x: None)
+        monkeypatch.setattr(lgbnd.model.gnn, "kernels_for", lambda x: None)
         eager = model.gnn(*args, outputs=g.active.shape[0])
     if kernels.has_mlp_rows():
         assert not torch.equal(fused, two_loops)  # really another computation

@@ -7,11 +7,11 @@ import pytest
 import torch
 
 from conftest import random_model, scoop_path
-from lgbnd.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from lgbnd.features import estimate_normals
-from lgbnd.graph import knn_graph
-from lgbnd.rollout import rollout
-from lgbnd.terrain import FALLBACK_DENSITY, TerrainStore, surface_density
+from lgbnd.model.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from lgbnd.model.features import estimate_normals
+from lgbnd.model.graph import knn_graph
+from lgbnd.model.rollout import rollout
+from lgbnd.model.terrain import FALLBACK_DENSITY, TerrainStore, surface_density
 from lgbnd_types import TerrainError
 
 
@@ -130,7 +130,7 @@ def test_checkpoint_records_the_training_density(tmp_path):
     model.terrain_density = 2.5e5
     loaded = load_checkpoint(save_checkpoint(model, tmp_path / "ckpt"))
     assert loaded.terrain_density == loaded.fill_density == 2.5e5
-    from lgbnd.roi import RoIConfig
+    from lgbnd.model.roi import RoIConfig
 
     assert loaded.with_proposer(RoIConfig(kind="full")).fill_density == 2.5e5
 

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from lgbnd.planner import Carried, entry_surface
-from lgbnd.terrain import TerrainStore
-from lgbnd.tool import rotation_matrices
-from lgbnd.trajectory import trajectory_poses
+from lgbnd.plan import Carried, entry_surface
+from lgbnd.model.terrain import TerrainStore
+from lgbnd.model.tool import rotation_matrices
+from lgbnd.model.trajectory import trajectory_poses
 from lgbnd_client import predict_request
 from lgbnd_client.wire import PoseMsg, poses_to_array, poses_to_msgs
 from lgbnd_service.config import Settings

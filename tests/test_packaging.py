@@ -41,7 +41,8 @@ def test_the_core_distribution_does_not_require_the_service():
 
 
 def test_importing_the_core_never_imports_the_service():
-    modules = [m.name for m in pkgutil.walk_packages(lgbnd.__path__, "lgbnd.") if not m.name.startswith("lgbnd.sim")]
+    modules = [m.name for m in pkgutil.walk_packages(lgbnd.__path__, "lgbnd.")
+               if not m.name.startswith("lgbnd.sim") and not m.name.endswith("__main__")]  # __main__ runs the CLI
     code = (
         f"import importlib, sys\nfor m in {modules!r}:\n    importlib.import_module(m)\n"
         f"print(sorted(m for m in sys.modules if m.split('.')[0] in {SERVICE_MODULES!r}))"
@@ -59,10 +60,16 @@ def test_a_service_command_without_the_extra_says_which_extra_in_one_line():
         "        if name.split('.')[0] == 'fastapi':\n"
         "            raise ModuleNotFoundError(f'No module named {name!r}', name=name)\n"
         "sys.meta_path.insert(0, NoFastAPI())\n"
-        "from lgbnd.cli import main\n"
+        "from lgbnd.cli import build_parser, main\n"
+        "parser, unavailable = build_parser()\n"
+        "print(parser.format_help())\n"
         "sys.exit(main(['serve']))"
     )
     out = _run(code)
     lines = out.stderr.strip().splitlines()
     assert out.returncode == 2 and len(lines) == 1, out.stderr
     assert "lgbnd serve: error: needs the 'service' extra" in lines[0] and "pip install 'lgbnd[service]'" in lines[0]
+    # --help lists the core's commands only, and one line for the rest
+    usage = out.stdout.split("positional arguments")[0]
+    assert "plan" in usage and not any(c in usage for c in ("serve", "worker", "replay")), out.stdout
+    assert "not available here: " in out.stdout and "pip install 'lgbnd[service]'" in out.stdout, out.stdout

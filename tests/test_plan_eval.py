@@ -4,10 +4,10 @@ import json
 
 import numpy as np
 
-from lgbnd.checkpoint import save_checkpoint
+from lgbnd.model.checkpoint import save_checkpoint
 from lgbnd.cli import main
-from lgbnd.dynamics import LGBND
-from lgbnd.plan_eval import TASK_Y, TrialSettings, run_trials, task_target
+from lgbnd.model.dynamics import LGBND
+from lgbnd.learn.closed_loop import TASK_Y, TrialSettings, run_trials, task_target
 
 
 def test_task_targets_cut_the_right_shapes():
@@ -59,7 +59,7 @@ def test_trials_in_worker_processes_match_one_process(tmp_path):
 
 
 def test_plan_summary_counts_executed_worse_and_correlation():
-    from lgbnd.plan_eval import plan_summary
+    from lgbnd.learn.closed_loop import plan_summary
 
     def plan(verdict, before, predicted):
         return {"verdict": verdict, "before_l1_mm": before, "predicted_l1_mm": predicted, "rollouts": 8,

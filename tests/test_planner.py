@@ -9,9 +9,9 @@ import torch
 
 from conftest import random_model
 from lgbnd.cli import main
-from lgbnd.heuristic import YAWS, heuristic_candidates, plan_heuristic
+from lgbnd.plan.heuristic import YAWS, heuristic_candidates, plan_heuristic
 from lgbnd.io import save_heightmap
-from lgbnd.planner import (
+from lgbnd.plan import (
     BatchPrediction,
     Candidate,
     ExcessPrior,
@@ -34,10 +34,10 @@ from lgbnd.planner import (
     run_task,
     scored_cells,
 )
-from lgbnd.rollout import rollout
-from lgbnd.terrain import TerrainStore
-from lgbnd.tool import ScoopGeometry, held_mask, tool_particles
-from lgbnd.trajectory import trajectory_poses
+from lgbnd.model.rollout import rollout
+from lgbnd.model.terrain import TerrainStore
+from lgbnd.model.tool import ScoopGeometry, held_mask, tool_particles
+from lgbnd.model.trajectory import trajectory_poses
 from lgbnd_types import FAMILIES, Grid, Heightmap, TrajectoryParams
 
 torch.set_num_threads(1)
@@ -689,9 +689,9 @@ def test_cli_plan_end_to_end(tmp_path, capsys):
 
 
 def test_model_dynamics_carries_held_material_to_the_dump(model, small):
-    from lgbnd.planner import carried_particles
-    from lgbnd.tool import tool_particles
-    from lgbnd.trajectory import trajectory_poses
+    from lgbnd.plan import carried_particles
+    from lgbnd.model.tool import tool_particles
+    from lgbnd.model.trajectory import trajectory_poses
 
     store, target = small
     pose = np.array([0.05, 0.05, 0.12, 0.0, -0.3, 0.0])
@@ -731,7 +731,7 @@ def test_step_cost_keeps_dumps_and_scoops_apart():
 
 
 def test_model_dynamics_measures_dumps_and_scoops_apart(model, small):
-    from lgbnd.planner import carried_particles
+    from lgbnd.plan import carried_particles
 
     store, target = small
     grid = Grid.of(target)

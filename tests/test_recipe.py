@@ -8,11 +8,11 @@ import pytest
 import torch
 
 from conftest import random_model, scoop_path
-from lgbnd.dynamics import PackedState
-from lgbnd.evaluation import RigidCarryDynamics, StaticDynamics, evaluate, evaluate_trajectories, load_episodes, load_windows
-from lgbnd.features import Normalizer
-from lgbnd.tool import ScoopGeometry, carry, held_mask, rigid_carry, tool_particles
-from lgbnd.training import (TrainConfig, dilate, moving_mask, pushforward_batch, step_loss, train_dynamics,
+from lgbnd.model.dynamics import PackedState
+from lgbnd.learn.evaluation import RigidCarryDynamics, StaticDynamics, evaluate, evaluate_trajectories, load_episodes, load_windows
+from lgbnd.model.features import Normalizer
+from lgbnd.model.tool import ScoopGeometry, carry, held_mask, rigid_carry, tool_particles
+from lgbnd.learn.training import (TrainConfig, dilate, moving_mask, pushforward_batch, step_loss, train_dynamics,
                             training_region, window_batch)
 
 FIXTURE = Path(__file__).parent / "fixtures" / "tiny_sim"
@@ -144,7 +144,7 @@ def test_the_new_recipe_trains_and_its_checkpoint_reloads(tmp_path):
     cfg = TrainConfig(data=str(FIXTURE), out=str(tmp_path / "run"), steps=12, batch=2, stats_batches=2,
                       shuffle_buffer=8, checkpoint_every=6, region="proposer", pushforward=0.5, noise=1e-3,
                       loss_weighting="window", feature_floor=1e-3, gnn={"carry_prior": True})
-    from lgbnd.checkpoint import load_checkpoint
+    from lgbnd.model.checkpoint import load_checkpoint
 
     model = load_checkpoint(train_dynamics(cfg, progress=False))
     assert model.gnn_config.carry_prior
@@ -176,8 +176,8 @@ def test_baselines_on_windows_and_whole_trajectories():
 
 
 def test_the_dynamics_checkpoint_keeps_its_proposers_training_record(tmp_path):
-    from lgbnd.checkpoint import read_config
-    from lgbnd.training import train_roi
+    from lgbnd.model.checkpoint import read_config
+    from lgbnd.learn.training import train_roi
 
     small = dict(data=str(FIXTURE), batch=2, stats_batches=2, shuffle_buffer=8, checkpoint_every=5)
     roi = train_roi(TrainConfig(out=str(tmp_path / "roi"), steps=3, **small), base=None, progress=False)

@@ -41,7 +41,7 @@ def prefix():
 
 
 def start_worker(url, prefix, worker_id, *extra, claim_idle=1.0, max_batch=4):
-    cmd = [sys.executable, "-m", "lgbnd.worker_cli", "--redis", url, "--prefix", prefix, "--runner", "synthetic",
+    cmd = [sys.executable, "-m", "lgbnd_service.commands.worker", "--redis", url, "--prefix", prefix, "--runner", "synthetic",
            "--model", "m", "--worker-id", worker_id, "--heartbeat-s", "0.2", "--claim-idle-s", str(claim_idle),
            "--max-batch-size", str(max_batch), "--batch-window-ms", "20", *extra]
     env = dict(os.environ, PYTHONUNBUFFERED="1")

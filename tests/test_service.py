@@ -11,12 +11,12 @@ import numpy as np
 import pytest
 import torch
 
-from lgbnd.checkpoint import save_checkpoint
-from lgbnd.dynamics import LGBND
-from lgbnd.roi import RoIConfig, build_proposer
-from lgbnd.rollout import rollout
-from lgbnd.terrain import TerrainStore
-from lgbnd.tool import ScoopGeometry, tool_particles
+from lgbnd.model.checkpoint import save_checkpoint
+from lgbnd.model.dynamics import LGBND
+from lgbnd.model.roi import RoIConfig, build_proposer
+from lgbnd.model.rollout import rollout
+from lgbnd.model.terrain import TerrainStore
+from lgbnd.model.tool import ScoopGeometry, tool_particles
 from lgbnd_client import AsyncClient, AuthError, BadRequest, Client, NotFound, ServiceUnavailable
 from lgbnd_client.client import plan_request, predict_request
 from lgbnd_service.config import Settings
@@ -60,9 +60,12 @@ def settings(tmp_path, **kw) -> Settings:
 
 
 def tiny_models(d):
-    """A models folder with one random-weight checkpoint, "tiny", that records a training density."""
+    """A models folder with one random-weight checkpoint, "tiny", that records a training density and
+    the generator's motion box."""
+    from lgbnd.sim.episode import trained_motions
+
     torch.manual_seed(0)
-    save_checkpoint(LGBND(terrain_density=TINY_DENSITY), d / "tiny")
+    save_checkpoint(LGBND(terrain_density=TINY_DENSITY, trained_motions=trained_motions()), d / "tiny")
     (d / "tiny" / "model_card.md").write_text("# tiny\nrandom weights for tests\n")
     return d
 
@@ -96,7 +99,7 @@ def metric(url: str, name: str, **labels) -> float:
 
 def direct(models_dir, hm: Heightmap, path: np.ndarray) -> np.ndarray:
     """The library's own answer for the same terrain and path."""
-    from lgbnd.checkpoint import load_checkpoint
+    from lgbnd.model.checkpoint import load_checkpoint
 
     model = load_checkpoint(models_dir / "tiny")
     assert model.fill_density == TINY_DENSITY  # requests without a density are filled at the model's
@@ -107,7 +110,7 @@ def direct(models_dir, hm: Heightmap, path: np.ndarray) -> np.ndarray:
 
 def direct_cloud(models_dir, hm: Heightmap, path: np.ndarray) -> np.ndarray:
     """The library's particle positions (float64) after the same terrain and path."""
-    from lgbnd.checkpoint import load_checkpoint
+    from lgbnd.model.checkpoint import load_checkpoint
 
     model = load_checkpoint(models_dir / "tiny")
     store = TerrainStore(heightmap_to_particles(hm, 0.05, model.fill_density, seed=0).positions, history=model.history)
@@ -164,7 +167,7 @@ def test_survey_grid_scene_predicts_through_http_like_the_library(client, models
 def test_precision_is_chosen_per_request_and_recorded(client, url, models_dir):
     """bf16 runs the model's bf16 arithmetic (the library's answer in bf16, not fp32's) and says so;
     fp32 stays the default; an unknown precision is a 422 naming the field."""
-    from lgbnd.checkpoint import load_checkpoint
+    from lgbnd.model.checkpoint import load_checkpoint
 
     hm, path = bed(), drag()
     exact = client.predict(hm, poses=path, cloud=True)
@@ -479,7 +482,7 @@ def test_no_keys_means_auth_off(client):
                          ids=lambda r: r.kind)
 def test_config_json_metadata_equals_the_loaded_model(roi, tmp_path):
     """What the API reads from config.json (no torch) is what the worker's loaded model says, for every proposer."""
-    from lgbnd.checkpoint import load_checkpoint
+    from lgbnd.model.checkpoint import load_checkpoint
     from lgbnd_service.models import ModelMeta, proposer_reach, read_model_config
 
     assert proposer_reach(roi.to_dict()) == build_proposer(roi).reach

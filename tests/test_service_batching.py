@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from lgbnd.dynamics import LGBND
+from lgbnd.model.dynamics import LGBND
 from lgbnd_service.batching import Hooks, InProcessBatcher, QueueFull
 from lgbnd_service.engine import Grid, PredictJob, PredictOutcome, run_predict_batch
 from lgbnd_types import Heightmap, heightmap_to_particles
@@ -166,7 +166,7 @@ def test_engine_batch_of_mixed_precisions_answers_each_job_in_its_own(monkeypatc
 
 
 def test_engine_merges_into_one_rollout(monkeypatch):
-    import lgbnd.rollout as lr
+    import lgbnd.model.rollout as lr
 
     calls = []
     real = lr.rollout

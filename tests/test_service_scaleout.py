@@ -49,7 +49,7 @@ def prefix():
 
 def start_worker(url: str, prefix: str, models_dir, worker_id: str) -> subprocess.Popen:
     """``lgbnd worker`` (its module entry point) holding every checkpoint of ``models_dir``."""
-    cmd = [sys.executable, "-m", "lgbnd.worker_cli", "--redis", url, "--prefix", prefix, "--models-dir", str(models_dir),
+    cmd = [sys.executable, "-m", "lgbnd_service.commands.worker", "--redis", url, "--prefix", prefix, "--models-dir", str(models_dir),
            "--worker-id", worker_id, "--heartbeat-s", "0.2", "--batch-window-ms", "20", "--max-batch-size", "2"]
     env = dict(os.environ, PYTHONUNBUFFERED="1", LGBND_TORCH_THREADS="1")
     return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
@@ -312,7 +312,7 @@ CLAIM_IDLE_S = 10.0
 
 
 def start_plan_worker(url: str, prefix: str, models_dir, worker_id: str, log) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "lgbnd.worker_cli", "--redis", url, "--prefix", prefix, "--models-dir", str(models_dir),
+    cmd = [sys.executable, "-m", "lgbnd_service.commands.worker", "--redis", url, "--prefix", prefix, "--models-dir", str(models_dir),
            "--worker-id", worker_id, "--heartbeat-s", "0.2", "--claim-idle-s", str(CLAIM_IDLE_S), "--batch-window-ms", "5"]
     env = dict(os.environ, PYTHONUNBUFFERED="1", LGBND_TORCH_THREADS="1")
     return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=log)

@@ -64,7 +64,7 @@ def test_served_schema_is_the_tested_one(served):
 
 
 def test_models_default_file_names_the_default_checkpoint(tmp_path):
-    from lgbnd.models_dir import default_checkpoint
+    from lgbnd.model.models_dir import default_checkpoint
     from lgbnd_service.models import ModelRegistry
 
     for name in ("a-model", "b-model"):

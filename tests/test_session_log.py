@@ -15,7 +15,7 @@ pytest.importorskip("mcap")
 pytest.importorskip("foxglove_schemas_protobuf")
 
 from conftest import bumpy_heightmap, random_model  # noqa: E402
-from lgbnd.checkpoint import save_checkpoint  # noqa: E402
+from lgbnd.model.checkpoint import save_checkpoint  # noqa: E402
 from lgbnd_client.wire import HeightmapMsg, PredictRequest  # noqa: E402
 from lgbnd_service.config import Settings  # noqa: E402
 from lgbnd_service.engine import predict_response, prepare_predict, run_predict_batch  # noqa: E402
@@ -48,7 +48,7 @@ def session(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("session")
     model = random_model(seed=3)
     ckpt = save_checkpoint(model, tmp / "ckpt")
-    from lgbnd.checkpoint import load_checkpoint
+    from lgbnd.model.checkpoint import load_checkpoint
 
     model = load_checkpoint(ckpt).eval()
     manager = SessionLogManager(tmp / "logs")

@@ -1,4 +1,4 @@
-"""MPPI batches split over processes (lgbnd.sharded_dynamics): same predictions, same plans."""
+"""MPPI batches split over processes (lgbnd.plan.sharded): same predictions, same plans."""
 
 import time
 
@@ -8,10 +8,10 @@ import torch
 
 from conftest import random_model
 from lgbnd.cli import main
-from lgbnd.planner import ModelDynamics, ShardedDynamics, plan_mppi
-from lgbnd.sharded_dynamics import split_by_work
-from lgbnd.terrain import TerrainStore
-from lgbnd.trajectory import trajectory_poses
+from lgbnd.plan import ModelDynamics, ShardedDynamics, plan_mppi
+from lgbnd.plan.sharded import split_by_work
+from lgbnd.model.terrain import TerrainStore
+from lgbnd.model.trajectory import trajectory_poses
 from lgbnd_types import Grid, Heightmap, TrajectoryParams
 
 torch.set_num_threads(1)

@@ -17,7 +17,7 @@ pytest.importorskip("sapien")
 from lgbnd.sim import cli_simulate  # noqa: E402
 from lgbnd.sim.dataset import WindowReader, build_manifest, dataset_plate_collision, write_shard  # noqa: E402
 from lgbnd.sim.episode import REVISIT_OFFSET, REVISIT_YAW, SimConfig, SimConfigError, run_bed, scoop_boxes  # noqa: E402
-from lgbnd.tool import ScoopGeometry, rotation_matrices  # noqa: E402
+from lgbnd.model.tool import ScoopGeometry, rotation_matrices  # noqa: E402
 from lgbnd_types import euler_to_quaternion  # noqa: E402
 
 TINY = dict(n_cubes=500, bed_side=0.26, episodes_per_bed=2, max_steps=10, n_tracked=400, p_scoop=0.0)
@@ -191,6 +191,6 @@ def test_cli_runs_resumes_and_rejects_bad_options(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "held-out" in err and "--shard-index" in err and "Traceback" not in err
     # the module entry point parses its own options and fails cleanly
-    p = subprocess.run([sys.executable, "-m", "lgbnd.sim.cli_simulate", "--bed-side", "0.1", "--out", str(tmp_path / "x")],
+    p = subprocess.run([sys.executable, "-m", "lgbnd.cli.simulate", "--bed-side", "0.1", "--out", str(tmp_path / "x")],
                        capture_output=True, text=True)
     assert p.returncode == 2 and "bed-side" in p.stderr and "Traceback" not in p.stderr

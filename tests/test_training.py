@@ -7,12 +7,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lgbnd.checkpoint import load_checkpoint
+from lgbnd.model.checkpoint import load_checkpoint
 from lgbnd.cli import main
-from lgbnd.evaluation import load_windows
+from lgbnd.learn.evaluation import load_windows
 from lgbnd.sim.dataset import dataset_density
-from lgbnd.tool import PlateCollision
-from lgbnd.training import TrainConfig, adam, dynamics_loss, train_dynamics, train_roi
+from lgbnd.sim.episode import trained_motions
+from lgbnd.model.tool import PlateCollision
+from lgbnd.learn.training import TrainConfig, adam, dynamics_loss, train_dynamics, train_roi
 
 FIXTURE = Path(__file__).parent / "fixtures" / "tiny_sim"
 
@@ -45,6 +46,8 @@ def test_dynamics_training_lowers_the_loss_and_reloads_identically(tmp_path, win
     sim = json.loads((FIXTURE / "dataset.json").read_text())["config"]
     assert trained.plate_collision == again.plate_collision == PlateCollision(
         sim["plate_thickness"], sim["material"]["cube_size"] / 2)
+    # ... and the box of motions its generator samples, which the planner's motions="trained" keeps to
+    assert trained.trained_motions == again.trained_motions == trained_motions()
 
 
 def test_training_resumes_from_its_last_checkpoint(tmp_path):
@@ -128,7 +131,7 @@ def test_finetune_runs_and_reports_before_after(tmp_path, capsys):
 def test_chamfer_and_emd_are_zero_only_for_identical_clouds():
     import torch
 
-    from lgbnd.finetune import chamfer, emd
+    from lgbnd.learn.finetune import chamfer, emd
 
     a = torch.rand(50, 3, dtype=torch.float64)
     assert abs(float(chamfer(a, a))) < 1e-12 and abs(float(emd(a, a))) < 1e-12
@@ -140,7 +143,7 @@ def test_chamfer_and_emd_are_zero_only_for_identical_clouds():
 def test_a_diverging_loss_stops_training_with_a_clear_error(tmp_path):
     import torch
 
-    from lgbnd.training import run_loop
+    from lgbnd.learn.training import run_loop
 
     w = torch.nn.Parameter(torch.ones(1))
     cfg = _cfg(tmp_path, "nan", 5)
@@ -152,7 +155,7 @@ def test_a_diverging_loss_stops_training_with_a_clear_error(tmp_path):
 def test_finetune_gradients_are_finite_even_for_coincident_points():
     import torch
 
-    from lgbnd.finetune import chamfer, emd
+    from lgbnd.learn.finetune import chamfer, emd
 
     a = torch.zeros(4, 3, dtype=torch.float64, requires_grad=True)
     (chamfer(a, a.detach()) + emd(a, a.detach())).backward()
@@ -212,7 +215,7 @@ def test_the_training_optimiser_is_torchs_per_tensor_adam_bit_for_bit():
     """``adam`` (multi-tensor, for speed) takes the very steps of the per-tensor loop torch runs on a CPU by default."""
     import torch
 
-    from lgbnd.gnn import GNNConfig, ParticleGNN
+    from lgbnd.model.gnn import GNNConfig, ParticleGNN
 
     torch.manual_seed(0)
     gnn = ParticleGNN(GNNConfig())

@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from lgbnd.tool import ScoopGeometry, controls, tool_particles
-from lgbnd.trajectory import STEP_SECONDS, TRANSLATION_SPEED, sample_params, trajectory_poses
+from lgbnd.model.tool import ScoopGeometry, controls, tool_particles
+from lgbnd.model.trajectory import STEP_SECONDS, TRANSLATION_SPEED, sample_params, trajectory_poses
 from lgbnd_types import (
     DUMP_PARAMS,
     PDS_PARAMS,

@@ -1,7 +1,7 @@
 """Types shared by the L-GBND core library, the planning service and the client SDK (numpy only)."""
 
 # The model's arithmetic: "fp32" (exact, the default) or "bf16" (bfloat16 matrix products;
-# lgbnd.dynamics.LGBND.precision). A runtime choice, recorded with every result.
+# lgbnd.model.dynamics.LGBND.precision). A runtime choice, recorded with every result.
 PRECISIONS = ("fp32", "bf16")
 # What MPPI searches: "all" (every valid motion of lgbnd_types.FAMILIES) or "trained" (only the
 # motions the simulator's training episodes span, where the model is interpolating). Recorded with every plan.

@@ -10,7 +10,7 @@ VERDICTS = ("improves", "no_improvement", "not_evaluated")
 class PlanVerdict:
     """What a plan's ``verdict``, ``score`` and ``current_score`` (m of L1 to the target) say.
 
-    A mixin for the plan records (``lgbnd.plan_result.PlanDecision``, ``lgbnd_client.Plan``).
+    A mixin for the plan records (``lgbnd.plan.result.PlanDecision``, ``lgbnd_client.Plan``).
     """
 
     verdict: str

@@ -28,8 +28,8 @@ from typing import Iterator
 
 import numpy as np
 
-from lgbnd.terrain import surface_density
-from lgbnd.tool import PlateCollision
+from lgbnd.model.terrain import surface_density
+from lgbnd.model.tool import PlateCollision
 
 FORMAT = "lgbnd-sim-dataset/1"
 HELDOUT_SEED_OFFSET = 1_000_000  # training beds use seeds below this, held-out beds at or above it
@@ -275,3 +275,32 @@ def dataset_plate_collision(data_dir: str | os.PathLike) -> PlateCollision | Non
     if len(found) > 1:
         raise ValueError(f"{data_dir}: the datasets were simulated with different scoop plates or cubes: {sorted(map(str, found))}")
     return found.pop()
+
+
+def dataset_motions(data_dir: str | os.PathLike) -> dict[str, dict[str, tuple[float, float]]] | None:
+    """The box of trajectory parameters the episodes under ``data_dir`` span, per family: each shard's
+    generator version's box (``episode.GENERATOR_MOTIONS``), their hull over several versions or
+    folders; None where no shard names a known generator."""
+    from lgbnd.sim.episode import GENERATOR_MOTIONS
+
+    boxes = []
+    for folder in data_dirs(data_dir):
+        for sidecar in read_sidecars(folder):
+            version = ((sidecar.get("bed") or {}).get("simulator") or {}).get("generator")
+            if version in GENERATOR_MOTIONS:
+                boxes.append(GENERATOR_MOTIONS[version]())
+    return motion_hull(*boxes) if boxes else None
+
+
+def motion_hull(*boxes: dict | None) -> dict[str, dict[str, tuple[float, float]]] | None:
+    """The smallest box holding every given box (None: nothing known, skipped). A parameter missing from
+    one box spans its whole range there, so the hull leaves it out."""
+    boxes = [b for b in boxes if b is not None]
+    if not boxes:
+        return None
+    hull = {}
+    for family in set.intersection(*(set(b) for b in boxes)):
+        names = set.intersection(*(set(b[family]) for b in boxes))
+        hull[family] = {n: (min(b[family][n][0] for b in boxes), max(b[family][n][1] for b in boxes))
+                        for n in sorted(names)}
+    return hull

@@ -10,8 +10,8 @@ integer seed. ``run_bed(seed, config)``
    pile falls asleep,
 3. checks the settled bed for creep at rest,
 4. runs ``episodes_per_bed`` episodes in sequence with a kinematic scoop (exactly
-   ``lgbnd.tool.ScoopGeometry`` built as thin boxes) following trajectories from
-   ``lgbnd.trajectory.trajectory_poses``: scoops and pushes (family ``pds``) and dumps
+   ``lgbnd.model.tool.ScoopGeometry`` built as thin boxes) following trajectories from
+   ``lgbnd.model.trajectory.trajectory_poses``: scoops and pushes (family ``pds``) and dumps
    (family ``dump``), a dump only directly after a scoop that holds material (the
    scoop carries its load to another place, unrecorded, and the dump is recorded).
 
@@ -32,8 +32,8 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from lgbnd.sim.terrain_gen import TerrainParams, sample_surface
-from lgbnd.tool import ScoopGeometry, in_scoop, tool_particles
-from lgbnd.trajectory import STEP_SECONDS, TrajectoryParams, trajectory_poses
+from lgbnd.model.tool import ScoopGeometry, in_scoop, tool_particles
+from lgbnd.model.trajectory import STEP_SECONDS, TrajectoryParams, trajectory_poses
 from lgbnd_types import euler_to_quaternion, particles_to_heightmap, surface_height
 
 GENERATOR_VERSION = "lgbnd-sim/1"
@@ -436,13 +436,17 @@ DUMP_HEIGHT = (0.05, 0.12)  # m; pitches: the carry pitch the scoop ends with, t
 
 
 def trained_motions() -> dict[str, dict[str, tuple[float, float]]]:
-    """Per trajectory family, the box of parameter values the generator's episodes span (scoops and
+    """Per trajectory family, the box of parameter values this generator's episodes span (scoops and
     pushes together for ``pds``): where a model trained on them is interpolating. Parameters not
-    named (entry point, yaw, the dump's pitches) span their whole range in the data."""
+    named (entry point, yaw, the dump's pitches) span their whole range in the data. Training
+    records it in the checkpoint (``LGBND.trained_motions``), where the planner reads it."""
     pds = {k: (min(SCOOP_RANGES[k][0], PUSH_RANGES[k][0]), max(SCOOP_RANGES[k][1], PUSH_RANGES[k][1]))
            for k in SCOOP_RANGES}
     pds["curl"] = (0.0, SCOOP_RANGES["attack"][1] + SCOOP_CURL_OVER_ATTACK[1])
     return {"pds": pds, "dump": {"height": DUMP_HEIGHT}}
+
+
+GENERATOR_MOTIONS = {GENERATOR_VERSION: trained_motions}  # generator version -> the box its episodes span
 
 
 def _uniform(rng: np.random.Generator, lo: float, hi: float) -> float:

@@ -1,10 +1,10 @@
 """The SAPIEN simulator as a planning executor: closed-loop tasks run on real physics.
 
-Implements ``lgbnd.planner.Executor``: ``execute`` carries the scoop (unrecorded transit
+Implements ``lgbnd.plan.Executor``: ``execute`` carries the scoop (unrecorded transit
 above the pile) to the path's first pose, follows the path kinematically at 0.1 s per
 pose, lets the material settle for a moment and observes the cube centres as the new
 terrain. The scoop holds material when at least ``hold_threshold`` cubes lie inside it
-(``lgbnd.tool.held_mask``, the planner's rule).
+(``lgbnd.model.tool.held_mask``, the planner's rule).
 """
 
 from __future__ import annotations
@@ -13,10 +13,10 @@ from dataclasses import replace
 
 import numpy as np
 
-from lgbnd.planner import Observation
+from lgbnd.plan import Observation
 from lgbnd.sim.episode import Bed, SimConfig
-from lgbnd.terrain import TerrainStore
-from lgbnd.tool import held_mask
+from lgbnd.model.terrain import TerrainStore
+from lgbnd.model.tool import held_mask
 
 SETTLE_FRAMES = 5  # 0.5 s of rest after each motion, before observing
 

@@ -13,7 +13,7 @@ from typing import Annotated, Literal
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from lgbnd.models_dir import default_models_dir
+from lgbnd.model.models_dir import default_models_dir
 
 QUEUE_BACKENDS = ("inprocess", "redis")
 DEFAULT_SESSION_LOG_DIR = Path("sessions")  # relative to the working directory (`lgbnd serve` / `lgbnd demo`)

@@ -134,8 +134,8 @@ def plan_figure(plan, now: np.ndarray, target: Heightmap, mask: np.ndarray | Non
 
 
 def verdict_sentence(plan) -> str:
-    """The verdict of an ``lgbnd_client.Plan``, in words (see ``lgbnd.planner.verdict_line``)."""
-    from lgbnd.planner import verdict_line
+    """The verdict of an ``lgbnd_client.Plan``, in words (see ``lgbnd.plan.verdict_line``)."""
+    from lgbnd.plan import verdict_line
 
     c = plan.candidate
     return verdict_line(plan.verdict, plan.current_score, plan.score, plan.time_s, None if c is None else c.score,
@@ -170,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     from lgbnd_types import ParticleCloud
 
     if executor == "sapien":
-        from lgbnd.plan_eval import _surface, task_mask, task_target, workspaces
+        from lgbnd.learn.closed_loop import _surface, task_mask, task_target, workspaces
         from lgbnd.sim.executor import SimExecutor, flat_bed_config
 
         print("settling a bed of cubes in SAPIEN ...", flush=True)
@@ -193,8 +193,8 @@ def main(argv: list[str] | None = None) -> int:
                 f"{(bed.data - target.data).max() * 100:.1f} cm deep; {int(mask.sum())} scored cells")
 
     def run(url: str) -> int:
-        from lgbnd.planner import Scorer, carried_particles
-        from lgbnd.planner import as_store as store_of
+        from lgbnd.plan import Scorer, carried_particles
+        from lgbnd.plan import as_store as store_of
 
         with Client(url, api_key=None) as c:
             models = c.models()

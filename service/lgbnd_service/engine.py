@@ -1,7 +1,7 @@
 """Wire -> core conversion (once, at the boundary) and batched model execution.
 
 ``prepare_predict`` validates a request and turns it into a ``PredictJob`` (numpy only).
-``run_predict_batch`` runs many jobs as *one* ``lgbnd.rollout.rollout`` call: every job's
+``run_predict_batch`` runs many jobs as *one* ``lgbnd.model.rollout.rollout`` call: every job's
 terrain is translated to its own strip of one merged ``TerrainStore`` (the model works in
 the tool frame, so it is translation invariant), far enough apart that no tool can reach a
 neighbour's particles; results are translated back. Jobs that ask for per-step terrains are
@@ -132,7 +132,7 @@ def output_grid(spec: GridSpec | None, fallback: Grid | None, cloud: ParticleClo
 
 
 def trajectory_path(req, positions: np.ndarray, settings: Settings) -> np.ndarray:
-    from lgbnd.trajectory import trajectory_poses
+    from lgbnd.model.trajectory import trajectory_poses
 
     if req.poses is not None:
         if len(req.poses) - 1 > settings.max_steps:
@@ -240,8 +240,8 @@ def predict_response(job: PredictJob, outcome: PredictOutcome, finished: float) 
 
 # -- batched execution ------------------------------------------------------------------
 def _run_merged_rollout(model, jobs: list[PredictJob]) -> list[PredictOutcome]:
-    from lgbnd.rollout import rollout
-    from lgbnd.terrain import TerrainStore
+    from lgbnd.model.rollout import rollout
+    from lgbnd.model.terrain import TerrainStore
 
     reach = model.proposer.reach
     margin = (reach or 0.0) + 0.5

@@ -16,8 +16,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from lgbnd.models_dir import default_name
-from lgbnd.terrain import FALLBACK_DENSITY
+from lgbnd.model.models_dir import default_name
+from lgbnd.model.terrain import FALLBACK_DENSITY
 from lgbnd_client.wire import NAME_PATTERN
 
 RANDOM_INIT = "random-init"
@@ -39,7 +39,7 @@ class ModelConfigError(ValueError):
 
 
 def proposer_reach(roi: dict) -> float | None:
-    """The horizontal reach of the RoI proposer that ``lgbnd.roi.build_proposer`` makes of ``roi``
+    """The horizontal reach of the RoI proposer that ``lgbnd.model.roi.build_proposer`` makes of ``roi``
     (a ``RoIConfig`` as a dict): beyond it from the tip nothing is ever active (None: unbounded)."""
     kind = roi.get("kind", "learned")
     if kind == "full":
@@ -73,7 +73,7 @@ class ModelMeta:
 
     @classmethod
     def of_model(cls, name: str, model) -> "ModelMeta":
-        """The metadata of a loaded ``lgbnd.dynamics.LGBND``."""
+        """The metadata of a loaded ``lgbnd.model.dynamics.LGBND``."""
         config = {"gnn": model.gnn_config.to_dict(), "roi": model.roi_config.to_dict(), "scoop": model.scoop.to_dict(),
                   "terrain": {"density": model.terrain_density}}
         return cls(name, int(model.history), model.proposer.reach, float(model.fill_density), config)
@@ -99,7 +99,7 @@ class Entry:
     name: str
     source: str  # "checkpoint" | "random-init"
     path: Path | None
-    model: object | None = None  # lgbnd.dynamics.LGBND once loaded
+    model: object | None = None  # lgbnd.model.dynamics.LGBND once loaded
     meta: ModelMeta | None = None
 
 
@@ -155,12 +155,12 @@ class ModelRegistry:
         return name
 
     def get(self, name: str | None):
-        """The loaded model (lgbnd.dynamics.LGBND) for ``name``; loads it on first use."""
+        """The loaded model (lgbnd.model.dynamics.LGBND) for ``name``; loads it on first use."""
         name = self.resolve(name)
         entry = self._entries[name]
         with self._lock:
             if entry.model is None:
-                from lgbnd.checkpoint import load_checkpoint, random_init_model
+                from lgbnd.model.checkpoint import load_checkpoint, random_init_model
 
                 if entry.path is None:
                     entry.model = random_init_model(self.seed)

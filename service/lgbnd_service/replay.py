@@ -105,7 +105,7 @@ class _Models:
         self.model = model
         self.registry = None
         if model is None and checkpoint is not None:
-            from lgbnd.checkpoint import load_checkpoint
+            from lgbnd.model.checkpoint import load_checkpoint
 
             self.model = load_checkpoint(checkpoint).eval()
         elif model is None:

@@ -2,7 +2,7 @@
 
 The in-process batcher and ``lgbnd worker`` hand it the same jobs: ``runner(model, payloads)``
 runs a batch of ``PredictJob``s as one rollout, ``runner.run_plan(model, spec, context)`` runs
-one ``PlanSpec`` with ``lgbnd.planner.plan_mppi``. A plan reports its progress (iterations,
+one ``PlanSpec`` with ``lgbnd.plan.plan_mppi``. A plan reports its progress (iterations,
 rollouts, best score so far) through the context after every batched prediction and stops at
 the next one once the context says it was cancelled. Its budget counts from when the API
 accepted the job (``PlanSpec.accepted_at``), so time spent queued, or on a worker that died,
@@ -31,7 +31,7 @@ class ModelRunner:
     def __init__(self, registry: ModelRegistry, plan_shards: int = 1):
         self.registry = registry
         self.plan_shards = int(plan_shards)  # processes each plan's MPPI batches are split over
-        # (name, precision) -> lgbnd.planner.ModelDynamics / ShardedDynamics (plan thread only)
+        # (name, precision) -> lgbnd.plan.ModelDynamics / ShardedDynamics (plan thread only)
         self._dynamics_by_model: dict[tuple[str, str], object] = {}
 
     def names(self) -> list[str]:
@@ -48,7 +48,7 @@ class ModelRunner:
     def _dynamics(self, name: str, model):
         """One planner dynamics per model, kept across plans: its cost estimate sizes the next plan's first
         batch, and with ``plan_shards > 1`` its worker processes serve every plan."""
-        from lgbnd.planner import planner_dynamics
+        from lgbnd.plan import planner_dynamics
 
         key = (name, model.precision)
         dyn = self._dynamics_by_model.get(key)
@@ -71,9 +71,9 @@ class ModelRunner:
 
     def run_plan(self, name: str, spec: PlanSpec, context: PlanContext) -> str | BaseException:
         """The plan's ``PlanResult`` JSON, or the ``PlanFailed`` / ``PlanCancelled`` to answer with."""
-        from lgbnd.planner import (EXCESS_SHARE, HEURISTIC_PROPOSALS, PlanningError, Scorer, Workspace, motion_ranges,
+        from lgbnd.plan import (EXCESS_SHARE, HEURISTIC_PROPOSALS, PlanningError, Scorer, Workspace, motion_ranges,
                                    plan_mppi)
-        from lgbnd.terrain import TerrainStore
+        from lgbnd.model.terrain import TerrainStore
 
         started = time.time()
         progress = {"iterations": 0, "rollouts": 0, "best_score": None, "elapsed_s": 0.0, "started_at": started}
@@ -98,7 +98,7 @@ class ModelRunner:
                 tool_pose=spec.tool_pose,
                 heuristic_proposals=HEURISTIC_PROPOSALS,
                 excess_share=EXCESS_SHARE,
-                param_ranges=motion_ranges(spec.motions),
+                param_ranges=motion_ranges(spec.motions, model.trained_motions),
             )
             return plan_message(name, res, spec.encoding, spec.precision, spec.motions).model_dump_json()
         except PlanCancelled as e:
@@ -117,7 +117,7 @@ class _ProgressDynamics:
         self.scoop = inner.scoop
         self.model = getattr(inner, "model", None)
         self.context = context
-        self.scorer = scorer  # lgbnd.planner.Scorer: the planner's own score
+        self.scorer = scorer  # lgbnd.plan.Scorer: the planner's own score
         self.progress = progress
 
     @property
@@ -152,7 +152,7 @@ def _finite_or_none(v: float) -> float | None:
 
 
 def plan_message(model: str, res, encoding: str, precision: str = "fp32", motions: str = "trained") -> PlanResult:
-    """The wire form of an ``lgbnd.plan_result.PlanDecision``."""
+    """The wire form of an ``lgbnd.plan.result.PlanDecision``."""
 
     def heightmap(hm):
         return None if hm is None else HeightmapMsg.from_heightmap(hm, encoding)

@@ -1,0 +1,5 @@
+import sys
+
+from lgbnd.cli import main
+
+sys.exit(main())

@@ -1,0 +1,116 @@
+"""What every subcommand shares: one-line errors, checked options, loading the model it names."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+from lgbnd_types import DENSITY_RANGE, PRECISIONS
+
+class CLIError(Exception):
+    """A user-facing error: printed as one line, exit code 2."""
+
+
+# -- option checking: every bad option is one line and exit status 2, before any work ----------
+# numeric options for which 0 is meaningful (eval: 0 skips that part; no heuristic proposals)
+ZERO_OK = {"--seed", "--seed-offset", "--shard-index", "--z-shift", "--budget", "--max-wait-ms", "--batch-window-ms",
+           "--friction", "--horizon", "--episodes", "--heuristic-proposals", "--excess-share", "--min-gain"}
+RANGES = {"--density": DENSITY_RANGE, "--port": (1, 65535), "--excess-share": (0.0, 1.0)}
+
+
+def checked_number(kind, option: str):
+    """An argparse ``type`` for ``option``: a finite ``kind`` (int | float), >= 1 for counts and > 0
+    for amounts unless 0 is meaningful for it (``ZERO_OK``), within ``RANGES`` where listed."""
+    lo, hi = RANGES.get(option, (None, None))
+
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {'an integer' if kind is int else 'a number'}, got {text!r}") from None
+        if not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+        if lo is not None and not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"must be between {lo:g} and {hi:g}, got {text}")
+        if lo is None and option in ZERO_OK and value < 0:
+            raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
+        if lo is None and option not in ZERO_OK and not value > 0:
+            raise argparse.ArgumentTypeError(f"must be {'>= 1' if kind is int else '> 0'}, got {text}")
+        return value
+
+    parse.__name__ = kind.__name__
+    return parse
+
+
+def roi_spec(text: str) -> str:
+    """--roi: learned | full | geo:DIAMETER_CM (checked when parsed, so the error names the option)."""
+    kind, sep, diameter = text.partition(":")
+    if kind in ("learned", "full") and not sep:
+        return text
+    if kind == "geo":
+        try:
+            d = float(diameter) if diameter else 12.0
+        except ValueError:
+            d = float("nan")
+        if math.isfinite(d) and d > 0:
+            return text
+        raise argparse.ArgumentTypeError(f"geo needs a diameter in cm > 0 (geo:12), got {text!r}")
+    raise argparse.ArgumentTypeError(f"expected learned, full or geo:DIAMETER_CM, got {text!r}")
+
+
+def writable_file(text: str) -> str:
+    """--out: its folder must exist now, not after minutes of work."""
+    folder = Path(text).expanduser().parent
+    if not folder.is_dir():
+        raise argparse.ArgumentTypeError(f"folder {str(folder)!r} does not exist")
+    return text
+
+
+def existing_file(text: str) -> str:
+    if not Path(text).expanduser().is_file():
+        raise argparse.ArgumentTypeError(f"no file {text!r}")
+    return text
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (exit 2) and checked numeric options (``checked_number``),
+    for every subcommand's options, argument groups included."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+    def parse_known_args(self, args=None, namespace=None):
+        for action in self._actions:  # groups share this list
+            if action.type in (int, float) and action.option_strings:
+                action.type = checked_number(action.type, max(action.option_strings, key=len))
+        return super().parse_known_args(args, namespace)
+
+
+def load_model(args):
+    """The model a command's --checkpoint / --roi / --seed / --precision options name, and its folder."""
+    from lgbnd.model.checkpoint import load_checkpoint, random_init_model
+    from lgbnd.model.models_dir import default_checkpoint
+    from lgbnd.model.roi import RoIConfig
+
+    path = Path(args.checkpoint) if args.checkpoint else default_checkpoint()
+    if path is None:
+        print("note: no trained checkpoint in models/ yet; using a randomly initialised (untrained) model", file=sys.stderr)
+        model = random_init_model(args.seed)
+    else:
+        model = load_checkpoint(path)
+    if args.roi:  # checked by roi_spec when parsed
+        model = model.with_proposer(RoIConfig.from_spec(args.roi))
+    model.precision = getattr(args, "precision", "fp32")
+    return model.eval(), path
+
+
+def model_options(p: argparse.ArgumentParser) -> None:
+    """--checkpoint, --roi, --seed and --precision: the model a subcommand runs (``load_model``)."""
+    p.add_argument("--checkpoint", help="checkpoint folder (default: the one shipped in models/)")
+    p.add_argument("--roi", type=roi_spec, help="override the RoI proposer: learned | full | geo:DIAMETER_CM")
+    p.add_argument("--seed", type=int, default=0, help="seed for an untrained model")
+    p.add_argument("--precision", choices=PRECISIONS, default="fp32",
+                   help="GNN arithmetic: fp32 (exact) or bf16 (AMX tiles / autocast; faster where the CPU has "
+                        "AMX or AVX-512 BF16, much slower where it has neither; rollouts drift; see docs/performance.md)")

@@ -1,0 +1,174 @@
+"""``lgbnd plan``: the next trajectory towards a target heightmap (MPPI with L-GBND, or the heuristic).
+
+Exit status: 0 a trajectory predicted to improve on doing nothing; 1 no improving
+trajectory found (the plan is to do nothing); 3 nothing evaluated within the budget
+(do nothing); 2 bad input.
+"""
+
+from __future__ import annotations
+
+import struct
+import sys
+import zlib
+from pathlib import Path
+
+import numpy as np
+
+# a few stops of a perceptually ordered colour map (dark blue -> green -> yellow), low to high
+_STOPS = np.array([[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]], np.float64)
+
+
+def write_png(path: str | Path, rgb: np.ndarray) -> None:
+    """Write an (h, w, 3) uint8 image as an 8-bit RGB PNG (zlib + struct, no dependencies)."""
+    rgb = np.ascontiguousarray(rgb, np.uint8)
+    h, w, _ = rgb.shape
+    raw = b"".join(b"\x00" + rgb[i].tobytes() for i in range(h))  # filter type 0 per row
+
+    def chunk(tag: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
+
+    png = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
+    png += chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b"")
+    Path(path).write_bytes(png)
+
+
+def heightmap_image(data: np.ndarray, lo: float, hi: float, scale: int = 8) -> np.ndarray:
+    """Colour image of a heightmap: +y up, +x right, NaN black, each cell ``scale`` pixels."""
+    d = np.asarray(data, np.float64)[::-1]  # row 0 of the image is the largest y
+    known = np.isfinite(d)
+    f = np.clip((np.where(known, d, lo) - lo) / max(hi - lo, 1e-12), 0, 1) * (len(_STOPS) - 1)
+    i = np.minimum(np.floor(f).astype(int), len(_STOPS) - 2)
+    frac = (f - i)[..., None]
+    rgb = _STOPS[i] * (1 - frac) + _STOPS[i + 1] * frac
+    rgb[~known] = 0
+    img = np.round(rgb).astype(np.uint8)
+    return np.repeat(np.repeat(img, scale, 0), scale, 1)
+
+
+def _load_mask(path: str, shape: tuple[int, int]) -> np.ndarray:
+    from lgbnd.cli.options import CLIError
+
+    p = Path(path)
+    if not p.is_file():
+        raise CLIError(f"--mask {path}: no such file")
+    try:
+        if p.suffix == ".npy":
+            mask = np.load(p, allow_pickle=False)
+        else:
+            with np.load(p, allow_pickle=False) as f:
+                key = "mask" if "mask" in f else ("data" if "data" in f else None)
+                if key is None:
+                    raise CLIError(f"--mask {path}: expected a .npy array or an .npz with a 'mask' array")
+                mask = f[key]
+    except (ValueError, OSError) as e:
+        raise CLIError(f"--mask {path}: unreadable ({e})") from None
+    if mask.shape != tuple(shape):
+        raise CLIError(f"--mask {path}: shape {mask.shape} does not match the target's {tuple(shape)}")
+    if mask.dtype != bool:  # 0/1 numbers or a heightmap: known / non-zero cells count
+        mask = np.isfinite(mask) & (mask != 0)
+    return mask
+
+
+def _read_heightmap(load, path: str, option: str):
+    from lgbnd.cli.options import CLIError
+
+    try:
+        return load(path)
+    except (TypeError, AttributeError) as e:  # e.g. a .npy array instead of a heightmap .npz
+        raise CLIError(f"{option} {path}: not a heightmap .npz (needs data, resolution, origin, frame_id): {e}") from None
+
+
+EXIT_STATUS = {"improves": 0, "no_improvement": 1, "not_evaluated": 3}
+
+
+def cmd_plan(args) -> int:
+    import torch
+
+    from lgbnd.cli.options import CLIError, load_model
+    from lgbnd.plan.heuristic import plan_heuristic
+    from lgbnd.io import load_heightmap
+    from lgbnd.plan import EXCESS_SHARE, HEURISTIC_PROPOSALS, as_store, describe, motion_ranges, plan_mppi, planner_dynamics
+    from lgbnd_types import boxes_overlap
+
+    torch.set_num_threads(args.threads)
+    if args.budget is not None and not args.budget >= 0:
+        raise CLIError(f"--budget must be >= 0 seconds, got {args.budget}")
+    if args.batch < 1:
+        raise CLIError(f"--batch must be >= 1, got {args.batch}")
+    if args.iterations is not None and args.iterations < 1:
+        raise CLIError(f"--iterations must be >= 1, got {args.iterations}")
+    if args.planner == "mppi" and args.budget is None and args.iterations is None:
+        raise CLIError("give --budget SECONDS (and/or --iterations N)")
+    terrain = _read_heightmap(load_heightmap, args.terrain, "--terrain")
+    target = _read_heightmap(load_heightmap, args.target, "--target")
+    mask = _load_mask(args.mask, target.shape) if args.mask else None
+    tx0, tx1, ty0, ty1 = target.extent
+    x0, x1, y0, y1 = terrain.extent
+    if not boxes_overlap(target.extent, terrain.extent):
+        raise CLIError(f"the target ({tx0:g}..{tx1:g}, {ty0:g}..{ty1:g} m) does not overlap the terrain "
+                       f"({x0:g}..{x1:g}, {y0:g}..{y1:g} m)")
+    # one terrain store (the model's density and scoop) for both planners: the same input scores the same "now"
+    model, path = load_model(args)
+    store = as_store(terrain, args.depth, args.density or model.fill_density, history=model.history)
+    if args.planner == "mppi":
+        print(f"model: {path if path else 'random init (untrained)'} ({model.precision}); terrain {len(store)} particles"
+              + (f"; batches sharded over {args.shards} processes" if args.shards > 1 else "")
+              + ("; searching all motions, not only the trained ones" if args.motions == "all" else ""))
+        dynamics = planner_dynamics(model, args.shards)  # workers start here, before the budget's clock
+        try:
+            result = plan_mppi(dynamics, store, target, mask=mask, state=args.state, budget=args.budget,
+                               batch_size=args.batch, seed=args.seed, iterations=args.iterations,
+                               temperature=args.temperature, heuristic_proposals=HEURISTIC_PROPOSALS,
+                               excess_share=EXCESS_SHARE,
+                               param_ranges=motion_ranges(args.motions, model.trained_motions))
+        finally:
+            dynamics.close()
+    else:
+        result = plan_heuristic(store, target, mask=mask, state=args.state, scoop=model.scoop)
+    for line in describe(result):
+        print(line)
+    if args.out:
+        if not result.improves:
+            print(f"no trajectory to show ({result.verdict}); no image written", file=sys.stderr)
+            return EXIT_STATUS[result.verdict]
+        both = np.concatenate([result.predicted.data.ravel(), target.data.ravel()])
+        lo, hi = float(np.nanmin(both)), float(np.nanmax(both))
+        write_png(args.out, heightmap_image(result.predicted.data, lo, hi, scale=args.scale))
+        print(f"wrote {args.out} (predicted heightmap, {lo * 100:.2f} cm dark .. {hi * 100:.2f} cm bright, +y up)")
+    return EXIT_STATUS[result.verdict]
+
+
+def register(sub) -> None:
+    from lgbnd.cli.options import roi_spec, writable_file
+    from lgbnd_types import MOTIONS, PRECISIONS
+
+    p = sub.add_parser("plan", help="plan the next trajectory towards a target heightmap",
+                       description="Exit status: 0 improves, 1 no improving trajectory (do nothing), "
+                       "3 nothing evaluated within the budget (do nothing), 2 bad input.")
+    p.add_argument("--terrain", required=True, help="current terrain heightmap .npz")
+    p.add_argument("--target", required=True, help="target heightmap .npz (NaN cells: don't care)")
+    p.add_argument("--budget", type=float, default=None, help="time budget in seconds (mppi)")
+    p.add_argument("--batch", type=int, default=64, help="samples per MPPI iteration (rolled out as one batch)")
+    p.add_argument("--iterations", type=int, default=None, help="fixed number of MPPI iterations")
+    p.add_argument("--seed", type=int, default=0, help="sampling seed (and the seed of an untrained model)")
+    p.add_argument("--checkpoint", help="checkpoint folder (default: the one shipped in models/)")
+    p.add_argument("--roi", type=roi_spec, help="override the RoI proposer: learned | full | geo:DIAMETER_CM")
+    p.add_argument("--precision", choices=PRECISIONS, default="fp32", help="GNN arithmetic: fp32 (exact) or bf16")
+    p.add_argument("--state", choices=("empty", "holding"), default="empty", help="scoop state now")
+    p.add_argument("--mask", help="cells that matter: .npy bool array or .npz with 'mask', target-shaped")
+    p.add_argument("--planner", choices=("mppi", "heuristic"), default="mppi")
+    p.add_argument("--motions", choices=MOTIONS, default="trained",
+                   help="MPPI's search box: only the depths, drags, curls, lifts and dump heights of the simulator's "
+                        "training episodes, where the model's predictions hold (trained, the default), or every "
+                        "valid motion (all)")
+    p.add_argument("--temperature", type=float, default=None,
+                   help="MPPI lambda in metres of mean L1 (default: set per iteration from the batch's costs)")
+    p.add_argument("--depth", type=float, default=0.05, help="fill depth below the surface, m")
+    p.add_argument("--density", type=float, help="particles per m^3 (default: the model's training density)")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    p.add_argument("--shards", type=int, default=1,
+                   help="processes each MPPI batch is split over (this one + N-1 workers, one torch thread each); "
+                        "up to the number of cores")
+    p.add_argument("--out", type=writable_file, help="write the predicted heightmap as a PNG")
+    p.add_argument("--scale", type=int, default=8, help="PNG pixels per heightmap cell")
+    p.set_defaults(func=cmd_plan)

@@ -1,0 +1,63 @@
+"""``lgbnd replay FILE.mcap [--checkpoint DIR]`` and ``lgbnd log info FILE.mcap``."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+
+def cmd_replay(args) -> None:
+    from lgbnd_service.replay import replay
+
+    report = replay(args.file, checkpoint=args.checkpoint)
+    if args.json:
+        print(json.dumps(report.to_dict(), indent=2))
+    else:
+        print(f"{'request':<34} {'status':<12} {'model':<14} {'heightmap':>10} {'cloud':>10} {'steps':>10} roi  same")
+        fmt = lambda v: "-" if v is None else f"{v:.3g}"  # noqa: E731
+        for i in report.items:
+            print(f"{i.request_id:<34} {i.status:<12} {str(i.model or '-'):<14} {fmt(i.heightmap_max_abs):>10} "
+                  f"{fmt(i.cloud_max_abs):>10} {fmt(i.steps_max_abs):>10} {'-' if i.roi_sizes_equal is None else 'ok' if i.roi_sizes_equal else 'DIFF':<4} "
+                  f"{'yes' if i.identical else 'no'}{'  ' + i.error if i.error else ''}")
+        n = sum(i.status == "compared" for i in report.items)
+        same = sum(i.identical for i in report.items)
+        print(f"{len(report.items)} predict requests, {n} replayed, {same} identical (max abs differences in metres)")
+        if report.skipped:
+            what = ", ".join(f"{k} {e}" for e, k in sorted(report.skipped.items()))
+            print(f"skipped {what} request(s): replay re-runs predict requests only (a plan samples under a time "
+                  "budget, so its answer is not reproducible)")
+    if args.strict and not (report.identical and all(i.status in ("compared", "logged-error") for i in report.items)):
+        sys.exit(1)
+
+
+def cmd_log_info(args) -> None:
+    from lgbnd_service.session_log import summarize
+
+    info = summarize(args.file)
+    if args.json:
+        print(json.dumps(info, indent=2))
+        return
+    print(f"{info['path']}: {info['bytes']} bytes, session {info.get('session_id', '?')}, "
+          f"{'finished' if info['finished'] else 'NOT finished (recovered complete chunks)'}")
+    if info.get("start_ns") is not None:
+        print(f"time: {(info['end_ns'] - info['start_ns']) / 1e9:.3f} s")
+    for topic, t in info.get("topics", {}).items():
+        print(f"  {topic:<32} {t['messages']:>6}  {t.get('schema') or ''}")
+
+
+def register_replay(subparsers) -> None:
+    p = subparsers.add_parser("replay", help="re-run the predict requests of an MCAP session log and compare")
+    p.add_argument("file", help="session log (.mcap)")
+    p.add_argument("--checkpoint", help="checkpoint folder to replay against (default: the service's model registry)")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument("--strict", action="store_true", help="exit 1 unless every replayed output is identical")
+    p.set_defaults(func=cmd_replay)
+
+
+def register_log(subparsers) -> None:
+    log = subparsers.add_parser("log", help="session logs")
+    logsub = log.add_subparsers(dest="log_command", required=True)
+    info = logsub.add_parser("info", help="topics, message counts and time range of a session log")
+    info.add_argument("file")
+    info.add_argument("--json", action="store_true")
+    info.set_defaults(func=cmd_log_info)

@@ -1,0 +1,83 @@
+"""``lgbnd serve`` (the planning service under uvicorn) and ``lgbnd demo`` (plan a hole through the SDK)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def cmd_serve(args) -> None:
+    from lgbnd_service import Settings, serve
+
+    overrides = {"torch_threads": args.threads}
+    if args.models_dir:
+        overrides["models_dir"] = Path(args.models_dir)
+    if args.model:
+        overrides["default_model"] = args.model
+    if args.no_batching:
+        overrides["batching"] = False
+    if args.max_batch_size is not None:
+        overrides["max_batch_size"] = args.max_batch_size
+    if args.max_wait_ms is not None:
+        overrides["max_wait_ms"] = args.max_wait_ms
+    if args.queue is not None:
+        overrides["queue_backend"] = args.queue
+    if args.redis is not None:
+        overrides["redis_url"] = args.redis
+    if args.redis_prefix is not None:
+        overrides["redis_prefix"] = args.redis_prefix
+    if args.session_log_dir is not None:
+        from lgbnd_service.config import session_log_dir_from
+
+        overrides["session_log_dir"] = session_log_dir_from(args.session_log_dir)
+    settings = Settings.from_env(embedded=True, **overrides)
+    auth = f"on ({len(settings.api_keys)} key(s))" if settings.api_keys else "off (set LGBND_API_KEYS or LGBND_API_KEYS_FILE)"
+    print(f"lgbnd serve: http://{args.host}:{args.port}  docs /docs  models from {settings.models_dir}  auth {auth}")
+    queue = "in-process batcher" if settings.queue_backend == "inprocess" else (
+        f"Redis {settings.redis_prefix}@{_safe(settings.redis_url)} (run `lgbnd worker`)")
+    logs = settings.session_log_dir.resolve() if settings.session_log_dir else "off"
+    print(f"lgbnd serve: queue {queue}  session logs {logs}")
+    serve(settings, host=args.host, port=args.port, log_level=args.log_level)
+
+
+def _safe(url: str) -> str:
+    head, at, tail = url.rpartition("@")
+    return ("redis://***@" + tail) if at else url
+
+
+def cmd_demo(args) -> int:
+    from lgbnd_service.demo import main as demo_main
+
+    argv = ["--out", args.out, "--budget", str(args.budget), "--batch-size", str(args.batch_size)]
+    return demo_main(argv + (["--executor", args.executor] if args.executor else []))
+
+
+def register_serve(subparsers) -> None:
+    p = subparsers.add_parser("serve", help="run the planning service (HTTP API, see /docs)")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--models-dir", help="folder of checkpoint folders (default: the repository's models/)")
+    p.add_argument("--model", help="default model name (a folder in the models dir)")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    p.add_argument("--no-batching", action="store_true", help="one model call per request")
+    p.add_argument("--max-batch-size", type=int)
+    p.add_argument("--max-wait-ms", type=float)
+    p.add_argument("--queue", choices=["inprocess", "redis"], help="queue backend (env LGBND_QUEUE_BACKEND; default inprocess)")
+    p.add_argument("--redis", metavar="URL", help="Redis URL for --queue redis (env LGBND_REDIS_URL)")
+    p.add_argument("--redis-prefix", metavar="PREFIX", help="Redis key prefix, as the workers' --prefix (env LGBND_REDIS_PREFIX)")
+    p.add_argument("--session-log-dir", metavar="DIR",
+                   help="MCAP session logs (env LGBND_SESSION_LOG_DIR; default ./sessions; '' or 'off' disables)")
+    p.add_argument("--log-level", default="info")
+    p.set_defaults(func=cmd_serve)
+
+
+def register_demo(subparsers) -> None:
+    d = subparsers.add_parser("demo", help="start the service, plan a hole through the SDK, print the verdict, "
+                              "write a PNG (--executor sapien: and execute the plan in SAPIEN)")
+    d.add_argument("--out", default="demo_plan.png")
+    d.add_argument("--budget", type=float, default=15.0, help="planning budget, s (a CPU evaluates a few rollouts per second)")
+    d.add_argument("--batch-size", type=int, default=16, help="most trajectories per MPPI batch (sized to the time left)")
+    d.add_argument("--executor", choices=("sapien", "none"),
+                   help="sapien: plan on a bed of cubes and execute the plan in SAPIEN; "
+                   "none: a synthetic heightmap, nothing executed (default)")
+    d.set_defaults(func=cmd_demo)

@@ -1,0 +1,116 @@
+"""``lgbnd worker``: a model worker consuming the Redis Streams job queue.
+
+    lgbnd worker --redis redis://redis:6379/0 --models-dir /models --model sand-v1 --model gravel-v1
+
+Without ``--model`` the worker holds every checkpoint in ``--models-dir``. SIGTERM / Ctrl-C
+finish and acknowledge the batch in progress, then deregister.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import signal
+import sys
+
+
+def _runner_from_spec(spec: str):
+    if spec == "synthetic":
+        from lgbnd_service.redis_queue import synthetic_runner
+
+        return synthetic_runner
+    module, _, name = spec.partition(":")
+    if not name:
+        raise ValueError(f"--runner: expected 'predict', 'synthetic' or module:function, got {spec!r}")
+    return getattr(importlib.import_module(module), name)
+
+
+def cmd_worker(args) -> None:
+    from lgbnd_service.redis_queue import Worker, WorkerConfig, predict_runner
+
+    models = list(args.model or [])
+    if args.runner == "predict":
+        from pathlib import Path
+
+        from lgbnd_service.config import Settings
+
+        settings = Settings.from_env()
+        models_dir = Path(args.models_dir) if args.models_dir else settings.models_dir
+        runner, names = predict_runner(models_dir, allow_random_init=settings.allow_random_init, threads=args.threads,
+                                       plan_shards=args.plan_shards)
+        unknown = [m for m in models if m not in names]
+        if unknown:
+            raise ValueError(f"--model: {unknown} not in {models_dir} (available: {names})")
+        models = models or names
+    else:
+        runner = _runner_from_spec(args.runner)
+        if not models:
+            raise ValueError("--model is required with a custom --runner")
+    cfg = WorkerConfig(
+        url=args.redis,
+        prefix=args.prefix,
+        models=tuple(models),
+        max_batch_size=args.max_batch_size,
+        max_batch_cost=args.max_batch_particles,
+        batch_window_ms=args.batch_window_ms,
+        heartbeat_s=args.heartbeat_s,
+        worker_ttl_s=max(args.heartbeat_s * 3, 1.0),
+        claim_idle_s=args.claim_idle_s,
+        reclaim_every_s=min(1.0, args.claim_idle_s / 2),
+        max_deliveries=args.max_deliveries,
+    )
+    if args.worker_id:
+        cfg.worker_id = args.worker_id
+    worker = Worker(runner, cfg)
+
+    def _stop(signum, frame):
+        worker.stop()
+
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    print(f"lgbnd worker {cfg.worker_id}: models {list(cfg.models)} on {args.prefix}@{_safe(args.redis)}", file=sys.stderr, flush=True)
+    try:
+        worker.run_forever()
+    finally:
+        getattr(runner, "close", lambda: None)()
+    print(f"lgbnd worker {cfg.worker_id}: stopped ({worker.stats})", file=sys.stderr, flush=True)
+
+
+def _safe(url: str) -> str:
+    head, at, tail = url.rpartition("@")
+    return ("redis://***@" + tail) if at else url
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("worker", help="run a model worker on the Redis Streams job queue")
+    p.add_argument("--redis", default=os.environ.get("LGBND_REDIS_URL", "redis://127.0.0.1:6379/0"),
+                   help="Redis URL (env LGBND_REDIS_URL)")
+    p.add_argument("--prefix", default=os.environ.get("LGBND_REDIS_PREFIX", "lgbnd"), help="key prefix (env LGBND_REDIS_PREFIX)")
+    p.add_argument("--models-dir", help="checkpoint folders (default: LGBND_MODELS_DIR or the repo's models/)")
+    p.add_argument("--model", action="append", help="a model to hold (repeatable; default: all in --models-dir)")
+    p.add_argument("--runner", default="predict", help="predict (default) | synthetic | module:function")
+    p.add_argument("--max-batch-size", type=int, default=int(os.environ.get("LGBND_MAX_BATCH_SIZE", 32)))
+    p.add_argument("--max-batch-particles", type=int, default=int(os.environ.get("LGBND_MAX_BATCH_PARTICLES", 400_000)))
+    p.add_argument("--batch-window-ms", type=float, default=float(os.environ.get("LGBND_MAX_WAIT_MS", 5.0)))
+    p.add_argument("--heartbeat-s", type=float, default=1.0)
+    p.add_argument("--claim-idle-s", type=float, default=10.0, help="reclaim a dead worker's jobs after this idle time")
+    p.add_argument("--max-deliveries", type=int, default=3, help="dead-letter a job after this many failed deliveries")
+    p.add_argument("--threads", type=int, default=int(os.environ.get("LGBND_TORCH_THREADS", 1)), help="torch CPU threads")
+    p.add_argument("--plan-shards", type=int, default=int(os.environ.get("LGBND_PLAN_SHARDS", 1)),
+                   help="processes each plan's MPPI batches are split over (env LGBND_PLAN_SHARDS)")
+    p.add_argument("--worker-id", help="consumer name (default: host-pid-random)")
+    p.set_defaults(func=cmd_worker)
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="lgbnd")
+    register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(["worker", *(sys.argv[1:] if argv is None else argv)])
+    args.func(args)
+    return 0
+
+
+if __name__ == "__main__":  # python -m lgbnd_service.commands.worker ... (same options as `lgbnd worker`)
+    sys.exit(main())
