@@ -559,7 +559,9 @@ def test_model_dynamics_matches_rollout_and_is_deterministic(model, small):
     np.testing.assert_array_equal(a.predicted.data, b.predicted.data)
     best = Candidate(a.params, a.poses, a.predicted, a.score, a.state_after) if a.improves else a.candidate
     ref = rollout(model, store, [best.poses]).heightmap(store, 0, target.resolution, target.origin, target.shape)
-    np.testing.assert_array_equal(ref.data, best.predicted.data)
+    # the plan rolled it out in a batch of 2, this in a batch of 1: on AVX-512 CPUs the GEMMs block rows by batch
+    # size, so the sums may round differently (7e-9 m seen on a Xeon with AMX); 0.1 um is far below any gain
+    np.testing.assert_allclose(ref.data, best.predicted.data, rtol=0, atol=1e-7)
 
 
 def test_rollouts_whose_tool_never_reaches_material_are_skipped(model, small):

@@ -14,7 +14,7 @@ from lgbnd.sim.terrain_gen import TerrainGenError, TerrainParams, diamond_square
 
 pytest.importorskip("sapien")
 
-from lgbnd.sim import cli_simulate  # noqa: E402
+from lgbnd.cli import simulate as cli_simulate  # noqa: E402
 from lgbnd.sim.dataset import WindowReader, build_manifest, dataset_plate_collision, write_shard  # noqa: E402
 from lgbnd.sim.episode import REVISIT_OFFSET, REVISIT_YAW, SimConfig, SimConfigError, run_bed, scoop_boxes  # noqa: E402
 from lgbnd.model.tool import ScoopGeometry, rotation_matrices  # noqa: E402
