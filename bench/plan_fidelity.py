@@ -38,7 +38,7 @@ from lgbnd.model.models_dir import default_checkpoint
 from lgbnd.plan.mppi import ModelDynamics, ParamSpace, plan_mppi
 from lgbnd.learn.closed_loop import WORSE_MM, TrialSettings, bed_surface, task_mask, task_target, trial_bed, workspaces
 from lgbnd.plan.scene import STATE_FAMILY, Scorer, carried_particles, tool_path
-from lgbnd.sim.episode import trained_motions
+from lgbnd.sim.episode import generator_motions
 from lgbnd_types import FAMILIES
 
 
@@ -151,7 +151,7 @@ def rules() -> dict:
 
 def in_trained_motions(family: str, values) -> bool:
     """Whether a trajectory's parameters lie in the box the generator's episodes span."""
-    box = trained_motions()[family]
+    box = generator_motions(1)[family]  # the box v1-v3 were trained on
     names = [s.name for s in FAMILIES[family]]
     return all(box[n][0] - 1e-9 <= v <= box[n][1] + 1e-9 for n, v in zip(names, values) if n in box)
 

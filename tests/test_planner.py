@@ -126,9 +126,9 @@ def test_sampled_params_always_in_range(family):
 
 
 def test_param_ranges_narrow_the_search_and_clip_proposals():
-    from lgbnd.sim.episode import trained_motions
+    from lgbnd.sim.episode import generator_motions
 
-    motions = trained_motions()
+    motions = generator_motions(1)
     ws = Workspace(0.1, 0.4, -0.2, 0.3)
     space = ParamSpace("pds", ws, motions["pds"])
     rng = np.random.default_rng(0)

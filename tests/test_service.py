@@ -62,10 +62,10 @@ def settings(tmp_path, **kw) -> Settings:
 def tiny_models(d):
     """A models folder with one random-weight checkpoint, "tiny", that records a training density and
     the generator's motion box."""
-    from lgbnd.sim.episode import trained_motions
+    from lgbnd.sim.episode import generator_motions
 
     torch.manual_seed(0)
-    save_checkpoint(LGBND(terrain_density=TINY_DENSITY, trained_motions=trained_motions()), d / "tiny")
+    save_checkpoint(LGBND(terrain_density=TINY_DENSITY, trained_motions=generator_motions(1)), d / "tiny")
     (d / "tiny" / "model_card.md").write_text("# tiny\nrandom weights for tests\n")
     return d
 
@@ -219,7 +219,7 @@ def test_concurrent_predicts_are_batched(url, models_dir):
 def test_plan_searches_the_trained_motions_by_default_and_says_so(client, url):
     """motions="trained" (the default) keeps MPPI inside the motions of the training episodes, "all"
     searches every valid motion; both are echoed; an unknown choice is a 422 naming the field."""
-    from lgbnd.sim.episode import trained_motions
+    from lgbnd.sim.episode import generator_motions
 
     hm = bed()
     target = Heightmap(hm.data - 0.01, RES)
@@ -229,7 +229,7 @@ def test_plan_searches_the_trained_motions_by_default_and_says_so(client, url):
     plan = client.plan(hm, target, budget=30.0, batch_size=3, iterations=1, seed=2, workspace=ws)
     assert plan.raw.motions == "trained" and plan.rollouts > 0
     shown = plan.params if plan.improves else plan.candidate.params
-    for name, (lo, hi) in trained_motions()["pds"].items():
+    for name, (lo, hi) in generator_motions(1)["pds"].items():
         assert lo - 1e-9 <= shown[name] <= hi + 1e-9, name
     body = plan_request(hm, target, iterations=1).model_dump(mode="json") | {"motions": "wide"}
     r = httpx.post(url + "/v1/plan", json=body)

@@ -166,7 +166,7 @@ def test_reader_joins_dataset_folders(tiny_bed, tmp_path):
 
 def test_cli_runs_resumes_and_rejects_bad_options(tmp_path, capsys):
     out = tmp_path / "ds"
-    common = ["--out", str(out), "--cubes", "350", "--bed-side", "0.26", "--episodes-per-bed", "1",
+    common = ["--out", str(out), "--generator", "1", "--cubes", "350", "--bed-side", "0.26", "--episodes-per-bed", "1",
               "--max-steps", "10", "--tracked", "200", "--no-progress", "--no-heightmaps"]
     assert cli_simulate.main(["--episodes", "1"] + common) == 0
     m = json.loads((out / "manifest.json").read_text())
@@ -194,3 +194,36 @@ def test_cli_runs_resumes_and_rejects_bad_options(tmp_path, capsys):
     p = subprocess.run([sys.executable, "-m", "lgbnd.cli.simulate", "--bed-side", "0.1", "--out", str(tmp_path / "x")],
                        capture_output=True, text=True)
     assert p.returncode == 2 and "bed-side" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_generator_2_draws_the_motions_that_dig_and_generator_1_is_unchanged(tmp_path):
+    """Generator 2's scoops and pushes span the planners' range (inside its recorded box, nearly all outside
+    generator 1's, full curls, high lifts, long drags) within its longer episodes; ``SimConfig()`` stays
+    generator 1, as does data that records no generator; the data's generator names the box training keeps."""
+    from lgbnd.sim.dataset import dataset_motions
+    from lgbnd.sim.episode import Bed, generator_motions, propose
+
+    assert SimConfig() == SimConfig.for_generator(1) and SimConfig().version == "lgbnd-sim/1"
+    old = SimConfig().to_dict()
+    del old["generator"]
+    assert SimConfig.from_dict(old).generator == 1
+    with pytest.raises(SimConfigError, match="--generator"):
+        SimConfig.for_generator(3)
+    cfg = SimConfig.for_generator(2)
+    assert cfg.version == "lgbnd-sim/2" and cfg.max_steps >= 90 and cfg.p_revisit >= 0.5
+    bed = Bed(5, cfg)
+    rng = np.random.default_rng(0)
+    box1, box2 = generator_motions(1)["pds"], generator_motions(2)["pds"]
+    drawn = [propose(mode, rng, bed, bed.positions()) for mode in ["scoop"] * 40 + ["push"] * 10]
+    values = [p.as_dict() for p, poses, _ in drawn]
+    assert all(len(poses) - 1 <= cfg.max_steps for _, poses, _ in drawn)
+    for v in values:
+        assert all(box2[k][0] - 1e-12 <= v[k] <= box2[k][1] + 1e-12 for k in box2), v
+    outside = [any(not box1[k][0] <= v[k] <= box1[k][1] for k in box1) for v in values]
+    assert sum(outside) >= 0.9 * len(values)
+    assert max(v["curl"] for v in values) > 1.3 and max(v["lift"] for v in values) > 0.08
+    assert max(v["drag_length"] for v in values) > 0.2 and max(v["depth"] for v in values) > 0.05
+    # a dataset's box is its generator's (the tiny fixture was made by generator 1)
+    from pathlib import Path
+
+    assert dataset_motions(Path(__file__).parent / "fixtures" / "tiny_sim") == generator_motions(1)

@@ -11,7 +11,7 @@ from lgbnd.model.checkpoint import load_checkpoint
 from lgbnd.cli import main
 from lgbnd.learn.evaluation import load_windows
 from lgbnd.sim.dataset import dataset_density
-from lgbnd.sim.episode import trained_motions
+from lgbnd.sim.episode import generator_motions
 from lgbnd.model.tool import PlateCollision
 from lgbnd.learn.training import TrainConfig, adam, dynamics_loss, train_dynamics, train_roi
 
@@ -47,7 +47,7 @@ def test_dynamics_training_lowers_the_loss_and_reloads_identically(tmp_path, win
     assert trained.plate_collision == again.plate_collision == PlateCollision(
         sim["plate_thickness"], sim["material"]["cube_size"] / 2)
     # ... and the box of motions its generator samples, which the planner's motions="trained" keeps to
-    assert trained.trained_motions == again.trained_motions == trained_motions()
+    assert trained.trained_motions == again.trained_motions == generator_motions(1)
 
 
 def test_training_resumes_from_its_last_checkpoint(tmp_path):

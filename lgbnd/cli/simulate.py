@@ -27,7 +27,7 @@ from lgbnd.sim.dataset import (
     write_json,
     write_shard,
 )
-from lgbnd.sim.episode import Material, SimConfig, SimConfigError
+from lgbnd.sim.episode import DEFAULT_GENERATOR, GENERATORS, Material, SimConfig, SimConfigError
 from lgbnd.model.tool import ScoopGeometry
 
 PROG = "lgbnd simulate"
@@ -46,20 +46,27 @@ def _range(text: str) -> tuple[float, float]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    d = SimConfig()
+    d = SimConfig.for_generator()
     m = Material()
     p.add_argument("--episodes", type=int, default=8, help="episodes to generate in total (default 8)")
     p.add_argument("--workers", type=int, default=1, help="parallel simulator processes (default 1)")
+    p.add_argument("--generator", type=int, choices=GENERATORS, default=DEFAULT_GENERATOR,
+                   help=f"generator version (default {DEFAULT_GENERATOR}): 1 draws the gentle scoops of the shipped "
+                        "v1-v3 models' data, 2 the motions that dig (the planners' whole range, half of them into the "
+                        "last cut, beds settled until they stop creeping); it sets the defaults of --episodes-per-bed, "
+                        "--max-steps and --revisit")
     p.add_argument("--out", type=Path, default=None,
-                   help="dataset directory (default $LGBND_DATA_DIR/<split>, else ~/.cache/lgbnd/data/<split>)")
+                   help="dataset directory (default $LGBND_DATA_DIR/<split>, else ~/.cache/lgbnd/data/<split>; "
+                        "generator 2 and later: <split>-v<N> there)")
     p.add_argument("--split", choices=("train", "heldout"), default="train",
                    help="train: terrain seeds from 0; heldout: disjoint seeds from 1,000,000")
     p.add_argument("--seed-offset", type=int, default=None,
                    help="first terrain seed (default 0 for train, 1000000 for heldout)")
     p.add_argument("--shard-index", type=int, default=0, help="this worker's index among --num-shards (default 0)")
     p.add_argument("--num-shards", type=int, default=1, help="split the beds across this many jobs (default 1)")
-    p.add_argument("--episodes-per-bed", type=int, default=d.episodes_per_bed,
-                   help=f"episodes run in sequence on one settled bed; one shard per bed (default {d.episodes_per_bed})")
+    p.add_argument("--episodes-per-bed", type=int, default=None,
+                   help=f"episodes run in sequence on one settled bed; one shard per bed (default {d.episodes_per_bed}; "
+                        f"generator 1: {SimConfig().episodes_per_bed})")
     p.add_argument("--cubes", type=int, default=d.n_cubes, help=f"cubes per bed (default {d.n_cubes})")
     p.add_argument("--bed-side", type=float, default=d.bed_side, help=f"side of the square bed, m (default {d.bed_side})")
     p.add_argument("--cube-size", type=float, default=m.cube_size, help=f"cube edge, m (default {m.cube_size})")
@@ -70,14 +77,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="range of terrain relief half-amplitudes, m (default %s,%s)" % d.amplitude_range)
     p.add_argument("--roughness", type=_range, default=d.roughness_range, metavar="LOW,HIGH",
                    help="range of diamond-square roughness in (0,1] (default %s,%s)" % d.roughness_range)
-    p.add_argument("--max-steps", type=int, default=d.max_steps, help=f"max 0.1 s steps per episode (default {d.max_steps})")
+    p.add_argument("--max-steps", type=int, default=None,
+                   help=f"max 0.1 s steps per episode (default {d.max_steps}; generator 1: {SimConfig().max_steps})")
     p.add_argument("--tracked", type=int, default=d.n_tracked, help=f"tracked particles per episode (default {d.n_tracked})")
     p.add_argument("--dt", type=float, default=d.dt, help=f"physics step, s (default {d.dt})")
     p.add_argument("--position-iterations", type=int, default=d.position_iterations,
                    help=f"PhysX solver position iterations (default {d.position_iterations})")
-    p.add_argument("--revisit", type=float, default=d.p_revisit, metavar="P",
+    p.add_argument("--revisit", type=float, default=None, metavar="P",
                    help="probability that a scoop or push starts next to the last one's entry and cuts into what "
-                        f"it dug, as a planner digging a hole does (default {d.p_revisit:g})")
+                        f"it dug, as a planner digging a hole does (default {d.p_revisit:g}; generator 1: "
+                        f"{SimConfig().p_revisit:g})")
     p.add_argument("--no-heightmaps", action="store_true", help="do not store per-frame heightmaps")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--manifest-only", action="store_true", help="only rebuild manifest.json from finished shards")
@@ -98,11 +107,13 @@ class UsageError(ValueError):
 def config_from_args(args) -> SimConfig:
     mat = Material(cube_size=args.cube_size, density=args.cube_density, static_friction=args.friction,
                    dynamic_friction=args.friction * 8.0 / 9.0)
-    cfg = SimConfig(material=mat, scoop=ScoopGeometry(), n_cubes=args.cubes, bed_side=args.bed_side,
-                    amplitude_range=tuple(args.amplitude), roughness_range=tuple(args.roughness),
-                    dt=args.dt, position_iterations=args.position_iterations, episodes_per_bed=args.episodes_per_bed,
-                    max_steps=args.max_steps, n_tracked=args.tracked, p_revisit=args.revisit,
-                    heightmap_resolution=0.0 if args.no_heightmaps else SimConfig().heightmap_resolution)
+    given = {k: v for k, v in (("episodes_per_bed", args.episodes_per_bed), ("max_steps", args.max_steps),
+                               ("p_revisit", args.revisit)) if v is not None}
+    cfg = SimConfig.for_generator(
+        args.generator, material=mat, scoop=ScoopGeometry(), n_cubes=args.cubes, bed_side=args.bed_side,
+        amplitude_range=tuple(args.amplitude), roughness_range=tuple(args.roughness), dt=args.dt,
+        position_iterations=args.position_iterations, n_tracked=args.tracked,
+        heightmap_resolution=0.0 if args.no_heightmaps else SimConfig().heightmap_resolution, **given)
     cfg.validate()
     return cfg
 
@@ -123,14 +134,16 @@ def plan(args) -> tuple[Path, int, list[int]]:
         offset = HELDOUT_SEED_OFFSET if args.split == "heldout" else 0
     if offset < 0:
         raise UsageError(f"--seed-offset must be non-negative, got {offset}")
-    n_beds = math.ceil(args.episodes / args.episodes_per_bed) if args.episodes_per_bed >= 1 else 0
+    per_bed = args.episodes_per_bed if args.episodes_per_bed is not None else SimConfig.for_generator(args.generator).episodes_per_bed
+    n_beds = math.ceil(args.episodes / per_bed) if per_bed >= 1 else 0
     if args.split == "train" and offset + n_beds > HELDOUT_SEED_OFFSET:
         raise UsageError(f"training seeds {offset}..{offset + n_beds - 1} would reach the held-out seeds "
                          f"(>= {HELDOUT_SEED_OFFSET}); lower --seed-offset or --episodes")
     if args.split == "heldout" and offset < HELDOUT_SEED_OFFSET:
         raise UsageError(f"held-out seeds must start at or above {HELDOUT_SEED_OFFSET} to stay disjoint from "
                          f"training seeds, got --seed-offset {offset}")
-    out = args.out if args.out is not None else default_data_dir() / args.split
+    out = args.out if args.out is not None else default_data_dir() / (
+        args.split if args.generator == 1 else f"{args.split}-v{args.generator}")
     seeds = [offset + i for i in range(n_beds) if i % args.num_shards == args.shard_index]
     return Path(out).expanduser(), offset, seeds
 

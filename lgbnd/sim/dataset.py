@@ -279,17 +279,13 @@ def dataset_plate_collision(data_dir: str | os.PathLike) -> PlateCollision | Non
 
 def dataset_motions(data_dir: str | os.PathLike) -> dict[str, dict[str, tuple[float, float]]] | None:
     """The box of trajectory parameters the episodes under ``data_dir`` span, per family: each shard's
-    generator version's box (``episode.GENERATOR_MOTIONS``), their hull over several versions or
+    generator's box (``episode.MOTIONS_OF_GENERATOR``), their hull over several generators or
     folders; None where no shard names a known generator."""
-    from lgbnd.sim.episode import GENERATOR_MOTIONS
+    from lgbnd.sim.episode import generator_motions
 
-    boxes = []
-    for folder in data_dirs(data_dir):
-        for sidecar in read_sidecars(folder):
-            version = ((sidecar.get("bed") or {}).get("simulator") or {}).get("generator")
-            if version in GENERATOR_MOTIONS:
-                boxes.append(GENERATOR_MOTIONS[version]())
-    return motion_hull(*boxes) if boxes else None
+    versions = {((s.get("bed") or {}).get("simulator") or {}).get("generator")
+                for folder in data_dirs(data_dir) for s in read_sidecars(folder)}
+    return motion_hull(*(generator_motions(v) for v in sorted(filter(None, versions))))
 
 
 def motion_hull(*boxes: dict | None) -> dict[str, dict[str, tuple[float, float]]] | None:

@@ -36,7 +36,8 @@ from lgbnd.model.tool import ScoopGeometry, in_scoop, tool_particles
 from lgbnd.model.trajectory import STEP_SECONDS, TrajectoryParams, trajectory_poses
 from lgbnd_types import euler_to_quaternion, particles_to_heightmap, surface_height
 
-GENERATOR_VERSION = "lgbnd-sim/1"
+GENERATORS = (1, 2)  # generator versions: what an episode's motions are drawn from (MOTIONS_OF_GENERATOR)
+DEFAULT_GENERATOR = 2  # what `lgbnd simulate` makes unless told otherwise
 FAR_FROM_TOOL = 0.15  # m: cubes this far (in x-y) from everywhere the tool went should not move
 
 
@@ -69,6 +70,10 @@ class Material:
 
 @dataclass(frozen=True)
 class SimConfig:
+    """Everything a bed and its episodes derive from, besides the seed. ``SimConfig()`` holds generator 1's
+    settings (data made before ``generator`` was recorded read as 1); ``for_generator(n)`` gives version
+    ``n``'s."""
+
     material: Material = field(default_factory=Material)
     scoop: ScoopGeometry = field(default_factory=ScoopGeometry)
     # bed: a square of side ``bed_side`` centred on the origin, walls around it, floor z = 0
@@ -104,8 +109,21 @@ class SimConfig:
     flung_speed: float = 3.0  # m/s, any cube faster than this between frames
     flung_up_speed: float = 0.8  # m/s upward between frames (falling from a dump is fast but downward)
     creep_disp: float = 0.005  # m, 99th percentile cube displacement over the rest check (bed woken)
+    generator: int = 1  # the motions episodes are drawn from (MOTIONS_OF_GENERATOR)
+
+    @classmethod
+    def for_generator(cls, generator: int = DEFAULT_GENERATOR, **overrides) -> "SimConfig":
+        """Generator ``generator``'s settings, ``overrides`` on top."""
+        _check(generator in GENERATORS, f"--generator must be one of {GENERATORS}, got {generator}")
+        return cls(**{"generator": generator, **GENERATOR_DEFAULTS[generator], **overrides})
+
+    @property
+    def version(self) -> str:
+        """The generator's name in every shard's sidecar (``bed.simulator.generator``)."""
+        return generator_version(self.generator)
 
     def validate(self) -> None:
+        _check(self.generator in GENERATORS, f"--generator must be one of {GENERATORS}, got {self.generator}")
         self.material.validate()
         _check(20 <= self.n_cubes <= 100000, f"--cubes must be in [20, 100000], got {self.n_cubes}")
         _check(0.15 <= self.bed_side <= 5.0, f"--bed-side must be in [0.15, 5] m, got {self.bed_side}")
@@ -426,27 +444,66 @@ class Bed:
 # ----------------------------------------------------------------------------- sampling
 
 
-# The motions the generator samples (lgbnd-sim/1); a model trained on its episodes has seen no others.
-SCOOP_RANGES = {"depth": (0.02, 0.045), "attack": (0.1, 0.5), "drag_length": (0.04, 0.11), "drag_dz": (-0.01, 0.01),
-                "lift": (0.02, 0.04)}
-SCOOP_CURL_OVER_ATTACK = (0.25, 0.6)  # a scoop's curl is its attack plus this much (rad)
-PUSH_RANGES = {"depth": (0.008, 0.03), "attack": (0.0, 0.3), "drag_length": (0.04, 0.20), "drag_dz": (-0.01, 0.01),
-               "lift": (0.0, 0.03)}  # curl 0
-DUMP_HEIGHT = (0.05, 0.12)  # m; pitches: the carry pitch the scoop ends with, then poured to up to 1.6 rad
+@dataclass(frozen=True)
+class MotionRanges:
+    """The motions one generator version samples: scoops (curl = attack + ``curl_over_attack``, at most the
+    family's 1.6 rad), pushes (curl 0) and dumps (from ``dump_height`` above the surface; pitches: the
+    carry pitch the scoop ends with, then poured to up to 1.6 rad)."""
+
+    scoop: dict[str, tuple[float, float]]  # depth, attack, drag_length, drag_dz, lift
+    curl_over_attack: tuple[float, float]
+    push: dict[str, tuple[float, float]]
+    dump_height: tuple[float, float]
+
+    def box(self) -> dict[str, dict[str, tuple[float, float]]]:
+        """Per trajectory family, the box of parameter values the episodes span (scoops and pushes together
+        for ``pds``): where a model trained on them is interpolating. Parameters not named (entry point,
+        yaw, the dump's pitches) span their whole range. Training records it in the checkpoint
+        (``LGBND.trained_motions``), where the planner reads it."""
+        pds = {k: (min(self.scoop[k][0], self.push[k][0]), max(self.scoop[k][1], self.push[k][1])) for k in self.scoop}
+        pds["curl"] = (0.0, min(CURL_MAX, self.scoop["attack"][1] + self.curl_over_attack[1]))
+        return {"pds": pds, "dump": {"height": self.dump_height}}
 
 
-def trained_motions() -> dict[str, dict[str, tuple[float, float]]]:
-    """Per trajectory family, the box of parameter values this generator's episodes span (scoops and
-    pushes together for ``pds``): where a model trained on them is interpolating. Parameters not
-    named (entry point, yaw, the dump's pitches) span their whole range in the data. Training
-    records it in the checkpoint (``LGBND.trained_motions``), where the planner reads it."""
-    pds = {k: (min(SCOOP_RANGES[k][0], PUSH_RANGES[k][0]), max(SCOOP_RANGES[k][1], PUSH_RANGES[k][1]))
-           for k in SCOOP_RANGES}
-    pds["curl"] = (0.0, SCOOP_RANGES["attack"][1] + SCOOP_CURL_OVER_ATTACK[1])
-    return {"pds": pds, "dump": {"height": DUMP_HEIGHT}}
+CURL_MAX = 1.6  # rad, the pds family's largest curl
+MOTIONS_OF_GENERATOR = {
+    # gentle scoops and pushes: under 1% of the planners' parameter box (issue 31)
+    1: MotionRanges(
+        scoop={"depth": (0.02, 0.045), "attack": (0.1, 0.5), "drag_length": (0.04, 0.11), "drag_dz": (-0.01, 0.01),
+               "lift": (0.02, 0.04)},
+        curl_over_attack=(0.25, 0.6),
+        push={"depth": (0.008, 0.03), "attack": (0.0, 0.3), "drag_length": (0.04, 0.20), "drag_dz": (-0.01, 0.01),
+              "lift": (0.0, 0.03)},
+        dump_height=(0.05, 0.12)),
+    # the motions that dig: the planners' whole pds box but for drags under 4 cm (deep, long drags that
+    # fill the scoop, full curls, lifts that clear the terrain) and dumps from up to 25 cm
+    2: MotionRanges(
+        scoop={"depth": (0.01, 0.08), "attack": (0.0, 0.8), "drag_length": (0.04, 0.30), "drag_dz": (-0.04, 0.04),
+               "lift": (0.0, 0.15)},
+        curl_over_attack=(0.2, 1.6),
+        push={"depth": (0.005, 0.06), "attack": (0.0, 0.5), "drag_length": (0.04, 0.30), "drag_dz": (-0.04, 0.04),
+              "lift": (0.0, 0.08)},
+        dump_height=(0.03, 0.25)),
+}
+# what else differs from SimConfig()'s (generator 1's) settings: generator 2's motions take up to 9.5 s; half
+# its scoops and pushes cut into the last one's ground (the states digging makes); more scoops than
+# pushes; and a bed settles until a woken bed stops creeping (up to 4 wake-and-watch rounds, issue 31)
+GENERATOR_DEFAULTS = {
+    1: {},
+    2: {"max_steps": 100, "episodes_per_bed": 8, "p_revisit": 0.5, "p_scoop": 0.7, "settle_rounds": 4,
+        "settle_max_seconds": 6.0},
+}
 
 
-GENERATOR_MOTIONS = {GENERATOR_VERSION: trained_motions}  # generator version -> the box its episodes span
+def generator_version(generator: int) -> str:
+    return f"lgbnd-sim/{generator}"
+
+
+def generator_motions(version: str | int) -> dict[str, dict[str, tuple[float, float]]] | None:
+    """The motion box of a generator (its number or its name, ``lgbnd-sim/N``); None for an unknown one."""
+    number = version if isinstance(version, int) else (
+        int(version.rpartition("/")[2]) if version.startswith("lgbnd-sim/") and version.rpartition("/")[2].isdigit() else None)
+    return MOTIONS_OF_GENERATOR[number].box() if number in MOTIONS_OF_GENERATOR else None
 
 
 def _uniform(rng: np.random.Generator, lo: float, hi: float) -> float:
@@ -466,6 +523,7 @@ def propose(mode: str, rng: np.random.Generator, bed: Bed, pos: np.ndarray, carr
     close to it. Returns (params, poses, surface_z) or None when no valid sample was found.
     """
     cfg = bed.cfg
+    ranges = MOTIONS_OF_GENERATOR[cfg.generator]
     lim = cfg.bed_side / 2 - cfg.wall_margin
     for _ in range(tries):
         x, y = 0.0, 0.0  # placed below, once the footprint of the motion is known
@@ -476,19 +534,19 @@ def propose(mode: str, rng: np.random.Generator, bed: Bed, pos: np.ndarray, carr
         if mode == "dump":
             pre = float(np.clip(carry_pitch, -1.6, 0.0))
             post_hi = min(1.6, pre + (cfg.max_steps - 6) * 0.04)
-            values = dict(x=x, y=y, height=_uniform(rng, *DUMP_HEIGHT), yaw=yaw, pre_pitch=pre,
+            values = dict(x=x, y=y, height=_uniform(rng, *ranges.dump_height), yaw=yaw, pre_pitch=pre,
                           post_pitch=_uniform(rng, min(0.6, post_hi), post_hi))
             params = TrajectoryParams.from_dict("dump", values)
         else:
             if mode == "scoop":
-                r = SCOOP_RANGES
+                r = ranges.scoop
                 attack = _uniform(rng, *r["attack"])
+                lo, hi = (min(CURL_MAX, attack + c) for c in ranges.curl_over_attack)
                 values = dict(x=x, y=y, yaw=yaw, depth=_uniform(rng, *r["depth"]), attack=attack,
                               drag_length=_uniform(rng, *r["drag_length"]), drag_dz=_uniform(rng, *r["drag_dz"]),
-                              curl=_uniform(rng, attack + SCOOP_CURL_OVER_ATTACK[0], attack + SCOOP_CURL_OVER_ATTACK[1]),
-                              lift=_uniform(rng, *r["lift"]))
+                              curl=_uniform(rng, lo, hi), lift=_uniform(rng, *r["lift"]))
             else:  # push
-                r = PUSH_RANGES
+                r = ranges.push
                 values = dict(x=x, y=y, yaw=yaw, depth=_uniform(rng, *r["depth"]), attack=_uniform(rng, *r["attack"]),
                               drag_length=_uniform(rng, *r["drag_length"]), drag_dz=_uniform(rng, *r["drag_dz"]),
                               curl=0.0, lift=_uniform(rng, *r["lift"]))
@@ -563,7 +621,7 @@ def run_bed(seed: int, cfg: SimConfig) -> tuple[dict, list[dict]]:
         "walls": bed.walls,
         "rest": rest,
         "n_cubes": cfg.n_cubes,
-        "simulator": {"sapien": sapien.__version__, "generator": GENERATOR_VERSION, "physx_system": "cpu"},
+        "simulator": {"sapien": sapien.__version__, "generator": cfg.version, "physx_system": "cpu"},
         "settle_wall_s": round(t_settled - t_start, 3),
     }
     rng = bed.rng_episodes
