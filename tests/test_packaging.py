@@ -73,3 +73,28 @@ def test_a_service_command_without_the_extra_says_which_extra_in_one_line():
     usage = out.stdout.split("positional arguments")[0]
     assert "plan" in usage and not any(c in usage for c in ("serve", "worker", "replay")), out.stdout
     assert "not available here: " in out.stdout and "pip install 'lgbnd[service]'" in out.stdout, out.stdout
+
+
+def test_each_subpackage_imports_only_those_below_it():
+    """cli -> learn -> sim -> plan -> model: no import (lazy ones included) runs up this order, and none
+    leaves ``lgbnd`` for ``lgbnd_service``."""
+    import ast
+
+    order = ("model", "plan", "sim", "learn", "cli")
+    wrong = []
+    for path in sorted((ROOT / "lgbnd").rglob("*.py")):
+        parts = path.relative_to(ROOT / "lgbnd").parts
+        here = order.index(parts[0]) if len(parts) > 1 and parts[0] in order else None
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [node.module] if isinstance(node, ast.ImportFrom) and node.module and not node.level else (
+                [a.name for a in node.names] if isinstance(node, ast.Import) else [])
+            for name in names:
+                top = name.split(".")
+                if top[0] == "lgbnd_service":
+                    wrong.append(f"{path.relative_to(ROOT)}:{node.lineno} imports {name}")
+                elif (top[0] == "lgbnd" and len(top) > 1 and top[1] in order and here is not None
+                      and order.index(top[1]) > here):
+                    wrong.append(f"{path.relative_to(ROOT)}:{node.lineno} imports {name}")
+    assert not wrong, "\n".join(wrong)
+    top_level = [p.name for p in (ROOT / "lgbnd").glob("*.py")]
+    assert len(top_level) <= 8, top_level
