@@ -1,4 +1,4 @@
-"""Print the recipe-ablation table of bench/RESULTS.md from the eval JSONs of bench/recipe_ablations.sh.
+"""Print the recipe-ablation table of docs/data-and-training.md from the eval JSONs of bench/recipe_ablations.sh.
 
     python bench/ablation_table.py OUT_DIR
 """

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Leave-one-out ablations of the dynamics recipe (bench/RESULTS.md, "Dynamics recipe ablations"):
+# Leave-one-out ablations of the dynamics recipe (docs/data-and-training.md, "What each recipe option buys"):
 # every variant trains STEPS GNN steps on the same proposer, data and seed, then is evaluated on
 # the held-out windows and whole episodes next to the baselines. Resumable; 1 torch thread each.
 #   bench/recipe_ablations.sh BASE_ROI_CHECKPOINT OUT_DIR [STEPS] [VARIANT ...]

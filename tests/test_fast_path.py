@@ -322,7 +322,7 @@ def test_bf16_is_opt_in_and_close_to_fp32():
 
 @pytest.mark.parametrize("native", [False, True])
 def test_bf16_on_a_cpu_without_bfloat16_instructions_warns_once(monkeypatch, caplog, native):
-    """Emulated bfloat16 is many times slower than fp32 (bench/RESULTS.md): the first bf16 step on such a
+    """Emulated bfloat16 is many times slower than fp32 (docs/performance.md): the first bf16 step on such a
     CPU says so in the log, later ones stay quiet; where the CPU has AMX or AVX-512 BF16 nothing is said."""
     import lgbnd.model.dynamics
 

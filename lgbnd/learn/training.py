@@ -1,7 +1,7 @@
 """Training the dynamics GNN and the RoI proposer on simulated episodes.
 
 Choices (the paper leaves them open; each dynamics choice is a ``TrainConfig`` field whose
-default is v0's recipe, measured against the others in bench/RESULTS.md):
+default is v0's recipe, measured against the others in docs/data-and-training.md):
 
 * Training region (``region``): "proposer" trains the GNN on what the RoI proposer selects
   plus the observed moving set, i.e. on the inputs inference will give it plus the particles

@@ -47,7 +47,7 @@ def warn_if_bf16_is_emulated() -> None:
     if not _warned_emulated_bf16 and not cpu_multiplies_bf16():
         _warned_emulated_bf16 = True
         log.warning("precision bf16 on a CPU without AMX or AVX-512 BF16: torch emulates bfloat16, which is slower "
-                    "than fp32 (10-15x on an AVX2 EPYC, bench/RESULTS.md); use fp32 here")
+                    "than fp32 (10-15x on an AVX2 EPYC, docs/performance.md); use fp32 here")
 
 
 @dataclass
@@ -167,7 +167,7 @@ class LGBND(nn.Module):
         # Not part of a checkpoint; measured in bench/bench_precision.py.
         self.precision = "fp32"
         # contact gate: a sample with nothing in reach of its scoop and nothing in motion is a quiet step
-        # (no proposer, no GNN); off only to measure what it changes (bench/RESULTS.md)
+        # (no proposer, no GNN); off only to measure what it changes (docs/performance.md)
         self.contact_gate = True
         # the scoop's plates as solids: what a step moves into a plate is pushed back out (None: off;
         # checkpoints from before it have none)

@@ -12,7 +12,7 @@ fuse the round's passes around torch's GEMMs instead.
 ``knn_step_graphs`` is the step's neighbour search (``lgbnd.model.graph.knn_graph_and_neighbours``) and
 ``neighbourhood_moments`` and ``smallest_eigenvectors`` the sums and the closed-form eigenvectors
 behind its surface normals (``lgbnd.model.features.estimate_normals``), built here so that one compiled
-module serves the step. Measured in bench/RESULTS.md.
+module serves the step. Measured in docs/performance.md.
 
 The kernels are compiled on first use with ``torch.utils.cpp_extension.load_inline`` (g++ and
 ninja, ``-march=native``; about half a minute once, then cached on disk per CPU kind) and used only
@@ -443,7 +443,7 @@ static inline void tile_dots(const uint16_t* a, const uint16_t* packed) {
 
 // c (16 x 64 float32, row stride 64) = (a_hi + a_lo) @ packed: each activation as a bfloat16 and the
 // bfloat16 of its remainder (16 of float32's 24 mantissa bits; the weights keep bfloat16's 8). Measured
-// over planner-style scoops: cost ranking 0.992 against fp32, 0.989 with a_hi alone (bench/RESULTS.md)
+// over planner-style scoops: cost ranking 0.992 against fp32, 0.989 with a_hi alone (docs/performance.md, docs/findings.md)
 static inline void tile_gemm(const uint16_t* a_hi, const uint16_t* a_lo, const uint16_t* packed, float* c) {
   _tile_zero(0); _tile_zero(1); _tile_zero(2); _tile_zero(3);
   tile_dots(a_hi, packed);

@@ -35,7 +35,7 @@ def cpu_flags() -> frozenset[str]:
 
 def cpu_multiplies_bf16() -> bool:
     """Whether this CPU has bfloat16 dot products (AMX or AVX-512 BF16). Without them torch emulates
-    bfloat16 and ``precision="bf16"`` is slower than fp32: 10-15x on an AVX2 EPYC (bench/RESULTS.md)."""
+    bfloat16 and ``precision="bf16"`` is slower than fp32: 10-15x on an AVX2 EPYC (docs/performance.md)."""
     return bool({"amx_bf16", "avx512_bf16"} & cpu_flags())
 
 

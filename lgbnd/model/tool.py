@@ -164,7 +164,7 @@ class PlateCollision:
     """The scoop as a solid for terrain particles: its plates' thickness (they lie below / outside
     the surface points, as in the simulator's tool boxes) and the clearance a particle's centre
     keeps from a plate (half a particle: in the simulator's episodes no cube centre comes closer
-    than 6 mm to a plate, bench/RESULTS.md)."""
+    than 6 mm to a plate, docs/model.md)."""
 
     plate_thickness: float = 0.004  # m, SimConfig.plate_thickness
     clearance: float = 0.00625  # m, half the simulator's 1.25 cm cube

@@ -385,7 +385,7 @@ def mppi_update(
 
 # -- MPPI -------------------------------------------------------------------------------
 PROBE_BATCH = 2  # first batch when the dynamics has no cost estimate yet
-# What the CLI, the service and the closed loop use (bench/RESULTS.md, "Scoops aimed at the excess"): the
+# What the CLI, the service and the closed loop use (docs/planning.md, "Budgets"): the
 # heuristic's DP candidates, rolled out first, took most of a 10 s budget's 7-9 rollouts and lost to
 # uniform samples (hole 8.42 vs 7.11 mm), so none by default; the excess prior doubled the predicted gain
 # of a first plan (1.02 vs 0.47 mm).
@@ -487,7 +487,7 @@ def plan_mppi(
     of the first iteration's random scoops dig where the terrain stands above the target
     (:class:`ExcessPrior`; 0: all uniform). A scoop is executed only when it is predicted to
     lower the L1 by more than ``min_gain`` (m; :func:`beats_doing_nothing`). In closed loop a
-    0.3 mm margin gave fewer scoops that made things worse but a higher final L1 (bench/RESULTS.md).
+    0.3 mm margin gave fewer scoops that made things worse but a higher final L1 (docs/findings.md).
     """
     t0 = time.perf_counter()
     state = check_state(state)
