@@ -47,7 +47,8 @@ def test_trials_in_worker_processes_match_one_process(tmp_path):
     ckpt = save_checkpoint(model, tmp_path / "m")
     settings = TrialSettings(trials=2, trajectories=2, cubes=500)
     one = run_trials(model, ["moat"], ["heuristic"], settings, progress=False)
-    two = run_trials(model, ["moat"], ["heuristic"], settings, workers=2, checkpoint=str(ckpt), progress=False)
+    two = run_trials(model, ["moat"], ["heuristic"], settings, workers=2, checkpoint=str(ckpt), progress=False,
+                     record=tmp_path / "rec")  # recording what runs changes nothing about it
 
     def untimed(results):  # planning seconds differ from run to run; everything else must not
         return [[{**p, "seconds": None} for p in t["plans"]] + t["l1"] for t in results["moat"]["heuristic"]]
@@ -56,6 +57,16 @@ def test_trials_in_worker_processes_match_one_process(tmp_path):
     first, second = one["moat"]["heuristic"]
     assert first["l1"][0] != second["l1"][0]  # each trial has its own bed
     assert [p["family"] for p in first["plans"]] == ["pds", "dump"]
+    # the recording: every executed path of both trials, as training windows that training reads from the folder
+    from lgbnd.sim.dataset import WindowReader, dataset_motions, dataset_plate_collision
+
+    reader = WindowReader(tmp_path / "rec", history=3, include_flagged=True)
+    episodes = [(meta, arrays) for meta, arrays in reader.episodes()]
+    assert [m["family"] for m, _ in episodes] == ["pds", "dump"] * 2 and [m["mode"] for m, _ in episodes][1] == "dump"
+    executed = [p for t in two["moat"]["heuristic"] for p in t["plans"]]
+    assert all(len(a["tool_poses"]) == len(a["positions"]) > 3 for _, a in episodes) and len(executed) == 4
+    assert episodes[0][0]["params"]["depth"] > 0 and len(reader) > 0
+    assert dataset_plate_collision(tmp_path / "rec") is not None and dataset_motions(tmp_path / "rec") is None
 
 
 def test_plan_summary_counts_executed_worse_and_correlation():

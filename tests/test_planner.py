@@ -99,7 +99,7 @@ class SweepExecutor:
     def observe(self):
         return Observation(toy_store(self.hm), self.holding, None)
 
-    def execute(self, poses, family):
+    def execute(self, poses, family, params=None):
         if family == "pds":
             after = sweep(self.hm.data, Grid.of(self.hm), poses)
             self.holding = bool((self.hm.data - after).sum() > 0)
@@ -458,7 +458,7 @@ def test_run_task_does_not_execute_doing_nothing():
     ex = SweepExecutor(flat_target())  # already at the target
     calls = []
 
-    def execute(poses, family):
+    def execute(poses, family, params=None):
         calls.append(family)
         return SweepExecutor.execute(ex, poses, family)
 

@@ -182,7 +182,7 @@ def cmd_eval_plan(args) -> None:
     if earlier is not None:
         merge_runs({}, earlier, settings)  # refuse a run of other trials before hours of planning
     results = run_trials(model, args.tasks.split(","), args.planners.split(","), settings, workers=args.workers,
-                         checkpoint=path, device=args.device)
+                         checkpoint=path, device=args.device, record=Path(args.record) if args.record else None)
     if earlier is not None:
         results = merge_runs(results, earlier, settings)
     from lgbnd.model.machine import describe_machine
@@ -275,6 +275,9 @@ def register(sub) -> None:
     plan.add_argument("--shards", type=int, default=1,
                       help="processes each MPPI batch is split over, within a trial (lgbnd plan --shards)")
     plan.add_argument("--out", default="bench", help="folder for PLANNING.md, planning.json, planning_l1.png")
+    plan.add_argument("--record", metavar="DIR",
+                      help="write every trajectory executed in SAPIEN as a training episode: one dataset folder per "
+                           "task and planner under DIR (train on them with --data DIR)")
     plan.add_argument("--motions", choices=MOTIONS, default="trained",
                       help="MPPI's search box: only the scoop, push and dump parameters the simulator's training "
                            "episodes span (trained, the default), or every valid motion (all)")

@@ -33,7 +33,8 @@ from lgbnd.plan.heuristic import plan_heuristic
 from lgbnd.plan.mppi import check_search
 from lgbnd.plan import (EXCESS_SHARE, HEURISTIC_PROPOSALS, Dynamics, Workspace, motion_ranges, plan_mppi,
                            planner_dynamics, receding_horizon, run_task)
-from lgbnd.sim.executor import SimExecutor, flat_bed_config
+from lgbnd.sim.dataset import FORMAT, build_manifest, write_json
+from lgbnd.sim.executor import SimExecutor, flat_bed_config, write_recording
 from lgbnd_types import Heightmap
 
 RES = 0.02  # m, target grid (coarser than the 1.25 cm cubes, so observed cells are rarely empty)
@@ -84,8 +85,27 @@ class TrialSettings:
         return "mppi (all motions)" if planner == "mppi" and self.motions == "all" else planner
 
 
-def trial_bed(seed: int, settings: TrialSettings, history: int) -> SimExecutor:
-    return SimExecutor(seed, flat_bed_config(n_cubes=settings.cubes), history=history)
+def trial_bed(seed: int, settings: TrialSettings, history: int, record: bool = False) -> SimExecutor:
+    return SimExecutor(seed, flat_bed_config(n_cubes=settings.cubes), history=history, record=record)
+
+
+RECORD_SPLIT = "closed-loop"  # the split name of recorded trials' episodes
+
+
+def recording_dir(record: Path, task: str, planner: str) -> Path:
+    """One dataset folder per task and planner under ``record`` (a trial's bed seed names its shard)."""
+    return Path(record) / f"{task}-{planner}"
+
+
+def start_recording(record: Path, tasks: list[str], planners: list[str], settings: TrialSettings) -> None:
+    """Each recording folder's ``dataset.json``: the bed settings, which training reads (plates, cubes)."""
+    for task in tasks:
+        for planner in planners:
+            folder = recording_dir(record, task, planner)
+            folder.mkdir(parents=True, exist_ok=True)
+            write_json(folder / "dataset.json", {"format": FORMAT, "split": RECORD_SPLIT, "seed_offset": settings.seed,
+                                                 "config": flat_bed_config(n_cubes=settings.cubes).to_dict(),
+                                                 "source": {"task": task, "planner": planner}})
 
 
 def bed_surface(executor: SimExecutor) -> float:
@@ -123,9 +143,11 @@ def make_planner(name: str, model: LGBND, target: Heightmap, spaces: dict[str, W
     raise ValueError(f"unknown planner {name!r}; expected mppi or heuristic")
 
 
-def run_trial(model: LGBND, task: str, planner: str, settings: TrialSettings, index: int) -> dict:
-    """One trial: the observed L1 (mm) before the first trajectory and after each, and what was planned."""
-    ex = trial_bed(settings.seed + index, settings, model.history)
+def run_trial(model: LGBND, task: str, planner: str, settings: TrialSettings, index: int,
+              record: Path | None = None) -> dict:
+    """One trial: the observed L1 (mm) before the first trajectory and after each, and what was planned.
+    With ``record``, every executed path is written as a dataset episode (``recording_dir``)."""
+    ex = trial_bed(settings.seed + index, settings, model.history, record=record is not None)
     target = task_target(task, bed_surface(ex), ex.half_side)
     dynamics = planner_dynamics(model, settings.shards if planner == "mppi" else 1)
     try:
@@ -133,6 +155,9 @@ def run_trial(model: LGBND, task: str, planner: str, settings: TrialSettings, in
         result = run_task(ex, target, plan, mask=task_mask(target), max_trajectories=settings.trajectories)
     finally:
         dynamics.close()
+    if record is not None:
+        write_recording(ex, recording_dir(record, task, planner), RECORD_SPLIT,
+                        {"task": task, "planner": settings.planner_label(planner), "trial": index})
     plans = [{"family": p.family, "verdict": p.verdict, "executed": p.improves, "predicted_l1_mm": p.score * 1000,
               "before_l1_mm": p.current_score * 1000, "predicted_gain_mm": p.gain * 1000, "rollouts": p.rollouts,
               "iterations": p.iterations, "batch_sizes": p.batch_sizes, "stopped_by": p.stopped_by,
@@ -153,16 +178,19 @@ def _init_worker(checkpoint: str, device: str) -> None:
     _WORKER_MODEL = load_checkpoint(checkpoint, device)
 
 
-def _worker_trial(task: str, planner: str, settings: TrialSettings, index: int) -> dict:
-    return run_trial(_WORKER_MODEL, task, planner, settings, index)
+def _worker_trial(task: str, planner: str, settings: TrialSettings, index: int, record: Path | None) -> dict:
+    return run_trial(_WORKER_MODEL, task, planner, settings, index, record)
 
 
 def run_trials(model: LGBND, tasks: list[str], planners: list[str], settings: TrialSettings, *, workers: int = 1,
-               checkpoint: str | None = None, device: str = "cpu", progress: bool = True) -> dict:
+               checkpoint: str | None = None, device: str = "cpu", progress: bool = True,
+               record: Path | None = None) -> dict:
     """Every (task, planner, trial): ``{task: {planner: [trial, ...]}}`` with trials from :func:`run_trial`.
 
     With ``workers > 1`` trials run in that many processes, each loading ``checkpoint``;
     every trial is rebuilt from its own seed, so the results do not depend on ``workers``.
+    With ``record`` (a folder), every executed path becomes a training episode: one dataset folder
+    per task and planner under it (``lgbnd train dynamics --data`` reads the folder whole).
     """
     for task in tasks:
         if task not in TASKS:
@@ -170,12 +198,14 @@ def run_trials(model: LGBND, tasks: list[str], planners: list[str], settings: Tr
     for planner in planners:
         if planner not in ("mppi", "heuristic"):
             raise ValueError(f"unknown planner {planner!r}; expected mppi or heuristic")
+    if record is not None:
+        start_recording(record, tasks, planners, settings)
     jobs = [(t, p, i) for t in tasks for p in planners for i in range(settings.trials)]
     bar = tqdm(total=len(jobs), desc="planning trials", unit="trial", disable=not progress)
     done: dict[tuple[str, str, int], dict] = {}
     if workers <= 1:
         for job in jobs:
-            done[job] = run_trial(model, *job[:2], settings, job[2])
+            done[job] = run_trial(model, *job[:2], settings, job[2], record)
             bar.update()
     else:
         import multiprocessing as mp
@@ -185,11 +215,15 @@ def run_trials(model: LGBND, tasks: list[str], planners: list[str], settings: Tr
             raise ValueError("running trials in several processes needs the checkpoint's path")
         with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp.get_context("spawn"), initializer=_init_worker,
                                  initargs=(str(checkpoint), device)) as pool:
-            futures = {pool.submit(_worker_trial, t, p, settings, i): (t, p, i) for t, p, i in jobs}
+            futures = {pool.submit(_worker_trial, t, p, settings, i, record): (t, p, i) for t, p, i in jobs}
             for fut in as_completed(futures):
                 done[futures[fut]] = fut.result()
                 bar.update()
     bar.close()
+    if record is not None:
+        for task in tasks:
+            for planner in planners:
+                build_manifest(recording_dir(record, task, planner))
     return {t: {settings.planner_label(p): [done[(t, p, i)] for i in range(settings.trials)] for p in planners}
             for t in tasks}
 

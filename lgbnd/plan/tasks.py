@@ -43,12 +43,13 @@ class Executor(Protocol):
     """Runs a planned tool path on the world (model, simulator or robot) and observes the result.
 
     ``execute`` must carry what the scoop holds from the current tool pose to the
-    path's first pose before running it (the transit between motions).
+    path's first pose before running it (the transit between motions); ``params`` are the
+    family parameters the path was made from, for executors that record what they ran.
     """
 
     def observe(self) -> Observation: ...
 
-    def execute(self, poses: np.ndarray, family: str) -> Observation: ...
+    def execute(self, poses: np.ndarray, family: str, params: TrajectoryParams | None = None) -> Observation: ...
 
 
 class ModelExecutor:
@@ -65,7 +66,7 @@ class ModelExecutor:
     def observe(self) -> Observation:
         return Observation(self.store, self.holding, self.tool_pose)
 
-    def execute(self, poses: np.ndarray, family: str) -> Observation:
+    def execute(self, poses: np.ndarray, family: str, params: TrajectoryParams | None = None) -> Observation:
         poses = np.asarray(poses, np.float64)
         if self.tool_pose is not None:
             transport(self.store, self.tool_pose, poses[0], self.model.scoop)
@@ -125,7 +126,7 @@ def run_task(
             break
         plan = planner(store, st, obs.tool_pose)
         if plan.improves:  # doing nothing is always a candidate: only a plan predicted to beat it runs
-            obs = executor.execute(plan.poses, plan.family)
+            obs = executor.execute(plan.poses, plan.family, plan.params)
             store, st, l1 = measure(obs)
         plans.append(plan)
         l1s.append(l1)

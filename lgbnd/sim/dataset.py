@@ -140,7 +140,9 @@ def quality_counts(sidecars: list[dict]) -> dict:
         "by_mode": dict(sorted(Counter(e["mode"] for e in eps).items())),
         "frames": sum(e["n_frames"] for e in eps),
         "bytes": sum(s["bytes"] for s in sidecars),
-        "mean_wall_s_per_episode": (sum(s["bed"]["wall_s"] for s in sidecars) / len(eps)) if eps else None,
+        # a recorded closed-loop trial (``lgbnd eval plan --record``) times no bed
+        "mean_wall_s_per_episode": (sum(s["bed"]["wall_s"] for s in timed) / sum(len(s["episodes"]) for s in timed)
+                                    if (timed := [s for s in sidecars if "wall_s" in s["bed"] and s["episodes"]]) else None),
     }
 
 
@@ -167,11 +169,17 @@ def build_manifest(out_dir: Path) -> dict:
 
 def data_dirs(data: str | os.PathLike) -> list[Path]:
     """The dataset folders that ``data`` names: one folder, or several joined by ``os.pathsep``
-    (``:`` on Linux, as in ``PATH``), read as one dataset; a folder named twice weighs twice."""
+    (``:`` on Linux, as in ``PATH``), read as one dataset; a folder named twice weighs twice. A folder
+    that is no dataset itself (no ``dataset.json``) but holds some (``lgbnd eval plan --record``)
+    stands for them, in name order."""
     parts = [p for p in str(data).split(os.pathsep) if p] if isinstance(data, str) else [data]
     if not parts:
         raise ValueError("no dataset folder given")
-    return [Path(p).expanduser() for p in parts]
+    out = []
+    for folder in (Path(p).expanduser() for p in parts):
+        inner = [] if (folder / "dataset.json").exists() else sorted(d.parent for d in folder.glob("*/dataset.json"))
+        out += inner or [folder]
+    return out
 
 
 class WindowReader:

@@ -34,7 +34,7 @@ import numpy as np
 from lgbnd.sim.terrain_gen import TerrainParams, sample_surface
 from lgbnd.model.tool import ScoopGeometry, in_scoop, tool_particles
 from lgbnd.model.trajectory import STEP_SECONDS, TrajectoryParams, trajectory_poses
-from lgbnd_types import euler_to_quaternion, particles_to_heightmap, surface_height
+from lgbnd_types import FAMILIES, euler_to_quaternion, particles_to_heightmap, surface_height
 
 GENERATORS = (1, 2)  # generator versions: what an episode's motions are drawn from (MOTIONS_OF_GENERATOR)
 DEFAULT_GENERATOR = 2  # what `lgbnd simulate` makes unless told otherwise
@@ -605,6 +605,61 @@ def _episode_quality(frames_all: np.ndarray, cfg: SimConfig, swept: np.ndarray |
     }
 
 
+def describe_bed(bed: Bed, rest: dict) -> dict:
+    """A settled bed's record in its shard's sidecar: seed, terrain, walls, how it settled, the simulator."""
+    return {
+        "seed": bed.seed,
+        "terrain": bed.terrain.to_dict(),
+        "mean_depth_target_m": bed.mean_depth,
+        "walls": bed.walls,
+        "rest": rest,
+        "n_cubes": bed.cfg.n_cubes,
+        "simulator": {"sapien": import_sapien().__version__, "generator": bed.cfg.version, "physx_system": "cpu"},
+    }
+
+
+def record_episode(bed: Bed, rest: dict, index: int, mode: str, params: TrajectoryParams | None, poses: np.ndarray,
+                   surface_z: float, **stats) -> dict:
+    """Follow ``poses`` (the first is the tool's pose now) and return the episode as a shard holds it: the
+    tracked cubes' positions per frame, the tool poses, per-frame heightmaps, the quality filters' verdict.
+    ``params`` None (a path that no family parameters describe) records NaN parameters."""
+    cfg = bed.cfg
+    start_all = bed.positions()
+    tracked = farthest_point_indices(start_all.astype(np.float64), min(cfg.n_tracked, cfg.n_cubes))
+    traj_pos, frames_all = bed.record(poses, tracked)
+    swept = np.concatenate([bed.tool_extremes(poses), tool_particles(cfg.scoop.surface_points(), poses).reshape(-1, 3)])
+    q = _episode_quality(frames_all, cfg, swept)
+    hm = None
+    if cfg.heightmap_resolution > 0:
+        res = cfg.heightmap_resolution
+        nx = int(round(cfg.bed_side / res))
+        o = (-cfg.bed_side / 2, -cfg.bed_side / 2)
+        hm = np.stack([particles_to_heightmap(f, res, o, (nx, nx)).data for f in frames_all])
+    reasons = []
+    if q["n_flung"]:
+        reasons.append("flung")
+    if q["n_lost"]:
+        reasons.append("lost")
+    if rest["creep"] or q["n_far_moved_5mm"] > max(2, 0.01 * q["n_far_from_tool"]):
+        reasons.append("creep")
+    held = int(inside_scoop(frames_all[-1].astype(np.float64), poses[-1], cfg.scoop).sum())
+    family = params.family if params is not None else ("dump" if mode == "dump" else "pds")
+    return {
+        "index": index,
+        "mode": mode,
+        "family": family,
+        "params": params.as_dict() if params is not None else None,
+        "params_values": (np.array(params.values, dtype=np.float64) if params is not None
+                          else np.full(len(FAMILIES[family]), np.nan)),
+        "surface_z": surface_z,
+        "positions": traj_pos.astype(np.float32),
+        "tool_poses": poses.astype(np.float64),
+        "tracked_idx": tracked.astype(np.int32),
+        "heightmaps": hm,
+        "stats": {**q, "held_after": held, **stats, "n_frames": int(len(poses)), "ok": not reasons, "reasons": reasons},
+    }
+
+
 def run_bed(seed: int, cfg: SimConfig) -> tuple[dict, list[dict]]:
     """Simulate one bed. Returns (bed_info, episodes); each episode dict holds arrays and stats."""
     cfg.validate()
@@ -612,18 +667,7 @@ def run_bed(seed: int, cfg: SimConfig) -> tuple[dict, list[dict]]:
     bed = Bed(seed, cfg)
     rest = bed.settle()
     t_settled = time.perf_counter()
-    sapien = import_sapien()
-
-    bed_info = {
-        "seed": int(seed),
-        "terrain": bed.terrain.to_dict(),
-        "mean_depth_target_m": bed.mean_depth,
-        "walls": bed.walls,
-        "rest": rest,
-        "n_cubes": cfg.n_cubes,
-        "simulator": {"sapien": sapien.__version__, "generator": cfg.version, "physx_system": "cpu"},
-        "settle_wall_s": round(t_settled - t_start, 3),
-    }
+    bed_info = {**describe_bed(bed, rest), "settle_wall_s": round(t_settled - t_start, 3)}
     rng = bed.rng_episodes
     episodes: list[dict] = []
     held = 0
@@ -652,43 +696,14 @@ def run_bed(seed: int, cfg: SimConfig) -> tuple[dict, list[dict]]:
         params, poses, sz = prop
         bed.transit(poses[0], pos)
         bed.hold(3)  # let carried or disturbed material come to rest before recording
-        start_all = bed.positions()
-        tracked = farthest_point_indices(start_all.astype(np.float64), min(cfg.n_tracked, cfg.n_cubes))
-        traj_pos, frames_all = bed.record(poses, tracked)
-        swept = np.concatenate([bed.tool_extremes(poses), tool_particles(cfg.scoop.surface_points(), poses).reshape(-1, 3)])
-        q = _episode_quality(frames_all, cfg, swept)
-        held = int(inside_scoop(frames_all[-1].astype(np.float64), poses[-1], cfg.scoop).sum())
+        episode = record_episode(bed, rest, k, mode, params, poses, sz, revisit=near is not None)
+        episode["stats"]["wall_s"] = round(time.perf_counter() - t0, 3)
+        episodes.append(episode)
+        held = episode["stats"]["held_after"]
         carry_pitch = float(poses[-1][4])
         last_xy = poses[-1][:2].copy()
         if mode != "dump":
             last_cut = (params["x"], params["y"], params["yaw"])
-        hm = None
-        if cfg.heightmap_resolution > 0:
-            res = cfg.heightmap_resolution
-            nx = int(round(cfg.bed_side / res))
-            o = (-cfg.bed_side / 2, -cfg.bed_side / 2)
-            hm = np.stack([particles_to_heightmap(f, res, o, (nx, nx)).data for f in frames_all])
-        reasons = []
-        if q["n_flung"]:
-            reasons.append("flung")
-        if q["n_lost"]:
-            reasons.append("lost")
-        if rest["creep"] or q["n_far_moved_5mm"] > max(2, 0.01 * q["n_far_from_tool"]):
-            reasons.append("creep")
-        episodes.append({
-            "index": k,
-            "mode": mode,
-            "family": params.family,
-            "params": params.as_dict(),
-            "params_values": np.array(params.values, dtype=np.float64),
-            "surface_z": sz,
-            "positions": traj_pos.astype(np.float32),
-            "tool_poses": poses.astype(np.float64),
-            "tracked_idx": tracked.astype(np.int32),
-            "heightmaps": hm,
-            "stats": {**q, "held_after": held, "revisit": near is not None, "n_frames": int(len(poses)), "wall_s": round(time.perf_counter() - t0, 3),
-                      "ok": not reasons, "reasons": reasons},
-        })
     bed_info["wall_s"] = round(time.perf_counter() - t_start, 3)
     bed_info["sim_seconds"] = round(bed.sim_seconds, 3)
     return bed_info, episodes

@@ -4,19 +4,24 @@ Implements ``lgbnd.plan.Executor``: ``execute`` carries the scoop (unrecorded tr
 above the pile) to the path's first pose, follows the path kinematically at 0.1 s per
 pose, lets the material settle for a moment and observes the cube centres as the new
 terrain. The scoop holds material when at least ``hold_threshold`` cubes lie inside it
-(``lgbnd.model.tool.held_mask``, the planner's rule).
+(``lgbnd.model.tool.held_mask``, the planner's rule). With ``record=True`` every executed
+path is also kept as a dataset episode (``recorded``, written by ``write_recording``): training
+data from exactly the terrains planning creates.
 """
 
 from __future__ import annotations
 
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 
 from lgbnd.plan import Observation
-from lgbnd.sim.episode import Bed, SimConfig
+from lgbnd.sim.dataset import write_shard
+from lgbnd.sim.episode import Bed, SimConfig, describe_bed, record_episode
 from lgbnd.model.terrain import TerrainStore
 from lgbnd.model.tool import held_mask
+from lgbnd_types import TrajectoryParams
 
 SETTLE_FRAMES = 5  # 0.5 s of rest after each motion, before observing
 
@@ -27,14 +32,17 @@ def flat_bed_config(**overrides) -> SimConfig:
 
 
 class SimExecutor:
-    def __init__(self, seed: int, cfg: SimConfig | None = None, hold_threshold: int = 3, history: int = 3):
+    def __init__(self, seed: int, cfg: SimConfig | None = None, hold_threshold: int = 3, history: int = 3,
+                 record: bool = False):
         self.cfg = cfg or flat_bed_config()
         self.bed = Bed(seed, self.cfg)
-        self.bed.settle()
+        self.rest = self.bed.settle()
         self.hold_threshold = int(hold_threshold)
         self.history = int(history)
         self.tool_pose: np.ndarray | None = None
         self.holding = False
+        self.record = bool(record)
+        self.recorded: list[dict] = []  # with record: each executed path as a dataset episode
 
     def _store(self) -> TerrainStore:
         return TerrainStore(self.bed.positions().astype(np.float64), history=self.history)
@@ -42,10 +50,16 @@ class SimExecutor:
     def observe(self) -> Observation:
         return Observation(self._store(), self.holding, self.tool_pose)
 
-    def execute(self, poses: np.ndarray, family: str) -> Observation:
+    def execute(self, poses: np.ndarray, family: str, params: TrajectoryParams | None = None) -> Observation:
         poses = np.asarray(poses, np.float64)
         self.bed.transit(poses[0], self.bed.positions())
-        self.bed.record(poses, np.arange(len(self.bed.cubes)))
+        if self.record:
+            # a pds path that never changes pitch is a push (curl 0)
+            mode = "dump" if family == "dump" else ("scoop" if np.ptp(poses[:, 4]) > 1e-9 else "push")
+            surface = self.bed.surface_z(self.bed.positions(), float(poses[0][0]), float(poses[0][1]))
+            self.recorded.append(record_episode(self.bed, self.rest, len(self.recorded), mode, params, poses, surface))
+        else:
+            self.bed.record(poses, np.arange(len(self.bed.cubes)))
         self.bed.hold(SETTLE_FRAMES)
         self.tool_pose = poses[-1].copy()
         held = held_mask(self.bed.positions().astype(np.float64), self.tool_pose, self.cfg.scoop)
@@ -55,3 +69,14 @@ class SimExecutor:
     @property
     def half_side(self) -> float:
         return self.cfg.bed_side / 2
+
+
+def write_recording(executor: SimExecutor, out_dir: str | Path, split: str, source: dict) -> dict | None:
+    """Write what ``executor`` recorded as one shard of the dataset folder ``out_dir`` (its bed's seed names
+    it); ``source`` (e.g. task, planner, trial) goes into the bed's record. None when nothing was executed."""
+    if not executor.recorded:
+        return None
+    info = describe_bed(executor.bed, executor.rest)
+    # the motions are a planner's, not a generator's: the data's motion box is none of the generators'
+    info["simulator"] = {**info["simulator"], "generator": None, "bed_generator": executor.cfg.version}
+    return write_shard(Path(out_dir), split, {**info, "source": source}, executor.recorded)
