@@ -157,3 +157,12 @@ def test_replay_says_what_it_skipped(capsys, tmp_path):
     rc, out, err = run(capsys, "replay", str(log.path))
     assert rc == 0, err
     assert "0 predict requests" in out and "skipped 1 plan, 1 plan_job request(s)" in out, out
+
+
+def test_a_checkout_finds_its_shipped_models_from_any_folder(tmp_path):
+    """Run from a checkout, the default checkpoint is the checkout's models/ one, whatever the working folder."""
+    env = {k: v for k, v in os.environ.items() if k != "LGBND_MODELS_DIR"} | {"PYTHONPATH": os.pathsep.join(sys.path)}
+    code = "from lgbnd.model.models_dir import default_checkpoint; print(default_checkpoint())"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=tmp_path, check=True)
+    root = Path(__file__).resolve().parents[1]
+    assert out.stdout.strip() == str(root / "models" / (root / "models" / "DEFAULT").read_text().strip()), out.stdout

@@ -218,7 +218,7 @@ def register(sub) -> None:
     train.add_argument("--history", type=int)
     train.add_argument("--k", type=int)
     train.add_argument("--node-features", choices=["normals", "none", "z"])
-    recipe = train.add_argument_group("dynamics recipe (defaults: v0's; see README, Training)")
+    recipe = train.add_argument_group("dynamics recipe (defaults: v0's; see docs/data-and-training.md)")
     recipe.add_argument("--region", choices=["proposer", "moving"],
                         help="GNN training region: the proposer's selection plus the moving set, or the moving set "
                              "dilated by --margin (default moving)")

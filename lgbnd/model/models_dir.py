@@ -11,7 +11,7 @@ import os
 from pathlib import Path
 
 MODELS_ENV = "LGBND_MODELS_DIR"
-_CHECKOUT = Path(__file__).resolve().parent.parent  # the repository root when run from a checkout
+_CHECKOUT = Path(__file__).resolve().parents[2]  # the repository root when run from a checkout (lgbnd/model/ is 2 down)
 
 
 def default_models_dir() -> Path:

@@ -1,4 +1,4 @@
-"""L-GBND planning service: FastAPI app, batching, plan jobs, session logs (see README, "Planning service")."""
+"""L-GBND planning service: FastAPI app, batching, plan jobs, session logs (see docs/service.md)."""
 
 __all__ = ["Settings", "create_app", "serve"]
 
