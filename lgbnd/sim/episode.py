@@ -93,6 +93,9 @@ class SimConfig:
     settle_max_seconds: float = 4.0
     rest_check_seconds: float = 0.3
     settle_rounds: int = 1  # wake-and-watch rounds of the creep check
+    # after settling, every cube is woken and the bed held until it sleeps again this many times: a freshly
+    # poured bed sinks a few mm the first times it wakes, which would otherwise happen in its first episode
+    settle_wakes: int = 0
     # episodes
     episodes_per_bed: int = 6
     max_steps: int = 32  # trajectory steps (0.1 s each) per episode at most
@@ -139,6 +142,7 @@ class SimConfig:
         _check(1 <= self.n_tracked, f"--tracked must be positive, got {self.n_tracked}")
         _check(0 <= self.p_scoop <= 1, f"p_scoop must be in [0, 1], got {self.p_scoop}")
         _check(0 <= self.p_revisit <= 1, f"--revisit must be in [0, 1], got {self.p_revisit}")
+        _check(0 <= self.settle_wakes <= 20, f"settle wakes must be in [0, 20], got {self.settle_wakes}")
         _check(self.heightmap_resolution >= 0, f"heightmap resolution must be >= 0, got {self.heightmap_resolution}")
         need = 2 * (self.wall_margin + self.scoop.length + 0.02)
         _check(self.bed_side >= need, f"--bed-side {self.bed_side} m is too small for the scoop (needs >= {need:.2f} m)")
@@ -378,6 +382,14 @@ class Bed:
                 break
             self.hold(1)
             frames += 1
+        for _ in range(self.cfg.settle_wakes):  # the first wakes' sinking happens here, not in an episode
+            for c in self.cubes:
+                c.wake_up()
+            for k in range(max_frames):
+                self.hold(1)
+                frames += 1
+                if k >= check and all(c.is_sleeping for c in self.cubes):
+                    break
         return {
             "settle_seconds": round(frames * STEP_SECONDS, 3),
             "asleep": bool(settled_asleep),
@@ -487,11 +499,12 @@ MOTIONS_OF_GENERATOR = {
 }
 # what else differs from SimConfig()'s (generator 1's) settings: generator 2's motions take up to 9.5 s; half
 # its scoops and pushes cut into the last one's ground (the states digging makes); more scoops than
-# pushes; and a bed settles until a woken bed stops creeping (up to 4 wake-and-watch rounds, issue 31)
+# pushes; and a bed is woken 6 times after settling, so its first episode does not creep (3 beds: 20-33 far
+# cubes moved > 5 mm in it without, 0-3 with)
 GENERATOR_DEFAULTS = {
     1: {},
     2: {"max_steps": 100, "episodes_per_bed": 8, "p_revisit": 0.5, "p_scoop": 0.7, "settle_rounds": 4,
-        "settle_max_seconds": 6.0},
+        "settle_max_seconds": 6.0, "settle_wakes": 6},
 }
 
 
