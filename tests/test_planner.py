@@ -125,7 +125,37 @@ def test_sampled_params_always_in_range(family):
     assert np.all((mean >= 0) & (mean <= 1)) and np.all((std >= 0.02) & (std <= 0.5))
 
 
-def test_param_ranges_narrow_the_search_and_clip_proposals():
+def test_proposals_wait_for_a_batch_and_a_collapsed_search_restarts():
+    """Proposals that do not fit the first batch are rolled out in the next ones (each once); the result says
+    when the first improving trajectory was found; a distribution that collapsed without improving is
+    widened again (``restarts``), unless told not to."""
+    store = toy_store(toy_terrain())
+    proposals = [TrajectoryParams.from_dict("pds", dict(x=0.12 + 0.02 * k, y=0.2, yaw=0.0, depth=0.02, attack=0.3,
+                                                        drag_length=0.08, drag_dz=0.0, curl=0.8, lift=0.03))
+                 for k in range(3)]
+    dyn = SweepDynamics()
+    res = plan_mppi(dyn, store, flat_target(), budget=None, iterations=4, batch_size=2, seed=0, proposals=proposals)
+    paths = [p for batch, _ in dyn.calls for p in batch]
+    entries = [tuple(np.round(p[0, :2], 6)) for p in paths]
+    for prop in proposals:  # p0 r0 | p1 r1 | p2 r2 | r r
+        assert entries.count((round(prop["x"], 6), 0.2)) == 1
+    assert [len(b) for b, _ in dyn.calls] == [2, 2, 2, 2]
+    assert res.verdict == "improves" and 0 < res.first_improving_s <= res.elapsed
+    nothing = plan_mppi(SweepDynamics(), store, toy_terrain(), budget=None, iterations=2, batch_size=2, seed=0)
+    assert nothing.verdict == "no_improvement" and nothing.first_improving_s is None
+    # std pinned at min_std: collapsed from the start; nothing moves, so no batch after the first finds
+    # anything better, and each such batch restarts it
+    class NothingMoves(SweepDynamics):
+        def predict(self, store, paths, grid, *, carried=None, deadline=None):
+            now = current_heightmap(store, grid, carried).astype(np.float32)
+            return BatchPrediction(np.stack([now] * len(paths)), np.zeros(len(paths), bool), np.ones(len(paths), bool))
+
+    kw = dict(budget=None, iterations=5, batch_size=3, seed=1, init_std=0.02, min_std=0.02, max_std=0.02)
+    assert plan_mppi(NothingMoves(), store, flat_target(), **kw).restarts == 4
+    assert plan_mppi(NothingMoves(), store, flat_target(), restart_collapsed=False, **kw).restarts == 0
+
+
+def test_param_ranges_narrow_the_search_and_proposals_are_judged_as_given():
     from lgbnd.sim.episode import generator_motions
 
     motions = generator_motions(1)
@@ -148,14 +178,17 @@ def test_param_ranges_narrow_the_search_and_clip_proposals():
         ParamSpace("pds", ws, {"height": (0.0, 1.0)})
     with pytest.raises(PlanningError, match="outside"):
         ParamSpace("pds", ws, {"depth": (0.5, 0.6)})
-    # MPPI rolls out only motions inside the ranges, proposals included
+    # MPPI's own samples stay inside the ranges; a proposal from outside is rolled out as it is (its 1.2 rad
+    # curl), not moved onto them, and pulls the distribution from its clipped point
     store = toy_store(toy_terrain())
     dyn = SweepDynamics()
-    plan_mppi(dyn, store, flat_target(), budget=None, iterations=2, batch_size=6, seed=0, heuristic_proposals=2,
+    plan_mppi(dyn, store, flat_target(), budget=None, iterations=2, batch_size=6, seed=0, proposals=[outside],
               param_ranges=motions)
     paths = [p for batch, _ in dyn.calls for p in batch]
-    lowest = min(float(p[:, 2].min()) for p in paths)  # the toy surface lies at 0.05 m or above
+    proposal, samples = paths[0], paths[1:]
+    lowest = min(float(p[:, 2].min()) for p in samples)  # the toy surface lies at 0.05 m or above
     assert len(paths) == 12 and lowest >= 0.05 - 0.045 - 0.01 - 1e-9  # trained depth + drag_dz (all: 12 cm)
+    assert np.ptp(proposal[:, 4]) == pytest.approx(1.2) and all(np.ptp(p[:, 4]) <= 1.1 + 1e-9 for p in samples)
 
 
 def test_mppi_update_weights_favour_low_cost():

@@ -262,18 +262,21 @@ class ParamSpace:
             return None
         return self.clamp(u)
 
-    def proposals(self, params: Sequence[TrajectoryParams], path_of: Callable[[np.ndarray], np.ndarray],
-                  admits: Callable[[np.ndarray], bool]) -> tuple[np.ndarray, list[np.ndarray]]:
-        """The given trajectories, clipped onto this space's ranges, whose path ``admits``: (u, paths)."""
-        rows, paths = [], []
+    def proposals(self, params: Sequence[TrajectoryParams], path_of: Callable[[TrajectoryParams], np.ndarray],
+                  admits: Callable[[np.ndarray], bool]) -> tuple[np.ndarray, list[np.ndarray], list[TrajectoryParams]]:
+        """The given trajectories of this family whose path ``admits``, as given: (u, paths, params). A
+        proposal outside this space's ranges is rolled out as it is (a cheap proposer's guess is judged by
+        the model, not moved); its u, clipped onto the ranges, is where it pulls the sampling distribution."""
+        rows, paths, kept = [], [], []
         for p in params:
             u = self.to_u(p, project=True)
             if u is not None:
-                path = path_of(u)
+                path = path_of(p)
                 if admits(path):
                     rows.append(u)
                     paths.append(path)
-        return np.array(rows).reshape(len(rows), self.dim), paths
+                    kept.append(p)
+        return np.array(rows).reshape(len(rows), self.dim), paths, kept
 
 
 @dataclass(frozen=True)
@@ -391,6 +394,8 @@ PROBE_BATCH = 2  # first batch when the dynamics has no cost estimate yet
 # of a first plan (1.02 vs 0.47 mm).
 HEURISTIC_PROPOSALS = 0
 EXCESS_SHARE = 0.75
+ELITES = 4  # the best trajectories so far, kept in every MPPI update: the distribution cannot drift from them
+COLLAPSED = 1.5  # a distribution whose every std is within this factor of min_std has collapsed: restart it
 COST_SAFETY = 1.25  # a batch is sized to finish in remaining time / COST_SAFETY
 FIT_POOL = 16  # with a budget, each batch is chosen from at least this many draws: a tight one finds paths that fit
 
@@ -467,6 +472,8 @@ def plan_mppi(
     param_ranges: dict[str, dict[str, tuple[float, float]]] | None = None,
     excess_share: float = 0.0,
     min_gain: float = 0.0,
+    elites: int = ELITES,
+    restart_collapsed: bool = True,
 ) -> PlanDecision:
     """Plan the next trajectory with MPPI (paper Alg. 2); see the module docstring.
 
@@ -488,6 +495,10 @@ def plan_mppi(
     (:class:`ExcessPrior`; 0: all uniform). A scoop is executed only when it is predicted to
     lower the L1 by more than ``min_gain`` (m; :func:`beats_doing_nothing`). In closed loop a
     0.3 mm margin gave fewer scoops that made things worse but a higher final L1 (docs/findings.md).
+    Each update weighs the batch together with the ``elites`` best trajectories so far; with
+    ``restart_collapsed`` a distribution that has collapsed (every std within :data:`COLLAPSED` of
+    ``min_std``) on a batch that found nothing better is widened again around the best so far.
+    ``first_improving_s`` in the result says when the first improving trajectory was found.
     """
     t0 = time.perf_counter()
     state = check_state(state)
@@ -514,8 +525,11 @@ def plan_mppi(
     sized = deadline is not None and hasattr(dynamics, "step_cost")  # the dynamics measures its cost
     shards = int(getattr(dynamics, "shards", 1))  # processes a batch is split over
 
-    def path_of(u_row: np.ndarray) -> np.ndarray:
-        return tool_path(store, space.to_params(u_row), scorer.empty_height, carried)
+    def path_of(params: TrajectoryParams) -> np.ndarray:
+        return tool_path(store, params, scorer.empty_height, carried)
+
+    def path_of_u(u_row: np.ndarray) -> np.ndarray:
+        return path_of(space.to_params(u_row))
 
     def admits(poses: np.ndarray) -> bool:
         return space.workspace.admits(poses, dynamics.scoop)
@@ -526,18 +540,21 @@ def plan_mppi(
         proposals = list(proposals) + heuristic_candidates(
             store, target, mask=mask, state=state, scoop=dynamics.scoop, workspace=space.workspace, tool_pose=tool_pose,
             limit=int(heuristic_proposals), empty_height=scorer.empty_height)
-    proposed_u, proposed_paths = space.proposals(proposals, path_of, admits)
+    # proposals wait in this queue until a batch takes them, each batch before its random samples' turn
+    pending_u, pending_paths, pending_params = space.proposals(proposals, path_of, admits)
     prior = ExcessPrior.of(scorer, now, excess_share) if space.family == "pds" else None
     if seed is None:
         seed = int(np.random.SeedSequence().entropy % (2**63))
     rng = np.random.default_rng(seed)
     mean = np.full(space.dim, 0.5)
     std = np.full(space.dim, init_std)
+    elite_u, elite_cost = np.empty((0, space.dim)), np.empty(0)  # the ELITES best so far (u, ranked cost)
     best: Candidate | None = None  # best evaluated trajectory
     accepted: Candidate | None = None  # best one that beats doing nothing
+    first_improving_s: float | None = None
     history: list[float] = []
     batch_sizes: list[int] = []
-    rollouts = iteration = 0
+    rollouts = iteration = restarts = 0
     stopped_by, truncated = "iterations", False
     while True:
         if iterations is not None and iteration >= iterations:
@@ -546,12 +563,17 @@ def plan_mppi(
             stopped_by = "budget"
             break
         drawn = max(batch_size, FIT_POOL) if sized else batch_size
-        u, paths = draw_samples(rng, space, None if iteration == 0 else (mean, std), drawn, path_of, admits,
+        u, paths = draw_samples(rng, space, None if iteration == 0 else (mean, std), drawn, path_of_u, admits,
                                 prior=prior)
-        if iteration == 0 and proposed_paths:  # proposals next to random samples: p0, r0, p1, r1, ..., then the rest
-            order = interleave(len(proposed_paths), len(paths))[:drawn]
-            pool_u, pool_paths = np.concatenate([proposed_u, u]), proposed_paths + paths
-            u, paths = pool_u[order], [pool_paths[i] for i in order]
+        exact: list[TrajectoryParams | None] = [None] * len(paths)  # a proposal's own parameters (not u's)
+        if pending_paths:  # proposals next to random samples: p0, r0, p1, r1, ..., then the rest
+            order = interleave(len(pending_paths), len(paths))[:drawn]
+            pool_u, pool_paths = np.concatenate([pending_u, u]), pending_paths + paths
+            pool_exact = list(pending_params) + exact
+            u, paths, exact = pool_u[order], [pool_paths[i] for i in order], [pool_exact[i] for i in order]
+            taken = order
+        else:
+            taken = np.arange(len(paths)) + len(pending_paths)
         if sized:
             steps = [len(p) - 1 for p in paths]
             chosen = affordable_batch(steps, deadline - time.perf_counter(), dynamics.step_cost.seconds(is_carrying(carried)),
@@ -559,7 +581,11 @@ def plan_mppi(
             if chosen.size == 0:  # what was evaluated is the answer: return now, not at the deadline
                 stopped_by = "budget"
                 break
-            u, paths = u[chosen], [paths[i] for i in chosen]
+            u, paths, exact, taken = u[chosen], [paths[i] for i in chosen], [exact[i] for i in chosen], taken[chosen]
+        if pending_paths:  # the proposals this batch takes leave the queue
+            left = [k for k in range(len(pending_paths)) if k not in set(taken.tolist())]
+            pending_u, pending_paths = pending_u[left], [pending_paths[k] for k in left]
+            pending_params = [pending_params[k] for k in left]
         iteration += 1
         batch_sizes.append(len(paths))
         pred = dynamics.predict(store, paths, grid, carried=carried, deadline=deadline)
@@ -575,19 +601,32 @@ def plan_mppi(
             ok = beats_doing_nothing(space.family, costs, pred.holding, current_score, min_gain)
 
             def candidate(i: int) -> Candidate:
-                return Candidate(space.to_params(u[i]), paths[i], grid.heightmap(pred.heightmaps[i].copy()),
+                return Candidate(exact[i] or space.to_params(u[i]), paths[i], grid.heightmap(pred.heightmaps[i].copy()),
                                  float(costs[i]), "holding" if pred.holding[i] else "empty")
 
             i = int(np.argmin(costs))
-            if best is None or costs[i] < best.score:
+            improved = best is None or costs[i] < best.score
+            if improved:
                 best = candidate(i)
             if ok.any():
                 j = int(np.flatnonzero(ok)[np.argmin(costs[ok])])
                 if accepted is None or costs[j] < accepted.score:
                     accepted = candidate(j)
+                    if first_improving_s is None:
+                        first_improving_s = time.perf_counter() - t0
             # a dump that keeps its load ranks after every dump that pours
             ranked = costs + (pred.holding & (space.family == "dump")) * (abs(current_score) + 1.0)
-            mean, std = mppi_update(u, ranked, temperature, space.periodic, min_std, max_std)
+            # the update weighs this batch together with the best so far (elitism), so a good early
+            # trajectory keeps pulling the distribution when a later batch drifts away from it
+            pool_u, pool_cost = np.concatenate([u, elite_u]), np.concatenate([ranked, elite_cost])
+            mean, std = mppi_update(pool_u, pool_cost, temperature, space.periodic, min_std, max_std)
+            keep = np.argsort(pool_cost, kind="stable")[:max(0, int(elites))]
+            keep = keep[np.isfinite(pool_cost[keep])]
+            elite_u, elite_cost = pool_u[keep], pool_cost[keep]
+            if restart_collapsed and not improved and elite_u.size and np.all(std <= COLLAPSED * min_std):
+                # collapsed on a point that no longer improves: search widely again around the best so far
+                mean, std = elite_u[0].copy(), np.full(space.dim, init_std)
+                restarts += 1
         if truncated:
             break
     # nothing evaluated: what one rollout would have needed, where the dynamics measured its step cost
@@ -595,5 +634,6 @@ def plan_mppi(
     rollout_s = per_step * min(len(p) - 1 for p in paths) if best is None and iteration and per_step else None
     return decide("mppi", space.family, state, grid, now, current_score, best, accepted, rollouts=rollouts,
                   iterations=iteration, elapsed=time.perf_counter() - t0, history=history, batch_sizes=batch_sizes,
-                  stopped_by=stopped_by, truncated_batch=truncated, seed=seed, rollout_s=rollout_s)
+                  stopped_by=stopped_by, truncated_batch=truncated, seed=seed, rollout_s=rollout_s,
+                  first_improving_s=first_improving_s, restarts=restarts)
 

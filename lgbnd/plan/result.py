@@ -62,6 +62,8 @@ class PlanDecision(PlanVerdict):
     # verdict not_evaluated: about how long one rollout of the shortest trajectory drawn takes here (s, the
     # measured step cost times its steps), the least budget that could evaluate one; None when unknown
     rollout_s: float | None = None
+    first_improving_s: float | None = None  # seconds into the search when the first improving trajectory was found
+    restarts: int = 0  # times the sampling distribution collapsed and was widened again (MPPI)
 
     @property
     def budget_exhausted(self) -> bool:
