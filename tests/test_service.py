@@ -228,6 +228,8 @@ def test_plan_searches_the_trained_motions_by_default_and_says_so(client, url):
     assert every.raw.motions == "all"
     plan = client.plan(hm, target, budget=30.0, batch_size=3, iterations=1, seed=2, workspace=ws)
     assert plan.raw.motions == "trained" and plan.rollouts > 0
+    assert (plan.first_improving_s is None) == (plan.verdict != "improves")  # when the search first found one
+    assert plan.first_improving_s is None or 0 < plan.first_improving_s <= plan.time_s
     shown = plan.params if plan.improves else plan.candidate.params
     for name, (lo, hi) in generator_motions(1)["pds"].items():
         assert lo - 1e-9 <= shown[name] <= hi + 1e-9, name

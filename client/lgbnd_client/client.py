@@ -147,6 +147,7 @@ class Plan(PlanVerdict):
     state_after: str
     candidate: Candidate | None  # the best rejected trajectory (verdict "no_improvement")
     rollout_s: float | None  # verdict "not_evaluated": about how long one rollout takes on the worker, s
+    first_improving_s: float | None  # when the search found its first improving trajectory, s (None: never)
     raw: PlanResult = field(repr=False)
 
 
@@ -189,6 +190,7 @@ def to_plan(r: PlanResult) -> Plan:
         r.state_after,
         candidate,
         r.rollout_s,
+        r.first_improving_s,
         r,
     )
 

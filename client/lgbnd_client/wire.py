@@ -455,6 +455,8 @@ class PlanResult(_Out):
     rollout_s: float | None = Field(None, description="with verdict not_evaluated: about how long one rollout of the "
                                     "shortest trajectory drawn takes on this worker, s (its measured step time x that "
                                     "trajectory's steps), the least budget that could evaluate one; None when unknown")
+    first_improving_s: float | None = Field(None, description="seconds into the search when the first trajectory "
+                                            "predicted to beat doing nothing was found (None: none was)")
     precision: Literal[PRECISIONS] = Field("fp32", description="the GNN arithmetic the rollouts ran in")
     motions: Literal[MOTIONS] = Field("trained", description="the motions MPPI searched")
 

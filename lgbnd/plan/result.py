@@ -129,7 +129,8 @@ def describe(plan: PlanDecision) -> list[str]:
     else:
         lines.append(f"planner: {plan.planner}   trajectory: none ({plan.family} searched)")
     sizes = ", ".join(str(b) for b in plan.batch_sizes) if plan.batch_sizes else "-"
+    first = "" if plan.first_improving_s is None else f"; first improving trajectory after {plan.first_improving_s:.2f} s"
     lines.append(f"rollouts: {plan.rollouts} in {plan.iterations} iteration(s) (batches {sizes}), {plan.elapsed:.2f} s "
-                 f"(stopped by {plan.stopped_by}{', last batch cut short' if plan.truncated_batch else ''})")
+                 f"(stopped by {plan.stopped_by}{', last batch cut short' if plan.truncated_batch else ''}{first})")
     lines.append(f"scoop after: {plan.state_after}")
     return lines

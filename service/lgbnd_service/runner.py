@@ -181,6 +181,7 @@ def plan_message(model: str, res, encoding: str, precision: str = "fp32", motion
             state_after=c.state_after),
         seed=res.seed,
         rollout_s=res.rollout_s,
+        first_improving_s=res.first_improving_s,
         precision=precision,
         motions=motions,
     )
