@@ -572,6 +572,32 @@ def small():
     return TerrainStore.from_heightmap(hm, depth=0.02, density=2e5, seed=1), Heightmap(np.full((8, 8), 0.05, np.float32), RES)
 
 
+def test_a_plan_in_a_map_frame_is_the_plan_at_the_origin_shifted(model):
+    """Heightmaps at (+500 km, +4,000 km) plan exactly as at the origin, moved: both planners work next to the
+    target's grid (whole-metre shifts are exact) and move the plan, its poses and prediction back."""
+    off = np.array([500_000.0, 4_000_000.0])
+    terrain, target = toy_terrain(), flat_target()
+
+    def far(hm):
+        return Heightmap(hm.data, hm.resolution, (hm.origin[0] + off[0], hm.origin[1] + off[1]))
+
+    ws = Workspace(0.1, 0.3, 0.1, 0.3)
+    far_ws = Workspace(0.1 + off[0], 0.3 + off[0], 0.1 + off[1], 0.3 + off[1])
+    kw = dict(budget=None, iterations=2, batch_size=3, seed=5, depth=0.03, density=2e5)
+    for plan, options in ((plan_mppi, kw), (plan_heuristic, dict(depth=0.03, density=2e5))):
+        args = (ModelDynamics(model),) if plan is plan_mppi else ()
+        here = plan(*args, terrain, target, workspace=ws, **options)
+        there = plan(*args, far(terrain), far(target), workspace=far_ws, **options)
+        a = here.params if here.params is not None else here.candidate.params
+        b = there.params if there.params is not None else there.candidate.params
+        assert there.verdict == here.verdict and there.score == pytest.approx(here.score, abs=1e-9)
+        assert abs(b["x"] - off[0] - a["x"]) < 1e-6 and abs(b["y"] - off[1] - a["y"]) < 1e-6
+        shown = there.poses if there.params is not None else there.candidate.poses
+        assert np.allclose(shown[:, :2] - off, (here.poses if here.params is not None else here.candidate.poses)[:, :2],
+                           atol=1e-6)
+        assert there.predicted.origin == (off[0], off[1])
+
+
 def test_budget_is_respected_with_the_model(model, small):
     store, target = small
     t0 = time.perf_counter()

@@ -164,6 +164,22 @@ def test_survey_grid_scene_predicts_through_http_like_the_library(client, models
         assert np.abs(pred.poses - path).max() < 1e-3
 
 
+def test_survey_grid_scene_plans_like_the_origin_shifted(client):
+    """A plan in a map frame (+500 km, +4,000 km) is the plan at the origin, shifted: the planner works next to
+    the target's grid and moves the plan back (entry points are bounded by the terrain, not by +-10 km)."""
+    near = bed()
+    target = Heightmap(near.data - 0.01, RES)
+    kw = dict(budget=30.0, batch_size=3, iterations=1, seed=4, motions="all")
+    client.plan(near, target, **kw)  # the worker measures its step cost: both plans below size their batch alike
+    here = client.plan(near, target, **kw)
+    far = client.plan(Heightmap(near.data, RES, SURVEY_ORIGIN), Heightmap(target.data, RES, SURVEY_ORIGIN), **kw)
+    assert far.verdict == here.verdict and far.rollouts == here.rollouts == 3
+    a = here.params if here.params is not None else here.candidate.params
+    b = far.params if far.params is not None else far.candidate.params
+    assert abs(b["x"] - SURVEY_ORIGIN[0] - a["x"]) < 1e-3 and abs(b["y"] - SURVEY_ORIGIN[1] - a["y"]) < 1e-3
+    assert far.predicted.origin == SURVEY_ORIGIN and abs(far.score - here.score) < 1e-4
+
+
 def test_precision_is_chosen_per_request_and_recorded(client, url, models_dir):
     """bf16 runs the model's bf16 arithmetic (the library's answer in bf16, not fp32's) and says so;
     fp32 stays the default; an unknown precision is a 422 naming the field."""

@@ -23,6 +23,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from lgbnd_types.terrain import MAX_COORD
+
 
 class TrajectoryError(ValueError):
     """Raised for invalid trajectory parameters; the message names the parameter."""
@@ -37,8 +39,9 @@ class ParamSpec:
     doc: str
 
 
-# x/y are bounded by the workspace the caller gives; here only a sanity bound.
-_XY_LIMIT = 1.0e4
+# x/y are bounded by the terrain and the workspace the caller gives; here only the bound every coordinate
+# has (a map frame such as UTM puts a bed at hundreds of km)
+_XY_LIMIT = MAX_COORD
 
 PDS_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("x", "m", -_XY_LIMIT, _XY_LIMIT, "entry point of the scoop tip, world x"),

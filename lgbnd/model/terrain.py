@@ -68,6 +68,12 @@ class TerrainStore:
         cloud = heightmap_to_particles(heightmap, depth, density, jitter=jitter, seed=seed)
         return cls(cloud.positions, history=history, frame_id=heightmap.frame_id)
 
+    def translated(self, dx: float, dy: float) -> "TerrainStore":
+        """A copy moved by (dx, dy), its motion history kept (the history is of displacements)."""
+        out = TerrainStore(self.positions + np.array([dx, dy, 0.0]), self.history_length, self.bucket_size, self.frame_id)
+        out._moved_ids, out._moved_disp = self._moved_ids.copy(), self._moved_disp.copy()
+        return out
+
     def __len__(self) -> int:
         return int(self.positions.shape[0])
 

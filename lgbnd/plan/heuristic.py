@@ -57,6 +57,7 @@ import numpy as np
 
 from lgbnd.plan.result import Candidate, PlanDecision, decide
 from lgbnd.plan.scene import (
+    LocalFrame,
     DEFAULT_DEPTH,
     PlanningError,
     Scorer,
@@ -166,6 +167,13 @@ def plan_heuristic(
     ``held_volume`` (m^3) is what the scoop carries when dumping (default: half its
     capacity). Other arguments as for :func:`lgbnd.plan.mppi.plan_mppi`.
     """
+    frame = LocalFrame.of(target) if isinstance(target, Heightmap) else None
+    if frame is not None:  # a map frame far from 0: plan next to it, move the plan back
+        return frame.decision_out(plan_heuristic(
+            frame.terrain(terrain), frame.heightmap(target), mask=mask, state=state, scoop=scoop,
+            workspace=frame.workspace(workspace), tool_pose=frame.poses(tool_pose), held_volume=held_volume,
+            levels=levels, attack=attack, curl=curl, lift=lift, empty_height=empty_height, depth=depth,
+            density=density))
     t0 = time.perf_counter()
     s = _Setup(terrain, target, mask, state, scoop, workspace, tool_pose, empty_height, depth, density)
     family = "pds" if s.state == "empty" else "dump"

@@ -50,6 +50,7 @@ import numpy as np
 from lgbnd.model.dynamics import LGBND
 from lgbnd.plan.result import Candidate, PlanDecision, decide
 from lgbnd.plan.scene import (
+    LocalFrame,
     DEFAULT_DEPTH,
     STATE_FAMILY,
     Carried,
@@ -500,6 +501,16 @@ def plan_mppi(
     ``min_std``) on a batch that found nothing better is widened again around the best so far.
     ``first_improving_s`` in the result says when the first improving trajectory was found.
     """
+    frame = LocalFrame.of(target) if isinstance(target, Heightmap) else None
+    if frame is not None:  # a map frame far from 0: plan next to it, move the plan back
+        return frame.decision_out(plan_mppi(
+            dynamics, frame.terrain(terrain), frame.heightmap(target), mask=mask, state=state, budget=budget,
+            batch_size=batch_size, seed=seed, iterations=iterations, workspace=frame.workspace(workspace),
+            temperature=temperature, init_std=init_std, min_std=min_std, max_std=max_std,
+            tool_pose=frame.poses(tool_pose), empty_height=empty_height, depth=depth, density=density,
+            proposals=[frame.params(p) for p in proposals], heuristic_proposals=heuristic_proposals,
+            param_ranges=param_ranges, excess_share=excess_share, min_gain=min_gain, elites=elites,
+            restart_collapsed=restart_collapsed))
     t0 = time.perf_counter()
     state = check_state(state)
     if budget is None and iterations is None:

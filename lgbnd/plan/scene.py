@@ -17,7 +17,7 @@ gives the L1 "now", every prediction's L1 (both planners) and the observed L1 of
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -187,6 +187,74 @@ class Workspace:
         pts = tool_particles(scoop.corner_points(), np.asarray(poses, np.float64))
         x, y = pts[..., 0], pts[..., 1]
         return bool(((x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)).all())
+
+
+# -- the planning frame ------------------------------------------------------------------
+LOCAL_FRAME_BEYOND = 1000.0  # m: a target whose origin lies farther than this from 0 is planned near 0
+
+
+@dataclass(frozen=True)
+class LocalFrame:
+    """A shift by whole metres in x and y (so every shift is exact in float64) that puts the target's grid
+    next to the origin: a map frame such as UTM places a bed hundreds of km out, where the model's
+    float32 tool-frame arithmetic and every sum of coordinates would lose precision. Planners move
+    their inputs in, plan, and move the plan back out (:meth:`decision_out`)."""
+
+    dx: float
+    dy: float
+
+    @classmethod
+    def of(cls, target: Heightmap) -> "LocalFrame | None":
+        """The frame to plan ``target`` in, or None when it already lies within LOCAL_FRAME_BEYOND of 0."""
+        ox, oy = (float(v) for v in target.origin)
+        if max(abs(ox), abs(oy)) <= LOCAL_FRAME_BEYOND:
+            return None
+        return cls(float(math.floor(ox)), float(math.floor(oy)))
+
+    def heightmap(self, hm: Heightmap | None, sign: float = -1.0) -> Heightmap | None:
+        if hm is None:
+            return None
+        return Heightmap(hm.data, hm.resolution, (hm.origin[0] + sign * self.dx, hm.origin[1] + sign * self.dy),
+                         hm.frame_id)
+
+    def terrain(self, terrain: TerrainStore | Heightmap) -> TerrainStore | Heightmap:
+        if isinstance(terrain, Heightmap):
+            return self.heightmap(terrain)
+        if isinstance(terrain, TerrainStore):
+            return terrain.translated(-self.dx, -self.dy)
+        return terrain  # as_store says what is wrong with it
+
+    def workspace(self, ws: Workspace | None) -> Workspace | None:
+        if ws is None:
+            return None
+        box = None if ws.tool_box is None else (ws.tool_box[0] - self.dx, ws.tool_box[1] - self.dx,
+                                                ws.tool_box[2] - self.dy, ws.tool_box[3] - self.dy)
+        return Workspace(ws.x_min - self.dx, ws.x_max - self.dx, ws.y_min - self.dy, ws.y_max - self.dy, tool_box=box)
+
+    def poses(self, poses: np.ndarray | None, sign: float = -1.0) -> np.ndarray | None:
+        if poses is None:
+            return None
+        out = np.array(poses, np.float64)
+        out[..., 0] += sign * self.dx
+        out[..., 1] += sign * self.dy
+        return out
+
+    def params(self, params: TrajectoryParams | None, sign: float = -1.0) -> TrajectoryParams | None:
+        if params is None:
+            return None
+        values = params.as_dict()  # x, y lead both families
+        values["x"] += sign * self.dx
+        values["y"] += sign * self.dy
+        return TrajectoryParams.from_dict(params.family, values)
+
+    def decision_out(self, plan):
+        """A ``PlanDecision`` made in this frame, moved back to the caller's."""
+        c = plan.candidate
+        if c is not None:
+            c = replace(c, params=self.params(c.params, 1.0), poses=self.poses(c.poses, 1.0),
+                        predicted=self.heightmap(c.predicted, 1.0))
+        return replace(plan, params=self.params(plan.params, 1.0), poses=self.poses(plan.poses, 1.0),
+                       predicted=self.heightmap(plan.predicted, 1.0), candidate=c)
 
 
 # -- helpers shared by the planners -----------------------------------------------------
