@@ -227,3 +227,39 @@ def test_generator_2_draws_the_motions_that_dig_and_generator_1_is_unchanged(tmp
     from pathlib import Path
 
     assert dataset_motions(Path(__file__).parent / "fixtures" / "tiny_sim") == generator_motions(1)
+
+
+def test_a_killed_simulate_stops_its_workers(tmp_path):
+    """SIGTERM to `lgbnd simulate` ends the worker processes too (a worker left behind would go on writing
+    beds into the folder, with the settings of a command that no longer runs)."""
+    import os
+    import signal
+    import time
+
+    cmd = [sys.executable, "-m", "lgbnd.cli.simulate", "--out", str(tmp_path / "ds"), "--generator", "1", "--cubes",
+           "350", "--bed-side", "0.26", "--episodes-per-bed", "1", "--max-steps", "10", "--tracked", "200",
+           "--episodes", "40", "--workers", "2", "--no-progress", "--no-heightmaps"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    def children() -> list[int]:
+        out = []
+        for entry in os.listdir("/proc"):
+            try:
+                if entry.isdigit() and int(open(f"/proc/{entry}/stat").read().rsplit(")", 1)[1].split()[1]) == proc.pid:
+                    out.append(int(entry))
+            except OSError:
+                pass
+        return out
+
+    deadline = time.time() + 60
+    while len(children()) < 3 and time.time() < deadline:  # the resource tracker and two workers
+        time.sleep(0.2)
+    workers = children()
+    assert len(workers) >= 2, workers
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "interrupted" in err, err
+    time.sleep(0.5)
+    alive = [w for w in workers if os.path.exists(f"/proc/{w}") and "Z" not in open(f"/proc/{w}/stat").read().rsplit(")", 1)[1].split()[:1]]
+    assert not alive, alive

@@ -13,6 +13,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
+import signal
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -170,9 +172,15 @@ def _check_dataset_file(out: Path, split: str, offset: int, cfg: SimConfig) -> N
         write_json(path, want)
 
 
-def _work(seed: int, cfg_dict: dict, out: str, split: str) -> dict:
-    """Worker process: simulate one bed and write its shard."""
+def _work(seed: int, cfg_dict: dict, out: str, split: str, parent: int) -> dict:
+    """Worker process: simulate one bed and write its shard (none once ``parent``, the command, has exited:
+    a worker left behind must not go on writing beds it was handed before)."""
+    import os
+
     from lgbnd.sim.episode import run_bed
+
+    if os.getppid() != parent:
+        return {"seed": seed, "ok": False, "error": "the lgbnd simulate process that started this bed has exited"}
 
     cfg = SimConfig.from_dict(cfg_dict)
     try:
@@ -181,6 +189,10 @@ def _work(seed: int, cfg_dict: dict, out: str, split: str) -> dict:
         return {"seed": seed, "ok": True, "episodes": side["episodes"], "wall_s": bed_info["wall_s"], "bytes": side["bytes"]}
     except Exception as exc:  # reported by the parent; the shard is retried on the next run
         return {"seed": seed, "ok": False, "error": f"{type(exc).__name__}: {exc}"}
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
 
 
 def run(args) -> int:
@@ -211,23 +223,30 @@ def run(args) -> int:
         bar = tqdm(total=len(todo) * k, unit="ep", disable=args.no_progress, dynamic_ncols=True, smoothing=0.1)
         flagged = 0
         cfg_dict = cfg.to_dict()
+        ex = ProcessPoolExecutor(max_workers=min(args.workers, len(todo)), mp_context=mp.get_context("spawn"))
+        previous = signal.signal(signal.SIGTERM, _interrupt)  # `kill` stops the workers too, as Ctrl-C does
         try:
-            with ProcessPoolExecutor(max_workers=min(args.workers, len(todo)), mp_context=mp.get_context("spawn")) as ex:
-                futs = [ex.submit(_work, s, cfg_dict, str(out), args.split) for s in todo]
-                for fut in as_completed(futs):
-                    r = fut.result()
-                    if r["ok"]:
-                        flagged += sum(not e["ok"] for e in r["episodes"])
-                        bar.set_postfix(flagged=flagged, last_bed_s=r["wall_s"], refresh=False)
-                    else:
-                        failures.append(r)
-                        bar.write(f"{PROG}: bed {r['seed']} failed: {r['error']}")
-                    bar.update(k)
+            futs = [ex.submit(_work, s, cfg_dict, str(out), args.split, os.getpid()) for s in todo]
+            for fut in as_completed(futs):
+                r = fut.result()
+                if r["ok"]:
+                    flagged += sum(not e["ok"] for e in r["episodes"])
+                    bar.set_postfix(flagged=flagged, last_bed_s=r["wall_s"], refresh=False)
+                else:
+                    failures.append(r)
+                    bar.write(f"{PROG}: bed {r['seed']} failed: {r['error']}")
+                bar.update(k)
+            ex.shutdown()
         except KeyboardInterrupt:
+            for proc in list((getattr(ex, "_processes", None) or {}).values()):  # the beds in progress end here
+                proc.terminate()
+            ex.shutdown(wait=False, cancel_futures=True)
             bar.close()
             build_manifest(out)
             print(f"{PROG}: interrupted; finished shards are kept, rerun the same command to resume", file=sys.stderr)
             return 130
+        finally:
+            signal.signal(signal.SIGTERM, previous)
         bar.close()
     m = build_manifest(out)
     t = m["totals"]
