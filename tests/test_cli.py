@@ -166,3 +166,26 @@ def test_a_checkout_finds_its_shipped_models_from_any_folder(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=tmp_path, check=True)
     root = Path(__file__).resolve().parents[1]
     assert out.stdout.strip() == str(root / "models" / (root / "models" / "DEFAULT").read_text().strip()), out.stdout
+
+
+def test_a_models_folder_that_was_asked_for_must_hold_a_checkpoint(capsys, tmp_path, monkeypatch):
+    """A missing or empty models folder (LGBND_MODELS_DIR, --models-dir, --checkpoint) is one line naming it,
+    not a silently untrained model; random weights only with --random-init, and then the output says so."""
+    import json
+
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    for folder, says in ((tmp_path / "nonexistent", "no such folder"), (empty, "holds no checkpoint")):
+        monkeypatch.setenv("LGBND_MODELS_DIR", str(folder))
+        line = one_line_error(capsys, "info", mentions=f"LGBND_MODELS_DIR={folder}")
+        assert says in line and "--random-init" in line, line
+        assert says in one_line_error(capsys, "serve", mentions=str(folder))  # the environment's folder
+        monkeypatch.delenv("LGBND_MODELS_DIR")
+        assert says in one_line_error(capsys, "serve", "--models-dir", str(folder), mentions=str(folder))
+    line = one_line_error(capsys, "info", "--checkpoint", str(tmp_path / "x"), mentions="--checkpoint")
+    assert "no such folder" in line, line
+    line = one_line_error(capsys, "predict", "--checkpoint", str(empty), mentions="--checkpoint")
+    assert "not a checkpoint" in line, line
+    monkeypatch.setenv("LGBND_MODELS_DIR", str(empty))
+    rc, out, err = run(capsys, "info", "--random-init")
+    assert rc == 0 and json.loads(out)["random_init"] is True and "untrained" in err, (out, err)

@@ -509,3 +509,22 @@ def test_config_json_metadata_equals_the_loaded_model(roi, tmp_path):
     from_config, loaded = ModelMeta.from_config("m", read_model_config(tmp_path / "m")), ModelMeta.of_model("m", model)
     assert from_config.reach == loaded.reach == model.proposer.reach
     assert (from_config.history, from_config.fill_density) == (loaded.history, loaded.fill_density)
+
+
+# -- a models folder without checkpoints (issue 35 item 5) -----------------------------------------
+def test_a_models_dir_without_checkpoints_is_refused_unless_random_init_is_asked_for(tmp_path, models_dir):
+    from fastapi.testclient import TestClient
+
+    from lgbnd_service.app import create_app
+
+    for folder, says in ((tmp_path / "nonexistent", "no such folder"), (tmp_path, "holds no checkpoint")):
+        with pytest.raises(FileNotFoundError) as refused:  # lgbnd serve: one line, exit 2
+            create_app(settings(folder))
+        line = str(refused.value)
+        assert str(folder) in line and says in line and "allow_random_init" in line and "\n" not in line, line
+    untrained = TestClient(create_app(settings(tmp_path / "nonexistent", allow_random_init=True)))  # no lifespan: cheap
+    for path in ("/healthz", "/v1/families", "/v1/nosuch"):  # every response, errors included, says so
+        assert "untrained" in untrained.get(path).headers.get("X-LGBND-Untrained", ""), path
+    assert [m["source"] for m in untrained.get("/v1/models").json()["models"]] == ["random-init"]
+    trained = TestClient(create_app(settings(models_dir)))
+    assert "X-LGBND-Untrained" not in trained.get("/healthz").headers

@@ -88,17 +88,41 @@ class Parser(argparse.ArgumentParser):
         return super().parse_known_args(args, namespace)
 
 
+RANDOM_INIT_NOTE = ("note: --random-init: a randomly initialised, untrained model; its predictions and plans "
+                    "say nothing about real terrain")
+
+
+def checkpoint_folder(args) -> Path:
+    """The checkpoint a command runs: --checkpoint, else the default one of the models folder. A folder
+    that was asked for and is missing or holds no checkpoint is one error naming it."""
+    from lgbnd.model.models_dir import CONFIG_FILE, NoCheckpoint, shipped_checkpoint
+
+    if args.checkpoint:
+        path = Path(args.checkpoint).expanduser()
+        if not path.is_dir():
+            raise CLIError(f"--checkpoint {args.checkpoint}: no such folder")
+        if not (path / CONFIG_FILE).is_file():
+            raise CLIError(f"--checkpoint {args.checkpoint}: not a checkpoint folder (no {CONFIG_FILE})")
+        return path
+    try:
+        return shipped_checkpoint()
+    except NoCheckpoint as e:
+        raise CLIError(f"{e}; give --checkpoint DIR, or --random-init for an untrained model") from None
+
+
 def load_model(args):
-    """The model a command's --checkpoint / --roi / --seed / --precision options name, and its folder."""
+    """The model a command's --checkpoint / --random-init / --roi / --seed / --precision options name, and
+    its folder (None: random init, only when --random-init asks for it, and then a note says so)."""
     from lgbnd.model.checkpoint import load_checkpoint, random_init_model
-    from lgbnd.model.models_dir import default_checkpoint
     from lgbnd.model.roi import RoIConfig
 
-    path = Path(args.checkpoint) if args.checkpoint else default_checkpoint()
-    if path is None:
-        print("note: no trained checkpoint in models/ yet; using a randomly initialised (untrained) model", file=sys.stderr)
-        model = random_init_model(args.seed)
+    if getattr(args, "random_init", False):
+        if args.checkpoint:
+            raise CLIError("--random-init and --checkpoint name two models: give one")
+        print(RANDOM_INIT_NOTE, file=sys.stderr)
+        model, path = random_init_model(args.seed), None
     else:
+        path = checkpoint_folder(args)
         model = load_checkpoint(path)
     if args.roi:  # checked by roi_spec when parsed
         model = model.with_proposer(RoIConfig.from_spec(args.roi))
@@ -106,11 +130,17 @@ def load_model(args):
     return model.eval(), path
 
 
+def random_init_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--random-init", action="store_true",
+                   help="run a randomly initialised, untrained model (seeded by --seed) instead of a checkpoint")
+
+
 def model_options(p: argparse.ArgumentParser) -> None:
-    """--checkpoint, --roi, --seed and --precision: the model a subcommand runs (``load_model``)."""
-    p.add_argument("--checkpoint", help="checkpoint folder (default: the one shipped in models/)")
+    """--checkpoint, --random-init, --roi, --seed and --precision: the model a subcommand runs (``load_model``)."""
+    p.add_argument("--checkpoint", help="checkpoint folder (default: the default one of LGBND_MODELS_DIR or models/)")
+    random_init_option(p)
     p.add_argument("--roi", type=roi_spec, help="override the RoI proposer: learned | full | geo:DIAMETER_CM")
-    p.add_argument("--seed", type=int, default=0, help="seed for an untrained model")
+    p.add_argument("--seed", type=int, default=0, help="seed of an untrained model (--random-init)")
     p.add_argument("--precision", choices=PRECISIONS, default="fp32",
                    help="GNN arithmetic: fp32 (exact) or bf16 (AMX tiles / autocast; faster where the CPU has "
                         "AMX or AVX-512 BF16, much slower where it has neither; rollouts drift; see docs/performance.md)")

@@ -139,7 +139,7 @@ def cmd_plan(args) -> int:
 
 
 def register(sub) -> None:
-    from lgbnd.cli.options import roi_spec, writable_file
+    from lgbnd.cli.options import random_init_option, roi_spec, writable_file
     from lgbnd_types import MOTIONS, PRECISIONS
 
     p = sub.add_parser("plan", help="plan the next trajectory towards a target heightmap",
@@ -151,7 +151,8 @@ def register(sub) -> None:
     p.add_argument("--batch", type=int, default=64, help="samples per MPPI iteration (rolled out as one batch)")
     p.add_argument("--iterations", type=int, default=None, help="fixed number of MPPI iterations")
     p.add_argument("--seed", type=int, default=0, help="sampling seed (and the seed of an untrained model)")
-    p.add_argument("--checkpoint", help="checkpoint folder (default: the one shipped in models/)")
+    p.add_argument("--checkpoint", help="checkpoint folder (default: the default one of LGBND_MODELS_DIR or models/)")
+    random_init_option(p)
     p.add_argument("--roi", type=roi_spec, help="override the RoI proposer: learned | full | geo:DIAMETER_CM")
     p.add_argument("--precision", choices=PRECISIONS, default="fp32", help="GNN arithmetic: fp32 (exact) or bf16")
     p.add_argument("--state", choices=("empty", "holding"), default="empty", help="scoop state now")

@@ -52,6 +52,7 @@ def cmd_info(args) -> None:
     n_params = sum(p.numel() for p in model.parameters())
     print(json.dumps({
         "checkpoint": str(path) if path else None,
+        "random_init": path is None,  # untrained weights (--random-init)
         "parameters": n_params,
         "terrain_density": model.fill_density,  # particles per m^3 heightmaps are filled at
         "precision": model.precision,

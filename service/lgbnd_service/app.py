@@ -28,6 +28,7 @@ from lgbnd_service.config import Settings
 from lgbnd_service.dependencies import require_key
 from lgbnd_service.errors import install_error_handlers
 from lgbnd_service.middleware import BodyLimit, RequestMetrics
+from lgbnd_service.models import RANDOM_INIT, UNTRAINED_HEADER
 from lgbnd_service.routes import ops, plan, predict
 from lgbnd_service.service import Service, key_owner  # noqa: F401 (key_owner: re-exported)
 from lgbnd_service.session_log import SessionLogManager
@@ -39,6 +40,29 @@ DESCRIPTION = (
     "Heightmap data[iy][ix], rows along y; origin = the grid's min-x, min-y corner. Particle "
     "positions are float32 unless output.cloud_dtype asks for float64 (survey-grid coordinates)."
 )
+
+
+class UntrainedNotice:
+    """ASGI middleware: every response of a service serving random weights (allow_random_init) carries
+    the ``X-LGBND-Untrained`` header, errors and /readyz included, so no client takes them for a model."""
+
+    NOTE = (f"model {RANDOM_INIT!r} has random, untrained weights (allow_random_init: no checkpoint in models_dir); "
+            "its predictions and plans say nothing about real terrain").encode()
+
+    def __init__(self, app):
+        self.app = app
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+
+        async def send_noted(message):
+            if message["type"] == "http.response.start":
+                headers = [*message.get("headers", []), (UNTRAINED_HEADER.lower().encode(), self.NOTE)]
+                message = {**message, "headers": headers}
+            await send(message)
+
+        await self.app(scope, receive, send_noted)
 
 
 @asynccontextmanager
@@ -97,6 +121,8 @@ def mount_docs(app: FastAPI, require_auth: bool) -> None:
 
 
 def create_app(settings: Settings | None = None, backend: BatchBackend | None = None) -> FastAPI:
+    """The app; a ``models_dir`` that is missing or holds no checkpoint raises ``NoCheckpoint`` (naming it)
+    here, before anything serves, unless ``settings.allow_random_init``."""
     settings = settings or Settings.from_env()
     app = FastAPI(
         title="L-GBND planning service",
@@ -114,4 +140,6 @@ def create_app(settings: Settings | None = None, backend: BatchBackend | None = 
         app.include_router(router)
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(RequestMetrics, metrics=app.state.service.metrics)
+    if app.state.service.registry.untrained:  # outermost: on every response
+        app.add_middleware(UntrainedNotice)
     return app

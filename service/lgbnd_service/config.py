@@ -31,8 +31,10 @@ class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="LGBND_", extra="forbid", validate_assignment=True)
 
     models_dir: Path = Field(default_factory=default_models_dir)
-    default_model: str | None = None  # None: the first checkpoint folder in models_dir, else random init
-    allow_random_init: bool = True  # serve a random-init model when models_dir holds no checkpoint
+    default_model: str | None = None  # None: the one models_dir/DEFAULT names, else its first checkpoint folder
+    # True: a models_dir without checkpoints serves an untrained model ("random-init", and every response's
+    # X-LGBND-Untrained header says so); False: the service refuses to start, naming the folder
+    allow_random_init: bool = False
     torch_threads: int = 1
     # batching
     max_batch_size: int = 32

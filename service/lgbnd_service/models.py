@@ -16,11 +16,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from lgbnd.model.models_dir import default_name
+from lgbnd.model.models_dir import MODELS_ENV, NoCheckpoint, default_name
 from lgbnd.model.terrain import FALLBACK_DENSITY
 from lgbnd_client.wire import NAME_PATTERN
 
 RANDOM_INIT = "random-init"
+UNTRAINED_HEADER = "X-LGBND-Untrained"  # on every response of a service that serves RANDOM_INIT (lgbnd_service.app)
 CARD_FILES = ("model_card.md", "MODEL_CARD.md", "README.md", "card.md")
 _NAME = re.compile(NAME_PATTERN)
 
@@ -106,9 +107,11 @@ class Entry:
 class ModelRegistry:
     """Maps names to checkpoint folders directly inside ``models_dir``; loads lazily, caches."""
 
-    def __init__(self, models_dir: Path, default: str | None = None, allow_random_init: bool = True, seed: int = 0,
+    def __init__(self, models_dir: Path, default: str | None = None, allow_random_init: bool = False, seed: int = 0,
                  remote_meta: Callable[[str], ModelMeta | None] | None = None):
-        """``remote_meta``: where a model without a config.json (random init) gets its metadata when
+        """A ``models_dir`` that is missing or holds no checkpoint is :class:`NoCheckpoint`, unless
+        ``allow_random_init``: then it serves an untrained model named ``RANDOM_INIT``.
+        ``remote_meta``: where a model without a config.json (random init) gets its metadata when
         this process does not load models (the workers publish theirs); None: load it here."""
         self.remote_meta = remote_meta
         self.models_dir = Path(models_dir).resolve()
@@ -119,11 +122,15 @@ class ModelRegistry:
                 if d.is_dir() and not d.is_symlink() and _NAME.match(d.name) and (d / "config.json").is_file():
                     self._entries[d.name] = Entry(d.name, "checkpoint", d)
         if not self._entries:
-            if not allow_random_init:
-                raise FileNotFoundError(f"no checkpoint folder (with config.json) in {self.models_dir}")
+            missing = ("no such folder" if not self.models_dir.is_dir()
+                       else "holds no checkpoint folder (with config.json)")
+            if not allow_random_init:  # random weights only when asked for: a wrong folder must not pass as a model
+                raise NoCheckpoint(f"models_dir {models_dir}: {missing}; give a folder of checkpoints (--models-dir, "
+                                   f"{MODELS_ENV}), or allow_random_init (--random-init, LGBND_ALLOW_RANDOM_INIT=1) "
+                                   "for an untrained model")
             print(
-                f"note: no trained checkpoint in {self.models_dir}; serving a randomly initialised "
-                f"(untrained) model as {RANDOM_INIT!r}",
+                f"note: models_dir {models_dir}: {missing}; serving a randomly initialised (untrained) model as "
+                f"{RANDOM_INIT!r} (allow_random_init); every response says so ({UNTRAINED_HEADER} header)",
                 file=sys.stderr,
             )
             self._entries[RANDOM_INIT] = Entry(RANDOM_INIT, "random-init", None)
@@ -137,6 +144,11 @@ class ModelRegistry:
 
     def names(self) -> list[str]:
         return list(self._entries)
+
+    @property
+    def untrained(self) -> bool:
+        """It serves random weights (allow_random_init, no checkpoint in models_dir)."""
+        return any(e.source == "random-init" for e in self._entries.values())
 
     def validate_name(self, name: str) -> str:
         if not _NAME.match(name) or ".." in name:
@@ -200,7 +212,8 @@ class ModelRegistry:
                     card = (entry.path / f).read_text()[:65536]
                     break
         else:
-            card = "Randomly initialised, untrained L-GBND model (no checkpoint shipped in models/)."
+            card = ("Randomly initialised, untrained L-GBND model "
+                    f"(allow_random_init; no checkpoint in {self.models_dir}).")
         return {
             "name": name,
             "default": name == self.default,

@@ -187,7 +187,7 @@ def plan_message(model: str, res, encoding: str, precision: str = "fp32", motion
     )
 
 
-def predict_runner(models_dir, default: str | None = None, allow_random_init: bool = True,
+def predict_runner(models_dir, default: str | None = None, allow_random_init: bool = False,
                    threads: int = 1, plan_shards: int = 1) -> tuple[ModelRunner, list[str]]:
     """The service's runner over a ``ModelRegistry`` of ``models_dir`` (for ``lgbnd worker``), and its models."""
     import torch

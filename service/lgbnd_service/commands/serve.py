@@ -7,9 +7,15 @@ from pathlib import Path
 
 
 def cmd_serve(args) -> None:
-    from lgbnd_service import Settings, serve
+    import uvicorn
+
+    from lgbnd_service import Settings
+    from lgbnd_service.app import create_app
+    from lgbnd_service.server import EnvelopeH11Protocol
 
     overrides = {"torch_threads": args.threads}
+    if args.random_init:
+        overrides["allow_random_init"] = True
     if args.models_dir:
         overrides["models_dir"] = Path(args.models_dir)
     if args.model:
@@ -31,13 +37,16 @@ def cmd_serve(args) -> None:
 
         overrides["session_log_dir"] = session_log_dir_from(args.session_log_dir)
     settings = Settings.from_env(embedded=True, **overrides)
+    app = create_app(settings)  # first: a models folder without checkpoints is refused before the banner
     auth = f"on ({len(settings.api_keys)} key(s))" if settings.api_keys else "off (set LGBND_API_KEYS or LGBND_API_KEYS_FILE)"
-    print(f"lgbnd serve: http://{args.host}:{args.port}  docs /docs  models from {settings.models_dir}  auth {auth}")
+    models = settings.models_dir if not app.state.service.registry.untrained else \
+        f"{settings.models_dir} (no checkpoint: serving random, untrained weights as 'random-init')"
+    print(f"lgbnd serve: http://{args.host}:{args.port}  docs /docs  models from {models}  auth {auth}")
     queue = "in-process batcher" if settings.queue_backend == "inprocess" else (
         f"Redis {settings.redis_prefix}@{_safe(settings.redis_url)} (run `lgbnd worker`)")
     logs = settings.session_log_dir.resolve() if settings.session_log_dir else "off"
     print(f"lgbnd serve: queue {queue}  session logs {logs}")
-    serve(settings, host=args.host, port=args.port, log_level=args.log_level)
+    uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, http=EnvelopeH11Protocol)
 
 
 def _safe(url: str) -> str:
@@ -58,6 +67,9 @@ def register_serve(subparsers) -> None:
     p.add_argument("--port", type=int, default=8000)
     p.add_argument("--models-dir", help="folder of checkpoint folders (default: the repository's models/)")
     p.add_argument("--model", help="default model name (a folder in the models dir)")
+    p.add_argument("--random-init", action="store_true",
+                   help="serve a randomly initialised, untrained model when the models dir holds no checkpoint "
+                        "(env LGBND_ALLOW_RANDOM_INIT; every response then carries the X-LGBND-Untrained header)")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     p.add_argument("--no-batching", action="store_true", help="one model call per request")
     p.add_argument("--max-batch-size", type=int)
