@@ -189,3 +189,12 @@ def test_a_models_folder_that_was_asked_for_must_hold_a_checkpoint(capsys, tmp_p
     monkeypatch.setenv("LGBND_MODELS_DIR", str(empty))
     rc, out, err = run(capsys, "info", "--random-init")
     assert rc == 0 and json.loads(out)["random_init"] is True and "untrained" in err, (out, err)
+
+
+def test_serve_with_an_unknown_model_is_one_line(capsys, tmp_path):
+    """`lgbnd serve --model nosuch` is refused in one line naming the option and what there is, like `lgbnd worker`."""
+    (tmp_path / "a-model").mkdir()
+    (tmp_path / "a-model" / "config.json").write_text("{}")  # enough to be listed; nothing loads before the refusal
+    for name in ("nosuch", "../a-model"):
+        line = one_line_error(capsys, "serve", "--models-dir", str(tmp_path), "--model", name, mentions=f"--model {name}")
+        assert "a-model" in line.split("available", 1)[1], line

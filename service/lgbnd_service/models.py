@@ -30,6 +30,7 @@ class UnknownModel(LookupError):
     def __init__(self, name: str, known: list[str]):
         super().__init__(f"model: unknown model {name!r}; available: {known}")
         self.name = name
+        self.known = list(known)
 
 
 CONFIG_FILE = "config.json"

@@ -11,6 +11,7 @@ def cmd_serve(args) -> None:
 
     from lgbnd_service import Settings
     from lgbnd_service.app import create_app
+    from lgbnd_service.models import UnknownModel
     from lgbnd_service.server import EnvelopeH11Protocol
 
     overrides = {"torch_threads": args.threads}
@@ -37,7 +38,12 @@ def cmd_serve(args) -> None:
 
         overrides["session_log_dir"] = session_log_dir_from(args.session_log_dir)
     settings = Settings.from_env(embedded=True, **overrides)
-    app = create_app(settings)  # first: a models folder without checkpoints is refused before the banner
+    try:  # the app first: a models folder without checkpoints or an unknown model is refused before the banner
+        app = create_app(settings)
+    except UnknownModel as e:
+        given = "--model" if args.model else "LGBND_DEFAULT_MODEL"
+        raise ValueError(f"{given} {e.name}: no such model in {settings.models_dir} "
+                         f"(available: {', '.join(e.known) or 'none'})") from None
     auth = f"on ({len(settings.api_keys)} key(s))" if settings.api_keys else "off (set LGBND_API_KEYS or LGBND_API_KEYS_FILE)"
     models = settings.models_dir if not app.state.service.registry.untrained else \
         f"{settings.models_dir} (no checkpoint: serving random, untrained weights as 'random-init')"
