@@ -198,3 +198,12 @@ def test_serve_with_an_unknown_model_is_one_line(capsys, tmp_path):
     for name in ("nosuch", "../a-model"):
         line = one_line_error(capsys, "serve", "--models-dir", str(tmp_path), "--model", name, mentions=f"--model {name}")
         assert "a-model" in line.split("available", 1)[1], line
+
+
+def test_plan_refuses_a_target_in_another_frame(capsys, files):
+    """As /v1/plan answers 422 on target.frame_id: a target in another frame than the terrain is one line."""
+    bed = load_heightmap(files / "bed.npz")
+    save_heightmap(Heightmap(bed.data, bed.resolution, bed.origin, "site-7"), files / "other_frame.npz")
+    line = one_line_error(capsys, "plan", "--terrain", str(files / "bed.npz"), "--target", str(files / "other_frame.npz"),
+                          "--planner", "heuristic", mentions="--target")
+    assert "frame_id is 'site-7'" in line and repr(bed.frame_id) in line, line

@@ -101,6 +101,9 @@ def cmd_plan(args) -> int:
         raise CLIError("give --budget SECONDS (and/or --iterations N)")
     terrain = _read_heightmap(load_heightmap, args.terrain, "--terrain")
     target = _read_heightmap(load_heightmap, args.target, "--target")
+    if target.frame_id != terrain.frame_id:  # the rule of /v1/plan: coordinates in two frames cannot be compared
+        raise CLIError(f"--target {args.target}: frame_id is {target.frame_id!r} but the terrain (--terrain) is in "
+                       f"{terrain.frame_id!r}")
     mask = _load_mask(args.mask, target.shape) if args.mask else None
     tx0, tx1, ty0, ty1 = target.extent
     x0, x1, y0, y1 = terrain.extent
