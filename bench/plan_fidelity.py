@@ -51,16 +51,6 @@ def _paths(space: ParamSpace, scoop, store, scorer: Scorer, carried, params_list
     return out
 
 
-def save(ex) -> tuple:
-    """The simulator's whole state: every body (PhysX pack) and the executor's own."""
-    return ex.bed.scene.physx_system.pack(), ex.bed.tool_pose.copy(), ex.bed.sim_seconds, ex.tool_pose, ex.holding
-
-
-def restore(ex, snapshot: tuple) -> None:
-    ex.bed.scene.physx_system.unpack(snapshot[0])
-    ex.bed.tool_pose, ex.bed.sim_seconds, ex.tool_pose, ex.holding = (snapshot[1].copy(), *snapshot[2:])
-
-
 def decision(model, dyn, ex, target, mask, spaces, scorer, args, rng, seed) -> dict:
     """One decision: every candidate executed from the saved state, then the task goes on with MPPI's plan."""
     obs = ex.observe()
@@ -84,7 +74,7 @@ def decision(model, dyn, ex, target, mask, spaces, scorer, args, rng, seed) -> d
         cands.append(p)
         sources.append(f"heuristic{i}")
     rows = []
-    snapshot = save(ex)
+    snapshot = ex.snapshot()
     for c, src in zip(cands, sources):
         u = space.to_u(c)
         jitter = [space.to_params(space.clamp(u + args.sigma * rng.standard_normal(space.dim)))
@@ -97,7 +87,7 @@ def decision(model, dyn, ex, target, mask, spaces, scorer, args, rng, seed) -> d
         gains = (now - scorer.l1(pred.heightmaps)) * 1000
         observed, held = [], []
         for _ in range(args.repeats):  # the simulator is chaotic: the same plan from the same state scatters
-            restore(ex, snapshot)
+            ex.restore(snapshot)
             after = ex.execute(paths[0], family)
             st_after = "holding" if after.holding else "empty"
             carried_after = carried_particles(after.terrain, st_after, after.tool_pose, model.scoop)
@@ -108,7 +98,7 @@ def decision(model, dyn, ex, target, mask, spaces, scorer, args, rng, seed) -> d
                      "observed_gains_mm": observed, "observed_gain_mm": float(np.mean(observed)),
                      "observed_holding": held})
     # go on with the first MPPI plan (as the closed loop does)
-    restore(ex, snapshot)
+    ex.restore(snapshot)
     if plans[0].improves:
         ex.execute(plans[0].poses, family)
     return {"family": family, "now_mm": now * 1000, "nominal_improves": bool(plans[0].improves), "candidates": rows}

@@ -108,3 +108,34 @@ def test_eval_plan_merges_an_earlier_run_of_the_same_trials(tmp_path, capsys):
                                "--out", str(tmp_path / "x")]) == 2
     assert "the earlier run played other trials: cubes 500 vs 400" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_eval_fidelity_judges_candidates_on_replayed_heuristic_states(tmp_path, capsys):
+    """`lgbnd eval fidelity` makes its decisions from the heuristic's closed loop (no model), replays them
+    bit-identically from the saved prefix, and sets each candidate's predicted gain next to SAPIEN's."""
+    import torch
+
+    from lgbnd.learn.closed_loop import TrialSettings
+    from lgbnd.learn.fidelity import _scene, load_decisions
+
+    torch.manual_seed(0)
+    ckpt = save_checkpoint(LGBND(), tmp_path / "m")
+    args = ["eval", "fidelity", "--checkpoint", str(ckpt), "--tasks", "hole", "--trials", "1", "--trajectories", "2",
+            "--iterations", "1", "--batch-size", "2", "--random", "1", "--repeats", "2", "--cubes", "500",
+            "--out", str(tmp_path / "a")]
+    assert main(args) == 0
+    decisions, beds = load_decisions(tmp_path / "a" / "decisions.json")
+    assert [len(d.prefix) for d in decisions] == [0, 1] and beds.cubes == 500
+    data = json.loads((tmp_path / "a" / "fidelity.json").read_text())
+    rows = data["rows"]
+    assert {r["source"] for r in rows} == {"mppi", "heuristic", "random"} and {r["decision"] for r in rows} == {0, 1}
+    assert all(len(r["observed_gains_mm"]) == 2 and np.isfinite(r["predicted_gain_mm"]) for r in rows)
+    assert data["summary"]["all"]["candidates"] == len(rows) and "Pearson" in capsys.readouterr().out
+    # a replayed prefix rebuilds the state the heuristic left: the same cubes where they were
+    first = _scene(decisions[1], TrialSettings(cubes=500), 3)[0].observe().terrain.positions
+    again = _scene(decisions[1], TrialSettings(cubes=500), 3)[0].observe().terrain.positions
+    assert np.array_equal(first, again)
+    # the saved decisions judge another model on the same states
+    assert main(args[:-2] + ["--decisions", str(tmp_path / "a" / "decisions.json"), "--out", str(tmp_path / "b")]) == 0
+    assert [r["decision"] for r in json.loads((tmp_path / "b" / "fidelity.json").read_text())["rows"]] == \
+        [r["decision"] for r in rows]

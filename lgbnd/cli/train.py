@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+from dataclasses import asdict
 from pathlib import Path
 
 from lgbnd.sim.dataset import default_data_dir
@@ -106,6 +107,8 @@ def _collision_variants(label: str, model, choice: str):
 def cmd_eval(args) -> None:
     if args.what == "plan":
         return cmd_eval_plan(args)
+    if args.what == "fidelity":
+        return cmd_eval_fidelity(args)
     import torch
 
     from lgbnd.model.checkpoint import load_checkpoint, load_cnn
@@ -158,6 +161,41 @@ def cmd_eval(args) -> None:
         report["trajectories"] = [r.to_dict() for r in traj]
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=1))
+
+
+def cmd_eval_fidelity(args) -> None:
+    import torch
+
+    from lgbnd.learn.closed_loop import TrialSettings
+    from lgbnd.learn.fidelity import (FidelitySettings, evaluate, load_decisions, make_decisions, save_decisions,
+                                      summarise, table)
+    from lgbnd.model.checkpoint import load_checkpoint
+    from lgbnd.model.machine import describe_machine
+    from lgbnd.model.models_dir import default_checkpoint
+
+    torch.set_num_threads(args.threads)
+    path = (args.checkpoint or [None])[0] or default_checkpoint()
+    if path is None:
+        raise ValueError("lgbnd eval fidelity needs --checkpoint (no shipped checkpoint in models/)")
+    model = load_checkpoint(path, args.device)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if args.decisions:
+        decisions, beds = load_decisions(Path(args.decisions))
+    else:
+        beds = TrialSettings(cubes=args.cubes)
+        decisions = make_decisions(args.tasks.split(","), args.trials, args.trajectories, beds, model.scoop)
+        save_decisions(decisions, out / "decisions.json", beds)
+        print(f"{len(decisions)} decisions from the heuristic's closed loop: {out / 'decisions.json'}")
+    settings = FidelitySettings(mppi_iterations=args.iterations or 3, batch=args.batch_size, random=args.random,
+                                repeats=args.repeats, motions=args.motions)
+    rows = evaluate(model, decisions, beds, settings)
+    summary = summarise(rows)
+    (out / "fidelity.json").write_text(json.dumps({"checkpoint": str(path), "machine": describe_machine(args.device),
+                                                   "settings": asdict(settings), "summary": summary, "rows": rows},
+                                                  indent=1))
+    print(f"## Planning fidelity: {path}, {len(decisions)} decisions, {len(rows)} candidates\n")
+    print(table(summary))
 
 
 def cmd_eval_plan(args) -> None:
@@ -237,7 +275,7 @@ def register(sub) -> None:
     train.set_defaults(func=cmd_train)
 
     ev = sub.add_parser("eval", help="dynamics: held-out rollout errors; plan: closed-loop tasks in SAPIEN")
-    ev.add_argument("what", nargs="?", choices=["dynamics", "plan"], default="dynamics")
+    ev.add_argument("what", nargs="?", choices=["dynamics", "plan", "fidelity"], default="dynamics")
     ev.add_argument("--checkpoint", action="append", help="checkpoint folder (repeat to compare)")
     ev.add_argument("--data", help="held-out dataset folder (default: .../data/heldout)")
     ev.add_argument("--compare", help="proposers to compare, e.g. learned,full,geo:6,geo:12,geo:18")
@@ -293,4 +331,12 @@ def register(sub) -> None:
     plan.add_argument("--merge", type=existing_file, metavar="PLANNING_JSON",
                       help="add the planners of an earlier run of the same trials on this kind of machine (its "
                            "planning.json) that this run does not play, e.g. the heuristic's, which uses no model time")
+    fid = ev.add_argument_group("eval fidelity (also --tasks, --trials, --trajectories, --batch-size, --iterations "
+                                "(default 3), --cubes, --motions, --out)")
+    fid.add_argument("--decisions", type=existing_file, metavar="JSON",
+                     help="the decisions to judge (an earlier run's decisions.json); default: made from the "
+                          "heuristic's closed loop on --tasks, --trials beds, --trajectories decisions each")
+    fid.add_argument("--random", type=int, default=4, help="uniform full-range trajectories per decision (default 4)")
+    fid.add_argument("--repeats", type=int, default=2,
+                     help="SAPIEN executions of each candidate from the saved state (default 2)")
     ev.set_defaults(func=cmd_eval)

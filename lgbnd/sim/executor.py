@@ -66,6 +66,19 @@ class SimExecutor:
         self.holding = int(held.sum()) >= self.hold_threshold
         return self.observe()
 
+    def snapshot(self) -> tuple:
+        """The whole state (every body, by PhysX's ``pack``, and the executor's own), for :meth:`restore`:
+        several motions can then be executed from one state. PhysX restores poses exactly but not its
+        contact caches, so the same motion from a restored state scatters a little."""
+        return (self.bed.scene.physx_system.pack(), self.bed.tool_pose.copy(), self.bed.sim_seconds,
+                None if self.tool_pose is None else self.tool_pose.copy(), self.holding)
+
+    def restore(self, snapshot: tuple) -> None:
+        self.bed.scene.physx_system.unpack(snapshot[0])
+        self.bed.tool_pose, self.bed.sim_seconds = snapshot[1].copy(), snapshot[2]
+        self.tool_pose = None if snapshot[3] is None else snapshot[3].copy()
+        self.holding = snapshot[4]
+
     @property
     def half_side(self) -> float:
         return self.cfg.bed_side / 2
