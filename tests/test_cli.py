@@ -207,3 +207,13 @@ def test_plan_refuses_a_target_in_another_frame(capsys, files):
     line = one_line_error(capsys, "plan", "--terrain", str(files / "bed.npz"), "--target", str(files / "other_frame.npz"),
                           "--planner", "heuristic", mentions="--target")
     assert "frame_id is 'site-7'" in line and repr(bed.frame_id) in line, line
+
+
+def test_plan_holding_needs_a_tool_pose(capsys, files):
+    """--state holding without --tool-pose would plan a dump of an empty scoop: one line naming --tool-pose."""
+    plan = ("plan", "--terrain", str(files / "bed.npz"), "--target", str(files / "bed.npz"), "--planner", "heuristic")
+    one_line_error(capsys, *plan, "--state", "holding", mentions="--tool-pose")
+    one_line_error(capsys, *plan, "--state", "holding", "--tool-pose", "0.1,0.1,0.06", mentions="--tool-pose")
+    one_line_error(capsys, *plan, "--tool-pose", "0.1,0.1,0.06,0,0,0", mentions="--tool-pose")  # an empty scoop
+    rc, out, err = run(capsys, *plan, "--state", "holding", "--tool-pose", "0.1,0.1,0.06,0,0,0")
+    assert rc in (0, 1) and "dump" in out, (out, err)  # the pose is accepted: a dump is planned

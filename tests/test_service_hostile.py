@@ -297,3 +297,11 @@ def test_continuation_files_cannot_collide_with_a_session_name(models_dir, tmp_p
     names = sorted(f.name for f in logs.glob("*.mcap"))
     assert names == ["good.session-1.1.mcap", "good.session-1.mcap", "good.session-1~1.mcap", "other.mcap"], names
 
+
+
+def test_holding_without_a_tool_pose_names_tool_pose(url):
+    """A dump plan needs to know what the scoop holds: scoop 'holding' without tool_pose is a 422 naming it."""
+    for path in ("/v1/plan", "/v1/plan/jobs"):
+        body = assert_envelope(httpx.post(url + path, json={**plan_dict(), "scoop": "holding"}, headers=A, timeout=60),
+                               422, "tool_pose")
+        assert "holding" in body["message"], body

@@ -79,6 +79,21 @@ def _read_heightmap(load, path: str, option: str):
 
 
 EXIT_STATUS = {"improves": 0, "no_improvement": 1, "not_evaluated": 3}
+POSE_FIELDS = "X,Y,Z,YAW,PITCH,ROLL"
+
+
+def tool_pose_spec(text: str) -> np.ndarray:
+    """--tool-pose: six finite numbers (m, rad), checked when parsed so the error names the option."""
+    import argparse
+    import math
+
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) != 6 or not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(f"expected {POSE_FIELDS} (6 finite numbers, m and rad), got {text!r}")
+    return np.array(values, np.float64)
 
 
 def cmd_plan(args) -> int:
@@ -99,6 +114,11 @@ def cmd_plan(args) -> int:
         raise CLIError(f"--iterations must be >= 1, got {args.iterations}")
     if args.planner == "mppi" and args.budget is None and args.iterations is None:
         raise CLIError("give --budget SECONDS (and/or --iterations N)")
+    if args.state == "holding" and args.tool_pose is None:  # else the plan is a dump of an empty scoop
+        raise CLIError(f"--state holding needs --tool-pose {POSE_FIELDS}: where the scoop is now (the material "
+                       "inside it is what it holds)")
+    if args.state == "empty" and args.tool_pose is not None:
+        raise CLIError("--tool-pose applies only with --state holding (an empty scoop holds nothing)")
     terrain = _read_heightmap(load_heightmap, args.terrain, "--terrain")
     target = _read_heightmap(load_heightmap, args.target, "--target")
     if target.frame_id != terrain.frame_id:  # the rule of /v1/plan: coordinates in two frames cannot be compared
@@ -120,14 +140,14 @@ def cmd_plan(args) -> int:
         dynamics = planner_dynamics(model, args.shards)  # workers start here, before the budget's clock
         try:
             result = plan_mppi(dynamics, store, target, mask=mask, state=args.state, budget=args.budget,
-                               batch_size=args.batch, seed=args.seed, iterations=args.iterations,
+                               batch_size=args.batch, seed=args.seed, iterations=args.iterations, tool_pose=args.tool_pose,
                                temperature=args.temperature, heuristic_proposals=HEURISTIC_PROPOSALS,
                                excess_share=EXCESS_SHARE,
                                param_ranges=motion_ranges(args.motions, model.trained_motions))
         finally:
             dynamics.close()
     else:
-        result = plan_heuristic(store, target, mask=mask, state=args.state, scoop=model.scoop)
+        result = plan_heuristic(store, target, mask=mask, state=args.state, scoop=model.scoop, tool_pose=args.tool_pose)
     for line in describe(result):
         print(line)
     if args.out:
@@ -159,6 +179,9 @@ def register(sub) -> None:
     p.add_argument("--roi", type=roi_spec, help="override the RoI proposer: learned | full | geo:DIAMETER_CM")
     p.add_argument("--precision", choices=PRECISIONS, default="fp32", help="GNN arithmetic: fp32 (exact) or bf16")
     p.add_argument("--state", choices=("empty", "holding"), default="empty", help="scoop state now")
+    p.add_argument("--tool-pose", type=tool_pose_spec, metavar=POSE_FIELDS,
+                   help="where the scoop tip is now, in the terrain's frame (m, rad); needed with --state holding: "
+                        "the material inside the scoop there is what it holds (a negative first number: --tool-pose=-0.1,...)")
     p.add_argument("--mask", help="cells that matter: .npy bool array or .npz with 'mask', target-shaped")
     p.add_argument("--planner", choices=("mppi", "heuristic"), default="mppi")
     p.add_argument("--motions", choices=MOTIONS, default="trained",

@@ -61,6 +61,9 @@ class PlanSpec:
 
 def prepare_plan(req: PlanRequest, model_name: str, meta, settings: Settings) -> PlanSpec:
     """Validate and convert a request for a model (``meta``: a ``ModelMeta`` or a loaded model: its fill density)."""
+    if req.scoop == "holding" and req.tool_pose is None:  # else the planner would dump an empty scoop
+        raise RequestError("tool_pose", "is required with scoop 'holding': where the scoop is now (the material "
+                           "inside it is what it holds)")
     cloud, _ = terrain_cloud(req.terrain, settings, meta.fill_density)
     try:
         target = req.target.to_heightmap("target", settings.max_heightmap_cells)
