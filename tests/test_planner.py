@@ -598,6 +598,23 @@ def test_a_plan_in_a_map_frame_is_the_plan_at_the_origin_shifted(model):
         assert there.predicted.origin == (off[0], off[1])
 
 
+def test_a_budgeted_plan_replays_exactly_from_its_schedule_and_seed(model, small):
+    """A plan sized to its budget (what it evaluated depends on the clock) is re-run from its logged schedule
+    and seed to the same trajectory, score and per-iteration scores, whatever the replay's own speed."""
+    store, target = small
+    dyn = ModelDynamics(model)
+    plan_mppi(dyn, store, target, budget=None, iterations=1, batch_size=2, seed=0)  # the cost estimate exists
+    res = plan_mppi(dyn, store, target, budget=1.5, batch_size=4, seed=11)
+    assert res.schedule and len(res.schedule) == res.iterations and res.rollouts > 0
+    assert [len(s["chosen"]) for s in res.schedule] == res.batch_sizes
+    again = plan_mppi(ModelDynamics(model), store, target, budget=0.01, batch_size=4, seed=res.seed,
+                      replay=res.schedule)  # a budget too small for one rollout is ignored: the schedule decides
+    assert again.verdict == res.verdict and again.params == res.params and again.score == res.score
+    assert again.rollouts == res.rollouts and np.array_equal(again.history, res.history, equal_nan=True)
+    shown = (lambda p: p.params if p.params is not None else p.candidate.params)
+    assert shown(again) == shown(res)
+
+
 def test_budget_is_respected_with_the_model(model, small):
     store, target = small
     t0 = time.perf_counter()

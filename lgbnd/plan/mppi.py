@@ -475,6 +475,7 @@ def plan_mppi(
     min_gain: float = 0.0,
     elites: int = ELITES,
     restart_collapsed: bool = True,
+    replay: Sequence[dict] | None = None,
 ) -> PlanDecision:
     """Plan the next trajectory with MPPI (paper Alg. 2); see the module docstring.
 
@@ -500,6 +501,9 @@ def plan_mppi(
     ``restart_collapsed`` a distribution that has collapsed (every std within :data:`COLLAPSED` of
     ``min_std``) on a batch that found nothing better is widened again around the best so far.
     ``first_improving_s`` in the result says when the first improving trajectory was found.
+    ``replay`` (an earlier result's ``schedule``, with its seed) re-runs that search without its clock:
+    each iteration draws, rolls out and counts as finished what the logged one did, so a budgeted plan
+    is reproduced exactly (with the same dynamics: shards, precision) whatever the time it takes now.
     """
     frame = LocalFrame.of(target) if isinstance(target, Heightmap) else None
     if frame is not None:  # a map frame far from 0: plan next to it, move the plan back
@@ -510,7 +514,7 @@ def plan_mppi(
             tool_pose=frame.poses(tool_pose), empty_height=empty_height, depth=depth, density=density,
             proposals=[frame.params(p) for p in proposals], heuristic_proposals=heuristic_proposals,
             param_ranges=param_ranges, excess_share=excess_share, min_gain=min_gain, elites=elites,
-            restart_collapsed=restart_collapsed))
+            restart_collapsed=restart_collapsed, replay=replay))
     t0 = time.perf_counter()
     state = check_state(state)
     if budget is None and iterations is None:
@@ -525,6 +529,8 @@ def plan_mppi(
     if temperature is not None and not (math.isfinite(temperature) and temperature > 0):
         raise PlanningError(f"temperature (lambda) must be positive, got {temperature}")
     batch_size = int(batch_size)
+    if replay is not None:
+        budget, iterations = None, len(replay)  # the logged schedule decides what is evaluated, not the clock
     deadline = None if budget is None else t0 + budget
     model = getattr(dynamics, "model", None)
     store = as_store(terrain, depth, density or getattr(model, "fill_density", None), history=getattr(model, "history", 3))
@@ -565,6 +571,7 @@ def plan_mppi(
     first_improving_s: float | None = None
     history: list[float] = []
     batch_sizes: list[int] = []
+    schedule: list[dict] = []  # per iteration: paths drawn, which were rolled out, which finished (replay)
     rollouts = iteration = restarts = 0
     stopped_by, truncated = "iterations", False
     while True:
@@ -573,7 +580,13 @@ def plan_mppi(
         if deadline is not None and time.perf_counter() >= deadline:
             stopped_by = "budget"
             break
-        drawn = max(batch_size, FIT_POOL) if sized else batch_size
+        if replay is not None:
+            if iteration >= len(replay):
+                break
+            step = replay[iteration]
+            drawn = int(step["drawn"])
+        else:
+            drawn = max(batch_size, FIT_POOL) if sized else batch_size
         u, paths = draw_samples(rng, space, None if iteration == 0 else (mean, std), drawn, path_of_u, admits,
                                 prior=prior)
         exact: list[TrajectoryParams | None] = [None] * len(paths)  # a proposal's own parameters (not u's)
@@ -585,13 +598,17 @@ def plan_mppi(
             taken = order
         else:
             taken = np.arange(len(paths)) + len(pending_paths)
-        if sized:
+        chosen = np.arange(len(paths))
+        if replay is not None:
+            chosen = np.asarray(step["chosen"], np.int64)
+        elif sized:
             steps = [len(p) - 1 for p in paths]
             chosen = affordable_batch(steps, deadline - time.perf_counter(), dynamics.step_cost.seconds(is_carrying(carried)),
                                       shards, batch_size, at_least_one=best is None)
             if chosen.size == 0:  # what was evaluated is the answer: return now, not at the deadline
                 stopped_by = "budget"
                 break
+        if replay is not None or sized:
             u, paths, exact, taken = u[chosen], [paths[i] for i in chosen], [exact[i] for i in chosen], taken[chosen]
         if pending_paths:  # the proposals this batch takes leave the queue
             left = [k for k in range(len(pending_paths)) if k not in set(taken.tolist())]
@@ -600,6 +617,11 @@ def plan_mppi(
         iteration += 1
         batch_sizes.append(len(paths))
         pred = dynamics.predict(store, paths, grid, carried=carried, deadline=deadline)
+        if replay is not None:  # what the deadline cut short then stays unfinished
+            finished = np.zeros(len(paths), bool)
+            finished[np.asarray(step["done"], np.int64)] = True
+            pred.done = pred.done & finished
+        schedule.append({"drawn": drawn, "chosen": chosen.tolist(), "done": np.flatnonzero(pred.done).tolist()})
         costs = np.full(len(u), np.inf)
         if pred.done.any():
             costs[pred.done] = scorer.l1(pred.heightmaps[pred.done])
@@ -646,5 +668,5 @@ def plan_mppi(
     return decide("mppi", space.family, state, grid, now, current_score, best, accepted, rollouts=rollouts,
                   iterations=iteration, elapsed=time.perf_counter() - t0, history=history, batch_sizes=batch_sizes,
                   stopped_by=stopped_by, truncated_batch=truncated, seed=seed, rollout_s=rollout_s,
-                  first_improving_s=first_improving_s, restarts=restarts)
+                  first_improving_s=first_improving_s, restarts=restarts, schedule=schedule, shards=shards)
 

@@ -64,6 +64,10 @@ class PlanDecision(PlanVerdict):
     rollout_s: float | None = None
     first_improving_s: float | None = None  # seconds into the search when the first improving trajectory was found
     restarts: int = 0  # times the sampling distribution collapsed and was widened again (MPPI)
+    # MPPI, per iteration: {"drawn": paths drawn, "chosen": those rolled out, "done": those that finished}
+    # (plan_mppi(replay=...) re-runs the search from it and the seed); shards: processes a batch was split over
+    schedule: list[dict] = field(default_factory=list)
+    shards: int = 1
 
     @property
     def budget_exhausted(self) -> bool:
