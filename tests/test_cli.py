@@ -217,3 +217,36 @@ def test_plan_holding_needs_a_tool_pose(capsys, files):
     one_line_error(capsys, *plan, "--tool-pose", "0.1,0.1,0.06,0,0,0", mentions="--tool-pose")  # an empty scoop
     rc, out, err = run(capsys, *plan, "--state", "holding", "--tool-pose", "0.1,0.1,0.06,0,0,0")
     assert rc in (0, 1) and "dump" in out, (out, err)  # the pose is accepted: a dump is planned
+
+
+def test_ship_refuses_a_measured_density_outside_the_range_before_writing(capsys, tmp_path):
+    """A sparse dataset measures 0 per m^3 (outside DENSITY_RANGE): ship refuses in one line and writes nothing,
+    in place (the checkpoint stays loadable) and into a new folder (none is made)."""
+    import shutil
+
+    import torch
+
+    from lgbnd.model.checkpoint import load_checkpoint, save_checkpoint
+    from lgbnd.model.dynamics import LGBND
+    from lgbnd.sim.dataset import dataset_density
+    from lgbnd_types import DENSITY_RANGE
+
+    sparse = tmp_path / "sparse"
+    shutil.copytree(Path(__file__).parent / "fixtures" / "tiny_sim", sparse)
+    for shard in (sparse / "shards").glob("*.npz"):  # the same beds stretched 3x: cubes 3.75 cm apart
+        with np.load(shard) as f:
+            arrays = {k: f[k] * 3 if k.endswith("_positions") else f[k] for k in f.files}
+        np.savez_compressed(shard, **arrays)
+    assert not DENSITY_RANGE[0] <= dataset_density(sparse) <= DENSITY_RANGE[1]
+    torch.manual_seed(0)
+    models = tmp_path / "models"
+    ckpt = save_checkpoint(LGBND(terrain_density=3e5), models / "m")
+    before = {f.name: f.read_bytes() for f in ckpt.iterdir()}
+    line = one_line_error(capsys, "ship", "--checkpoint", str(ckpt), "--name", "m", "--models-dir", str(models),
+                          "--measure-density", str(sparse), mentions="--measure-density")
+    assert "outside" in line and "nothing written" in line, line
+    assert {f.name: f.read_bytes() for f in ckpt.iterdir()} == before
+    assert load_checkpoint(ckpt).terrain_density == 3e5
+    one_line_error(capsys, "ship", "--checkpoint", str(ckpt), "--name", "m2", "--models-dir", str(models),
+                   "--measure-density", str(sparse), mentions="--measure-density")
+    assert not (models / "m2").exists()

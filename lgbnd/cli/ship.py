@@ -73,12 +73,25 @@ def _density_section(density: float, data: str, command: str | None = None) -> l
             "density unless a request names another."]
 
 
-def _stamp_density(dest: Path, data: str, command: str | None = None) -> float:
-    """Record the measured training density in dest's config and model card."""
-    from lgbnd.model.checkpoint import CONFIG
+def measured_density(data: str) -> float:
+    """The training terrain's particle density measured on ``data``; one error naming --measure-density when it
+    lies outside ``DENSITY_RANGE`` (a sparse or small dataset measures 0 or a few thousand), so that no checkpoint
+    is stamped with a density every later fill refuses."""
     from lgbnd.sim.dataset import dataset_density
+    from lgbnd_types import DENSITY_RANGE
 
     density = dataset_density(data)
+    lo, hi = DENSITY_RANGE
+    if not lo <= density <= hi:
+        raise ValueError(f"--measure-density {data}: measured {density:.4g} particles per m^3, outside the valid "
+                         f"[{lo:g}, {hi:g}] (too few tracked cubes in the dataset?); nothing written")
+    return density
+
+
+def _stamp_density(dest: Path, density: float, data: str, command: str | None = None) -> None:
+    """Record the measured training density (``measured_density``) in dest's config and model card."""
+    from lgbnd.model.checkpoint import CONFIG
+
     config = json.loads((dest / CONFIG).read_text())
     config["terrain"] = {"density": density}
     (dest / CONFIG).write_text(json.dumps(config, indent=2))
@@ -86,7 +99,6 @@ def _stamp_density(dest: Path, data: str, command: str | None = None) -> float:
     text = card.read_text() if card.is_file() else f"# {dest.name}\n"
     text = text.split("\n" + DENSITY_HEADING)[0].rstrip("\n")  # replace an earlier stamp
     card.write_text(text + "\n\n" + "\n".join(_density_section(density, data, command)) + "\n")
-    return density
 
 
 def cmd_ship(args) -> None:
@@ -100,10 +112,12 @@ def cmd_ship(args) -> None:
     if not set(args.name) <= NAME_CHARS or args.name.startswith("."):
         raise ValueError(f"--name must use lower-case letters, digits, '-', '_', '.', got {args.name!r}")
     dest = (Path(args.models_dir) if args.models_dir else models_dir()) / args.name
-    if dest.resolve() == src.resolve():  # re-shipping in place: only (re)measure the density
-        if not args.measure_density:
-            raise ValueError(f"{src} is already shipped as {args.name!r}; in place, only --measure-density DATA applies")
-        density = _stamp_density(dest, args.measure_density, args.data_command)
+    in_place = dest.resolve() == src.resolve()
+    if in_place and not args.measure_density:
+        raise ValueError(f"{src} is already shipped as {args.name!r}; in place, only --measure-density DATA applies")
+    density = measured_density(args.measure_density) if args.measure_density else None  # before anything is written
+    if in_place:  # re-shipping in place: only (re)measure the density
+        _stamp_density(dest, density, args.measure_density, args.data_command)
         print(f"{dest}: terrain.density = {density:.4g} per m^3")
         return
     dest.mkdir(parents=True, exist_ok=True)
@@ -154,8 +168,8 @@ def cmd_ship(args) -> None:
     if args.notes:
         lines += ["", "## Notes", "", Path(args.notes).read_text().strip()]
     (dest / "MODEL_CARD.md").write_text("\n".join(lines) + "\n")
-    if args.measure_density:
-        _stamp_density(dest, args.measure_density, args.data_command)
+    if density is not None:
+        _stamp_density(dest, density, args.measure_density, args.data_command)
     elif model.terrain_density is not None:
         with (dest / "MODEL_CARD.md").open("a") as card:
             card.write("\n" + "\n".join(_density_section(model.terrain_density, extra.get("train", {}).get("data", "?"))) + "\n")
