@@ -72,3 +72,26 @@ def test_a_path_that_leaves_the_grid_is_clipped_to_it():
     assert ax.get_xlim() == (0.0, 0.4) and ax.get_ylim() == (0.0, 0.4)
     line = ax.get_lines()[0]
     assert line.get_clip_on() and ax.images[0].get_extent() == [0.0, 0.4, 0.0, 0.4]
+
+
+def test_bad_demo_options_are_one_line_before_any_work(capsys, monkeypatch):
+    """`lgbnd demo --budget 0` / `--out /nonexistent/d.png` (and `python -m lgbnd_service.demo`): one line, exit 2,
+    and the service never starts (it used to start, plan, then fail with pydantic's lines or at the end)."""
+    import pytest
+
+    import lgbnd_service.server
+    from lgbnd.cli import main
+    from lgbnd_service.demo import main as demo_main
+
+    def no_service(*args, **kwargs):
+        raise AssertionError("the service started before the options were checked")
+
+    monkeypatch.setattr(lgbnd_service.server, "running_server", no_service)
+    cases = ((["--budget", "0"], "--budget"), (["--budget", "nan"], "--budget"),
+             (["--out", "/nonexistent/d.png"], "--out"))
+    for argv, option in cases:
+        for entry in (lambda a: main(["demo", *a]), demo_main):
+            with pytest.raises(SystemExit) as refused:
+                entry(argv)
+            err = capsys.readouterr().err.strip().splitlines()
+            assert refused.value.code == 2 and len(err) == 1 and option in err[0], (argv, err)

@@ -25,8 +25,6 @@ import numpy as np
 
 from lgbnd_types import Heightmap
 
-EXECUTORS = ("sapien", "none")
-
 
 def synthetic_bed(n: int = 16, res: float = 0.025, seed: int = 0) -> Heightmap:
     """A gently undulating n x n bed, about 5 cm high."""
@@ -151,16 +149,17 @@ def _sapien_available() -> bool:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default="demo_plan.png")
-    ap.add_argument("--budget", type=float, default=15.0, help="planning budget, s (a CPU evaluates a few rollouts per second)")
-    ap.add_argument("--batch-size", type=int, default=16, help="most trajectories per MPPI batch (sized to the time left)")
-    ap.add_argument("--executor", choices=EXECUTORS, default="none",
-                    help="sapien: plan on a bed of cubes and execute the plan in SAPIEN (about a minute more); "
-                    "none: plan on a synthetic heightmap, execute nothing (default)")
-    ap.add_argument("--seed", type=int, default=2_000_000, help="SAPIEN bed seed")
-    ap.add_argument("--url", help="use a running service instead of starting one")
-    args = ap.parse_args(argv)
+    """``python -m lgbnd_service.demo``: the options of ``lgbnd demo`` (one-line errors, exit 2), then :func:`run_demo`."""
+    from lgbnd.cli.options import Parser
+    from lgbnd_service.commands.serve import demo_options
+
+    ap = Parser(prog="lgbnd demo", description=__doc__.splitlines()[0])
+    demo_options(ap)
+    return run_demo(ap.parse_args(argv))
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    """The demo for parsed options (``demo_options``: out, budget, batch_size, executor, seed, url)."""
     executor = args.executor or "none"
     if executor == "sapien" and not _sapien_available():
         print("lgbnd demo: error: --executor sapien needs SAPIEN (pip install '.[sim]')", file=sys.stderr)

@@ -61,10 +61,38 @@ def _safe(url: str) -> str:
 
 
 def cmd_demo(args) -> int:
-    from lgbnd_service.demo import main as demo_main
+    from lgbnd_service.demo import run_demo
 
-    argv = ["--out", args.out, "--budget", str(args.budget), "--batch-size", str(args.batch_size)]
-    return demo_main(argv + (["--executor", args.executor] if args.executor else []))
+    return run_demo(args)
+
+
+def budget_seconds(text: str) -> float:
+    """--budget of the demo: a finite number of seconds > 0 (a plan of 0 s evaluates nothing)."""
+    import math
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a number of seconds > 0, got {text}")
+    return value
+
+
+def demo_options(d: argparse.ArgumentParser) -> None:
+    """The demo's options, for `lgbnd demo` and `python -m lgbnd_service.demo` alike: every one is checked when
+    parsed, so a bad one is one line before the service starts or anything is planned."""
+    from lgbnd.cli.options import writable_file
+
+    d.add_argument("--out", type=writable_file, default="demo_plan.png", help="the figure to write (PNG)")
+    d.add_argument("--budget", type=budget_seconds, default=15.0,
+                   help="planning budget, s > 0 (a CPU evaluates a few rollouts per second)")
+    d.add_argument("--batch-size", type=int, default=16, help="most trajectories per MPPI batch (sized to the time left)")
+    d.add_argument("--executor", choices=("sapien", "none"), default="none",
+                   help="sapien: plan on a bed of cubes and execute the plan in SAPIEN (about a minute more); "
+                   "none: plan on a synthetic heightmap, execute nothing (default)")
+    d.add_argument("--seed", type=int, default=2_000_000, help="SAPIEN bed seed")
+    d.add_argument("--url", help="use a running service instead of starting one")
 
 
 def register_serve(subparsers) -> None:
@@ -92,10 +120,5 @@ def register_serve(subparsers) -> None:
 def register_demo(subparsers) -> None:
     d = subparsers.add_parser("demo", help="start the service, plan a hole through the SDK, print the verdict, "
                               "write a PNG (--executor sapien: and execute the plan in SAPIEN)")
-    d.add_argument("--out", default="demo_plan.png")
-    d.add_argument("--budget", type=float, default=15.0, help="planning budget, s (a CPU evaluates a few rollouts per second)")
-    d.add_argument("--batch-size", type=int, default=16, help="most trajectories per MPPI batch (sized to the time left)")
-    d.add_argument("--executor", choices=("sapien", "none"),
-                   help="sapien: plan on a bed of cubes and execute the plan in SAPIEN; "
-                   "none: a synthetic heightmap, nothing executed (default)")
+    demo_options(d)
     d.set_defaults(func=cmd_demo)
