@@ -250,3 +250,14 @@ def test_ship_refuses_a_measured_density_outside_the_range_before_writing(capsys
     one_line_error(capsys, "ship", "--checkpoint", str(ckpt), "--name", "m2", "--models-dir", str(models),
                    "--measure-density", str(sparse), mentions="--measure-density")
     assert not (models / "m2").exists()
+
+
+def test_plan_out_writes_its_picture_whatever_the_verdict(capsys, tmp_path):
+    """--out draws the plan as the demo does, also when the plan is to do nothing (the rejected candidate dashed)."""
+    run(capsys, "terrain", "default", "--out", str(tmp_path / "bed.npz"))
+    rc, out, err = run(capsys, "plan", "--terrain", str(tmp_path / "bed.npz"), "--target", str(tmp_path / "bed.npz"),
+                       "--planner", "heuristic", "--out", str(tmp_path / "plan.png"))
+    assert rc == 1 and "rejected candidate (dashed)" in out and "no image written" not in err, (out, err)
+    assert (tmp_path / "plan.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    one_line_error(capsys, "plan", "--terrain", "a.npz", "--target", "b.npz", "--out", str(tmp_path / "plan.npz"),
+                   mentions="--out")  # a format the figure cannot be saved in: refused before planning

@@ -4,7 +4,8 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from lgbnd_service.demo import Panel, hole_target, plan_figure, render_panels, synthetic_bed
+from lgbnd.plan.picture import Panel, plan_figure, render_panels
+from lgbnd_service.demo import hole_target, synthetic_bed
 
 
 def _plan(verdict: str, poses: np.ndarray, predicted, score: float, now: float, candidate=None, rollout_s=None):
@@ -25,7 +26,7 @@ def test_a_plan_that_improves(tmp_path):
     after = bed.data.copy()
     after[6:10, 6:10] -= 0.01
     plan = _plan("improves", _drag(0.15, 0.25, 0.2), SimpleNamespace(data=after), 0.0061, 0.0085)
-    fig = plan_figure(plan, bed.data, target, mask, None, None, "none")
+    fig = plan_figure(plan, bed.data, target, mask)
     panels = [ax for ax in fig.axes if ax.get_label() != "<colorbar>"]
     titles = [ax.get_title() for ax in panels]
     assert [t.splitlines()[0] for t in titles] == ["now", "target (scored cells dashed)", "predicted after the plan"]
@@ -49,7 +50,7 @@ def test_a_rejected_plan_says_so_and_shows_what_was_rejected():
     target, mask = hole_target(bed)
     rejected = SimpleNamespace(poses=_drag(0.1, 0.2, 0.1), predicted=SimpleNamespace(data=bed.data + 0.002), score=0.0091)
     plan = _plan("no_improvement", np.empty((0, 6)), SimpleNamespace(data=bed.data), 0.0085, 0.0085, rejected)
-    fig = plan_figure(plan, bed.data, target, mask, bed.data, 0.0085, "sapien")
+    fig = plan_figure(plan, bed.data, target, mask, bed.data, 0.0085, "SAPIEN")
     panels = [ax for ax in fig.axes if ax.get_label() != "<colorbar>"]
     titles = [ax.get_title().splitlines()[0] for ax in panels]
     assert titles == ["now", "target (scored cells dashed)", "best candidate, rejected", "observed (nothing executed)"]
@@ -58,7 +59,7 @@ def test_a_rejected_plan_says_so_and_shows_what_was_rejected():
     dashed = [line for line in panels[2].get_lines() if len(line.get_xdata()) == 11]
     assert dashed and dashed[0].get_linestyle() == "--"
     nothing = _plan("not_evaluated", np.empty((0, 6)), SimpleNamespace(data=bed.data), 0.0085, 0.0085, rollout_s=4.31)
-    fig = plan_figure(nothing, bed.data, target, mask, None, None, "none")
+    fig = plan_figure(nothing, bed.data, target, mask)
     assert "not evaluated" in fig._suptitle.get_text()
     assert "give a budget above 4.3 s" in fig._suptitle.get_text()  # what the worker measured one rollout needs
     assert fig.axes[2].texts and "nothing evaluated" in fig.axes[2].texts[0].get_text()
@@ -95,3 +96,22 @@ def test_bad_demo_options_are_one_line_before_any_work(capsys, monkeypatch):
                 entry(argv)
             err = capsys.readouterr().err.strip().splitlines()
             assert refused.value.code == 2 and len(err) == 1 and option in err[0], (argv, err)
+
+
+def test_a_plan_of_the_core_planners_is_drawn_as_the_demo_draws_one():
+    """lgbnd.plan.picture takes a PlanDecision as it takes the SDK's Plan: an identical target leaves nothing
+    to improve, so the heuristic's best candidate is drawn rejected, its path dashed; the title is its verdict."""
+    from lgbnd.plan import as_store, current_heightmap
+    from lgbnd.plan.heuristic import plan_heuristic
+
+    bed = synthetic_bed()
+    store = as_store(bed, 0.05, 3e5)
+    result = plan_heuristic(store, bed)
+    assert result.verdict == "no_improvement" and result.candidate is not None
+    fig = plan_figure(result, current_heightmap(store, bed.grid), bed)
+    panels = [ax for ax in fig.axes if ax.get_label() != "<colorbar>"]
+    assert [ax.get_title().splitlines()[0] for ax in panels] == ["now", "target", "best candidate, rejected"]
+    steps = len(result.candidate.poses)
+    dashed = [line for line in panels[2].get_lines() if len(line.get_xdata()) == steps]
+    assert dashed and dashed[0].get_linestyle() == "--"
+    assert "no improving plan found" in fig._suptitle.get_text()

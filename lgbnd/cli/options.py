@@ -68,6 +68,17 @@ def writable_file(text: str) -> str:
     return text
 
 
+PICTURE_SUFFIXES = (".png", ".pdf", ".svg")  # formats matplotlib writes without extra packages
+
+
+def picture_file(text: str) -> str:
+    """--out of a figure: an existing folder (``writable_file``) and a format the figure can be saved in."""
+    writable_file(text)
+    if Path(text).suffix.lower() not in PICTURE_SUFFIXES:
+        raise argparse.ArgumentTypeError(f"expected a {', '.join(PICTURE_SUFFIXES)} file, got {text!r}")
+    return text
+
+
 def existing_file(text: str) -> str:
     if not Path(text).expanduser().is_file():
         raise argparse.ArgumentTypeError(f"no file {text!r}")

@@ -7,43 +7,9 @@ trajectory found (the plan is to do nothing); 3 nothing evaluated within the bud
 
 from __future__ import annotations
 
-import struct
-import sys
-import zlib
 from pathlib import Path
 
 import numpy as np
-
-# a few stops of a perceptually ordered colour map (dark blue -> green -> yellow), low to high
-_STOPS = np.array([[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]], np.float64)
-
-
-def write_png(path: str | Path, rgb: np.ndarray) -> None:
-    """Write an (h, w, 3) uint8 image as an 8-bit RGB PNG (zlib + struct, no dependencies)."""
-    rgb = np.ascontiguousarray(rgb, np.uint8)
-    h, w, _ = rgb.shape
-    raw = b"".join(b"\x00" + rgb[i].tobytes() for i in range(h))  # filter type 0 per row
-
-    def chunk(tag: bytes, data: bytes) -> bytes:
-        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
-
-    png = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
-    png += chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b"")
-    Path(path).write_bytes(png)
-
-
-def heightmap_image(data: np.ndarray, lo: float, hi: float, scale: int = 8) -> np.ndarray:
-    """Colour image of a heightmap: +y up, +x right, NaN black, each cell ``scale`` pixels."""
-    d = np.asarray(data, np.float64)[::-1]  # row 0 of the image is the largest y
-    known = np.isfinite(d)
-    f = np.clip((np.where(known, d, lo) - lo) / max(hi - lo, 1e-12), 0, 1) * (len(_STOPS) - 1)
-    i = np.minimum(np.floor(f).astype(int), len(_STOPS) - 2)
-    frac = (f - i)[..., None]
-    rgb = _STOPS[i] * (1 - frac) + _STOPS[i + 1] * frac
-    rgb[~known] = 0
-    img = np.round(rgb).astype(np.uint8)
-    return np.repeat(np.repeat(img, scale, 0), scale, 1)
-
 
 def _load_mask(path: str, shape: tuple[int, int]) -> np.ndarray:
     from lgbnd.cli.options import CLIError
@@ -150,19 +116,29 @@ def cmd_plan(args) -> int:
         result = plan_heuristic(store, target, mask=mask, state=args.state, scoop=model.scoop, tool_pose=args.tool_pose)
     for line in describe(result):
         print(line)
-    if args.out:
-        if not result.improves:
-            print(f"no trajectory to show ({result.verdict}); no image written", file=sys.stderr)
-            return EXIT_STATUS[result.verdict]
-        both = np.concatenate([result.predicted.data.ravel(), target.data.ravel()])
-        lo, hi = float(np.nanmin(both)), float(np.nanmax(both))
-        write_png(args.out, heightmap_image(result.predicted.data, lo, hi, scale=args.scale))
-        print(f"wrote {args.out} (predicted heightmap, {lo * 100:.2f} cm dark .. {hi * 100:.2f} cm bright, +y up)")
+    if args.out:  # whatever the verdict: a rejected candidate is worth seeing too
+        write_picture(args.out, result, store, target, mask, args.state, args.tool_pose, model.scoop)
     return EXIT_STATUS[result.verdict]
 
 
+PICTURED = {"improves": "the terrain predicted after the plan", "no_improvement": "the rejected candidate (dashed)",
+            "not_evaluated": "nothing evaluated"}
+
+
+def write_picture(out: str, result, store, target, mask, state: str, tool_pose, scoop) -> None:
+    """The plan's figure (``lgbnd.plan.picture.plan_figure``, as ``lgbnd demo`` draws it) into ``out``."""
+    from lgbnd.plan import carried_particles, current_heightmap
+    from lgbnd.plan.picture import plan_figure
+
+    # the terrain now on the target's grid as the planners see it: held material left out
+    now = current_heightmap(store, target.grid, carried_particles(store, state, tool_pose, scoop))
+    fig = plan_figure(result, now, target, mask)
+    fig.savefig(out, dpi=110)
+    print(f"wrote {out} (the terrain now, the target, {PICTURED[result.verdict]}; heights in mm)")
+
+
 def register(sub) -> None:
-    from lgbnd.cli.options import random_init_option, roi_spec, writable_file
+    from lgbnd.cli.options import picture_file, random_init_option, roi_spec
     from lgbnd_types import MOTIONS, PRECISIONS
 
     p = sub.add_parser("plan", help="plan the next trajectory towards a target heightmap",
@@ -196,6 +172,7 @@ def register(sub) -> None:
     p.add_argument("--shards", type=int, default=1,
                    help="processes each MPPI batch is split over (this one + N-1 workers, one torch thread each); "
                         "up to the number of cores")
-    p.add_argument("--out", type=writable_file, help="write the predicted heightmap as a PNG")
-    p.add_argument("--scale", type=int, default=8, help="PNG pixels per heightmap cell")
+    p.add_argument("--out", type=picture_file,
+                   help="write the plan's picture (.png/.pdf/.svg): the terrain now, the target, the prediction "
+                        "(or the rejected candidate, its path dashed)")
     p.set_defaults(func=cmd_plan)

@@ -7,10 +7,11 @@ of cubes in the SAPIEN simulator, the target a 3 cm deep round hole (the closed-
 evaluation's hole task), and the plan is executed in the simulator.
 
 It prints the verdict ("improves by X mm" or "no improving plan found in S s"). The PNG
-shows labelled panels, heights in mm on one colour bar, metres on the axes: the terrain
-now, the target (scored cells outlined), the terrain the planner predicts after its plan
-and, with SAPIEN, the terrain observed after executing it; the planned tool path (tip)
-is drawn in red, clipped to the grid. The title gives the predicted (and observed) L1.
+(:func:`lgbnd.plan.picture.plan_figure`, as ``lgbnd plan --out`` draws it) shows labelled
+panels, heights in mm on one colour bar, metres on the axes: the terrain now, the target
+(scored cells outlined), the terrain the planner predicts after its plan and, with SAPIEN,
+the terrain observed after executing it; the planned tool path (tip) is drawn in red,
+clipped to the grid. The title gives the predicted (and observed) L1.
 """
 
 from __future__ import annotations
@@ -18,11 +19,10 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
+from lgbnd.plan.picture import plan_figure, verdict_sentence
 from lgbnd_types import Heightmap
 
 
@@ -42,102 +42,6 @@ def hole_target(bed: Heightmap, radius: float = 0.07, depth: float = 0.03) -> tu
     bowl = np.clip(1 - (r / radius) ** 2, 0, None) * depth
     mask = r <= radius * 1.3
     return Heightmap((bed.data - bowl).astype(np.float32), bed.resolution, bed.origin, bed.frame_id), mask
-
-
-@dataclass
-class Panel:
-    """One picture of the figure: a heightmap (m) on the target grid, or None with a note."""
-
-    label: str
-    data: np.ndarray | None
-    show_path: bool = False
-    note: str = ""
-
-
-def render_panels(panels: Sequence[Panel], grid: Heightmap, *, path_xy: np.ndarray | None = None,
-                  path_label: str = "planned tool path (tip)", path_style: str = "-", mask: np.ndarray | None = None,
-                  title: str = ""):
-    """A matplotlib Figure: one labelled panel per heightmap, heights in mm on one shared colour bar.
-
-    Axes are world x / y in metres (+y up) over ``grid``'s extent; NaN cells (no material /
-    don't care) are grey. ``path_xy`` (N, 2), the tool tip's x-y, is drawn on the panels
-    that ask for it, clipped to the grid. ``mask`` (the scored cells) is outlined on the
-    panels without a path.
-    """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    known = [p.data[np.isfinite(p.data)] for p in panels if p.data is not None and np.isfinite(p.data).any()]
-    vals = np.concatenate(known) * 1e3 if known else np.zeros(1)
-    lo, hi = float(vals.min()), float(vals.max())
-    if hi - lo < 1e-6:
-        lo, hi = lo - 0.5, hi + 0.5
-    cmap = matplotlib.colormaps["viridis"].with_extremes(bad="0.6")
-    x0, x1, y0, y1 = grid.extent
-    fig, axes = plt.subplots(1, len(panels), figsize=(3.3 * len(panels) + 1.2, 3.9), squeeze=False,
-                             constrained_layout=True)
-    image = None
-    for ax, panel in zip(axes[0], panels):
-        ax.set_title(panel.label, fontsize=10)
-        ax.set_xlabel("x (m)")
-        ax.set_aspect("equal")
-        if panel.data is None:
-            ax.text(0.5, 0.5, panel.note or "n/a", ha="center", va="center", transform=ax.transAxes, wrap=True)
-        else:
-            image = ax.imshow(np.ma.masked_invalid(panel.data * 1e3), origin="lower", extent=(x0, x1, y0, y1),
-                              cmap=cmap, vmin=lo, vmax=hi, interpolation="nearest")
-        if panel.show_path and path_xy is not None and len(path_xy):
-            ax.plot(path_xy[:, 0], path_xy[:, 1], path_style, color="red", lw=2, label=path_label)
-            ax.plot(path_xy[:1, 0], path_xy[:1, 1], "o", color="red", ms=5)  # the entry point
-        elif mask is not None and panel.data is not None:
-            ax.contour(np.asarray(mask, float), levels=[0.5], colors="white", linewidths=1, linestyles="--",
-                       extent=(x0, x1, y0, y1), origin="lower")
-        ax.set_xlim(x0, x1)  # the path is clipped to the grid
-        ax.set_ylim(y0, y1)
-    axes[0][0].set_ylabel("y (m)")
-    if any(p.show_path for p in panels) and path_xy is not None and len(path_xy):
-        axes[0][0].legend(loc="upper left", fontsize=7, framealpha=0.8)
-    if image is not None:
-        fig.colorbar(image, ax=list(axes[0]), label="height (mm)", shrink=0.85)
-    if title:
-        fig.suptitle(title, fontsize=10)
-    return fig
-
-
-def plan_figure(plan, now: np.ndarray, target: Heightmap, mask: np.ndarray | None, after: np.ndarray | None,
-                observed_l1: float | None, executor: str):
-    """The demo's figure for a plan (an ``lgbnd_client.Plan``): panels, path and title from its verdict."""
-    path_style, path_label, path = "-", "planned tool path (tip)", plan.poses[:, :2]
-    if plan.verdict == "improves":
-        predicted = Panel(f"predicted after the plan\nL1 {plan.score * 1e3:.2f} mm", plan.predicted.data, True)
-    elif plan.candidate is not None:
-        c = plan.candidate
-        path_style, path_label, path = "--", "rejected candidate (not executed)", c.poses[:, :2]
-        data = None if c.predicted is None else c.predicted.data
-        predicted = Panel(f"best candidate, rejected\nL1 {c.score * 1e3:.2f} mm", data, True)
-    else:
-        predicted = Panel("predicted", None, note="nothing evaluated\nwithin the budget")
-    panels = [Panel(f"now\nL1 {plan.current_score * 1e3:.2f} mm", now, True), Panel("target (scored cells dashed)", target.data),
-              predicted]
-    if executor == "sapien":
-        label = "observed after executing (SAPIEN)" if plan.improves else "observed (nothing executed)"
-        panels.append(Panel(f"{label}\nL1 {observed_l1 * 1e3:.2f} mm", after, plan.improves))
-    observed = "" if observed_l1 is None else f", observed {observed_l1 * 1e3:.2f} mm"
-    title = (f"{verdict_sentence(plan)}\nL1 to target: now {plan.current_score * 1e3:.2f} mm, predicted "
-             f"{plan.score * 1e3:.2f} mm{observed}")
-    return render_panels(panels, target, path_xy=path, path_label=path_label, path_style=path_style, mask=mask,
-                         title=title)
-
-
-def verdict_sentence(plan) -> str:
-    """The verdict of an ``lgbnd_client.Plan``, in words (see ``lgbnd.plan.verdict_line``)."""
-    from lgbnd.plan import verdict_line
-
-    c = plan.candidate
-    return verdict_line(plan.verdict, plan.current_score, plan.score, plan.time_s, None if c is None else c.score,
-                        rollout_s=plan.rollout_s)
 
 
 def _sapien_available() -> bool:
@@ -228,7 +132,7 @@ def run_demo(args: argparse.Namespace) -> int:
                       f"(predicted {plan.score * 1e3:.2f} mm, before {plan.current_score * 1e3:.2f} mm)")
             elif observed is not None:
                 print(f"nothing executed: the L1 to target stays {observed * 1e3:.2f} mm")
-            fig = plan_figure(plan, now, target, mask, after, observed, executor)
+            fig = plan_figure(plan, now, target, mask, after, observed, "SAPIEN" if sim is not None else None)
             fig.savefig(args.out, dpi=110)
             print(f"wrote {args.out}")
             return 0

@@ -82,9 +82,9 @@ def budget_seconds(text: str) -> float:
 def demo_options(d: argparse.ArgumentParser) -> None:
     """The demo's options, for `lgbnd demo` and `python -m lgbnd_service.demo` alike: every one is checked when
     parsed, so a bad one is one line before the service starts or anything is planned."""
-    from lgbnd.cli.options import writable_file
+    from lgbnd.cli.options import picture_file
 
-    d.add_argument("--out", type=writable_file, default="demo_plan.png", help="the figure to write (PNG)")
+    d.add_argument("--out", type=picture_file, default="demo_plan.png", help="the figure to write (.png/.pdf/.svg)")
     d.add_argument("--budget", type=budget_seconds, default=15.0,
                    help="planning budget, s > 0 (a CPU evaluates a few rollouts per second)")
     d.add_argument("--batch-size", type=int, default=16, help="most trajectories per MPPI batch (sized to the time left)")
