@@ -115,3 +115,18 @@ def test_a_plan_of_the_core_planners_is_drawn_as_the_demo_draws_one():
     dashed = [line for line in panels[2].get_lines() if len(line.get_xdata()) == steps]
     assert dashed and dashed[0].get_linestyle() == "--"
     assert "no improving plan found" in fig._suptitle.get_text()
+
+
+def test_the_sapien_scene_is_set_up_as_the_hole_task(tmp_path):
+    """`lgbnd demo --executor sapien` builds its scene from the closed-loop task's helpers (it failed on an import
+    that no longer existed); a bed of 200 cubes settles in a fraction of a second."""
+    import pytest
+
+    pytest.importorskip("sapien")
+    from lgbnd_service.demo import sapien_scene
+
+    sim, first, target, mask, box, tool_box = sapien_scene(2_000_000, n_cubes=200)
+    assert len(first) == 200 and mask.shape == target.shape and 0 < mask.sum() < mask.size
+    half = sim.half_side
+    assert all(abs(v) < half for v in box) and tool_box == box  # the scoop stays inside the walls
+    assert np.nanmax(target.data) - np.nanmin(target.data) == pytest.approx(0.03, abs=1e-6)  # the 3 cm hole

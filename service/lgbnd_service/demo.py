@@ -44,6 +44,19 @@ def hole_target(bed: Heightmap, radius: float = 0.07, depth: float = 0.03) -> tu
     return Heightmap((bed.data - bowl).astype(np.float32), bed.resolution, bed.origin, bed.frame_id), mask
 
 
+def sapien_scene(seed: int, n_cubes: int = 3200):
+    """The SAPIEN demo's scene, as the closed-loop evaluation's hole task sets it up: the settled flat bed
+    (``SimExecutor``), its first terrain (a ``TerrainStore``), the hole target on the bed's surface, its
+    scored cells, the scoop's workspace box and tool box."""
+    from lgbnd.learn.closed_loop import bed_surface, task_mask, task_target, workspaces
+    from lgbnd.sim.executor import SimExecutor, flat_bed_config
+
+    sim = SimExecutor(seed, flat_bed_config(n_cubes=n_cubes))
+    target = task_target("hole", bed_surface(sim), sim.half_side)
+    ws = workspaces(sim, target)["empty"]
+    return sim, sim.observe().terrain, target, task_mask(target), (ws.x_min, ws.x_max, ws.y_min, ws.y_max), ws.tool_box
+
+
 def _sapien_available() -> bool:
     try:
         import sapien  # noqa: F401
@@ -73,17 +86,9 @@ def run_demo(args: argparse.Namespace) -> int:
     from lgbnd_types import ParticleCloud
 
     if executor == "sapien":
-        from lgbnd.learn.closed_loop import _surface, task_mask, task_target, workspaces
-        from lgbnd.sim.executor import SimExecutor, flat_bed_config
-
         print("settling a bed of cubes in SAPIEN ...", flush=True)
-        sim = SimExecutor(args.seed, flat_bed_config(n_cubes=3200))
-        target = task_target("hole", _surface(sim), sim.half_side)
-        mask = task_mask(target)
-        ws = workspaces(sim, target)["empty"]
-        first = sim.observe().terrain
+        sim, first, target, mask, box, tool_box = sapien_scene(args.seed)
         terrain = ParticleCloud(first.positions.astype(np.float32))
-        box, tool_box = (ws.x_min, ws.x_max, ws.y_min, ws.y_max), ws.tool_box
         what = (f"terrain: SAPIEN bed, {len(first)} cubes; target: a hole {100 * 0.03:.0f} cm deep; "
                 f"{int(mask.sum())} scored cells (the +y strip is spoil)")
     else:
