@@ -27,6 +27,7 @@ EXAMPLES = int(os.environ.get("LGBND_SCHEMA_EXAMPLES", "30"))
 def _settings(models_dir) -> Settings:
     return Settings(
         models_dir=models_dir,
+        allow_random_init=True,  # no checkpoint: the schema and the fuzzing need none (asked for, as a user must)
         max_wait_ms=1.0,
         max_particles=3000,
         max_heightmap_cells=2000,
