@@ -45,7 +45,8 @@ def pct(v, q):
 
 def start_server(port: int, batching: bool, models_dir: str, max_batch: int, wait_ms: float) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "lgbnd.cli", "serve", "--port", str(port), "--models-dir", models_dir,
-           "--threads", "1", "--log-level", "warning", "--max-batch-size", str(max_batch), "--max-wait-ms", str(wait_ms)]
+           "--threads", "1", "--log-level", "warning", "--max-batch-size", str(max_batch), "--max-wait-ms", str(wait_ms),
+           "--random-init"]  # an empty models folder: the service's overhead, not a trained model's
     if not batching:
         cmd.append("--no-batching")
     env = dict(os.environ, LGBND_QUEUE_SIZE="4096")

@@ -156,7 +156,11 @@ def test_replay_says_what_it_skipped(capsys, tmp_path):
     manager.close_all()
     rc, out, err = run(capsys, "replay", str(log.path))
     assert rc == 0, err
-    assert "0 predict requests" in out and "skipped 1 plan, 1 plan_job request(s)" in out, out
+    # a plan logged without its schedule cannot be re-run to the same answer, and says so; jobs are skipped
+    assert "1 plan requests, 0 replayed" in out and "not-replayable" in out and "without a schedule" in out, out
+    assert "skipped 1 plan_job request(s)" in out, out
+    rc, out, err = run(capsys, "replay", str(log.path), "--strict")
+    assert rc == 1  # --strict: every request replayed and identical, or a failure
 
 
 def test_a_checkout_finds_its_shipped_models_from_any_folder(tmp_path):

@@ -749,16 +749,16 @@ def test_cli_plan_end_to_end(tmp_path, capsys):
     status = main(common + ["--budget", "60", "--iterations", "1", "--batch", "1", "--out", str(out)])
     text = capsys.readouterr().out
     assert "rollouts: 1 in 1 iteration" in text
-    # the exit status is the verdict (whatever the checkpoint predicts); an image only for a plan to execute
+    # the exit status is the verdict (whatever the checkpoint predicts); the picture is drawn either way
     assert status == (0 if "verdict: improves by" in text else 1)
-    assert out.exists() == (status == 0)
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     if status == 1:
         assert "verdict: no improving plan found" in text and "rejected candidate" in text
     # nothing evaluated within the budget: exit 3, do nothing, no parameter table
     assert main(common + ["--budget", "0", "--out", str(tmp_path / "none.png")]) == 3
     text = capsys.readouterr().out
     assert "verdict: not evaluated" in text and "trajectory: none" in text and "drag_length" not in text
-    assert "rollouts: 0 in 0 iteration(s)" in text and not (tmp_path / "none.png").exists()
+    assert "rollouts: 0 in 0 iteration(s)" in text and (tmp_path / "none.png").stat().st_size > 1000
     np.save(tmp_path / "bad.npy", np.ones((3, 3), bool))
     assert main(common + ["--budget", "1", "--mask", str(tmp_path / "bad.npy")]) == 2
     assert main(["plan", "--terrain", str(tmp_path / "nope.npz"), "--target", str(target), "--budget", "1"]) == 2

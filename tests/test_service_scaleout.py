@@ -174,15 +174,19 @@ def test_session_log_through_the_api_and_replay(models_dir, tmp_path):
     after = np.frombuffer(grid.data, "<f4").reshape(-1, grid.column_count)
     np.testing.assert_array_equal(after, p1.heightmap.data.astype("<f4"))
 
-    # `lgbnd replay` re-runs the logged predicts and reproduces the logged answers exactly
+    # `lgbnd replay` re-runs the logged predicts and the budgeted plan (from its seed and schedule) and
+    # reproduces the logged answers exactly
+    assert plan.raw.schedule and plan.raw.seed == 1
     out = subprocess.run(
         [sys.executable, "-m", "lgbnd.cli", "replay", str(log), "--checkpoint", str(models_dir / "tiny"), "--json", "--strict"],
         cwd=ROOT, capture_output=True, text=True, timeout=120,
     )
     assert out.returncode == 0, out.stdout + out.stderr
     report = json.loads(out.stdout)
-    assert [i["status"] for i in report["items"]] == ["compared", "compared", "logged-error"]
-    assert report["identical"] and all(i["identical"] for i in report["items"][:2])
+    assert [(i["endpoint"], i["status"]) for i in report["items"]] == [
+        ("predict", "compared"), ("predict", "compared"), ("predict", "logged-error"), ("plan", "compared")]
+    assert report["identical"] and all(i["identical"] for i in report["items"] if i["status"] == "compared")
+    assert report["items"][3]["verdict_same"] and report["items"][3]["trajectory_same"] and report["skipped"] == {"plan_job": 1}
 
 
 def body_terrain(hm: Heightmap) -> dict:

@@ -428,6 +428,14 @@ class CandidateMsg(_Out):
     state_after: str = Field(description="its predicted scoop state")
 
 
+class BatchStep(_Out):
+    """One MPPI iteration as it ran: what a replay needs to evaluate the same trajectories."""
+
+    drawn: int = Field(description="trajectories drawn")
+    chosen: list[int] = Field(description="which of them were rolled out (indices into the drawn ones)")
+    done: list[int] = Field(description="which of those finished before the deadline (indices into chosen)")
+
+
 class PlanResult(_Out):
     model: str
     planner: str
@@ -457,6 +465,9 @@ class PlanResult(_Out):
                                     "trajectory's steps), the least budget that could evaluate one; None when unknown")
     first_improving_s: float | None = Field(None, description="seconds into the search when the first trajectory "
                                             "predicted to beat doing nothing was found (None: none was)")
+    schedule: list[BatchStep] = Field(default_factory=list, description="each iteration as it ran; with `seed` and "
+                                      "`shards`, `lgbnd replay` re-runs the plan to the same answer without its clock")
+    shards: int = Field(1, description="processes each batch was split over")
     precision: Literal[PRECISIONS] = Field("fp32", description="the GNN arithmetic the rollouts ran in")
     motions: Literal[MOTIONS] = Field("trained", description="the motions MPPI searched")
 

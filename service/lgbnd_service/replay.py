@@ -1,9 +1,12 @@
-"""Replay a session log: re-run every logged predict request and compare with the logged response.
+"""Replay a session log: re-run every logged predict and plan request and compare with the logged response.
 
 The log holds the decoded request body, so replay needs only the library (wire types, engine
 conversion, the model), not a running service. With the same checkpoint on the CPU the
 re-run outputs are identical to a request that ran alone (batched requests can differ in the
-last float bits, since a batch translates each terrain to its own strip).
+last float bits, since a batch translates each terrain to its own strip). A plan is re-run from
+its logged seed and ``schedule`` (what each MPPI iteration drew, rolled out and finished) on as
+many processes as it ran on, so its time budget no longer decides what is evaluated: the verdict,
+the trajectory and the score must come out the same.
 """
 
 from __future__ import annotations
@@ -20,8 +23,12 @@ from lgbnd_service.session_log import ENDPOINTS, read_messages
 @dataclass
 class ReplayItem:
     request_id: str
-    status: str  # "compared" | "error" | "no-response" | "logged-error"
+    status: str  # "compared" | "error" | "no-response" | "logged-error" | "not-replayable" (a plan logged without a schedule)
     model: str | None = None
+    endpoint: str = "predict"  # "predict" | "plan"
+    verdict_same: bool | None = None  # plans: the same verdict, ...
+    trajectory_same: bool | None = None  # ... the same family and parameters (or both do nothing), ...
+    score_max_abs: float | None = None  # ... and the same predicted score (m)
     heightmap_max_abs: float | None = None  # metres, NaN cells must match
     cloud_max_abs: float | None = None
     steps_max_abs: float | None = None
@@ -35,7 +42,7 @@ class ReplayItem:
 class ReplayReport:
     path: str
     items: list[ReplayItem] = field(default_factory=list)
-    skipped: dict[str, int] = field(default_factory=dict)  # endpoint -> logged requests not replayed
+    skipped: dict[str, int] = field(default_factory=dict)  # endpoint -> logged requests not replayed (plan jobs)
 
     @property
     def identical(self) -> bool:
@@ -94,6 +101,45 @@ def compare(logged: dict, fresh: dict, item: ReplayItem) -> ReplayItem:
     return item
 
 
+def compare_plans(logged: dict, fresh: dict, item: ReplayItem) -> ReplayItem:
+    item.verdict_same = logged.get("verdict") == fresh.get("verdict")
+    item.trajectory_same = logged.get("trajectory") == fresh.get("trajectory")
+    s0, s1 = logged.get("score"), fresh.get("score")
+    item.score_max_abs = 0.0 if s0 == s1 else (abs(s0 - s1) if s0 is not None and s1 is not None else float("inf"))
+    p0 = np.array([[p[k] for k in ("x", "y", "z", "yaw", "pitch", "roll")] for p in logged.get("poses", [])])
+    p1 = np.array([[p[k] for k in ("x", "y", "z", "yaw", "pitch", "roll")] for p in fresh.get("poses", [])])
+    item.poses_max_abs = _diff(p0, p1) if len(p0) or len(p1) else None
+    item.identical = bool(item.verdict_same and item.trajectory_same and item.score_max_abs == 0.0
+                          and item.poses_max_abs in (None, 0.0))
+    return item
+
+
+def _replay_plan(body: dict, logged: dict, models, settings, item: ReplayItem) -> None:
+    from lgbnd.model.terrain import TerrainStore
+    from lgbnd.plan import planner_dynamics
+    from lgbnd_client.wire import PlanRequest
+    from lgbnd_service.plans import prepare_plan
+    from lgbnd_service.runner import plan_message, plan_of_spec
+
+    if not logged.get("schedule") or logged.get("seed") is None:
+        item.status, item.error = "not-replayable", "logged without a schedule (by a service before plans recorded one)"
+        return
+    req = PlanRequest.model_validate(body)
+    name = logged.get("model") or req.model
+    item.model = name
+    precision = logged.get("precision", "fp32")
+    model = models.get(name).with_precision(precision)
+    spec = prepare_plan(req, name, model, settings)
+    store = TerrainStore(spec.positions, history=model.history, frame_id=spec.frame_id)
+    dynamics = planner_dynamics(model, int(logged.get("shards", 1)))
+    try:
+        res = plan_of_spec(dynamics, model, spec, store, None, replay=logged["schedule"], seed=int(logged["seed"]))
+    finally:
+        dynamics.close()
+    fresh = plan_message(name, res, spec.encoding, precision, spec.motions).model_dump(mode="json")
+    compare_plans(logged, fresh, item)
+
+
 def _pair(a: dict, b: dict, k: int):
     return _terrain_arrays(a)[k], _terrain_arrays(b)[k]
 
@@ -117,11 +163,11 @@ class _Models:
         return self.model if self.model is not None else self.registry.get(name)
 
 
-def replay(path: str | Path, checkpoint: str | Path | None = None, model=None, settings=None, endpoint: str = "predict") -> ReplayReport:
-    """Re-run every ``/lgbnd/<endpoint>/request`` in ``path`` and compare with its response.
+def replay(path: str | Path, checkpoint: str | Path | None = None, model=None, settings=None,
+           endpoints: tuple[str, ...] = ("predict", "plan")) -> ReplayReport:
+    """Re-run every ``/lgbnd/<endpoint>/request`` of ``endpoints`` in ``path`` and compare with its response.
 
-    Requests of the other endpoints are counted in ``report.skipped``: a plan samples its
-    trajectories under a time budget, so re-running it need not give the logged answer."""
+    Requests of the other endpoints (plan jobs) are counted in ``report.skipped``."""
     import time
 
     import torch
@@ -133,28 +179,34 @@ def replay(path: str | Path, checkpoint: str | Path | None = None, model=None, s
     settings = settings or Settings.from_env()  # LGBND_MODELS_DIR etc., as the service that wrote the log
     torch.set_num_threads(settings.torch_threads)
     models = _Models(checkpoint, settings, model)
-    req_topic, resp_topic = f"/lgbnd/{endpoint}/request", f"/lgbnd/{endpoint}/response"
+    req_topics = {f"/lgbnd/{e}/request": e for e in endpoints}
+    resp_topics = {f"/lgbnd/{e}/response": e for e in endpoints}
     requests: dict[str, dict] = {}
     responses: dict[str, dict] = {}
-    order: list[str] = []
-    others = {f"/lgbnd/{e}/request": e for e in ENDPOINTS if e != endpoint}
+    order: list[tuple[str, str]] = []  # (endpoint, request id) in logged order
+    others = {f"/lgbnd/{e}/request": e for e in ENDPOINTS if e not in endpoints}
     skipped: dict[str, int] = {}
-    for topic, _, msg in read_messages(path, topics=[req_topic, resp_topic, *others]):
+    for topic, _, msg in read_messages(path, topics=[*req_topics, *resp_topics, *others]):
         if topic in others:
             skipped[others[topic]] = skipped.get(others[topic], 0) + 1
-        elif topic == req_topic:
+        elif topic in req_topics:
             requests[msg["request_id"]] = msg
-            order.append(msg["request_id"])
+            order.append((req_topics[topic], msg["request_id"]))
         else:
             responses[msg["request_id"]] = msg
     report = ReplayReport(str(path), skipped=skipped)
-    for rid in order:
+    for endpoint, rid in order:
         logged = responses.get(rid)
-        item = ReplayItem(rid, "compared")
+        item = ReplayItem(rid, "compared", endpoint=endpoint)
         if logged is None:
             item.status = "no-response"
         elif int(logged.get("status", 200)) >= 400:
             item.status = "logged-error"
+        elif endpoint == "plan":
+            try:
+                _replay_plan(requests[rid]["body"], logged["body"], models, settings, item)
+            except Exception as e:  # noqa: BLE001 - reported per request
+                item.status, item.error = "error", f"{type(e).__name__}: {e}"
         else:
             try:
                 req = PredictRequest.model_validate(requests[rid]["body"])

@@ -19,7 +19,7 @@ import time
 
 import numpy as np
 
-from lgbnd_client.wire import CandidateMsg, HeightmapMsg, PlanResult, TrajectoryMsg, poses_to_msgs
+from lgbnd_client.wire import BatchStep, CandidateMsg, HeightmapMsg, PlanResult, TrajectoryMsg, poses_to_msgs
 from lgbnd_service.batching import PlanContext
 from lgbnd_service.models import ModelMeta, ModelRegistry
 from lgbnd_service.plans import PlanCancelled, PlanFailed, PlanSpec
@@ -71,9 +71,8 @@ class ModelRunner:
 
     def run_plan(self, name: str, spec: PlanSpec, context: PlanContext) -> str | BaseException:
         """The plan's ``PlanResult`` JSON, or the ``PlanFailed`` / ``PlanCancelled`` to answer with."""
-        from lgbnd.plan import (EXCESS_SHARE, HEURISTIC_PROPOSALS, PlanningError, Scorer, Workspace, motion_ranges,
-                                   plan_mppi)
         from lgbnd.model.terrain import TerrainStore
+        from lgbnd.plan import PlanningError, Scorer
 
         started = time.time()
         progress = {"iterations": 0, "rollouts": 0, "best_score": None, "elapsed_s": 0.0, "started_at": started}
@@ -84,22 +83,7 @@ class ModelRunner:
             store = TerrainStore(spec.positions, history=model.history, frame_id=spec.frame_id)
             scorer = Scorer.of(spec.target, spec.mask, store)
             dyn = _ProgressDynamics(self._dynamics(name, model), context, scorer, progress)
-            res = plan_mppi(
-                dyn,
-                store,
-                spec.target,
-                mask=spec.mask,
-                state=spec.state,
-                budget=budget,
-                batch_size=spec.batch_size,
-                seed=spec.seed,
-                iterations=spec.iterations,
-                workspace=Workspace(*(spec.workspace or spec.target.extent), tool_box=spec.tool_box),
-                tool_pose=spec.tool_pose,
-                heuristic_proposals=HEURISTIC_PROPOSALS,
-                excess_share=EXCESS_SHARE,
-                param_ranges=motion_ranges(spec.motions, model.trained_motions),
-            )
+            res = plan_of_spec(dyn, model, spec, store, budget)
             return plan_message(name, res, spec.encoding, spec.precision, spec.motions).model_dump_json()
         except PlanCancelled as e:
             return e
@@ -107,6 +91,32 @@ class ModelRunner:
             return PlanFailed(f"plan: {e}", 422, getattr(e, "field", None) or "body")
         except Exception as e:  # noqa: BLE001 - one plan fails, the runner keeps going
             return PlanFailed(f"internal error: {type(e).__name__}: {e}", 500, None)
+
+
+def plan_of_spec(dynamics, model, spec: PlanSpec, store, budget: float | None, replay: list[dict] | None = None,
+                 seed: int | None = None):
+    """The service's plan of a request: ``lgbnd.plan.plan_mppi`` with the request's settings and the
+    service's search defaults. With ``replay`` (a logged ``schedule``) and its ``seed``, the logged plan
+    again (``lgbnd replay``)."""
+    from lgbnd.plan import EXCESS_SHARE, HEURISTIC_PROPOSALS, Workspace, motion_ranges, plan_mppi
+
+    return plan_mppi(
+        dynamics,
+        store,
+        spec.target,
+        mask=spec.mask,
+        state=spec.state,
+        budget=budget,
+        batch_size=spec.batch_size,
+        seed=spec.seed if seed is None else seed,
+        iterations=spec.iterations,
+        workspace=Workspace(*(spec.workspace or spec.target.extent), tool_box=spec.tool_box),
+        tool_pose=spec.tool_pose,
+        heuristic_proposals=HEURISTIC_PROPOSALS,
+        excess_share=EXCESS_SHARE,
+        param_ranges=motion_ranges(spec.motions, model.trained_motions),
+        replay=replay,
+    )
 
 
 class _ProgressDynamics:
@@ -182,6 +192,8 @@ def plan_message(model: str, res, encoding: str, precision: str = "fp32", motion
         seed=res.seed,
         rollout_s=res.rollout_s,
         first_improving_s=res.first_improving_s,
+        schedule=[BatchStep(**s) for s in res.schedule],
+        shards=res.shards,
         precision=precision,
         motions=motions,
     )

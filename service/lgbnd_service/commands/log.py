@@ -15,17 +15,28 @@ def cmd_replay(args) -> None:
     else:
         print(f"{'request':<34} {'status':<12} {'model':<14} {'heightmap':>10} {'cloud':>10} {'steps':>10} roi  same")
         fmt = lambda v: "-" if v is None else f"{v:.3g}"  # noqa: E731
-        for i in report.items:
+        mark = lambda v: "-" if v is None else "ok" if v else "DIFF"  # noqa: E731
+        predicts = [i for i in report.items if i.endpoint == "predict"]
+        plans = [i for i in report.items if i.endpoint == "plan"]
+        for i in predicts:
             print(f"{i.request_id:<34} {i.status:<12} {str(i.model or '-'):<14} {fmt(i.heightmap_max_abs):>10} "
-                  f"{fmt(i.cloud_max_abs):>10} {fmt(i.steps_max_abs):>10} {'-' if i.roi_sizes_equal is None else 'ok' if i.roi_sizes_equal else 'DIFF':<4} "
+                  f"{fmt(i.cloud_max_abs):>10} {fmt(i.steps_max_abs):>10} {mark(i.roi_sizes_equal):<4} "
                   f"{'yes' if i.identical else 'no'}{'  ' + i.error if i.error else ''}")
-        n = sum(i.status == "compared" for i in report.items)
-        same = sum(i.identical for i in report.items)
-        print(f"{len(report.items)} predict requests, {n} replayed, {same} identical (max abs differences in metres)")
+        if plans:
+            print(f"\n{'plan request':<34} {'status':<14} {'model':<14} {'verdict':<7} {'trajectory':<10} "
+                  f"{'score':>10} {'poses':>10} same")
+        for i in plans:
+            print(f"{i.request_id:<34} {i.status:<14} {str(i.model or '-'):<14} {mark(i.verdict_same):<7} "
+                  f"{mark(i.trajectory_same):<10} {fmt(i.score_max_abs):>10} {fmt(i.poses_max_abs):>10} "
+                  f"{'yes' if i.identical else 'no'}{'  ' + i.error if i.error else ''}")
+        for what, items in (("predict", predicts), ("plan", plans)):
+            if items:
+                n = sum(i.status == "compared" for i in items)
+                print(f"{len(items)} {what} requests, {n} replayed, {sum(i.identical for i in items)} identical "
+                      "(max abs differences in metres)")
         if report.skipped:
             what = ", ".join(f"{k} {e}" for e, k in sorted(report.skipped.items()))
-            print(f"skipped {what} request(s): replay re-runs predict requests only (a plan samples under a time "
-                  "budget, so its answer is not reproducible)")
+            print(f"skipped {what} request(s): replay re-runs predict and plan requests")
     if args.strict and not (report.identical and all(i.status in ("compared", "logged-error") for i in report.items)):
         sys.exit(1)
 
