@@ -139,3 +139,10 @@ def test_eval_fidelity_judges_candidates_on_replayed_heuristic_states(tmp_path, 
     assert main(args[:-2] + ["--decisions", str(tmp_path / "a" / "decisions.json"), "--out", str(tmp_path / "b")]) == 0
     assert [r["decision"] for r in json.loads((tmp_path / "b" / "fidelity.json").read_text())["rows"]] == \
         [r["decision"] for r in rows]
+    # an interrupted run resumes: the decisions judged already are kept, the others judged
+    partial = dict(data, rows=[r for r in rows if r["index"] == 0], summary=None)
+    (tmp_path / "a" / "fidelity.json").write_text(json.dumps(partial))
+    assert main(args[:-2] + ["--decisions", str(tmp_path / "a" / "decisions.json"), "--out", str(tmp_path / "a")]) == 0
+    resumed = json.loads((tmp_path / "a" / "fidelity.json").read_text())["rows"]
+    assert "resuming" in capsys.readouterr().out and [r["index"] for r in resumed] == [r["index"] for r in rows]
+    assert resumed[: len(partial["rows"])] == partial["rows"]

@@ -189,11 +189,22 @@ def cmd_eval_fidelity(args) -> None:
         print(f"{len(decisions)} decisions from the heuristic's closed loop: {out / 'decisions.json'}")
     settings = FidelitySettings(mppi_iterations=args.iterations or 3, batch=args.batch_size, random=args.random,
                                 repeats=args.repeats, motions=args.motions)
-    rows = evaluate(model, decisions, beds, settings)
+    result = out / "fidelity.json"
+    header = {"checkpoint": str(path), "decisions": len(decisions), "settings": asdict(settings)}
+    earlier = json.loads(result.read_text()) if result.exists() else {}
+    done = earlier.get("rows", []) if all(earlier.get(k) == v for k, v in header.items()) else []
+    if done:
+        print(f"resuming {result}: {len({r['index'] for r in done})} of {len(decisions)} decisions judged already")
+
+    def write(rows, summary=None):  # after every decision, so an interrupted run resumes
+        body = {**header, "machine": describe_machine(args.device), "summary": summary, "rows": rows}
+        partial = result.with_suffix(".partial")
+        partial.write_text(json.dumps(body, indent=1))
+        partial.replace(result)
+
+    rows = evaluate(model, decisions, beds, settings, done=done, after_each=write)
     summary = summarise(rows)
-    (out / "fidelity.json").write_text(json.dumps({"checkpoint": str(path), "machine": describe_machine(args.device),
-                                                   "settings": asdict(settings), "summary": summary, "rows": rows},
-                                                  indent=1))
+    write(rows, summary)
     print(f"## Planning fidelity: {path}, {len(decisions)} decisions, {len(rows)} candidates\n")
     print(table(summary))
 

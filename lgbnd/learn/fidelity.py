@@ -118,12 +118,18 @@ def in_box(family: str, values, box: dict | None) -> bool:
 
 
 def evaluate(model: LGBND, decisions: list[Decision], trial_settings: TrialSettings, settings: FidelitySettings,
-             progress: bool = True) -> list[dict]:
-    """One row per candidate: where it came from, its parameters, the predicted and the simulated gains (mm)."""
+             progress: bool = True, done: list[dict] | None = None, after_each=None) -> list[dict]:
+    """One row per candidate: where it came from, its parameters, the predicted and the simulated gains (mm).
+
+    ``done`` (the rows of an interrupted run with the same settings) are kept and their decisions not
+    judged again; ``after_each(rows)`` is called after every decision (to save them as they come)."""
     dyn = ModelDynamics(model)
     old_box = generator_motions(1)
-    rows = []
+    rows = list(done or [])
+    finished = {row["index"] for row in rows}
     for k, decision in enumerate(tqdm(decisions, desc="fidelity", unit="decision", disable=not progress)):
+        if k in finished:
+            continue
         ex, target, mask, spaces, scorer = _scene(decision, trial_settings, model.history)
         obs = ex.observe()
         store, state, carried, now = _measure(scorer, obs, model.scoop)
@@ -157,11 +163,13 @@ def evaluate(model: LGBND, decisions: list[Decision], trial_settings: TrialSetti
                 ex.restore(snapshot)
                 after = ex.execute(path, family, params)
                 observed.append((now - _measure(scorer, after, model.scoop)[3]) * 1000)
-            rows.append({"task": decision.task, "trial": decision.trial, "decision": len(decision.prefix),
+            rows.append({"index": k, "task": decision.task, "trial": decision.trial, "decision": len(decision.prefix),
                          "family": family, "source": source, "params": list(params.values),
                          "inside_generator_1": in_box(family, params.values, old_box),
                          "predicted_gain_mm": float(gain), "observed_gains_mm": observed,
                          "observed_gain_mm": float(np.mean(observed))})
+        if after_each is not None:
+            after_each(rows)
     return rows
 
 
