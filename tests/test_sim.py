@@ -263,3 +263,29 @@ def test_a_killed_simulate_stops_its_workers(tmp_path):
     time.sleep(0.5)
     alive = [w for w in workers if os.path.exists(f"/proc/{w}") and "Z" not in open(f"/proc/{w}/stat").read().rsplit(")", 1)[1].split()[:1]]
     assert not alive, alive
+
+
+def test_too_few_max_steps_are_refused_per_generator_and_a_failed_search_names_the_step_limit(tmp_path, capsys):
+    """8 steps fit almost none of either generator's pushes (every bed failed with "bed too small for the
+    scoop?"): each generator's lower bound is what works, and a search that still fails names its cause."""
+    from lgbnd.sim.episode import MOTIONS_OF_GENERATOR, STEP_LIMIT, Bed, no_motion_message, propose
+
+    for generator, fewest in ((1, 10), (2, 14)):
+        assert MOTIONS_OF_GENERATOR[generator].fewest_max_steps == fewest
+        SimConfig.for_generator(generator, max_steps=fewest).validate()
+        with pytest.raises(SimConfigError, match=rf"--max-steps must be in \[{fewest}, 200\] for generator {generator}"):
+            SimConfig.for_generator(generator, max_steps=fewest - 1).validate()
+    for generator in ("1", "2"):
+        code = cli_simulate.main(["--out", str(tmp_path / generator), "--generator", generator, "--max-steps", "8",
+                                  "--episodes", "1", "--no-progress"])
+        err = capsys.readouterr().err
+        assert code == 2 and "--max-steps must be in" in err and len(err.strip().splitlines()) == 1
+        assert not (tmp_path / generator).exists()
+    # below the bound (propose does not validate), every draw is refused for its steps, and the message says so
+    cfg = SimConfig(**(TINY | dict(max_steps=5)))
+    bed = Bed(3, cfg)
+    rejected: dict[str, int] = {}
+    assert propose("push", np.random.default_rng(0), bed, bed.positions(), rejected=rejected, tries=50) is None
+    assert sum(rejected.values()) == 50 and rejected[STEP_LIMIT] > 25
+    message = no_motion_message(3, "push", rejected, cfg)
+    assert "--max-steps 5 is too few for generator 1" in message and "too small" not in message

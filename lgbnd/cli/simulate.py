@@ -29,7 +29,7 @@ from lgbnd.sim.dataset import (
     write_json,
     write_shard,
 )
-from lgbnd.sim.episode import DEFAULT_GENERATOR, GENERATORS, Material, SimConfig, SimConfigError
+from lgbnd.sim.episode import DEFAULT_GENERATOR, GENERATORS, MOTIONS_OF_GENERATOR, Material, SimConfig, SimConfigError
 from lgbnd.model.tool import ScoopGeometry
 
 PROG = "lgbnd simulate"
@@ -80,7 +80,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--roughness", type=_range, default=d.roughness_range, metavar="LOW,HIGH",
                    help="range of diamond-square roughness in (0,1] (default %s,%s)" % d.roughness_range)
     p.add_argument("--max-steps", type=int, default=None,
-                   help=f"max 0.1 s steps per episode (default {d.max_steps}; generator 1: {SimConfig().max_steps})")
+                   help=f"max 0.1 s steps per episode (default {d.max_steps}; generator 1: {SimConfig().max_steps}); at "
+                        f"least {MOTIONS_OF_GENERATOR[d.generator].fewest_max_steps} (generator 1: "
+                        f"{MOTIONS_OF_GENERATOR[1].fewest_max_steps}): fewer fit almost none of the generator's pushes")
     p.add_argument("--tracked", type=int, default=d.n_tracked, help=f"tracked particles per episode (default {d.n_tracked})")
     p.add_argument("--dt", type=float, default=d.dt, help=f"physics step, s (default {d.dt})")
     p.add_argument("--position-iterations", type=int, default=d.position_iterations,

@@ -138,7 +138,10 @@ class SimConfig:
                f"--dt must divide {STEP_SECONDS} s and be in [1e-4, 0.05], got {self.dt}")
         _check(1 <= self.position_iterations <= 64, f"position iterations must be in [1, 64], got {self.position_iterations}")
         _check(1 <= self.episodes_per_bed <= 100, f"--episodes-per-bed must be in [1, 100], got {self.episodes_per_bed}")
-        _check(8 <= self.max_steps <= 200, f"--max-steps must be in [8, 200], got {self.max_steps}")
+        fewest = MOTIONS_OF_GENERATOR[self.generator].fewest_max_steps
+        _check(fewest <= self.max_steps <= 200,
+               f"--max-steps must be in [{fewest}, 200] for generator {self.generator} (in fewer steps almost none of "
+               f"its pushes fit, and every bed fails), got {self.max_steps}")
         _check(1 <= self.n_tracked, f"--tracked must be positive, got {self.n_tracked}")
         _check(0 <= self.p_scoop <= 1, f"p_scoop must be in [0, 1], got {self.p_scoop}")
         _check(0 <= self.p_revisit <= 1, f"--revisit must be in [0, 1], got {self.p_revisit}")
@@ -466,6 +469,9 @@ class MotionRanges:
     curl_over_attack: tuple[float, float]
     push: dict[str, tuple[float, float]]
     dump_height: tuple[float, float]
+    # the smallest --max-steps that works: about 5% of the pushes drawn fit in it (measured), so an episode's
+    # 200 draws find one all but once in 10^4; at 8 steps 0.1% (generator 1) or 0.04% (2) fit and every bed fails
+    fewest_max_steps: int
 
     def box(self) -> dict[str, dict[str, tuple[float, float]]]:
         """Per trajectory family, the box of parameter values the episodes span (scoops and pushes together
@@ -486,7 +492,7 @@ MOTIONS_OF_GENERATOR = {
         curl_over_attack=(0.25, 0.6),
         push={"depth": (0.008, 0.03), "attack": (0.0, 0.3), "drag_length": (0.04, 0.20), "drag_dz": (-0.01, 0.01),
               "lift": (0.0, 0.03)},
-        dump_height=(0.05, 0.12)),
+        dump_height=(0.05, 0.12), fewest_max_steps=10),
     # the motions that dig: the planners' whole pds box but for drags under 4 cm (deep, long drags that
     # fill the scoop, full curls, lifts that clear the terrain) and dumps from up to 25 cm
     2: MotionRanges(
@@ -495,7 +501,7 @@ MOTIONS_OF_GENERATOR = {
         curl_over_attack=(0.2, 1.6),
         push={"depth": (0.005, 0.06), "attack": (0.0, 0.5), "drag_length": (0.04, 0.30), "drag_dz": (-0.04, 0.04),
               "lift": (0.0, 0.08)},
-        dump_height=(0.03, 0.25)),
+        dump_height=(0.03, 0.25), fewest_max_steps=14),
 }
 # what else differs from SimConfig()'s (generator 1's) settings: generator 2's motions take up to 9.5 s; half
 # its scoops and pushes cut into the last one's ground (the states digging makes); more scoops than
@@ -525,16 +531,24 @@ def _uniform(rng: np.random.Generator, lo: float, hi: float) -> float:
 
 REVISIT_OFFSET = 0.04  # m, a revisiting entry point lies within this of the last cut's, per axis
 REVISIT_YAW = 0.75  # rad, and its heading within this of that cut's
+STEP_LIMIT = "more steps than --max-steps"  # the reason ``propose`` counts for a draw too long for the episode
 
 
 def propose(mode: str, rng: np.random.Generator, bed: Bed, pos: np.ndarray, carry_pitch: float = 0.0,
             avoid_xy: np.ndarray | None = None, near: tuple[float, float, float] | None = None,
-            tries: int = 200) -> tuple[TrajectoryParams, np.ndarray, float] | None:
+            tries: int = 200, rejected: dict[str, int] | None = None) -> tuple[TrajectoryParams, np.ndarray, float] | None:
     """Sample parameters for ``mode`` (scoop / push / dump) whose whole motion stays in the bed.
 
     ``near`` (x, y, yaw of an earlier scoop or push's entry) keeps a scoop or push's entry point and heading
-    close to it. Returns (params, poses, surface_z) or None when no valid sample was found.
+    close to it. Returns (params, poses, surface_z) or None when no valid sample was found. ``rejected``, if
+    given, counts the draws refused by reason, so a failure can name its cause; counting draws
+    no random number.
     """
+    rejected = {} if rejected is None else rejected
+
+    def refuse(reason: str) -> None:
+        rejected[reason] = rejected.get(reason, 0) + 1
+
     cfg = bed.cfg
     ranges = MOTIONS_OF_GENERATOR[cfg.generator]
     lim = cfg.bed_side / 2 - cfg.wall_margin
@@ -565,17 +579,24 @@ def propose(mode: str, rng: np.random.Generator, bed: Bed, pos: np.ndarray, carr
                               curl=0.0, lift=_uniform(rng, *r["lift"]))
             params = TrajectoryParams.from_dict("pds", values)
         # footprint of the whole motion relative to the entry point, then an entry point that keeps it in the bed
-        foot = bed.tool_extremes(trajectory_poses(params, 0.0))[:, :2]
+        relative = trajectory_poses(params, 0.0)
+        foot = bed.tool_extremes(relative)[:, :2]
+        # a draw refused for several reasons counts once, for its steps first (they depend on nothing else);
+        # the draw goes on to its entry point either way, so the random numbers drawn stay as they were
+        too_long = len(relative) - 1 > cfg.max_steps
         lo, hi = -lim - foot.min(axis=0), lim - foot.max(axis=0)
         if np.any(lo > hi):
+            refuse(STEP_LIMIT if too_long else "wider than the bed")
             continue
         if near is not None:
             x, y = (float(near[i] + rng.uniform(-REVISIT_OFFSET, REVISIT_OFFSET)) for i in range(2))
             if not (lo[0] <= x <= hi[0] and lo[1] <= y <= hi[1]):
+                refuse(STEP_LIMIT if too_long else "off the bed next to the last cut")
                 continue
         else:
             x, y = (float(v) for v in rng.uniform(lo, hi))
         if mode == "dump" and avoid_xy is not None and math.hypot(x - avoid_xy[0], y - avoid_xy[1]) < 0.10:
+            refuse(STEP_LIMIT if too_long else "where the load came from")
             continue
         values["x"], values["y"] = x, y
         params = TrajectoryParams.from_dict(params.family, values)
@@ -583,7 +604,21 @@ def propose(mode: str, rng: np.random.Generator, bed: Bed, pos: np.ndarray, carr
         poses = trajectory_poses(params, sz)
         if bed.trajectory_ok(poses):
             return params, poses, sz
+        refuse(STEP_LIMIT if too_long else "into the walls or the floor")
     return None
+
+
+def no_motion_message(seed: int, mode: str, rejected: dict[str, int], cfg: SimConfig) -> str:
+    """Why a bed found no ``mode`` motion, from ``propose``'s counts: the step limit, or a bed too small or
+    too thin for the scoop."""
+    total = sum(rejected.values())
+    counts = ", ".join(f"{n} {reason}" for reason, n in sorted(rejected.items(), key=lambda kv: -kv[1]))
+    if rejected.get(STEP_LIMIT, 0) * 2 > total:
+        advice = (f"the step limit is the cause: --max-steps {cfg.max_steps} is too few for generator "
+                  f"{cfg.generator}'s motions; raise it")
+    else:
+        advice = "the bed is too small or too thin for the scoop: raise --bed-side or --cubes"
+    return f"bed {seed}: no valid {mode} trajectory found in {total} draws ({counts}); {advice}"
 
 
 # ----------------------------------------------------------------------------- one bed
@@ -697,15 +732,16 @@ def run_bed(seed: int, cfg: SimConfig) -> tuple[dict, list[dict]]:
         near = None
         if mode != "dump" and cfg.p_revisit > 0 and last_cut is not None and rng.uniform() < cfg.p_revisit:
             near = last_cut
-        prop = propose(mode, rng, bed, pos, carry_pitch=carry_pitch, avoid_xy=last_xy, near=near)
+        rejected: dict[str, int] = {}  # why the last search refused its draws, to name the cause if all fail
+        prop = propose(mode, rng, bed, pos, carry_pitch=carry_pitch, avoid_xy=last_xy, near=near, rejected=rejected)
         if prop is None and near is not None:  # no valid motion next to that cut: anywhere
-            near = None
-            prop = propose(mode, rng, bed, pos, carry_pitch=carry_pitch, avoid_xy=last_xy)
+            near, rejected = None, {}
+            prop = propose(mode, rng, bed, pos, carry_pitch=carry_pitch, avoid_xy=last_xy, rejected=rejected)
         if prop is None and mode != "push":  # e.g. a shallow spot: fall back to a push
-            mode = "push"
-            prop = propose(mode, rng, bed, pos)
+            mode, rejected = "push", {}
+            prop = propose(mode, rng, bed, pos, rejected=rejected)
         if prop is None:
-            raise RuntimeError(f"bed {seed}: no valid {mode} trajectory found (bed too small for the scoop?)")
+            raise RuntimeError(no_motion_message(seed, mode, rejected, cfg))
         params, poses, sz = prop
         bed.transit(poses[0], pos)
         bed.hold(3)  # let carried or disturbed material come to rest before recording
