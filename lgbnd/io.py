@@ -10,9 +10,11 @@ from lgbnd_types import Heightmap, ParticleCloud, TerrainError
 
 
 def save_heightmap(hm: Heightmap, path: str | Path) -> None:
-    np.savez_compressed(
-        path, data=hm.data, resolution=hm.resolution, origin=np.array(hm.origin), frame_id=np.array(hm.frame_id)
-    )
+    """Write ``hm`` as a heightmap .npz named exactly ``path`` (numpy would add ``.npz`` to a name without it)."""
+    with open(path, "wb") as f:
+        np.savez_compressed(
+            f, data=hm.data, resolution=hm.resolution, origin=np.array(hm.origin), frame_id=np.array(hm.frame_id)
+        )
 
 
 def load_heightmap(path: str | Path) -> Heightmap:

@@ -149,3 +149,39 @@ def test_heightmap_files_round_trip_and_bad_files_are_named(tmp_path):
         load_heightmap(tmp_path / "b.npz")
     with pytest.raises(TerrainError, match="no such"):
         load_heightmap(tmp_path / "missing.npz")
+
+
+def _lgbnd(capsys, *argv: str) -> tuple[int, str, str]:
+    """``lgbnd ARGV`` in this process: (exit status, stdout, stderr)."""
+    from lgbnd.cli import main
+
+    try:
+        rc = main(list(argv))
+    except SystemExit as e:  # argparse errors exit from inside parse_args
+        rc = e.code
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def test_terrain_writes_the_file_it_names_and_refuses_options_it_would_ignore(capsys, tmp_path):
+    """`lgbnd terrain`: --out x.txt wrote x.txt.npz saying "wrote x.txt"; --resolution 1 gave 2x2 cells of
+    20 cm; the bumpy options were ignored for the other kinds. Each is now one line naming the option."""
+    from lgbnd.io import load_heightmap, save_heightmap
+
+    def refused(*argv: str, mentions: str) -> None:
+        rc, out, err = _lgbnd(capsys, "terrain", *argv)
+        lines = err.strip().splitlines()
+        assert rc == 2 and len(lines) == 1 and mentions in lines[0] and "Traceback" not in err, (argv, rc, err)
+
+    refused("bumpy", "--out", str(tmp_path / "x.txt"), mentions="--out")
+    refused("bumpy", "--out", str(tmp_path / "r.npz"), "--resolution", "1", mentions="--resolution")
+    refused("default", "--out", str(tmp_path / "d.npz"), "--seed", "3", "--amplitude", "0.02", mentions="--seed, --amplitude")
+    refused("hole", "--out", str(tmp_path / "h.npz"), "--side", "0.3", mentions="--side")
+    refused("bumpy", "--out", str(tmp_path / "b.npz"), "--depth", "0.02", mentions="--depth")
+    assert not list(tmp_path.iterdir())  # nothing written by a refused command
+    rc, out, err = _lgbnd(capsys, "terrain", "bumpy", "--out", str(tmp_path / "coarse.NPZ"), "--resolution", "0.1")
+    assert rc == 0 and out.startswith(f"wrote {tmp_path / 'coarse.NPZ'}: bumpy 4x4 cells of 10 cm"), err
+    assert [p.name for p in tmp_path.iterdir()] == ["coarse.NPZ"]  # exactly the name it says
+    assert load_heightmap(tmp_path / "coarse.NPZ").shape == (4, 4)
+    save_heightmap(load_heightmap(tmp_path / "coarse.NPZ"), tmp_path / "plain")  # the library writes its name too
+    assert (tmp_path / "plain").is_file() and not (tmp_path / "plain.npz").exists()

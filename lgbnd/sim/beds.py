@@ -19,12 +19,28 @@ def default_bed() -> Heightmap:
     return Heightmap((0.05 + 0.01 * np.sin(2 * x)[None] * np.cos(x)[:, None]).astype(np.float32), 0.025)
 
 
+MIN_CELLS = 4  # a side of a bumpy bed: fewer cells show no bumps (1 cm on a 4 cm bed made 2x2 cells of 2 cm)
+
+
+def bumpy_cells(side: float, resolution: float) -> int:
+    """Cells a side of a ``side`` m bumpy bed at about ``resolution`` m per cell (the cells are ``side / n``);
+    fewer than ``MIN_CELLS`` is a ValueError."""
+    if not (np.isfinite(side) and side > 0 and np.isfinite(resolution) and resolution > 0):
+        raise ValueError(f"side and resolution must be positive numbers of metres, got {side}, {resolution}")
+    n = int(round(side / resolution))
+    if n < MIN_CELLS:
+        raise ValueError(f"{n} cell(s) a side; a bumpy bed needs at least {MIN_CELLS} (a resolution of at most "
+                         f"{side / (MIN_CELLS - 0.5):.3g} m, as cells a side are side / resolution rounded)")
+    return n
+
+
 def bumpy_bed(seed: int, side: float = 0.4, resolution: float = 0.0125, height: float = 0.05,
               amplitude: float = 0.01, roughness: float = 0.5) -> Heightmap:
-    """A diamond-square surface (the simulator's bed generator) ``height`` high, +-``amplitude``."""
+    """A diamond-square surface (the simulator's bed generator) ``height`` high, +-``amplitude``, on
+    ``bumpy_cells`` cells a side."""
     from lgbnd.sim.terrain_gen import TerrainParams, sample_surface
 
-    n = max(2, int(round(side / resolution)))
+    n = bumpy_cells(side, resolution)
     z = sample_surface(TerrainParams(seed=seed, roughness=roughness, amplitude=amplitude), side, n)
     return Heightmap((height + np.asarray(z)).astype(np.float32).reshape(n, n), side / n, (0.0, 0.0))
 
