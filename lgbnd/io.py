@@ -1,57 +1,70 @@
-"""Reading and writing terrains as files (.npz heightmaps, .npy / .ply / .pcd clouds)."""
+"""Reading and writing terrains as files (.npz heightmaps, .npy / .ply / .pcd clouds).
+
+The numpy-only readers live in ``lgbnd_types.files`` (so the SDK reads the same files); this module adds
+the .ply / .pcd clouds, which need open3d. Suffixes are compared without case, and every error is one
+``TerrainError`` line naming the file.
+"""
 
 from __future__ import annotations
 
+import contextlib
+import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from lgbnd_types import Heightmap, ParticleCloud, TerrainError
+from lgbnd_types import ParticleCloud, TerrainError
+from lgbnd_types.files import (
+    CLOUD_SUFFIXES,
+    HEIGHTMAP_SUFFIXES,
+    cloud_of_file,
+    is_cloud_file,
+    load_cloud_npy,
+    load_heightmap,
+    save_heightmap,
+)
+
+__all__ = ["CLOUD_SUFFIXES", "HEIGHTMAP_SUFFIXES", "is_cloud_file", "load_cloud", "load_heightmap", "save_heightmap"]
 
 
-def save_heightmap(hm: Heightmap, path: str | Path) -> None:
-    """Write ``hm`` as a heightmap .npz named exactly ``path`` (numpy would add ``.npz`` to a name without it)."""
-    with open(path, "wb") as f:
-        np.savez_compressed(
-            f, data=hm.data, resolution=hm.resolution, origin=np.array(hm.origin), frame_id=np.array(hm.frame_id)
-        )
-
-
-def load_heightmap(path: str | Path) -> Heightmap:
-    path = Path(path)
-    if not path.is_file():
-        raise TerrainError(f"{path}: no such heightmap file")
-    try:
-        f = np.load(path, allow_pickle=False)
-    except (ValueError, OSError) as e:
-        raise TerrainError(f"{path}: unreadable ({e})") from None
-    if not isinstance(f, np.lib.npyio.NpzFile):
-        raise TerrainError(f"{path}: not a heightmap .npz (save one with lgbnd.io.save_heightmap)")
-    with f:
+@contextlib.contextmanager
+def _native_stderr_captured():
+    """Collect what C libraries write to file descriptor 2 (open3d's PLY reader prints its complaints
+    there, past Python's sys.stderr) into the yielded list, instead of the user's terminal. Used for one
+    file read on the command line; the descriptor is the process's, so not for a threaded server."""
+    lines: list[str] = []
+    saved = os.dup(2)
+    with tempfile.TemporaryFile(mode="w+b") as sink:
+        os.dup2(sink.fileno(), 2)
         try:
-            fields = f["data"], float(f["resolution"]), tuple(f["origin"]), str(f["frame_id"])
-        except (KeyError, ValueError, TypeError) as e:
-            raise TerrainError(f"{path}: not a heightmap .npz (needs data, resolution, origin, frame_id): {e}") from None
-        try:
-            return Heightmap(*fields)
-        except TerrainError as e:  # a heightmap .npz, but with bad values (inf, ...)
-            raise TerrainError(f"{path}: {e}") from None
+            yield lines
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            sink.seek(0)
+            lines.extend(line.strip() for line in sink.read().decode(errors="replace").splitlines() if line.strip())
 
 
 def load_cloud(path: str | Path) -> ParticleCloud:
     """(N, 3) cloud from .npy, or .ply / .pcd through open3d (optional dependency)."""
     path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".npy":
+        return load_cloud_npy(path)
+    if suffix not in CLOUD_SUFFIXES:
+        raise TerrainError(f"{path}: unsupported cloud format {path.suffix!r} (use .npy, .ply or .pcd)")
     if not path.is_file():
         raise TerrainError(f"{path}: no such point-cloud file")
-    if path.suffix == ".npy":
-        try:
-            return ParticleCloud(np.load(path, allow_pickle=False))
-        except (ValueError, OSError) as e:  # TerrainError too: name the file
-            raise TerrainError(f"{path}: not an (N, 3) point cloud .npy: {e}") from None
-    if path.suffix in (".ply", ".pcd"):
-        try:
-            import open3d as o3d
-        except ImportError:
-            raise TerrainError(f"{path}: reading {path.suffix} needs open3d (pip install open3d-cpu)") from None
-        return ParticleCloud(np.asarray(o3d.io.read_point_cloud(str(path)).points))
-    raise TerrainError(f"{path}: unsupported cloud format {path.suffix!r} (use .npy, .ply or .pcd)")
+    if path.stat().st_size == 0:
+        raise TerrainError(f"{path}: empty file (no points)")
+    try:
+        import open3d as o3d
+    except ImportError:
+        raise TerrainError(f"{path}: reading {path.suffix} needs open3d (pip install open3d-cpu)") from None
+    with _native_stderr_captured() as complaints, o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        points = np.asarray(o3d.io.read_point_cloud(str(path), format=suffix[1:]).points)
+    if len(points) == 0:
+        why = f" ({complaints[-1]})" if complaints else ""
+        raise TerrainError(f"{path}: no points read: not a {suffix} point cloud, or one without vertices{why}")
+    return cloud_of_file(path, points)

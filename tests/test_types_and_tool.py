@@ -185,3 +185,45 @@ def test_terrain_writes_the_file_it_names_and_refuses_options_it_would_ignore(ca
     assert load_heightmap(tmp_path / "coarse.NPZ").shape == (4, 4)
     save_heightmap(load_heightmap(tmp_path / "coarse.NPZ"), tmp_path / "plain")  # the library writes its name too
     assert (tmp_path / "plain").is_file() and not (tmp_path / "plain.npz").exists()
+
+
+def test_terrain_files_that_are_not_what_they_claim_are_one_line_naming_the_file(tmp_path, capfd):
+    """A text file given as a heightmap answered with numpy's allow_pickle advice; an empty .ply leaked
+    open3d's warnings and an error without the file's name; suffixes were case-sensitive."""
+    from lgbnd.io import load_cloud, load_heightmap, save_heightmap
+
+    def error_of(load, path) -> str:
+        with pytest.raises(TerrainError) as caught:
+            load(path)
+        message = str(caught.value)
+        assert message.startswith(f"{path}: ") and "\n" not in message and "allow_pickle" not in message, message
+        return message
+
+    text = tmp_path / "hostname"
+    text.write_text("build-host\n")
+    assert "not a numpy file" in error_of(load_heightmap, text)
+    pickled = tmp_path / "objects.npy"
+    np.save(pickled, np.array([{"x": 1}], dtype=object), allow_pickle=True)
+    assert "Python objects" in error_of(load_cloud, pickled)
+    upper = tmp_path / "cloud.NPY"
+    with open(upper, "wb") as f:
+        np.save(f, np.random.default_rng(0).random((50, 3)))
+    assert len(load_cloud(upper)) == 50  # a cloud whatever the case of its suffix
+    assert "a point cloud" in error_of(load_heightmap, upper)
+    hm = Heightmap(np.full((3, 3), 0.05, np.float32), 0.1)
+    save_heightmap(hm, tmp_path / "bed.NPZ")
+    assert load_heightmap(tmp_path / "bed.NPZ").shape == (3, 3)
+    pytest.importorskip("open3d")
+    capfd.readouterr()
+    empty = tmp_path / "empty.ply"
+    empty.write_bytes(b"")
+    assert "empty" in error_of(load_cloud, empty)
+    no_vertices = tmp_path / "none.PLY"
+    no_vertices.write_text("ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\n"
+                           "property float z\nend_header\n")
+    assert "no points" in error_of(load_cloud, no_vertices)
+    garbled = tmp_path / "garbled.ply"
+    garbled.write_text("ply\nnot a header\n")
+    assert "no points" in error_of(load_cloud, garbled)
+    leaked = capfd.readouterr()
+    assert leaked.out == "" and leaked.err == "", leaked  # open3d's own complaints do not reach the terminal

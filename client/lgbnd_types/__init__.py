@@ -37,6 +37,7 @@ from lgbnd_types.trajectory import (
     param_bounds,
 )
 from lgbnd_types.verdict import VERDICTS, PlanVerdict
+from lgbnd_types.files import is_cloud_file, load_cloud_npy, load_heightmap, save_heightmap
 
 __all__ = [
     "MOTIONS",
@@ -65,7 +66,11 @@ __all__ = [
     "fill_count",
     "fill_lattice",
     "heightmap_to_particles",
+    "is_cloud_file",
+    "load_cloud_npy",
+    "load_heightmap",
     "param_bounds",
     "particles_to_heightmap",
+    "save_heightmap",
     "surface_height",
 ]
