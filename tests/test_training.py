@@ -229,3 +229,37 @@ def test_the_training_optimiser_is_torchs_per_tensor_adam_bit_for_bit():
             opt.step()
     assert all(torch.equal(a, b) for a, b in zip(fast, slow))
     assert not all(torch.equal(a, p) for a, p in zip(fast, gnn.parameters()))  # the steps moved the weights
+
+
+def test_a_resume_with_another_recipe_is_refused_and_ship_keeps_an_existing_name(tmp_path, capsys):
+    """`lgbnd train dynamics --out RUN` without the recipe flags resumed a run trained with others and mixed
+    them; `lgbnd ship` overwrote --name silently. Both are one line now, naming what differs."""
+    run = tmp_path / "run"
+    recipe = ["--region", "proposer", "--pushforward", "0.5", "--noise", "5e-4", "--carry-prior"]
+    common = ["train", "dynamics", "--data", str(FIXTURE), "--out", str(run), "--batch", "2", "--checkpoint-every", "2"]
+    assert main(common + ["--steps", "2"] + recipe) == 0
+    capsys.readouterr()
+    assert main(common + ["--steps", "4"]) == 2  # the recipe flags left out
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "another recipe (step_2)" in err, err
+    for named in ("--region proposer there, moving here", "--pushforward 0.5 there, 0 here",
+                  "--noise 0.0005 there, 0.0002 here", "--carry-prior True there, unset here"):
+        assert named in err, (named, err)
+    assert not (run / "step_4").exists()
+    assert main(common + ["--steps", "4"] + recipe) == 0  # the same recipe, a longer schedule: resumed
+    assert (run / "step_4" / "config.json").is_file()
+    capsys.readouterr()
+
+    models = tmp_path / "models"
+    ship = ["ship", "--checkpoint", str(run / "final"), "--name", "m", "--models-dir", str(models)]
+    assert main(ship) == 0
+    (models / "m" / "notes.txt").write_text("kept unless replaced\n")
+    capsys.readouterr()
+    assert main(ship) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--name m" in err and "--force" in err, err
+    assert (models / "m" / "notes.txt").is_file()  # untouched
+    assert main(ship + ["--force"]) == 0
+    assert "replacing" in capsys.readouterr().out
+    assert sorted(p.name for p in models.iterdir()) == ["m"]  # no staging folder left behind
+    assert not (models / "m" / "notes.txt").exists() and load_checkpoint(models / "m").terrain_density is not None

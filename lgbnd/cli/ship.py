@@ -102,10 +102,8 @@ def _stamp_density(dest: Path, density: float, data: str, command: str | None = 
 
 
 def cmd_ship(args) -> None:
-    from lgbnd.model.checkpoint import CONFIG, WEIGHTS, load_checkpoint, read_config  # torch: only when shipping
-    from lgbnd.model.machine import describe_machine
+    from lgbnd.model.checkpoint import WEIGHTS, load_checkpoint  # torch: only when shipping
     from lgbnd.model.models_dir import models_dir
-    from lgbnd.sim.dataset import data_dirs
 
     src = Path(args.checkpoint)
     model = load_checkpoint(src)  # validates the checkpoint before anything is copied
@@ -115,12 +113,41 @@ def cmd_ship(args) -> None:
     in_place = dest.resolve() == src.resolve()
     if in_place and not args.measure_density:
         raise ValueError(f"{src} is already shipped as {args.name!r}; in place, only --measure-density DATA applies")
+    if not in_place and dest.exists() and not args.force:
+        raise ValueError(f"--name {args.name}: {dest} already exists; give --force to replace it, or another --name")
     density = measured_density(args.measure_density) if args.measure_density else None  # before anything is written
     if in_place:  # re-shipping in place: only (re)measure the density
         _stamp_density(dest, density, args.measure_density, args.data_command)
         print(f"{dest}: terrain.density = {density:.4g} per m^3")
         return
-    dest.mkdir(parents=True, exist_ok=True)
+    # written next to its place and moved there whole: a failure half-way leaves a shipped model as it was
+    staging = dest.parent / f".{args.name}.shipping"
+    shutil.rmtree(staging, ignore_errors=True)
+    staging.mkdir(parents=True)
+    try:
+        _write_shipped(staging, src, model, density, args)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    replacing = dest.exists()  # with --force
+    if replacing:
+        replaced = dest.parent / f".{args.name}.replaced"
+        shutil.rmtree(replaced, ignore_errors=True)
+        dest.rename(replaced)
+        staging.rename(dest)
+        shutil.rmtree(replaced, ignore_errors=True)
+    else:
+        staging.rename(dest)
+    print(f"shipped {dest} ({(dest / WEIGHTS).stat().st_size / 1e6:.1f} MB weights)"
+          + (", replacing the model of that name" if replacing else ""))
+
+
+def _write_shipped(dest: Path, src: Path, model, density: float | None, args) -> None:
+    """The shipped checkpoint in ``dest``: weights, config and the model card."""
+    from lgbnd.model.checkpoint import CONFIG, WEIGHTS, read_config
+    from lgbnd.model.machine import describe_machine
+    from lgbnd.sim.dataset import data_dirs
+
     for f in (WEIGHTS, CONFIG):
         shutil.copy2(src / f, dest / f)
     extra = read_config(src)["extra"]
@@ -173,13 +200,13 @@ def cmd_ship(args) -> None:
     elif model.terrain_density is not None:
         with (dest / "MODEL_CARD.md").open("a") as card:
             card.write("\n" + "\n".join(_density_section(model.terrain_density, extra.get("train", {}).get("data", "?"))) + "\n")
-    print(f"shipped {dest} ({(dest / WEIGHTS).stat().st_size / 1e6:.1f} MB weights)")
 
 
 def register(sub) -> None:
     p = sub.add_parser("ship", help="copy a trained checkpoint into models/ and write its model card")
     p.add_argument("--checkpoint", required=True, help="the run's final checkpoint folder")
-    p.add_argument("--name", required=True, help="folder name under models/")
+    p.add_argument("--name", required=True, help="folder name under models/ (an existing one only with --force)")
+    p.add_argument("--force", action="store_true", help="replace the model already shipped as --name")
     p.add_argument("--models-dir", default=None, help="default: LGBND_MODELS_DIR or the checkout's models/")
     p.add_argument("--data", help="dataset folder(s) the model was trained on, joined by ':' (for the card)")
     p.add_argument("--data-command", help="the command that generated the data")

@@ -25,6 +25,7 @@ default is v0's recipe, measured against the others in docs/data-and-training.md
 from __future__ import annotations
 
 import csv
+import json
 import random
 import time
 from dataclasses import asdict, dataclass, field
@@ -232,6 +233,49 @@ def _latest(out: Path) -> tuple[Path | None, int]:
     return (ckpts[-1], int(ckpts[-1].name.split("_")[1])) if ckpts else (None, 0)
 
 
+# A resume continues the run in ``out`` with the recipe it was trained with: fields that change what a run
+# learns must match the latest checkpoint's record. Not compared: where it reads and writes (a dataset may
+# move), --steps (a resume may extend the schedule, as the v1 recipe does), the device, how often it saves
+# and the normaliser batches (measured once, at the start).
+NOT_RECIPE = ("data", "out", "steps", "device", "checkpoint_every", "stats_batches")
+ROI_ONLY = ("min_component", "miss_weight")
+RECIPE_FIELDS = {  # the extra key each trainer records its TrainConfig under -> the fields it reads
+    "train": tuple(f for f in TrainConfig.__dataclass_fields__ if f not in NOT_RECIPE + ROI_ONLY),
+    "train_roi": ("batch", "lr", "lr_final", "seed", "moving_threshold", "margin", "min_component", "miss_weight",
+                  "shuffle_buffer"),
+    "train_cnn": ("batch", "lr", "lr_final", "seed", "shuffle_buffer"),
+}
+# the fields `lgbnd train` sets with an option of the same name (--loss-weighting, ...)
+RECIPE_OPTIONS = ("batch", "lr", "seed", "noise", "margin", "region", "pushforward", "loss_weighting", "feature_floor")
+
+
+def _shown(value) -> str:
+    return "unset" if value is None else f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def check_resume_recipe(resume: Path, cfg: TrainConfig, key: str = "train") -> None:
+    """A ValueError naming every option whose value differs from the one ``resume`` (the latest checkpoint
+    of ``cfg.out``) was trained with; nothing to compare when it records no ``key`` (copied in from
+    elsewhere, or from before the record)."""
+    recorded = json.loads((resume / "config.json").read_text()).get("extra", {}).get(key)  # GNN or CNN checkpoint
+    if not isinstance(recorded, dict):
+        return
+    have = {**asdict(TrainConfig(data="", out="")), **recorded}  # a field added since reads as its default
+    want = asdict(cfg)
+    differ = []
+    for name in RECIPE_FIELDS[key]:
+        if name in ("gnn", "roi"):  # per override: --hidden, --carry-prior, ...
+            a, b = have.get(name) or {}, want[name] or {}
+            differ += [(f"--{k.replace('_', '-')}" if name == "gnn" else f"roi.{k}", a.get(k), b.get(k))
+                       for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+        elif have[name] != want[name]:  # named by its option, or by the field where it has none (lr_final)
+            differ.append((f"--{name.replace('_', '-')}" if name in RECIPE_OPTIONS else name, have[name], want[name]))
+    if differ:
+        details = "; ".join(f"{option} {_shown(a)} there, {_shown(b)} here" for option, a, b in differ)
+        raise ValueError(f"--out {cfg.out} holds a run trained with another recipe ({resume.name}): {details}; "
+                         f"give its options to resume it, or another --out")
+
+
 def _log_row(path: Path, row: dict) -> None:
     new = not path.exists()
     with path.open("a", newline="") as f:
@@ -297,6 +341,8 @@ def train_dynamics(cfg: TrainConfig, base: str | None = None, progress: bool = T
     reader = WindowReader(cfg.data, history=GNNConfig(**cfg.gnn).history + 1, future=future, shuffle=True, seed=cfg.seed)
     stream = shuffled_windows(reader, cfg.shuffle_buffer, cfg.seed)
     resume, start = _latest(out)
+    if resume is not None:
+        check_resume_recipe(resume, cfg, "train")
     # fine-tuning: a base whose trained GNN is kept keeps the normalisers its weights were trained
     # with (re-measuring them would shift every input under the trained weights)
     keep_normalizers = resume is not None
@@ -406,6 +452,7 @@ def train_roi(cfg: TrainConfig, base: str | None, progress: bool = True) -> Path
     torch.manual_seed(cfg.seed)
     resume, start = _latest(out)
     if resume is not None:
+        check_resume_recipe(resume, cfg, "train_roi")
         model = load_checkpoint(resume, cfg.device)
     elif base is not None:
         model = load_checkpoint(base, cfg.device)
@@ -461,6 +508,8 @@ def train_cnn(cfg: TrainConfig, progress: bool = True) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     resume, start = _latest(out)
+    if resume is not None:
+        check_resume_recipe(resume, cfg, "train_cnn")
     model = load_cnn(resume).train() if resume is not None else HeightmapCNN(CNNConfig()).train()
     h = model.config.history
     stream = shuffled_windows(WindowReader(cfg.data, history=h + 1, future=1, shuffle=True, seed=cfg.seed),
