@@ -2,6 +2,7 @@
 
     python bench/ablation_table.py OUT_DIR
 """
+import argparse
 import json
 import sys
 from pathlib import Path
@@ -12,7 +13,7 @@ ORDER = ["full", "no_carry", "no_pushforward", "region_moving", "particle_weight
 def main(out: Path) -> None:
     runs = {p.parent.name: json.loads(p.read_text()) for p in out.glob("*/eval.json")}
     if not runs:
-        sys.exit(f"{out}: no */eval.json")
+        sys.exit(f"ablation_table: {out}: no */eval.json (run bench/recipe_ablations.sh OUT_DIR first)")
     first = next(iter(runs.values()))
     rows = ["| variant | 10-step heightmap L1 (mm) | vs no motion / rigid carry | false motion (mm) | 1-step moving (mm) "
             "| trajectory L1 (mm) | vs no motion / rigid carry | scoop load pred / sim | RoI |", "|" + "---|" * 9]
@@ -34,5 +35,15 @@ def main(out: Path) -> None:
     print("\n".join(rows))
 
 
+def parse_args(argv=None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(prog="ablation_table.py", description=__doc__.split("\n")[0])
+    ap.add_argument("out_dir", type=Path, metavar="OUT_DIR",
+                    help="the folder bench/recipe_ablations.sh wrote: one VARIANT/eval.json per recipe variant")
+    args = ap.parse_args(argv)
+    if not args.out_dir.is_dir():
+        ap.error(f"OUT_DIR {str(args.out_dir)!r}: no such folder")
+    return args
+
+
 if __name__ == "__main__":
-    main(Path(sys.argv[1]))
+    main(parse_args().out_dir)

@@ -1,8 +1,9 @@
 """The step of an earlier commit against the current one, in one process, call by call.
 
 On shared machines the speed of one configuration drifts by 30% within minutes, so two processes
-run one after the other cannot resolve a 10% change. This checks out ``--base`` into a temporary
-git worktree, copies its ``lgbnd`` package in as ``lgbnd_base`` (imports renamed), loads the same
+run one after the other cannot resolve a 10% change. This extracts ``--base``'s ``lgbnd`` package
+(``git archive``: no worktree, nothing written into the checkout) into a temporary folder as
+``lgbnd_base`` (imports renamed), loads the same
 checkpoint with both and alternates their steps on bench_step's mid-drag windows. Prints the CPU
 time per sample-step of each (``time.thread_time``, medians), the median and quartiles of the
 per-pair ratios, and the largest difference of their displacements. Both share this process's
@@ -21,10 +22,13 @@ difference in one step can move some particles by centimetres at the end of a sc
 from __future__ import annotations
 
 import argparse
+import importlib
+import io
 import re
 import shutil
 import subprocess
 import sys
+import tarfile
 import tempfile
 import time
 from pathlib import Path
@@ -41,25 +45,36 @@ from lgbnd.model.machine import describe_machine  # noqa: E402
 from lgbnd.model.models_dir import default_checkpoint  # noqa: E402
 
 
-def import_base(commit: str, into: Path):
-    """The ``lgbnd`` package of ``commit`` as the module ``lgbnd_base`` (its own imports renamed)."""
+class BaseModules:
+    """The modules of the earlier commit's package that the comparison calls, wherever its layout put them
+    (``lgbnd/model/`` since the core's subpackages, ``lgbnd/`` before)."""
+
+    def __init__(self, package: str, root: Path):
+        model = "model." if (root / "model" / "checkpoint.py").is_file() else ""
+        self.checkpoint = importlib.import_module(f"{package}.{model}checkpoint")
+        self.dynamics = importlib.import_module(f"{package}.{model}dynamics")
+        self.rollout = importlib.import_module(f"{package}.{model}rollout")
+
+
+def import_base(commit: str, into: Path) -> BaseModules:
+    """The ``lgbnd`` package of ``commit`` as the package ``lgbnd_base`` in ``into`` (its own imports renamed).
+    Read with ``git archive``: the checkout gets no worktree, index change or file."""
     tree = into / "tree"
-    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "-q", str(tree), commit], check=True)
-    try:
-        package = into / "lgbnd_base"
-        shutil.copytree(tree / "lgbnd", package)
-    finally:
-        subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], check=True)
+    tree.mkdir(parents=True)
+    got = subprocess.run(["git", "-C", str(ROOT), "archive", "--format=tar", commit, "lgbnd"], capture_output=True)
+    if got.returncode != 0:
+        raise SystemExit(f"bench_commits: --base {commit}: {got.stderr.decode(errors='replace').strip()}")
+    with tarfile.open(fileobj=io.BytesIO(got.stdout)) as tar:
+        tar.extractall(tree, **({"filter": "data"} if hasattr(tarfile, "data_filter") else {}))
+    package = into / "lgbnd_base"
+    shutil.move(str(tree / "lgbnd"), str(package))
     for path in package.rglob("*.py"):
         text = path.read_text()
         text = re.sub(r"\blgbnd\.(?=[a-z_])", "lgbnd_base.", text)
         text = re.sub(r"\bfrom lgbnd import\b", "from lgbnd_base import", text)
         path.write_text(text)
     sys.path.insert(0, str(into))
-    import lgbnd_base.checkpoint
-    import lgbnd_base.dynamics
-
-    return lgbnd_base
+    return BaseModules("lgbnd_base", package)
 
 
 def main() -> None:
@@ -113,8 +128,6 @@ def rollout_pairs(base, earlier, current, args) -> None:
     from bench_precision import scoop_paths
     from lgbnd.model.rollout import rollout
 
-    import lgbnd_base.rollout  # a rollout only reads the store: both use the same one
-
     store, target, mask = task(0.4, current.fill_density, 0)
     draws = [scoop_paths(store, target, mask, current.scoop, args.rollouts, seed)[0] for seed in range(args.pairs + 1)]
     steps = np.array([len(p) - 1 for paths in draws[1:] for p in paths])
@@ -124,7 +137,7 @@ def rollout_pairs(base, earlier, current, args) -> None:
     print("| batch | base (s / rollout) | current (s / rollout) | speed-up (median pair) | quartiles | "
           "max difference of the final positions (m) |")
     print("|---|---|---|---|---|---|")
-    runs = (("base", earlier, lgbnd_base.rollout.rollout), ("current", current, rollout))
+    runs = (("base", earlier, base.rollout.rollout), ("current", current, rollout))  # both read the same store
     for b in [int(x) for x in args.batches.split(",")]:
         times, finals = {"base": [], "current": []}, {}
         for i, paths in enumerate(draws):  # pair 0 warms up

@@ -82,9 +82,24 @@ def test_plan_summary_counts_executed_worse_and_correlation():
                          plan("improves", 9.8, 8.6)]}]
     text = "\n".join(plan_summary("mppi", trials))
     assert "4 plans" in text and "3 executed (3 predicted to lower the L1, 0 dumps" in text and "1 not" in text
-    assert "1 left the terrain more than 0.5 mm worse (worst +0.80 mm)" in text
+    assert "lowest observed gain -0.80 mm; 1 left the terrain more than 0.5 mm worse" in text
     # over the executed plans only: predicted gains 1, 0.5, 1.2 against observed 1, -0.8, 1
     assert "correlation 0.96" in text, text
+
+
+def test_plan_summary_states_every_number_as_a_gain_when_all_plans_improve():
+    """The summary printed "worst -1.92 mm" for plans that all lowered the L1 (the smallest gain, with the
+    sign of a loss): every number in the line is a gain, + better."""
+    from lgbnd.learn.closed_loop import plan_summary
+
+    def plan(before, predicted):
+        return {"verdict": "improves", "before_l1_mm": before, "predicted_l1_mm": predicted, "rollouts": 8,
+                "iterations": 1, "seconds": 1.0, "family": "pds"}
+
+    trials = [{"l1": [10.0, 7.5, 5.58], "plans": [plan(10.0, 8.0), plan(7.5, 5.0)]}]  # observed gains 2.5, 1.92
+    text = "\n".join(plan_summary("mppi", trials))
+    assert "observed +2.21 mm" in text and "lowest observed gain +1.92 mm" in text, text
+    assert "0 left the terrain more than 0.5 mm worse" in text and "-1.92" not in text and "worst" not in text
 
 
 def test_eval_plan_merges_an_earlier_run_of_the_same_trials(tmp_path, capsys):
@@ -146,3 +161,44 @@ def test_eval_fidelity_judges_candidates_on_replayed_heuristic_states(tmp_path, 
     resumed = json.loads((tmp_path / "a" / "fidelity.json").read_text())["rows"]
     assert "resuming" in capsys.readouterr().out and [r["index"] for r in resumed] == [r["index"] for r in rows]
     assert resumed[: len(partial["rows"])] == partial["rows"]
+
+
+def test_bench_ablation_table_has_help_and_bench_commits_reads_a_commit_outside_the_checkout(tmp_path):
+    """`bench/ablation_table.py --help` was read as a folder named --help; bench_commits added a git
+    worktree to the checkout (left there when it was stopped) and no longer found the core's modules."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import pytest
+
+    root = Path(__file__).resolve().parent.parent
+    helped = subprocess.run([sys.executable, str(root / "bench" / "ablation_table.py"), "--help"],
+                            capture_output=True, text=True)
+    assert helped.returncode == 0 and helped.stdout.startswith("usage: ablation_table.py") and "OUT_DIR" in helped.stdout
+    missing = subprocess.run([sys.executable, str(root / "bench" / "ablation_table.py"), str(tmp_path / "none")],
+                             capture_output=True, text=True)
+    assert missing.returncode == 2 and "no such folder" in missing.stderr and "Traceback" not in missing.stderr
+
+    if not (root / ".git").exists():
+        pytest.skip("not a git checkout")
+    sys.path.insert(0, str(root / "bench"))
+    try:
+        import bench_commits
+
+        def worktrees() -> str:
+            return subprocess.run(["git", "-C", str(root), "worktree", "list", "--porcelain"], capture_output=True,
+                                  text=True, check=True).stdout
+
+        before = worktrees()
+        base = bench_commits.import_base("HEAD", tmp_path)
+        assert worktrees() == before and not (root / ".git" / "worktrees").exists()
+        for module in (base.checkpoint, base.dynamics, base.rollout):
+            assert Path(module.__file__).is_relative_to(tmp_path) and module.__name__.startswith("lgbnd_base.")
+        assert hasattr(base.checkpoint, "load_checkpoint") and hasattr(base.dynamics, "PackedState")
+        with pytest.raises(SystemExit, match="--base no-such-commit"):
+            bench_commits.import_base("no-such-commit", tmp_path / "other")
+    finally:
+        sys.path[:] = [p for p in sys.path if p not in (str(root / "bench"), str(tmp_path))]
+        for name in [n for n in sys.modules if n == "lgbnd_base" or n.startswith("lgbnd_base.")]:
+            del sys.modules[name]

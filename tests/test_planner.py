@@ -825,3 +825,30 @@ def test_model_dynamics_measures_dumps_and_scoops_apart(model, small):
     scoop_seconds = dyn.step_cost.seconds(carrying=False)
     dyn.predict(store, [trajectory_poses(dump, 0.05)], grid, carried=carried_particles(store, "holding", pose, model.scoop))
     assert dyn.step_cost.seconds(carrying=True) > 0 and dyn.step_cost.seconds(carrying=False) == scoop_seconds
+
+
+def test_a_gain_that_reads_as_zero_is_no_gain_for_either_planner(tmp_path, capsys):
+    """A hole 0.5 mm deep in a bumpy bed: the heuristic's best cut lowered the L1 by 0.002 mm, said
+    "improves by 0.00 mm" and exited 0. Both planners share one rule: a scoop counts when it lowers the
+    L1 by at least GAIN_RESOLUTION (0.01 mm, what a verdict shows), never on a tie."""
+    from lgbnd.plan.scene import GAIN_RESOLUTION
+    from lgbnd.sim.beds import bumpy_bed, dig_target
+
+    bed = bumpy_bed(0, resolution=0.025)
+    shallow = dig_target(bed, "hole", depth=0.0005)
+    plan = plan_heuristic(bed, shallow, density=3e5)
+    assert plan.verdict == "no_improvement" and plan.params is None
+    assert 0 < plan.current_score - plan.candidate.score < GAIN_RESOLUTION  # a gain, below what counts
+    assert "a gain too small to trust" in describe(plan)[0]
+    deeper = plan_heuristic(bed, dig_target(bed, "hole", depth=0.01), density=3e5)
+    assert deeper.verdict == "improves" and deeper.gain >= GAIN_RESOLUTION
+    now = 0.004
+    for gain, counts in ((0.0, False), (0.5 * GAIN_RESOLUTION, False), (1.5 * GAIN_RESOLUTION, True), (1e-3, True)):
+        assert beats_doing_nothing("pds", np.array([now - gain]), np.array([True]), now)[0] == counts, gain
+    # the CLI: do nothing, exit 1, never "improves by 0.00 mm"
+    save_heightmap(bed, tmp_path / "bed.npz")
+    save_heightmap(shallow, tmp_path / "shallow.npz")
+    status = main(["plan", "--terrain", str(tmp_path / "bed.npz"), "--target", str(tmp_path / "shallow.npz"),
+                   "--planner", "heuristic", "--density", "3e5"])
+    text = capsys.readouterr().out
+    assert status == 1 and "improves by 0.00" not in text and "no improving plan" in text, text

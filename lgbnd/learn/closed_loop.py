@@ -314,9 +314,10 @@ def plan_summary(planner: str, trials: list[dict]) -> list[str]:
         predicted = np.array([p["before_l1_mm"] - p["predicted_l1_mm"] for p in done])
         worse = -observed > WORSE_MM
         corr = float(np.corrcoef(predicted, observed)[0, 1]) if len(done) > 2 and predicted.std() > 0 else float("nan")
+        # every number a gain (L1 before - after: + is better), the lowest too, whether or not it is a loss
         lines.append(f"  - gain per executed plan, predicted {predicted.mean():+.2f} mm vs observed {observed.mean():+.2f} mm "
-                     f"on average, correlation {corr:.2f}; {int(worse.sum())} left the terrain more than "
-                     f"{WORSE_MM} mm worse (worst {-observed.min():+.2f} mm)")
+                     f"on average, correlation {corr:.2f}; lowest observed gain {observed.min():+.2f} mm; "
+                     f"{int(worse.sum())} left the terrain more than {WORSE_MM} mm worse")
     return lines
 
 

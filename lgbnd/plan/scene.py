@@ -101,20 +101,28 @@ class Scorer:
 
 
 
+# m (0.01 mm): the smallest drop of the L1 that counts as a gain, the resolution every gain is reported in
+# (verdicts, eval plan); the heuristic's cuts of a fraction of a millimetre on a few cells "improved" by
+# 0.002 mm and printed "improves by 0.00 mm"
+GAIN_RESOLUTION = 1e-5
+
+
 def beats_doing_nothing(family: str, scores: np.ndarray, holding_after: np.ndarray, current_score: float,
                         min_gain: float = 0.0) -> np.ndarray:
     """Which candidates are better than doing nothing (the rule both planners use).
 
-    A scoop (pds) must lower the L1 below ``current_score`` by more than ``min_gain`` (m;
-    a margin for the model's error on small gains). A dump must empty the scoop without
-    raising the L1 (dumping on a spoil area leaves the score as it is, and frees the scoop
-    for the next scoop). NaN scores (not evaluated) never qualify.
+    A scoop (pds) must lower the L1 below ``current_score`` by at least ``GAIN_RESOLUTION``
+    and by more than ``min_gain`` (m; a margin for the model's error on small gains): a tie,
+    or a gain that reads as 0.00 mm, is none. A dump must empty the scoop without raising the
+    L1 (dumping on a spoil area leaves the score as it is, and frees the scoop for the next
+    scoop). NaN scores (not evaluated) never qualify.
     """
     scores = np.asarray(scores, np.float64)
     finite = np.isfinite(scores)
     if family == "dump":
         return finite & ~np.asarray(holding_after, bool) & (np.where(finite, scores, np.inf) <= current_score)
-    return finite & (np.where(finite, scores, np.inf) < current_score - min_gain)
+    gain = current_score - np.where(finite, scores, np.inf)
+    return finite & (gain >= GAIN_RESOLUTION) & (gain > min_gain)
 
 
 
