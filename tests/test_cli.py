@@ -83,6 +83,13 @@ OPTION_ERRORS = [  # (argv, what the one line must name)
     (["terrain", "hole", "--out", "/no/such/folder/t.npz"], "--out"),
     (["terrain", "bumpy", "--out", "t.npz", "--resolution", "0"], "--resolution"),
     (["predict", "--bogus"], "--bogus"),
+    # a malformed device: refused when parsed, before torch or a model loads
+    (["predict", "--device", "gpu"], "argument --device: expected auto, cpu, cuda or cuda:N, got 'gpu'"),
+    (["info", "--device", "cuda:x"], "argument --device: expected auto, cpu, cuda or cuda:N"),
+    (["plan", "--terrain", "a.npz", "--target", "b.npz", "--device", "cuda:-1"], "argument --device: expected"),
+    (["serve", "--device", "tpu"], "argument --device: expected"),
+    (["worker", "--device", "mps"], "argument --device: expected"),
+    (["replay", "log.mcap", "--device", "cuda0"], "argument --device: expected"),
 ]
 
 
@@ -265,3 +272,99 @@ def test_plan_out_writes_its_picture_whatever_the_verdict(capsys, tmp_path):
     assert (tmp_path / "plan.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     one_line_error(capsys, "plan", "--terrain", "a.npz", "--target", "b.npz", "--out", str(tmp_path / "plan.npz"),
                    mentions="--out")  # a format the figure cannot be saved in: refused before planning
+
+
+# -- devices (issue 34): one resolver; CUDA asked for where there is none is one line, never a quiet CPU -------
+@pytest.fixture
+def no_cuda(monkeypatch):
+    """This machine as one without CUDA, whatever torch build runs the tests."""
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+
+
+@pytest.fixture
+def two_gpus(monkeypatch):
+    """A machine with two GPUs, as far as resolving a device asks (nothing runs on them)."""
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+
+
+def test_resolve_device_without_cuda(no_cuda):
+    import torch
+
+    from lgbnd.model.machine import DeviceUnavailable, resolve_device
+
+    assert resolve_device("auto") == resolve_device("cpu") == resolve_device(" CPU ") == torch.device("cpu")
+    for text in ("cuda", "cuda:0", "cuda:1"):
+        with pytest.raises(DeviceUnavailable) as refused:
+            resolve_device(text, "--device")
+        line = str(refused.value)
+        assert line.startswith(f"--device {text}: CUDA is not available here") and "\n" not in line, line
+    with pytest.raises(DeviceUnavailable, match=r"^LGBND_DEVICE=cuda: "):  # a variable is named as one
+        resolve_device("cuda", "LGBND_DEVICE")
+
+
+def test_resolve_device_with_gpus(two_gpus):
+    import torch
+
+    from lgbnd.model.machine import DeviceUnavailable, parse_device, resolve_device
+
+    assert resolve_device("auto") == resolve_device("cuda") == resolve_device("cuda:0") == torch.device("cuda", 0)
+    assert resolve_device("CUDA:1") == torch.device("cuda", 1) and resolve_device("cpu") == torch.device("cpu")
+    with pytest.raises(DeviceUnavailable, match=r"^--device cuda:2: no such GPU \(2 visible: cuda:0 to cuda:1\)$"):
+        resolve_device("cuda:2")
+    for text in ("gpu", "cuda:", "cuda:a", "cuda:-1", "cuda1", "auto:0", ""):
+        with pytest.raises(ValueError, match=r"^--device: expected auto, cpu, cuda or cuda:N"):
+            parse_device(text)
+
+
+def test_cuda_on_a_machine_without_it_is_one_line_on_every_command(capsys, no_cuda, files, monkeypatch):
+    """predict, plan, info, replay, serve and worker: exit 2 and one line naming --device (or LGBND_DEVICE),
+    before any model loads or anything connects; never a quiet CPU."""
+    terrain = ("--terrain", str(files / "bed.npz"), "--target", str(files / "bed.npz"))
+    for argv in (["predict"], ["info"], ["plan", *terrain, "--budget", "1"], ["replay", str(files / "notes.mcap")],
+                 ["serve", "--port", "1"], ["worker", "--redis", "redis://127.0.0.1:1/0", "--runner", "synthetic",
+                                             "--model", "m"]):
+        line = one_line_error(capsys, *argv, "--device", "cuda", mentions="--device cuda: CUDA is not available here")
+        assert "give cpu, or auto" in line, line
+    monkeypatch.setenv("LGBND_DEVICE", "cuda:1")
+    for argv in (["serve", "--port", "1"], ["worker", "--runner", "synthetic", "--model", "m"]):
+        one_line_error(capsys, *argv, mentions="LGBND_DEVICE=cuda:1: CUDA is not available here")
+    monkeypatch.setenv("LGBND_DEVICE", "gpu")  # malformed: the variable is named
+    one_line_error(capsys, "serve", mentions="LGBND_DEVICE: expected auto, cpu, cuda or cuda:N, got 'gpu'")
+    one_line_error(capsys, "worker", "--runner", "synthetic", "--model", "m", mentions="LGBND_DEVICE: expected")
+
+
+def test_info_and_predict_say_the_device(capsys, no_cuda):
+    import json
+
+    from lgbnd.model.machine import cpu_name
+
+    for device in ("cpu", "auto"):  # auto without CUDA is the CPU
+        rc, out, err = run(capsys, "info", "--device", device)
+        assert rc == 0, err
+        info = json.loads(out)
+        assert (info["device"], info["device_name"]) == ("cpu", cpu_name()), info
+    rc, out, err = run(capsys, "predict", "--device", "auto")
+    assert rc == 0, err
+    assert f"on cpu ({cpu_name()})" in next(l for l in out.splitlines() if l.startswith("steps:")), out
+
+
+def test_plan_shards_are_cpu_processes(capsys, files, two_gpus):
+    """--shards / --plan-shards split batches over CPU processes: with a GPU it is one line, before anything loads
+    or connects."""
+    line = one_line_error(capsys, "plan", "--terrain", str(files / "bed.npz"), "--target", str(files / "bed.npz"),
+                          "--budget", "1", "--shards", "2", "--device", "auto", mentions="--shards 2")
+    assert "--device auto" in line, line
+    line = one_line_error(capsys, "worker", "--redis", "redis://127.0.0.1:1/0", "--runner", "synthetic", "--model", "m",
+                          "--plan-shards", "2", "--device", "cuda:1", mentions="--plan-shards 2")
+    assert line.endswith("give 1 on cuda:1"), line
+
+
+def test_serve_device_with_the_redis_queue_is_for_the_workers(capsys):
+    """`lgbnd serve --queue redis` runs no model: an explicit --device there is refused, not ignored."""
+    line = one_line_error(capsys, "serve", "--queue", "redis", "--device", "cpu", mentions="--device cpu")
+    assert "lgbnd worker" in line, line

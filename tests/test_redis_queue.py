@@ -163,6 +163,43 @@ def worker_thread(runner, cfg: WorkerConfig):
         th.join(10)
 
 
+# -- the device in the heartbeat (issue 34) ---------------------------------------------------------
+def test_heartbeat_says_the_device_and_readyz_lists_them(prefix):
+    """A worker's heartbeat carries the device its models run on and its name; the API's backend counts the
+    live workers per device (its /readyz says "devices")."""
+    import json
+
+    keys = Keys(prefix)
+    r = redis.Redis.from_url(URL)
+    cfg = WorkerConfig(URL, prefix, ("m",), heartbeat_s=0.1, block_ms=100, worker_id="gpu-worker",
+                       device="cuda:0", device_name="Test GPU")
+    cpu = start_worker(URL, prefix, "cpu-worker", "--device", "cpu")  # `lgbnd worker` resolves and reports its own
+
+    async def main():
+        b = make_backend(URL, prefix)
+        await b.start()
+        try:
+            await wait_for(lambda: b.held_models().get("m") == 2, what="both workers' heartbeats")
+            return b.describe()
+        finally:
+            await b.stop()
+
+    try:
+        with worker_thread(lambda model, payloads: [], cfg):
+            described = asyncio.run(main())
+            beat = json.loads(r.get(keys.worker("gpu-worker")))
+        cpu_beat = json.loads(r.get(keys.worker("cpu-worker")))
+    finally:
+        stop_process(cpu)
+    from lgbnd.model.machine import cpu_name
+
+    assert (beat["device"], beat["device_name"]) == ("cuda:0", "Test GPU")
+    assert (cpu_beat["device"], cpu_beat["device_name"]) == ("cpu", cpu_name())
+    assert described["devices"] == {"cuda:0 (Test GPU)": 1, f"cpu ({cpu_name()})": 1}, described
+    started = cpu.stderr.read().decode().splitlines()[0]
+    assert started.startswith("lgbnd worker cpu-worker: models ['m'] on cpu (") and f"queue {prefix}@" in started
+
+
 # -- poison job: dead letter + error, batch mates unharmed -------------------------------------
 def test_poison_job_goes_to_dead_letter(prefix):
     keys = Keys(prefix)

@@ -528,3 +528,48 @@ def test_a_models_dir_without_checkpoints_is_refused_unless_random_init_is_asked
     assert [m["source"] for m in untrained.get("/v1/models").json()["models"]] == ["random-init"]
     trained = TestClient(create_app(settings(models_dir)))
     assert "X-LGBND-Untrained" not in trained.get("/healthz").headers
+
+
+# -- the device the models run on (issue 34) ------------------------------------------------------------------
+def test_readyz_says_the_device(client):
+    from lgbnd.model.machine import cpu_name
+
+    ready = client.ready()
+    assert (ready["device"], ready["device_name"]) == ("cpu", cpu_name()), ready  # Settings' default: cpu
+
+
+def test_cuda_where_there_is_none_refuses_the_start_in_one_line(models_dir, monkeypatch):
+    """LGBND_DEVICE=cuda on a machine without CUDA: the service does not start (no quiet CPU); a malformed
+    value is refused when the settings are read; both in one line naming LGBND_DEVICE."""
+    from lgbnd.model.machine import DeviceUnavailable
+    from lgbnd_service.app import create_app
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    monkeypatch.setenv("LGBND_MODELS_DIR", str(models_dir))
+    for value in ("cuda", "cuda:1"):
+        monkeypatch.setenv("LGBND_DEVICE", value)
+        with pytest.raises(DeviceUnavailable) as refused:
+            create_app(Settings.from_env())
+        line = str(refused.value)
+        assert line.startswith(f"LGBND_DEVICE={value}: CUDA is not available here") and "\n" not in line, line
+    monkeypatch.setenv("LGBND_DEVICE", "auto")  # auto without CUDA is the CPU
+    assert create_app(Settings.from_env()).state.service.device_info["device"] == "cpu"
+    monkeypatch.setenv("LGBND_DEVICE", "gpu")
+    with pytest.raises(ValueError) as refused:
+        Settings.from_env()
+    assert str(refused.value) == "LGBND_DEVICE: expected auto, cpu, cuda or cuda:N, got 'gpu'"
+
+
+def test_a_gpu_service_plans_in_one_process(models_dir, monkeypatch):
+    """plan_shards splits plans over CPU processes: with a GPU device the start is refused in one line."""
+    from lgbnd_service.app import create_app
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    monkeypatch.setattr(torch.cuda, "get_device_name", lambda index=None: "Test GPU")
+    with pytest.raises(ValueError, match=r"^LGBND_PLAN_SHARDS=2 splits plans over CPU processes: give 1 with "
+                                         r"LGBND_DEVICE=cuda$"):
+        create_app(settings(models_dir, device="cuda", plan_shards=2))
+    service = create_app(settings(models_dir, device="cuda")).state.service  # no lifespan: nothing loads
+    assert service.device_info == {"device": "cuda:0", "device_name": "Test GPU"}
+    assert service.registry.device == torch.device("cuda", 0)

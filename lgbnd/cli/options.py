@@ -60,6 +60,25 @@ def roi_spec(text: str) -> str:
     raise argparse.ArgumentTypeError(f"expected learned, full or geo:DIAMETER_CM, got {text!r}")
 
 
+def device_spec(text: str) -> str:
+    """--device: auto | cpu | cuda | cuda:N, checked when parsed (without torch); whether CUDA is there is
+    asked when the model loads (``load_model``)."""
+    from lgbnd.model.machine import parse_device
+
+    try:
+        return parse_device(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e).removeprefix("--device: ")) from None
+
+
+DEVICE_HELP = ("where the model runs: cpu (default), cuda or cuda:N (a GPU; an error where CUDA is not available, "
+               "never a quiet CPU), auto (the first GPU if there is one, else the CPU)")
+
+
+def device_option(p: argparse.ArgumentParser, default: str | None = "cpu", help: str = DEVICE_HELP) -> None:
+    p.add_argument("--device", type=device_spec, default=default, metavar="auto|cpu|cuda[:N]", help=help)
+
+
 def writable_file(text: str) -> str:
     """--out: its folder must exist now, not after minutes of work."""
     folder = Path(text).expanduser().parent
@@ -125,16 +144,18 @@ def load_model(args):
     """The model a command's --checkpoint / --random-init / --roi / --seed / --precision options name, and
     its folder (None: random init, only when --random-init asks for it, and then a note says so)."""
     from lgbnd.model.checkpoint import load_checkpoint, random_init_model
+    from lgbnd.model.machine import resolve_device
     from lgbnd.model.roi import RoIConfig
 
+    device = resolve_device(getattr(args, "device", "cpu"))  # CUDA asked for and missing: one line, before any load
     if getattr(args, "random_init", False):
         if args.checkpoint:
             raise CLIError("--random-init and --checkpoint name two models: give one")
         print(RANDOM_INIT_NOTE, file=sys.stderr)
-        model, path = random_init_model(args.seed), None
+        model, path = random_init_model(args.seed).to(device), None
     else:
         path = checkpoint_folder(args)
-        model = load_checkpoint(path)
+        model = load_checkpoint(path, device)
     if args.roi:  # checked by roi_spec when parsed
         model = model.with_proposer(RoIConfig.from_spec(args.roi))
     model.precision = getattr(args, "precision", "fp32")
@@ -147,7 +168,8 @@ def random_init_option(p: argparse.ArgumentParser) -> None:
 
 
 def model_options(p: argparse.ArgumentParser) -> None:
-    """--checkpoint, --random-init, --roi, --seed and --precision: the model a subcommand runs (``load_model``)."""
+    """--checkpoint, --random-init, --roi, --seed, --precision and --device: the model a subcommand runs
+    (``load_model``)."""
     p.add_argument("--checkpoint", help="checkpoint folder (default: the default one of LGBND_MODELS_DIR or models/)")
     random_init_option(p)
     p.add_argument("--roi", type=roi_spec, help="override the RoI proposer: learned | full | geo:DIAMETER_CM")
@@ -155,3 +177,4 @@ def model_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--precision", choices=PRECISIONS, default="fp32",
                    help="GNN arithmetic: fp32 (exact) or bf16 (AMX tiles / autocast; faster where the CPU has "
                         "AMX or AVX-512 BF16, much slower where it has neither; rollouts drift; see docs/performance.md)")
+    device_option(p)

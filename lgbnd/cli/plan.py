@@ -68,6 +68,7 @@ def cmd_plan(args) -> int:
     from lgbnd.cli.options import CLIError, load_model
     from lgbnd.plan.heuristic import plan_heuristic
     from lgbnd.io import load_heightmap
+    from lgbnd.model.machine import describe_device, device_label, resolve_device
     from lgbnd.plan import EXCESS_SHARE, HEURISTIC_PROPOSALS, as_store, describe, motion_ranges, plan_mppi, planner_dynamics
     from lgbnd_types import boxes_overlap
 
@@ -85,6 +86,9 @@ def cmd_plan(args) -> int:
                        "inside it is what it holds)")
     if args.state == "empty" and args.tool_pose is not None:
         raise CLIError("--tool-pose applies only with --state holding (an empty scoop holds nothing)")
+    if args.shards > 1 and resolve_device(args.device).type != "cpu":  # shards are CPU processes; a GPU batches in one
+        raise CLIError(f"--shards {args.shards} splits MPPI batches over CPU processes: give --shards 1 with "
+                       f"--device {args.device}")
     terrain = _read_heightmap(load_heightmap, args.terrain, "--terrain")
     target = _read_heightmap(load_heightmap, args.target, "--target")
     if target.frame_id != terrain.frame_id:  # the rule of /v1/plan: coordinates in two frames cannot be compared
@@ -100,7 +104,8 @@ def cmd_plan(args) -> int:
     model, path = load_model(args)
     store = as_store(terrain, args.depth, args.density or model.fill_density, history=model.history)
     if args.planner == "mppi":
-        print(f"model: {path if path else 'random init (untrained)'} ({model.precision}); terrain {len(store)} particles"
+        print(f"model: {path if path else 'random init (untrained)'} ({model.precision}) on "
+              f"{device_label(describe_device(model.device))}; terrain {len(store)} particles"
               + (f"; batches sharded over {args.shards} processes" if args.shards > 1 else "")
               + ("; searching all motions, not only the trained ones" if args.motions == "all" else ""))
         dynamics = planner_dynamics(model, args.shards)  # workers start here, before the budget's clock
@@ -138,7 +143,7 @@ def write_picture(out: str, result, store, target, mask, state: str, tool_pose, 
 
 
 def register(sub) -> None:
-    from lgbnd.cli.options import picture_file, random_init_option, roi_spec
+    from lgbnd.cli.options import device_option, picture_file, random_init_option, roi_spec
     from lgbnd_types import MOTIONS, PRECISIONS
 
     p = sub.add_parser("plan", help="plan the next trajectory towards a target heightmap",
@@ -154,6 +159,7 @@ def register(sub) -> None:
     random_init_option(p)
     p.add_argument("--roi", type=roi_spec, help="override the RoI proposer: learned | full | geo:DIAMETER_CM")
     p.add_argument("--precision", choices=PRECISIONS, default="fp32", help="GNN arithmetic: fp32 (exact) or bf16")
+    device_option(p)
     p.add_argument("--state", choices=("empty", "holding"), default="empty", help="scoop state now")
     p.add_argument("--tool-pose", type=tool_pose_spec, metavar=POSE_FIELDS,
                    help="where the scoop tip is now, in the terrain's frame (m, rad); needed with --state holding: "

@@ -48,6 +48,8 @@ def cmd_families(args) -> None:
 
 
 def cmd_info(args) -> None:
+    from lgbnd.model.machine import describe_device
+
     model, path = load_model(args)
     n_params = sum(p.numel() for p in model.parameters())
     print(json.dumps({
@@ -56,6 +58,7 @@ def cmd_info(args) -> None:
         "parameters": n_params,
         "terrain_density": model.fill_density,  # particles per m^3 heightmaps are filled at
         "precision": model.precision,
+        **describe_device(model.device),  # where --device put it: "device" and its "device_name"
         "gnn": model.gnn_config.to_dict(),
         "roi": model.roi_config.to_dict(),
         "scoop": model.scoop.to_dict(),
@@ -69,6 +72,7 @@ def cmd_predict(args) -> None:
 
     from lgbnd.sim.beds import default_bed
     from lgbnd.io import load_cloud, load_heightmap, save_heightmap
+    from lgbnd.model.machine import describe_device, device_label
     from lgbnd.model.rollout import rollout
     from lgbnd.model.terrain import TerrainStore
     from lgbnd.model.trajectory import trajectory_poses
@@ -99,7 +103,8 @@ def cmd_predict(args) -> None:
     counts = result.active_counts[0]
     print(f"terrain: {len(store)} particles, heightmap {hm.shape[1]}x{hm.shape[0]} at {hm.resolution * 100:g} cm")
     print(f"trajectory: {params.family} {json.dumps({k: round(v, 4) for k, v in p.items()})}")
-    print(f"steps: {len(path) - 1} ({(len(path) - 1) * 0.1:.1f} s of motion), predicted in {elapsed:.2f} s")
+    print(f"steps: {len(path) - 1} ({(len(path) - 1) * 0.1:.1f} s of motion), predicted in {elapsed:.2f} s "
+          f"on {device_label(describe_device(model.device))}")
     print(f"RoI size per step: mean {counts.mean():.0f}, max {counts.max()} (of {len(result.ids[0])} in reach)")
     change = float(np.abs(diff).max())
     print(f"particles moved > 1 cm: {(moved > 0.01).sum()}; max height change {change * 100:.2f} cm")

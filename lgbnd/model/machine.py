@@ -1,4 +1,9 @@
-"""The machine: one line describing it (tables must name it), and the allocator setting the step wants."""
+"""The machine: one line describing it (tables must name it), the device a model runs on, and the
+allocator setting the step wants.
+
+torch is imported inside the functions that need it: option parsers (``parse_device``) run in
+processes that never load a model (``lgbnd --help``, the API in front of Redis workers).
+"""
 
 from __future__ import annotations
 
@@ -6,20 +11,86 @@ import ctypes
 import functools
 import os
 import platform
+import re
 import sys
 
-import torch
+DEVICE_ENV = "LGBND_DEVICE"
+DEFAULT_DEVICE = "cpu"  # what ran before devices were selectable; "auto" is one word away where a GPU should be used
+DEVICE_SYNTAX = "auto, cpu, cuda or cuda:N"
+_DEVICE = re.compile(r"auto|cpu|cuda(:\d+)?")
+
+
+class DeviceUnavailable(ValueError):
+    """A device that was asked for and cannot run here (no CUDA, or no GPU of that index): one line."""
+
+
+def parse_device(text: str, option: str = "--device") -> str:
+    """A device setting, spelled ``auto``, ``cpu``, ``cuda`` or ``cuda:N`` (case and spaces ignored), checked
+    without torch; anything else is a ``ValueError`` naming ``option``."""
+    value = str(text).strip().lower()
+    if not _DEVICE.fullmatch(value):
+        raise ValueError(f"{option}: expected {DEVICE_SYNTAX}, got {text!r}")
+    return value
+
+
+def resolve_device(text: str, option: str = "--device"):
+    """The ``torch.device`` a device setting names on this machine: ``auto`` is the first GPU where CUDA is
+    available, else the CPU; ``cuda`` is ``cuda:0``. CUDA asked for where it cannot run is
+    ``DeviceUnavailable`` naming ``option``, never a quiet fallback to the CPU."""
+    import torch
+
+    value = parse_device(text, option)
+    asked = f"{option}={text}" if option.startswith("LGBND_") else f"{option} {text}"  # a variable, or an option
+    if value == "cpu" or (value == "auto" and not torch.cuda.is_available()):
+        return torch.device("cpu")
+    if value == "auto":
+        return torch.device("cuda", 0)
+    if not torch.cuda.is_available():
+        why = (f"torch {torch.__version__} is a CPU-only build: install a CUDA wheel, docs/service.md#gpu"
+               if torch.version.cuda is None else
+               f"torch {torch.__version__} is built for CUDA {torch.version.cuda} but sees no usable GPU (driver, "
+               "CUDA_VISIBLE_DEVICES, the container's GPU reservation)")
+        raise DeviceUnavailable(f"{asked}: CUDA is not available here ({why}); give cpu, or auto to take a "
+                                "GPU only where there is one")
+    index = int(value.partition(":")[2] or 0)
+    count = torch.cuda.device_count()
+    if index >= count:
+        raise DeviceUnavailable(f"{asked}: no such GPU ({count} visible: cuda:0 to cuda:{count - 1})")
+    return torch.device("cuda", index)
+
+
+def cpu_name() -> str:
+    """The CPU's model name (/proc/cpuinfo), else what ``platform`` knows."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        return platform.processor() or platform.machine()
+
+
+def describe_device(device) -> dict:
+    """What a started process says it runs on: ``{"device": "cuda:0", "device_name": "NVIDIA ..."}`` (for the
+    CPU its model name), for start-up lines, heartbeats, /readyz and ``lgbnd info``."""
+    import torch
+
+    device = torch.device(device)
+    if device.type == "cuda":
+        index = 0 if device.index is None else device.index
+        return {"device": f"cuda:{index}", "device_name": torch.cuda.get_device_name(index)}
+    return {"device": str(device), "device_name": cpu_name() if device.type == "cpu" else None}
+
+
+def device_label(described: dict) -> str:
+    """``describe_device``'s dict as one phrase: ``cuda:0 (NVIDIA H100 80GB HBM3)``."""
+    name = described.get("device_name")
+    return f"{described.get('device')} ({name})" if name else str(described.get("device"))
 
 
 def describe_machine(device: str = "cpu") -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    gpu = torch.cuda.get_device_name(0) if str(device).startswith("cuda") else "none used"
-    return (f"{cpu}, {os.cpu_count()} logical CPUs, Python {platform.python_version()}, torch {torch.__version__} "
+    import torch
+
+    gpu = describe_device(device)["device_name"] if str(device).startswith("cuda") else "none used"
+    return (f"{cpu_name()}, {os.cpu_count()} logical CPUs, Python {platform.python_version()}, torch {torch.__version__} "
             f"with {torch.get_num_threads()} thread(s), GPU: {gpu}, load average {os.getloadavg()[0]:.1f}")
 
 

@@ -10,9 +10,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from lgbnd.model.machine import DEFAULT_DEVICE, DEVICE_ENV, parse_device
 from lgbnd.model.models_dir import default_models_dir
 
 QUEUE_BACKENDS = ("inprocess", "redis")
@@ -36,6 +37,10 @@ class Settings(BaseSettings):
     # X-LGBND-Untrained header says so); False: the service refuses to start, naming the folder
     allow_random_init: bool = False
     torch_threads: int = 1
+    # where the in-process backend's models run: auto | cpu | cuda | cuda:N, checked here (without torch) and
+    # resolved when the service starts; CUDA asked for where it is not available refuses the start
+    # (lgbnd_service.service.Service). With queue_backend "redis" the workers' --device / LGBND_DEVICE count.
+    device: str = DEFAULT_DEVICE
     # batching
     max_batch_size: int = 32
     max_wait_ms: float = 5.0
@@ -84,6 +89,11 @@ class Settings(BaseSettings):
             v = v.split(",")
         return tuple(k.strip() for k in v if k and k.strip())
 
+    @field_validator("device", mode="before")
+    @classmethod
+    def _device(cls, v):
+        return parse_device(v, DEVICE_ENV)
+
     @field_validator("session_log_dir", mode="before")
     @classmethod
     def _log_dir(cls, v):
@@ -111,4 +121,24 @@ class Settings(BaseSettings):
 
         if embedded and "session_log_dir" not in overrides and "LGBND_SESSION_LOG_DIR" not in os.environ:
             overrides["session_log_dir"] = DEFAULT_SESSION_LOG_DIR
-        return cls(**overrides)
+        try:
+            return cls(**overrides)
+        except ValidationError as e:  # pydantic's report spans lines: a start-up error is one, naming the variable
+            raise SettingsError(one_line(e, overrides)) from None
+
+
+class SettingsError(ValueError):
+    """A setting that cannot be used, as one line naming its ``LGBND_*`` variable (``Settings.from_env``)."""
+
+
+def one_line(error: ValidationError, overrides: dict) -> str:
+    """The first problem of a ``ValidationError`` as one line: the variable (or the keyword, for a value given
+    in code or on the command line), the message, the value."""
+    first = error.errors()[0]
+    field = str(first["loc"][0]) if first.get("loc") else ""
+    where = field if field in overrides else f"LGBND_{field.upper()}" if field else "settings"
+    message = str(first.get("msg", error)).removeprefix("Value error, ")
+    if message.startswith((f"{where}: ", f"LGBND_{field.upper()}: ")):  # the validator named it already (device)
+        return message
+    shown = "" if "input" not in first or isinstance(first["input"], dict) else f" (got {first['input']!r})"
+    return f"{where}: {message}{shown}"

@@ -109,12 +109,15 @@ class ModelRegistry:
     """Maps names to checkpoint folders directly inside ``models_dir``; loads lazily, caches."""
 
     def __init__(self, models_dir: Path, default: str | None = None, allow_random_init: bool = False, seed: int = 0,
-                 remote_meta: Callable[[str], ModelMeta | None] | None = None):
+                 remote_meta: Callable[[str], ModelMeta | None] | None = None, device="cpu"):
         """A ``models_dir`` that is missing or holds no checkpoint is :class:`NoCheckpoint`, unless
         ``allow_random_init``: then it serves an untrained model named ``RANDOM_INIT``.
         ``remote_meta``: where a model without a config.json (random init) gets its metadata when
-        this process does not load models (the workers publish theirs); None: load it here."""
+        this process does not load models (the workers publish theirs); None: load it here.
+        ``device``: where every model loads (a ``torch.device`` or its name, resolved by the caller with
+        ``lgbnd.model.machine.resolve_device``)."""
         self.remote_meta = remote_meta
+        self.device = device
         self.models_dir = Path(models_dir).resolve()
         self._lock = threading.Lock()
         self._entries: dict[str, Entry] = {}
@@ -176,9 +179,9 @@ class ModelRegistry:
                 from lgbnd.model.checkpoint import load_checkpoint, random_init_model
 
                 if entry.path is None:
-                    entry.model = random_init_model(self.seed)
+                    entry.model = random_init_model(self.seed).to(self.device)
                 else:
-                    entry.model = load_checkpoint(entry.path)
+                    entry.model = load_checkpoint(entry.path, self.device)
             return entry.model
 
     def meta(self, name: str | None) -> ModelMeta:

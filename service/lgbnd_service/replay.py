@@ -147,27 +147,29 @@ def _pair(a: dict, b: dict, k: int):
 class _Models:
     """The model to replay against: one checkpoint for every request, or the service's registry."""
 
-    def __init__(self, checkpoint: str | Path | None, settings, model=None):
+    def __init__(self, checkpoint: str | Path | None, settings, model=None, device="cpu"):
         self.model = model
         self.registry = None
         if model is None and checkpoint is not None:
             from lgbnd.model.checkpoint import load_checkpoint
 
-            self.model = load_checkpoint(checkpoint).eval()
+            self.model = load_checkpoint(checkpoint, device).eval()
         elif model is None:
             from lgbnd_service.models import ModelRegistry
 
-            self.registry = ModelRegistry(settings.models_dir, allow_random_init=settings.allow_random_init)
+            self.registry = ModelRegistry(settings.models_dir, allow_random_init=settings.allow_random_init,
+                                          device=device)
 
     def get(self, name: str | None):
         return self.model if self.model is not None else self.registry.get(name)
 
 
 def replay(path: str | Path, checkpoint: str | Path | None = None, model=None, settings=None,
-           endpoints: tuple[str, ...] = ("predict", "plan")) -> ReplayReport:
+           endpoints: tuple[str, ...] = ("predict", "plan"), device: str | None = None) -> ReplayReport:
     """Re-run every ``/lgbnd/<endpoint>/request`` of ``endpoints`` in ``path`` and compare with its response.
 
-    Requests of the other endpoints (plan jobs) are counted in ``report.skipped``."""
+    Requests of the other endpoints (plan jobs) are counted in ``report.skipped``. The models load on
+    ``device`` (``--device``; None: the settings' ``LGBND_DEVICE``); a ``model`` given stays where it is."""
     import time
 
     import torch
@@ -178,7 +180,12 @@ def replay(path: str | Path, checkpoint: str | Path | None = None, model=None, s
 
     settings = settings or Settings.from_env()  # LGBND_MODELS_DIR etc., as the service that wrote the log
     torch.set_num_threads(settings.torch_threads)
-    models = _Models(checkpoint, settings, model)
+    from lgbnd.model.machine import DEVICE_ENV, resolve_device
+
+    where = None  # a model given stays where it is
+    if model is None:  # CUDA asked for and missing: one line naming where it was asked, before any model loads
+        where = resolve_device(device, "--device") if device is not None else resolve_device(settings.device, DEVICE_ENV)
+    models = _Models(checkpoint, settings, model, where)
     req_topics = {f"/lgbnd/{e}/request": e for e in endpoints}
     resp_topics = {f"/lgbnd/{e}/response": e for e in endpoints}
     requests: dict[str, dict] = {}

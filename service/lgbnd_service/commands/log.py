@@ -9,7 +9,7 @@ import sys
 def cmd_replay(args) -> None:
     from lgbnd_service.replay import replay
 
-    report = replay(args.file, checkpoint=args.checkpoint)
+    report = replay(args.file, checkpoint=args.checkpoint, device=args.device)
     if args.json:
         print(json.dumps(report.to_dict(), indent=2))
     else:
@@ -57,9 +57,14 @@ def cmd_log_info(args) -> None:
 
 
 def register_replay(subparsers) -> None:
+    from lgbnd.cli.options import device_option
+
     p = subparsers.add_parser("replay", help="re-run the predict requests of an MCAP session log and compare")
     p.add_argument("file", help="session log (.mcap)")
     p.add_argument("--checkpoint", help="checkpoint folder to replay against (default: the service's model registry)")
+    device_option(p, default=None, help="where the models run: cpu, cuda or cuda:N (an error where CUDA is not "
+                  "available), auto; default env LGBND_DEVICE, else cpu. A log written on another device can differ by float "
+                  "rounding")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.add_argument("--strict", action="store_true", help="exit 1 unless every replayed output is identical")
     p.set_defaults(func=cmd_replay)

@@ -9,6 +9,7 @@ from pathlib import Path
 def cmd_serve(args) -> None:
     import uvicorn
 
+    from lgbnd.model.machine import device_label
     from lgbnd_service import Settings
     from lgbnd_service.app import create_app
     from lgbnd_service.models import UnknownModel
@@ -37,7 +38,16 @@ def cmd_serve(args) -> None:
         from lgbnd_service.config import session_log_dir_from
 
         overrides["session_log_dir"] = session_log_dir_from(args.session_log_dir)
+    if args.device is not None:
+        overrides["device"] = args.device
     settings = Settings.from_env(embedded=True, **overrides)
+    if settings.queue_backend == "inprocess":  # CUDA asked for and missing: one line naming where it was asked
+        from lgbnd.model.machine import DEVICE_ENV, resolve_device
+
+        resolve_device(settings.device, "--device" if args.device else DEVICE_ENV)
+    elif args.device is not None:  # an explicit option is never ignored: the models run on the workers
+        raise ValueError(f"--device {args.device}: with the Redis queue the models run on the `lgbnd worker` "
+                         "processes: give --device to them")
     try:  # the app first: a models folder without checkpoints or an unknown model is refused before the banner
         app = create_app(settings)
     except UnknownModel as e:
@@ -48,8 +58,9 @@ def cmd_serve(args) -> None:
     models = settings.models_dir if not app.state.service.registry.untrained else \
         f"{settings.models_dir} (no checkpoint: serving random, untrained weights as 'random-init')"
     print(f"lgbnd serve: http://{args.host}:{args.port}  docs /docs  models from {models}  auth {auth}")
-    queue = "in-process batcher" if settings.queue_backend == "inprocess" else (
-        f"Redis {settings.redis_prefix}@{_safe(settings.redis_url)} (run `lgbnd worker`)")
+    service = app.state.service
+    queue = f"in-process batcher on {device_label(service.device_info)}" if service.in_process else (
+        f"Redis {settings.redis_prefix}@{_safe(settings.redis_url)} (run `lgbnd worker`; /readyz lists their devices)")
     logs = settings.session_log_dir.resolve() if settings.session_log_dir else "off"
     print(f"lgbnd serve: queue {queue}  session logs {logs}")
     uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, http=EnvelopeH11Protocol)
@@ -96,6 +107,8 @@ def demo_options(d: argparse.ArgumentParser) -> None:
 
 
 def register_serve(subparsers) -> None:
+    from lgbnd.cli.options import device_option
+
     p = subparsers.add_parser("serve", help="run the planning service (HTTP API, see /docs)")
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8000)
@@ -105,6 +118,9 @@ def register_serve(subparsers) -> None:
                    help="serve a randomly initialised, untrained model when the models dir holds no checkpoint "
                         "(env LGBND_ALLOW_RANDOM_INIT; every response then carries the X-LGBND-Untrained header)")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    device_option(p, default=None, help="where the in-process backend's models run: cpu, cuda or cuda:N (a GPU; "
+                  "the service refuses to start where CUDA is not available), auto (the first GPU if there is one); "
+                  "default env LGBND_DEVICE, else cpu. With --queue redis give it to the workers")
     p.add_argument("--no-batching", action="store_true", help="one model call per request")
     p.add_argument("--max-batch-size", type=int)
     p.add_argument("--max-wait-ms", type=float)

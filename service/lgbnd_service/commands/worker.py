@@ -25,19 +25,39 @@ def _runner_from_spec(spec: str):
     return getattr(importlib.import_module(module), name)
 
 
-def cmd_worker(args) -> None:
-    from lgbnd_service.redis_queue import Worker, WorkerConfig, predict_runner
+def _device(args):
+    """The torch.device --device (else LGBND_DEVICE, else cpu) names here; CUDA asked for and missing is one
+    line naming where it was asked for, before the worker connects to anything."""
+    from lgbnd.model.machine import DEFAULT_DEVICE, DEVICE_ENV, resolve_device
 
+    if args.device:
+        return resolve_device(args.device, "--device")
+    return resolve_device(os.environ.get(DEVICE_ENV) or DEFAULT_DEVICE, DEVICE_ENV)
+
+
+def cmd_worker(args) -> None:
+    from lgbnd.model.machine import describe_device, device_label
+    from lgbnd_service.redis_queue import Worker, WorkerConfig
+
+    device = _device(args)
+    if args.plan_shards > 1 and device.type != "cpu":  # shards are CPU processes; a GPU batches in one
+        raise ValueError(f"--plan-shards {args.plan_shards} splits plans over CPU processes: give 1 on {device}")
     models = list(args.model or [])
     if args.runner == "predict":
         from pathlib import Path
 
+        import torch
+
         from lgbnd_service.config import Settings
+        from lgbnd_service.models import ModelRegistry
+        from lgbnd_service.runner import ModelRunner
 
         settings = Settings.from_env()
         models_dir = Path(args.models_dir) if args.models_dir else settings.models_dir
-        runner, names = predict_runner(models_dir, allow_random_init=settings.allow_random_init, threads=args.threads,
-                                       plan_shards=args.plan_shards)
+        torch.set_num_threads(args.threads)
+        runner = ModelRunner(ModelRegistry(models_dir, allow_random_init=settings.allow_random_init, device=device),
+                             plan_shards=args.plan_shards)
+        names = runner.names()
         unknown = [m for m in models if m not in names]
         if unknown:
             raise ValueError(f"--model: {unknown} not in {models_dir} (available: {names})")
@@ -58,6 +78,7 @@ def cmd_worker(args) -> None:
         claim_idle_s=args.claim_idle_s,
         reclaim_every_s=min(1.0, args.claim_idle_s / 2),
         max_deliveries=args.max_deliveries,
+        **describe_device(device),
     )
     if args.worker_id:
         cfg.worker_id = args.worker_id
@@ -68,7 +89,8 @@ def cmd_worker(args) -> None:
 
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
-    print(f"lgbnd worker {cfg.worker_id}: models {list(cfg.models)} on {args.prefix}@{_safe(args.redis)}", file=sys.stderr, flush=True)
+    print(f"lgbnd worker {cfg.worker_id}: models {list(cfg.models)} on {device_label(describe_device(device))}, "
+          f"queue {args.prefix}@{_safe(args.redis)}", file=sys.stderr, flush=True)
     try:
         worker.run_forever()
     finally:
@@ -82,6 +104,8 @@ def _safe(url: str) -> str:
 
 
 def register(subparsers) -> None:
+    from lgbnd.cli.options import device_option
+
     p = subparsers.add_parser("worker", help="run a model worker on the Redis Streams job queue")
     p.add_argument("--redis", default=os.environ.get("LGBND_REDIS_URL", "redis://127.0.0.1:6379/0"),
                    help="Redis URL (env LGBND_REDIS_URL)")
@@ -95,9 +119,15 @@ def register(subparsers) -> None:
     p.add_argument("--heartbeat-s", type=float, default=1.0)
     p.add_argument("--claim-idle-s", type=float, default=10.0, help="reclaim a dead worker's jobs after this idle time")
     p.add_argument("--max-deliveries", type=int, default=3, help="dead-letter a job after this many failed deliveries")
-    p.add_argument("--threads", type=int, default=int(os.environ.get("LGBND_TORCH_THREADS", 1)), help="torch CPU threads")
-    p.add_argument("--plan-shards", type=int, default=int(os.environ.get("LGBND_PLAN_SHARDS", 1)),
-                   help="processes each plan's MPPI batches are split over (env LGBND_PLAN_SHARDS)")
+    # defaults as text: argparse checks them when `worker` is parsed (a bad variable is one line there, not a
+    # traceback of every lgbnd command)
+    p.add_argument("--threads", type=int, default=os.environ.get("LGBND_TORCH_THREADS", "1"),
+                   help="torch CPU threads (env LGBND_TORCH_THREADS)")
+    p.add_argument("--plan-shards", type=int, default=os.environ.get("LGBND_PLAN_SHARDS", "1"),
+                   help="processes each plan's MPPI batches are split over (env LGBND_PLAN_SHARDS); 1 on a GPU")
+    device_option(p, default=None, help="where the models run: cpu, cuda or cuda:N (a GPU; an error where CUDA is not "
+                  "available, never a quiet CPU), auto (the first GPU if there is one); default env LGBND_DEVICE, "
+                  "else cpu")
     p.add_argument("--worker-id", help="consumer name (default: host-pid-random)")
     p.set_defaults(func=cmd_worker)
 

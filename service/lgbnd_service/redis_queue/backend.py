@@ -20,6 +20,7 @@ import uuid
 from dataclasses import dataclass
 from typing import Any, Callable
 
+from lgbnd.model.machine import device_label
 from lgbnd_service import jobcodec
 from lgbnd_service.batching import BackendUnavailable, BatchBackend, Hooks, QueueFull, Ticket
 from lgbnd_service.redis_queue.keys import Keys, is_connection_error, to_local_clock
@@ -77,6 +78,7 @@ class RedisStreamsBackend(BatchBackend):
         self._last_reply = "0-0"
         self._models: dict[str, int] = {}  # model -> live workers holding it
         self._meta: dict[str, dict] = {}  # model -> metadata a live worker published
+        self._devices: dict[str, int] = {}  # device a live worker runs on ("cuda:0 (NVIDIA ...)") -> such workers
         self._stream_len: dict[str, int] = {}
         self._tasks: list[asyncio.Task] = []
         self._send_wakeup: asyncio.Event | None = None
@@ -143,7 +145,7 @@ class RedisStreamsBackend(BatchBackend):
         return "no live worker" if not self._models else "ready"
 
     def describe(self) -> dict:
-        return {"workers": self.held_models(), "prefix": self.keys.prefix}
+        return {"workers": self.held_models(), "devices": dict(self._devices), "prefix": self.keys.prefix}
 
     def held_models(self) -> dict[str, int]:
         """Models held by live workers -> number of such workers (as of the last refresh)."""
@@ -340,6 +342,7 @@ class RedisStreamsBackend(BatchBackend):
         ids = [m.decode() for m in await self._r.smembers(self.keys.workers)]
         models: dict[str, int] = {}
         meta: dict[str, dict] = {}
+        devices: dict[str, int] = {}
         if ids:
             beats = await self._r.mget([self.keys.worker(w) for w in ids])
             stale = []
@@ -352,11 +355,15 @@ class RedisStreamsBackend(BatchBackend):
                     for m in info.get("models", []):
                         models[m] = models.get(m, 0) + 1
                     meta.update(info.get("meta") or {})
+                    if info.get("device"):  # Worker._beat
+                        label = device_label(info)
+                        devices[label] = devices.get(label, 0) + 1
                 except (ValueError, AttributeError, TypeError):
                     continue
             if stale:
                 await self._r.srem(self.keys.workers, *stale)
         self._models = models
+        self._devices = devices
         self._meta.update(meta)
         streams = sorted({self.keys.jobs(m) for m in models} | {o.stream for o in self._jobs.values()})
         if streams:

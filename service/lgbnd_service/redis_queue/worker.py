@@ -49,6 +49,10 @@ class WorkerConfig:
     result_ttl_s: int = 300
     reply_maxlen: int = 10_000
     dead_maxlen: int = 10_000
+    # where the runner's models run, as ``lgbnd.model.machine.describe_device`` says ("cuda:0", "NVIDIA ...");
+    # in every heartbeat, so /readyz lists the devices serving (None: the runner did not say)
+    device: str | None = None
+    device_name: str | None = None
     worker_id: str = field(default_factory=lambda: f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:6]}")
 
 
@@ -133,6 +137,7 @@ class Worker:
     def _beat(self) -> None:
         info = json.dumps({"models": list(self.cfg.models), "pid": os.getpid(), "host": socket.gethostname(),
                            "max_batch_size": self.cfg.max_batch_size, "plans": self.plan_runner is not None,
+                           "device": self.cfg.device, "device_name": self.cfg.device_name,
                            "meta": self._meta, "time": time.time()})
         pipe = self.r.pipeline(transaction=False)
         pipe.set(self.keys.worker(self.cfg.worker_id), info, px=int(self.cfg.worker_ttl_s * 1000))

@@ -31,8 +31,9 @@ async def readyz(svc: ServiceDep):
                               headers={"Retry-After": str(svc.settings.retry_after_s)},
                               retry_after_s=svc.settings.retry_after_s, queue_backend=backend.name,
                               **backend.describe())
+    # the device: this process's (in-process backend), or each live worker's (backend.describe(): "devices")
     return {"status": "ready", "model": svc.registry.default, "queue_depth": backend.depth(),
-            "queue_backend": backend.name, **backend.describe()}
+            "queue_backend": backend.name, **(svc.device_info or {}), **backend.describe()}
 
 
 @router.get("/metrics", response_class=PlainTextResponse)
