@@ -2,14 +2,17 @@
 # Build from the repository root:
 #   docker build -f deploy/Dockerfile -t lgbnd:0.1.0 .                         # CPU (default)
 #   docker build -f deploy/Dockerfile -t lgbnd:0.1.0-cuda \
-#     --build-arg BASE_IMAGE=nvidia/cuda:12.6.3-cudnn-runtime-ubuntu24.04 \
-#     --build-arg TORCH_SPEC="torch==2.13.0" --build-arg TORCH_INDEX_URL=<your CUDA wheel index> .
+#     --build-arg TORCH_INDEX_URL=https://download.pytorch.org/whl/cu126 .     # CUDA (a cuXYZ index of this torch)
+# What makes an image CUDA-capable is the torch wheel: the CUDA wheels bring their own CUDA runtime, so the
+# python base image serves; a CUDA base image (BASE_IMAGE) alone leaves torch a CPU build. The host needs
+# the NVIDIA driver and container toolkit; run the workers with --device cuda (docs/service.md, GPU).
 ARG BASE_IMAGE=python:3.11-slim
 FROM ${BASE_IMAGE}
 
-# torch: the CPU default installs the pinned CPU wheel; for a CUDA image give the wheel index
+# torch: the pinned version from this wheel index. The default is the CPU index: PyPI's Linux wheel of
+# the same version is a CUDA build of several GB on x86-64. "" installs from pip's own index (a mirror's choice).
 ARG TORCH_SPEC="torch==2.13.0"
-ARG TORCH_INDEX_URL=""
+ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
 ARG EXTRAS="[service]"  # the API and the workers are the service; add sim etc. with --build-arg EXTRAS=...
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
@@ -29,7 +32,8 @@ RUN if ! command -v python3 >/dev/null 2>&1 || ! python3 -c "import venv, ensure
     && pip install --upgrade pip
 
 RUN if [ -n "$TORCH_INDEX_URL" ]; then pip install "$TORCH_SPEC" --index-url "$TORCH_INDEX_URL"; \
-    else pip install "$TORCH_SPEC"; fi
+    else pip install "$TORCH_SPEC"; fi \
+    && python -c "import torch; print('torch', torch.__version__, 'CUDA', torch.version.cuda or 'none: a CPU build')"
 
 # the compiled CPU kernels (lgbnd/model/fused.py: the GNN's fused MLPs, 1.8-2x the eager GNN, and the step's
 # neighbour search) need g++, ninja and the Python headers; CPU_KERNELS=0 leaves them out (the eager
@@ -62,5 +66,5 @@ RUN if [ "$CPU_KERNELS" = "1" ]; then \
         python -c "from lgbnd.model.fused import cpu_kernels; print('compiled CPU kernels:', 'built' if cpu_kernels() else 'off')"; \
     fi
 EXPOSE 8000
-# the worker runs the same image with: lgbnd worker --redis $LGBND_REDIS_URL
+# the worker runs the same image with: lgbnd worker --redis $LGBND_REDIS_URL [--device cuda]
 CMD ["lgbnd", "serve", "--host", "0.0.0.0", "--port", "8000"]

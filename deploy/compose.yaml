@@ -1,6 +1,8 @@
 # API + Redis + N model workers on one host:
 #   docker compose -f deploy/compose.yaml up --build --scale worker=3
 # The API enqueues predict jobs on Redis Streams; each worker holds the models and runs batches.
+# With a GPU (NVIDIA driver + container toolkit), the profile "gpu" adds a CUDA worker instead of the CPU ones:
+#   docker compose -f deploy/compose.yaml --profile gpu up --build --scale worker=0
 name: lgbnd
 x-lgbnd-env: &lgbnd-env
   LGBND_QUEUE_BACKEND: redis
@@ -44,7 +46,8 @@ services:
 
   worker:
     image: lgbnd:0.1.0
-    command: ["lgbnd", "worker", "--redis", "redis://redis:6379/0", "--models-dir", "/app/models", "--claim-idle-s", "10"]
+    command: ["lgbnd", "worker", "--redis", "redis://redis:6379/0", "--models-dir", "/app/models", "--claim-idle-s", "10",
+              "--device", "cpu"]
     environment: *lgbnd-env
     depends_on:
       redis: {condition: service_healthy}
@@ -52,6 +55,33 @@ services:
     deploy:
       replicas: ${LGBND_WORKERS:-2}
     stop_grace_period: 30s   # the batch in progress finishes and is acknowledged
+
+  # Started only with --profile gpu, so hosts without GPUs (and `docker compose config`) never need one.
+  # The image's torch comes from a CUDA wheel index (the base image does not make torch a CUDA build); the
+  # worker refuses to start in one line where CUDA is not usable (--device cuda never falls back to the CPU).
+  # Docker reserves the same first GPU for every replica: for one worker per GPU, copy this service per GPU
+  # with device_ids: ["1"], ... instead of count.
+  worker-gpu:
+    profiles: ["gpu"]
+    build:
+      context: ..
+      dockerfile: deploy/Dockerfile
+      args:
+        TORCH_INDEX_URL: ${LGBND_TORCH_INDEX_URL:-https://download.pytorch.org/whl/cu126}
+    image: lgbnd:0.1.0-cuda
+    command: ["lgbnd", "worker", "--redis", "redis://redis:6379/0", "--models-dir", "/app/models", "--claim-idle-s", "10",
+              "--device", "cuda"]
+    environment: *lgbnd-env
+    depends_on:
+      redis: {condition: service_healthy}
+    deploy:
+      resources:
+        reservations:
+          devices:
+            - driver: nvidia
+              count: 1
+              capabilities: [gpu]
+    stop_grace_period: 30s
 
 volumes:
   sessions:

@@ -139,6 +139,18 @@ def test_dockerfile_static():
     assert args.command == "serve" and args.host == "0.0.0.0"
 
 
+def test_dockerfile_installs_the_cpu_torch_unless_given_a_cuda_index():
+    """The default build gets the CPU wheel from its own index (PyPI's x86-64 Linux wheel is a CUDA build);
+    a CUDA image is one build argument away, and the build says which torch it got."""
+    lines = _dockerfile()
+    args = dict(line[4:].split("=", 1) for line in lines if line.startswith("ARG ") and "=" in line)
+    assert args["TORCH_INDEX_URL"] == "https://download.pytorch.org/whl/cpu"
+    install = next(line for line in lines if "$TORCH_SPEC" in line)
+    assert '--index-url "$TORCH_INDEX_URL"' in install and "torch.version.cuda" in install
+    text = (DEPLOY / "Dockerfile").read_text()
+    assert "--build-arg TORCH_INDEX_URL=https://download.pytorch.org/whl/cu" in text  # documented in the header
+
+
 def test_compose_file():
     compose = yaml.safe_load((DEPLOY / "compose.yaml").read_text())
     services = compose["services"]
@@ -146,11 +158,26 @@ def test_compose_file():
     assert (ROOT / services["api"]["build"]["context"].replace("..", ".") / services["api"]["build"]["dockerfile"]).is_file()
     worker_cmd = services["worker"]["command"]
     args = _parse_cli(worker_cmd[1:])
-    assert args.command == "worker" and args.redis.startswith("redis://redis:")
+    assert args.command == "worker" and args.redis.startswith("redis://redis:") and args.device == "cpu"
     assert services["worker"]["image"] == services["api"]["image"]
     assert "--save" in services["redis"]["command"]
     env = services["api"]["environment"]
     assert env["LGBND_REDIS_URL"].startswith("redis://redis:")
+
+
+def test_compose_gpu_worker_is_behind_its_profile():
+    """The GPU worker starts only with --profile gpu (no GPU needed otherwise), reserves an NVIDIA GPU, runs
+    --device cuda, and its image is built from a CUDA torch index."""
+    services = yaml.safe_load((DEPLOY / "compose.yaml").read_text())["services"]
+    gpu = services["worker-gpu"]
+    assert gpu["profiles"] == ["gpu"]
+    assert all("profiles" not in services[name] for name in ("api", "redis", "worker"))  # the default stack
+    args = _parse_cli(gpu["command"][1:])
+    assert args.command == "worker" and args.device == "cuda" and args.redis == services["worker"]["command"][3]
+    (device,) = gpu["deploy"]["resources"]["reservations"]["devices"]
+    assert device["driver"] == "nvidia" and device["capabilities"] == ["gpu"] and device["count"] == 1
+    assert "/whl/cu" in gpu["build"]["args"]["TORCH_INDEX_URL"] and gpu["image"] != services["api"]["image"]
+    assert gpu["build"]["dockerfile"] == services["api"]["build"]["dockerfile"]
 
 
 def test_k8s_worker_and_api_commands_parse():
@@ -160,7 +187,8 @@ def test_k8s_worker_and_api_commands_parse():
     worker = objs["Deployment"]["lgbnd-worker"].spec.template.spec.containers[0]
     line = worker.args[0].replace("exec ", "", 1)
     argv = [a if not a.startswith("$") else "x" for a in shlex.split(line.replace('"', ""))]
-    assert _parse_cli(argv[1:]).command == "worker"
+    args = _parse_cli(argv[1:])
+    assert args.command == "worker" and args.device == "cuda"  # the GPU it requests is the one it runs on
     probe = worker.liveness_probe._exec.command
     import importlib
 
