@@ -99,3 +99,70 @@ def test_pose_messages_round_trip():
     np.testing.assert_array_equal(poses_to_array(msgs), poses)
     np.testing.assert_array_equal(poses_to_array(poses_to_msgs([Pose.from_array(p) for p in poses])), poses)
     assert poses_to_array([]).shape == (0, 6)
+
+
+def _readme_section(title: str) -> str:
+    """The python block of README.md's section ``title``."""
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    section = text.split(f"## {title}\n", 1)[1].split("\n## ", 1)[0]
+    return section.split("```python\n", 1)[1].split("```", 1)[0]
+
+
+def test_the_sdk_alone_reads_terrain_files_and_its_async_client_has_every_method(tmp_path):
+    """`AsyncClient` lacked `wait_plan` (the README says it has the same methods as `Client`); an SDK-only
+    install could not read `lgbnd terrain` files; the README's SDK example runs as written."""
+    import asyncio
+    import contextlib
+    import inspect
+    import io
+    import subprocess
+    import sys
+
+    import torch
+
+    from lgbnd.model.checkpoint import save_checkpoint
+    from lgbnd.model.dynamics import LGBND
+    from lgbnd.sim.beds import bumpy_bed
+    from lgbnd.sim.episode import generator_motions
+    from lgbnd_client import AsyncClient, Client
+    from lgbnd_service.server import running_server
+    from lgbnd_types import VERDICTS
+
+    def methods(cls, leave_out: str) -> set[str]:
+        return {n for n, f in inspect.getmembers(cls, inspect.isfunction) if not n.startswith("_")} - {leave_out}
+
+    assert methods(AsyncClient, "aclose") == methods(Client, "close")
+    assert all(inspect.iscoroutinefunction(getattr(AsyncClient, n)) for n in methods(AsyncClient, "aclose"))
+
+    # the reader with neither the core nor torch importable: what `pip install ./client` has
+    from lgbnd.io import save_heightmap
+
+    save_heightmap(bumpy_bed(3), tmp_path / "bed.npz")
+    sdk_only = ("import sys; sys.modules['lgbnd'] = sys.modules['torch'] = None\n"
+                "from lgbnd_client import load_heightmap\n"
+                f"hm = load_heightmap({str(tmp_path / 'bed.npz')!r}); print(hm.shape, hm.resolution)")
+    read = subprocess.run([sys.executable, "-c", sdk_only], capture_output=True, text=True)
+    assert read.returncode == 0 and read.stdout.strip() == "(32, 32) 0.0125", read.stderr
+
+    torch.manual_seed(0)
+    save_checkpoint(LGBND(terrain_density=2e5, trained_motions=generator_motions(1)), tmp_path / "models" / "tiny")
+    with running_server(Settings(models_dir=tmp_path / "models", max_plan_budget_s=30.0)) as url:
+        # the README's example, at this server's address and with a short budget (a random-weight model)
+        example = _readme_section("The SDK in ten lines").replace("http://127.0.0.1:8000", url)
+        assert "budget=10.0" in example
+        printed = io.StringIO()
+        with contextlib.redirect_stdout(printed):
+            exec(compile(example.replace("budget=10.0", "budget=0.5"), "README.md", "exec"), {})
+        assert printed.getvalue().split()[0] in VERDICTS, printed.getvalue()
+
+        async def job() -> tuple:
+            async with AsyncClient(url) as c:
+                hm = bumpy_bed(3)
+                started = await c.start_plan(hm, Heightmap(hm.data - 0.01, hm.resolution), budget=30.0,
+                                             batch_size=2, iterations=1, seed=1)
+                return started, await c.wait_plan(started.id, poll=0.05)
+
+        started, plan = asyncio.run(job())
+        assert started.state in ("queued", "running") and plan.verdict in VERDICTS and plan.iterations == 1

@@ -2,10 +2,15 @@
 
 Depends only on httpx, pydantic and numpy (plus the shared ``lgbnd_types``)::
 
-    from lgbnd_client import Client
+    from lgbnd_client import Client, load_heightmap
+    from lgbnd_types import TrajectoryParams
+    bed, target = load_heightmap("bed.npz"), load_heightmap("hole.npz")  # files `lgbnd terrain` wrote
     with Client("http://127.0.0.1:8000", api_key=None) as c:
-        pred = c.predict(heightmap, TrajectoryParams.from_dict("pds", {...}))
-        plan = c.plan(heightmap, target, mask, budget=1.0)
+        pred = c.predict(bed, TrajectoryParams.from_dict("pds", {...}))
+        plan = c.plan(bed, target, budget=1.0)
+
+``AsyncClient`` has the same methods, awaited. ``load_heightmap`` / ``save_heightmap`` read and write the
+terrain files of ``lgbnd terrain`` (``lgbnd_types.files``, numpy only).
 """
 
 from lgbnd_client.client import (
@@ -24,6 +29,7 @@ from lgbnd_client.client import (
     plan_request,
     predict_request,
 )
+from lgbnd_types.files import load_heightmap, save_heightmap
 
 __all__ = [
     "AsyncClient",
@@ -38,6 +44,8 @@ __all__ = [
     "ServerError",
     "ServiceUnavailable",
     "Timeout",
+    "load_heightmap",
     "plan_request",
     "predict_request",
+    "save_heightmap",
 ]

@@ -304,6 +304,15 @@ def plan_request(
 
 
 # -- clients ----------------------------------------------------------------------------
+def _finished_plan(job: PlanJob, end: float, timeout: float) -> Plan | None:
+    """A polled job's plan once done; None while it runs (until ``end``, a ``time.monotonic()``)."""
+    if job.state == "done":
+        return to_plan(job.result)
+    if job.state in ("failed", "cancelled"):
+        raise LGBNDError(409, job.state, job.error or job.state)
+    if time.monotonic() > end:
+        raise TimeoutError(f"plan job {job.id} still {job.state} after {timeout} s")
+    return None
 
 
 class _Base:
@@ -393,15 +402,13 @@ class Client(_Base):
         return PlanJob.model_validate(self.request("DELETE", f"/v1/plan/jobs/{job_id}"))
 
     def wait_plan(self, job_id: str, poll: float = 0.2, timeout: float = 600.0) -> Plan:
+        """Poll the job every ``poll`` s until it is done (its plan), failed or cancelled (``LGBNDError``
+        409), or ``timeout`` s have passed (``TimeoutError``)."""
         end = time.monotonic() + timeout
         while True:
-            job = self.plan_job(job_id)
-            if job.state == "done":
-                return to_plan(job.result)
-            if job.state in ("failed", "cancelled"):
-                raise LGBNDError(409, job.state, job.error or job.state)
-            if time.monotonic() > end:
-                raise TimeoutError(f"plan job {job_id} still {job.state} after {timeout} s")
+            plan = _finished_plan(self.plan_job(job_id), end, timeout)
+            if plan is not None:
+                return plan
             time.sleep(poll)
 
     def models(self) -> list[dict]:
@@ -464,6 +471,15 @@ class AsyncClient(_Base):
 
     async def cancel_plan(self, job_id: str) -> PlanJob:
         return PlanJob.model_validate(await self.request("DELETE", f"/v1/plan/jobs/{job_id}"))
+
+    async def wait_plan(self, job_id: str, poll: float = 0.2, timeout: float = 600.0) -> Plan:
+        """As ``Client.wait_plan``, without blocking the event loop while it waits."""
+        end = time.monotonic() + timeout
+        while True:
+            plan = _finished_plan(await self.plan_job(job_id), end, timeout)
+            if plan is not None:
+                return plan
+            await asyncio.sleep(poll)
 
     async def models(self) -> list[dict]:
         return (await self.request("GET", "/v1/models"))["models"]
