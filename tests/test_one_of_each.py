@@ -166,3 +166,68 @@ def test_the_sdk_alone_reads_terrain_files_and_its_async_client_has_every_method
 
         started, plan = asyncio.run(job())
         assert started.state in ("queued", "running") and plan.verdict in VERDICTS and plan.iterations == 1
+
+
+def _wire_fields(model, seen=None) -> set[str]:
+    """Every field name of a request model and of the request models inside it."""
+    import typing
+
+    from pydantic import BaseModel
+
+    seen = set() if seen is None else seen
+    names = set()
+    for name, info in model.model_fields.items():
+        names.add(name)
+        stack = [info.annotation]
+        while stack:  # look inside Optional[...], list[...], unions
+            t = stack.pop()
+            if isinstance(t, type) and issubclass(t, BaseModel):
+                if t not in seen:
+                    seen.add(t)
+                    names |= _wire_fields(t, seen)
+            else:
+                stack.extend(typing.get_args(t))
+    return names
+
+
+def test_docs_api_names_every_request_field_and_its_curl_requests_run(tmp_path):
+    """docs/api.md documents every field of the predict and plan requests (origin an object, tool_pose,
+    ...); its bodies are valid requests, and its curl commands run against a server as written."""
+    import json
+    import re
+    import shutil
+    import subprocess
+    from pathlib import Path
+
+    import torch
+
+    from lgbnd.model.checkpoint import save_checkpoint
+    from lgbnd.model.dynamics import LGBND
+    from lgbnd.sim.episode import generator_motions
+    from lgbnd_client.wire import PlanRequest, PredictRequest
+    from lgbnd_service.server import running_server
+
+    page = (Path(__file__).resolve().parent.parent / "docs" / "api.md").read_text()
+    for request in (PredictRequest, PlanRequest):
+        undocumented = sorted(f for f in _wire_fields(request) if f"`{f}`" not in page and f"`output.{f}`" not in page)
+        assert not undocumented, (request.__name__, undocumented)
+    bodies = re.findall(r"<<'JSON'.*?\n(\{\n.*?)\nJSON\n", page, re.S)  # a heredoc's JSON, from its first "{"
+    assert len(bodies) == 3
+    PredictRequest.model_validate_json(bodies[0])
+    assert PredictRequest.model_validate_json(bodies[1]).terrain.cloud is not None
+    plan = PlanRequest.model_validate_json(bodies[2])
+    assert plan.workspace is not None and plan.target.origin.x == 0.0  # the fields the examples show
+    assert json.loads(bodies[2])["target"]["origin"] == {"x": 0.0, "y": 0.0}
+
+    if shutil.which("curl") is None:
+        pytest.skip("no curl here")
+    torch.manual_seed(0)
+    save_checkpoint(LGBND(terrain_density=2e5, trained_motions=generator_motions(1)), tmp_path / "models" / "tiny")
+    blocks = re.findall(r"```bash\n(.*?)```", page, re.S)
+    with running_server(Settings(models_dir=tmp_path / "models", max_plan_budget_s=30.0)) as url:
+        for i, block in enumerate(blocks):
+            ran = subprocess.run(["bash", "-e", "-o", "pipefail", "-c", block.replace("http://127.0.0.1:8000", url)],
+                                 cwd=tmp_path, capture_output=True, text=True, timeout=120)
+            assert ran.returncode == 0 and "Traceback" not in ran.stderr, (i, block, ran.stdout, ran.stderr)
+            if "tool_pose" in block:  # the holding example: a dump, then the refusal naming the field
+                assert ran.stdout.split()[1] == "dump" and '"field":"tool_pose"' in ran.stdout, ran.stdout
