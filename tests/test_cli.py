@@ -368,3 +368,17 @@ def test_serve_device_with_the_redis_queue_is_for_the_workers(capsys):
     """`lgbnd serve --queue redis` runs no model: an explicit --device there is refused, not ignored."""
     line = one_line_error(capsys, "serve", "--queue", "redis", "--device", "cpu", mentions="--device cpu")
     assert "lgbnd worker" in line, line
+
+
+def test_predict_reads_a_cloud_whatever_the_case_of_its_suffix(capsys, tmp_path):
+    """`cloud.NPY` is a particle cloud, as `cloud.npy` is (the one reader decides, not the command)."""
+    from lgbnd.model.terrain import TerrainStore  # noqa: F401 - the core is installed
+    from lgbnd_types import heightmap_to_particles
+
+    cloud = heightmap_to_particles(Heightmap(np.full((8, 8), 0.05, np.float32), 0.025), 0.03, 2e5, seed=0)
+    path = tmp_path / "cloud.NPY"
+    with open(path, "wb") as f:  # np.save would append ".npy" to a name that does not end in it
+        np.save(f, cloud.positions)
+    rc, out, err = run(capsys, "predict", "--terrain", str(path), "--random-init")
+    assert rc == 0, err
+    assert f"terrain: {len(cloud)} particles" in out

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import sys
 import time
-from pathlib import Path
 
 from lgbnd.cli.options import CLIError, load_model, model_options, writable_file
 from lgbnd_types import FAMILIES, TrajectoryError, TrajectoryParams
@@ -71,7 +70,7 @@ def cmd_predict(args) -> None:
     import numpy as np
 
     from lgbnd.sim.beds import default_bed
-    from lgbnd.io import load_cloud, load_heightmap, save_heightmap
+    from lgbnd.io import is_cloud_file, load_cloud, load_heightmap, save_heightmap
     from lgbnd.model.machine import describe_device, device_label
     from lgbnd.model.rollout import rollout
     from lgbnd.model.terrain import TerrainStore
@@ -80,7 +79,7 @@ def cmd_predict(args) -> None:
 
     torch.set_num_threads(args.threads)
     model, _ = load_model(args)
-    if args.terrain and Path(args.terrain).suffix in (".npy", ".ply", ".pcd"):  # a particle cloud, used as is
+    if args.terrain and is_cloud_file(args.terrain):  # a particle cloud, used as is
         cloud = load_cloud(args.terrain)
         store = TerrainStore(cloud.positions, history=model.history, frame_id=cloud.frame_id)
         hm = cloud_heightmap(cloud, 0.025)

@@ -31,11 +31,13 @@ def models_dir(environ: dict | None = None) -> Path:
 
 
 def checkpoint_dirs(root: Path) -> list[Path]:
-    """The checkpoint folders directly inside ``root`` (those holding a config.json), sorted by name."""
+    """The checkpoint folders directly inside ``root`` (those holding a config.json), sorted by name; hidden
+    ones (``lgbnd ship``'s staging folder) are not checkpoints yet."""
     root = Path(root)
     if not root.is_dir():
         return []
-    return [d for d in sorted(root.iterdir()) if d.is_dir() and (d / CONFIG_FILE).is_file()]
+    return [d for d in sorted(root.iterdir())
+            if d.is_dir() and not d.name.startswith(".") and (d / CONFIG_FILE).is_file()]
 
 
 DEFAULT_FILE = "DEFAULT"  # models/DEFAULT: one line, the folder name of the default checkpoint
