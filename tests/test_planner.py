@@ -615,6 +615,26 @@ def test_a_budgeted_plan_replays_exactly_from_its_schedule_and_seed(model, small
     assert shown(again) == shown(res)
 
 
+@pytest.mark.parametrize("resolution", [0.01, 0.0125, 0.025])
+def test_a_terrain_scored_against_itself_is_zero_for_both_planners(model, resolution):
+    """Like with like: the terrain given as a heightmap scores exactly as given (its particles' own rendering lies a
+    particle radius lower), so an identical target is 0 and "now" is the heightmap's own L1, for both planners."""
+    from lgbnd.sim.beds import bumpy_bed
+
+    bed = bumpy_bed(3, side=0.2, resolution=resolution)
+    raised = Heightmap(bed.data + 0.004, bed.resolution, bed.origin)
+    for target, want in ((bed, 0.0), (raised, 0.004)):
+        mppi = plan_mppi(ModelDynamics(model), bed, target, budget=None, iterations=1, batch_size=2, seed=0, depth=0.03,
+                         density=2e5)
+        heur = plan_heuristic(bed, target, depth=0.03, density=2e5)
+        assert mppi.current_score == pytest.approx(want, abs=1e-7) and heur.current_score == pytest.approx(want, abs=1e-7)
+    # without the heightmap (a store from elsewhere) the rendering's own offset shows: what the reference removes
+    from lgbnd.plan import as_store
+
+    store = as_store(bed, 0.03, 2e5)
+    assert plan_heuristic(store, bed).current_score > 5e-4
+
+
 def test_budget_is_respected_with_the_model(model, small):
     store, target = small
     t0 = time.perf_counter()

@@ -100,9 +100,11 @@ def cmd_plan(args) -> int:
     if not boxes_overlap(target.extent, terrain.extent):
         raise CLIError(f"the target ({tx0:g}..{tx1:g}, {ty0:g}..{ty1:g} m) does not overlap the terrain "
                        f"({x0:g}..{x1:g}, {y0:g}..{y1:g} m)")
-    # one terrain store (the model's density and scoop) for both planners: the same input scores the same "now"
+    # one fill (the model's density, the same seed) for both planners: the same input scores the same "now";
+    # they get the heightmap itself, so they score like with like (lgbnd.plan.Scorer)
     model, path = load_model(args)
-    store = as_store(terrain, args.depth, args.density or model.fill_density, history=model.history)
+    fill = dict(depth=args.depth, density=args.density or model.fill_density)
+    store = as_store(terrain, fill["depth"], fill["density"], history=model.history)
     if args.planner == "mppi":
         print(f"model: {path if path else 'random init (untrained)'} ({model.precision}) on "
               f"{device_label(describe_device(model.device))}; terrain {len(store)} particles"
@@ -110,7 +112,7 @@ def cmd_plan(args) -> int:
               + ("; searching all motions, not only the trained ones" if args.motions == "all" else ""))
         dynamics = planner_dynamics(model, args.shards)  # workers start here, before the budget's clock
         try:
-            result = plan_mppi(dynamics, store, target, mask=mask, state=args.state, budget=args.budget,
+            result = plan_mppi(dynamics, terrain, target, mask=mask, state=args.state, budget=args.budget, **fill,
                                batch_size=args.batch, seed=args.seed, iterations=args.iterations, tool_pose=args.tool_pose,
                                temperature=args.temperature, heuristic_proposals=HEURISTIC_PROPOSALS,
                                excess_share=EXCESS_SHARE,
@@ -118,7 +120,8 @@ def cmd_plan(args) -> int:
         finally:
             dynamics.close()
     else:
-        result = plan_heuristic(store, target, mask=mask, state=args.state, scoop=model.scoop, tool_pose=args.tool_pose)
+        result = plan_heuristic(terrain, target, mask=mask, state=args.state, scoop=model.scoop, tool_pose=args.tool_pose,
+                                **fill)
     for line in describe(result):
         print(line)
     if args.out:  # whatever the verdict: a rejected candidate is worth seeing too

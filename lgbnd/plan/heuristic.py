@@ -126,7 +126,8 @@ class _Setup:
         self.state = check_state(state)
         self.scoop = scoop or ScoopGeometry()
         self.store = as_store(terrain, depth, density)
-        self.scorer = Scorer.of(target, mask, self.store, empty_height)
+        self.scorer = Scorer.of(target, mask, self.store, empty_height,
+                                reference=terrain if isinstance(terrain, Heightmap) else None)
         self.grid = self.scorer.grid
         self.ws = workspace or Workspace.of(target)
         self.carried = carried_particles(self.store, self.state, tool_pose, self.scoop)

@@ -534,7 +534,7 @@ def plan_mppi(
     deadline = None if budget is None else t0 + budget
     model = getattr(dynamics, "model", None)
     store = as_store(terrain, depth, density or getattr(model, "fill_density", None), history=getattr(model, "history", 3))
-    scorer = Scorer.of(target, mask, store, empty_height)
+    scorer = Scorer.of(target, mask, store, empty_height, reference=terrain if isinstance(terrain, Heightmap) else None)
     grid = scorer.grid
     space = ParamSpace(STATE_FAMILY[state], workspace or Workspace.of(target), (param_ranges or {}).get(STATE_FAMILY[state]))
     carried = carried_particles(store, state, tool_pose, dynamics.scoop)
@@ -622,9 +622,10 @@ def plan_mppi(
             finished[np.asarray(step["done"], np.int64)] = True
             pred.done = pred.done & finished
         schedule.append({"drawn": drawn, "chosen": chosen.tolist(), "done": np.flatnonzero(pred.done).tolist()})
+        predicted = scorer.rendered(pred.heightmaps)  # in the frame of the terrain given (Scorer)
         costs = np.full(len(u), np.inf)
         if pred.done.any():
-            costs[pred.done] = scorer.l1(pred.heightmaps[pred.done])
+            costs[pred.done] = scorer.l1(predicted[pred.done])
         rollouts += int(pred.done.sum())
         if not pred.done.all():
             truncated, stopped_by = True, "budget"
@@ -634,7 +635,7 @@ def plan_mppi(
             ok = beats_doing_nothing(space.family, costs, pred.holding, current_score, min_gain)
 
             def candidate(i: int) -> Candidate:
-                return Candidate(exact[i] or space.to_params(u[i]), paths[i], grid.heightmap(pred.heightmaps[i].copy()),
+                return Candidate(exact[i] or space.to_params(u[i]), paths[i], grid.heightmap(predicted[i].copy()),
                                  float(costs[i]), "holding" if pred.holding[i] else "empty")
 
             i = int(np.argmin(costs))

@@ -73,18 +73,38 @@ class Scorer:
     Used for the L1 "now", for every predicted terrain (both planners) and for the L1
     observed after each executed trajectory (:func:`run_task`), so all three are comparable.
     ``empty_height`` is where a cell with no material counts as lying (see :func:`heightmap_l1`).
+
+    Like is scored with like: a terrain given as a heightmap (``reference``) becomes particles, and
+    the particles' own rendering (max z per cell) lies below the heightmap they fill (by about a
+    particle radius: 1.2 mm on 2.5 cm cells, 5 mm on 1 cm cells). ``residual`` is that difference per
+    cell; :meth:`rendered` adds it to every rendering of the store's particles, so the terrain now
+    scores exactly as the heightmap given (an identical target: 0) and a prediction that moves
+    nothing changes nothing.
     """
 
     target: Heightmap
     cells: np.ndarray  # (ny, nx) bool, from scored_cells
     empty_height: float
+    residual: np.ndarray | None = None  # (ny, nx): reference - the store's rendering (0 where either is unknown)
 
     @classmethod
     def of(cls, target: Heightmap, mask: np.ndarray | None, store: TerrainStore,
-           empty_height: float | None = None) -> "Scorer":
-        """Scorer for ``target``/``mask``; ``empty_height`` defaults to the lowest particle of ``store``."""
+           empty_height: float | None = None, reference: Heightmap | None = None) -> "Scorer":
+        """Scorer for ``target``/``mask``; ``empty_height`` defaults to the lowest particle of ``store``;
+        ``reference``: the heightmap ``store`` was filled from, if it was (see the class)."""
         floor = float(store.positions[:, 2].min()) if empty_height is None else float(empty_height)
-        return cls(target, scored_cells(target, mask), floor)
+        residual = None
+        if reference is not None:
+            xs, ys = target.cell_centers()
+            given = reference.height_at(*np.meshgrid(xs, ys)).astype(np.float64)
+            own = current_heightmap(store, target.grid).astype(np.float64)
+            known = np.isfinite(given) & np.isfinite(own)
+            residual = np.where(known, given - np.where(known, own, 0.0), 0.0).astype(np.float32)
+        return cls(target, scored_cells(target, mask), floor, residual)
+
+    def rendered(self, heightmaps: np.ndarray) -> np.ndarray:
+        """Renderings of the store's particles (one (ny, nx) or a batch) in the frame of the heightmap given."""
+        return heightmaps if self.residual is None else (heightmaps + self.residual).astype(np.float32)
 
     @property
     def grid(self) -> Grid:
@@ -96,7 +116,7 @@ class Scorer:
 
     def now(self, store: TerrainStore, carried: "Carried | None" = None) -> tuple[np.ndarray, float]:
         """The terrain's heightmap on the target grid (held material left out) and its L1."""
-        hm = current_heightmap(store, self.grid, carried)
+        hm = self.rendered(current_heightmap(store, self.grid, carried))
         return hm, float(self.l1(hm))
 
 
