@@ -8,6 +8,8 @@ Depends only on httpx, pydantic and numpy (plus the shared ``lgbnd_types``)::
     with Client("http://127.0.0.1:8000", api_key=None) as c:
         pred = c.predict(bed, TrajectoryParams.from_dict("pds", {...}))
         plan = c.plan(bed, target, budget=1.0)
+        if plan.improves:  # execute it, observe the terrain, then
+            outcome = c.report_outcome(plan, observed)  # .prediction_error, .observed_gain, .made_worse
 
 ``AsyncClient`` has the same methods, awaited. ``load_heightmap`` / ``save_heightmap`` read and write the
 terrain files of ``lgbnd terrain`` (``lgbnd_types.files``, numpy only).
@@ -18,8 +20,10 @@ from lgbnd_client.client import (
     AuthError,
     BadRequest,
     Client,
+    Conflict,
     LGBNDError,
     NotFound,
+    Outcome,
     PayloadTooLarge,
     Plan,
     Prediction,
@@ -36,8 +40,10 @@ __all__ = [
     "AuthError",
     "BadRequest",
     "Client",
+    "Conflict",
     "LGBNDError",
     "NotFound",
+    "Outcome",
     "PayloadTooLarge",
     "Plan",
     "Prediction",

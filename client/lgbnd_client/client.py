@@ -12,12 +12,15 @@ import httpx
 import numpy as np
 
 from lgbnd_client.wire import (
+    PLAN_ID_HEADER,
     SESSION_HEADER,
     ArrayMsg,
     Box2,
     CloudMsg,
     GridSpec,
     HeightmapMsg,
+    OutcomeRequest,
+    OutcomeResult,
     OutputSpec,
     PlanJob,
     PlanRequest,
@@ -58,6 +61,10 @@ class PayloadTooLarge(BadRequest):
     """413: the body exceeds the server's limit."""
 
 
+class Conflict(BadRequest):
+    """409: e.g. a plan whose outcome was reported already."""
+
+
 class ServiceUnavailable(LGBNDError):
     """503: queue full or not ready (after the client's retries); ``retry_after`` seconds."""
 
@@ -91,6 +98,8 @@ def _raise_for(resp: httpx.Response) -> None:
         raise NotFound(*args, body=body)
     if s == 413:
         raise PayloadTooLarge(*args, body=body)
+    if s == 409:
+        raise Conflict(*args, body=body)
     if s == 503:
         ra = resp.headers.get("Retry-After")
         raise ServiceUnavailable(*args, body=body, retry_after=float(ra) if ra and ra.replace(".", "").isdigit() else None)
@@ -149,6 +158,25 @@ class Plan(PlanVerdict):
     rollout_s: float | None  # verdict "not_evaluated": about how long one rollout takes on the worker, s
     first_improving_s: float | None  # when the search found its first improving trajectory, s (None: never)
     raw: PlanResult = field(repr=False)
+    plan_id: str | None = None  # its id (the X-Plan-Id header, or the plan job's id): ``report_outcome`` quotes it
+    session_id: str | None = None  # the session the plan was answered in (its outcome is reported there)
+
+
+@dataclass
+class Outcome:
+    """How an executed plan came out, on its scored cells (m of L1 = mean |terrain - target|)."""
+
+    plan_id: str
+    model: str
+    predicted_gain: float  # the L1 before - the L1 the plan predicted
+    observed_gain: float  # the L1 before - the L1 observed (negative: further from the target)
+    prediction_error: float  # mean |observed - predicted|
+    made_worse: bool  # the observed L1 rose
+    current_score: float
+    predicted_score: float
+    observed_score: float
+    cells: int
+    raw: OutcomeResult = field(repr=False)
 
 
 def _hm(msg: HeightmapMsg | None) -> Heightmap | None:
@@ -193,6 +221,11 @@ def to_plan(r: PlanResult) -> Plan:
         r.first_improving_s,
         r,
     )
+
+
+def to_outcome(r: OutcomeResult) -> Outcome:
+    return Outcome(r.plan_id, r.model, r.predicted_gain, r.observed_gain, r.prediction_error, r.made_worse,
+                   r.current_score, r.predicted_score, r.observed_score, r.cells, r)
 
 
 # -- request building -------------------------------------------------------------------
@@ -303,11 +336,31 @@ def plan_request(
     )
 
 
+def outcome_request(plan: "Plan | str", observed_terrain, *, encoding: str = "base64", fill_depth: float = 0.05,
+                    density: float | None = None, seed: int = 0) -> OutcomeRequest:
+    """The report of an executed ``plan`` (a ``Plan`` or its ``plan_id``): the terrain observed after it
+    (a Heightmap, a ParticleCloud or an (N, 3) array, in the plan's frame)."""
+    plan_id = plan if isinstance(plan, str) else plan.plan_id
+    if not plan_id:
+        raise ValueError("report_outcome: the plan has no plan_id (only plans answered by the service have one)")
+    return OutcomeRequest(plan_id=plan_id, terrain=terrain_msg(observed_terrain, encoding, fill_depth, density, seed))
+
+
 # -- clients ----------------------------------------------------------------------------
-def _finished_plan(job: PlanJob, end: float, timeout: float) -> Plan | None:
-    """A polled job's plan once done; None while it runs (until ``end``, a ``time.monotonic()``)."""
+def _answered_plan(resp: httpx.Response) -> Plan:
+    """The plan of a POST /v1/plan answer, with its id and session from the answer's headers."""
+    plan = to_plan(PlanResult.model_validate(resp.json()))
+    plan.plan_id, plan.session_id = resp.headers.get(PLAN_ID_HEADER), resp.headers.get(SESSION_HEADER)
+    return plan
+
+
+def _finished_plan(job: PlanJob, end: float, timeout: float, session_id: str | None) -> Plan | None:
+    """A polled job's plan once done (its id is the job's); None while it runs (until ``end``, a
+    ``time.monotonic()``)."""
     if job.state == "done":
-        return to_plan(job.result)
+        plan = to_plan(job.result)
+        plan.plan_id, plan.session_id = job.id, session_id
+        return plan
     if job.state in ("failed", "cancelled"):
         raise LGBNDError(409, job.state, job.error or job.state)
     if time.monotonic() > end:
@@ -338,6 +391,13 @@ class _Base:
         if self.session_id is None and resp.status_code < 400 and resp.headers.get(SESSION_HEADER):
             self.session_id = resp.headers[SESSION_HEADER]
 
+    def _outcome_path(self, plan) -> str:
+        """Where to report ``plan``: the session it was answered in (else this client's)."""
+        sid = getattr(plan, "session_id", None) or self.session_id
+        if not sid:
+            raise ValueError("report_outcome: no session id: give the client one, or plan with it first")
+        return f"/v1/sessions/{sid}/outcome"
+
     def _delay(self, attempt: int, err: ServiceUnavailable) -> float:
         d = min(self.max_backoff, self.backoff * 2**attempt) * (0.5 + random.random() / 2)
         return max(d, err.retry_after or 0.0) if err.retry_after is not None else d
@@ -367,6 +427,11 @@ class Client(_Base):
         self.close()
 
     def request(self, method: str, path: str, body: bytes | None = None, timeout: float | None = None) -> Any:
+        resp = self.send(method, path, body, timeout)
+        return resp.json() if resp.content else None
+
+    def send(self, method: str, path: str, body: bytes | None = None, timeout: float | None = None) -> httpx.Response:
+        """The successful answer (503s retried, errors raised typed), headers and all."""
         for attempt in range(self.retries + 1):
             kw = {} if timeout is None else {"timeout": timeout}
             resp = self._http.request(method, self.url + path, content=body, headers=self._headers(), **kw)
@@ -378,7 +443,7 @@ class Client(_Base):
                     raise
                 time.sleep(self._delay(attempt, e))
                 continue
-            return resp.json() if resp.content else None
+            return resp
         raise AssertionError("unreachable")
 
     def predict(self, terrain, trajectory: TrajectoryParams | None = None, poses=None, **kw) -> Prediction:
@@ -389,7 +454,14 @@ class Client(_Base):
     def plan(self, terrain, target: Heightmap, mask=None, **kw) -> Plan:
         """Plan the next trajectory and wait; see ``plan_request``."""
         req = plan_request(terrain, target, mask, **kw)
-        return to_plan(PlanResult.model_validate(self.request("POST", "/v1/plan", _dump(req))))
+        return _answered_plan(self.send("POST", "/v1/plan", _dump(req)))
+
+    def report_outcome(self, plan: Plan | str, observed_terrain, **kw) -> Outcome:
+        """After executing ``plan`` (a ``Plan`` with verdict improves, or its ``plan_id``): the terrain
+        observed, compared by the service with what the plan predicted; see ``outcome_request``.
+        ``NotFound`` for a plan the session does not keep, ``Conflict`` for one reported already."""
+        body = _dump(outcome_request(plan, observed_terrain, **kw))
+        return to_outcome(OutcomeResult.model_validate(self.request("POST", self._outcome_path(plan), body)))
 
     def start_plan(self, terrain, target: Heightmap, mask=None, **kw) -> PlanJob:
         req = plan_request(terrain, target, mask, **kw)
@@ -406,7 +478,7 @@ class Client(_Base):
         409), or ``timeout`` s have passed (``TimeoutError``)."""
         end = time.monotonic() + timeout
         while True:
-            plan = _finished_plan(self.plan_job(job_id), end, timeout)
+            plan = _finished_plan(self.plan_job(job_id), end, timeout, self.session_id)
             if plan is not None:
                 return plan
             time.sleep(poll)
@@ -440,6 +512,11 @@ class AsyncClient(_Base):
         await self.aclose()
 
     async def request(self, method: str, path: str, body: bytes | None = None, timeout: float | None = None) -> Any:
+        resp = await self.send(method, path, body, timeout)
+        return resp.json() if resp.content else None
+
+    async def send(self, method: str, path: str, body: bytes | None = None, timeout: float | None = None) -> httpx.Response:
+        """As ``Client.send``."""
         for attempt in range(self.retries + 1):
             kw = {} if timeout is None else {"timeout": timeout}
             resp = await self._http.request(method, self.url + path, content=body, headers=self._headers(), **kw)
@@ -451,7 +528,7 @@ class AsyncClient(_Base):
                     raise
                 await asyncio.sleep(self._delay(attempt, e))
                 continue
-            return resp.json() if resp.content else None
+            return resp
         raise AssertionError("unreachable")
 
     async def predict(self, terrain, trajectory: TrajectoryParams | None = None, poses=None, **kw) -> Prediction:
@@ -460,7 +537,12 @@ class AsyncClient(_Base):
 
     async def plan(self, terrain, target: Heightmap, mask=None, **kw) -> Plan:
         req = plan_request(terrain, target, mask, **kw)
-        return to_plan(PlanResult.model_validate(await self.request("POST", "/v1/plan", _dump(req))))
+        return _answered_plan(await self.send("POST", "/v1/plan", _dump(req)))
+
+    async def report_outcome(self, plan: Plan | str, observed_terrain, **kw) -> Outcome:
+        """As ``Client.report_outcome``."""
+        body = _dump(outcome_request(plan, observed_terrain, **kw))
+        return to_outcome(OutcomeResult.model_validate(await self.request("POST", self._outcome_path(plan), body)))
 
     async def start_plan(self, terrain, target: Heightmap, mask=None, **kw) -> PlanJob:
         req = plan_request(terrain, target, mask, **kw)
@@ -476,7 +558,7 @@ class AsyncClient(_Base):
         """As ``Client.wait_plan``, without blocking the event loop while it waits."""
         end = time.monotonic() + timeout
         while True:
-            plan = _finished_plan(await self.plan_job(job_id), end, timeout)
+            plan = _finished_plan(await self.plan_job(job_id), end, timeout, self.session_id)
             if plan is not None:
                 return plan
             await asyncio.sleep(poll)

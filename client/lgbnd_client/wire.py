@@ -33,6 +33,7 @@ API_VERSION = "v1"
 NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"  # model names: no '/', no '..' prefix
 FRAME_PATTERN = r"^[A-Za-z0-9_./-]{1,64}$"
 SESSION_HEADER = "X-Session-Id"  # the HTTP header naming a client's session (its MCAP log)
+PLAN_ID_HEADER = "X-Plan-Id"  # a POST /v1/plan answer's id (a plan job's is its id): what an outcome report quotes
 
 _DTYPES = {"float32": np.dtype("<f4"), "float64": np.dtype("<f8"), "uint8": np.dtype("u1")}
 
@@ -482,6 +483,34 @@ class PlanJob(_Out):
     started_at: float | None = Field(None, description="unix time a model runner started it (after a worker "
                                      "died: when another one took it over)")
     finished_at: float | None = None
+
+
+# -- outcomes -------------------------------------------------------------------------
+PLAN_ID_PATTERN = r"^[0-9a-f]{32}$"
+
+
+class OutcomeRequest(_Model):
+    """After executing a plan: the terrain observed, to be compared with what the plan predicted."""
+
+    plan_id: str = Field(pattern=PLAN_ID_PATTERN, description="the plan_id of an improves plan of this session")
+    terrain: TerrainMsg = Field(description="the terrain observed after executing the plan, in the plan's frame; "
+                                "a heightmap is filled into particles as in requests; material still in the scoop "
+                                "does not belong in it")
+
+
+class OutcomeResult(_Out):
+    """A plan's outcome on its scored cells (m; L1 = mean |terrain - target| over them)."""
+
+    plan_id: str
+    model: str
+    predicted_gain: float = Field(description="the L1 before - the L1 the plan predicted")
+    observed_gain: float = Field(description="the L1 before - the L1 observed (negative: further from the target)")
+    prediction_error: float = Field(description="mean |observed - predicted| over the scored cells")
+    made_worse: bool = Field(description="the observed L1 rose (by at least 0.01 mm, the planner's gain resolution)")
+    current_score: float = Field(description="the L1 before the plan")
+    predicted_score: float = Field(description="the L1 the plan predicted after it")
+    observed_score: float = Field(description="the L1 observed after it")
+    cells: int = Field(description="scored cells")
 
 
 # -- misc -----------------------------------------------------------------------------

@@ -5,6 +5,7 @@ Endpoints (OpenAPI at ``/openapi.json``, docs at ``/docs``), one router module e
 * ``routes.predict``  ``POST /v1/predict`` terrain + trajectory (or explicit poses) -> predicted terrain
 * ``routes.plan``     ``POST /v1/plan`` plan and wait; ``POST /v1/plan/jobs`` start a plan job,
   ``GET /v1/plan/jobs/{id}`` progress / result, ``DELETE /v1/plan/jobs/{id}`` cancel
+* ``routes.sessions`` ``POST /v1/sessions/{id}/outcome`` the terrain observed after a plan -> its outcome
 * ``routes.ops``      ``GET /v1/models``, ``GET /v1/families``, ``GET /healthz``, ``GET /readyz``, ``GET /metrics``
 
 Every model call (predict batches and plans) goes to the ``BatchBackend``: the in-process batcher
@@ -29,7 +30,7 @@ from lgbnd_service.dependencies import require_key
 from lgbnd_service.errors import install_error_handlers
 from lgbnd_service.middleware import BodyLimit, RequestMetrics
 from lgbnd_service.models import RANDOM_INIT, UNTRAINED_HEADER
-from lgbnd_service.routes import ops, plan, predict
+from lgbnd_service.routes import ops, plan, predict, sessions
 from lgbnd_service.service import Service, key_owner  # noqa: F401 (key_owner: re-exported)
 from lgbnd_service.session_log import SessionLogManager
 
@@ -136,7 +137,7 @@ def create_app(settings: Settings | None = None, backend: BatchBackend | None = 
     app.state.service = Service(settings, backend)
     install_error_handlers(app)
     mount_docs(app, settings.docs_require_key)
-    for router in (ops.router, ops.catalogue, predict.router, plan.router):
+    for router in (ops.router, ops.catalogue, predict.router, plan.router, sessions.router):
         app.include_router(router)
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(RequestMetrics, metrics=app.state.service.metrics)

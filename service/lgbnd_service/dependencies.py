@@ -1,5 +1,5 @@
 """The endpoints' dependencies, as ``Annotated`` aliases (FastAPI's layout): the service, the API-key
-check, the session header, the plan job's owner and id."""
+check, the session header, the plan job's owner and id, a session id in a path."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBea
 
 from lgbnd_client.wire import SESSION_HEADER
 from lgbnd_service.service import Service, given_key, key_owner
+from lgbnd_service.session_log import SESSION_PATTERN
 
 _api_key = APIKeyHeader(name="X-API-Key", auto_error=False, description="API key (when the server has keys)")
 _bearer = HTTPBearer(auto_error=False, description="API key as a bearer token")
@@ -43,3 +44,5 @@ SessionHeader = Annotated[str | None, Header(
     "at most 128 characters. Without it the server starts a new session; the id is returned in X-Session-Id")]
 Owner = Annotated[str | None, Depends(job_owner)]
 JobId = Annotated[str, Path(pattern=r"^[0-9a-f]{32}$", description="job id from POST /v1/plan/jobs")]
+SessionId = Annotated[str, Path(pattern=SESSION_PATTERN.pattern, description="the session a plan was answered in "
+                                "(the X-Session-Id of its request, or the id the server returned in that header)")]

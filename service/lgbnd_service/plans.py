@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import hmac
+import logging
 import threading
 import time
 import uuid
@@ -22,7 +23,11 @@ from lgbnd_client.wire import PlanJob, PlanProgress, PlanRequest, PlanResult, Wi
 from lgbnd_service.batching import BatchBackend, QueueFull
 from lgbnd_service.config import Settings
 from lgbnd_service.engine import RequestError, terrain_cloud
+from lgbnd_service.outcomes import RecentPlans, kept_plan
 from lgbnd_types import Heightmap, boxes_overlap
+
+
+log = logging.getLogger("lgbnd.service")
 
 
 class PlanCancelled(RuntimeError):
@@ -143,6 +148,7 @@ class PlanJobState:
     started_at: float | None = None  # when a runner started it (the latest delivery's start)
     finished_at: float | None = None
     owner: str | None = None  # digest of the API key that created it (None: auth off)
+    session_id: str | None = None  # the session it was planned in (its outcome is reported there)
     ticket: object | None = None  # the backend's Ticket
     finished: asyncio.Event = field(default_factory=asyncio.Event)
 
@@ -171,6 +177,7 @@ class PlanManager:
         self.hooks = hooks
         self._jobs: collections.OrderedDict[str, PlanJobState] = collections.OrderedDict()
         self._lock = threading.Lock()
+        self.recent = RecentPlans()  # improves plans a client may report the outcome of
 
     def shutdown(self) -> None:
         for job in list(self._jobs.values()):
@@ -180,14 +187,14 @@ class PlanManager:
     def active(self) -> int:
         return sum(j.state in ("queued", "running") for j in self._jobs.values())
 
-    def submit(self, spec: PlanSpec, owner: str | None = None) -> PlanJobState:
+    def submit(self, spec: PlanSpec, owner: str | None = None, session_id: str | None = None) -> PlanJobState:
         """Accept a plan job (in the event loop); raises ``QueueFull`` / ``BackendUnavailable``."""
         with self._lock:
             if self.active() >= self.settings.plan_queue_size:
                 if self.hooks:
                     self.hooks.dropped("plan_queue_full")
                 raise QueueFull(self.settings.retry_after_s)
-            job = PlanJobState(uuid.uuid4().hex, spec, owner=owner)
+            job = PlanJobState(uuid.uuid4().hex, spec, owner=owner, session_id=session_id)
             spec.accepted_at = job.created_at
             # the budget, then the server's timeout for finding a worker, reclaiming a dead one's job, answering
             job.ticket = self.backend.submit_plan(spec.model, spec, spec.budget + self.settings.request_timeout_s,
@@ -258,3 +265,10 @@ class PlanManager:
         job.finished.set()
         if self.hooks:
             self.hooks.plan_finished(state, job.finished_at - job.created_at)
+        if state == "done" and job.session_id is not None:
+            try:
+                plan = kept_plan(job)
+                if plan is not None:
+                    self.recent.remember(plan)
+            except Exception as e:  # noqa: BLE001 - the plan was answered; only its outcome cannot be reported
+                log.warning("plan %s: not kept for an outcome report: %s: %s", job.id, type(e).__name__, e)

@@ -115,6 +115,18 @@ class Service:
             self.metrics.session_log_errors.inc()
             log.warning("session log %s: could not log a %s exchange: %s: %s", sid, endpoint, type(e).__name__, e)
 
+    async def log_outcome(self, session_id: str, outcome: dict, observed, terrain: dict | None) -> None:
+        """Write a reported plan outcome and the observed terrain to the session's MCAP file (off the event
+        loop); like ``log_exchange``, a failing log is counted and never fails the answer."""
+        if self.sessions is None:
+            return
+        sessions = self.sessions
+        try:
+            await anyio.to_thread.run_sync(lambda: sessions.get(session_id).log_outcome(outcome, observed, terrain))
+        except Exception as e:  # noqa: BLE001 - logged and counted, the answer still goes out
+            self.metrics.session_log_errors.inc()
+            log.warning("session log %s: could not log an outcome: %s: %s", session_id, type(e).__name__, e)
+
     async def close_idle_sessions(self) -> None:
         every = max(0.5, min(30.0, self.settings.session_idle_close_s / 4))
         while True:

@@ -14,6 +14,11 @@ Topics (ROS style; JSON channels carry a JSON schema, the others foxglove protob
 ``/tool/path``                  ``foxglove.PosesInFrame`` the tool poses of a request / response
 ``/tf``                         ``foxglove.FrameTransform`` ``<frame_id> -> tool`` at the first and
                                                           last pose of a path
+``/lgbnd/outcome``              JSON ``lgbnd.Outcome``    a reported plan outcome: ``{session_id,
+                                                          plan_id, outcome, terrain}`` (the terrain
+                                                          message as the client sent it)
+``/terrain/observed/grid``      ``foxglove.Grid``         that terrain rendered on the plan's
+                                                          target grid (and ``/points``)
 ==============================  ========================  =====================================
 
 Files are chunked and zstd-compressed. ``log_exchange`` flushes the chunk in progress after
@@ -64,6 +69,36 @@ _RESPONSE_SCHEMA = {
         "body": {"type": ["object", "array", "null"]},
     },
     "required": ["request_id", "status"],
+}
+
+
+OUTCOME_TOPIC = "/lgbnd/outcome"
+_OUTCOME_SCHEMA = {
+    "type": "object",
+    "title": "lgbnd.Outcome",
+    "properties": {
+        "session_id": {"type": "string"},
+        "plan_id": {"type": "string", "description": "the plan's id: the request_id of its /lgbnd/plan* exchange"},
+        "outcome": {
+            "type": "object",
+            "description": "the answer of POST /v1/sessions/{session_id}/outcome (metres of L1 on the plan's scored cells)",
+            "properties": {
+                "plan_id": {"type": "string"},
+                "model": {"type": "string"},
+                "predicted_gain": {"type": "number"},
+                "observed_gain": {"type": "number"},
+                "prediction_error": {"type": "number"},
+                "made_worse": {"type": "boolean"},
+                "current_score": {"type": "number"},
+                "predicted_score": {"type": "number"},
+                "observed_score": {"type": "number"},
+                "cells": {"type": "integer"},
+            },
+            "required": ["plan_id", "predicted_gain", "observed_gain", "prediction_error", "made_worse"],
+        },
+        "terrain": {"type": "object", "description": "the observed terrain message, as the client sent it"},
+    },
+    "required": ["session_id", "plan_id", "outcome"],
 }
 
 
@@ -301,6 +336,17 @@ class SessionLog:
             return
         self.log_path(arr, frame_id or "world", t_ns)
 
+    def log_outcome(self, outcome: dict, observed, terrain: dict | None = None, t_ns: int | None = None) -> None:
+        """A reported plan outcome on ``/lgbnd/outcome`` and the observed terrain (a ``Heightmap`` on the
+        plan's target grid) on ``/terrain/observed/*``; then flush, so it survives a crash."""
+        t_ns = t_ns or time.time_ns()
+        msg = {"session_id": self.session_id, "plan_id": outcome["plan_id"], "outcome": outcome, "terrain": terrain}
+        with self._lock:
+            ch = self._json_channel(OUTCOME_TOPIC, "lgbnd.Outcome", _OUTCOME_SCHEMA)
+            self._add(ch, OUTCOME_TOPIC, _dumps(msg), t_ns)
+        self.log_heightmap("observed", observed, t_ns)
+        self.flush()
+
     # -- lifecycle ------------------------------------------------------------------------------
     def flush(self) -> None:
         with self._lock:
@@ -527,18 +573,39 @@ def summarize(path: str | Path) -> dict:
                 for m in reader.iter_metadata():
                     if m.name == "lgbnd.session":
                         info["session_id"] = m.metadata.get("session_id")
+                if OUTCOME_TOPIC in info["topics"]:
+                    info["outcomes"] = outcome_summary(m for _, _, m in read_messages(path, topics=[OUTCOME_TOPIC]))
                 return info
     except Exception:  # noqa: BLE001 - an unfinished file: count what can be recovered
         pass
     topics: dict[str, dict] = {}
     t_min = t_max = None
+    outcomes = []
     for topic, t, msg in read_messages(path):
         d = topics.setdefault(topic, {"messages": 0})
         d["messages"] += 1
+        if topic == OUTCOME_TOPIC:
+            outcomes.append(msg)
         t_min = t if t_min is None else min(t_min, t)
         t_max = t if t_max is None else max(t_max, t)
         if "session_id" not in info and isinstance(msg, dict) and msg.get("session_id"):
             info["session_id"] = msg["session_id"]
     info["topics"] = topics
     info["start_ns"], info["end_ns"] = t_min, t_max
+    if outcomes:
+        info["outcomes"] = outcome_summary(outcomes)
     return info
+
+
+def outcome_summary(messages) -> dict:
+    """What the ``/lgbnd/outcome`` messages of a log say: how many, the mean prediction error and the
+    mean predicted and observed gains (m), and the plans that made the terrain worse."""
+    rows = [m["outcome"] for m in messages if isinstance(m, dict) and isinstance(m.get("outcome"), dict)]
+
+    def mean(key: str) -> float | None:
+        values = [float(r[key]) for r in rows if isinstance(r.get(key), (int, float))]
+        return sum(values) / len(values) if values else None
+
+    return {"count": len(rows), "mean_prediction_error": mean("prediction_error"),
+            "mean_predicted_gain": mean("predicted_gain"), "mean_observed_gain": mean("observed_gain"),
+            "made_worse": [r.get("plan_id") for r in rows if r.get("made_worse")]}

@@ -54,6 +54,17 @@ def cmd_log_info(args) -> None:
         print(f"time: {(info['end_ns'] - info['start_ns']) / 1e9:.3f} s")
     for topic, t in info.get("topics", {}).items():
         print(f"  {topic:<32} {t['messages']:>6}  {t.get('schema') or ''}")
+    if info.get("outcomes"):
+        print(outcome_lines(info["outcomes"]))
+
+
+def outcome_lines(o: dict) -> str:
+    """The reported plan outcomes of a log, in mm (``session_log.outcome_summary``)."""
+    mm = lambda v: "-" if v is None else f"{v * 1000:.2f} mm"  # noqa: E731
+    worse = o["made_worse"]
+    return (f"outcomes: {o['count']} reported; mean prediction error {mm(o['mean_prediction_error'])}; "
+            f"mean gain predicted {mm(o['mean_predicted_gain'])}, observed {mm(o['mean_observed_gain'])}\n"
+            f"  made the terrain worse: {len(worse)}{(' (' + ', '.join(map(str, worse)) + ')') if worse else ''}")
 
 
 def register_replay(subparsers) -> None:
@@ -73,7 +84,8 @@ def register_replay(subparsers) -> None:
 def register_log(subparsers) -> None:
     log = subparsers.add_parser("log", help="session logs")
     logsub = log.add_subparsers(dest="log_command", required=True)
-    info = logsub.add_parser("info", help="topics, message counts and time range of a session log")
+    info = logsub.add_parser("info", help="topics, message counts and time range of a session log, and the plan "
+                             "outcomes reported in it")
     info.add_argument("file")
     info.add_argument("--json", action="store_true")
     info.set_defaults(func=cmd_log_info)

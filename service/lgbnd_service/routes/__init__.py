@@ -1,1 +1,2 @@
-"""The app's routers: ``predict``, ``plan`` and ``ops`` (health, readiness, metrics, models)."""
+"""The app's routers: ``predict``, ``plan``, ``sessions`` (plan outcomes) and ``ops`` (health, readiness,
+metrics, models)."""

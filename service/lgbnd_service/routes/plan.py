@@ -10,7 +10,7 @@ import anyio
 from fastapi import APIRouter, Depends, HTTPException, Request
 from fastapi.responses import JSONResponse, Response
 
-from lgbnd_client.wire import SESSION_HEADER
+from lgbnd_client.wire import PLAN_ID_HEADER, SESSION_HEADER
 from lgbnd_client.wire import PlanJob, PlanRequest, PlanResult
 from lgbnd_service.dependencies import JobId, Owner, ServiceDep, SessionHeader, require_key
 from lgbnd_service.errors import ERRORS, error_response
@@ -21,11 +21,11 @@ from lgbnd_service.service import raw_body
 router = APIRouter(prefix="/v1/plan", dependencies=[Depends(require_key)], responses=ERRORS, tags=["plan"])
 
 
-async def start_plan(svc, req: PlanRequest, owner: str | None) -> PlanJobState:
+async def start_plan(svc, req: PlanRequest, owner: str | None, session_id: str) -> PlanJobState:
     name = svc.registry.resolve(req.model)
     meta = await anyio.to_thread.run_sync(svc.registry.meta, name)
     spec = await anyio.to_thread.run_sync(prepare_plan, req, name, meta, svc.settings)
-    return svc.plans.submit(spec, owner=owner)
+    return svc.plans.submit(spec, owner=owner, session_id=session_id)
 
 
 def plan_answer(job: PlanJobState) -> tuple[bytes, int]:
@@ -37,11 +37,12 @@ def plan_answer(job: PlanJobState) -> tuple[bytes, int]:
     return error_response(job.error_status, "plan_failed", job.error or "plan failed", field).body, job.error_status
 
 
-@router.post("", response_model=PlanResult)
+@router.post("", response_model=PlanResult, responses={200: {"headers": {PLAN_ID_HEADER: {
+    "description": "the plan's id: quote it in POST /v1/sessions/{session_id}/outcome", "schema": {"type": "string"}}}}})
 async def plan(req: PlanRequest, request: Request, svc: ServiceDep, owner: Owner, _sid: SessionHeader = None):
     """Plan the next trajectory (MPPI within ``budget_s``) and wait for the result."""
     sid = svc.session_id(request)
-    job = await start_plan(svc, req, owner)
+    job = await start_plan(svc, req, owner, sid)
     waiter = asyncio.ensure_future(svc.plans.wait(job))
     try:
         while not waiter.done():
@@ -54,7 +55,9 @@ async def plan(req: PlanRequest, request: Request, svc: ServiceDep, owner: Owner
             waiter.cancel()
     data, status = plan_answer(job)
     await svc.log_exchange(request, "plan", data, status, request_id=job.id)
-    return Response(data, status_code=status, media_type="application/json", headers={SESSION_HEADER: sid})
+    # the plan's id (its request id in the session log): an outcome report quotes it
+    return Response(data, status_code=status, media_type="application/json",
+                    headers={SESSION_HEADER: sid, PLAN_ID_HEADER: job.id})
 
 
 @router.post("/jobs", response_model=PlanJob, status_code=202)
@@ -63,7 +66,7 @@ async def plan_job(req: PlanRequest, request: Request, svc: ServiceDep, owner: O
 
     The session log gets the job's final answer (result or error), logged when it finishes."""
     sid = svc.session_id(request)
-    job = await start_plan(svc, req, owner)
+    job = await start_plan(svc, req, owner, sid)
     if svc.sessions is not None:
         body = raw_body(request)
 
