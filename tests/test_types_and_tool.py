@@ -153,14 +153,9 @@ def test_heightmap_files_round_trip_and_bad_files_are_named(tmp_path):
 
 def _lgbnd(capsys, *argv: str) -> tuple[int, str, str]:
     """``lgbnd ARGV`` in this process: (exit status, stdout, stderr)."""
-    from lgbnd.cli import main
+    from test_cli import run  # the CLI tests' runner: one way to call the command in-process
 
-    try:
-        rc = main(list(argv))
-    except SystemExit as e:  # argparse errors exit from inside parse_args
-        rc = e.code
-    out, err = capsys.readouterr()
-    return rc, out, err
+    return run(capsys, *argv)
 
 
 def test_terrain_writes_the_file_it_names_and_refuses_options_it_would_ignore(capsys, tmp_path):
