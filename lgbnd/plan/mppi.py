@@ -580,9 +580,7 @@ def plan_mppi(
         if deadline is not None and time.perf_counter() >= deadline:
             stopped_by = "budget"
             break
-        if replay is not None:
-            if iteration >= len(replay):
-                break
+        if replay is not None:  # iterations == len(replay)
             step = replay[iteration]
             drawn = int(step["drawn"])
         else:
@@ -597,7 +595,7 @@ def plan_mppi(
             u, paths, exact = pool_u[order], [pool_paths[i] for i in order], [pool_exact[i] for i in order]
             taken = order
         else:
-            taken = np.arange(len(paths)) + len(pending_paths)
+            taken = np.arange(len(paths))
         chosen = np.arange(len(paths))
         if replay is not None:
             chosen = np.asarray(step["chosen"], np.int64)
