@@ -382,3 +382,23 @@ def test_predict_reads_a_cloud_whatever_the_case_of_its_suffix(capsys, tmp_path)
     rc, out, err = run(capsys, "predict", "--terrain", str(path), "--random-init")
     assert rc == 0, err
     assert f"terrain: {len(cloud)} particles" in out
+
+
+def test_predict_warns_of_an_implausible_terrain_change_not_of_the_raised_scoop(capsys, monkeypatch):
+    """The first predict a user runs (the shipped model, the default scoop) must not call the model broken: what
+    the scoop holds rides up with its curl and lift, and the plausibility check is of the terrain left behind.
+    A terrain dug 30 cm deep by one motion is still flagged."""
+    rc, out, err = run(capsys, "predict")
+    assert rc == 0 and "warning" not in err, err
+    import lgbnd.model.rollout as lr
+
+    real = lr.rollout
+
+    def dig_30_cm(*a, **kw):
+        res = real(*a, **kw)
+        res.positions[0][:, 2] -= 0.3
+        return res
+
+    monkeypatch.setattr(lr, "rollout", dig_30_cm)
+    rc, out, err = run(capsys, "predict")
+    assert rc == 0 and "more than one motion can make" in err and "held material left out" in err, err

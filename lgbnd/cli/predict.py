@@ -74,6 +74,7 @@ def cmd_predict(args) -> None:
     from lgbnd.model.machine import describe_device, device_label
     from lgbnd.model.rollout import rollout
     from lgbnd.model.terrain import TerrainStore
+    from lgbnd.model.tool import held_mask
     from lgbnd.model.trajectory import trajectory_poses
     from lgbnd_types import cloud_heightmap
 
@@ -107,9 +108,15 @@ def cmd_predict(args) -> None:
     print(f"RoI size per step: mean {counts.mean():.0f}, max {counts.max()} (of {len(result.ids[0])} in reach)")
     change = float(np.abs(diff).max())
     print(f"particles moved > 1 cm: {(moved > 0.01).sum()}; max height change {change * 100:.2f} cm")
+    # what the scoop holds at the end rides up with it (a curl and a lift raise it well above the bed): the
+    # plausibility check is of the terrain left behind, held material out of it
+    held = held_mask(result.positions[0], path[-1], model.scoop)
+    left = result.heightmap(store, 0, hm.resolution, hm.origin, hm.shape, drop=held)
+    terrain_change = float(np.abs(np.nan_to_num(left.data - hm.data)).max())
     reach = PLAUSIBLE_DEPTH + model.scoop.wall_height  # the deepest cut plus a scoop full of material
-    if change > reach:
-        print(f"warning: a height change of {change * 100:.1f} cm is more than one motion can make (~{reach * 100:.0f} cm); "
+    if terrain_change > reach:
+        print(f"warning: a height change of the terrain of {terrain_change * 100:.1f} cm (held material left out) is "
+              f"more than one motion can make (~{reach * 100:.0f} cm); "
               "the model is untrained or far from its training data", file=sys.stderr)
     if args.out:
         save_heightmap(after, args.out)

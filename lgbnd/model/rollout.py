@@ -42,13 +42,16 @@ class RolloutResult:
     done: np.ndarray  # (B,) bool: the path finished before the deadline
     steps: list[list[np.ndarray]] | None = None  # per sample asked to ``record``: positions after every step
 
-    def heightmap(self, store: TerrainStore, b: int, resolution: float, origin, shape) -> Heightmap:
-        """Heightmap of the store with sample ``b``'s predicted particles in place."""
+    def heightmap(self, store: TerrainStore, b: int, resolution: float, origin, shape,
+                  drop: np.ndarray | None = None) -> Heightmap:
+        """Heightmap of the store with sample ``b``'s predicted particles in place (those ``drop`` marks, a
+        mask over them, left out: e.g. what the scoop holds up in the air)."""
         ny, nx = shape
         lo = np.asarray(origin, np.float64)
         region = store.crop(lo, lo + np.array([nx, ny]) * resolution)
         untouched = np.setdiff1d(region, self.ids[b], assume_unique=True)
-        pts = np.concatenate([store.positions[untouched], self.positions[b]])
+        moved = self.positions[b] if drop is None else self.positions[b][~np.asarray(drop, bool)]
+        pts = np.concatenate([store.positions[untouched], moved])
         return particles_to_heightmap(pts, resolution, tuple(origin), shape, store.frame_id)
 
 
