@@ -56,12 +56,18 @@ def improving_plan(c: Client, hm: Heightmap, seed: int = 0):
     return plan, target
 
 
-def library_outcome(hm: Heightmap, target: Heightmap, mask, predicted: Heightmap, observed_positions, current_score):
-    """The library's scorer on the same terrains: (observed L1, prediction error, scored cells)."""
+def library_outcome(hm: Heightmap, target: Heightmap, mask, predicted: Heightmap, observed, current_score):
+    """The library's scorer on the same terrains: (observed L1, prediction error, scored cells). The plan's
+    terrain ``hm`` came as a heightmap, so it was scored like with like (``reference``); an ``observed``
+    heightmap is then scored as given, an observed cloud (positions) by its rendering."""
     store = TerrainStore(heightmap_to_particles(hm, 0.05, TINY_DENSITY, seed=0).positions)  # as the server fills it
-    scorer = Scorer.of(target, mask, store)
+    scorer = Scorer.of(target, mask, store, reference=hm)
     assert scorer.now(store)[1] == pytest.approx(current_score, abs=1e-7)  # the plan's own L1 before
-    observed, observed_l1 = scorer.now(TerrainStore(observed_positions))
+    if isinstance(observed, Heightmap):
+        observed = observed.height_at(*np.meshgrid(*target.cell_centers()))
+    else:
+        observed = Grid.of(target).render(observed)
+    observed_l1 = float(scorer.l1(observed))
     floor = scorer.empty_height
     error = heightmap_l1(observed, np.where(np.isnan(predicted.data), floor, predicted.data), scorer.cells, floor)
     return observed_l1, float(error), int(scorer.cells.sum())
@@ -78,8 +84,7 @@ def test_plan_outcome_through_the_sdk_matches_the_library(url):
         # the robot executed it: the model's prediction of its poses stands in for the terrain observed
         executed = c.predict(hm, poses=plan.poses).heightmap
         outcome = c.report_outcome(plan, executed)
-        observed_positions = heightmap_to_particles(executed, 0.05, TINY_DENSITY, seed=0).positions
-        observed_l1, error, cells = library_outcome(hm, target, mask_of(hm), plan.predicted, observed_positions,
+        observed_l1, error, cells = library_outcome(hm, target, mask_of(hm), plan.predicted, executed,
                                                     plan.current_score)
         assert outcome.plan_id == plan.plan_id and outcome.model == "tiny" and outcome.cells == cells > 0
         assert outcome.predicted_gain == pytest.approx(plan.gain, abs=1e-9) and plan.gain > 0
@@ -205,8 +210,8 @@ def test_outcomes_in_the_mcap_log_and_log_info(models_dir, tmp_path, capsys):
     assert np.array_equal(HeightmapMsg.model_validate(logged["terrain"]["heightmap"]).to_heightmap().data, observed.data)
     (grid,) = messages["/terrain/observed/grid"]
     assert grid.frame_id == "world" and grid.column_count == target.shape[1]
-    rendered = Grid.of(target).render(heightmap_to_particles(observed, 0.05, TINY_DENSITY, seed=0).positions)
-    assert np.array_equal(np.frombuffer(grid.data, "<f4").reshape(target.shape), rendered, equal_nan=True)
+    as_given = observed.height_at(*np.meshgrid(*target.cell_centers()))  # the plan's terrain was a heightmap too
+    assert np.array_equal(np.frombuffer(grid.data, "<f4").reshape(target.shape), as_given, equal_nan=True)
 
     assert main(["log", "info", str(log)]) == 0
     out = capsys.readouterr().out

@@ -573,3 +573,15 @@ def test_a_gpu_service_plans_in_one_process(models_dir, monkeypatch):
     service = create_app(settings(models_dir, device="cuda")).state.service  # no lifespan: nothing loads
     assert service.device_info == {"device": "cuda:0", "device_name": "Test GPU"}
     assert service.registry.device == torch.device("cuda", 0)
+
+
+@pytest.mark.parametrize("resolution", [0.01, 0.0125, 0.025])
+def test_a_terrain_planned_against_itself_scores_zero_through_the_api(client, resolution):
+    """Like with like through /v1/plan: a heightmap terrain scores exactly as given (not through its particles'
+    rendering, a particle radius lower), so an identical target is 0 and a raised one its offset."""
+    from lgbnd.sim.beds import bumpy_bed
+
+    hm = bumpy_bed(3, side=0.16, resolution=resolution)
+    for target, want in ((hm, 0.0), (Heightmap(hm.data + 0.004, hm.resolution, hm.origin), 0.004)):
+        plan = client.plan(hm, target, budget=30.0, batch_size=2, iterations=1, seed=0)
+        assert plan.current_score == pytest.approx(want, abs=1e-7), plan.current_score

@@ -476,6 +476,7 @@ def plan_mppi(
     elites: int = ELITES,
     restart_collapsed: bool = True,
     replay: Sequence[dict] | None = None,
+    reference: Heightmap | None = None,
 ) -> PlanDecision:
     """Plan the next trajectory with MPPI (paper Alg. 2); see the module docstring.
 
@@ -501,6 +502,8 @@ def plan_mppi(
     ``restart_collapsed`` a distribution that has collapsed (every std within :data:`COLLAPSED` of
     ``min_std``) on a batch that found nothing better is widened again around the best so far.
     ``first_improving_s`` in the result says when the first improving trajectory was found.
+    ``reference`` is the heightmap a ``TerrainStore`` terrain was filled from, if it was (a Heightmap
+    terrain is its own): renderings are scored like it (:class:`Scorer`).
     ``replay`` (an earlier result's ``schedule``, with its seed) re-runs that search without its clock:
     each iteration draws, rolls out and counts as finished what the logged one did, so a budgeted plan
     is reproduced exactly (with the same dynamics: shards, precision) whatever the time it takes now.
@@ -514,7 +517,7 @@ def plan_mppi(
             tool_pose=frame.poses(tool_pose), empty_height=empty_height, depth=depth, density=density,
             proposals=[frame.params(p) for p in proposals], heuristic_proposals=heuristic_proposals,
             param_ranges=param_ranges, excess_share=excess_share, min_gain=min_gain, elites=elites,
-            restart_collapsed=restart_collapsed, replay=replay))
+            restart_collapsed=restart_collapsed, replay=replay, reference=frame.heightmap(reference)))
     t0 = time.perf_counter()
     state = check_state(state)
     if budget is None and iterations is None:
@@ -534,7 +537,9 @@ def plan_mppi(
     deadline = None if budget is None else t0 + budget
     model = getattr(dynamics, "model", None)
     store = as_store(terrain, depth, density or getattr(model, "fill_density", None), history=getattr(model, "history", 3))
-    scorer = Scorer.of(target, mask, store, empty_height, reference=terrain if isinstance(terrain, Heightmap) else None)
+    if reference is None and isinstance(terrain, Heightmap):
+        reference = terrain
+    scorer = Scorer.of(target, mask, store, empty_height, reference=reference)
     grid = scorer.grid
     space = ParamSpace(STATE_FAMILY[state], workspace or Workspace.of(target), (param_ranges or {}).get(STATE_FAMILY[state]))
     carried = carried_particles(store, state, tool_pose, dynamics.scoop)

@@ -49,6 +49,9 @@ class KeptPlan:
     empty_height: float  # m: where a cell with no material counts as lying
     current_score: float  # the L1 before the plan
     predicted_score: float  # the L1 predicted after it
+    # the plan's terrain came as a heightmap, so the planner scored like with like (lgbnd.plan.Scorer's
+    # reference): an observed heightmap is then scored as given, not through particles
+    heightmap_terrain: bool = False
     reported: bool = False  # an outcome was measured (or is being measured) for it
 
     @property
@@ -72,7 +75,8 @@ def kept_plan(job) -> KeptPlan | None:
         plan_id=job.id, session_id=job.session_id, owner=job.owner, model=res.model,
         grid=Grid(target.resolution, target.origin, target.shape, spec.frame_id), cells=flat,
         target=target.data.reshape(-1)[flat].astype(np.float32), predicted=predicted.astype(np.float32),
-        empty_height=floor, current_score=float(res.current_score), predicted_score=float(res.score))
+        empty_height=floor, current_score=float(res.current_score), predicted_score=float(res.score),
+        heightmap_terrain=getattr(spec, "reference", None) is not None)
 
 
 class UnknownSession(LookupError):
@@ -153,7 +157,13 @@ def measure_outcome(plan: KeptPlan, terrain: TerrainMsg, settings: Settings, fil
     if given != plan.grid.frame_id:
         raise RequestError(f"terrain.{kind}.frame_id", f"is {given!r} but the plan is in {plan.grid.frame_id!r}")
     cloud, _ = terrain_cloud(terrain, settings, fill_density)
-    rendered = plan.grid.render(cloud.positions)
+    if plan.heightmap_terrain and terrain.heightmap is not None:  # like with like: as the plan's "now" was scored
+        given = terrain.heightmap.to_heightmap("terrain.heightmap", settings.max_heightmap_cells)
+        (ox, oy), res, (ny, nx) = plan.grid.origin, plan.grid.resolution, plan.grid.shape
+        xs, ys = ox + (np.arange(nx) + 0.5) * res, oy + (np.arange(ny) + 0.5) * res
+        rendered = given.height_at(*np.meshgrid(xs, ys)).astype(np.float32)
+    else:
+        rendered = plan.grid.render(cloud.positions)
     at = rendered.reshape(-1)[plan.cells].astype(np.float64)
     if np.isnan(at).all():
         where = "origin" if kind == "heightmap" else "positions"

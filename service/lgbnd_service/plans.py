@@ -62,6 +62,9 @@ class PlanSpec:
     precision: str = "fp32"  # the GNN arithmetic of the rollouts (lgbnd_types.PRECISIONS)
     motions: str = "trained"  # the motions MPPI searches (lgbnd_types.MOTIONS)
     accepted_at: float = 0.0  # unix time the API accepted the job: the budget counts from here (0: from the start)
+    # the heightmap ``positions`` were filled from, when the terrain came as one: the planner scores like with
+    # like (lgbnd.plan.Scorer: the terrain now scores exactly as this heightmap)
+    reference: Heightmap | None = None
 
 
 def prepare_plan(req: PlanRequest, model_name: str, meta, settings: Settings) -> PlanSpec:
@@ -70,6 +73,8 @@ def prepare_plan(req: PlanRequest, model_name: str, meta, settings: Settings) ->
         raise RequestError("tool_pose", "is required with scoop 'holding': where the scoop is now (the material "
                            "inside it is what it holds)")
     cloud, _ = terrain_cloud(req.terrain, settings, meta.fill_density)
+    reference = (None if req.terrain.heightmap is None  # parsed (and checked) by terrain_cloud already
+                 else req.terrain.heightmap.to_heightmap("terrain.heightmap", settings.max_heightmap_cells))
     try:
         target = req.target.to_heightmap("target", settings.max_heightmap_cells)
         mask = None
@@ -129,6 +134,7 @@ def prepare_plan(req: PlanRequest, model_name: str, meta, settings: Settings) ->
         encoding=req.encoding,
         precision=req.precision,
         motions=req.motions,
+        reference=reference,
     )
 
 

@@ -81,7 +81,7 @@ class ModelRunner:
         try:
             model = self.registry.get(name).with_precision(spec.precision)
             store = TerrainStore(spec.positions, history=model.history, frame_id=spec.frame_id)
-            scorer = Scorer.of(spec.target, spec.mask, store)
+            scorer = Scorer.of(spec.target, spec.mask, store, reference=spec.reference)
             dyn = _ProgressDynamics(self._dynamics(name, model), context, scorer, progress)
             res = plan_of_spec(dyn, model, spec, store, budget)
             return plan_message(name, res, spec.encoding, spec.precision, spec.motions).model_dump_json()
@@ -116,6 +116,7 @@ def plan_of_spec(dynamics, model, spec: PlanSpec, store, budget: float | None, r
         excess_share=EXCESS_SHARE,
         param_ranges=motion_ranges(spec.motions, model.trained_motions),
         replay=replay,
+        reference=spec.reference,
     )
 
 
@@ -149,7 +150,7 @@ class _ProgressDynamics:
         done = int(pred.done.sum())
         prog["rollouts"] += done
         if done:
-            best = float(self.scorer.l1(pred.heightmaps[pred.done]).min())
+            best = float(self.scorer.l1(self.scorer.rendered(pred.heightmaps[pred.done])).min())
             if prog["best_score"] is None or best < prog["best_score"]:
                 prog["best_score"] = best
         prog["elapsed_s"] = time.time() - prog["started_at"]
