@@ -64,7 +64,7 @@ def library_outcome(hm: Heightmap, target: Heightmap, mask, predicted: Heightmap
     scorer = Scorer.of(target, mask, store, reference=hm)
     assert scorer.now(store)[1] == pytest.approx(current_score, abs=1e-7)  # the plan's own L1 before
     if isinstance(observed, Heightmap):
-        observed = observed.height_at(*np.meshgrid(*target.cell_centers()))
+        observed = target.grid.sample(observed)
     else:
         observed = Grid.of(target).render(observed)
     observed_l1 = float(scorer.l1(observed))
@@ -210,7 +210,7 @@ def test_outcomes_in_the_mcap_log_and_log_info(models_dir, tmp_path, capsys):
     assert np.array_equal(HeightmapMsg.model_validate(logged["terrain"]["heightmap"]).to_heightmap().data, observed.data)
     (grid,) = messages["/terrain/observed/grid"]
     assert grid.frame_id == "world" and grid.column_count == target.shape[1]
-    as_given = observed.height_at(*np.meshgrid(*target.cell_centers()))  # the plan's terrain was a heightmap too
+    as_given = target.grid.sample(observed)  # the plan's terrain was a heightmap too
     assert np.array_equal(np.frombuffer(grid.data, "<f4").reshape(target.shape), as_given, equal_nan=True)
 
     assert main(["log", "info", str(log)]) == 0

@@ -181,6 +181,14 @@ class Grid:
         flat[np.isneginf(flat)] = np.nan
         return flat.reshape(ny, nx).astype(dtype)
 
+    def sample(self, hm: "Heightmap") -> np.ndarray:
+        """``hm``'s heights at this grid's cell centres, (ny, nx) float32; NaN outside ``hm`` or where unknown:
+        a heightmap as given, on another grid (where :meth:`render` would make it particles' maxima)."""
+        ny, nx = self.shape
+        xs = self.origin[0] + (np.arange(nx) + 0.5) * self.resolution
+        ys = self.origin[1] + (np.arange(ny) + 0.5) * self.resolution
+        return hm.height_at(*np.meshgrid(xs, ys))
+
     def heightmap(self, data: np.ndarray) -> "Heightmap":
         return Heightmap(data, self.resolution, self.origin, self.frame_id)
 

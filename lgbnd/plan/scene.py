@@ -95,8 +95,7 @@ class Scorer:
         floor = float(store.positions[:, 2].min()) if empty_height is None else float(empty_height)
         residual = None
         if reference is not None:
-            xs, ys = target.cell_centers()
-            given = reference.height_at(*np.meshgrid(xs, ys)).astype(np.float64)
+            given = target.grid.sample(reference).astype(np.float64)
             own = current_heightmap(store, target.grid).astype(np.float64)
             known = np.isfinite(given) & np.isfinite(own)
             residual = np.where(known, given - np.where(known, own, 0.0), 0.0).astype(np.float32)

@@ -158,10 +158,7 @@ def measure_outcome(plan: KeptPlan, terrain: TerrainMsg, settings: Settings, fil
         raise RequestError(f"terrain.{kind}.frame_id", f"is {given!r} but the plan is in {plan.grid.frame_id!r}")
     cloud, _ = terrain_cloud(terrain, settings, fill_density)
     if plan.heightmap_terrain and terrain.heightmap is not None:  # like with like: as the plan's "now" was scored
-        given = terrain.heightmap.to_heightmap("terrain.heightmap", settings.max_heightmap_cells)
-        (ox, oy), res, (ny, nx) = plan.grid.origin, plan.grid.resolution, plan.grid.shape
-        xs, ys = ox + (np.arange(nx) + 0.5) * res, oy + (np.arange(ny) + 0.5) * res
-        rendered = given.height_at(*np.meshgrid(xs, ys)).astype(np.float32)
+        rendered = plan.grid.sample(terrain.heightmap.to_heightmap("terrain.heightmap", settings.max_heightmap_cells))
     else:
         rendered = plan.grid.render(cloud.positions)
     at = rendered.reshape(-1)[plan.cells].astype(np.float64)
