@@ -304,8 +304,8 @@ def test_disconnected_request_is_dropped_unrun(url):
             back_and_forth[:, 2] = 0.035
             slow = asyncio.create_task(c.predict(hm, poses=back_and_forth))
             await asyncio.sleep(0.3)  # the slow one is running now
-            with pytest.raises(httpx.TimeoutException):
-                await c.request("POST", "/v1/predict", _body(hm, drag(steps=2)), timeout=0.3)
+            with pytest.raises(httpx.TimeoutException):  # gone while the slow one still runs (~0.3 s more here)
+                await c.request("POST", "/v1/predict", _body(hm, drag(steps=2)), timeout=0.1)
             await slow
             await c.predict(hm, poses=drag(steps=1))  # the queue moves on
 
