@@ -55,7 +55,8 @@ def cmd_worker(args) -> None:
         settings = Settings.from_env()
         models_dir = Path(args.models_dir) if args.models_dir else settings.models_dir
         torch.set_num_threads(args.threads)
-        runner = ModelRunner(ModelRegistry(models_dir, allow_random_init=settings.allow_random_init, device=device),
+        random_init = args.random_init or settings.allow_random_init
+        runner = ModelRunner(ModelRegistry(models_dir, allow_random_init=random_init, device=device),
                              plan_shards=args.plan_shards)
         names = runner.names()
         unknown = [m for m in models if m not in names]
@@ -111,6 +112,9 @@ def register(subparsers) -> None:
                    help="Redis URL (env LGBND_REDIS_URL)")
     p.add_argument("--prefix", default=os.environ.get("LGBND_REDIS_PREFIX", "lgbnd"), help="key prefix (env LGBND_REDIS_PREFIX)")
     p.add_argument("--models-dir", help="checkpoint folders (default: LGBND_MODELS_DIR or the repo's models/)")
+    p.add_argument("--random-init", action="store_true",
+                   help="hold a randomly initialised, untrained model when the models dir holds no checkpoint "
+                        "(env LGBND_ALLOW_RANDOM_INIT), as lgbnd serve --random-init")
     p.add_argument("--model", action="append", help="a model to hold (repeatable; default: all in --models-dir)")
     p.add_argument("--runner", default="predict", help="predict (default) | synthetic | module:function")
     p.add_argument("--max-batch-size", type=int, default=int(os.environ.get("LGBND_MAX_BATCH_SIZE", 32)))
