@@ -402,15 +402,3 @@ def test_predict_warns_of_an_implausible_terrain_change_not_of_the_raised_scoop(
     monkeypatch.setattr(lr, "rollout", dig_30_cm)
     rc, out, err = run(capsys, "predict")
     assert rc == 0 and "more than one motion can make" in err and "held material left out" in err, err
-
-
-def test_worker_holds_random_weights_only_when_asked(capsys, tmp_path):
-    """`lgbnd worker --models-dir EMPTY` is one line naming the folder; with --random-init it holds the untrained
-    model, says so, and names it in its start-up line (here it then stops: no Redis at that address)."""
-    empty = tmp_path / "empty"
-    empty.mkdir()
-    common = ["worker", "--models-dir", str(empty), "--redis", "redis://127.0.0.1:1/0"]
-    rc, out, err = run(capsys, *common)
-    assert rc == 2 and str(empty) in err and len(err.strip().splitlines()) == 1, err
-    rc, out, err = run(capsys, *common, "--random-init")
-    assert "randomly initialised (untrained)" in err and "models ['random-init']" in err, err

@@ -308,3 +308,28 @@ def test_redis_restart_is_tolerated():
         stop_process(worker)
         server.kill()
         server.wait()
+
+
+def test_a_worker_holds_random_weights_only_when_asked(prefix, tmp_path):
+    """`lgbnd worker --models-dir EMPTY` stops in one line naming the folder; with --random-init it holds the
+    untrained model, says so, and names it in its start-up line."""
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    cmd = [sys.executable, "-m", "lgbnd.cli", "worker", "--redis", URL, "--prefix", prefix,
+           "--models-dir", str(empty), "--heartbeat-s", "0.2"]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    refused = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    assert refused.returncode == 2 and str(empty) in refused.stderr, refused.stderr
+    assert len(refused.stderr.strip().splitlines()) == 1, refused.stderr
+    worker = subprocess.Popen(cmd + ["--random-init"], cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                              text=True)
+    try:
+        lines = []
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not any("models ['random-init']" in line for line in lines):
+            lines.append(worker.stderr.readline())
+        text = "".join(lines)
+        assert "models ['random-init']" in text and "randomly initialised (untrained)" in text, text
+    finally:
+        worker.terminate()
+        worker.wait(timeout=60)
