@@ -253,6 +253,15 @@ def _shown(value) -> str:
     return "unset" if value is None else f"{value:g}" if isinstance(value, float) else str(value)
 
 
+def resumed(cfg: TrainConfig, key: str) -> tuple[Path | None, int]:
+    """The latest checkpoint of ``cfg.out`` and its step (None, 0: a fresh run), refused when it was trained
+    with another recipe (:func:`check_resume_recipe`)."""
+    resume, start = _latest(Path(cfg.out))
+    if resume is not None:
+        check_resume_recipe(resume, cfg, key)
+    return resume, start
+
+
 def check_resume_recipe(resume: Path, cfg: TrainConfig, key: str = "train") -> None:
     """A ValueError naming every option whose value differs from the one ``resume`` (the latest checkpoint
     of ``cfg.out``) was trained with; nothing to compare when it records no ``key`` (copied in from
@@ -340,9 +349,7 @@ def train_dynamics(cfg: TrainConfig, base: str | None = None, progress: bool = T
     future = 2 if cfg.pushforward > 0 else 1
     reader = WindowReader(cfg.data, history=GNNConfig(**cfg.gnn).history + 1, future=future, shuffle=True, seed=cfg.seed)
     stream = shuffled_windows(reader, cfg.shuffle_buffer, cfg.seed)
-    resume, start = _latest(out)
-    if resume is not None:
-        check_resume_recipe(resume, cfg, "train")
+    resume, start = resumed(cfg, "train")
     # fine-tuning: a base whose trained GNN is kept keeps the normalisers its weights were trained
     # with (re-measuring them would shift every input under the trained weights)
     keep_normalizers = resume is not None
@@ -450,9 +457,8 @@ def train_roi(cfg: TrainConfig, base: str | None, progress: bool = True) -> Path
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
-    resume, start = _latest(out)
+    resume, start = resumed(cfg, "train_roi")
     if resume is not None:
-        check_resume_recipe(resume, cfg, "train_roi")
         model = load_checkpoint(resume, cfg.device)
     elif base is not None:
         model = load_checkpoint(base, cfg.device)
@@ -507,9 +513,7 @@ def train_cnn(cfg: TrainConfig, progress: bool = True) -> Path:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
-    resume, start = _latest(out)
-    if resume is not None:
-        check_resume_recipe(resume, cfg, "train_cnn")
+    resume, start = resumed(cfg, "train_cnn")
     model = load_cnn(resume).train() if resume is not None else HeightmapCNN(CNNConfig()).train()
     h = model.config.history
     stream = shuffled_windows(WindowReader(cfg.data, history=h + 1, future=1, shuffle=True, seed=cfg.seed),
