@@ -193,3 +193,42 @@ def test_k8s_worker_and_api_commands_parse():
     import importlib
 
     assert probe[:2] == ["python", "-m"] and importlib.util.find_spec(probe[2]) is not None
+
+
+def _documented_training_commands() -> dict[str, list[str]]:
+    """The training recipe as docs/data-and-training.md states it: the `lgbnd train roi` and `lgbnd train
+    dynamics` lines of the bash block under "Training", continuation lines joined, comments dropped."""
+    text = (ROOT / "docs" / "data-and-training.md").read_text()
+    section = text.split("## Training: `lgbnd train`", 1)[1]
+    block = section.split("```bash\n", 1)[1].split("```", 1)[0].replace("\\\n", " ")
+    commands = {}
+    for line in block.splitlines():
+        argv = shlex.split(line, comments=True)
+        if argv[:2] == ["lgbnd", "train"] and argv[2] in ("roi", "dynamics"):
+            commands[argv[2]] = argv[1:]
+    return commands
+
+
+def test_train_gpu_script_runs_the_documented_recipe(tmp_path):
+    """deploy/train-gpu.sh runs the documented training commands with the same steps, batches and recipe
+    options; only where data, runs and checkpoints go and the device differ (it once trained 50,000 steps of
+    batch 32 while the docs said 20,000 of batch 8)."""
+    import os
+    import subprocess
+
+    calls = tmp_path / "calls"
+    fake = tmp_path / "lgbnd"
+    fake.write_text(f'#!/usr/bin/env bash\nprintf "%q " "$@" >> {calls}\necho >> {calls}\n')
+    fake.chmod(0o755)
+    env = {**os.environ, "LGBND": str(fake), "PATH": os.environ["PATH"]}
+    subprocess.run(["bash", str(DEPLOY / "train-gpu.sh"), str(tmp_path / "data"), str(tmp_path / "run")],
+                   env=env, check=True, capture_output=True, text=True, timeout=60)
+    ran = {argv[1]: argv for argv in (shlex.split(line) for line in calls.read_text().splitlines())}
+    documented = _documented_training_commands()
+    assert set(documented) == {"roi", "dynamics"} and set(ran) == {"roi", "dynamics"}
+    where = {"data", "out", "base", "device", "checkpoint_every"}
+    for name in ("roi", "dynamics"):
+        doc, script = vars(_parse_cli(documented[name])), vars(_parse_cli(ran[name]))
+        assert {k: v for k, v in script.items() if k not in where} == {k: v for k, v in doc.items() if k not in where}, name
+        assert script["device"] == "cuda" and str(script["data"]) == str(tmp_path / "data")
+    assert str(vars(_parse_cli(ran["dynamics"]))["base"]) == str(tmp_path / "run" / "roi" / "final")
