@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 
 from lgbnd.model.checkpoint import save_checkpoint
 from lgbnd.cli import main
@@ -146,6 +147,11 @@ def test_eval_fidelity_judges_candidates_on_replayed_heuristic_states(tmp_path, 
     assert {r["source"] for r in rows} == {"mppi", "heuristic", "random"} and {r["decision"] for r in rows} == {0, 1}
     assert all(len(r["observed_gains_mm"]) == 2 and np.isfinite(r["predicted_gain_mm"]) for r in rows)
     assert data["summary"]["all"]["candidates"] == len(rows) and "Pearson" in capsys.readouterr().out
+    # at each decision the model's pick is one of its candidates, and SAPIEN's best bounds it from above
+    choice = data["summary"]["choice"]
+    assert choice["decisions"] == 2 and choice["model_pick_mm"] <= choice["oracle_pick_mm"]
+    best = [max(r["observed_gain_mm"] for r in rows if r["index"] == k) for k in (0, 1)]
+    assert choice["oracle_pick_mm"] == pytest.approx(np.mean(best))
     # a replayed prefix rebuilds the state the heuristic left: the same cubes where they were
     first = _scene(decisions[1], TrialSettings(cubes=500), 3)[0].observe().terrain.positions
     again = _scene(decisions[1], TrialSettings(cubes=500), 3)[0].observe().terrain.positions

@@ -197,7 +197,31 @@ def summarise(rows: list[dict]) -> dict:
             [r for r in rows if r["inside_generator_1"] == inside])
     pairs = np.array([r["observed_gains_mm"][:2] for r in rows if len(r["observed_gains_mm"]) >= 2])
     out["simulator_std_mm"] = float((pairs[:, 0] - pairs[:, 1]).std() / np.sqrt(2)) if len(pairs) > 1 else None
+    out["choice"] = choices(rows)
     return out
+
+
+def choices(rows: list[dict]) -> dict | None:
+    """What the model's ranking is worth to a planner: at each decision, the simulated gain of the candidate
+    the model predicts best, against the best candidate by simulation (the choice an oracle with SAPIEN as
+    the dynamics makes among the same candidates) and the heuristic's. The gap to the oracle is the model's
+    share of the planning gap; the oracle's own gain is what these candidates can reach at all."""
+    by_decision: dict[int, list[dict]] = {}
+    for r in rows:
+        by_decision.setdefault(r["index"], []).append(r)
+    picked, oracle, heuristic, hits = [], [], [], 0
+    for group in by_decision.values():
+        model_pick = max(group, key=lambda r: r["predicted_gain_mm"])
+        best = max(group, key=lambda r: r["observed_gain_mm"])
+        picked.append(model_pick["observed_gain_mm"])
+        oracle.append(best["observed_gain_mm"])
+        heuristic += [r["observed_gain_mm"] for r in group if r["source"] == "heuristic"]
+        hits += model_pick is best
+    if not picked:
+        return None
+    return {"decisions": len(picked), "model_pick_mm": float(np.mean(picked)), "oracle_pick_mm": float(np.mean(oracle)),
+            "heuristic_mm": float(np.mean(heuristic)) if heuristic else None,
+            "model_picks_oracle": hits / len(picked)}
 
 
 def table(summary: dict) -> str:
@@ -208,10 +232,16 @@ def table(summary: dict) -> str:
              f"sign agreement (simulated abs gain > {CLEAR_GAIN} mm) | predicted / simulated gain, mean (mm) |",
              "|---|---|---|---|---|---|---|"]
     for name, s in summary.items():
-        if not isinstance(s, dict) or not s["candidates"]:
+        if not isinstance(s, dict) or not s.get("candidates"):
             continue
         lines.append(f"| {name} | {s['candidates']} | {f(s['pearson'], '.2f')} | {f(s['mean_bias_mm'], '+.2f')} | "
                      f"{f(s['mean_abs_error_mm'], '.2f')} | {f(s['sign_agreement'], '.0%')} of {s['clear']} | "
                      f"{f(s['predicted_mean_mm'], '+.2f')} / {f(s['observed_mean_mm'], '+.2f')} |")
     lines.append(f"\nthe simulator's own scatter: {f(summary.get('simulator_std_mm'), '.2f')} mm std per execution")
+    c = summary.get("choice")
+    if c:
+        lines.append(f"simulated gain of the candidate chosen, mean over {c['decisions']} decisions: by the model "
+                     f"{c['model_pick_mm']:+.2f} mm, by SAPIEN (oracle) {c['oracle_pick_mm']:+.2f} mm, the heuristic's "
+                     f"{f(c['heuristic_mm'], '+.2f')} mm; the model picks the oracle's candidate at "
+                     f"{c['model_picks_oracle']:.0%} of them")
     return "\n".join(lines)
