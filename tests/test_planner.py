@@ -635,6 +635,30 @@ def test_a_terrain_scored_against_itself_is_zero_for_both_planners(model, resolu
     assert plan_heuristic(store, bed).current_score > 5e-4
 
 
+
+@pytest.mark.parametrize("resolution", [0.01, 0.0125, 0.025])
+def test_both_planners_score_the_same_now_on_the_same_input(model, resolution):
+    """One fill and one scorer for both planners: the same heightmap at the same density, or the same store with the
+    heightmap it was filled from (what /v1/plan hands the planner), gives the same L1 now in both, and it is the
+    heightmap's own L1; the heuristic's proposals to MPPI are ranked on those same heights."""
+    from lgbnd.sim.beds import bumpy_bed
+    from lgbnd.plan import as_store, heightmap_l1
+
+    bed = bumpy_bed(3, side=0.2, resolution=resolution)
+    target = Heightmap(np.full(bed.shape, float(np.nanmean(bed.data)) - 0.005, np.float32), bed.resolution, bed.origin)
+    want = float(heightmap_l1(bed.data, target.data, np.ones(bed.shape, bool), 0.0))
+    fill = dict(depth=0.03, density=model.fill_density)
+    store = as_store(bed, **fill)
+    nows = []
+    for terrain, reference in ((bed, None), (store, bed)):
+        mppi = plan_mppi(ModelDynamics(model), terrain, target, budget=None, iterations=1, batch_size=2, seed=0,
+                         reference=reference, **fill)
+        heur = plan_heuristic(terrain, target, reference=reference, **fill)
+        nows += [mppi.current_score, heur.current_score]
+    assert nows == pytest.approx([want] * 4, abs=1e-7)
+    assert (heuristic_candidates(store, target, reference=bed, **fill)
+            == heuristic_candidates(bed, target, **fill))
+
 def test_budget_is_respected_with_the_model(model, small):
     store, target = small
     t0 = time.perf_counter()

@@ -46,6 +46,7 @@ from lgbnd.plan.scene import (
     entry_surface,
     heightmap_l1,
     motion_ranges,
+    planning_terrain,
     scored_cells,
     tool_path,
 )
@@ -96,6 +97,7 @@ __all__ = [
     "mppi_update",
     "plan_mppi",
     "planner_dynamics",
+    "planning_terrain",
     "receding_horizon",
     "run_task",
     "scored_cells",

@@ -60,13 +60,12 @@ from lgbnd.plan.scene import (
     LocalFrame,
     DEFAULT_DEPTH,
     PlanningError,
-    Scorer,
     Workspace,
-    as_store,
     beats_doing_nothing,
     carried_particles,
     check_state,
     entry_surface,
+    planning_terrain,
     tool_path,
 )
 from lgbnd.model.terrain import TerrainStore
@@ -122,12 +121,13 @@ def _inside(x, y, box: tuple[float, float, float, float], tol: float = 1e-9):
 class _Setup:
     """What both heuristic entry points derive from their input."""
 
-    def __init__(self, terrain, target, mask, state, scoop, workspace, tool_pose, empty_height, depth, density):
+    def __init__(self, terrain, target, mask, state, scoop, workspace, tool_pose, empty_height, depth, density,
+                 reference):
         self.state = check_state(state)
         self.scoop = scoop or ScoopGeometry()
-        self.store = as_store(terrain, depth, density)
-        self.scorer = Scorer.of(target, mask, self.store, empty_height,
-                                reference=terrain if isinstance(terrain, Heightmap) else None)
+        # the store and scorer as MPPI builds them (one function): the same input, the same "now"
+        self.store, self.scorer = planning_terrain(terrain, target, mask, depth=depth, density=density,
+                                                   empty_height=empty_height, reference=reference)
         self.grid = self.scorer.grid
         self.ws = workspace or Workspace.of(target)
         self.carried = carried_particles(self.store, self.state, tool_pose, self.scoop)
@@ -162,11 +162,15 @@ def plan_heuristic(
     empty_height: float | None = None,
     depth: float = DEFAULT_DEPTH,
     density: float | None = None,
+    reference: Heightmap | None = None,
 ) -> PlanDecision:
     """The baseline's next trajectory (pds when ``state='empty'``, dump when ``'holding'``), or doing nothing.
 
     ``held_volume`` (m^3) is what the scoop carries when dumping (default: half its
-    capacity). Other arguments as for :func:`lgbnd.plan.mppi.plan_mppi`.
+    capacity). Other arguments as for :func:`lgbnd.plan.mppi.plan_mppi`, but for ``density``: the
+    heuristic has no model, so a Heightmap terrain is filled at 5e5 per m^3 unless told; give it the
+    model's ``fill_density`` (as ``lgbnd plan`` does) to plan on the particles MPPI plans on (the
+    entry depth of every scoop is measured from their surface).
     """
     frame = LocalFrame.of(target) if isinstance(target, Heightmap) else None
     if frame is not None:  # a map frame far from 0: plan next to it, move the plan back
@@ -174,9 +178,9 @@ def plan_heuristic(
             frame.terrain(terrain), frame.heightmap(target), mask=mask, state=state, scoop=scoop,
             workspace=frame.workspace(workspace), tool_pose=frame.poses(tool_pose), held_volume=held_volume,
             levels=levels, attack=attack, curl=curl, lift=lift, empty_height=empty_height, depth=depth,
-            density=density))
+            density=density, reference=frame.heightmap(reference)))
     t0 = time.perf_counter()
-    s = _Setup(terrain, target, mask, state, scoop, workspace, tool_pose, empty_height, depth, density)
+    s = _Setup(terrain, target, mask, state, scoop, workspace, tool_pose, empty_height, depth, density, reference)
     family = "pds" if s.state == "empty" else "dump"
     state_after = "holding" if family == "pds" else "empty"  # what its open-loop model assumes
     best: Candidate | None = None
@@ -213,9 +217,10 @@ def heuristic_candidates(
     empty_height: float | None = None,
     depth: float = DEFAULT_DEPTH,
     density: float | None = None,
+    reference: Heightmap | None = None,
 ) -> list[TrajectoryParams]:
     """The heuristic's ``limit`` best admitted trajectories (its DP's ranking), e.g. as MPPI proposals."""
-    s = _Setup(terrain, target, mask, state, scoop, workspace, tool_pose, empty_height, depth, density)
+    s = _Setup(terrain, target, mask, state, scoop, workspace, tool_pose, empty_height, depth, density, reference)
     return [params for params, _ in islice(s.ranked(levels, attack, curl, lift, held_volume), int(limit))]
 
 

@@ -57,11 +57,11 @@ from lgbnd.plan.scene import (
     PlanningError,
     Scorer,
     Workspace,
-    as_store,
     beats_doing_nothing,
     carried_particles,
     check_state,
     is_carrying,
+    planning_terrain,
     tool_path,
 )
 from lgbnd.model.rollout import rollout, working_set
@@ -536,10 +536,12 @@ def plan_mppi(
         budget, iterations = None, len(replay)  # the logged schedule decides what is evaluated, not the clock
     deadline = None if budget is None else t0 + budget
     model = getattr(dynamics, "model", None)
-    store = as_store(terrain, depth, density or getattr(model, "fill_density", None), history=getattr(model, "history", 3))
     if reference is None and isinstance(terrain, Heightmap):
-        reference = terrain
-    scorer = Scorer.of(target, mask, store, empty_height, reference=reference)
+        reference = terrain  # named here too: the heuristic's proposals are scored against it
+    store, scorer = planning_terrain(terrain, target, mask, depth=depth,
+                                     density=density or getattr(model, "fill_density", None),
+                                     history=getattr(model, "history", 3), empty_height=empty_height,
+                                     reference=reference)
     grid = scorer.grid
     space = ParamSpace(STATE_FAMILY[state], workspace or Workspace.of(target), (param_ranges or {}).get(STATE_FAMILY[state]))
     carried = carried_particles(store, state, tool_pose, dynamics.scoop)
@@ -561,7 +563,7 @@ def plan_mppi(
 
         proposals = list(proposals) + heuristic_candidates(
             store, target, mask=mask, state=state, scoop=dynamics.scoop, workspace=space.workspace, tool_pose=tool_pose,
-            limit=int(heuristic_proposals), empty_height=scorer.empty_height)
+            limit=int(heuristic_proposals), empty_height=scorer.empty_height, reference=reference)
     # proposals wait in this queue until a batch takes them, each batch before its random samples' turn
     pending_u, pending_paths, pending_params = space.proposals(proposals, path_of, admits)
     prior = ExcessPrior.of(scorer, now, excess_share) if space.family == "pds" else None

@@ -295,6 +295,18 @@ def as_store(terrain: TerrainStore | Heightmap, depth: float = DEFAULT_DEPTH, de
     raise PlanningError(f"terrain must be a TerrainStore or a Heightmap, got {type(terrain).__name__}")
 
 
+def planning_terrain(terrain: TerrainStore | Heightmap, target: Heightmap, mask: np.ndarray | None, *,
+                     depth: float, density: float | None, history: int = 3, empty_height: float | None = None,
+                     reference: Heightmap | None = None) -> tuple[TerrainStore, Scorer]:
+    """The store a plan starts from and its scorer, built the same way by both planners, so the same
+    input (terrain, fill, reference) scores the same "now". A Heightmap terrain is filled (:func:`as_store`)
+    and is its own ``reference``; ``reference`` is the heightmap a TerrainStore was filled from, if it was."""
+    store = as_store(terrain, depth, density, history=history)
+    if reference is None and isinstance(terrain, Heightmap):
+        reference = terrain
+    return store, Scorer.of(target, mask, store, empty_height, reference=reference)
+
+
 def check_state(state: str) -> str:
     if state not in STATES:
         raise PlanningError(f"scoop state must be one of {STATES}, got {state!r}")
