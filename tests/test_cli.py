@@ -3,7 +3,9 @@ before any work; --params overrides defaults one by one; terrain files without c
 
 from __future__ import annotations
 
+import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -402,3 +404,25 @@ def test_predict_warns_of_an_implausible_terrain_change_not_of_the_raised_scoop(
     monkeypatch.setattr(lr, "rollout", dig_30_cm)
     rc, out, err = run(capsys, "predict")
     assert rc == 0 and "more than one motion can make" in err and "held material left out" in err, err
+
+
+def test_predict_dump_loads_the_scoop_first(capsys, tmp_path):
+    """`lgbnd predict --family dump` dumps what the default scoop picked up (it once dumped an empty scoop: nothing
+    moved, and it was called the default dump), says so, empties the scoop beside the cut and passes the
+    plausibility check with the shipped model."""
+    from lgbnd.sim.beds import default_bed
+
+    out_file = tmp_path / "after.npz"
+    rc, out, err = run(capsys, "predict", "--family", "dump", "--out", str(out_file))
+    assert rc == 0 and "warning" not in err, err
+    loaded = next(line for line in out.splitlines() if line.startswith("loaded first by the default scoop: pds"))
+    held = int(re.search(r"holds (\d+) particles", loaded).group(1))
+    moved = int(re.search(r"particles moved > 1 cm: (\d+)", out).group(1))
+    assert held > 20 and moved >= held, out
+    assert re.search(r"scoop after the dump holds (\d+) of", out).group(1) == "0", out
+    bed, after = default_bed(), load_heightmap(out_file)
+    x, y = (json.loads(next(l for l in out.splitlines() if l.startswith("trajectory: dump"))[len("trajectory: dump "):])[k]
+            for k in ("x", "y"))
+    row, col = int((y - bed.origin[1]) / bed.resolution), int((x - bed.origin[0]) / bed.resolution)
+    near = (slice(max(row - 3, 0), row + 4), slice(max(col - 3, 0), col + 4))
+    assert np.nanmax(after.data[near] - bed.data[near]) > 0.005  # the load lies where it was dumped
