@@ -426,3 +426,21 @@ def test_predict_dump_loads_the_scoop_first(capsys, tmp_path):
     row, col = int((y - bed.origin[1]) / bed.resolution), int((x - bed.origin[0]) / bed.resolution)
     near = (slice(max(row - 3, 0), row + 4), slice(max(col - 3, 0), col + 4))
     assert np.nanmax(after.data[near] - bed.data[near]) > 0.005  # the load lies where it was dumped
+
+
+def test_shards_beyond_the_cores_are_refused(capsys, files, monkeypatch):
+    """--shards / --plan-shards are at most the cores this process may use (the help says so): more processes
+    would take turns on them, so a budget would buy fewer rollouts. One line naming the option, exit 2, before
+    any model loads or anything connects."""
+    import lgbnd.model.machine as machine
+
+    monkeypatch.setattr(machine, "usable_cores", lambda: 2)
+    terrain = ["--terrain", str(files / "bed.npz"), "--target", str(files / "bed.npz")]
+    line = one_line_error(capsys, "plan", *terrain, "--budget", "1", "--shards", "3", mentions="--shards 3")
+    assert "give 1 to 2, the CPU cores this process may use" in line, line
+    one_line_error(capsys, "plan", *terrain, "--planner", "heuristic", "--shards", "3", mentions="--shards 3")
+    line = one_line_error(capsys, "worker", "--redis", "redis://127.0.0.1:1/0", "--runner", "synthetic", "--model", "m",
+                          "--plan-shards", "3", mentions="--plan-shards 3")
+    assert "give 1 to 2" in line, line
+    rc, out, err = run(capsys, "plan", *terrain, "--planner", "heuristic", "--shards", "2")
+    assert rc in (0, 1), err  # as many shards as cores are fine

@@ -560,6 +560,17 @@ def test_cuda_where_there_is_none_refuses_the_start_in_one_line(models_dir, monk
     assert str(refused.value) == "LGBND_DEVICE: expected auto, cpu, cuda or cuda:N, got 'gpu'"
 
 
+def test_plan_shards_beyond_the_cores_refuse_the_start(models_dir, monkeypatch):
+    """LGBND_PLAN_SHARDS above the cores this process may use is refused in one line naming it (as lgbnd plan
+    --shards is), not a service whose plan processes take turns on the cores."""
+    import lgbnd.model.machine as machine
+    from lgbnd_service.app import create_app
+
+    monkeypatch.setattr(machine, "usable_cores", lambda: 2)
+    with pytest.raises(ValueError, match=r"^LGBND_PLAN_SHARDS=3: give 1 to 2, the CPU cores this process may use"):
+        create_app(settings(models_dir, plan_shards=3))
+    assert create_app(settings(models_dir, plan_shards=2)).state.service.in_process  # no lifespan: nothing starts
+
 def test_a_gpu_service_plans_in_one_process(models_dir, monkeypatch):
     """plan_shards splits plans over CPU processes: with a GPU device the start is refused in one line."""
     from lgbnd_service.app import create_app

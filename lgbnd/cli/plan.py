@@ -68,7 +68,7 @@ def cmd_plan(args) -> int:
     from lgbnd.cli.options import CLIError, load_model
     from lgbnd.plan.heuristic import plan_heuristic
     from lgbnd.io import load_heightmap
-    from lgbnd.model.machine import describe_device, device_label, resolve_device
+    from lgbnd.model.machine import check_shards, describe_device, device_label, resolve_device
     from lgbnd.plan import EXCESS_SHARE, HEURISTIC_PROPOSALS, as_store, describe, motion_ranges, plan_mppi, planner_dynamics
     from lgbnd_types import boxes_overlap
 
@@ -89,6 +89,7 @@ def cmd_plan(args) -> int:
     if args.shards > 1 and resolve_device(args.device).type != "cpu":  # shards are CPU processes; a GPU batches in one
         raise CLIError(f"--shards {args.shards} splits MPPI batches over CPU processes: give --shards 1 with "
                        f"--device {args.device}")
+    check_shards(args.shards)
     terrain = _read_heightmap(load_heightmap, args.terrain, "--terrain")
     target = _read_heightmap(load_heightmap, args.target, "--target")
     if target.frame_id != terrain.frame_id:  # the rule of /v1/plan: coordinates in two frames cannot be compared
@@ -180,7 +181,7 @@ def register(sub) -> None:
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument("--shards", type=int, default=1,
                    help="processes each MPPI batch is split over (this one + N-1 workers, one torch thread each); "
-                        "up to the number of cores")
+                        "1 to the CPU cores this process may use (more is refused: they would take turns)")
     p.add_argument("--out", type=picture_file,
                    help="write the plan's picture (.png/.pdf/.svg): the terrain now, the target, the prediction "
                         "(or the rejected candidate, its path dashed)")

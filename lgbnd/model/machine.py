@@ -59,6 +59,25 @@ def resolve_device(text: str, option: str = "--device"):
     return torch.device("cuda", index)
 
 
+def usable_cores() -> int:
+    """The CPU cores this process may run on (its affinity mask, as a container's cpuset limits it), else all."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # no affinity call on this platform
+        return os.cpu_count() or 1
+
+
+def check_shards(shards: int, option: str = "--shards") -> int:
+    """A count of processes to split MPPI batches over: 1 to :func:`usable_cores`. More processes than cores take
+    turns on them, so a plan's budget buys fewer rollouts, never more: refused, naming ``option``."""
+    cores = usable_cores()
+    if not 1 <= int(shards) <= cores:
+        given = f"{option}={shards}" if not option.startswith("-") else f"{option} {shards}"  # a variable, an option
+        raise ValueError(f"{given}: give 1 to {cores}, the CPU cores this process may use "
+                         "(each shard is one process on its own core)")
+    return int(shards)
+
+
 def cpu_name() -> str:
     """The CPU's model name (/proc/cpuinfo), else what ``platform`` knows."""
     try:

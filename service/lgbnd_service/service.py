@@ -37,12 +37,13 @@ class Service:
         # missing refuses the start in one line; None where the models run elsewhere (Redis workers)
         self.device, self.device_info = None, None
         if self.in_process:
-            from lgbnd.model.machine import DEVICE_ENV, describe_device, resolve_device
+            from lgbnd.model.machine import DEVICE_ENV, check_shards, describe_device, resolve_device
 
             self.device = resolve_device(settings.device, DEVICE_ENV)
             if settings.plan_shards > 1 and self.device.type != "cpu":  # shards are CPU processes
                 raise ValueError(f"LGBND_PLAN_SHARDS={settings.plan_shards} splits plans over CPU processes: give 1 "
                                  f"with {DEVICE_ENV}={settings.device}")
+            check_shards(settings.plan_shards, "LGBND_PLAN_SHARDS")
             self.device_info = describe_device(self.device)
         self.registry = ModelRegistry(settings.models_dir, settings.default_model, settings.allow_random_init,
                                       remote_meta=None if self.in_process else self._worker_meta,

@@ -36,12 +36,13 @@ def _device(args):
 
 
 def cmd_worker(args) -> None:
-    from lgbnd.model.machine import describe_device, device_label
+    from lgbnd.model.machine import check_shards, describe_device, device_label
     from lgbnd_service.redis_queue import Worker, WorkerConfig
 
     device = _device(args)
     if args.plan_shards > 1 and device.type != "cpu":  # shards are CPU processes; a GPU batches in one
         raise ValueError(f"--plan-shards {args.plan_shards} splits plans over CPU processes: give 1 on {device}")
+    check_shards(args.plan_shards, "--plan-shards")
     models = list(args.model or [])
     if args.runner == "predict":
         from pathlib import Path
@@ -128,7 +129,8 @@ def register(subparsers) -> None:
     p.add_argument("--threads", type=int, default=os.environ.get("LGBND_TORCH_THREADS", "1"),
                    help="torch CPU threads (env LGBND_TORCH_THREADS)")
     p.add_argument("--plan-shards", type=int, default=os.environ.get("LGBND_PLAN_SHARDS", "1"),
-                   help="processes each plan's MPPI batches are split over (env LGBND_PLAN_SHARDS); 1 on a GPU")
+                   help="processes each plan's MPPI batches are split over (env LGBND_PLAN_SHARDS): 1 to the CPU "
+                        "cores this process may use; 1 on a GPU")
     device_option(p, default=None, help="where the models run: cpu, cuda or cuda:N (a GPU; an error where CUDA is not "
                   "available, never a quiet CPU), auto (the first GPU if there is one); default env LGBND_DEVICE, "
                   "else cpu")
