@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml client/pyproject.toml
 	@# -qq: errors only (this keeps ~100 lines of per-package notes out of the log; failures still print and stop make)
 	$(PY) -m pip install -qq --upgrade pip
 	$(PY) -m pip install -qq torch==2.13.0
-	$(PY) -m pip install -qq -e ./client -e '.[service,sim,pointcloud,test]'
+	$(PY) -m pip install -qq -e ./client -e '.[service,sim,pointcloud,recordings,test]'
 	@# the compiled CPU kernels (lgbnd/model/fused.py): built once here (about a minute), not in a first step
 	$(PY) -c "from lgbnd.model.fused import cpu_kernels; print('compiled CPU kernels:', 'built' if cpu_kernels() else 'off, the eager GNN runs')"
 	touch $(STAMP)

@@ -1,7 +1,7 @@
 """The ``lgbnd`` command line: one entry point, one subcommand per job.
 
 The core's subcommands live in this package (``predict``, ``plan``, ``terrain``, ``train``,
-``ship``, ``simulate``). Other packages add theirs through the ``lgbnd.commands`` entry-point
+``ship``, ``simulate``, ``data``). Other packages add theirs through the ``lgbnd.commands`` entry-point
 group: each entry point is named after its subcommand and loads a ``register(subparsers)``
 function; its extras (``name = "module:register [extra]"``) say what to install when it cannot
 load. The planning service registers ``serve``, ``demo``, ``worker``, ``replay`` and ``log`` this
@@ -20,11 +20,11 @@ from lgbnd.cli.options import CLIError, Parser
 from lgbnd_types import TerrainError, TrajectoryError
 
 CORE_COMMANDS = ("lgbnd.cli.predict", "lgbnd.cli.simulate", "lgbnd.cli.train", "lgbnd.cli.plan", "lgbnd.cli.ship",
-                 "lgbnd.cli.terrain")
+                 "lgbnd.cli.terrain", "lgbnd.cli.data")
 PLUGIN_GROUP = "lgbnd.commands"
 
 # top-level modules an optional extra of the core provides -> the extra (imported only inside a command)
-EXTRA_OF_MODULE = {"sapien": "sim", "open3d": "pointcloud"}
+EXTRA_OF_MODULE = {"sapien": "sim", "open3d": "pointcloud", "mcap": "recordings", "mcap_ros2": "recordings"}
 
 
 def _install_hint(extras: list[str]) -> str:

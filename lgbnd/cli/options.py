@@ -16,7 +16,8 @@ class CLIError(Exception):
 # -- option checking: every bad option is one line and exit status 2, before any work ----------
 # numeric options for which 0 is meaningful (eval: 0 skips that part; no heuristic proposals)
 ZERO_OK = {"--seed", "--seed-offset", "--shard-index", "--z-shift", "--budget", "--max-wait-ms", "--batch-window-ms",
-           "--friction", "--horizon", "--episodes", "--heuristic-proposals", "--excess-share", "--min-gain"}
+           "--friction", "--horizon", "--episodes", "--heuristic-proposals", "--excess-share", "--min-gain",
+           "--voxel", "--pad", "--contact-margin"}
 RANGES = {"--density": DENSITY_RANGE, "--port": (1, 65535), "--excess-share": (0.0, 1.0)}
 
 

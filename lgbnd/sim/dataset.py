@@ -32,6 +32,8 @@ from lgbnd.model.terrain import surface_density
 from lgbnd.model.tool import PlateCollision
 
 FORMAT = "lgbnd-sim-dataset/1"
+# observed point clouds imported from recordings (lgbnd.learn.observed): no correspondences, read by fine-tuning only
+OBSERVED_FORMAT = "lgbnd-observed-dataset/1"
 HELDOUT_SEED_OFFSET = 1_000_000  # training beds use seeds below this, held-out beds at or above it
 
 
@@ -203,7 +205,11 @@ class WindowReader:
             mpath = folder / "manifest.json"
             if not mpath.exists():
                 raise FileNotFoundError(f"no manifest.json in {folder} (run `lgbnd simulate --out {folder}` first)")
-            self.shards += [(folder, shard) for shard in json.loads(mpath.read_text())["shards"]]
+            manifest = json.loads(mpath.read_text())
+            if manifest.get("format") == OBSERVED_FORMAT:
+                raise ValueError(f"{folder} holds observed point clouds without particle correspondences (lgbnd data "
+                                 "import): fine-tune on them with `lgbnd train finetune`; this needs simulated episodes")
+            self.shards += [(folder, shard) for shard in manifest["shards"]]
         self.history, self.future, self.stride = history, future, stride
         self.include_flagged, self.heightmaps = include_flagged, heightmaps
         self.shuffle, self.seed = shuffle, seed
