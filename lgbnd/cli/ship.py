@@ -101,6 +101,36 @@ def _stamp_density(dest: Path, density: float, data: str, command: str | None = 
     card.write_text(text + "\n\n" + "\n".join(_density_section(density, data, command)) + "\n")
 
 
+def _finetune_section(extra: dict) -> list[str]:
+    """The card's fine-tuning section, from what ``lgbnd train finetune`` recorded in the checkpoint: the base
+    checkpoint, the recordings (or simulated folders) it read, its steps and its error before and after."""
+    if "finetune" not in extra:
+        return []
+    cfg = extra["finetune"]
+    lines = ["## Fine-tuning", "", f"- base checkpoint: `{extra.get('finetune_base')}`"]
+    for source in extra.get("finetune_data") or [{"simulated": cfg["data"]}]:
+        if "recording" in source:
+            lines.append(f"- recording: `{source['recording']}` (sha256 {source['sha256'][:12]}, clouds on "
+                         f"`{source['cloud_topic']}`, tool frame `{source['tool_frame']}` in `{source['world_frame']}`)")
+        else:
+            lines.append(f"- simulated episodes as pseudo-real clouds: `{source['simulated']}`")
+    lines.append(f"- {extra.get('steps_finetune')} steps, batch {cfg['batch']}, lr {cfg['lr']} -> {cfg['lr_final']}, "
+                 f"{extra.get('finetune_horizon', '?')}-step rollouts, Chamfer + EMD, seed {cfg['seed']}")
+    result = extra.get("finetune_error")
+    if result:
+        b, a = result["before"], result["after"]
+        kind = "recorded" if result.get("observed") else "pseudo-real"
+        lines += ["", f"{result['horizon']}-step error on {result['windows']} {kind} windows of `{result['data']}` "
+                      "(mean nearest-neighbour distance both ways, and mean transport distance, of the "
+                      f"{'observed surfaces' if result.get('observed') else 'clouds'}):", "",
+                  "| | Chamfer (mm) | EMD (mm) |", "|---|---|---|",
+                  f"| before (base) | {b['chamfer_mm']:.2f} | {b['emd_mm']:.2f} |",
+                  f"| after | {a['chamfer_mm']:.2f} | {a['emd_mm']:.2f} |"]
+        if "no_motion_chamfer_mm" in b:  # observed data: the sampling floor
+            lines.append(f"| nothing moves | {b['no_motion_chamfer_mm']:.2f} | {b['no_motion_emd_mm']:.2f} |")
+    return lines + [""]
+
+
 def cmd_ship(args) -> None:
     from lgbnd.model.checkpoint import WEIGHTS, load_checkpoint  # torch: only when shipping
     from lgbnd.model.models_dir import models_dir
@@ -189,6 +219,7 @@ def _write_shipped(dest: Path, src: Path, model, density: float | None, args) ->
     if args.commands:
         lines += ["", "Commands:", "", "```", *args.commands, "```"]
     lines += ["", f"Hardware: {args.hardware or describe_machine()}", ""]
+    lines += _finetune_section(extra)
     if report:
         lines += ["## Held-out evaluation", "", f"`{args.eval_command}`" if args.eval_command else "", ""]
         lines += _eval_sections(report)

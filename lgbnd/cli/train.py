@@ -53,21 +53,39 @@ def cmd_train(args) -> None:
 
 
 def _finetune(cfg, args):
-    from lgbnd.model.checkpoint import load_checkpoint
+    from lgbnd.model.checkpoint import CONFIG, load_checkpoint
     from lgbnd.learn.evaluation import load_windows
-    from lgbnd.learn.finetune import cloud_error, finetune
+    from lgbnd.learn.finetune import cloud_error, finetune, observed_error
+    from lgbnd.learn.observed import is_observed, observed_windows
 
     if not args.base:
         raise ValueError("train finetune needs --base, the pretrained checkpoint")
     if args.horizon < 1:
         raise ValueError(f"train finetune: --horizon must be >= 1 rollout step, got {args.horizon}")
-    final = finetune(cfg, args.base, horizon=args.horizon)
+    eval_data = args.eval_data or cfg.data
+    real = is_observed(eval_data)  # refuses a mix of observed and simulated folders before training
     base = load_checkpoint(args.base)
-    windows = load_windows(args.eval_data or cfg.data, base.history, args.horizon, args.max_windows, stride=5)
-    before, after = cloud_error(base, windows, args.horizon), cloud_error(load_checkpoint(final), windows, args.horizon)
-    print(f"{args.horizon}-step error on {before['windows']} observed windows: "
-          f"Chamfer {before['chamfer_mm']:.2f} -> {after['chamfer_mm']:.2f} mm, "
-          f"EMD {before['emd_mm']:.2f} -> {after['emd_mm']:.2f} mm")
+    if real:  # robot recordings: the clouds as observed, compared by their surfaces
+        windows = observed_windows(eval_data, base.history, args.horizon, args.max_windows, stride=5)
+        error = observed_error
+    else:  # simulated episodes: pseudo-real clouds (``observe``)
+        windows = load_windows(eval_data, base.history, args.horizon, args.max_windows, stride=5)
+        error = cloud_error
+    final = finetune(cfg, args.base, horizon=args.horizon)
+    before, after = error(base, windows, args.horizon), error(load_checkpoint(final), windows, args.horizon)
+    # the card's fine-tuning section (lgbnd ship) reads the result from the checkpoint itself
+    config_path = Path(final) / CONFIG
+    config = json.loads(config_path.read_text())
+    config["extra"]["finetune_error"] = {"data": str(eval_data), "observed": real, "horizon": args.horizon,
+                                         "windows": before["windows"], "before": before, "after": after}
+    partial = config_path.with_suffix(".partial")
+    partial.write_text(json.dumps(config, indent=2))
+    partial.replace(config_path)
+    print(f"{args.horizon}-step error on {before['windows']} {'recorded' if real else 'pseudo-real'} windows of "
+          f"{eval_data}: Chamfer {before['chamfer_mm']:.2f} -> {after['chamfer_mm']:.2f} mm, "
+          f"EMD {before['emd_mm']:.2f} -> {after['emd_mm']:.2f} mm"
+          + (f" (nothing moves: Chamfer {before['no_motion_chamfer_mm']:.2f}, EMD {before['no_motion_emd_mm']:.2f} mm)"
+             if real else ""))
     return final
 
 
