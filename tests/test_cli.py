@@ -140,6 +140,14 @@ def test_families_and_info(capsys):
     assert "workspace" in x and "10000" not in x, x
     rc, out, err = run(capsys, "info")
     assert rc == 0 and '"terrain_density"' in out and '"precision": "fp32"' in out, err
+    from lgbnd.cli.options import checkpoint_folder
+    from lgbnd.model.checkpoint import load_checkpoint
+
+    shipped = load_checkpoint(checkpoint_folder(build_parser()[0].parse_args(["info"])))
+    assert shipped.plate_collision is not None  # the default checkpoint has solid plates: info must say so
+    assert json.loads(out)["plate_collision"] == shipped.plate_collision.to_dict(), out
+    rc, out, err = run(capsys, "info", "--random-init")
+    assert rc == 0 and json.loads(out)["plate_collision"] is None, out
     rc, out, err = run(capsys, "info", "--precision", "bf16")
     assert rc == 0 and '"precision": "bf16"' in out, err
 

@@ -66,6 +66,8 @@ def cmd_info(args) -> None:
         "gnn": model.gnn_config.to_dict(),
         "roi": model.roi_config.to_dict(),
         "scoop": model.scoop.to_dict(),
+        # the scoop as a solid (its plates push particles out), as the checkpoint records it; null: off
+        "plate_collision": None if model.plate_collision is None else model.plate_collision.to_dict(),
     }, indent=2))
 
 
