@@ -196,12 +196,17 @@ def test_a_bad_recording_is_one_line_exit_2_and_nothing_written(tmp_path, capsys
     assert not out.exists() and not list(tmp_path.glob(".out*"))
 
 
-def test_not_an_mcap_file_is_one_line(tmp_path, capsys):
-    path = tmp_path / "notes.mcap"
-    path.write_text("not a recording")
-    assert _import(path, tmp_path / "out") == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "not a readable MCAP file" in err[0]
+def test_not_an_mcap_file_or_one_cut_short_is_one_line(tmp_path, capsys):
+    notes = tmp_path / "notes.mcap"
+    notes.write_text("not a recording")
+    whole = write_recording(tmp_path / "whole.mcap", duration=2.0)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(whole.read_bytes()[: whole.stat().st_size // 2])  # a recorder killed mid-write
+    for path in (notes, cut):
+        assert _import(path, tmp_path / "out") == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "not a readable MCAP file" in err[0] and "mcap recover" in err[0], err
+    assert not (tmp_path / "out").exists()
 
 
 def test_observed_data_are_refused_for_dynamics_training(imported, tmp_path, capsys):

@@ -295,13 +295,14 @@ def _open_reader(f):
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         summary = reader.get_summary()
     except (McapError, ValueError, EOFError, OSError) as e:
-        raise RecordingError(f"not a readable MCAP file ({type(e).__name__}: {e})") from None
+        raise RecordingError(f"not a readable MCAP file ({type(e).__name__}: {e}); a recording cut short is "
+                             "repaired by the MCAP CLI's `mcap recover`") from None
     return reader, summary
 
 
 def _topics(reader, summary) -> dict[str, tuple[str, str, str]]:
-    """topic -> (schema name, schema encoding, message encoding); the whole file is scanned where it has
-    no summary (a recording cut short)."""
+    """topic -> (schema name, schema encoding, message encoding); the whole file is scanned where it was
+    written without a summary."""
     out = {}
     if summary is not None and summary.channels:
         for ch in summary.channels.values():
