@@ -136,6 +136,54 @@ def test_cli_log_info_and_replay(session, capsys):
     assert "2 replayed, 2 identical" in capsys.readouterr().out
 
 
+def test_log_info_prints_the_time_range(session, capsys):
+    """`lgbnd log info` prints the log's time range (first and last message, UTC) as the docs say, and its length."""
+    from datetime import datetime, timezone
+
+    from lgbnd.cli import main
+
+    _, path, _, _, _ = session
+    info = summarize(path)
+    assert main(["log", "info", str(path)]) == 0
+    line = next(l for l in capsys.readouterr().out.splitlines() if l.startswith("time: "))
+    start, _, rest = line[len("time: "):].partition(" .. ")
+    end, _, length = rest.partition(" (")
+    for text, ns in ((start, info["start_ns"]), (end, info["end_ns"])):
+        assert text.endswith("Z") and abs(datetime.fromisoformat(text[:-1]).replace(tzinfo=timezone.utc).timestamp()
+                                          - ns / 1e9) < 1e-3, line
+    assert length == f"{(info['end_ns'] - info['start_ns']) / 1e9:.3f} s)", line
+
+
+def test_replay_table_names_the_model_it_ran_and_what_it_did_not_compare(session, capsys, tmp_path):
+    """The predict table has the poses column the docs name; a request the service answered with an error is not
+    re-run, so it reads same '-' (which --strict accepts), not 'no'; replayed against another checkpoint, every row
+    names that model (the line above the table the logged one) and --strict exits 1."""
+    from lgbnd.cli import main
+
+    _, path, _, _, ckpt = session
+    assert main(["replay", str(path), "--checkpoint", str(ckpt), "--strict"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    header = next(l for l in lines if l.startswith("request "))
+    assert header.split()[-4:] == ["steps", "poses", "roi", "same"], header
+    rows = [l.split() for l in lines if l[:1].isalnum() and l.split()[1:2] in (["compared"], ["logged-error"])]
+    assert [r[1] for r in rows] == ["compared", "compared", "logged-error"]
+    assert [r[2] for r in rows] == ["ckpt"] * 3
+    assert [r[6:9] for r in rows[:2]] == [["0", "ok", "yes"]] * 2, rows  # poses, roi, same
+    assert rows[2][6:9] == ["-", "-", "-"] and "logged HTTP 422, not re-run" in " ".join(rows[2]), rows[2]
+    other = save_checkpoint(random_model(seed=11), tmp_path / "other")
+    with pytest.raises(SystemExit) as failed:
+        main(["replay", str(path), "--checkpoint", str(other), "--strict"])
+    assert failed.value.code == 1
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == f"replayed with --checkpoint {other}; the log names ckpt", lines[0]
+    rows = [l.split() for l in lines if l.split()[1:2] in (["compared"], ["logged-error"])]
+    assert [r[2] for r in rows] == ["other"] * 3 and [r[-1] for r in rows[:2]] == ["no", "no"], rows
+    report = replay(path, checkpoint=other)
+    assert [(i.model, i.logged_model) for i in report.items[:2]] == [("other", "ckpt")] * 2
+    assert report.items[2].model == "other"  # the error's request named no model: the logged one is unknown
+    assert [i.identical for i in report.items] == [False, False, None] and not report.strict_ok
+
+
 def test_truncated_file_yields_complete_messages(session, tmp_path):
     from mcap.reader import make_reader
 

@@ -24,7 +24,8 @@ from lgbnd_service.session_log import ENDPOINTS, read_messages
 class ReplayItem:
     request_id: str
     status: str  # "compared" | "error" | "no-response" | "logged-error" | "not-replayable" (a plan logged without a schedule)
-    model: str | None = None
+    model: str | None = None  # the model replay ran: --checkpoint's folder, else the logged model
+    logged_model: str | None = None  # the model the logged response names
     endpoint: str = "predict"  # "predict" | "plan"
     verdict_same: bool | None = None  # plans: the same verdict, ...
     trajectory_same: bool | None = None  # ... the same family and parameters (or both do nothing), ...
@@ -34,7 +35,8 @@ class ReplayItem:
     steps_max_abs: float | None = None
     roi_sizes_equal: bool | None = None
     poses_max_abs: float | None = None
-    identical: bool = False
+    # compared items: every output the same; None where nothing was compared (a logged error is not re-run)
+    identical: bool | None = False
     error: str | None = None
 
 
@@ -48,8 +50,15 @@ class ReplayReport:
     def identical(self) -> bool:
         return all(i.identical for i in self.items if i.status == "compared")
 
+    @property
+    def strict_ok(self) -> bool:
+        """What ``lgbnd replay --strict`` requires: every request replayed and identical, but for those the service
+        answered with an error (the log holds no output to compare; they are not re-run)."""
+        return self.identical and all(i.status in ("compared", "logged-error") for i in self.items)
+
     def to_dict(self) -> dict:
-        return {"path": self.path, "identical": self.identical, "items": [asdict(i) for i in self.items],
+        return {"path": self.path, "identical": self.identical, "strict_ok": self.strict_ok,
+                "items": [asdict(i) for i in self.items],
                 "skipped": self.skipped}
 
 
@@ -126,7 +135,7 @@ def _replay_plan(body: dict, logged: dict, models, settings, item: ReplayItem) -
         return
     req = PlanRequest.model_validate(body)
     name = logged.get("model") or req.model
-    item.model = name
+    item.logged_model, item.model = name, models.label(name)
     precision = logged.get("precision", "fp32")
     model = models.get(name).with_precision(precision)
     spec = prepare_plan(req, name, model, settings)
@@ -150,6 +159,7 @@ class _Models:
     def __init__(self, checkpoint: str | Path | None, settings, model=None, device="cpu"):
         self.model = model
         self.registry = None
+        self.checkpoint_name = None if checkpoint is None else Path(checkpoint).name
         if model is None and checkpoint is not None:
             from lgbnd.model.checkpoint import load_checkpoint
 
@@ -162,6 +172,10 @@ class _Models:
 
     def get(self, name: str | None):
         return self.model if self.model is not None else self.registry.get(name)
+
+    def label(self, name: str | None) -> str | None:
+        """The name of the model ``get(name)`` runs: the checkpoint's folder when one was given."""
+        return self.checkpoint_name or name
 
 
 def replay(path: str | Path, checkpoint: str | Path | None = None, model=None, settings=None,
@@ -208,7 +222,10 @@ def replay(path: str | Path, checkpoint: str | Path | None = None, model=None, s
         if logged is None:
             item.status = "no-response"
         elif int(logged.get("status", 200)) >= 400:
-            item.status = "logged-error"
+            item.status, item.identical = "logged-error", None
+            item.error = f"logged HTTP {logged.get('status')}, not re-run"
+            item.logged_model = requests[rid].get("model") or (requests[rid].get("body") or {}).get("model")
+            item.model = models.label(item.logged_model)
         elif endpoint == "plan":
             try:
                 _replay_plan(requests[rid]["body"], logged["body"], models, settings, item)
@@ -218,7 +235,7 @@ def replay(path: str | Path, checkpoint: str | Path | None = None, model=None, s
             try:
                 req = PredictRequest.model_validate(requests[rid]["body"])
                 name = logged["body"].get("model") or req.model
-                item.model = name
+                item.logged_model, item.model = name, models.label(name)
                 m = models.get(name)
                 job = prepare_predict(req, name, m, settings)
                 out = run_predict_batch(m, [job])[0]
