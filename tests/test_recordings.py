@@ -239,3 +239,18 @@ def test_finetune_on_the_imported_recording_and_its_card(imported, tmp_path, cap
     section = card.split("## Fine-tuning")[1].split("\n## ")[0]
     assert str(BASE) in section and "dig.mcap" in section and "2 steps" in section
     assert f"{result['before']['chamfer_mm']:.2f}" in section and f"{result['after']['chamfer_mm']:.2f}" in section
+
+
+def test_voxel_downsampling_keeps_each_voxels_mean_point():
+    from lgbnd.learn.recordings import voxel_downsample
+
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-0.3, 0.3, (3000, 3))
+    cells = np.floor(points / 0.05).astype(int)
+    _, which = np.unique(cells, axis=0, return_inverse=True)
+    which = which.ravel()
+    want = np.array([points[which == i].mean(0) for i in range(which.max() + 1)])
+    got = voxel_downsample(points, 0.05)
+    assert len(got) == len(want)
+    np.testing.assert_allclose(got[np.lexsort(got.T)], want[np.lexsort(want.T)], atol=1e-12)
+    assert voxel_downsample(points, 0) is points

@@ -6,10 +6,10 @@ MCAP project's ROS 2 support (``mcap-ros2-support``) from the message definition
 ROS install is needed. The import:
 
 1. builds the transform tree (chains of any depth; moving links interpolated, rotations by slerp);
-2. puts every cloud into the world frame at its own stamp, crops it to the workspace, removes the points on
-   the scoop's plates (the sensor sees the tool too) and voxel-downsamples it;
-3. samples the tool's pose every ``step`` seconds, from the first cloud on, and gives each frame the cloud
+2. samples the tool's pose every ``step`` seconds, from the first cloud on, and gives each frame the cloud
    nearest in time;
+3. puts each cloud a frame takes into the world frame at its own stamp, crops it to the workspace, removes
+   the points on the scoop's plates (the sensor sees the tool too) and voxel-downsamples it;
 4. marks the frames where the scoop touches the terrain and cuts episodes around them.
 
 Every problem that makes a recording unusable is a :class:`RecordingError` with one line naming it, raised
@@ -323,8 +323,24 @@ def _check_topic(topics: dict, topic: str, want: str) -> None:
                              "only ROS 2 CDR with ros2msg definitions is read")
 
 
+def _decoded(path: Path, topics: list[str]):
+    """(channel, message, decoded) of ``topics`` in log-time order; a damaged file is one RecordingError."""
+    from mcap.exceptions import McapError
+
+    with path.open("rb") as f:
+        reader, _ = _open_reader(f)
+        try:
+            for _, channel, message, msg in reader.iter_decoded_messages(topics=topics):
+                yield channel, message, msg
+        except (McapError, ValueError, EOFError, IndexError, KeyError, AttributeError) as e:
+            raise RecordingError(f"cannot decode {path.name} ({type(e).__name__}: {e})") from None
+
+
 def read_recording(path: Path, settings: ImportSettings):
-    """(clouds [(stamp, frame, points)], TransformTree, first log time s, source dict) from an MCAP file."""
+    """(clouds [(stamp, frame)] in file order, TransformTree, first log time s, source dict) from an MCAP file.
+
+    Only the clouds' stamps and frames are kept here: a depth camera's clouds (300,000 points at 30 Hz)
+    do not fit in memory together, so ``cloud_messages`` reads the ones the frames use again."""
     from mcap.exceptions import McapError
 
     path = Path(path)
@@ -336,43 +352,51 @@ def read_recording(path: Path, settings: ImportSettings):
             topics = _topics(reader, summary)
         except (McapError, ValueError, EOFError) as e:
             raise RecordingError(f"the MCAP file is damaged ({type(e).__name__}: {e})") from None
-        if settings.cloud_topic not in topics:
-            clouds = sorted(t for t, v in topics.items() if _short(v[0]) == _short(CLOUD_TYPE))
-            raise RecordingError(f"no topic {settings.cloud_topic} in {path.name} (PointCloud2 topics: "
-                                 f"{', '.join(clouds) or 'none'})")
-        _check_topic(topics, settings.cloud_topic, CLOUD_TYPE)
-        tf_topics = [t for t in TF_TOPICS if t in topics]
-        if not tf_topics:
-            raise RecordingError(f"no /tf or /tf_static topic in {path.name}: the tool's and the sensor's "
-                                 "transforms are needed")
-        for t in tf_topics:
-            _check_topic(topics, t, TF_TYPE)
-        f.seek(0)
-        reader, _ = _open_reader(f)
-        tree, clouds, first = TransformTree(), [], None
-        try:
-            for _, channel, message, msg in reader.iter_decoded_messages(topics=[settings.cloud_topic, *tf_topics]):
-                first = message.log_time * 1e-9 if first is None else min(first, message.log_time * 1e-9)
-                if channel.topic == settings.cloud_topic:
-                    clouds.append((_stamp(msg.header, message.log_time), _frame(msg.header.frame_id), cloud_points(msg)))
-                    continue
-                for tr in msg.transforms:
-                    q = tr.transform.rotation
-                    tree.add(_frame(tr.header.frame_id), _frame(tr.child_frame_id), _stamp(tr.header, message.log_time),
-                             (tr.transform.translation.x, tr.transform.translation.y, tr.transform.translation.z),
-                             (q.x, q.y, q.z, q.w), static=channel.topic == "/tf_static")
-        except RecordingError:
-            raise
-        except (McapError, ValueError, EOFError, IndexError, KeyError, AttributeError) as e:
-            raise RecordingError(f"cannot decode {path.name} ({type(e).__name__}: {e})") from None
+    if settings.cloud_topic not in topics:
+        clouds = sorted(t for t, v in topics.items() if _short(v[0]) == _short(CLOUD_TYPE))
+        raise RecordingError(f"no topic {settings.cloud_topic} in {path.name} (PointCloud2 topics: "
+                             f"{', '.join(clouds) or 'none'})")
+    _check_topic(topics, settings.cloud_topic, CLOUD_TYPE)
+    tf_topics = [t for t in TF_TOPICS if t in topics]
+    if not tf_topics:
+        raise RecordingError(f"no /tf or /tf_static topic in {path.name}: the tool's and the sensor's "
+                             "transforms are needed")
+    for t in tf_topics:
+        _check_topic(topics, t, TF_TYPE)
+    tree, clouds, first = TransformTree(), [], None
+    for channel, message, msg in _decoded(path, [settings.cloud_topic, *tf_topics]):
+        first = message.log_time * 1e-9 if first is None else min(first, message.log_time * 1e-9)
+        if channel.topic == settings.cloud_topic:
+            clouds.append((_stamp(msg.header, message.log_time), _frame(msg.header.frame_id)))
+            continue
+        for tr in msg.transforms:
+            q = tr.transform.rotation
+            tree.add(_frame(tr.header.frame_id), _frame(tr.child_frame_id), _stamp(tr.header, message.log_time),
+                     (tr.transform.translation.x, tr.transform.translation.y, tr.transform.translation.z),
+                     (q.x, q.y, q.z, q.w), static=channel.topic == "/tf_static")
     tree.finish()
     if not clouds:
         raise RecordingError(f"topic {settings.cloud_topic} holds no messages")
-    digest = hashlib.sha256(path.read_bytes()).hexdigest()
-    source = {"file": path.name, "bytes": path.stat().st_size, "sha256": digest, "cloud_topic": settings.cloud_topic,
-              "tf_topics": tf_topics, "tool_frame": settings.tool_frame, "world_frame": settings.world_frame,
-              "clouds": len(clouds)}
+    digest = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    source = {"file": path.name, "bytes": path.stat().st_size, "sha256": digest.hexdigest(),
+              "cloud_topic": settings.cloud_topic, "tf_topics": tf_topics, "tool_frame": settings.tool_frame,
+              "world_frame": settings.world_frame, "clouds": len(clouds)}
     return clouds, tree, first, source
+
+
+def cloud_messages(path: Path, topic: str, wanted: set[int]):
+    """(index in file order, points (n, 3) in the sensor frame) of the clouds on ``topic`` listed in ``wanted``."""
+    i = -1
+    for _, _, msg in _decoded(Path(path), [topic]):
+        i += 1
+        if i in wanted:
+            try:
+                yield i, cloud_points(msg)
+            except RecordingError as e:
+                raise RecordingError(f"{topic}: {e}") from None
 
 
 # -- clouds and contact --------------------------------------------------------------------------
@@ -380,11 +404,12 @@ def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     """The mean point of each occupied ``voxel``-sized cube (0: the points as they are)."""
     if voxel <= 0 or len(points) == 0:
         return points
-    keys = np.floor(points / voxel).astype(np.int64)
-    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    inverse = inverse.ravel()
-    sums = np.zeros((len(counts), 3))
-    np.add.at(sums, inverse, points)
+    cells = np.floor(points / voxel).astype(np.int64)
+    cells -= cells.min(0)
+    extent = cells.max(0) + 1
+    keys = (cells[:, 0] * extent[1] + cells[:, 1]) * extent[2] + cells[:, 2]  # one integer per voxel: a 1-D unique
+    _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    sums = np.stack([np.bincount(inverse, weights=points[:, k], minlength=len(counts)) for k in range(3)], 1)
     return sums / counts[:, None]
 
 
@@ -473,10 +498,10 @@ def import_recording(path: str | Path, settings: ImportSettings) -> ImportedReco
             raise RecordingError(f"no transform from the cloud's frame {s!r} ({settings.cloud_topic}) to the world "
                                  f"frame {world!r}")
     tool_lo, tool_hi = tree.span(tool, world)
-    # clouds whose sensor transform is known at their stamp, in time order
-    usable = [c for c in sorted(clouds, key=lambda c: c[0])
-              if tree.span(c[1], world)[0] <= c[0] <= tree.span(c[1], world)[1]]
-    usable = [c for c in usable if tool_lo <= c[0] <= tool_hi]
+    # clouds whose sensor's and tool's transforms are known at their stamp, in time order: (stamp, frame, index)
+    spans = {s: tree.span(s, world) for s in sensors}
+    usable = sorted((stamp, frame, i) for i, (stamp, frame) in enumerate(clouds)
+                    if spans[frame][0] <= stamp <= spans[frame][1] and tool_lo <= stamp <= tool_hi)
     if not usable:
         raise RecordingError(f"no cloud on {settings.cloud_topic} falls where the transform from {tool!r} to {world!r} "
                              f"is known ({_rel(tool_lo, t_ref)} to {_rel(tool_hi, t_ref)} s)")
@@ -506,21 +531,18 @@ def import_recording(path: str | Path, settings: ImportSettings) -> ImportedReco
         (x0, y0), (x1, y1) = tool_poses[:, :2].min(0), tool_poses[:, :2].max(0)
         workspace = (x0 - m, x1 + m, y0 - m, y1 + m, -math.inf, math.inf)
     ws = np.asarray(workspace)
-    world_clouds: dict[int, np.ndarray] = {}
-
-    def cloud_of(i: int) -> np.ndarray:  # world frame, cropped, without the scoop, downsampled
-        if i not in world_clouds:
-            stamp, sensor, pts = usable[i]
-            t = tree.lookup(sensor, world, np.array([stamp]))[0]
-            p = pts @ t[:3, :3].T + t[:3, 3]
-            p = p[(p[:, 0] >= ws[0]) & (p[:, 0] <= ws[1]) & (p[:, 1] >= ws[2]) & (p[:, 1] <= ws[3])
-                  & (p[:, 2] >= ws[4]) & (p[:, 2] <= ws[5])]
-            pose_then = matrix_pose(tree.lookup(tool, world, np.array([np.clip(stamp, tool_lo, tool_hi)]))[0] @ offset)
-            p = p[~on_scoop(p, pose_then, scoop, settings.tool_clearance)]
-            world_clouds[i] = voxel_downsample(p, settings.voxel).astype(np.float32)
-        return world_clouds[i]
-
-    contact = np.array([touches(cloud_of(i).astype(np.float64), tool_poses[k], scoop, settings)
+    world_clouds: dict[int, np.ndarray] = {}  # by position in ``usable``: world frame, cropped, without the scoop
+    position = {index: k for k, (_, _, index) in enumerate(usable)}
+    for index, pts in cloud_messages(path, settings.cloud_topic, {usable[i][2] for i in set(nearest.tolist())}):
+        stamp, sensor, _ = usable[position[index]]
+        t = tree.lookup(sensor, world, np.array([stamp]))[0]
+        p = pts @ t[:3, :3].T + t[:3, 3]
+        p = p[(p[:, 0] >= ws[0]) & (p[:, 0] <= ws[1]) & (p[:, 1] >= ws[2]) & (p[:, 1] <= ws[3])
+              & (p[:, 2] >= ws[4]) & (p[:, 2] <= ws[5])]
+        pose_then = matrix_pose(tree.lookup(tool, world, np.array([stamp]))[0] @ offset)  # the scoop as the sensor saw it
+        p = p[~on_scoop(p, pose_then, scoop, settings.tool_clearance)]
+        world_clouds[position[index]] = voxel_downsample(p, settings.voxel).astype(np.float32)
+    contact = np.array([touches(world_clouds[i].astype(np.float64), tool_poses[k], scoop, settings)
                         for k, i in enumerate(nearest)])
     if not contact.any():
         raise RecordingError(f"no tool contact: the scoop at {tool!r} never touches the terrain seen on "
@@ -531,7 +553,7 @@ def import_recording(path: str | Path, settings: ImportSettings) -> ImportedReco
     for a, b in episode_spans(contact, pad, merge):
         sel = np.arange(a, b + 1)
         episodes.append(ObservedEpisode(times=times[sel] - t_ref, cloud_times=stamps[nearest[sel]] - t_ref,
-                                        tool_poses=tool_poses[sel], clouds=[cloud_of(i) for i in nearest[sel]],
+                                        tool_poses=tool_poses[sel], clouds=[world_clouds[i] for i in nearest[sel]],
                                         contact=contact[sel]))
     source.update({"start_s": float(lo - t_ref), "end_s": float(hi - t_ref), "first_log_time_s": float(t_ref),
                    "sensor_frames": sensors, "workspace": [float(v) for v in workspace]})
