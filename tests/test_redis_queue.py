@@ -333,3 +333,66 @@ def test_a_worker_holds_random_weights_only_when_asked(prefix, tmp_path):
     finally:
         worker.terminate()
         worker.wait(timeout=60)
+
+
+# -- plan jobs: the elapsed time of a cancelled plan (issue 35) ---------------------------------------------
+def _held_plan(model, spec, context):
+    """A plan that reports once, as ModelRunner.run_plan does when it starts, then runs until it is cancelled."""
+    from lgbnd_service.plans import PlanCancelled
+
+    context.report({"iterations": 0, "rollouts": 0, "best_score": None, "elapsed_s": 0.0, "started_at": time.time()})
+    t0 = time.monotonic()
+    while not context.cancelled() and time.monotonic() - t0 < 30:
+        time.sleep(0.02)
+    return PlanCancelled("the plan was cancelled")
+
+
+class _HeldPlans:
+    """A runner that runs no predictions and plans as ``_held_plan`` does."""
+
+    def __call__(self, model, payloads):
+        return []
+
+    run_plan = staticmethod(_held_plan)
+
+
+@pytest.mark.parametrize("backend", ["inprocess", "redis"])
+def test_a_cancelled_plan_job_never_shows_less_time_than_it_ran(backend, request):
+    """progress.elapsed_s of a plan job only grows: while it runs it is the time since it started; cancelled, it is
+    the time it ran until then, not the elapsed time of its last progress report (it went from 4.32 s running to
+    2.86 s cancelled), with the in-process batcher and with Redis workers alike."""
+    from lgbnd_service.batching import InProcessBatcher
+    from lgbnd_service.config import Settings
+    from lgbnd_service.plans import PlanManager, PlanSpec
+    from lgbnd_types import Heightmap
+
+    spec = PlanSpec(model="m", positions=np.zeros((1, 3)), frame_id="world",
+                    target=Heightmap(np.zeros((2, 2), np.float32), 0.1), mask=None, state="empty", tool_pose=None,
+                    budget=30.0, batch_size=1, iterations=None, seed=0, workspace=None, tool_box=None, encoding="values")
+
+    async def main(b):
+        await b.start()
+        try:
+            if backend == "redis":
+                await wait_for(lambda: b.ready, what="worker")
+            jobs = PlanManager(b, Settings())
+            job = jobs.submit(spec)
+            await wait_for(lambda: job.state == "running", what="the plan to start")
+            await asyncio.sleep(0.6)
+            running = job.view().progress.elapsed_s
+            jobs.cancel(job.id)
+            await asyncio.wait_for(jobs.wait(job), 10)
+            return running, job.view()
+        finally:
+            await b.stop()
+
+    if backend == "inprocess":
+        running, final = asyncio.run(main(InProcessBatcher(_HeldPlans())))
+    else:
+        prefix = request.getfixturevalue("prefix")
+        cfg = WorkerConfig(URL, prefix, ("m",), heartbeat_s=0.1, block_ms=100)
+        with worker_thread(_HeldPlans(), cfg):
+            running, final = asyncio.run(main(make_backend(URL, prefix)))
+    assert running >= 0.5
+    assert final.state == "cancelled" and final.progress.elapsed_s >= running, (running, final.progress)
+    assert final.progress.elapsed_s == pytest.approx(final.finished_at - final.started_at)

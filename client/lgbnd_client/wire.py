@@ -413,7 +413,8 @@ class PlanProgress(_Out):
     iterations: int = 0
     rollouts: int = 0
     best_score: float | None = Field(None, description="best masked L1 so far, m")
-    elapsed_s: float = 0.0
+    elapsed_s: float = Field(0.0, description="seconds since a runner started the plan, to its end once it is done, "
+                             "failed or cancelled; never decreases")
 
 
 Verdict = Literal[VERDICTS]

@@ -159,6 +159,8 @@ class PlanJobState:
     finished: asyncio.Event = field(default_factory=asyncio.Event)
 
     def view(self) -> PlanJob:
+        # elapsed_s only grows: while running the time since the start (reports come only between batches),
+        # once finished the time from the start to the finish (``PlanManager._finish``)
         progress = self.progress.model_copy()
         if self.state == "running" and self.started_at is not None:
             progress.elapsed_s = max(progress.elapsed_s, time.time() - self.started_at)
@@ -268,6 +270,8 @@ class PlanManager:
                 job.error = f"plan failed on the worker: {kind}: {getattr(e, 'message', e)}"
         job.state = state
         job.finished_at = time.time()
+        if job.started_at is not None:  # it ran until now: what a running job's view counted up to (see view)
+            job.progress.elapsed_s = max(job.progress.elapsed_s, job.finished_at - job.started_at)
         job.finished.set()
         if self.hooks:
             self.hooks.plan_finished(state, job.finished_at - job.created_at)
