@@ -54,8 +54,8 @@ def require(msg: str):
     pytest.skip(msg)
 
 
-def start_private_redis(port: int):
-    """A throw-away ``redis-server`` on ``port`` (nothing kept on disk), once it answers."""
+def start_private_redis(port: int, password: str | None = None):
+    """A throw-away ``redis-server`` on ``port`` (nothing kept on disk; ``password``: its one), once it answers."""
     import shutil
     import subprocess
     import time
@@ -65,12 +65,13 @@ def start_private_redis(port: int):
     exe = shutil.which("redis-server")
     if exe is None:
         require("redis-server is not installed")
-    proc = subprocess.Popen([exe, "--port", str(port), "--bind", "127.0.0.1", "--save", "", "--appendonly", "no"],
+    auth = ["--requirepass", password] if password else []
+    proc = subprocess.Popen([exe, "--port", str(port), "--bind", "127.0.0.1", "--save", "", "--appendonly", "no", *auth],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     end = time.monotonic() + 10
     while time.monotonic() < end:
         try:
-            redis.Redis(port=port, socket_connect_timeout=0.2).ping()
+            redis.Redis(port=port, password=password, socket_connect_timeout=0.2).ping()
             return proc
         except Exception:  # noqa: BLE001
             time.sleep(0.05)

@@ -396,3 +396,56 @@ def test_a_cancelled_plan_job_never_shows_less_time_than_it_ran(backend, request
     assert running >= 0.5
     assert final.state == "cancelled" and final.progress.elapsed_s >= running, (running, final.progress)
     assert final.progress.elapsed_s == pytest.approx(final.finished_at - final.started_at)
+
+
+# -- a worker waiting for Redis says so (issue 35) ------------------------------------------------------------
+def test_a_worker_says_it_is_waiting_for_redis_and_when_it_answers():
+    """Redis out of reach at the start: the worker says it waits and retries, says so again while it lasts, and
+    says when Redis answers (it printed its start-up line and then nothing for as long as Redis stayed away)."""
+    port = _free_port()
+    url = f"redis://:secret@127.0.0.1:{port}/0"
+    said: list[str] = []
+    cfg = WorkerConfig(url, "lgbnd-wait", ("m",), heartbeat_s=0.1, block_ms=100, wait_note_s=0.3)
+    worker = Worker(lambda model, payloads: [], cfg, log=said.append)
+    th = threading.Thread(target=worker.run_forever, daemon=True)
+    th.start()
+    server = None
+    try:
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and not any(s.startswith("still waiting") for s in said):
+            time.sleep(0.05)
+        assert said and said[0].startswith(f"waiting for Redis at redis://***@127.0.0.1:{port}/0 ("), said
+        assert "retrying every 2 s or sooner until it answers" in said[0] and "secret" not in " ".join(said), said
+        assert any(s.startswith(f"still waiting for Redis at redis://***@127.0.0.1:{port}/0 after ") for s in said), said
+        server = start_private_redis(port, password="secret")
+        while time.monotonic() < deadline + 20 and not any(s.startswith("connected") for s in said):
+            time.sleep(0.05)
+        assert said[-1].startswith(f"connected to Redis at redis://***@127.0.0.1:{port}/0 after "), said
+    finally:
+        worker.stop()
+        th.join(10)
+        if server is not None:
+            server.kill()
+            server.wait()
+
+
+def test_worker_module_on_an_unreachable_redis_says_it_waits_and_bad_input_is_one_line():
+    """`python -m lgbnd_service.commands.worker` (as the deployments run it) on a Redis nobody listens on: the
+    start-up line, then that it waits for Redis, at once; bad input there is one line and exit 2, no traceback."""
+    cmd = [sys.executable, "-m", "lgbnd_service.commands.worker", "--redis", "redis://127.0.0.1:1/0", "--runner",
+           "synthetic", "--model", "m"]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    for extra, names in ((["--runner", "nosuchmodule:run"], "--runner nosuchmodule:run"),
+                         (["--runner", "bogus"], "--runner"), (["--threads", "0"], "--threads")):
+        refused = subprocess.run(cmd + extra, cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+        lines = refused.stderr.strip().splitlines()
+        assert refused.returncode == 2 and len(lines) == 1 and names in lines[0], refused.stderr
+    worker = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        started, waiting = worker.stderr.readline(), worker.stderr.readline()  # the worker retries until stopped
+        assert "models ['m']" in started and "queue lgbnd@redis://127.0.0.1:1/0" in started, started
+        assert "waiting for Redis at redis://127.0.0.1:1/0 (" in waiting and "retrying" in waiting, waiting
+    finally:
+        worker.terminate()
+        worker.wait(timeout=60)
+    assert worker.returncode == 0 and "stopped" in worker.stderr.read()

@@ -67,7 +67,11 @@ def main(argv: list[str] | None = None) -> int:
     if argv and argv[0] in unavailable:
         print(f"lgbnd {argv[0]}: error: {unavailable[argv[0]]}", file=sys.stderr)
         return 2
-    args = parser.parse_args(argv)
+    return run_command(parser.parse_args(argv))
+
+
+def run_command(args: argparse.Namespace) -> int:
+    """Run a parsed subcommand: its exit status, or 2 and one line for input it refuses (no traceback)."""
     try:
         status = args.func(args)  # a command may return its exit status (lgbnd plan: the verdict)
     except (CLIError, TerrainError, TrajectoryError, ValueError, FileNotFoundError, FloatingPointError) as e:

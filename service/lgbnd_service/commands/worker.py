@@ -22,7 +22,15 @@ def _runner_from_spec(spec: str):
     module, _, name = spec.partition(":")
     if not name:
         raise ValueError(f"--runner: expected 'predict', 'synthetic' or module:function, got {spec!r}")
-    return getattr(importlib.import_module(module), name)
+    try:
+        runner = getattr(importlib.import_module(module), name)
+    except ImportError as e:
+        raise ValueError(f"--runner {spec}: cannot import {module!r} ({e})") from None
+    except AttributeError:
+        raise ValueError(f"--runner {spec}: module {module!r} has no {name!r}") from None
+    if not callable(runner):
+        raise ValueError(f"--runner {spec}: {name!r} is not a function")
+    return runner
 
 
 def _device(args):
@@ -38,6 +46,7 @@ def _device(args):
 def cmd_worker(args) -> None:
     from lgbnd.model.machine import check_shards, describe_device, device_label
     from lgbnd_service.redis_queue import Worker, WorkerConfig
+    from lgbnd_service.redis_queue.keys import safe_url
 
     device = _device(args)
     if args.plan_shards > 1 and device.type != "cpu":  # shards are CPU processes; a GPU batches in one
@@ -92,17 +101,12 @@ def cmd_worker(args) -> None:
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
     print(f"lgbnd worker {cfg.worker_id}: models {list(cfg.models)} on {device_label(describe_device(device))}, "
-          f"queue {args.prefix}@{_safe(args.redis)}", file=sys.stderr, flush=True)
+          f"queue {args.prefix}@{safe_url(args.redis)}", file=sys.stderr, flush=True)
     try:
         worker.run_forever()
     finally:
         getattr(runner, "close", lambda: None)()
     print(f"lgbnd worker {cfg.worker_id}: stopped ({worker.stats})", file=sys.stderr, flush=True)
-
-
-def _safe(url: str) -> str:
-    head, at, tail = url.rpartition("@")
-    return ("redis://***@" + tail) if at else url
 
 
 def register(subparsers) -> None:
@@ -139,13 +143,14 @@ def register(subparsers) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    import argparse
+    """``python -m lgbnd_service.commands.worker``: ``lgbnd worker`` as it runs there (checked options, one line
+    and exit 2 for bad input), without the rest of the ``lgbnd`` command line."""
+    from lgbnd.cli import run_command
+    from lgbnd.cli.options import Parser
 
-    parser = argparse.ArgumentParser(prog="lgbnd")
+    parser = Parser(prog="lgbnd")
     register(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(["worker", *(sys.argv[1:] if argv is None else argv)])
-    args.func(args)
-    return 0
+    return run_command(parser.parse_args(["worker", *(sys.argv[1:] if argv is None else argv)]))
 
 
 if __name__ == "__main__":  # python -m lgbnd_service.commands.worker ... (same options as `lgbnd worker`)

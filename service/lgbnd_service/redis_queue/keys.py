@@ -111,5 +111,11 @@ def is_connection_error(e: BaseException) -> bool:
     return isinstance(e, (rex.ConnectionError, rex.TimeoutError, ConnectionError, OSError))
 
 
+def safe_url(url: str) -> str:
+    """A Redis URL fit to print: its credentials hidden."""
+    head, at, tail = url.rpartition("@")
+    return ("redis://***@" + tail) if at else url
+
+
 def text(v) -> str:
     return v.decode() if isinstance(v, bytes) else str(v)

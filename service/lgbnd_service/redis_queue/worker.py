@@ -28,8 +28,12 @@ from typing import Any, Callable
 
 from lgbnd_service import jobcodec
 from lgbnd_service.batching import PlanRunner, Runner
-from lgbnd_service.redis_queue.keys import GROUP, PLAN, PREDICT, JobFailed, Keys, is_connection_error, result_envelope
+from lgbnd_service.redis_queue.keys import (GROUP, PLAN, PREDICT, JobFailed, Keys, is_connection_error, result_envelope,
+                                            safe_url)
 from lgbnd_service.redis_queue.keys import text as _s
+
+
+MAX_BACKOFF_S = 2.0  # the longest wait between two tries to reach Redis
 
 
 @dataclass
@@ -46,6 +50,7 @@ class WorkerConfig:
     claim_idle_s: float = 10.0  # an entry not refreshed for this long belongs to a dead worker
     reclaim_every_s: float = 1.0
     max_deliveries: int = 3
+    wait_note_s: float = 10.0  # while Redis cannot be reached, say so again this often
     result_ttl_s: int = 300
     reply_maxlen: int = 10_000
     dead_maxlen: int = 10_000
@@ -170,12 +175,20 @@ class Worker:
         hb = threading.Thread(target=self._heartbeat_loop, name="lgbnd-worker-heartbeat", daemon=True)
         hb.start()
         backoff = 0.1
+        # Redis out of reach is waited for (it may start after the worker, or restart), and said so: at once,
+        # every ``wait_note_s`` while it lasts, and when it ends, so a worker never sits silent
+        connected, waiting_since, next_note = False, None, 0.0
+        url = safe_url(self.cfg.url)
         try:
             while not self._stop.is_set():
                 try:
                     if not self._groups_ok:
                         self._ensure_groups()
                         self._beat()
+                        if waiting_since is not None:
+                            self.log(f"connected to Redis at {url} after {time.monotonic() - waiting_since:.1f} s")
+                            waiting_since = None
+                        connected = True
                     self.run_once()
                     backoff = 0.1
                 except Exception as e:  # noqa: BLE001
@@ -186,8 +199,16 @@ class Worker:
                         continue
                     if is_connection_error(e):
                         self._groups_ok = False
+                        now = time.monotonic()
+                        if waiting_since is None:
+                            waiting_since, next_note = now, now + self.cfg.wait_note_s
+                            self.log(f"{'lost' if connected else 'waiting for'} Redis at {url} ({e}); retrying "
+                                     f"every {MAX_BACKOFF_S:g} s or sooner until it answers")
+                        elif now >= next_note:
+                            next_note = now + self.cfg.wait_note_s
+                            self.log(f"still waiting for Redis at {url} after {now - waiting_since:.0f} s ({e})")
                         self._stop.wait(backoff)
-                        backoff = min(2.0, backoff * 2)
+                        backoff = min(MAX_BACKOFF_S, backoff * 2)
                         continue
                     raise
         finally:
