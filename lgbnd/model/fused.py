@@ -17,7 +17,9 @@ module serves the step. Measured in docs/performance.md.
 The kernels are compiled on first use with ``torch.utils.cpp_extension.load_inline`` (g++ and
 ninja, ``-march=native``; about half a minute once, then cached on disk per CPU kind) and used only
 for float32 CPU inference. Without a compiler, or with ``LGBND_FUSED_KERNELS=0``, the eager
-GNN runs instead, with the same results within float rounding.
+GNN runs instead, each pass the same within float rounding; over a rollout those differences grow (a
+particle's last bit decides whether it enters the RoI or rides in the scoop), so predicted heightmaps
+differ by up to millimetres (docs/performance.md).
 """
 
 from __future__ import annotations
