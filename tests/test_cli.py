@@ -452,3 +452,5 @@ def test_shards_beyond_the_cores_are_refused(capsys, files, monkeypatch):
     assert "give 1 to 2" in line, line
     rc, out, err = run(capsys, "plan", *terrain, "--planner", "heuristic", "--shards", "2")
     assert rc in (0, 1), err  # as many shards as cores are fine
+    one_line_error(capsys, "eval", "plan", "--shards", "3", "--out", str(files / "run"), mentions="--shards 3")
+    assert not (files / "run").exists()  # refused before any trial

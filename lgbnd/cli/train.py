@@ -233,7 +233,9 @@ def cmd_eval_plan(args) -> None:
     from lgbnd.model.checkpoint import load_checkpoint
     from lgbnd.model.models_dir import default_checkpoint
     from lgbnd.learn.closed_loop import TrialSettings, batch_sweep, merge_runs, run_trials, write_report
+    from lgbnd.model.machine import check_shards
 
+    check_shards(args.shards)  # before hours of trials: more shards than cores take turns on them
     torch.set_num_threads(args.threads)
     path = (args.checkpoint or [None])[0] or default_checkpoint()
     if path is None:
@@ -340,7 +342,8 @@ def register(sub) -> None:
     plan.add_argument("--cubes", type=int, default=3200, help="cubes per bed")
     plan.add_argument("--workers", type=int, default=1, help="processes running trials side by side (1 thread each)")
     plan.add_argument("--shards", type=int, default=1,
-                      help="processes each MPPI batch is split over, within a trial (lgbnd plan --shards)")
+                      help="processes each MPPI batch is split over, within a trial (lgbnd plan --shards): 1 to "
+                           "the CPU cores this process may use")
     plan.add_argument("--out", default="bench", help="folder for PLANNING.md, planning.json, planning_l1.png")
     plan.add_argument("--record", metavar="DIR",
                       help="write every trajectory executed in SAPIEN as a training episode: one dataset folder per "
