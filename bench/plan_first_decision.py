@@ -53,21 +53,22 @@ def run(task: str, beds: list[int], settings: list[dict], seeds: int, budget: fl
             for options in settings:
                 r = plan(seed, budget, **options)
                 rows.append({"task": task, "bed": bed, "seed": seed, "settings": json.dumps(options, sort_keys=True),
-                             "gain_mm": r.gain * 1e3, "verdict": r.verdict, "rollouts": r.rollouts,
+                             "gain_mm": r.gain * 1e3, "verdict": r.verdict, "rollouts": r.rollouts, "screened": r.screened,
                              "batch_sizes": r.batch_sizes, "seconds": r.elapsed})
                 print(json.dumps(rows[-1]), flush=True)
     return rows
 
 
 def report(rows: list[dict]) -> str:
-    lines = ["| task | settings | plans | scoop found | predicted gain, mean / median (mm) | rollouts per plan |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| task | settings | plans | scoop found | predicted gain, mean / median (mm) | rollouts per plan | "
+             "screened per plan |", "|---|---|---|---|---|---|---|"]
     for task in sorted({r["task"] for r in rows}):
         for key in dict.fromkeys(r["settings"] for r in rows if r["task"] == task):
             sel = [r for r in rows if r["task"] == task and r["settings"] == key]
             gain = np.array([r["gain_mm"] for r in sel])
             lines.append(f"| {task} | `{key}` | {len(sel)} | {sum(r['verdict'] == 'improves' for r in sel)} | "
-                         f"{gain.mean():.2f} / {np.median(gain):.2f} | {np.mean([r['rollouts'] for r in sel]):.1f} |")
+                         f"{gain.mean():.2f} / {np.median(gain):.2f} | {np.mean([r['rollouts'] for r in sel]):.1f} | "
+                         f"{np.mean([r.get('screened', 0) for r in sel]):.0f} |")
     return "\n".join(lines)
 
 

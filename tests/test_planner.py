@@ -1,6 +1,7 @@
 """MPPI planner, heuristic baseline, task loop and the `lgbnd plan` CLI (fast)."""
 
 import dataclasses
+import re
 import time
 
 import numpy as np
@@ -33,6 +34,7 @@ from lgbnd.plan import (
     receding_horizon,
     run_task,
     scored_cells,
+    tool_path,
 )
 from lgbnd.model.rollout import rollout
 from lgbnd.model.terrain import TerrainStore
@@ -792,7 +794,8 @@ def test_cli_plan_end_to_end(tmp_path, capsys):
     out = tmp_path / "m.png"
     status = main(common + ["--budget", "60", "--iterations", "1", "--batch", "1", "--out", str(out)])
     text = capsys.readouterr().out
-    assert "rollouts: 1 in 1 iteration" in text
+    screened = re.search(r"rollouts: 1, the best of (\d+) screened in 1 iteration", text)
+    assert screened and int(screened.group(1)) > 1, text
     # the exit status is the verdict (whatever the checkpoint predicts); the picture is drawn either way
     assert status == (0 if "verdict: improves by" in text else 1)
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -896,3 +899,54 @@ def test_a_gain_that_reads_as_zero_is_no_gain_for_either_planner(tmp_path, capsy
                    "--planner", "heuristic", "--density", "3e5"])
     text = capsys.readouterr().out
     assert status == 1 and "improves by 0.00" not in text and "no improving plan" in text, text
+
+
+def test_swept_volume_screen_cuts_the_swept_cells_and_at_most_a_scoop_full():
+    """The screen's estimate: cells the scoop's surface passes below are cut down to it; what leaves is at
+    most the scoop's volume, and cells it never reaches keep their height."""
+    from lgbnd.plan.screen import SweptVolumeScreen
+
+    store = toy_store(flat_target())
+    scorer = Scorer.of(flat_target(), None, store, reference=flat_target())
+    now, _ = scorer.now(store)
+    screen = SweptVolumeScreen.of(scorer, now, ScoopGeometry())
+    drag = dict(x=0.15, y=0.25, yaw=0.0, attack=0.0, drag_length=0.1, drag_dz=0.0, curl=0.0, lift=0.0)
+    shallow = TrajectoryParams.from_dict("pds", {**drag, "depth": 0.01})
+    deep = TrajectoryParams.from_dict("pds", {**drag, "depth": 0.06})
+    est = screen.predict([tool_path(store, p, scorer.empty_height) for p in (shallow, deep)])
+    cut = now[None] - est
+    area = RES ** 2
+    assert np.nanmax(cut[0]) == pytest.approx(0.01, abs=2e-3)  # down to the tip, 1 cm below the surface
+    assert 0 < np.nansum(cut[0]) * area < screen.capacity
+    assert np.nansum(cut[1]) * area == pytest.approx(screen.capacity, rel=1e-6)  # 6 cm x 10 cm would not fit
+    far = np.s_[:, :2]  # x < 0.05 m: behind the scoop at the entry (its back 8 cm behind the tip at x = 0.15 m)
+    assert np.allclose(cut[:, far[0], far[1]], 0.0)
+    # ranking: the shallow cut keeps the flat target's L1 lower than the deep one
+    s = screen.scores([tool_path(store, p, scorer.empty_height) for p in (shallow, deep)])
+    assert s[0] < s[1]
+
+
+def test_mppi_judges_the_screens_best_draws_only():
+    """With a screen of k, each batch the model judges is the best 1/k of the draws by the swept-volume
+    estimate; the result counts them, the schedule replays, and the plan is still the model's (here the
+    scripted truth)."""
+    from lgbnd.plan.screen import SweptVolumeScreen
+
+    store = toy_store(toy_terrain())
+    target = flat_target()
+    dyn = SweepDynamics()
+    res = plan_mppi(dyn, store, target, budget=None, iterations=2, batch_size=4, seed=3, screen=6)
+    assert res.screened == 2 * 24 and res.batch_sizes == [4, 4]
+    assert [(s["drawn"], s["pool"]) for s in res.schedule] == [(24, 4), (24, 4)]
+    assert res.verdict == "improves" and res.score < res.current_score
+    # the same seed unscreened with a batch of 24 draws the same 24 paths first: the screened plan judged their best 4
+    unscreened = SweepDynamics()
+    plain = plan_mppi(unscreened, store, target, budget=None, iterations=1, batch_size=24, seed=3, screen=1)
+    assert plain.screened == 0
+    drawn = unscreened.calls[0][0]
+    scorer = Scorer.of(target, None, store)
+    best4 = np.argsort(SweptVolumeScreen.of(scorer, scorer.now(store)[0], dyn.scoop).scores(drawn), kind="stable")[:4]
+    assert all(np.array_equal(a, drawn[i]) for a, i in zip(dyn.calls[0][0], best4))
+    # the logged schedule replays the screened search exactly
+    again = plan_mppi(SweepDynamics(), store, target, budget=1.0, seed=3, replay=res.schedule)
+    assert again.score == res.score and np.array_equal(again.poses, res.poses)

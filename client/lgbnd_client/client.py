@@ -157,6 +157,7 @@ class Plan(PlanVerdict):
     candidate: Candidate | None  # the best rejected trajectory (verdict "no_improvement")
     rollout_s: float | None  # verdict "not_evaluated": about how long one rollout takes on the worker, s
     first_improving_s: float | None  # when the search found its first improving trajectory, s (None: never)
+    screened: int  # trajectories the cheap screen ranked before the model judged the best of them
     raw: PlanResult = field(repr=False)
     plan_id: str | None = None  # its id (the X-Plan-Id header, or the plan job's id): ``report_outcome`` quotes it
     session_id: str | None = None  # the session the plan was answered in (its outcome is reported there)
@@ -219,6 +220,7 @@ def to_plan(r: PlanResult) -> Plan:
         candidate,
         r.rollout_s,
         r.first_improving_s,
+        r.screened,
         r,
     )
 

@@ -434,6 +434,8 @@ class BatchStep(_Out):
     """One MPPI iteration as it ran: what a replay needs to evaluate the same trajectories."""
 
     drawn: int = Field(description="trajectories drawn")
+    pool: int | None = Field(None, description="how many of them the swept-volume screen kept, best first (None: "
+                             "all drawn, no screen)")
     chosen: list[int] = Field(description="which of them were rolled out (indices into the drawn ones)")
     done: list[int] = Field(description="which of those finished before the deadline (indices into chosen)")
 
@@ -453,6 +455,8 @@ class PlanResult(_Out):
                                 "never above current_score (doing nothing: equal to it)")
     current_score: float = Field(description="the same score of the terrain before the trajectory, m")
     rollouts: int = Field(description="trajectories evaluated with the model")
+    screened: int = Field(0, description="trajectories ranked by the cheap swept-volume screen, whose best the model "
+                          "judged (0: no screen, e.g. a dump)")
     iterations: int = Field(description="sampling iterations started")
     batch_sizes: list[int] = Field(default_factory=list, description="trajectories rolled out in each iteration "
                                    "(sized to the time left)")

@@ -49,6 +49,7 @@ import numpy as np
 
 from lgbnd.model.dynamics import LGBND
 from lgbnd.plan.result import Candidate, PlanDecision, decide
+from lgbnd.plan.screen import SweptVolumeScreen
 from lgbnd.plan.scene import (
     LocalFrame,
     DEFAULT_DEPTH,
@@ -398,7 +399,14 @@ EXCESS_SHARE = 0.75
 ELITES = 4  # the best trajectories so far, kept in every MPPI update: the distribution cannot drift from them
 COLLAPSED = 1.5  # a distribution whose every std is within this factor of min_std has collapsed: restart it
 COST_SAFETY = 1.25  # a batch is sized to finish in remaining time / COST_SAFETY
+BATCH_SHARE = 0.5  # no batch is sized to take more than this share of the budget
 FIT_POOL = 16  # with a budget, each batch is chosen from at least this many draws: a tight one finds paths that fit
+# scoops drawn and ranked by the swept-volume screen (lgbnd.plan.screen) per scoop the model judges: the
+# model's best 3 of 32 random full-range scoops lay in the screen's best 8 in 16 of 18 cases on the demo's
+# tasks (bench/bench_screen.py), at 2 ms a path against the model's 0.5 s
+SCREEN = 8
+SCREEN_SHARE = 0.1  # with a budget, drawing and screening take at most this share of the time left
+SCREEN_COST = 0.005  # s to draw and screen one path, until measured (2-3 ms on a loaded 2-core Xeon)
 
 
 def affordable_batch(steps: Sequence[int], remaining: float, sample_step_seconds: float | None,
@@ -477,6 +485,7 @@ def plan_mppi(
     restart_collapsed: bool = True,
     replay: Sequence[dict] | None = None,
     reference: Heightmap | None = None,
+    screen: int = SCREEN,
 ) -> PlanDecision:
     """Plan the next trajectory with MPPI (paper Alg. 2); see the module docstring.
 
@@ -504,6 +513,10 @@ def plan_mppi(
     ``first_improving_s`` in the result says when the first improving trajectory was found.
     ``reference`` is the heightmap a ``TerrainStore`` terrain was filled from, if it was (a Heightmap
     terrain is its own): renderings are scored like it (:class:`Scorer`).
+    ``screen`` (scoops and pushes only): each batch is the best of ``screen`` times as many draws by the
+    swept-volume estimate (:mod:`lgbnd.plan.screen`), which costs no model call; 1 draws only what is
+    judged. Every cost, verdict and predicted terrain is the model's; ``screened`` in the result counts
+    the paths the screen ranked.
     ``replay`` (an earlier result's ``schedule``, with its seed) re-runs that search without its clock:
     each iteration draws, rolls out and counts as finished what the logged one did, so a budgeted plan
     is reproduced exactly (with the same dynamics: shards, precision) whatever the time it takes now.
@@ -517,7 +530,7 @@ def plan_mppi(
             tool_pose=frame.poses(tool_pose), empty_height=empty_height, depth=depth, density=density,
             proposals=[frame.params(p) for p in proposals], heuristic_proposals=heuristic_proposals,
             param_ranges=param_ranges, excess_share=excess_share, min_gain=min_gain, elites=elites,
-            restart_collapsed=restart_collapsed, replay=replay, reference=frame.heightmap(reference)))
+            restart_collapsed=restart_collapsed, replay=replay, reference=frame.heightmap(reference), screen=screen))
     t0 = time.perf_counter()
     state = check_state(state)
     if budget is None and iterations is None:
@@ -528,6 +541,8 @@ def plan_mppi(
         raise PlanningError(f"iterations must be >= 1, got {iterations}")
     if int(batch_size) < 1:
         raise PlanningError(f"batch size must be >= 1, got {batch_size}")
+    if int(screen) < 1:
+        raise PlanningError(f"screen must be >= 1 (draws per judged path; 1: no screen), got {screen}")
     check_search(excess_share, min_gain)
     if temperature is not None and not (math.isfinite(temperature) and temperature > 0):
         raise PlanningError(f"temperature (lambda) must be positive, got {temperature}")
@@ -546,6 +561,7 @@ def plan_mppi(
     space = ParamSpace(STATE_FAMILY[state], workspace or Workspace.of(target), (param_ranges or {}).get(STATE_FAMILY[state]))
     carried = carried_particles(store, state, tool_pose, dynamics.scoop)
     now, current_score = scorer.now(store, carried)
+    screener = SweptVolumeScreen.of(scorer, now, dynamics.scoop) if space.family == "pds" else None  # replays use it too
     sized = deadline is not None and hasattr(dynamics, "step_cost")  # the dynamics measures its cost
     shards = int(getattr(dynamics, "shards", 1))  # processes a batch is split over
 
@@ -579,7 +595,8 @@ def plan_mppi(
     history: list[float] = []
     batch_sizes: list[int] = []
     schedule: list[dict] = []  # per iteration: paths drawn, which were rolled out, which finished (replay)
-    rollouts = iteration = restarts = 0
+    rollouts = iteration = restarts = screened = 0
+    screen_cost = SCREEN_COST  # s per path drawn and screened: a guess until measured
     stopped_by, truncated = "iterations", False
     while True:
         if iterations is not None and iteration >= iterations:
@@ -589,14 +606,26 @@ def plan_mppi(
             break
         if replay is not None:  # iterations == len(replay)
             step = replay[iteration]
-            drawn = int(step["drawn"])
+            drawn, pool = int(step["drawn"]), int(step.get("pool") or step["drawn"])  # no pool: logged before the screen
         else:
-            drawn = max(batch_size, FIT_POOL) if sized else batch_size
+            pool = max(batch_size, FIT_POOL) if sized else batch_size  # the draws a batch is chosen from
+            drawn = pool
+            if screener is not None and int(screen) > 1:
+                drawn = pool * int(screen)
+                if sized:  # the screen spends at most SCREEN_SHARE of the time left
+                    affordable = int(SCREEN_SHARE * (deadline - time.perf_counter()) / screen_cost)
+                    drawn = max(pool, min(drawn, affordable))
+        t_draw = time.perf_counter()
         u, paths = draw_samples(rng, space, None if iteration == 0 else (mean, std), drawn, path_of_u, admits,
                                 prior=prior)
+        if drawn > pool:  # the screen's best first: batches are taken in drawn order
+            order = np.argsort(screener.scores(paths), kind="stable")[:pool]
+            screened += len(paths)
+            screen_cost = (time.perf_counter() - t_draw) / max(1, len(paths))
+            u, paths = u[order], [paths[i] for i in order]
         exact: list[TrajectoryParams | None] = [None] * len(paths)  # a proposal's own parameters (not u's)
         if pending_paths:  # proposals next to random samples: p0, r0, p1, r1, ..., then the rest
-            order = interleave(len(pending_paths), len(paths))[:drawn]
+            order = interleave(len(pending_paths), len(paths))[:pool]
             pool_u, pool_paths = np.concatenate([pending_u, u]), pending_paths + paths
             pool_exact = list(pending_params) + exact
             u, paths, exact = pool_u[order], [pool_paths[i] for i in order], [pool_exact[i] for i in order]
@@ -608,7 +637,11 @@ def plan_mppi(
             chosen = np.asarray(step["chosen"], np.int64)
         elif sized:
             steps = [len(p) - 1 for p in paths]
-            chosen = affordable_batch(steps, deadline - time.perf_counter(), dynamics.step_cost.seconds(is_carrying(carried)),
+            # a batch that overruns its estimate is lost whole at the deadline, and the estimate can be 2x off
+            # (a deep scoop moves more particles per step than a shallow one): no batch is sized to more than
+            # half the budget
+            for_batch = min(deadline - time.perf_counter(), BATCH_SHARE * budget)
+            chosen = affordable_batch(steps, for_batch, dynamics.step_cost.seconds(is_carrying(carried)),
                                       shards, batch_size, at_least_one=best is None)
             if chosen.size == 0:  # what was evaluated is the answer: return now, not at the deadline
                 stopped_by = "budget"
@@ -626,7 +659,8 @@ def plan_mppi(
             finished = np.zeros(len(paths), bool)
             finished[np.asarray(step["done"], np.int64)] = True
             pred.done = pred.done & finished
-        schedule.append({"drawn": drawn, "chosen": chosen.tolist(), "done": np.flatnonzero(pred.done).tolist()})
+        schedule.append({"drawn": drawn, "pool": pool, "chosen": chosen.tolist(),
+                         "done": np.flatnonzero(pred.done).tolist()})
         predicted = scorer.rendered(pred.heightmaps)  # in the frame of the terrain given (Scorer)
         costs = np.full(len(u), np.inf)
         if pred.done.any():
@@ -674,5 +708,6 @@ def plan_mppi(
     return decide("mppi", space.family, state, grid, now, current_score, best, accepted, rollouts=rollouts,
                   iterations=iteration, elapsed=time.perf_counter() - t0, history=history, batch_sizes=batch_sizes,
                   stopped_by=stopped_by, truncated_batch=truncated, seed=seed, rollout_s=rollout_s,
-                  first_improving_s=first_improving_s, restarts=restarts, schedule=schedule, shards=shards)
+                  first_improving_s=first_improving_s, restarts=restarts, schedule=schedule, shards=shards,
+                  screened=screened)
 

@@ -68,6 +68,7 @@ class PlanDecision(PlanVerdict):
     # (plan_mppi(replay=...) re-runs the search from it and the seed); shards: processes a batch was split over
     schedule: list[dict] = field(default_factory=list)
     shards: int = 1
+    screened: int = 0  # paths ranked by the cheap screen before the model judged the best of them (MPPI)
 
     @property
     def budget_exhausted(self) -> bool:
@@ -134,7 +135,8 @@ def describe(plan: PlanDecision) -> list[str]:
         lines.append(f"planner: {plan.planner}   trajectory: none ({plan.family} searched)")
     sizes = ", ".join(str(b) for b in plan.batch_sizes) if plan.batch_sizes else "-"
     first = "" if plan.first_improving_s is None else f"; first improving trajectory after {plan.first_improving_s:.2f} s"
-    lines.append(f"rollouts: {plan.rollouts} in {plan.iterations} iteration(s) (batches {sizes}), {plan.elapsed:.2f} s "
+    screen = f", the best of {plan.screened} screened" if plan.screened else ""
+    lines.append(f"rollouts: {plan.rollouts}{screen} in {plan.iterations} iteration(s) (batches {sizes}), {plan.elapsed:.2f} s "
                  f"(stopped by {plan.stopped_by}{', last batch cut short' if plan.truncated_batch else ''}{first})")
     lines.append(f"scoop after: {plan.state_after}")
     return lines

@@ -180,6 +180,7 @@ def plan_message(model: str, res, encoding: str, precision: str = "fp32", motion
         score=_finite_or_none(res.score),
         current_score=float(res.current_score),
         rollouts=res.rollouts,
+        screened=res.screened,
         iterations=res.iterations,
         batch_sizes=list(res.batch_sizes),
         time_s=res.elapsed,
