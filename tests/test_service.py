@@ -596,3 +596,16 @@ def test_a_terrain_planned_against_itself_scores_zero_through_the_api(client, re
     for target, want in ((hm, 0.0), (Heightmap(hm.data + 0.004, hm.resolution, hm.origin), 0.004)):
         plan = client.plan(hm, target, budget=30.0, batch_size=2, iterations=1, seed=0)
         assert plan.current_score == pytest.approx(want, abs=1e-7), plan.current_score
+
+
+def test_a_plan_without_a_budget_gets_the_servers_default(models_dir):
+    """The SDK and API send no budget by default: the server's LGBND_PLAN_BUDGET_S applies (1 s on a CPU
+    often evaluated nothing); a default above the limit refuses the start, naming both settings."""
+    from pydantic import ValidationError
+
+    hm = bed()
+    with running_server(settings(models_dir, plan_budget_s=0.5)) as u, Client(u) as c:
+        plan = c.plan(hm, Heightmap(hm.data - 0.01, RES), batch_size=2, seed=1)
+        assert plan.stopped_by == "budget" and 0.3 < plan.time_s < 1.5
+    with pytest.raises(ValidationError, match="plan_budget_s 40 s is more than max_plan_budget_s 30 s"):
+        settings(models_dir, plan_budget_s=40.0)

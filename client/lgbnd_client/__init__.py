@@ -7,7 +7,7 @@ Depends only on httpx, pydantic and numpy (plus the shared ``lgbnd_types``)::
     bed, target = load_heightmap("bed.npz"), load_heightmap("hole.npz")  # files `lgbnd terrain` wrote
     with Client("http://127.0.0.1:8000", api_key=None) as c:
         pred = c.predict(bed, TrajectoryParams.from_dict("pds", {...}))
-        plan = c.plan(bed, target, budget=1.0)
+        plan = c.plan(bed, target)  # the server's default budget (10 s unless LGBND_PLAN_BUDGET_S)
         if plan.improves:  # execute it, observe the terrain, then
             outcome = c.report_outcome(plan, observed)  # .prediction_error, .observed_gain, .made_worse
 

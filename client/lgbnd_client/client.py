@@ -303,7 +303,7 @@ def plan_request(
     *,
     scoop: str = "empty",
     tool_pose: Pose | np.ndarray | None = None,
-    budget: float = 1.0,
+    budget: float | None = None,
     batch_size: int = 64,
     iterations: int | None = None,
     seed: int = 0,

@@ -396,7 +396,9 @@ class PlanRequest(_Model):
     mask: ArrayMsg | None = Field(None, description="(ny, nx) like target; non-zero = the cell counts in the score")
     scoop: Literal["empty", "holding"] = Field("empty", description="empty: scoop/push (pds); holding: dump")
     tool_pose: PoseMsg | None = Field(None, description="where the scoop is now (with 'holding': what it carries)")
-    budget_s: float = Field(1.0, gt=0, le=600, allow_inf_nan=False, description="planning time budget, s")
+    budget_s: float | None = Field(None, gt=0, le=600, allow_inf_nan=False,
+                                   description="planning time budget, s (default: the server's LGBND_PLAN_BUDGET_S, "
+                                   "10 s unless set: about 20 scoops judged on one CPU core)")
     batch_size: int = Field(64, ge=1, le=4096, description="trajectories rolled out per MPPI iteration")
     iterations: int | None = Field(None, ge=1, le=10000, description="stop after this many iterations (default: budget)")
     seed: int = Field(0, ge=0, le=2**31 - 1)

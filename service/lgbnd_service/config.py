@@ -57,6 +57,9 @@ class Settings(BaseSettings):
     request_timeout_s: float = 120.0
     # planning
     max_plan_budget_s: float = 60.0
+    # a plan request without budget_s gets this (None: 10 s, or max_plan_budget_s if lower): on one CPU core a
+    # scoop rollout takes about 0.5 s, so 1 s often evaluated nothing; 10 s judges about 20 scoops
+    plan_budget_s: float | None = Field(None, gt=0, allow_inf_nan=False)
     max_plan_batch: int = 1024
     plan_queue_size: int = 8
     plan_jobs_kept: int = 256
@@ -105,6 +108,13 @@ class Settings(BaseSettings):
         return v or None
 
     @model_validator(mode="after")
+    def _default_budget_within_the_limit(self) -> "Settings":
+        if self.plan_budget_s is not None and self.plan_budget_s > self.max_plan_budget_s:
+            raise ValueError(f"plan_budget_s {self.plan_budget_s:g} s is more than max_plan_budget_s "
+                             f"{self.max_plan_budget_s:g} s: every plan without a budget would be refused")
+        return self
+
+    @model_validator(mode="after")
     def _keys_from_file(self) -> "Settings":
         if self.api_keys_file is not None:
             lines = self.api_keys_file.read_text().splitlines()
@@ -112,6 +122,11 @@ class Settings(BaseSettings):
             self.__dict__["api_keys"] = tuple(dict.fromkeys(self.api_keys + extra))  # no re-validation loop
             self.__dict__["api_keys_file"] = None  # read once: copies do not read it again
         return self
+
+    @property
+    def default_plan_budget_s(self) -> float:
+        """The budget of a plan request that names none."""
+        return self.plan_budget_s if self.plan_budget_s is not None else min(10.0, self.max_plan_budget_s)
 
     @classmethod
     def from_env(cls, embedded: bool = False, **overrides) -> "Settings":

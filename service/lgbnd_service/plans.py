@@ -91,8 +91,10 @@ def prepare_plan(req: PlanRequest, model_name: str, meta, settings: Settings) ->
         raise RequestError("mask" if mask is not None else "target.data", "selects no cell with a known target height")
     if target.frame_id != cloud.frame_id:
         raise RequestError("target.frame_id", f"is {target.frame_id!r} but the terrain is in {cloud.frame_id!r}")
-    if req.budget_s > settings.max_plan_budget_s:
-        raise RequestError("budget_s", f"{req.budget_s:g} s exceeds the limit {settings.max_plan_budget_s:g} s")
+    budget = settings.default_plan_budget_s if req.budget_s is None else req.budget_s
+    if budget > settings.max_plan_budget_s:
+        given = "" if req.budget_s is not None else " (the server's default, LGBND_PLAN_BUDGET_S)"
+        raise RequestError("budget_s", f"{budget:g} s{given} exceeds the limit {settings.max_plan_budget_s:g} s")
     if req.batch_size > settings.max_plan_batch:
         raise RequestError("batch_size", f"{req.batch_size} exceeds the limit {settings.max_plan_batch}")
     # every MPPI iteration predicts batch_size heightmaps on the target grid: bound that before it runs
@@ -125,7 +127,7 @@ def prepare_plan(req: PlanRequest, model_name: str, meta, settings: Settings) ->
         mask=None if mask is None else mask != 0,
         state=req.scoop,
         tool_pose=pose,
-        budget=req.budget_s,
+        budget=budget,
         batch_size=req.batch_size,
         iterations=req.iterations,
         seed=req.seed,
