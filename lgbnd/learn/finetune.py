@@ -104,14 +104,17 @@ def observed_batch(windows: list[dict], history: int, rng: np.random.Generator, 
     return state, poses, [torch.from_numpy(e).to(device) for e in ends]
 
 
-def cloud_losses(model, state, poses, observed, horizon, radius, grad=True):
-    """Per-window (chamfer, emd) between the predicted and the observed region."""
+def cloud_losses(model, state, poses, observed, horizon, radius, grad=True, seen=None):
+    """Per-window (chamfer, emd) between the predicted and the observed region; ``seen`` maps a window's
+    predicted particles to what a sensor would see of them (default: all)."""
     with torch.set_grad_enabled(grad):
         pred = differentiable_rollout(model, state, poses, horizon)
         out = []
         for b, obs in enumerate(observed):
             tips = poses[b, :, :2]
             p = pred[state.sample == b]
+            if seen is not None:
+                p = seen(p)
             p, o = p[region(p, tips, radius)], obs[region(obs, tips, radius)]
             if len(p) == 0 or len(o) == 0:
                 continue
@@ -197,17 +200,8 @@ def observed_cloud_batch(windows: list[dict], model: LGBND, radius: float, devic
 
 def surface_losses(model, state, poses, observed, horizon, radius, grad=True):
     """Per-window (chamfer, emd) between the predicted and the observed surface near the tool's path."""
-    with torch.set_grad_enabled(grad):
-        pred = differentiable_rollout(model, state, poses, horizon)
-        out = []
-        for b, obs in enumerate(observed):
-            tips = poses[b, :, :2]
-            p = top_surface(pred[state.sample == b], surface_radius(model))
-            p, o = p[region(p, tips, radius)], obs[region(obs, tips, radius)]
-            if len(p) == 0 or len(o) == 0:
-                continue
-            out.append((chamfer(p, o), emd(p, o)))
-    return out
+    return cloud_losses(model, state, poses, observed, horizon, radius, grad,
+                        seen=lambda p: top_surface(p, surface_radius(model)))
 
 
 def observed_error(model: LGBND, windows: list[dict], horizon: int, radius: float = 0.12) -> dict:
