@@ -35,21 +35,38 @@ def cmd_train(args) -> None:
 
     from lgbnd.learn.training import TrainConfig, train_cnn, train_dynamics, train_roi
 
+    from lgbnd.learn import distributed
+
+    rank, world, _ = distributed.launched_world()
+    if world > 1:  # refused before the ranks meet; rank 0 says why, the others just exit with it
+        problem = (f"train {args.what} runs in one process: run it without torchrun" if args.what == "finetune"
+                   else f"--batch {args.batch} is the global batch and must divide by the {world} ranks "
+                        f"(each takes batch / {world} windows)" if args.batch % world else None)
+        if problem:
+            if rank == 0:
+                raise ValueError(problem)
+            raise SystemExit(2)
     torch.set_num_threads(args.threads)
     data = args.data or str(default_data_dir() / "train")
-    cfg = TrainConfig(
-        data=data, out=args.out, steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed,
-        device=args.device, checkpoint_every=args.checkpoint_every, gnn=_gnn_overrides(args), **_recipe(args),
-    )
-    if args.what == "dynamics":
-        final = train_dynamics(cfg, base=args.base)
-    elif args.what == "roi":
-        final = train_roi(cfg, base=args.base)
-    elif args.what == "cnn":
-        final = train_cnn(cfg)
-    else:
-        final = _finetune(cfg, args)
-    print(f"wrote {final}")
+    device = distributed.start(args.device)
+    try:
+        cfg = TrainConfig(
+            data=data, out=args.out, steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed,
+            device=device, checkpoint_every=args.checkpoint_every, gnn=_gnn_overrides(args), **_recipe(args),
+        )
+        progress = distributed.is_main()
+        if args.what == "dynamics":
+            final = train_dynamics(cfg, base=args.base, progress=progress)
+        elif args.what == "roi":
+            final = train_roi(cfg, base=args.base, progress=progress)
+        elif args.what == "cnn":
+            final = train_cnn(cfg, progress=progress)
+        else:
+            final = _finetune(cfg, args)
+        if progress:
+            print(f"wrote {final}")
+    finally:
+        distributed.stop()
 
 
 def _finetune(cfg, args):
@@ -276,7 +293,8 @@ def register(sub) -> None:
     train.add_argument("--out", required=True, help="run folder: checkpoints step_N/, final/, train_log.csv")
     train.add_argument("--base", help="start from this checkpoint (roi: the dynamics checkpoint to extend)")
     train.add_argument("--steps", type=int, default=2000)
-    train.add_argument("--batch", type=int, default=4, help="windows per step")
+    train.add_argument("--batch", type=int, default=4,
+                       help="windows per step; under torchrun the global batch, split evenly over the ranks")
     train.add_argument("--lr", type=float, default=1e-3)
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--device", default="cpu")

@@ -39,6 +39,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
+from lgbnd.learn import distributed
 from lgbnd.model.checkpoint import load_checkpoint, load_cnn, read_config, save_checkpoint, save_cnn
 from lgbnd.model.dynamics import LGBND, PackedState
 from lgbnd.model.features import Normalizer
@@ -212,6 +213,16 @@ def step_loss(model: LGBND, g, target: torch.Tensor, state: PackedState, weighti
     return (total[has] / count[has]).mean()
 
 
+def step_loss_weight(g, state: PackedState, weighting: str) -> float:
+    """How many items :func:`step_loss` averages over (particles, or windows with an active particle): what
+    a rank's loss weighs when several ranks share a batch. Computed only there, so one process pays nothing."""
+    if distributed.world()[1] == 1:
+        return 1.0
+    if weighting == "particle":
+        return float(g.active.shape[0])
+    return float(torch.unique(state.sample[g.active]).numel())
+
+
 @torch.no_grad()
 def measure_normalizers(model: LGBND, batches: list, cfg: TrainConfig) -> dict[str, Normalizer]:
     nodes, edges, targets = [], [], []
@@ -247,6 +258,14 @@ RECIPE_FIELDS = {  # the extra key each trainer records its TrainConfig under ->
 }
 # the fields `lgbnd train` sets with an option of the same name (--loss-weighting, ...)
 RECIPE_OPTIONS = ("batch", "lr", "seed", "noise", "margin", "region", "pushforward", "loss_weighting", "feature_floor")
+
+
+def recipe_record(cfg: TrainConfig) -> dict:
+    """The recipe a checkpoint records: the TrainConfig (``batch`` is the global batch), plus ``world_size``
+    when several ranks trained it (absent: one process). Not compared on resume: a run may resume on
+    another number of ranks."""
+    ranks = distributed.world()[1]
+    return {**asdict(cfg), **({"world_size": ranks} if ranks > 1 else {})}
 
 
 def _shown(value) -> str:
@@ -307,16 +326,21 @@ def adam(params, lr: float) -> torch.optim.Adam:
 def run_loop(cfg: TrainConfig, start: int, params, loss_fn, save, desc: str, progress: bool) -> Path:
     """The loop every trainer shares: Adam with exponential LR decay, CSV log, periodic checkpoints.
 
-    ``loss_fn()`` returns ``(loss, metrics)`` for one batch (``loss`` None skips the step);
-    ``save(folder, steps)`` writes a checkpoint. Returns the final checkpoint ``out/final``.
+    ``loss_fn()`` returns ``(loss, metrics)`` for one batch (``loss`` None skips the step), or
+    ``(loss, metrics, weight)``: how many items ``loss`` averages over, which several ranks need to
+    weigh their gradients (:mod:`lgbnd.learn.distributed`); ``save(folder, steps)`` writes a
+    checkpoint. Returns the final checkpoint ``out/final``.
     """
+    rank, world = distributed.world()
+    if world > 1:
+        return _run_loop_ranks(cfg, start, list(params), loss_fn, save, desc, progress and rank == 0)
     out = Path(cfg.out)
     keep_freed_memory()  # a model trained from scratch loads no checkpoint, which would set it
     opt = adam(params, _lr(cfg, start))
     t0 = time.time()
     bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps, desc=desc, disable=not progress)
     for step in bar:
-        loss, metrics = loss_fn()
+        loss, metrics = loss_fn()[:2]
         if loss is None:
             continue
         if not torch.isfinite(loss):
@@ -336,6 +360,49 @@ def run_loop(cfg: TrainConfig, start: int, params, loss_fn, save, desc: str, pro
     return save(out / "final", cfg.steps)
 
 
+def _run_loop_ranks(cfg: TrainConfig, start: int, params: list, loss_fn, save, desc: str, progress: bool) -> Path:
+    """:func:`run_loop` on one of several ranks: every rank takes the same steps on the all-reduced
+    gradient (so the weights stay identical); rank 0 alone logs, saves and shows progress."""
+    rank, world = distributed.world()
+    out = Path(cfg.out)
+    keep_freed_memory()
+    distributed.broadcast_parameters(params)
+    if rank > 0:  # its own noise draws: the same seed on every rank would repeat rank 0's noise on other windows
+        torch.manual_seed(cfg.seed + 1_000_003 * rank)
+    opt = adam(params, _lr(cfg, start))
+    t0 = time.time()
+    bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps, desc=desc, disable=not progress)
+    for step in bar:
+        loss, metrics, *weight = loss_fn()
+        weight = 0.0 if loss is None else float(weight[0] if weight else 1.0)
+        opt.zero_grad()
+        if loss is not None:
+            loss.backward()
+        global_loss, total = distributed.reduce_gradients(params, loss, weight)
+        done = step + 1
+        logged = done % 10 == 0 or done == cfg.steps
+        if total == 0:  # no rank had anything to learn from: skipped, as one process skips it
+            continue
+        if not np.isfinite(global_loss):
+            raise FloatingPointError(f"{desc}: the loss became {global_loss} at step {step}; lower --lr or check the data")
+        for group in opt.param_groups:
+            group["lr"] = _lr(cfg, step)
+        opt.step()
+        bar.set_postfix({k: f"{v:.4g}" for k, v in metrics.items()}, refresh=False)
+        if logged:
+            metrics = distributed.gathered_metrics(metrics, loss is not None)
+            if rank == 0:
+                _log_row(out / "train_log.csv", {"step": done, "loss": global_loss, **metrics, "lr": _lr(cfg, step),
+                                                 "elapsed_s": time.time() - t0})
+        if done % cfg.checkpoint_every == 0 or done == cfg.steps:
+            distributed.check_same_weights(params, f"{desc} step {done}")
+            if rank == 0:
+                save(out / f"step_{done}", done)
+    final = save(out / "final", cfg.steps) if rank == 0 else out / "final"
+    distributed.barrier()  # every rank returns once the final checkpoint is there
+    return final
+
+
 def train_dynamics(cfg: TrainConfig, base: str | None = None, progress: bool = True) -> Path:
     """Train (or resume) the GNN; returns the final checkpoint folder ``out/final``."""
     out = Path(cfg.out)
@@ -345,6 +412,7 @@ def train_dynamics(cfg: TrainConfig, base: str | None = None, progress: bool = T
         raise ValueError(f"region must be one of {REGIONS}, got {cfg.region!r}")
     if cfg.loss_weighting not in LOSS_WEIGHTINGS:
         raise ValueError(f"loss_weighting must be one of {LOSS_WEIGHTINGS}, got {cfg.loss_weighting!r}")
+    distributed.check_batch(cfg.batch)
     # push-forward needs a second future frame: its step's target
     future = 2 if cfg.pushforward > 0 else 1
     reader = WindowReader(cfg.data, history=GNNConfig(**cfg.gnn).history + 1, future=future, shuffle=True, seed=cfg.seed)
@@ -382,7 +450,7 @@ def train_dynamics(cfg: TrainConfig, base: str | None = None, progress: bool = T
     rng = random.Random(cfg.seed + start)
 
     def loss_fn():
-        windows = [next(stream) for _ in range(cfg.batch)]
+        windows = distributed.share([next(stream) for _ in range(cfg.batch)])
         pushed = rng.random() < cfg.pushforward
         if pushed:
             state, poses, nxt = pushforward_batch(model, windows, cfg, cfg.noise)
@@ -393,7 +461,8 @@ def train_dynamics(cfg: TrainConfig, base: str | None = None, progress: bool = T
         if g.active.numel() == 0:  # nothing moves and nothing is proposed: no graph to learn from
             return None, {}
         loss = step_loss(model, g, target, state, cfg.loss_weighting)
-        return loss, {"active_per_sample": g.active.shape[0] / cfg.batch, "pushforward": float(pushed)}
+        metrics = {"active_per_sample": g.active.shape[0] / len(windows), "pushforward": float(pushed)}
+        return loss, metrics, step_loss_weight(g, state, cfg.loss_weighting)
 
     # the proposer's training record travels with it, and a fine-tuned GNN's base with it (the card reports all)
     proposer_extra = {k: v for src in (base, resume) if src for k, v in read_config(src)["extra"].items()
@@ -403,7 +472,7 @@ def train_dynamics(cfg: TrainConfig, base: str | None = None, progress: bool = T
                                   **({"base": base_gnn["base"]} if "base" in base_gnn else {})}
 
     def save(folder, steps):
-        return save_checkpoint(model, folder, extra={**proposer_extra, "train": asdict(cfg), "steps": steps})
+        return save_checkpoint(model, folder, extra={**proposer_extra, "train": recipe_record(cfg), "steps": steps})
 
     return run_loop(cfg, start, model.gnn.parameters(), loss_fn, save, "train dynamics", progress)
 
@@ -457,6 +526,7 @@ def train_roi(cfg: TrainConfig, base: str | None, progress: bool = True) -> Path
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
+    distributed.check_batch(cfg.batch)
     resume, start = resumed(cfg, "train_roi")
     if resume is not None:
         model = load_checkpoint(resume, cfg.device)
@@ -473,7 +543,8 @@ def train_roi(cfg: TrainConfig, base: str | None, progress: bool = True) -> Path
     stream = shuffled_windows(reader, cfg.shuffle_buffer, cfg.seed)
 
     def loss_fn():
-        state, poses, nxt = window_batch([next(stream) for _ in range(cfg.batch)], model.history, cfg.device)
+        windows = distributed.share([next(stream) for _ in range(cfg.batch)])
+        state, poses, nxt = window_batch(windows, model.history, cfg.device)
         moving = filter_components(state, moving_mask(state, nxt, cfg.moving_threshold), cfg.margin, cfg.min_component)
         view = model.view(state, poses)
         target, nonempty, moving_cells = roi_labels(model.proposer, view, moving)
@@ -482,12 +553,12 @@ def train_roi(cfg: TrainConfig, base: str | None, progress: bool = True) -> Path
             active = model.proposer.lookup(depth, view)
         return roi_loss(depth, target, nonempty, moving_cells, cfg.miss_weight), {
             "recall": float((active & moving).sum() / moving.sum().clamp_min(1)),
-            "roi_size": float(active.sum()) / cfg.batch,
-            "moving_per_sample": float(moving.sum()) / cfg.batch,
-        }
+            "roi_size": float(active.sum()) / len(windows),
+            "moving_per_sample": float(moving.sum()) / len(windows),
+        }, float(target.numel())  # the loss averages over every cell of the rank's depth maps
 
     def save(folder, steps):
-        return save_checkpoint(model, folder, extra={**base_extra, "train_roi": asdict(cfg), "steps_roi": steps})
+        return save_checkpoint(model, folder, extra={**base_extra, "train_roi": recipe_record(cfg), "steps_roi": steps})
 
     return run_loop(cfg, start, model.proposer.parameters(), loss_fn, save, "train roi", progress)
 
@@ -513,6 +584,7 @@ def train_cnn(cfg: TrainConfig, progress: bool = True) -> Path:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
+    distributed.check_batch(cfg.batch)
     resume, start = resumed(cfg, "train_cnn")
     model = load_cnn(resume).train() if resume is not None else HeightmapCNN(CNNConfig()).train()
     h = model.config.history
@@ -520,11 +592,11 @@ def train_cnn(cfg: TrainConfig, progress: bool = True) -> Path:
                               cfg.shuffle_buffer, cfg.seed)
 
     def loss_fn():
-        crops, ctrl, target, known = cnn_batch([next(stream) for _ in range(cfg.batch)], h)
-        return (model(crops, ctrl) - target).abs()[known].mean(), {}
+        crops, ctrl, target, known = cnn_batch(distributed.share([next(stream) for _ in range(cfg.batch)]), h)
+        return (model(crops, ctrl) - target).abs()[known].mean(), {}, float(known.sum())
 
     def save(folder, steps):
-        return save_cnn(model, folder, extra={"train_cnn": asdict(cfg), "steps": steps})
+        return save_cnn(model, folder, extra={"train_cnn": recipe_record(cfg), "steps": steps})
 
     return run_loop(cfg, start, model.parameters(), loss_fn, save, "train cnn", progress)
 
