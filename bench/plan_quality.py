@@ -44,7 +44,7 @@ CENTRE_JITTER = 0.04  # m: a task's cut is centred this far at most from the bed
 DIG_DEPTH = 0.03  # m: holes, moats and trenches
 TRENCH_LENGTH = 0.24  # m
 TRENCH_WIDTH = 0.08  # m
-LEVEL_HALF = 0.08  # m: half side of the square levelled to its mean height
+LEVEL_HALF = 0.12  # m: half side of the square levelled to its mean height (a 24 cm square: a third of the small bed)
 OBSERVE_KINDS = ("hole", "moat", "trench")  # a flat SAPIEN bed is already level: no levelling task there
 
 # issue 32's done-when, at 15 s
@@ -279,6 +279,7 @@ def run(args) -> list[dict]:
     torch.set_num_threads(args.threads)
     machine = describe_machine("cpu")
     print(machine, flush=True)
+    machine, _, load = machine.rpartition(", load average ")  # the load goes in each row, apart from the machine
     checkpoint = args.checkpoint or default_checkpoint()
     model = load_checkpoint(checkpoint, "cpu")
     settings = json.loads(args.settings)
@@ -301,7 +302,7 @@ def run(args) -> list[dict]:
                     row = heuristic_row(spec, scene, dynamics, model)
                 else:
                     row = mppi_row(spec, scene, dynamics, model, budget, seed, args.batch, settings)
-                row.update(machine=machine, checkpoint=str(checkpoint), batch=args.batch, warmup_s=args.warmup,
+                row.update(machine=machine, load_average=float(load or "nan"), checkpoint=str(checkpoint), batch=args.batch, warmup_s=args.warmup,
                            threads=args.threads)
                 rows.append(row)
                 done.add(row_key(row))
@@ -352,7 +353,9 @@ def report(rows: list[dict]) -> str:
                          f"{_fmt(float(np.median(first)) if first else float('nan'), 1)} |")
     lines += ["", *done_when(rows)]
     machines = sorted({r.get("machine", "?") for r in rows})
-    lines += ["", "machine: " + "; ".join(machines)]
+    loads = [r["load_average"] for r in rows if "load_average" in r]
+    lines += ["", "machine: " + "; ".join(machines)
+              + (f"; load average {min(loads):.1f}-{max(loads):.1f} at the rows' starts" if loads else "")]
     return "\n".join(lines)
 
 

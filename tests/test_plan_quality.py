@@ -60,7 +60,7 @@ def test_levelling_sets_the_square_to_its_own_mean_and_leaves_the_rest(pq):
     centre = (0.32, 0.27)
     target = pq.levelling_target(bed, centre)
     region = pq.level_cells(bed, centre)
-    assert region.sum() == round(0.16 / 0.0125) ** 2  # a 16 cm square
+    assert region.sum() == round(2 * pq.LEVEL_HALF / 0.0125) ** 2  # the whole square, no more
     assert np.all(target.data[~region] == bed.data[~region])
     assert np.allclose(target.data[region], bed.data[region].mean(), atol=1e-6)
     # the bumps stand above and below the level: a real levelling task (material to cut and to fill)
@@ -72,7 +72,17 @@ def test_each_bumpy_task_differs_from_its_bed_only_in_its_cut(pq):
         bed, target = pq.bumpy_task(spec)
         assert target.shape == bed.shape and target.extent == bed.extent
         changed = bed.data != target.data
-        assert 0.01 < changed.mean() < 0.3, spec.name
+        assert 0.01 < changed.mean() < 0.4, spec.name
+        x0, x1, y0, y1 = bed.extent
+        centre = ((x0 + x1) / 2 + spec.centre[0], (y0 + y1) / 2 + spec.centre[1])
+        if spec.kind == "trench":
+            assert np.array_equal(changed, pq.trench_cells(bed, centre, spec.angle))
+        elif spec.kind == "levelling":
+            assert np.array_equal(changed, pq.level_cells(bed, centre))
+        else:  # a hole or a moat: within the moat's outer box around the task's centre
+            xs, ys = bed.cell_centers()
+            near = (np.abs(xs[None, :] - centre[0]) <= 0.1) & (np.abs(ys[:, None] - centre[1]) <= 0.1)
+            assert not np.any(changed & ~near), spec.name
         if spec.kind != "levelling":  # digs only lower
             assert np.all(target.data <= bed.data)
 
