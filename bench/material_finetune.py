@@ -30,10 +30,12 @@ The demonstration (the defaults):
 
     python bench/material_finetune.py --out runs/material
 
-CPU time of the defaults, one core: simulation about 20 s per episode of 1,850 cubes (66 episodes, about
-25 min); rendering and writing about 1 s per episode, importing about 4 s per recording (about 6 min);
-fine-tuning and scratch 2 x 2,000 steps of batch 4 at about 1.5 s a step on a shared CPU (about 100 min,
-the bulk); evaluation about 5 min: about 2.5 h in all (``--workers 2`` halves the simulation only).
+CPU time of the defaults, one core, from a run at full bed size (1 bed, 6 steps) on a shared AMD EPYC:
+simulation about 13 s per episode of 1,850 cubes with settling (90 episodes, about 20 min; low friction
+makes some beds creep, which the simulator's filter drops, hence 60 training episodes for 40); rendering
+about 1 s and 3.7 MB per episode; importing a few seconds per recording (about 5 min); fine-tuning and
+scratch 2 x 2,000 steps of batch 4 at 0.3-0.5 s a step (about 30 min); evaluation a few minutes: about
+1 h in all (``--workers 2`` halves the simulation only). Not yet run in full.
 
 A smoke run (a minute or two):
 
@@ -551,8 +553,9 @@ def parser() -> argparse.ArgumentParser:
     mat.add_argument("--cubes", type=_positive(int), default=1850,
                      help="cubes per bed (default 1850: 3,200 x (1.25 / 1.5)^3, as deep a bed as the default's)")
     mat.add_argument("--bed-side", type=_positive(float), default=0.40, help="m (default 0.40)")
-    mat.add_argument("--train-episodes", type=_positive(int), default=42, help="simulated training episodes (default 42)")
-    mat.add_argument("--heldout-episodes", type=_positive(int), default=24, help="simulated held-out episodes (default 24)")
+    mat.add_argument("--train-episodes", type=_positive(int), default=60,
+                     help="simulated training episodes (default 60: some are flagged, --finetune-episodes are used)")
+    mat.add_argument("--heldout-episodes", type=_positive(int), default=30, help="simulated held-out episodes (default 30)")
     mat.add_argument("--episodes-per-bed", type=_positive(int), default=6, help="(default 6, generator 1's)")
     mat.add_argument("--max-steps", type=_positive(int), default=32, help="0.1 s steps per episode at most (default 32)")
     mat.add_argument("--workers", type=_positive(int), default=1, help="simulator processes (default 1)")
