@@ -263,3 +263,153 @@ def test_a_resume_with_another_recipe_is_refused_and_ship_keeps_an_existing_name
     assert "replacing" in capsys.readouterr().out
     assert sorted(p.name for p in models.iterdir()) == ["m"]  # no staging folder left behind
     assert not (models / "m" / "notes.txt").exists() and load_checkpoint(models / "m").terrain_density is not None
+
+
+# -- several ranks (lgbnd train under torchrun) -----------------------------------------------------
+def _rank_runs(out: Path) -> list:
+    """A run of each trainer at global batch 4 (and a resume of the dynamics run), each a call returning its
+    exit status. Dynamics without input noise (the library's TrainConfig: the CLI takes only --noise > 0),
+    so two ranks take the very batches and gradients of one process and the losses must agree closely;
+    roi and cnn (which draw no noise) through `lgbnd train`, as torchrun starts it."""
+    def dynamics(steps):
+        def run():
+            train_dynamics(TrainConfig(data=str(FIXTURE), out=str(out / "dyn"), steps=steps, batch=4, noise=0.0,
+                                       stats_batches=3, shuffle_buffer=16, checkpoint_every=10), progress=False)
+            return 0
+        return run
+
+    common = ["--data", str(FIXTURE), "--batch", "4", "--checkpoint-every", "10", "--steps", "10"]
+    return [dynamics(10), dynamics(20),  # the second resumes the first from step_10
+            lambda: main(["train", "roi", "--out", str(out / "roi"), "--base", str(out / "dyn" / "final"), *common]),
+            lambda: main(["train", "cnn", "--out", str(out / "cnn"), *common])]
+
+
+def _spied_commands(out: Path, record: Path, rank: int) -> None:
+    """Run :func:`_rank_runs` recording, per trainer run, each step's loss and weight, the weights it ends
+    with, and every checkpoint and log row this process writes."""
+    import torch
+
+    from lgbnd.learn import training
+
+    seen: dict = {"saves": [], "log_rows": [], "codes": [], "losses": []}
+    real_loop, real_save, real_cnn, real_log = (training.run_loop, training.save_checkpoint, training.save_cnn,
+                                                training._log_row)
+
+    def loop(cfg, start, params, loss_fn, *rest):
+        params, losses = list(params), []
+
+        def recorded():
+            loss, metrics, *weight = loss_fn()
+            losses.append(None if loss is None else (loss.item(), float(weight[0]) if weight else 1.0))
+            return (loss, metrics, *weight)
+
+        final = real_loop(cfg, start, params, recorded, *rest)
+        seen["losses"].append(losses)
+        torch.save([p.detach().clone() for p in params], record / f"rank{rank}_run{len(seen['losses'])}.pt")
+        return final
+
+    training.run_loop = loop
+    training.save_checkpoint = lambda model, folder, **kw: (seen["saves"].append(str(folder)), real_save(model, folder, **kw))[1]
+    training.save_cnn = lambda model, folder, **kw: (seen["saves"].append(str(folder)), real_cnn(model, folder, **kw))[1]
+    training._log_row = lambda path, row: (seen["log_rows"].append(row["step"]), real_log(path, row))[1]
+    try:
+        for run in _rank_runs(out):
+            seen["codes"].append(run())
+    finally:
+        training.run_loop, training.save_checkpoint, training.save_cnn, training._log_row = (
+            real_loop, real_save, real_cnn, real_log)
+    (record / f"rank{rank}.json").write_text(json.dumps(seen))
+
+
+def _as_torchrun_rank(rank: int, world: int, port: int, out: str, record: str) -> None:
+    import os
+
+    from lgbnd.learn import distributed
+
+    os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
+                      MASTER_PORT=str(port), OMP_NUM_THREADS="1")
+    # one group for all the runs, as `lgbnd train` joins it (a group set up again on the same port can meet the
+    # other rank's previous one); `lgbnd train` leaves a group it did not set up in place
+    distributed.start("cpu")
+    try:
+        _spied_commands(Path(out), Path(record), rank)
+    finally:
+        distributed.stop()
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_gloo_ranks_train_like_one_process_and_only_rank_0_writes(tmp_path):
+    """Two ranks as torchrun starts them (the same environment variables, through `lgbnd train`) against one
+    process at the same global batch: dynamics (fresh, then resumed), roi and cnn.
+
+    Tolerances. Each rank's loss, weighted by what it averages over, recombines to the one process's loss on
+    the same windows, and the all-reduced gradient is one process's up to float32 summation order. On the
+    fresh runs the per-step losses agree to ~1e-7 relative and the weights to ~2e-5 after 10 steps (Adam
+    divides tiny gradients by their own size, which amplifies rounding); the resume starts from rank 0's
+    checkpoint, already that far from one process's, and the gap grows to ~3e-4 in loss over 10 steps. So:
+    losses within 1e-3 relative, weights of the fresh runs within 1e-4. Ranks that averaged their own means
+    instead (plain DDP's mean) were measured 4e-3 to 2x off in loss and 6e-3 in weights here: both fail.
+    """
+    import torch
+    import torch.multiprocessing as mp
+
+    single, ranks = tmp_path / "single", tmp_path / "ranks"
+    for folder in (single / "record", ranks / "record"):
+        folder.mkdir(parents=True)
+    _spied_commands(single, single / "record", 0)
+    context = mp.start_processes(_as_torchrun_rank, args=(2, _free_port(), str(ranks), str(ranks / "record")),
+                                 nprocs=2, join=False, start_method="spawn")
+    for _ in range(240):  # at most 4 minutes; a hang fails the test rather than the suite
+        if context.join(timeout=1):
+            break
+    else:
+        for p in context.processes:
+            p.kill()
+        pytest.fail("two gloo ranks did not finish")
+
+    one = json.loads((single / "record" / "rank0.json").read_text())
+    r0, r1 = (json.loads((ranks / "record" / f"rank{r}.json").read_text()) for r in (0, 1))
+    assert one["codes"] == r0["codes"] == r1["codes"] == [0, 0, 0, 0]
+    # rank 0 alone writes: the same checkpoints and log rows as one process, rank 1 none
+    assert r0["saves"] == [s.replace(str(single), str(ranks)) for s in one["saves"]] and r1["saves"] == []
+    assert r0["log_rows"] == one["log_rows"] == [10, 20, 10, 10] and r1["log_rows"] == []
+    with open(ranks / "dyn" / "train_log.csv") as f:
+        assert [int(row["step"]) for row in csv.DictReader(f)] == [10, 20]  # the resume went on from step_10
+    assert json.loads((ranks / "dyn" / "final" / "config.json").read_text())["extra"]["train"]["world_size"] == 2
+    for run, (alone, first, second) in enumerate(zip(one["losses"], r0["losses"], r1["losses"]), start=1):
+        # identical weights on both ranks, close to one process's
+        w0, w1, w = (torch.load(folder / "record" / f"rank{r}_run{run}.pt")
+                     for folder, r in ((ranks, 0), (ranks, 1), (single, 0)))
+        assert all(torch.equal(a, b) for a, b in zip(w0, w1)), f"run {run}: the ranks' weights differ"
+        if run != 2:  # the resume started from weights a little apart already (see above)
+            assert max(float((a - b).abs().max()) for a, b in zip(w0, w)) < 1e-4, f"run {run}"
+        # each step's loss of the whole batch, from the two shares, against one process's
+        assert len(alone) == len(first) == len(second)
+        for step, (l, *shares) in enumerate(zip(alone, first, second)):
+            shares = [s for s in shares if s is not None]  # a rank whose windows hold no active particle weighs 0
+            if l is None:  # one process skipped the step: so did both ranks
+                assert not shares, (run, step)
+                continue
+            combined = sum(loss * weight for loss, weight in shares) / sum(weight for _, weight in shares)
+            assert combined == pytest.approx(l[0], rel=1e-3), (run, step, combined, l[0])
+
+
+def test_under_torchrun_an_uneven_batch_and_finetune_are_refused_in_one_line(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("RANK", "0")
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    monkeypatch.setenv("LOCAL_RANK", "0")
+    out = tmp_path / "o"
+    assert main(["train", "dynamics", "--data", str(FIXTURE), "--out", str(out), "--batch", "3", "--steps", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--batch 3 is the global batch and must divide by the 2 ranks" in err, err
+    assert main(["train", "finetune", "--base", str(out), "--data", str(FIXTURE), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "runs in one process" in err, err
+    assert not out.exists()  # refused before the ranks meet or anything is written

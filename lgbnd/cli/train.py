@@ -48,6 +48,7 @@ def cmd_train(args) -> None:
             raise SystemExit(2)
     torch.set_num_threads(args.threads)
     data = args.data or str(default_data_dir() / "train")
+    joined = not distributed.world()[1] > 1  # a caller that set up the ranks' group keeps it
     device = distributed.start(args.device)
     try:
         cfg = TrainConfig(
@@ -66,7 +67,8 @@ def cmd_train(args) -> None:
         if progress:
             print(f"wrote {final}")
     finally:
-        distributed.stop()
+        if joined:
+            distributed.stop()
 
 
 def _finetune(cfg, args):
