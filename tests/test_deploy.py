@@ -94,8 +94,9 @@ def test_deployments_services_config_fit_together():
             for v in d.spec.template.spec.volumes or []:
                 if v.persistent_volume_claim:
                     assert v.persistent_volume_claim.claim_name in objs.get("PersistentVolumeClaim", {}), name
-    for name, s in svcs.items():  # every Service selects some Deployment's pods, on a named port it has
-        targets = [d for d in deps.values() if all(d.spec.template.metadata.labels.get(k) == v for k, v in s.spec.selector.items())]
+    owners = [*deps.values(), *objs.get("Job", {}).values()]  # the training Job's pods answer its headless Service
+    for name, s in svcs.items():  # every Service selects some Deployment's or Job's pods, on a named port it has
+        targets = [d for d in owners if all(d.spec.template.metadata.labels.get(k) == v for k, v in s.spec.selector.items())]
         assert targets, name
         ports = {p.name for c in targets[0].spec.template.spec.containers for p in c.ports or []}
         assert all(p.target_port in ports or isinstance(p.target_port, int) for p in s.spec.ports), name
@@ -232,3 +233,40 @@ def test_train_gpu_script_runs_the_documented_recipe(tmp_path):
         assert {k: v for k, v in script.items() if k not in where} == {k: v for k, v in doc.items() if k not in where}, name
         assert script["device"] == "cuda" and str(script["data"]) == str(tmp_path / "data")
     assert str(vars(_parse_cli(ran["dynamics"]))["base"]) == str(tmp_path / "run" / "roi" / "final")
+
+
+def test_k8s_training_job_runs_the_documented_recipe_under_torchrun():
+    """deploy/k8s/train-job.yaml: each pod of the Indexed Job is torchrun's node JOB_COMPLETION_INDEX of as many
+    nodes as the Job has pods, found through its headless Service, and runs the documented commands with
+    the same steps, batches and recipe options (only where data and runs go, the device and saving differ)."""
+    objs = _objects()
+    job, service = objs["Job"]["lgbnd-train"], objs["Service"]["lgbnd-train"]
+    pod = job.spec.template.spec
+    assert job.spec.completion_mode == "Indexed" and job.spec.completions == job.spec.parallelism
+    assert service.spec.cluster_ip == "None" and pod.subdomain == service.metadata.name
+    container = pod.containers[0]
+    env = {e.name: e.value for e in container.env}
+    assert int(env["NUM_NODES"]) == job.spec.completions
+    assert container.resources.limits["nvidia.com/gpu"] == env["GPUS_PER_NODE"]
+    port = next(p.container_port for p in container.ports if p.name == "rendezvous")
+    ran = {}
+    for line in container.args[0].splitlines():
+        argv = shlex.split(line)
+        if argv[:1] != ["torchrun"]:
+            continue
+        split = argv.index("-m")
+        launch = dict(zip(argv[1:split:2], argv[2:split:2]))
+        assert launch == {"--nnodes": "${NUM_NODES}", "--nproc-per-node": "${GPUS_PER_NODE}",
+                          "--node-rank": "${JOB_COMPLETION_INDEX}", "--master-port": str(port),
+                          "--master-addr": f"{job.metadata.name}-0.{service.metadata.name}"}
+        assert argv[split + 1] == "lgbnd.cli"
+        ran[argv[split + 3]] = argv[split + 2:]
+    documented = _documented_training_commands()
+    assert list(ran) == ["roi", "dynamics"] and set(documented) == set(ran)
+    where = {"data", "out", "base", "device", "checkpoint_every"}
+    ranks = job.spec.completions * int(env["GPUS_PER_NODE"])
+    for name in ("roi", "dynamics"):
+        doc, job_args = vars(_parse_cli(documented[name])), vars(_parse_cli(ran[name]))
+        assert {k: v for k, v in job_args.items() if k not in where} == {k: v for k, v in doc.items() if k not in where}
+        assert job_args["device"] == "cuda" and job_args["batch"] % ranks == 0, name  # the global batch splits evenly
+    assert vars(_parse_cli(ran["dynamics"]))["base"] == str(Path(vars(_parse_cli(ran["roi"]))["out"]) / "final")
