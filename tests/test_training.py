@@ -196,6 +196,16 @@ def test_eval_scores_the_contact_gate_on_and_off(tmp_path, capsys):
     assert code == 0
     names = [r["name"] for r in json.loads((tmp_path / "g.json").read_text())["windows"]]
     assert names == ["no motion", "rigid carry", "g L-GBND", "g L-GBND ungated"]
+    # a card takes several evaluations (e.g. one per held-out set), each headed by its data and command
+    other = json.loads((tmp_path / "g.json").read_text())
+    (tmp_path / "h.json").write_text(json.dumps(dict(other, data="/elsewhere/heldout-v2")))
+    assert main(["ship", "--checkpoint", str(ckpt), "--name", "g", "--models-dir", str(tmp_path / "models"),
+                 "--eval", str(tmp_path / "g.json"), "--eval-command", "lgbnd eval A",
+                 "--eval", str(tmp_path / "h.json"), "--eval-command", "lgbnd eval B"]) == 0
+    card = (tmp_path / "models" / "g" / "MODEL_CARD.md").read_text()
+    assert f"## Held-out evaluation: `{FIXTURE}`\n\n`lgbnd eval A`" in card
+    assert "## Held-out evaluation: `/elsewhere/heldout-v2`\n\n`lgbnd eval B`" in card
+    assert card.count("| g L-GBND ungated |") == 2
 
 
 def test_a_checkpoint_from_before_plate_collision_loads_without_it_and_eval_can_add_it(tmp_path, capsys):

@@ -182,7 +182,7 @@ def _write_shipped(dest: Path, src: Path, model, density: float | None, args) ->
         shutil.copy2(src / f, dest / f)
     extra = read_config(src)["extra"]
     manifests = [json.loads((d / "manifest.json").read_text()) for d in data_dirs(args.data)] if args.data else []
-    report = json.loads(Path(args.eval).read_text()) if args.eval else []
+    reports = [json.loads(Path(e).read_text()) for e in args.eval or []]
     totals = _joined_totals([m.get("totals", {}) for m in manifests])
     simulators = {json.dumps(m.get("simulator")) for m in manifests}
     lines = [f"# {args.name}", "", "L-GBND checkpoint trained by this repository's own commands.", ""]
@@ -220,8 +220,11 @@ def _write_shipped(dest: Path, src: Path, model, density: float | None, args) ->
         lines += ["", "Commands:", "", "```", *args.commands, "```"]
     lines += ["", f"Hardware: {args.hardware or describe_machine()}", ""]
     lines += _finetune_section(extra)
-    if report:
-        lines += ["## Held-out evaluation", "", f"`{args.eval_command}`" if args.eval_command else "", ""]
+    commands = list(args.eval_command or [])
+    for k, report in enumerate(reports):
+        data = report.get("data") if isinstance(report, dict) else None
+        lines += [f"## Held-out evaluation{f': `{data}`' if data and len(reports) > 1 else ''}", ""]
+        lines += [f"`{commands[k]}`", ""] if k < len(commands) else []
         lines += _eval_sections(report)
     if args.notes:
         lines += ["", "## Notes", "", Path(args.notes).read_text().strip()]
@@ -241,8 +244,9 @@ def register(sub) -> None:
     p.add_argument("--models-dir", default=None, help="default: LGBND_MODELS_DIR or the checkout's models/")
     p.add_argument("--data", help="dataset folder(s) the model was trained on, joined by ':' (for the card)")
     p.add_argument("--data-command", help="the command that generated the data")
-    p.add_argument("--eval", help="JSON from `lgbnd eval --json`")
-    p.add_argument("--eval-command", help="the command that produced --eval")
+    p.add_argument("--eval", action="append", help="JSON from `lgbnd eval --json` (repeat: one section each, e.g. per "
+                   "held-out set)")
+    p.add_argument("--eval-command", action="append", help="the command that produced each --eval, in order")
     p.add_argument("--run-dir", action="append", help="training run folders (wall time from train_log.csv)")
     p.add_argument("--commands", nargs="*", help="training commands, for the card")
     p.add_argument("--hardware", help="where it was trained")
