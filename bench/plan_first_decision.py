@@ -29,13 +29,14 @@ def bed_range(text: str) -> list[int]:
     return list(range(int(lo), int(hi or lo) + 1))
 
 
-def run(task: str, beds: list[int], settings: list[dict], seeds: int, budget: float, batch: int) -> list[dict]:
+def run(task: str, beds: list[int], settings: list[dict], seeds: int, budget: float, batch: int,
+        checkpoint: str | None = None) -> list[dict]:
     from lgbnd.model.checkpoint import load_checkpoint
     from lgbnd.model.models_dir import default_checkpoint
     from lgbnd.learn.closed_loop import TrialSettings, bed_surface, task_mask, task_target, trial_bed, workspaces
     from lgbnd.plan import motion_ranges, plan_mppi, planner_dynamics
 
-    model = load_checkpoint(default_checkpoint(), "cpu")
+    model = load_checkpoint(checkpoint or default_checkpoint(), "cpu")
     trial = TrialSettings()
     rows = []
     for bed in beds:
@@ -81,6 +82,7 @@ def main() -> None:
     ap.add_argument("--budget", type=float, default=10.0)
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--json", type=Path, help="write the rows here")
+    ap.add_argument("--checkpoint", default=None, help="default: the default model (models/DEFAULT)")
     ap.add_argument("--report", type=Path, nargs="+", help="print the table of earlier runs' JSON files")
     args = ap.parse_args()
     if args.report:
@@ -92,7 +94,8 @@ def main() -> None:
 
         torch.set_num_threads(1)  # one process per core
         print(describe_machine("cpu"))
-        rows = run(args.task, args.beds, [json.loads(s) for s in args.settings], args.seeds, args.budget, args.batch)
+        rows = run(args.task, args.beds, [json.loads(s) for s in args.settings], args.seeds, args.budget, args.batch,
+                   args.checkpoint)
         if args.json:
             args.json.write_text(json.dumps(rows, indent=1))
     print(report(rows))
