@@ -148,13 +148,13 @@ def test_the_sdk_alone_reads_terrain_files_and_its_async_client_has_every_method
 
     torch.manual_seed(0)
     save_checkpoint(LGBND(terrain_density=2e5, trained_motions=generator_motions(1)), tmp_path / "models" / "tiny")
-    with running_server(Settings(models_dir=tmp_path / "models", max_plan_budget_s=30.0)) as url:
-        # the README's example, at this server's address and with a short budget (a random-weight model)
+    # the README's example plans with the server's default budget: here a short one (a random-weight model)
+    with running_server(Settings(models_dir=tmp_path / "models", max_plan_budget_s=30.0, plan_budget_s=0.5)) as url:
         example = _readme_section("The SDK in ten lines").replace("http://127.0.0.1:8000", url)
-        assert "budget=10.0" in example
+        assert "budget=" not in example.split("c.plan(")[1].split(")")[0]
         printed = io.StringIO()
         with contextlib.redirect_stdout(printed):
-            exec(compile(example.replace("budget=10.0", "budget=0.5"), "README.md", "exec"), {})
+            exec(compile(example, "README.md", "exec"), {})
         assert printed.getvalue().split()[0] in VERDICTS, printed.getvalue()
 
         async def job() -> tuple:
