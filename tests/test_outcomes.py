@@ -25,7 +25,8 @@ from lgbnd_types import Grid, Heightmap, ParticleCloud, heightmap_to_particles
 from test_service import RES, TINY_DENSITY, bed, metric, models_dir, settings  # noqa: F401 (models_dir: a fixture)
 
 WS = (0.08, 0.16, 0.08, 0.16)
-PLAN_KW = dict(budget=30.0, batch_size=4, iterations=1, workspace=WS)
+# no screen: the second plan of improving_plan must judge the draws the first one did, whatever its target
+PLAN_KW = dict(budget=30.0, batch_size=4, iterations=1, workspace=WS, screen=1)
 
 
 @pytest.fixture(scope="module")

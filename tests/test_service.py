@@ -604,8 +604,14 @@ def test_a_plan_without_a_budget_gets_the_servers_default(models_dir):
     from pydantic import ValidationError
 
     hm = bed()
-    with running_server(settings(models_dir, plan_budget_s=0.5)) as u, Client(u) as c:
+    with running_server(settings(models_dir, plan_budget_s=2.0)) as u, Client(u) as c:
         plan = c.plan(hm, Heightmap(hm.data - 0.01, RES), batch_size=2, seed=1)
-        assert plan.stopped_by == "budget" and 0.3 < plan.time_s < 1.5
+        assert plan.stopped_by == "budget" and 1.5 < plan.time_s < 3.0
+        assert plan.screened > 0  # the screen is on by default, as in the library; screen=1 turns it off
+        assert c.plan(hm, Heightmap(hm.data - 0.01, RES), batch_size=2, seed=1, screen=1).screened == 0
+    from lgbnd.plan.mppi import SCREEN
+    from lgbnd_client.wire import PlanRequest
+
+    assert PlanRequest.model_fields["screen"].default == SCREEN
     with pytest.raises(ValidationError, match="plan_budget_s 40 s is more than max_plan_budget_s 30 s"):
         settings(models_dir, plan_budget_s=40.0)

@@ -315,6 +315,7 @@ def plan_request(
     density: float | None = None,
     precision: str = "fp32",
     motions: str = "trained",
+    screen: int = 8,
 ) -> PlanRequest:
     def box(b):
         return None if b is None else Box2(x_min=b[0], x_max=b[1], y_min=b[2], y_max=b[3])
@@ -335,6 +336,7 @@ def plan_request(
         encoding=encoding,
         precision=precision,
         motions=motions,
+        screen=screen,
     )
 
 

@@ -409,6 +409,8 @@ class PlanRequest(_Model):
     encoding: Literal["base64", "list"] = "base64"
     precision: Literal[PRECISIONS] = Field("fp32", description=PRECISION_DOC)
     motions: Literal[MOTIONS] = Field("trained", description=MOTIONS_DOC)
+    screen: int = Field(8, ge=1, le=64, description="scoops drawn and ranked by the cheap swept-volume screen per "
+                        "scoop the model judges (1: no screen, every draw is judged)")
 
 
 class PlanProgress(_Out):

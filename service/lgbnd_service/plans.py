@@ -61,6 +61,7 @@ class PlanSpec:
     encoding: str
     precision: str = "fp32"  # the GNN arithmetic of the rollouts (lgbnd_types.PRECISIONS)
     motions: str = "trained"  # the motions MPPI searches (lgbnd_types.MOTIONS)
+    screen: int = 8  # draws per scoop the model judges (lgbnd.plan.mppi.SCREEN; 1: no screen)
     accepted_at: float = 0.0  # unix time the API accepted the job: the budget counts from here (0: from the start)
     # the heightmap ``positions`` were filled from, when the terrain came as one: the planner scores like with
     # like (lgbnd.plan.Scorer: the terrain now scores exactly as this heightmap)
@@ -136,6 +137,7 @@ def prepare_plan(req: PlanRequest, model_name: str, meta, settings: Settings) ->
         encoding=req.encoding,
         precision=req.precision,
         motions=req.motions,
+        screen=req.screen,
         reference=reference,
     )
 

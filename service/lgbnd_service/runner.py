@@ -117,6 +117,7 @@ def plan_of_spec(dynamics, model, spec: PlanSpec, store, budget: float | None, r
         param_ranges=motion_ranges(spec.motions, model.trained_motions),
         replay=replay,
         reference=spec.reference,
+        screen=spec.screen,
     )
 
 
