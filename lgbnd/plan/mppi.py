@@ -402,11 +402,11 @@ COST_SAFETY = 1.25  # a batch is sized to finish in remaining time / COST_SAFETY
 BATCH_SHARE = 0.5  # no batch is sized to take more than this share of the budget
 FIT_POOL = 16  # with a budget, each batch is chosen from at least this many draws: a tight one finds paths that fit
 # scoops drawn and ranked by the swept-volume screen (lgbnd.plan.screen) per scoop the model judges: the
-# model's best 3 of 32 random full-range scoops lay in the screen's best 8 in 16 of 18 cases on the demo's
+# model's best 3 of 32 random full-range scoops lay in the screen's best 8 in 16 of 18 cases on bumpy-bed hole and moat
 # tasks (bench/bench_screen.py), at 2 ms a path against the model's 0.5 s
 SCREEN = 8
 SCREEN_SHARE = 0.1  # with a budget, drawing and screening take at most this share of the time left
-SCREEN_COST = 0.005  # s to draw and screen one path, until measured (2-3 ms on a loaded 2-core Xeon)
+SCREEN_COST = 0.005  # s to draw and screen one path, until measured (2-3 ms on a loaded 2-core AMD EPYC)
 
 
 def affordable_batch(steps: Sequence[int], remaining: float, sample_step_seconds: float | None,
