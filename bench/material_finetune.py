@@ -68,27 +68,6 @@ CAMERA_FRAME = "camera_depth_optical_frame"
 TOOL_FRAME = "scoop_link"
 WORLD_FRAME = "world"
 
-# ROS 2 message definitions as rosbag2 embeds them: the message, then each type it uses after a '=' line
-_SEPARATOR = "\n" + "=" * 80 + "\n"
-_HEADER_DEF = "MSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id"
-_TIME_DEF = "MSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec"
-POINTCLOUD2_DEF = _SEPARATOR.join([
-    "std_msgs/Header header\nuint32 height\nuint32 width\nsensor_msgs/PointField[] fields\nbool is_bigendian\n"
-    "uint32 point_step\nuint32 row_step\nuint8[] data\nbool is_dense",
-    _HEADER_DEF, _TIME_DEF,
-    "MSG: sensor_msgs/PointField\nuint8 INT8=1\nuint8 UINT8=2\nuint8 INT16=3\nuint8 UINT16=4\nuint8 INT32=5\n"
-    "uint8 UINT32=6\nuint8 FLOAT32=7\nuint8 FLOAT64=8\nstring name\nuint32 offset\nuint8 datatype\nuint32 count",
-])
-TFMESSAGE_DEF = _SEPARATOR.join([
-    "geometry_msgs/TransformStamped[] transforms",
-    "MSG: geometry_msgs/TransformStamped\nstd_msgs/Header header\nstring child_frame_id\ngeometry_msgs/Transform transform",
-    _HEADER_DEF, _TIME_DEF,
-    "MSG: geometry_msgs/Transform\ngeometry_msgs/Vector3 translation\ngeometry_msgs/Quaternion rotation",
-    "MSG: geometry_msgs/Vector3\nfloat64 x\nfloat64 y\nfloat64 z",
-    "MSG: geometry_msgs/Quaternion\nfloat64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1",
-])
-
-
 class DemoError(Exception):
     """A problem the run cannot go past; the message is one line."""
 
@@ -211,7 +190,7 @@ def write_episode_recording(path: Path, positions: np.ndarray, tool_poses: np.nd
     scoop tip, both every 0.1 s) with ``camera`` and write it as a ROS 2 MCAP file; returns counts."""
     from mcap_ros2.writer import Writer
 
-    from lgbnd.learn.recordings import invert, pose_matrix
+    from lgbnd.learn.recordings import POINTCLOUD2_MSGDEF, TFMESSAGE_MSGDEF, invert, pose_matrix
     from lgbnd.model.tool import ScoopGeometry, tool_particles
 
     rng = np.random.default_rng(seed)
@@ -238,8 +217,8 @@ def write_episode_recording(path: Path, positions: np.ndarray, tool_poses: np.nd
     ns = lambda t: int(round((T0 + t) * 1e9))  # noqa: E731
     with open(partial, "wb") as f:
         writer = Writer(f)
-        cloud_schema = writer.register_msgdef("sensor_msgs/msg/PointCloud2", POINTCLOUD2_DEF)
-        tf_schema = writer.register_msgdef("tf2_msgs/msg/TFMessage", TFMESSAGE_DEF)
+        cloud_schema = writer.register_msgdef("sensor_msgs/msg/PointCloud2", POINTCLOUD2_MSGDEF)
+        tf_schema = writer.register_msgdef("tf2_msgs/msg/TFMessage", TFMESSAGE_MSGDEF)
         static = [_transform(T0, WORLD_FRAME, "base_link", world_base),
                   _transform(T0, "base_link", CAMERA_FRAME, invert(world_base) @ world_camera)]
         writer.write_message("/tf_static", tf_schema, {"transforms": static}, log_time=ns(0.0), publish_time=ns(0.0))

@@ -13,33 +13,18 @@ from mcap_ros2.writer import Writer  # noqa: E402
 
 from lgbnd.cli import main  # noqa: E402
 from lgbnd.learn.observed import ObservedReader  # noqa: E402
-from lgbnd.learn.recordings import matrix_pose, pose_matrix, quaternion_matrices  # noqa: E402
+from lgbnd.learn.recordings import (  # noqa: E402
+    POINTCLOUD2_MSGDEF,
+    TFMESSAGE_MSGDEF,
+    matrix_pose,
+    pose_matrix,
+    quaternion_matrices,
+)
 from lgbnd.model.tool import ScoopGeometry, tool_particles  # noqa: E402
 
 BASE = Path(__file__).parent / "fixtures" / "lgbnd-sapien-v0"
 T0 = 1_700_000_000.0  # s, an absolute ROS time like a robot's clock
 STEP = 0.1
-
-# the ROS 2 message definitions as rosbag2 embeds them (the message and, after '=' lines, what it uses)
-_SEP = "\n" + "=" * 80 + "\n"
-_HEADER = "MSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id"
-_TIME = "MSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec"
-POINTCLOUD2 = _SEP.join([
-    "std_msgs/Header header\nuint32 height\nuint32 width\nsensor_msgs/PointField[] fields\nbool is_bigendian\n"
-    "uint32 point_step\nuint32 row_step\nuint8[] data\nbool is_dense",
-    _HEADER, _TIME,
-    "MSG: sensor_msgs/PointField\nuint8 INT8=1\nuint8 UINT8=2\nuint8 INT16=3\nuint8 UINT16=4\nuint8 INT32=5\n"
-    "uint8 UINT32=6\nuint8 FLOAT32=7\nuint8 FLOAT64=8\nstring name\nuint32 offset\nuint8 datatype\nuint32 count",
-])
-TFMESSAGE = _SEP.join([
-    "geometry_msgs/TransformStamped[] transforms",
-    "MSG: geometry_msgs/TransformStamped\nstd_msgs/Header header\nstring child_frame_id\n"
-    "geometry_msgs/Transform transform",
-    _HEADER, _TIME,
-    "MSG: geometry_msgs/Transform\ngeometry_msgs/Vector3 translation\ngeometry_msgs/Quaternion rotation",
-    "MSG: geometry_msgs/Vector3\nfloat64 x\nfloat64 y\nfloat64 z",
-    "MSG: geometry_msgs/Quaternion\nfloat64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1",
-])
 
 # the sensor looks straight down from 1 m: its z axis points down (a half turn about x)
 CAMERA = pose_matrix([0.05, -0.02, 1.0, 0.0, 0.0, math.pi])
@@ -96,8 +81,8 @@ def write_recording(path: Path, *, duration: float = 6.0, cloud_hz: float = 15.0
     scoop = ScoopGeometry()
     with open(path, "wb") as f:
         w = Writer(f)
-        cloud_schema = w.register_msgdef(cloud_type, POINTCLOUD2)
-        tf_schema = w.register_msgdef("tf2_msgs/msg/TFMessage", TFMESSAGE)
+        cloud_schema = w.register_msgdef(cloud_type, POINTCLOUD2_MSGDEF)
+        tf_schema = w.register_msgdef("tf2_msgs/msg/TFMessage", TFMESSAGE_MSGDEF)
         ns = lambda t: int(round(t * 1e9))  # noqa: E731
         static = [_transform(T0, "world", "base", BASE_LINK), _transform(T0, "world", "camera_link", CAMERA)]
         w.write_message("/tf_static", tf_schema, {"transforms": static}, log_time=ns(T0))

@@ -32,6 +32,28 @@ TF_TYPE = "tf2_msgs/msg/TFMessage"
 TF_TOPICS = ("/tf", "/tf_static")
 POINT_FIELD_DTYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}  # PointField.datatype
 
+# the two message definitions as rosbag2 embeds them (the message, then each type it uses after a '=' line):
+# the reader takes them from the recording; writers of recordings (bench/material_finetune.py, tests) use these
+_MSGDEF_SEPARATOR = "\n" + "=" * 80 + "\n"
+_HEADER_MSGDEF = "MSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id"
+_TIME_MSGDEF = "MSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec"
+POINTCLOUD2_MSGDEF = _MSGDEF_SEPARATOR.join([
+    "std_msgs/Header header\nuint32 height\nuint32 width\nsensor_msgs/PointField[] fields\nbool is_bigendian\n"
+    "uint32 point_step\nuint32 row_step\nuint8[] data\nbool is_dense",
+    _HEADER_MSGDEF, _TIME_MSGDEF,
+    "MSG: sensor_msgs/PointField\nuint8 INT8=1\nuint8 UINT8=2\nuint8 INT16=3\nuint8 UINT16=4\nuint8 INT32=5\n"
+    "uint8 UINT32=6\nuint8 FLOAT32=7\nuint8 FLOAT64=8\nstring name\nuint32 offset\nuint8 datatype\nuint32 count",
+])
+TFMESSAGE_MSGDEF = _MSGDEF_SEPARATOR.join([
+    "geometry_msgs/TransformStamped[] transforms",
+    "MSG: geometry_msgs/TransformStamped\nstd_msgs/Header header\nstring child_frame_id\n"
+    "geometry_msgs/Transform transform",
+    _HEADER_MSGDEF, _TIME_MSGDEF,
+    "MSG: geometry_msgs/Transform\ngeometry_msgs/Vector3 translation\ngeometry_msgs/Quaternion rotation",
+    "MSG: geometry_msgs/Vector3\nfloat64 x\nfloat64 y\nfloat64 z",
+    "MSG: geometry_msgs/Quaternion\nfloat64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1",
+])
+
 
 class RecordingError(ValueError):
     """A recording that cannot be imported; the message is one line naming the problem."""
