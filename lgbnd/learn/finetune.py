@@ -86,6 +86,14 @@ def differentiable_rollout(model: LGBND, state: PackedState, poses: torch.Tensor
     return state.pos
 
 
+def resting_state(clouds: list[np.ndarray], history: int, device) -> PackedState:
+    """One window's cloud per sample as particles at rest: a sensor sees no velocities, so no history."""
+    counts = torch.tensor([len(c) for c in clouds])
+    return PackedState(torch.from_numpy(np.concatenate(clouds)).to(device),
+                       torch.zeros(int(counts.sum()), history, 3, device=device),
+                       torch.repeat_interleave(torch.arange(len(clouds)), counts).to(device), len(clouds))
+
+
 def observed_batch(windows: list[dict], history: int, rng: np.random.Generator, device):
     """Observed clouds at the window's frame H (zero history) and at its last frame."""
     starts, ends = [], []
@@ -93,13 +101,7 @@ def observed_batch(windows: list[dict], history: int, rng: np.random.Generator, 
         p = w["positions"].astype(np.float64)
         starts.append(observe(p[history], rng))
         ends.append(observe(p[-1], rng))
-    counts = torch.tensor([len(s) for s in starts])
-    state = PackedState(
-        torch.from_numpy(np.concatenate(starts)).to(device),
-        torch.zeros(int(counts.sum()), history, 3, device=device),
-        torch.repeat_interleave(torch.arange(len(windows)), counts).to(device),
-        len(windows),
-    )
+    state = resting_state(starts, history, device)
     poses = torch.from_numpy(np.stack([w["tool_poses"] for w in windows])).to(device)
     return state, poses, [torch.from_numpy(e).to(device) for e in ends]
 
@@ -187,13 +189,7 @@ def observed_cloud_batch(windows: list[dict], model: LGBND, radius: float, devic
         start = near_path(np.asarray(w["clouds"][h], np.float64), tips, radius + 2 * REACH)
         starts.append(near_path(fill_observed(start, poses[h], model, seed + i), tips, radius + REACH))
         ends.append(top_surface(torch.from_numpy(np.asarray(w["clouds"][-1], np.float64)), surface_radius(model)).to(device))
-    counts = torch.tensor([len(s) for s in starts])
-    state = PackedState(
-        torch.from_numpy(np.concatenate(starts)).to(device),
-        torch.zeros(int(counts.sum()), h, 3, device=device),
-        torch.repeat_interleave(torch.arange(len(windows)), counts).to(device),
-        len(windows),
-    )
+    state = resting_state(starts, h, device)
     poses = torch.from_numpy(np.stack([np.asarray(w["tool_poses"], np.float64) for w in windows])).to(device)
     return state, poses, ends
 
