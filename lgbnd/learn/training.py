@@ -323,6 +323,15 @@ def adam(params, lr: float) -> torch.optim.Adam:
     return torch.optim.Adam(params, lr=lr, foreach=True)
 
 
+def _optimiser_step(opt, cfg: TrainConfig, step: int, loss: float, desc: str) -> None:
+    """One Adam step at the schedule's learning rate; a loss that is not finite stops training, saying so."""
+    if not np.isfinite(loss):
+        raise FloatingPointError(f"{desc}: the loss became {loss} at step {step}; lower --lr or check the data")
+    for group in opt.param_groups:
+        group["lr"] = _lr(cfg, step)
+    opt.step()
+
+
 def run_loop(cfg: TrainConfig, start: int, params, loss_fn, save, desc: str, progress: bool) -> Path:
     """The loop every trainer shares: Adam with exponential LR decay, CSV log, periodic checkpoints.
 
@@ -343,13 +352,9 @@ def run_loop(cfg: TrainConfig, start: int, params, loss_fn, save, desc: str, pro
         loss, metrics = loss_fn()[:2]
         if loss is None:
             continue
-        if not torch.isfinite(loss):
-            raise FloatingPointError(f"{desc}: the loss became {loss.item()} at step {step}; lower --lr or check the data")
-        for group in opt.param_groups:
-            group["lr"] = _lr(cfg, step)
         opt.zero_grad()
         loss.backward()
-        opt.step()
+        _optimiser_step(opt, cfg, step, loss.item(), desc)
         bar.set_postfix({k: f"{v:.4g}" for k, v in metrics.items()}, refresh=False)
         done = step + 1
         if done % 10 == 0 or done == cfg.steps:
@@ -383,11 +388,7 @@ def _run_loop_ranks(cfg: TrainConfig, start: int, params: list, loss_fn, save, d
         logged = done % 10 == 0 or done == cfg.steps
         if total == 0:  # no rank had anything to learn from: skipped, as one process skips it
             continue
-        if not np.isfinite(global_loss):
-            raise FloatingPointError(f"{desc}: the loss became {global_loss} at step {step}; lower --lr or check the data")
-        for group in opt.param_groups:
-            group["lr"] = _lr(cfg, step)
-        opt.step()
+        _optimiser_step(opt, cfg, step, global_loss, desc)
         bar.set_postfix({k: f"{v:.4g}" for k, v in metrics.items()}, refresh=False)
         if logged:
             metrics = distributed.gathered_metrics(metrics, loss is not None)
