@@ -9,10 +9,13 @@ scoop was found. Planning at each budget gives the anytime curve; each plan's pe
 kept too. References per task: the heuristic's candidate judged by the same model (predicted from
 the same particles and scored by the same Scorer), and a long plan (``--reference-budget``).
 
-Bumpy heightmap beds have no SAPIEN twin, so the observed gain comes from ``--observe N`` extra tasks
-on the closed-loop beds (flat SAPIEN beds, ``lgbnd eval plan``'s hole and moat targets, and a trench):
-each plan returned there (and the heuristic's candidate) is executed in SAPIEN from the bed's
-starting state, restored before each, and the L1 after is measured with the same Scorer.
+Bumpy heightmap beds have no SAPIEN twin, so the observed gain comes from extra tasks in SAPIEN: each
+plan returned there (and the heuristic's candidate) is executed from the bed's starting state, restored
+before each, and the L1 after is measured with the same Scorer, on the cubes. ``--observe N``: the
+closed-loop beds (flat, ``lgbnd eval plan``'s hole and moat targets, and a trench), planned from the
+cubes. ``--relief N``: the bumpy tasks' cuts in SAPIEN beds with the generator's relief, planned from
+the bed's heightmap as a field team sends one (filled into particles as ``lgbnd plan`` fills it): how
+far a plan made from a heightmap comes true.
 
 Resumable: every row is appended to ``--json`` as it is done, and rows already there (same task,
 planner, budget, seed and settings) are skipped, so an interrupted run goes on where it stopped.
@@ -21,6 +24,7 @@ planner, budget, seed and settings) are skipped, so an interrupted run goes on w
 
     python bench/plan_quality.py --json bench/results/plan_quality.json      # 20 tasks x 5/15/60 s + 120 s
     python bench/plan_quality.py --tasks 2 --budgets 2 --reference-budget 0 --json /tmp/smoke.json  # smoke
+    python bench/plan_quality.py --tasks 0 --relief 8 --budgets 15 --reference-budget 0 --json OUT.json
     python bench/plan_quality.py --report bench/results/plan_quality.json
 """
 
@@ -46,6 +50,8 @@ TRENCH_LENGTH = 0.24  # m
 TRENCH_WIDTH = 0.08  # m
 LEVEL_HALF = 0.12  # m: half side of the square levelled to its mean height (a 24 cm square: a third of the small bed)
 OBSERVE_KINDS = ("hole", "moat", "trench")  # a flat SAPIEN bed is already level: no levelling task there
+RELIEF_SEED0 = 8000  # SAPIEN relief beds: task i uses RELIEF_SEED0 + i
+RELIEF_MARGIN = 0.02  # m: the relief tasks' grid stops this far inside the bed's walls
 
 # issue 32's done-when, at 15 s
 DONE_BUDGET = 15.0
@@ -59,16 +65,17 @@ DONE_JUDGED = 12
 class TaskSpec:
     name: str
     kind: str  # one of KINDS
-    bed: str  # "bumpy" (a heightmap bed) or "sapien" (a closed-loop bed, executed with --observe)
+    bed: str  # "bumpy" (a heightmap bed), "sapien" (a closed-loop bed, --observe) or "relief" (--relief)
     side: float  # m; the closed-loop beds' own side for "sapien"
-    seed: int  # bumpy bed seed, or the closed-loop bed index
+    seed: int  # bumpy or relief bed seed, or the closed-loop bed index
     centre: tuple[float, float]  # m, offset of the cut from the bed's (bumpy) or the task's (sapien) centre
     angle: float  # rad, a trench's heading
 
 
-def task_specs(n_tasks: int, n_observe: int = 0) -> list[TaskSpec]:
+def task_specs(n_tasks: int, n_observe: int = 0, n_relief: int = 0) -> list[TaskSpec]:
     """``n_tasks`` bumpy-bed tasks (kinds in turn, bed sizes alternating every len(KINDS) tasks, each with
-    its own seeded bed, centre and trench heading), then ``n_observe`` closed-loop SAPIEN tasks."""
+    its own seeded bed, centre and trench heading), then ``n_observe`` closed-loop SAPIEN tasks, then
+    ``n_relief`` SAPIEN relief tasks (kinds in turn, each with its own seeded bed, centre and heading)."""
     specs = []
     for i in range(n_tasks):
         kind, side, seed = KINDS[i % len(KINDS)], BED_SIDES[(i // len(KINDS)) % len(BED_SIDES)], TASK_SEED0 + i
@@ -79,6 +86,11 @@ def task_specs(n_tasks: int, n_observe: int = 0) -> list[TaskSpec]:
     for i in range(n_observe):
         kind = OBSERVE_KINDS[i % len(OBSERVE_KINDS)]
         specs.append(TaskSpec(f"sapien-{kind}-{i}", kind, "sapien", 0.0, i, (0.0, 0.0), 0.0))
+    for i in range(n_relief):
+        kind, seed = KINDS[i % len(KINDS)], RELIEF_SEED0 + i
+        rng = np.random.default_rng(seed)
+        centre = tuple(float(v) for v in rng.uniform(-CENTRE_JITTER, CENTRE_JITTER, 2))
+        specs.append(TaskSpec(f"relief-{kind}-{seed}", kind, "relief", 0.0, seed, centre, float(rng.uniform(0, math.pi))))
     return specs
 
 
@@ -117,11 +129,11 @@ def levelling_target(hm, centre: tuple[float, float], half: float = LEVEL_HALF):
                      hm.frame_id)
 
 
-def bumpy_task(spec: TaskSpec):
-    """(bed, target) heightmaps of a bumpy-bed task."""
+def bumpy_task(spec: TaskSpec, bed=None):
+    """(bed, target) heightmaps of a bumpy-bed task (on ``bed``, default the task's seeded bumpy bed)."""
     from lgbnd.sim.beds import bumpy_bed, dig_target
 
-    bed = bumpy_bed(spec.seed, side=spec.side, resolution=BED_RESOLUTION)
+    bed = bed if bed is not None else bumpy_bed(spec.seed, side=spec.side, resolution=BED_RESOLUTION)
     x0, x1, y0, y1 = bed.extent
     centre = ((x0 + x1) / 2 + spec.centre[0], (y0 + y1) / 2 + spec.centre[1])
     if spec.kind in ("hole", "moat"):
@@ -141,8 +153,9 @@ class Scene:
     mask: np.ndarray | None
     reference: object | None  # the heightmap the store was filled from (bumpy beds), else None
     workspace: object  # Workspace for scoops
-    executor: object | None = None  # SimExecutor (sapien tasks)
+    executor: object | None = None  # SimExecutor (sapien and relief tasks)
     start: tuple | None = None  # the executor's snapshot before any motion
+    cubes: object | None = None  # the executor's first terrain, where the observed L1 is measured (default: store)
 
 
 def build_scene(spec: TaskSpec, model) -> Scene:
@@ -152,6 +165,21 @@ def build_scene(spec: TaskSpec, model) -> Scene:
         bed, target = bumpy_task(spec)
         store = as_store(bed, DEFAULT_DEPTH, model.fill_density, history=model.history)
         return Scene(store, target, None, bed, Workspace.of(target))
+    if spec.bed == "relief":  # a SAPIEN bed with relief, planned from its heightmap
+        from lgbnd.plan import current_heightmap
+        from lgbnd.sim.episode import SimConfig
+        from lgbnd.sim.executor import SimExecutor
+        from lgbnd_types import Grid
+
+        ex = SimExecutor(spec.seed, SimConfig(), history=model.history)
+        cubes = ex.observe().terrain
+        half = ex.half_side - RELIEF_MARGIN
+        n = int(round(2 * half / BED_RESOLUTION))
+        grid = Grid(BED_RESOLUTION, (-half, -half), (n, n))
+        bed = grid.heightmap(current_heightmap(cubes, grid))
+        bed, target = bumpy_task(spec, bed)
+        store = as_store(bed, DEFAULT_DEPTH, model.fill_density, history=model.history)
+        return Scene(store, target, None, bed, Workspace.of(target), ex, ex.snapshot(), cubes)
     # a closed-loop bed as `lgbnd eval plan` builds it
     from lgbnd.learn.closed_loop import TASK_Y, TrialSettings, bed_surface, task_mask, task_target, trial_bed, workspaces
 
@@ -172,8 +200,9 @@ def observe_gain(scene: Scene, poses: np.ndarray, family: str, params) -> float:
     scored as ``run_task`` scores (the Scorer of the first observation; held material left out)."""
     from lgbnd.plan import Scorer, carried_particles
 
-    scorer = Scorer.of(scene.target, scene.mask, scene.store)
-    before = scorer.now(scene.store)[1]
+    cubes = scene.cubes if scene.cubes is not None else scene.store
+    scorer = Scorer.of(scene.target, scene.mask, cubes)
+    before = scorer.now(cubes)[1]
     scene.executor.restore(scene.start)
     obs = scene.executor.execute(poses, family, params)
     state = "holding" if obs.holding else "empty"
@@ -286,7 +315,7 @@ def run(args) -> list[dict]:
     budgets = list(args.budgets) + ([args.reference_budget] if args.reference_budget > 0 else [])
     rows = load_rows(args.json)
     done = {row_key(r) for r in rows}
-    specs = task_specs(args.tasks, args.observe)
+    specs = task_specs(args.tasks, args.observe, args.relief)
     first, every = args.part
     for spec in specs[first - 1::every]:
         todo = [w for w in wanted_rows(spec, budgets, args.seeds, settings) if w not in done]
@@ -419,6 +448,8 @@ def main() -> None:
     ap.add_argument("--tasks", type=int, default=20, help="bumpy-bed tasks (default 20: 5 of each kind)")
     ap.add_argument("--observe", type=int, default=0,
                     help="closed-loop SAPIEN tasks (hole, moat, trench in turn) whose plans are executed (default 0)")
+    ap.add_argument("--relief", type=int, default=0,
+                    help="SAPIEN relief-bed tasks planned from their heightmap, executed in SAPIEN (default 0)")
     ap.add_argument("--budgets", type=budgets_list, default=[5.0, 15.0, 60.0], help="seconds per plan (default 5,15,60)")
     ap.add_argument("--reference-budget", type=float, default=120.0, help="the long reference plan, s (0: none)")
     ap.add_argument("--seeds", type=seeds_list, default=[0], help="MPPI seeds per task and budget, e.g. 0-1 (default 0)")

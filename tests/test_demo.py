@@ -106,7 +106,7 @@ def test_a_plan_of_the_core_planners_is_drawn_as_the_demo_draws_one():
 
     bed = synthetic_bed()
     store = as_store(bed, 0.05, 3e5)
-    result = plan_heuristic(store, bed)
+    result = plan_heuristic(store, bed, reference=bed)  # the store scores as the heightmap it was filled from
     assert result.verdict == "no_improvement" and result.candidate is not None
     fig = plan_figure(result, current_heightmap(store, bed.grid), bed)
     panels = [ax for ax in fig.axes if ax.get_label() != "<colorbar>"]

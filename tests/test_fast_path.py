@@ -246,16 +246,24 @@ def test_gnn_matches_reference_with_gradients(monkeypatch, chunk):
     assert_close(new, ref, RTOL_RANDOM)
     assert (new - exact).abs().max() <= 1.25 * (ref - exact).abs().max()
     model.train()
-    grads = []
-    for forward in (model.gnn, lambda *a: reference_gnn_forward(model.gnn, *a)):
+
+    def gradients(forward, inputs) -> dict:
         model.zero_grad()
-        out = forward(*args)
+        out = forward(*inputs)
         (out.square().mean() + out[:, 0].sum()).backward()
-        grads.append({k: p.grad.clone() for k, p in model.gnn.named_parameters()})
-    # gradients agree to ~2e-6 except where a pre-activation within fp32 noise of 0 takes the
-    # other side of a ReLU (measured once: 1.6e-5 on one layer, the reference as far from fp64 there)
+        return {k: p.grad.clone() for k, p in model.gnn.named_parameters()}
+
+    grads = [gradients(model.gnn, args), gradients(lambda *a: reference_gnn_forward(model.gnn, *a), args)]
+    model.gnn.double()
+    exact = gradients(lambda *a: reference_gnn_forward(model.gnn, *a),
+                      tuple(a.double() if a.is_floating_point() else a for a in args))
+    model.gnn.float()
+    # gradients agree to ~2e-6 except where a pre-activation within fp32 noise of 0 takes the other side
+    # of a ReLU (1.6e-5 to 1.2e-4 on one layer, by the particles); there the fused path must be no
+    # farther from fp64 than the reference is
     for name, ref in grads[1].items():
-        assert_close(grads[0][name], ref, rtol=1e-4)
+        err, ref_err = ((grads[0][name] - exact[name]).abs().max().item(), (ref - exact[name]).abs().max().item())
+        assert err <= max(1e-4 * ref.abs().max().item(), 1.25 * ref_err), f"{name}: {err:.3e} from fp64, reference {ref_err:.3e}"
 
 
 def test_the_decoder_is_the_eager_module_bit_for_bit():

@@ -76,7 +76,7 @@ def test_grid_renders_as_particles_to_heightmap_and_covers_clouds():
 @pytest.mark.parametrize("density", [1e4, 2e5, 5e5, 3e6])
 def test_fill_count_is_what_filling_makes(density):
     hm = bumpy()
-    assert fill_count(int(np.isfinite(hm.data).sum()), hm.resolution, 0.04, density) == len(
+    assert fill_count(hm, 0.04, density) == len(
         heightmap_to_particles(hm, 0.04, density))
 
 

@@ -39,6 +39,37 @@ def test_heightmap_particles_round_trip_keeps_surface_and_nan():
     assert abs(len(cloud) / vol / density - 1) < 0.25
 
 
+@pytest.mark.parametrize("resolution", [0.0125, 0.025, 0.04])
+def test_fill_is_isotropic_at_any_resolution_and_fine_grids_render_without_holes(resolution):
+    """A heightmap reaches the model packed as the simulator's cubes are: columns and layers about the
+    spacing apart (1.6 cm at the shipped models' 2.5e5 / m^3), the density exact, whether its cells are
+    finer or coarser than that. The cells a fine grid leaves without a column render from their
+    neighbours (``TerrainStore.render_radius``), within about one layer of the surface."""
+    from lgbnd.model.terrain import TerrainStore
+    from lgbnd.plan import current_heightmap
+
+    density, depth, side = 2.5e5, 0.05, 0.4
+    n = int(round(side / resolution))
+    xs = (np.arange(n) + 0.5) * resolution
+    data = (0.05 + 0.01 * np.sin(6 * xs)[None, :] * np.cos(5 * xs)[:, None]).astype(np.float32)
+    hm = Heightmap(data, resolution, (500_000.0, 4_000_000.0))
+    pos = heightmap_to_particles(hm, depth, density, seed=0, jitter=0.0).positions
+    spacing = density ** (-1 / 3)
+    x_steps = np.diff(np.unique(np.round(pos[:, 0] - 500_000.0, 6)))
+    assert np.allclose(x_steps, x_steps[0]) and abs(x_steps[0] / spacing - 1) < 0.05
+    column = np.all(pos[:, :2] == pos[0, :2], axis=1)
+    dz = -np.diff(np.sort(pos[column, 2])[::-1])
+    assert column.sum() >= 3 and np.allclose(dz, dz[0]) and abs(dz[0] / spacing - 1) < 0.1
+    assert abs(len(pos) / (side * side * depth) / density - 1) < 0.35  # the last layer reaches below ``depth``
+    store = TerrainStore(heightmap_to_particles(hm, depth, density, seed=0).positions)
+    rendered = current_heightmap(store, hm.grid)
+    binned = particles_to_heightmap(store.positions, resolution, hm.origin, hm.shape).data
+    assert not np.isnan(rendered).any()
+    assert np.isnan(binned).any() == (resolution < spacing)
+    err = data - rendered  # above the surface only where jitter carries a column over a lower cell's edge
+    assert err.min() >= -0.25 * spacing and np.quantile(err, 0.99) <= spacing
+
+
 def test_fill_is_deterministic_per_seed():
     hm = Heightmap(np.zeros((4, 4), np.float32), 0.05)
     a = heightmap_to_particles(hm, 0.05, 2e5, seed=7).positions

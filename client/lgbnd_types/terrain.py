@@ -171,13 +171,30 @@ class Grid:
         inside = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
         return ix, iy, inside
 
-    def render(self, points: np.ndarray, dtype=np.float32) -> np.ndarray:
-        """Max-z heightmap data (ny, nx) of points (N, 3); NaN where a cell holds none."""
+    def render(self, points: np.ndarray, dtype=np.float32, radius: float | None = None) -> np.ndarray:
+        """Max-z heightmap data (ny, nx) of points (N, 3); NaN where a cell holds none.
+
+        ``radius`` (m), the reach of a point, for grids finer than the points' spacing (1.25 cm cells
+        over particles 1.6 cm apart): where it exceeds the cell size, a cell's height is the highest
+        point inside it or within ``radius`` (x-y) of its centre. Binning alone leaves such cells
+        empty or not by chance, and each particle that moves then swaps a cell between its height
+        and none; cells at least ``radius`` wide are binned as given.
+        """
         pos = np.asarray(points)
         ny, nx = self.shape
         ix, iy, inside = self.cell_index(pos[:, 0], pos[:, 1])
         flat = np.full(ny * nx, -np.inf)
         np.maximum.at(flat, iy[inside] * nx + ix[inside], pos[inside, 2])
+        if radius is not None and radius > self.resolution:
+            reach = int(np.ceil(radius / self.resolution)) + 1
+            ox, oy = self.origin
+            for dx in range(-reach, reach + 1):
+                for dy in range(-reach, reach + 1):
+                    jx, jy = ix + dx, iy + dy
+                    cx, cy = ox + (jx + 0.5) * self.resolution, oy + (jy + 0.5) * self.resolution
+                    hit = ((jx >= 0) & (jx < nx) & (jy >= 0) & (jy < ny)
+                           & ((pos[:, 0] - cx) ** 2 + (pos[:, 1] - cy) ** 2 <= radius * radius))
+                    np.maximum.at(flat, jy[hit] * nx + jx[hit], pos[hit, 2])
         flat[np.isneginf(flat)] = np.nan
         return flat.reshape(ny, nx).astype(dtype)
 
@@ -220,20 +237,44 @@ def cloud_heightmap(cloud: ParticleCloud, resolution: float, margin: float = 0.0
     return grid.heightmap(grid.render(cloud.positions))
 
 
-def fill_lattice(resolution: float, depth: float, density: float) -> tuple[int, float, int]:
-    """The lattice ``heightmap_to_particles`` fills a cell with: (n, dz, layers), ``n`` x ``n``
-    columns per cell, layers ``dz`` apart; a cell holds ``n * n * layers`` particles."""
+def _lattice_axis(cells: int, resolution: float, spacing: float) -> tuple[float, np.ndarray]:
+    """The fill lattice along one axis of ``cells`` cells: (step, first), columns ``step`` apart
+    (the spacing, rounded so they tile the grid) whose centres ``(i + 0.5) * step`` lie in cell ``ix``
+    for ``first[ix] <= i < first[ix + 1]``."""
+    count = max(1, int(round(cells * resolution / spacing)))
+    step = cells * resolution / count
+    first = np.clip(np.ceil(np.arange(cells + 1) * (resolution / step) - 0.5), 0, count).astype(np.int64)
+    return step, first
+
+
+def fill_lattice(heightmap: Heightmap, depth: float, density: float) -> tuple[float, float, np.ndarray, np.ndarray, float, int]:
+    """The lattice ``heightmap_to_particles`` fills with: (step_x, step_y, first_x, first_y, dz, layers).
+
+    Columns lie ``step`` apart in x and y and layers ``dz`` apart, all three about the isotropic
+    spacing ``density**(-1/3)`` (the density exact), whatever the heightmap's resolution: terrain
+    reaches the model packed as the simulator's cubes are, never as columns closer than the cubes
+    with layers twice as far apart. ``first_x`` / ``first_y``: see :func:`_lattice_axis`."""
     spacing = density ** (-1.0 / 3.0)
-    n = max(1, int(round(resolution / spacing)))
-    dz = n * n / (density * resolution * resolution)
+    ny, nx = heightmap.shape
+    step_x, first_x = _lattice_axis(nx, heightmap.resolution, spacing)
+    step_y, first_y = _lattice_axis(ny, heightmap.resolution, spacing)
+    dz = 1.0 / (density * step_x * step_y)
     layers = max(1, int(np.floor(depth / dz)) + 1)
-    return n, dz, layers
+    return step_x, step_y, first_x, first_y, dz, layers
 
 
-def fill_count(known_cells: int, resolution: float, depth: float, density: float) -> int:
-    """How many particles filling ``known_cells`` cells makes (known before allocating them)."""
-    n, _, layers = fill_lattice(resolution, depth, density)
-    return int(known_cells) * n * n * layers
+def _columns_per_cell(heightmap: Heightmap, first_x: np.ndarray, first_y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(iy, ix, n) of the known cells that hold lattice columns, and how many each holds."""
+    iy, ix = np.nonzero(np.isfinite(heightmap.data))
+    n = np.diff(first_x)[ix] * np.diff(first_y)[iy]
+    keep = n > 0
+    return iy[keep], ix[keep], n[keep]
+
+
+def fill_count(heightmap: Heightmap, depth: float, density: float) -> int:
+    """How many particles filling ``heightmap`` makes (known before allocating them)."""
+    *_, first_x, first_y, _, layers = fill_lattice(heightmap, depth, density)
+    return int(_columns_per_cell(heightmap, first_x, first_y)[2].sum()) * layers
 
 
 def heightmap_to_particles(
@@ -243,14 +284,14 @@ def heightmap_to_particles(
     jitter: float = 0.25,
     seed: int = 0,
 ) -> ParticleCloud:
-    """Fill every known cell volumetrically from its surface down to ``depth`` below it.
+    """Fill the known cells volumetrically from their surface down to ``depth`` below it.
 
-    Particles sit on a lattice with the requested ``density`` (particles per m^3):
-    ``n`` x ``n`` columns per cell (``n`` chosen so the column spacing is closest to the
-    isotropic spacing ``density**(-1/3)``) and layers spaced to keep the density exact.
-    The top layer lies on the surface; each particle is jittered by up to ``jitter``
-    times the spacing horizontally and downwards only, so the max-z projection
-    recovers the surface within one layer spacing. Deterministic for a given ``seed``.
+    Particles sit on the lattice of :func:`fill_lattice` (about ``density**(-1/3)`` apart in x, y
+    and z, the density exact); a column takes the height of the cell its centre lies in, so
+    cells finer than the spacing hold a column or none (render such a grid with
+    ``Grid.render(..., radius=)``). The top layer lies on the surface; each particle is
+    jittered by up to ``jitter`` times the spacing horizontally and downwards only, so the max-z
+    projection recovers the surface within one layer spacing. Deterministic for a given ``seed``.
     """
     if not (depth > 0 and np.isfinite(depth)):
         raise TerrainError(f"depth must be a positive number of metres, got {depth}")
@@ -258,22 +299,25 @@ def heightmap_to_particles(
         raise TerrainError(f"density must be a positive number of particles per m^3, got {density}")
     if not 0 <= jitter < 0.5:
         raise TerrainError(f"jitter must be in [0, 0.5), got {jitter}")
-    res = heightmap.resolution
-    n, dz, layers = fill_lattice(res, depth, density)
-    dxy = res / n
-    iy, ix = np.nonzero(np.isfinite(heightmap.data))
-    if iy.size == 0:
+    if not np.isfinite(heightmap.data).any():
         raise TerrainError("heightmap has no known cells to fill")
-    top = heightmap.data[iy, ix].astype(np.float64)
+    step_x, step_y, first_x, first_y, dz, layers = fill_lattice(heightmap, depth, density)
+    iy, ix, n = _columns_per_cell(heightmap, first_x, first_y)
+    if n.sum() == 0:
+        raise TerrainError("the heightmap's known cells hold no particle column: they are finer and fewer than "
+                           f"the particle spacing {density ** (-1.0 / 3.0):.4g} m")
+    # every column of every known cell: cell k holds columns (first_x[ix] + r % wide, first_y[iy] + r // wide)
+    cell = np.repeat(np.arange(n.size), n)
+    r = np.arange(cell.size) - np.repeat(np.cumsum(n) - n, n)
+    wide = np.diff(first_x)[ix][cell]
+    i = first_x[ix][cell] + r % wide
+    j = first_y[iy][cell] + r // wide
     ox, oy = heightmap.origin
-    sub = (np.arange(n) + 0.5) * dxy
-    sx, sy, sz = np.meshgrid(sub, sub, np.arange(layers) * dz, indexing="ij")
-    sx, sy, sz = sx.ravel(), sy.ravel(), sz.ravel()
-    x = (ox + ix * res)[:, None] + sx[None, :]
-    y = (oy + iy * res)[:, None] + sy[None, :]
-    z = top[:, None] - sz[None, :]
-    pos = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
+    x = np.repeat(ox + (i + 0.5) * step_x, layers)
+    y = np.repeat(oy + (j + 0.5) * step_y, layers)
+    z = (heightmap.data[iy, ix][cell].astype(np.float64)[:, None] - np.arange(layers)[None, :] * dz).ravel()
+    pos = np.stack([x, y, z], axis=1)
     rng = np.random.default_rng(seed)
-    noise = rng.uniform(-jitter, jitter, size=pos.shape) * np.array([dxy, dxy, dz])
+    noise = rng.uniform(-jitter, jitter, size=pos.shape) * np.array([step_x, step_y, dz])
     noise[:, 2] = -np.abs(noise[:, 2])  # never above the surface
     return ParticleCloud(pos + noise, heightmap.frame_id)

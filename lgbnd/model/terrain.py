@@ -23,6 +23,9 @@ from lgbnd_types import (
 )
 
 MOVE_EPS = 1e-6  # m per step; smaller displacements count as "not moving"
+# spacings: how far a particle covers the surface when rendered on a fine grid; the farthest a cell centre
+# lies from its nearest column of a filled heightmap (jittered lattice, 1.25 cm bumpy bed) is 1.02 spacings
+REACH = 1.25
 FALLBACK_DENSITY = 5e5  # particles per m^3 (paper: 0.5 per cm^3), for checkpoints that record none
 
 
@@ -59,6 +62,7 @@ class TerrainStore:
         self.bucket_size = float(bucket_size)
         self._moved_ids = np.empty(0, np.int64)
         self._moved_disp = np.empty((0, self.history_length, 3), np.float32)
+        self._spacing: float | None = None
         self._rebuild_buckets()
 
     @classmethod
@@ -72,7 +76,29 @@ class TerrainStore:
         """A copy moved by (dx, dy), its motion history kept (the history is of displacements)."""
         out = TerrainStore(self.positions + np.array([dx, dy, 0.0]), self.history_length, self.bucket_size, self.frame_id)
         out._moved_ids, out._moved_disp = self._moved_ids.copy(), self._moved_disp.copy()
+        out._spacing = self._spacing
         return out
+
+    @property
+    def spacing(self) -> float:
+        """The particles' spacing (m): the median distance to the nearest other particle, measured
+        once, on the particles as the store was made (1.3 cm for SAPIEN's cubes and for heightmaps
+        filled at their density); the same for a store rebuilt from the same positions anywhere."""
+        if self._spacing is None:
+            if len(self) < 2:
+                self._spacing = 0.0
+            else:
+                from scipy.spatial import cKDTree
+
+                d, _ = cKDTree(self.positions).query(self.positions, k=2)
+                self._spacing = float(np.median(d[:, 1]))
+        return self._spacing
+
+    @property
+    def render_radius(self) -> float:
+        """``Grid.render``'s ``radius`` for this store's particles (``REACH`` spacings): on grids finer
+        than the particles a cell shows the surface they cover, not a hole or a speck by chance."""
+        return REACH * self.spacing
 
     def __len__(self) -> int:
         return int(self.positions.shape[0])

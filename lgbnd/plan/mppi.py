@@ -199,7 +199,8 @@ class ModelDynamics:
             points = np.concatenate([moved_pos[b], store.positions[untouched]])
             in_hand = held_mask(points, end, self.scoop)
             holding[b] = int(in_hand.sum()) >= self.hold_threshold
-            maps[b] = grid.render(points[~in_hand])  # the terrain, as current_heightmap sees it: without the load
+            # the terrain as current_heightmap sees it: without the load, rendered as the store is
+            maps[b] = grid.render(points[~in_hand], radius=store.render_radius)
         return BatchPrediction(maps, holding, done, ~live, sample_steps)
 
     def close(self) -> None:

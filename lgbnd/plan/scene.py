@@ -328,7 +328,7 @@ def current_heightmap(store: TerrainStore, grid: Grid, carried: Carried | None =
     ids = store.crop(grid.lo, grid.hi)
     if is_carrying(carried):
         ids = np.setdiff1d(ids, carried.ids, assume_unique=True)
-    return grid.render(store.positions[ids]) if ids.size else np.full(grid.shape, np.nan, np.float32)
+    return grid.render(store.positions[ids], radius=store.render_radius) if ids.size else np.full(grid.shape, np.nan, np.float32)
 
 
 def entry_surface(store: TerrainStore, x: float, y: float, fallback: float, carried: Carried | None = None) -> float:

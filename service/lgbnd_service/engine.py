@@ -97,7 +97,7 @@ def terrain_cloud(msg, settings: Settings, fill_density: float, field: str = "te
             known = int(np.isfinite(hm.data).sum())
             if known == 0:
                 raise RequestError(field + ".heightmap.data", "has no known (non-NaN) cells")
-            expected = fill_count(known, hm.resolution, msg.fill_depth, density)
+            expected = fill_count(hm, msg.fill_depth, density)
             if expected > settings.max_particles:
                 raise RequestError(
                     field + ".density",
