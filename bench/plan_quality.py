@@ -14,8 +14,8 @@ plan returned there (and the heuristic's candidate) is executed from the bed's s
 before each, and the L1 after is measured with the same Scorer, on the cubes. ``--observe N``: the
 closed-loop beds (flat, ``lgbnd eval plan``'s hole and moat targets, and a trench), planned from the
 cubes. ``--relief N``: the bumpy tasks' cuts in SAPIEN beds with the generator's relief, planned from
-the bed's heightmap as a field team sends one (filled into particles as ``lgbnd plan`` fills it): how
-far a plan made from a heightmap comes true.
+the bed's heightmap as a field team sends one (filled into particles as ``lgbnd plan`` fills it), or
+with ``--relief-from cubes`` from the cubes: how far a plan comes true, and what the heightmap costs.
 
 Resumable: every row is appended to ``--json`` as it is done, and rows already there (same task,
 planner, budget, seed and settings) are skipped, so an interrupted run goes on where it stopped.
@@ -72,10 +72,11 @@ class TaskSpec:
     angle: float  # rad, a trench's heading
 
 
-def task_specs(n_tasks: int, n_observe: int = 0, n_relief: int = 0) -> list[TaskSpec]:
+def task_specs(n_tasks: int, n_observe: int = 0, n_relief: int = 0, relief_from: str = "heightmap") -> list[TaskSpec]:
     """``n_tasks`` bumpy-bed tasks (kinds in turn, bed sizes alternating every len(KINDS) tasks, each with
     its own seeded bed, centre and trench heading), then ``n_observe`` closed-loop SAPIEN tasks, then
-    ``n_relief`` SAPIEN relief tasks (kinds in turn, each with its own seeded bed, centre and heading)."""
+    ``n_relief`` SAPIEN relief tasks (kinds in turn, each with its own seeded bed, centre and heading),
+    planned from the bed's heightmap or (``relief_from="cubes"``, tasks named relief-cubes-...) its cubes."""
     specs = []
     for i in range(n_tasks):
         kind, side, seed = KINDS[i % len(KINDS)], BED_SIDES[(i // len(KINDS)) % len(BED_SIDES)], TASK_SEED0 + i
@@ -90,7 +91,8 @@ def task_specs(n_tasks: int, n_observe: int = 0, n_relief: int = 0) -> list[Task
         kind, seed = KINDS[i % len(KINDS)], RELIEF_SEED0 + i
         rng = np.random.default_rng(seed)
         centre = tuple(float(v) for v in rng.uniform(-CENTRE_JITTER, CENTRE_JITTER, 2))
-        specs.append(TaskSpec(f"relief-{kind}-{seed}", kind, "relief", 0.0, seed, centre, float(rng.uniform(0, math.pi))))
+        prefix = "relief-cubes" if relief_from == "cubes" else "relief"
+        specs.append(TaskSpec(f"{prefix}-{kind}-{seed}", kind, "relief", 0.0, seed, centre, float(rng.uniform(0, math.pi))))
     return specs
 
 
@@ -171,13 +173,15 @@ def build_scene(spec: TaskSpec, model) -> Scene:
         from lgbnd.sim.executor import SimExecutor
         from lgbnd_types import Grid
 
-        ex = SimExecutor(spec.seed, SimConfig(), history=model.history)
+        ex = SimExecutor(spec.seed, SimConfig.for_generator(2), history=model.history)  # settled: no creep
         cubes = ex.observe().terrain
         half = ex.half_side - RELIEF_MARGIN
         n = int(round(2 * half / BED_RESOLUTION))
         grid = Grid(BED_RESOLUTION, (-half, -half), (n, n))
         bed = grid.heightmap(current_heightmap(cubes, grid))
         bed, target = bumpy_task(spec, bed)
+        if spec.name.startswith("relief-cubes"):  # planned from the cubes themselves, as the closed loop plans
+            return Scene(cubes, target, None, None, Workspace.of(target), ex, ex.snapshot())
         store = as_store(bed, DEFAULT_DEPTH, model.fill_density, history=model.history)
         return Scene(store, target, None, bed, Workspace.of(target), ex, ex.snapshot(), cubes)
     # a closed-loop bed as `lgbnd eval plan` builds it
@@ -315,7 +319,7 @@ def run(args) -> list[dict]:
     budgets = list(args.budgets) + ([args.reference_budget] if args.reference_budget > 0 else [])
     rows = load_rows(args.json)
     done = {row_key(r) for r in rows}
-    specs = task_specs(args.tasks, args.observe, args.relief)
+    specs = task_specs(args.tasks, args.observe, args.relief, args.relief_from)
     first, every = args.part
     for spec in specs[first - 1::every]:
         todo = [w for w in wanted_rows(spec, budgets, args.seeds, settings) if w not in done]
@@ -450,6 +454,8 @@ def main() -> None:
                     help="closed-loop SAPIEN tasks (hole, moat, trench in turn) whose plans are executed (default 0)")
     ap.add_argument("--relief", type=int, default=0,
                     help="SAPIEN relief-bed tasks planned from their heightmap, executed in SAPIEN (default 0)")
+    ap.add_argument("--relief-from", choices=("heightmap", "cubes"), default="heightmap",
+                    help="what the relief tasks are planned from: the bed's heightmap (default) or its cubes")
     ap.add_argument("--budgets", type=budgets_list, default=[5.0, 15.0, 60.0], help="seconds per plan (default 5,15,60)")
     ap.add_argument("--reference-budget", type=float, default=120.0, help="the long reference plan, s (0: none)")
     ap.add_argument("--seeds", type=seeds_list, default=[0], help="MPPI seeds per task and budget, e.g. 0-1 (default 0)")
