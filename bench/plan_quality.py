@@ -364,17 +364,21 @@ def report(rows: list[dict]) -> str:
     lines = ["| tasks | planner, budget | plans | improving | predicted gain, mean / median (mm) | observed gain, "
              "mean (mm, n) | judged per plan | screened per plan | considered per plan | first improving (s), median |",
              "|---|---|---|---|---|---|---|---|---|---|"]
-    for bed in ("bumpy", "sapien"):
-        h = [r for r in heur.values() if r["bed"] == bed]
+    def group(row: dict) -> str:  # relief tasks planned from the cubes apart from those planned from the heightmap
+        return "relief-cubes" if row["task"].startswith("relief-cubes") else row["bed"]
+
+    for bed in ("bumpy", "sapien", "relief", "relief-cubes"):
+        h = [r for r in heur.values() if group(r) == bed]
         if h:
             gain = [r["gain_mm"] for r in h]
             obs = [r["observed_gain_mm"] for r in h if "observed_gain_mm" in r]
+            judged = f", the model's unclipped {_fmt(_mean(r['judged_gain_mm'] for r in h))}" if obs else ""
             lines.append(f"| {bed} | heuristic's candidate, judged by the model | {len(h)} | "
                          f"{sum(r['verdict'] == 'improves' for r in h)} | {_fmt(np.mean(gain))} / {_fmt(np.median(gain))} "
-                         f"(its own model: {_fmt(_mean(r['own_gain_mm'] for r in h))}) | "
+                         f"(its own model: {_fmt(_mean(r['own_gain_mm'] for r in h))}{judged}) | "
                          f"{_fmt(_mean(obs))} ({len(obs)}) | 1 | 0 | 1 | - |")
-        for key in sorted({(r["budget"], r["settings"]) for r in mppi if r["bed"] == bed}):
-            sel = [r for r in mppi if r["bed"] == bed and (r["budget"], r["settings"]) == key]
+        for key in sorted({(r["budget"], r["settings"]) for r in mppi if group(r) == bed}):
+            sel = [r for r in mppi if group(r) == bed and (r["budget"], r["settings"]) == key]
             gain = [r["gain_mm"] for r in sel]
             obs = [r["observed_gain_mm"] for r in sel if "observed_gain_mm" in r]
             first = [r["first_improving_s"] for r in sel if r["first_improving_s"] is not None]
