@@ -52,6 +52,7 @@ LEVEL_HALF = 0.12  # m: half side of the square levelled to its mean height (a 2
 OBSERVE_KINDS = ("hole", "moat", "trench")  # a flat SAPIEN bed is already level: no levelling task there
 RELIEF_SEED0 = 8000  # SAPIEN relief beds: task i uses RELIEF_SEED0 + i
 RELIEF_MARGIN = 0.02  # m: the relief tasks' grid stops this far inside the bed's walls
+FAR_FIELD = 0.08  # m from the tool's path (x-y): cells beyond it are the far field, reported apart in SAPIEN
 
 # issue 32's done-when, at 15 s
 DONE_BUDGET = 15.0
@@ -199,19 +200,46 @@ def build_scene(spec: TaskSpec, model) -> Scene:
     return Scene(ex.observe().terrain, target, task_mask(target), None, workspaces(ex, target)["empty"], ex, ex.snapshot())
 
 
-def observe_gain(scene: Scene, poses: np.ndarray, family: str, params) -> float:
+def far_cells(grid, poses: np.ndarray) -> np.ndarray:
+    """(ny, nx) bool: cells farther than ``FAR_FIELD`` (x-y) from every pose of the tool's path."""
+    xs, ys = grid.lo[0] + (np.arange(grid.shape[1]) + 0.5) * grid.resolution, grid.lo[1] + (np.arange(grid.shape[0]) + 0.5) * grid.resolution
+    cx, cy = np.meshgrid(xs, ys)
+    d2 = np.min([(cx - x) ** 2 + (cy - y) ** 2 for x, y in np.asarray(poses)[:, :2]], axis=0)
+    return d2 > FAR_FIELD ** 2
+
+
+def l1_change(scorer, before: np.ndarray, after: np.ndarray, cells: np.ndarray) -> float:
+    """The part of the L1 drop (m, before minus after) that ``cells`` make (they sum to the whole drop)."""
+    t = scorer.target.data
+    fill = scorer.empty_height
+    err = lambda hm: np.abs(np.where(np.isnan(hm), fill, hm) - t)  # noqa: E731 - heightmap_l1's rule, per cell
+    use = scorer.cells & cells
+    return float((err(before) - err(after))[use].sum() / scorer.cells.sum())
+
+
+def observe_gain(scene: Scene, poses: np.ndarray, family: str, params) -> tuple[float, float]:
     """Observed L1 before minus after (m) of executing ``poses`` in SAPIEN from the task's starting state,
-    scored as ``run_task`` scores (the Scorer of the first observation; held material left out)."""
+    scored as ``run_task`` scores (the Scorer of the first observation; held material left out), and
+    the part of it from the far field (:func:`far_cells`)."""
     from lgbnd.plan import Scorer, carried_particles
 
     cubes = scene.cubes if scene.cubes is not None else scene.store
     scorer = Scorer.of(scene.target, scene.mask, cubes)
-    before = scorer.now(cubes)[1]
+    before = scorer.now(cubes)[0]
     scene.executor.restore(scene.start)
     obs = scene.executor.execute(poses, family, params)
     state = "holding" if obs.holding else "empty"
-    after = scorer.now(obs.terrain, carried_particles(obs.terrain, state, obs.tool_pose, scene.executor.cfg.scoop))[1]
-    return before - after
+    after = scorer.now(obs.terrain, carried_particles(obs.terrain, state, obs.tool_pose, scene.executor.cfg.scoop))[0]
+    everywhere = np.ones(scorer.target.shape, bool)
+    return l1_change(scorer, before, after, everywhere), l1_change(scorer, before, after, far_cells(scorer.grid, poses))
+
+
+def predicted_far_gain(scene: Scene, predicted: np.ndarray, poses: np.ndarray) -> float:
+    """The far field's part of a predicted gain (m; ``predicted``: the Scorer's rendering after the path)."""
+    from lgbnd.plan import Scorer
+
+    scorer = Scorer.of(scene.target, scene.mask, scene.store, reference=scene.reference)
+    return l1_change(scorer, scorer.now(scene.store)[0], predicted, far_cells(scorer.grid, poses))
 
 
 # -- the plans --------------------------------------------------------------------------------------
@@ -249,7 +277,9 @@ def mppi_row(spec: TaskSpec, scene: Scene, dynamics, model, budget: float, seed:
            "first_improving_s": r.first_improving_s, "anytime_gain_mm": cumulative_best_gain_mm(r.history, r.current_score),
            "batch_sizes": r.batch_sizes, "params": None if r.params is None else [float(v) for v in r.params.values]}
     if scene.executor is not None and r.improves:
-        row["observed_gain_mm"] = observe_gain(scene, r.poses, r.family, r.params) * 1e3
+        observed, far = observe_gain(scene, r.poses, r.family, r.params)
+        row.update(observed_gain_mm=observed * 1e3, observed_far_mm=far * 1e3,
+                   predicted_far_mm=predicted_far_gain(scene, r.predicted.data, r.poses) * 1e3)
     return row
 
 
@@ -277,7 +307,9 @@ def heuristic_row(spec: TaskSpec, scene: Scene, dynamics, model) -> dict:
            "judged_gain_mm": (current - score) * 1e3, "gain_mm": max(0.0, current - score) * 1e3 if improves else 0.0,
            "heuristic_s": heuristic_s, "judged_s": judged_s, "params": [float(v) for v in chosen.params.values]}
     if scene.executor is not None:  # executed whatever the model says: the reference is the candidate itself
-        row["observed_gain_mm"] = observe_gain(scene, chosen.poses, "pds", chosen.params) * 1e3
+        observed, far = observe_gain(scene, chosen.poses, "pds", chosen.params)
+        row.update(observed_gain_mm=observed * 1e3, observed_far_mm=far * 1e3,
+                   predicted_far_mm=predicted_far_gain(scene, scorer.rendered(pred.heightmaps)[0], chosen.poses) * 1e3)
     return row
 
 
@@ -358,11 +390,19 @@ def _fmt(v: float, digits: int = 2) -> str:
     return "-" if v != v else f"{v:.{digits}f}"
 
 
+def far_parts(rows: list[dict]) -> str:
+    """"; far field X / Y": the observed and predicted gains' far-field parts, where rows have them."""
+    far = [r for r in rows if "observed_far_mm" in r]
+    if not far:
+        return ""
+    return f"; {_fmt(_mean(r['observed_far_mm'] for r in far))} / {_fmt(_mean(r['predicted_far_mm'] for r in far))}"
+
+
 def report(rows: list[dict]) -> str:
     mppi = [r for r in rows if r["planner"] == "mppi"]
     heur = {r["task"]: r for r in rows if r["planner"] == "heuristic"}
     lines = ["| tasks | planner, budget | plans | improving | predicted gain, mean / median (mm) | observed gain, "
-             "mean (mm, n) | judged per plan | screened per plan | considered per plan | first improving (s), median |",
+             "mean (mm, n; far field observed / predicted) | judged per plan | screened per plan | considered per plan | first improving (s), median |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     def group(row: dict) -> str:  # relief tasks planned from the cubes apart from those planned from the heightmap
         return "relief-cubes" if row["task"].startswith("relief-cubes") else row["bed"]
@@ -376,7 +416,7 @@ def report(rows: list[dict]) -> str:
             lines.append(f"| {bed} | heuristic's candidate, judged by the model | {len(h)} | "
                          f"{sum(r['verdict'] == 'improves' for r in h)} | {_fmt(np.mean(gain))} / {_fmt(np.median(gain))} "
                          f"(its own model: {_fmt(_mean(r['own_gain_mm'] for r in h))}{judged}) | "
-                         f"{_fmt(_mean(obs))} ({len(obs)}) | 1 | 0 | 1 | - |")
+                         f"{_fmt(_mean(obs))} ({len(obs)}{far_parts(h)}) | 1 | 0 | 1 | - |")
         for key in sorted({(r["budget"], r["settings"]) for r in mppi if group(r) == bed}):
             sel = [r for r in mppi if group(r) == bed and (r["budget"], r["settings"]) == key]
             gain = [r["gain_mm"] for r in sel]
@@ -384,7 +424,7 @@ def report(rows: list[dict]) -> str:
             first = [r["first_improving_s"] for r in sel if r["first_improving_s"] is not None]
             label = f"MPPI {key[0]:g} s" + ("" if key[1] == "{}" else f" `{key[1]}`")
             lines.append(f"| {bed} | {label} | {len(sel)} | {sum(r['verdict'] == 'improves' for r in sel)} | "
-                         f"{_fmt(np.mean(gain))} / {_fmt(np.median(gain))} | {_fmt(_mean(obs))} ({len(obs)}) | "
+                         f"{_fmt(np.mean(gain))} / {_fmt(np.median(gain))} | {_fmt(_mean(obs))} ({len(obs)}{far_parts(sel)}) | "
                          f"{_mean(r['judged'] for r in sel):.1f} | {_mean(r['screened'] for r in sel):.0f} | "
                          f"{_mean(r['judged'] + r['screened'] for r in sel):.0f} | "
                          f"{_fmt(float(np.median(first)) if first else float('nan'), 1)} |")

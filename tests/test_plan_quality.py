@@ -128,3 +128,29 @@ def test_a_resumed_run_skips_the_rows_it_has(pq, tmp_path):
 
 def test_anytime_curve_is_the_best_gain_so_far(pq):
     assert pq.cumulative_best_gain_mm([0.011, float("nan"), 0.009, 0.0095, 0.012], 0.010) == [0.0, 0.0, 1.0, 1.0, 1.0]
+
+
+def test_relief_tasks_are_seeded_and_the_far_field_part_of_a_gain_sums_with_the_rest_to_the_whole(pq):
+    """``--relief`` tasks (heightmap- or cube-planned, names apart) and the split of an L1 drop into the cells
+    near the tool's path and the far field: the two parts add up to the Scorer's own drop."""
+    from lgbnd.model.terrain import TerrainStore
+    from lgbnd.plan import Scorer
+    from lgbnd.sim.beds import bumpy_bed
+
+    specs, cubes = pq.task_specs(0, 0, 4), pq.task_specs(0, 0, 4, "cubes")
+    assert [s.kind for s in specs] == list(pq.KINDS) and all(s.bed == "relief" for s in specs)
+    assert [s.name.replace("relief-", "relief-cubes-") for s in specs] == [s.name for s in cubes]
+    bed = bumpy_bed(2, side=0.4, resolution=0.0125)
+    _, target = pq.bumpy_task(specs[0], bed)
+    scorer = Scorer.of(target, None, TerrainStore.from_heightmap(bed, 0.05, 2.5e5), reference=bed)
+    before = bed.data.astype(np.float64)
+    after = before.copy()
+    after[10:14, 10:14] -= 0.02  # dug near the path
+    after[0:3, 28:32] += 0.005  # disturbed far from it
+    path = np.array([[0.15, 0.15, 0.05, 0, 0, 0], [0.17, 0.15, 0.05, 0, 0, 0]])
+    far = pq.far_cells(scorer.grid, path)
+    assert far[0, 31] and not far[12, 12]
+    whole = float(scorer.l1(before) - scorer.l1(after))
+    parts = pq.l1_change(scorer, before, after, far) + pq.l1_change(scorer, before, after, ~far)
+    assert math.isclose(parts, whole, abs_tol=1e-9)
+    assert pq.l1_change(scorer, before, after, far) < 0  # the far field's raise only costs
