@@ -17,7 +17,7 @@ import torch
 from lgbnd.model.dynamics import LGBND, PackedState
 from lgbnd.model.terrain import TerrainStore
 from lgbnd.model.tool import ScoopGeometry, carry, held_mask
-from lgbnd_types import Heightmap, particles_to_heightmap
+from lgbnd_types import Grid, Heightmap
 
 
 def pose_window(path: np.ndarray, t: int, history: int) -> np.ndarray:
@@ -52,7 +52,8 @@ class RolloutResult:
         untouched = np.setdiff1d(region, self.ids[b], assume_unique=True)
         moved = self.positions[b] if drop is None else self.positions[b][~np.asarray(drop, bool)]
         pts = np.concatenate([store.positions[untouched], moved])
-        return particles_to_heightmap(pts, resolution, tuple(origin), shape, store.frame_id)
+        grid = Grid(float(resolution), tuple(float(v) for v in origin), tuple(shape), store.frame_id)
+        return grid.heightmap(grid.render(pts, radius=store.render_radius))  # as the planners render
 
 
 def _pack(positions: list[np.ndarray], history: list[np.ndarray], device) -> PackedState:

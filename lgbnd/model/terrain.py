@@ -51,6 +51,23 @@ def surface_density(positions: np.ndarray, resolution: float = 0.02, layer: floa
     return float(counted.sum() / (deep.sum() * resolution * resolution * layer))
 
 
+def particle_spacing(positions: np.ndarray) -> float:
+    """The particles' spacing (m): the median distance to the nearest other particle (1.3 cm for SAPIEN's
+    cubes and for heightmaps filled at their density); the same wherever the same positions are."""
+    pos = np.asarray(positions, np.float64)
+    if len(pos) < 2:
+        return 0.0
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(pos).query(pos, k=2)
+    return float(np.median(d[:, 1]))
+
+
+def render_radius(positions: np.ndarray) -> float:
+    """``Grid.render``'s ``radius`` for these particles (``TerrainStore.render_radius`` without a store)."""
+    return REACH * particle_spacing(positions)
+
+
 class TerrainStore:
     def __init__(self, positions: np.ndarray, history: int = 3, bucket_size: float = 0.05, frame_id: str = "world"):
         cloud = ParticleCloud(positions, frame_id)  # validates shape / finiteness
@@ -81,17 +98,9 @@ class TerrainStore:
 
     @property
     def spacing(self) -> float:
-        """The particles' spacing (m): the median distance to the nearest other particle, measured
-        once, on the particles as the store was made (1.3 cm for SAPIEN's cubes and for heightmaps
-        filled at their density); the same for a store rebuilt from the same positions anywhere."""
+        """:func:`particle_spacing` of the particles as the store was made (measured once)."""
         if self._spacing is None:
-            if len(self) < 2:
-                self._spacing = 0.0
-            else:
-                from scipy.spatial import cKDTree
-
-                d, _ = cKDTree(self.positions).query(self.positions, k=2)
-                self._spacing = float(np.median(d[:, 1]))
+            self._spacing = particle_spacing(self.positions)
         return self._spacing
 
     @property
@@ -99,6 +108,7 @@ class TerrainStore:
         """``Grid.render``'s ``radius`` for this store's particles (``REACH`` spacings): on grids finer
         than the particles a cell shows the surface they cover, not a hole or a speck by chance."""
         return REACH * self.spacing
+
 
     def __len__(self) -> int:
         return int(self.positions.shape[0])

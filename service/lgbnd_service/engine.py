@@ -37,7 +37,6 @@ from lgbnd_types import (
     TrajectoryParams,
     fill_count,
     heightmap_to_particles,
-    particles_to_heightmap,
     surface_height,
 )
 
@@ -199,12 +198,13 @@ def prepare_predict(req: PredictRequest, model_name: str, model, settings: Setti
 
 
 def predict_response(job: PredictJob, outcome: PredictOutcome, finished: float) -> PredictResponse:
-    g = job.grid
+    from lgbnd.model.terrain import render_radius
+
+    g = Grid(job.grid.resolution, job.grid.origin, job.grid.shape, job.frame_id)
+    radius = render_radius(job.positions)  # as the planners render a store of these particles
 
     def hm(pos):
-        return HeightmapMsg.from_heightmap(
-            particles_to_heightmap(pos, g.resolution, g.origin, g.shape, job.frame_id), job.encoding
-        )
+        return HeightmapMsg.from_heightmap(g.heightmap(g.render(pos, radius=radius)), job.encoding)
 
     def cl(pos):
         return CloudMsg.from_cloud(ParticleCloud(pos, job.frame_id), job.encoding, job.cloud_dtype)

@@ -160,7 +160,9 @@ def measure_outcome(plan: KeptPlan, terrain: TerrainMsg, settings: Settings, fil
     if plan.heightmap_terrain and terrain.heightmap is not None:  # like with like: as the plan's "now" was scored
         rendered = plan.grid.sample(terrain.heightmap.to_heightmap("terrain.heightmap", settings.max_heightmap_cells))
     else:
-        rendered = plan.grid.render(cloud.positions)
+        from lgbnd.model.terrain import render_radius
+
+        rendered = plan.grid.render(cloud.positions, radius=render_radius(cloud.positions))  # as the planner renders
     at = rendered.reshape(-1)[plan.cells].astype(np.float64)
     if np.isnan(at).all():
         where = "origin" if kind == "heightmap" else "positions"
