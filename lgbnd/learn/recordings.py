@@ -322,6 +322,15 @@ def _open_reader(f):
     return reader, summary
 
 
+def check_readable(path: str | Path) -> None:
+    """A ``RecordingError`` unless ``path`` opens as an MCAP file (what ``read_recording`` checks first)."""
+    path = Path(path)
+    if not path.is_file():
+        raise RecordingError(f"no file {str(path)!r}")
+    with path.open("rb") as f:
+        _open_reader(f)
+
+
 def _topics(reader, summary) -> dict[str, tuple[str, str, str]]:
     """topic -> (schema name, schema encoding, message encoding); the whole file is scanned where it was
     written without a summary."""
