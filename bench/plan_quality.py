@@ -210,11 +210,14 @@ def far_cells(grid, poses: np.ndarray) -> np.ndarray:
 
 def l1_change(scorer, before: np.ndarray, after: np.ndarray, cells: np.ndarray) -> float:
     """The part of the L1 drop (m, before minus after) that ``cells`` make (they sum to the whole drop)."""
-    t = scorer.target.data
-    fill = scorer.empty_height
-    err = lambda hm: np.abs(np.where(np.isnan(hm), fill, hm) - t)  # noqa: E731 - heightmap_l1's rule, per cell
+    from lgbnd.plan import heightmap_l1
+
     use = scorer.cells & cells
-    return float((err(before) - err(after))[use].sum() / scorer.cells.sum())
+    if not use.any():
+        return 0.0
+    drop = heightmap_l1(before, scorer.target.data, use, scorer.empty_height) - heightmap_l1(
+        after, scorer.target.data, use, scorer.empty_height)
+    return float(drop * use.sum() / scorer.cells.sum())
 
 
 def observe_gain(scene: Scene, poses: np.ndarray, family: str, params) -> tuple[float, float]:
