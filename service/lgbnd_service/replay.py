@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lgbnd_service.session_log import ENDPOINTS, read_messages
+from lgbnd_service.session_log import ENDPOINTS, exchange_topic, read_messages
 
 
 @dataclass
@@ -200,12 +200,12 @@ def replay(path: str | Path, checkpoint: str | Path | None = None, model=None, s
     if model is None:  # CUDA asked for and missing: one line naming where it was asked, before any model loads
         where = resolve_device(device, "--device") if device is not None else resolve_device(settings.device, DEVICE_ENV)
     models = _Models(checkpoint, settings, model, where)
-    req_topics = {f"/lgbnd/{e}/request": e for e in endpoints}
-    resp_topics = {f"/lgbnd/{e}/response": e for e in endpoints}
+    req_topics = {exchange_topic(e, "request"): e for e in endpoints}
+    resp_topics = {exchange_topic(e, "response"): e for e in endpoints}
     requests: dict[str, dict] = {}
     responses: dict[str, dict] = {}
     order: list[tuple[str, str]] = []  # (endpoint, request id) in logged order
-    others = {f"/lgbnd/{e}/request": e for e in ENDPOINTS if e not in endpoints}
+    others = {exchange_topic(e, "request"): e for e in ENDPOINTS if e not in endpoints}
     skipped: dict[str, int] = {}
     for topic, _, msg in read_messages(path, topics=[*req_topics, *resp_topics, *others]):
         if topic in others:

@@ -45,7 +45,15 @@ import mcap_protobuf.decoder  # noqa: F401 - read_messages' decoder: without the
 import numpy as np
 from mcap.reader import make_reader
 
-from lgbnd_service.session_log import MCAP_MAGIC, OUTCOME_TOPIC, PROFILE, TOOL_FRAME, check_mcap, read_messages
+from lgbnd_service.session_log import (
+    MCAP_MAGIC,
+    OUTCOME_TOPIC,
+    PROFILE,
+    TOOL_FRAME,
+    check_mcap,
+    exchange_topic,
+    read_messages,
+)
 
 REST = 4  # frames the tool rests before and after a plan: models of history <= REST (the shipped ones: 3)
 SURFACE_SPACING = 0.005  # m, the lattice a heightmap's surface is sampled on (the recordings' 5 mm voxels)
@@ -62,10 +70,6 @@ SKIPS = {  # reason -> the words the import prints
 
 class SessionImportError(ValueError):
     """A session log that cannot be imported; the message is one line naming the problem."""
-
-
-def _topic(endpoint: str, kind: str) -> str:
-    return f"/lgbnd/{endpoint}/{kind}"  # as SessionLog.log_request / log_response name them
 
 
 def is_session_log(path: str | Path) -> bool:
@@ -94,7 +98,7 @@ class _Plan:
 def read_session(path: Path) -> tuple[dict[str, _Plan], list[tuple[int, dict]], int, str | None]:
     """(plans by id in logged order, outcomes [(ns, message)], first log time ns, session id)."""
     check_mcap(path)
-    topics = {_topic(e, k): (e, k) for e in PLAN_ENDPOINTS for k in ("request", "response")}
+    topics = {exchange_topic(e, k): (e, k) for e in PLAN_ENDPOINTS for k in ("request", "response")}
     plans: dict[str, _Plan] = {}
     outcomes: list[tuple[int, dict]] = []
     first, session = None, None
@@ -276,7 +280,7 @@ def import_session(path: str | Path):
         for block in iter(lambda: f.read(1 << 20), b""):
             digest.update(block)
     source = {"file": path.name, "bytes": path.stat().st_size, "sha256": digest.hexdigest(), "kind": "session-log",
-              "session_id": session, "cloud_topic": f"{_topic('plan', 'request')} + {OUTCOME_TOPIC}",
+              "session_id": session, "cloud_topic": f"{exchange_topic('plan', 'request')} + {OUTCOME_TOPIC}",
               "tool_frame": TOOL_FRAME, "world_frame": settings.world_frame, "plans": len(plans),
               "outcomes": len(outcomes), "skipped": {k: n for k, n in skipped.items() if n}, "rest_frames": REST,
               "longest_plan_steps": longest, "horizon": longest + REST, "episodes": described}

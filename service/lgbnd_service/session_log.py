@@ -73,6 +73,12 @@ _RESPONSE_SCHEMA = {
 
 
 OUTCOME_TOPIC = "/lgbnd/outcome"
+
+
+def exchange_topic(endpoint: str, kind: str) -> str:
+    """The topic of an endpoint's logged requests (``kind`` "request") or responses ("response")."""
+    return f"/lgbnd/{endpoint}/{kind}"
+
 _OUTCOME_SCHEMA = {
     "type": "object",
     "title": "lgbnd.Outcome",
@@ -198,14 +204,14 @@ class SessionLog:
 
     # -- JSON -----------------------------------------------------------------------------
     def log_request(self, endpoint: str, body: dict, request_id: str, model: str | None = None, t_ns: int | None = None) -> None:
-        topic = f"/lgbnd/{endpoint}/request"
+        topic = exchange_topic(endpoint, "request")
         msg = {"request_id": request_id, "session_id": self.session_id, "endpoint": endpoint, "model": model, "body": body}
         with self._lock:
             ch = self._json_channel(topic, "lgbnd.Request", _REQUEST_SCHEMA)
             self._add(ch, topic, _dumps(msg), t_ns or time.time_ns())
 
     def log_response(self, endpoint: str, body: Any, request_id: str, status: int = 200, t_ns: int | None = None) -> None:
-        topic = f"/lgbnd/{endpoint}/response"
+        topic = exchange_topic(endpoint, "response")
         with self._lock:
             ch = self._json_channel(topic, "lgbnd.Response", _RESPONSE_SCHEMA)
             self._add(ch, topic, _dumps({"request_id": request_id, "status": int(status), "body": body}), t_ns or time.time_ns())
