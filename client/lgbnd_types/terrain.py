@@ -186,7 +186,7 @@ class Grid:
         flat = np.full(ny * nx, -np.inf)
         np.maximum.at(flat, iy[inside] * nx + ix[inside], pos[inside, 2])
         if radius is not None and radius > self.resolution:
-            reach = int(np.ceil(radius / self.resolution)) + 1
+            reach = int(np.ceil(radius / self.resolution + 0.5))  # cells a point anywhere in its own can reach
             ox, oy = self.origin
             for dx in range(-reach, reach + 1):
                 for dy in range(-reach, reach + 1):
