@@ -411,6 +411,33 @@ def test_two_gloo_ranks_train_like_one_process_and_only_rank_0_writes(tmp_path):
             assert combined == pytest.approx(l[0], rel=1e-3), (run, step, combined, l[0])
 
 
+def test_ranks_split_a_batch_by_cost_into_a_partition_with_even_loads(monkeypatch, windows):
+    """Every rank computes its share of the same batch: together they hold each window once, in batch order
+    within a rank, and a costed split evens the ranks' loads where the plain every-other split does not."""
+    from lgbnd.learn import distributed
+    from lgbnd.learn.training import COST_FIXED, window_cost
+
+    costs = [9, 1, 8, 1, 7, 1, 6, 1]  # the plain split gives one rank 30, the other 4
+    batch = [{"id": i, "cost": c} for i, c in enumerate(costs)]
+    shares = {}
+    for rank in (0, 1):
+        monkeypatch.setattr(distributed, "world", lambda rank=rank: (rank, 2))
+        plain, costed = distributed.share(batch), distributed.share(batch, cost=lambda w: w["cost"])
+        assert [w["id"] for w in costed] == sorted(w["id"] for w in costed)
+        shares[rank] = (sum(w["cost"] for w in plain), sum(w["cost"] for w in costed), [w["id"] for w in costed])
+    assert sorted(shares[0][2] + shares[1][2]) == list(range(8))
+    assert abs(shares[0][0] - shares[1][0]) == 26 and abs(shares[0][1] - shares[1][1]) <= 1
+    # a window's cost grows with what moves in it; a still one costs the fixed part and what lies by the tool
+    def moving(w):
+        return int((np.abs(w["positions"][3] - w["positions"][2]).max(axis=1) > 1e-3).sum())
+
+    w = max(windows, key=moving)
+    still = {**w, "positions": np.repeat(w["positions"][2:3], len(w["positions"]), axis=0)}
+    assert moving(w) > 0
+    assert window_cost(w, 2, 1e-3) - window_cost(still, 2, 1e-3) == pytest.approx(moving(w))
+    assert window_cost(still, 2, 1e-3) >= COST_FIXED
+
+
 def test_under_torchrun_an_uneven_batch_and_finetune_are_refused_in_one_line(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("RANK", "0")
     monkeypatch.setenv("WORLD_SIZE", "2")

@@ -1,8 +1,8 @@
 """Training on several processes: ``lgbnd train`` under ``torchrun`` (gloo on CPUs, NCCL on GPUs).
 
 One run, several ranks. ``--batch`` stays the global batch: every rank draws the same shuffled window
-stream and keeps every ``world``-th window of each batch (:func:`share`), so the ranks together train
-on exactly the windows one process would. Each rank's loss is weighted by what it averages over
+stream and keeps its share of each batch (:func:`share`; dynamics windows split by expected cost), so
+the ranks together train on exactly the windows one process would. Each rank's loss is weighted by what it averages over
 (particles, windows or cells), and the summed gradients are divided by the total weight, so a step
 takes the gradient one process takes on the whole batch (up to float summation order), not the mean
 of the ranks' means. Rank 0 alone writes checkpoints, ``train_log.csv`` and the progress bar; every
@@ -74,10 +74,28 @@ def check_batch(batch: int) -> None:
                          f"(each takes batch / {size} windows)")
 
 
-def share(windows: list) -> list:
-    """This rank's windows of a global batch: every ``world``-th, from its rank on (all of them for one)."""
+def share(windows: list, cost=None) -> list:
+    """This rank's windows of a global batch (all of them for one rank).
+
+    Without ``cost``: every ``world``-th window, from its rank on. With ``cost`` (window -> its expected
+    compute), the largest first, each to the least loaded rank (ties to the lower rank), in batch order
+    within a rank. A step lasts as long as its slowest rank, and a dynamics window's cost varies tenfold
+    with how much of the bed moves, so an even count of windows left the ranks ~25% apart. Every rank
+    computes the same split from the same windows; together they still hold the whole batch.
+    """
     rank, size = world()
-    return windows if size == 1 else windows[rank::size]
+    if size == 1:
+        return windows
+    if cost is None:
+        return windows[rank::size]
+    costs = [float(cost(w)) for w in windows]
+    loads, mine = [0.0] * size, []
+    for i in sorted(range(len(windows)), key=lambda i: (-costs[i], i)):
+        least = min(range(size), key=lambda r: (loads[r], r))
+        loads[least] += costs[i]
+        if least == rank:
+            mine.append(i)
+    return [windows[i] for i in sorted(mine)]
 
 
 def _device_of(params: list[torch.Tensor]) -> torch.device:
@@ -92,26 +110,31 @@ def broadcast_parameters(params: list[torch.Tensor]) -> None:
 
 
 def reduce_gradients(params: list[torch.Tensor], loss: torch.Tensor | None, weight: float) -> tuple[float, float]:
-    """Replace each parameter's gradient by the weight-averaged gradient of all ranks, in one all-reduce.
+    """Replace each parameter's gradient by the weight-averaged gradient of all ranks.
 
     ``loss`` is this rank's mean loss over ``weight`` items (None: it had nothing to learn from this step).
     Returns (global loss, total weight). A parameter no rank gave a gradient keeps None, as in one
-    process (Adam skips it rather than stepping on zero).
+    process (Adam skips it rather than stepping on zero). The weights, losses and which parameters have a
+    gradient are summed in float64; the gradients in their own dtype, in one flat buffer whose slices become
+    the new gradients (a float64 copy cost more than the all-reduce itself: ~6 ms a step for the GNN).
     """
     device = _device_of(params)
-    has = torch.tensor([p.grad is not None for p in params], dtype=torch.float64, device=device)
-    grads = [(p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1).double() * weight for p in params]
     local = 0.0 if loss is None else float(loss.detach()) * weight
-    head = torch.tensor([weight, local], dtype=torch.float64, device=device)
-    flat = torch.cat([head, has, *grads])  # float64: the sum over ranks adds no rounding of its own
+    head = torch.tensor([weight, local, *(p.grad is not None for p in params)], dtype=torch.float64, device=device)
+    counting = dist.all_reduce(head, async_op=True)
+    flat = torch.cat([(p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1) for p in params]) \
+        if params else torch.zeros(0, device=device)
+    flat.mul_(weight)
     dist.all_reduce(flat)
-    total, loss_sum = float(flat[0]), float(flat[1])
+    counting.wait()
+    total, loss_sum = float(head[0]), float(head[1])
     if total == 0:
         return float("nan"), 0.0
-    at = 2 + len(params)
-    for p, got, n in zip(params, flat[2:at], (p.numel() for p in params)):
-        if got > 0:
-            p.grad = (flat[at:at + n] / total).reshape(p.shape).to(p.dtype)
+    flat.div_(total)
+    at = 0
+    for p, got in zip(params, head[2:].tolist()):
+        n = p.numel()
+        p.grad = flat[at:at + n].view(p.shape) if got > 0 else None
         at += n
     return loss_sum / total, total
 

@@ -200,6 +200,23 @@ def pushforward_batch(model: LGBND, windows: list[dict], cfg: TrainConfig, noise
     return pushed, poses1, nxt1
 
 
+# A dynamics step's compute per window, fitted over 96 windows of the v3 recipe on an AMD EPYC: ~12 ms
+# fixed, ~0.066 ms per particle that moves and ~0.041 per particle within NEAR_TOOL of the tool (what the
+# proposer adds around it); 2.8 ms rms residual on a 26 ms mean. Only the ratios matter: they split a
+# batch evenly over ranks (:func:`lgbnd.learn.distributed.share`).
+COST_FIXED, COST_NEAR = 185.0, 0.62  # in moving particles
+NEAR_TOOL = 0.08  # m
+
+
+def window_cost(window: dict, history: int, threshold: float) -> float:
+    """A dynamics window's expected compute in moving-particle units (``distributed.share``'s cost)."""
+    p = window["positions"]
+    moving = int((np.abs(p[history + 1] - p[history]).max(axis=1) > threshold).sum())
+    tool = np.asarray(window["tool_poses"][history, :3], np.float32)
+    near = int((np.square(p[history] - tool).sum(axis=1) < NEAR_TOOL ** 2).sum())
+    return COST_FIXED + moving + COST_NEAR * near
+
+
 def step_loss(model: LGBND, g, target: torch.Tensor, state: PackedState, weighting: str) -> torch.Tensor:
     """Normalised MSE of the GNN on one step; ``weighting`` "window" averages per sample first,
     so a dump window with 30 active particles counts as much as a push with 300."""
@@ -451,7 +468,8 @@ def train_dynamics(cfg: TrainConfig, base: str | None = None, progress: bool = T
     rng = random.Random(cfg.seed + start)
 
     def loss_fn():
-        windows = distributed.share([next(stream) for _ in range(cfg.batch)])
+        windows = distributed.share([next(stream) for _ in range(cfg.batch)],
+                                    cost=lambda w: window_cost(w, h, cfg.moving_threshold))
         pushed = rng.random() < cfg.pushforward
         if pushed:
             state, poses, nxt = pushforward_batch(model, windows, cfg, cfg.noise)
