@@ -8,7 +8,7 @@ import pytest
 from lgbnd.model.checkpoint import save_checkpoint
 from lgbnd.cli import main
 from lgbnd.model.dynamics import LGBND
-from lgbnd.learn.closed_loop import TASK_Y, TrialSettings, run_trials, task_target
+from lgbnd.learn.closed_loop import TASK_Y, TrialSettings, merge_runs, run_trials, task_target
 
 
 def test_task_targets_cut_the_right_shapes():
@@ -124,6 +124,27 @@ def test_eval_plan_merges_an_earlier_run_of_the_same_trials(tmp_path, capsys):
                                "--out", str(tmp_path / "x")]) == 2
     assert "the earlier run played other trials: cubes 500 vs 400" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+    # beds settled otherwise are other trials too; a run recorded before the setting existed settled as generator 1
+    assert main(common + ["--planners", "mppi", "--bed-settle", "2", "--merge", str(tmp_path / "h" / "planning.json"),
+                          "--out", str(tmp_path / "x")]) == 2
+    assert "the earlier run played other trials: bed_settle 1 vs 2" in capsys.readouterr().err
+    old = tmp_path / "old.json"
+    old.write_text(json.dumps({**earlier, "settings": {k: v for k, v in earlier["settings"].items() if k != "bed_settle"}}))
+    assert merge_runs({"hole": {}}, json.loads(old.read_text()), TrialSettings(trials=1, trajectories=1, cubes=500)) == \
+        {"hole": earlier["tasks"]["hole"]}
+
+
+def test_the_closed_loops_beds_settle_as_the_chosen_generator_settles():
+    from lgbnd.sim.episode import SimConfig
+    from lgbnd.sim.executor import flat_bed_config
+
+    one, two = flat_bed_config(), flat_bed_config(2, n_cubes=500)
+    assert (one.settle_wakes, one.settle_rounds) == (SimConfig().settle_wakes, SimConfig().settle_rounds) == (0, 1)
+    assert (two.settle_wakes, two.settle_rounds, two.n_cubes) == (6, 4, 500)
+    assert one.amplitude_range == two.amplitude_range == (0.0, 0.0)
+    assert two.generator == one.generator == 1  # only the settle changes
+    with pytest.raises(ValueError, match="bed settle must be generator 1's or 2's"):
+        TrialSettings(bed_settle=3)
 
 
 def test_eval_fidelity_judges_candidates_on_replayed_heuristic_states(tmp_path, capsys):

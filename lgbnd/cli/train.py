@@ -265,7 +265,7 @@ def cmd_eval_plan(args) -> None:
                                 ("min_gain", min_gain)) if v is not None}  # unset: TrialSettings' defaults
     settings = TrialSettings(trials=args.trials, trajectories=args.trajectories, budget=args.budget,
                              batch=args.batch_size, iterations=args.iterations, cubes=args.cubes, shards=args.shards,
-                             motions=args.motions, **search)
+                             motions=args.motions, bed_settle=args.bed_settle, **search)
     earlier = json.loads(Path(args.merge).read_text()) if args.merge else None
     if earlier is not None:
         merge_runs({}, earlier, settings)  # refuse a run of other trials before hours of planning
@@ -380,6 +380,10 @@ def register(sub) -> None:
     plan.add_argument("--min-gain", type=float, metavar="MM",
                       help="an MPPI scoop is executed only when predicted to lower the L1 by more than this "
                            "(mm; default 0: any predicted gain)")
+    plan.add_argument("--bed-settle", type=int, choices=(1, 2), default=1, metavar="GENERATOR",
+                      help="settle the beds as this generator settles its own: 1 (the default, every published "
+                           "closed-loop number) or 2, which wakes each bed 6 times first so far less of it sinks "
+                           "while a scoop works elsewhere")
     plan.add_argument("--merge", type=existing_file, metavar="PLANNING_JSON",
                       help="add the planners of an earlier run of the same trials on this kind of machine (its "
                            "planning.json) that this run does not play, e.g. the heuristic's, which uses no model time")

@@ -75,9 +75,12 @@ class TrialSettings:
     heuristic_proposals: int = HEURISTIC_PROPOSALS  # the heuristic's candidates in each MPPI plan's first batch
     excess_share: float = EXCESS_SHARE  # share of MPPI's first random scoops centred on terrain above the target
     min_gain: float = 0.0  # m: the predicted gain an MPPI scoop must exceed to be executed
+    bed_settle: int = 1  # the generator whose settle the beds get (flat_bed_config): 2 creeps far less
 
     def __post_init__(self) -> None:  # clear errors for bad choices, before any trial
         motion_ranges(self.motions, None)
+        if self.bed_settle not in (1, 2):
+            raise ValueError(f"bed settle must be generator 1's or 2's, got {self.bed_settle}")
         check_search(self.excess_share, self.min_gain)
 
     def planner_label(self, planner: str) -> str:
@@ -86,7 +89,7 @@ class TrialSettings:
 
 
 def trial_bed(seed: int, settings: TrialSettings, history: int, record: bool = False) -> SimExecutor:
-    return SimExecutor(seed, flat_bed_config(n_cubes=settings.cubes), history=history, record=record)
+    return SimExecutor(seed, flat_bed_config(settings.bed_settle, n_cubes=settings.cubes), history=history, record=record)
 
 
 RECORD_SPLIT = "closed-loop"  # the split name of recorded trials' episodes
@@ -104,7 +107,7 @@ def start_recording(record: Path, tasks: list[str], planners: list[str], setting
             folder = recording_dir(record, task, planner)
             folder.mkdir(parents=True, exist_ok=True)
             write_json(folder / "dataset.json", {"format": FORMAT, "split": RECORD_SPLIT, "seed_offset": settings.seed,
-                                                 "config": flat_bed_config(n_cubes=settings.cubes).to_dict(),
+                                                 "config": flat_bed_config(settings.bed_settle, n_cubes=settings.cubes).to_dict(),
                                                  "source": {"task": task, "planner": planner}})
 
 
@@ -249,7 +252,7 @@ def batch_sweep(model: LGBND, batches: list[int], budget: float, settings: Trial
     return rows
 
 
-SAME_BEDS = ("trials", "trajectories", "seed", "cubes")  # settings that make two runs' trials the same trials
+SAME_BEDS = ("trials", "trajectories", "seed", "cubes", "bed_settle")  # settings that make two runs' trials the same trials
 
 
 def merge_runs(results: dict, earlier: dict, settings: TrialSettings) -> dict:
@@ -264,7 +267,7 @@ def merge_runs(results: dict, earlier: dict, settings: TrialSettings) -> dict:
     if theirs is None:
         raise ValueError("the earlier planning.json records no settings (written before --merge existed); rerun it")
     mine = asdict(settings)
-    differ = [k for k in SAME_BEDS if theirs.get(k) != mine[k]]
+    differ = [k for k in SAME_BEDS if theirs.get(k, getattr(TrialSettings, k)) != mine[k]]  # absent: the default then
     if differ:
         raise ValueError("the earlier run played other trials: " + ", ".join(f"{k} {theirs.get(k)} vs {mine[k]}" for k in differ))
     merged = {task: dict(by_planner) for task, by_planner in results.items()}
@@ -333,7 +336,7 @@ def write_report(results: dict, sweep: list[dict], out_dir: Path, machine: str, 
              + f", {settings.heuristic_proposals} heuristic proposals"
              + (f", scoops executed when predicted to gain more than {settings.min_gain * 1e3:g} mm"
                 if settings.min_gain > 0 else "")
-             + f"; {settings.cubes} cubes per bed; "
+             + f"; {settings.cubes} cubes per bed, settled as generator {settings.bed_settle} settles; "
              f"spoil strip y >= {SPOIL_Y} m not scored.", ""]
     for task, by_planner in results.items():
         lines += [f"## {task}: L1 to target (mm) after each trajectory, median [IQR]", ""]

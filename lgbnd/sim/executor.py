@@ -18,7 +18,7 @@ import numpy as np
 
 from lgbnd.plan import Observation
 from lgbnd.sim.dataset import write_shard
-from lgbnd.sim.episode import Bed, SimConfig, describe_bed, record_episode
+from lgbnd.sim.episode import GENERATOR_DEFAULTS, Bed, SimConfig, describe_bed, record_episode
 from lgbnd.model.terrain import TerrainStore
 from lgbnd.model.tool import held_mask
 from lgbnd_types import TrajectoryParams
@@ -26,9 +26,15 @@ from lgbnd_types import TrajectoryParams
 SETTLE_FRAMES = 5  # 0.5 s of rest after each motion, before observing
 
 
-def flat_bed_config(**overrides) -> SimConfig:
-    """A flat bed (zero relief) for the shaping tasks of the paper's Sec. V-D."""
-    return replace(SimConfig(), amplitude_range=(0.0, 0.0), **overrides)
+SETTLE_SETTINGS = ("settle_rounds", "settle_max_seconds", "settle_wakes")
+
+
+def flat_bed_config(settle: int = 1, **overrides) -> SimConfig:
+    """A flat bed (zero relief) for the shaping tasks of the paper's Sec. V-D, settled as generator ``settle``
+    settles its beds: 1 (every closed-loop number before issue 31) leaves a bed that sinks ~1 mm far from
+    a scoop while it works; 2 wakes it and lets it sleep again 6 times first (~0.4 mm; 35 s more)."""
+    settling = {k: v for k, v in GENERATOR_DEFAULTS[settle].items() if k in SETTLE_SETTINGS}
+    return replace(SimConfig(), amplitude_range=(0.0, 0.0), **{**settling, **overrides})
 
 
 class SimExecutor:
