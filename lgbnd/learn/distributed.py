@@ -116,7 +116,7 @@ def reduce_gradients(params: list[torch.Tensor], loss: torch.Tensor | None, weig
     Returns (global loss, total weight). A parameter no rank gave a gradient keeps None, as in one
     process (Adam skips it rather than stepping on zero). The weights, losses and which parameters have a
     gradient are summed in float64; the gradients in their own dtype, in one flat buffer whose slices become
-    the new gradients (a float64 copy cost more than the all-reduce itself: ~6 ms a step for the GNN).
+    the new gradients (a float64 copy of them cost ~2 ms a step for the GNN, half the all-reduce itself).
     """
     device = _device_of(params)
     local = 0.0 if loss is None else float(loss.detach()) * weight
