@@ -140,6 +140,24 @@ def test_chamfer_and_emd_are_zero_only_for_identical_clouds():
     assert float(chamfer(b, a)) > 0
 
 
+def test_observed_clouds_are_compared_only_where_the_sensor_saw_terrain():
+    """A predicted surface point with no observed point within the radius in x-y (hidden from the sensor)
+    is left out of the comparison, whatever its height; the kept points still carry gradients."""
+    import torch
+
+    from lgbnd.learn.finetune import where_observed
+
+    xs = torch.arange(10, dtype=torch.float64) * 0.01
+    pred = torch.stack([xs, torch.zeros(10, dtype=torch.float64), torch.full((10,), 0.05, dtype=torch.float64)], 1)
+    pred.requires_grad_(True)
+    seen = torch.tensor([[0.0, 0.0, 0.2], [0.021, 0.0, -0.1]], dtype=torch.float64)  # the sensor saw x = 0 and 0.02
+    kept = where_observed(pred, seen, 0.005)
+    assert kept[:, 0].tolist() == pytest.approx([0.0, 0.02])
+    kept.sum().backward()
+    assert pred.grad[:, 0].tolist() == [1, 0, 1, 0, 0, 0, 0, 0, 0, 0]
+    assert len(where_observed(pred, seen[:0], 0.005)) == 0
+
+
 def test_a_diverging_loss_stops_training_with_a_clear_error(tmp_path):
     import torch
 

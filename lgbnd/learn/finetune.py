@@ -14,8 +14,8 @@ Two kinds of data. Observed episodes (``lgbnd data import``: a robot's recording
 as they are: a sensor sees the terrain's surface only, so each window starts from its
 observed cloud filled into particles as the model fills a heightmap (``fill_observed``:
 the ground filled downwards, what the scoop holds resampled inside the bucket), and the
-particles of the prediction seen from above are matched with the points of the cloud
-observed then seen from above (``top_surface``). Simulated episodes are turned into
+particles of the prediction seen from above (``top_surface``) where the cloud observed then saw
+terrain (``where_observed``) are matched with that cloud's points seen from above. Simulated episodes are turned into
 "pseudo-real" observations by ``observe``: a random subset of the particles with sensor
 noise, resampled independently every frame, compared whole.
 """
@@ -107,8 +107,8 @@ def observed_batch(windows: list[dict], history: int, rng: np.random.Generator, 
 
 
 def cloud_losses(model, state, poses, observed, horizon, radius, grad=True, seen=None):
-    """Per-window (chamfer, emd) between the predicted and the observed region; ``seen`` maps a window's
-    predicted particles to what a sensor would see of them (default: all)."""
+    """Per-window (chamfer, emd) between the predicted and the observed region; ``seen(predicted, observed)``
+    maps a window's predicted particles to what the sensor would have seen of them (default: all)."""
     with torch.set_grad_enabled(grad):
         pred = differentiable_rollout(model, state, poses, horizon)
         out = []
@@ -116,7 +116,7 @@ def cloud_losses(model, state, poses, observed, horizon, radius, grad=True, seen
             tips = poses[b, :, :2]
             p = pred[state.sample == b]
             if seen is not None:
-                p = seen(p)
+                p = seen(p, obs)
             p, o = p[region(p, tips, radius)], obs[region(obs, tips, radius)]
             if len(p) == 0 or len(o) == 0:
                 continue
@@ -138,6 +138,25 @@ def top_surface(points: torch.Tensor, radius: float) -> torch.Tensor:
     np.maximum.at(highest_near, pairs[:, 0], p[pairs[:, 1], 2])
     np.maximum.at(highest_near, pairs[:, 1], p[pairs[:, 0], 2])
     return points[torch.from_numpy(p[:, 2] >= highest_near).to(points.device)]
+
+
+def where_observed(points: torch.Tensor, observed: torch.Tensor, radius: float) -> torch.Tensor:
+    """The points with an observed point within ``radius`` in x-y (a gather). A sensor's cloud misses what
+    the scoop and the relief hide (about 40% of the surface near the path, for the bench's depth camera):
+    predicted surface there has nothing to be compared with, and a balanced transport to the cloud would
+    drag it onto the seen part, which taught the GNN to move terrain that does not move."""
+    from scipy.spatial import cKDTree
+
+    if len(points) == 0 or len(observed) == 0:
+        return points[:0]
+    d, _ = cKDTree(observed[:, :2].detach().cpu().numpy()).query(points[:, :2].detach().cpu().numpy())
+    return points[torch.from_numpy(d <= radius).to(points.device)]
+
+
+def seen_surface(model: LGBND):
+    """``cloud_losses``' ``seen`` for observed clouds: the predicted top surface where the cloud saw terrain."""
+    r = surface_radius(model)
+    return lambda p, obs: where_observed(top_surface(p, r), obs, r)
 
 
 def surface_radius(model: LGBND) -> float:
@@ -196,8 +215,7 @@ def observed_cloud_batch(windows: list[dict], model: LGBND, radius: float, devic
 
 def surface_losses(model, state, poses, observed, horizon, radius, grad=True):
     """Per-window (chamfer, emd) between the predicted and the observed surface near the tool's path."""
-    return cloud_losses(model, state, poses, observed, horizon, radius, grad,
-                        seen=lambda p: top_surface(p, surface_radius(model)))
+    return cloud_losses(model, state, poses, observed, horizon, radius, grad, seen=seen_surface(model))
 
 
 def observed_error(model: LGBND, windows: list[dict], horizon: int, radius: float = 0.12) -> dict:
@@ -213,7 +231,7 @@ def observed_error(model: LGBND, windows: list[dict], horizon: int, radius: floa
             tips = poses[b, :, :2]
             o = obs[region(obs, tips, radius)]
             for prefix, cloud in (("", pred), ("no_motion_", state.pos)):
-                p = top_surface(cloud[state.sample == b], surface_radius(model))
+                p = seen_surface(model)(cloud[state.sample == b], obs)
                 p = p[region(p, tips, radius)]
                 if not (len(p) and len(o)):
                     break
