@@ -142,9 +142,9 @@ def top_surface(points: torch.Tensor, radius: float) -> torch.Tensor:
 
 def where_observed(points: torch.Tensor, observed: torch.Tensor, radius: float) -> torch.Tensor:
     """The points with an observed point within ``radius`` in x-y (a gather). A sensor's cloud misses what
-    the scoop and the relief hide (about 40% of the surface near the path, for the bench's depth camera):
-    predicted surface there has nothing to be compared with, and a balanced transport to the cloud would
-    drag it onto the seen part, which taught the GNN to move terrain that does not move."""
+    the scoop and the relief hide (about 40% of the surface near the path, for the material bench's depth
+    camera): predicted surface there has nothing to be compared with, and a balanced transport to the
+    cloud would drag it onto the seen part."""
     from scipy.spatial import cKDTree
 
     if len(points) == 0 or len(observed) == 0:
