@@ -35,7 +35,7 @@ simulation about 13 s per episode of 1,850 cubes with settling (90 episodes, abo
 makes some beds creep, which the simulator's filter drops, hence 60 training episodes for 40); rendering
 about 1 s and 3.7 MB per episode; importing a few seconds per recording (about 5 min); fine-tuning and
 scratch 2 x 2,000 steps of batch 4 at 0.3-0.5 s a step (about 30 min); evaluation a few minutes: about
-1 h in all (``--workers 2`` halves the simulation only). Not yet run in full.
+1 h in all (``--workers 2`` halves the simulation only). Measured in full: 55 min (docs/your-robot-data.md).
 
 A smoke run (a minute or two):
 
