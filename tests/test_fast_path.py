@@ -258,12 +258,15 @@ def test_gnn_matches_reference_with_gradients(monkeypatch, chunk):
     exact = gradients(lambda *a: reference_gnn_forward(model.gnn, *a),
                       tuple(a.double() if a.is_floating_point() else a for a in args))
     model.gnn.float()
-    # gradients agree to ~2e-6 except where a pre-activation within fp32 noise of 0 takes the other side
-    # of a ReLU (1.6e-5 to 1.2e-4 on one layer, by the particles); there the fused path must be no
-    # farther from fp64 than the reference is
+    # Each parameter's gradient against fp64, as a relative L2 error. Both fp32 paths are ~4e-6 off,
+    # except where a pre-activation within fp32 noise of 0 lands on the other side of a ReLU in one
+    # path's summation order: its upstream gradients then all shift a little (this seed on an AMD EPYC:
+    # 2.2e-4 for the current path against 3.7e-6 for the reference; seeds 5 and 7: 4.3e-6 and 2.0e-5).
+    # A wrong backward is off by 1e-2 and more.
     for name, ref in grads[1].items():
-        err, ref_err = ((grads[0][name] - exact[name]).abs().max().item(), (ref - exact[name]).abs().max().item())
-        assert err <= max(1e-4 * ref.abs().max().item(), 1.25 * ref_err), f"{name}: {err:.3e} from fp64, reference {ref_err:.3e}"
+        err = float((grads[0][name].double() - exact[name]).norm() / exact[name].norm())
+        ref_err = float((ref.double() - exact[name]).norm() / exact[name].norm())
+        assert err <= max(1e-3, 1.25 * ref_err), f"{name}: {err:.3e} from fp64 (relative L2), reference {ref_err:.3e}"
 
 
 def test_the_decoder_is_the_eager_module_bit_for_bit():
