@@ -1,12 +1,13 @@
 """Training on several processes: ``lgbnd train`` under ``torchrun`` (gloo on CPUs, NCCL on GPUs).
 
 One run, several ranks. ``--batch`` stays the global batch: every rank draws the same shuffled window
-stream and keeps its share of each batch (:func:`share`; dynamics windows split by expected cost), so
-the ranks together train on exactly the windows one process would. Each rank's loss is weighted by what it averages over
-(particles, windows or cells), and the summed gradients are divided by the total weight, so a step
-takes the gradient one process takes on the whole batch (up to float summation order), not the mean
-of the ranks' means. Rank 0 alone writes checkpoints, ``train_log.csv`` and the progress bar; every
-rank resumes from the latest checkpoint, so ``out`` must be one folder all ranks see.
+stream and keeps its share of each batch (:func:`share`; dynamics windows dealt by expected cost), so
+the ranks together train on exactly the windows one process would. Each rank's loss is weighted by
+what it averages over (particles, windows or cells), and the summed gradients are divided by the
+total weight, so a step takes the gradient one process takes on the whole batch (up to float
+summation order), not the mean of the ranks' means. Rank 0 alone writes checkpoints,
+``train_log.csv`` and the progress bar; every rank resumes from the latest checkpoint, so ``out``
+must be one folder all ranks see.
 
 Without ``torchrun`` (or with one rank) none of this runs: the loop is the single-process one.
 """

@@ -14,10 +14,10 @@ Two kinds of data. Observed episodes (``lgbnd data import``: a robot's recording
 as they are: a sensor sees the terrain's surface only, so each window starts from its
 observed cloud filled into particles as the model fills a heightmap (``fill_observed``:
 the ground filled downwards, what the scoop holds resampled inside the bucket), and the
-particles of the prediction seen from above (``top_surface``) where the cloud observed then saw
-terrain (``where_observed``) are matched with that cloud's points seen from above. Simulated episodes are turned into
-"pseudo-real" observations by ``observe``: a random subset of the particles with sensor
-noise, resampled independently every frame, compared whole.
+particles of the prediction seen from above (``top_surface``), where the cloud observed then
+saw terrain (``where_observed``), are matched with that cloud's points seen from above.
+Simulated episodes are turned into "pseudo-real" observations by ``observe``: a random subset
+of the particles with sensor noise, resampled independently every frame, compared whole.
 """
 
 from __future__ import annotations

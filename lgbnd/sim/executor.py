@@ -31,8 +31,9 @@ SETTLE_SETTINGS = ("settle_rounds", "settle_max_seconds", "settle_wakes")
 
 def flat_bed_config(settle: int = 1, **overrides) -> SimConfig:
     """A flat bed (zero relief) for the shaping tasks of the paper's Sec. V-D, settled as generator ``settle``
-    settles its beds: 1 (every closed-loop number before issue 31) leaves a bed that sinks ~1 mm far from
-    a scoop while it works; 2 wakes it and lets it sleep again 6 times first (~0.4 mm; 35 s more)."""
+    settles its beds: 1 (the default, and every published closed-loop number) leaves a bed that sinks
+    ~1 mm far from a scoop while it works; 2 wakes it and lets it sleep again 6 times first (~0.4 mm;
+    35 s more)."""
     settling = {k: v for k, v in GENERATOR_DEFAULTS[settle].items() if k in SETTLE_SETTINGS}
     return replace(SimConfig(), amplitude_range=(0.0, 0.0), **{**settling, **overrides})
 
