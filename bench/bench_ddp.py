@@ -96,6 +96,9 @@ def timed_worker(argv: list[str]) -> None:
         dist.all_gather_object(times, (w1 - w0, c1 - c0))
     if distributed.is_main():
         print(RESULT + json.dumps({"wall_s": max(w for w, _ in times), "cpu_s": sum(c for _, c in times)}), flush=True)
+    # a rank that tore the group down while the other was still inside the gather aborted it (SIGABRT,
+    # "terminate called without an active exception") in about 1 of 10 runs
+    distributed.barrier()
     distributed.stop()
 
 

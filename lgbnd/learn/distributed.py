@@ -122,12 +122,11 @@ def reduce_gradients(params: list[torch.Tensor], loss: torch.Tensor | None, weig
     device = _device_of(params)
     local = 0.0 if loss is None else float(loss.detach()) * weight
     head = torch.tensor([weight, local, *(p.grad is not None for p in params)], dtype=torch.float64, device=device)
-    counting = dist.all_reduce(head, async_op=True)
+    dist.all_reduce(head)
     flat = torch.cat([(p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1) for p in params]) \
         if params else torch.zeros(0, device=device)
     flat.mul_(weight)
     dist.all_reduce(flat)
-    counting.wait()
     total, loss_sum = float(head[0]), float(head[1])
     if total == 0:
         return float("nan"), 0.0
