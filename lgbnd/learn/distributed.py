@@ -81,8 +81,8 @@ def share(windows: list, cost=None) -> list:
     Without ``cost``: every ``world``-th window, from its rank on. With ``cost`` (window -> its expected
     compute), the largest first, each to the least loaded rank (ties to the lower rank), in batch order
     within a rank. A step lasts as long as its slowest rank, and a dynamics window's cost varies tenfold
-    with how much of the bed moves, so an even count of windows left the ranks ~25% apart. Every rank
-    computes the same split from the same windows; together they still hold the whole batch.
+    with how much of the bed moves: an even count of windows left the ranks 48 ms of a 109 ms step
+    apart. Every rank computes the same split from the same windows; together they hold the whole batch.
     """
     rank, size = world()
     if size == 1:
