@@ -44,9 +44,8 @@ def true_history(windows, history, rng, device):
         starts.append(p[history][idx] + rng.normal(0.0, 0.002, (len(idx), 3)))
         hists.append((p[1:history + 1, idx] - p[:history, idx]).transpose(1, 0, 2).astype(np.float32))
         ends.append(torch.from_numpy(F.observe(p[-1], rng)).to(device))
-    counts = torch.tensor([len(c) for c in starts])
-    state = PackedState(torch.from_numpy(np.concatenate(starts)).to(device), torch.from_numpy(np.concatenate(hists)).to(device),
-                        torch.repeat_interleave(torch.arange(len(starts)), counts).to(device), len(starts))
+    rest = F.resting_state(starts, history, device)
+    state = PackedState(rest.pos, torch.from_numpy(np.concatenate(hists)).to(device), rest.sample, rest.num_samples)
     return state, _poses(windows, device), ends
 
 

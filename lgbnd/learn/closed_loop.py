@@ -34,6 +34,7 @@ from lgbnd.plan.mppi import check_search
 from lgbnd.plan import (EXCESS_SHARE, HEURISTIC_PROPOSALS, Dynamics, Workspace, motion_ranges, plan_mppi,
                            planner_dynamics, receding_horizon, run_task)
 from lgbnd.sim.dataset import FORMAT, build_manifest, write_json
+from lgbnd.sim.episode import SimConfig
 from lgbnd.sim.executor import SimExecutor, flat_bed_config, write_recording
 from lgbnd_types import Heightmap
 
@@ -83,13 +84,17 @@ class TrialSettings:
             raise ValueError(f"bed settle must be generator 1's or 2's, got {self.bed_settle}")
         check_search(self.excess_share, self.min_gain)
 
+    def bed_config(self) -> SimConfig:
+        """The trials' flat bed: ``cubes`` cubes, settled as generator ``bed_settle`` settles."""
+        return flat_bed_config(self.bed_settle, n_cubes=self.cubes)
+
     def planner_label(self, planner: str) -> str:
         """The planner's name in the results: MPPI searching all motions (not the default) is told apart."""
         return "mppi (all motions)" if planner == "mppi" and self.motions == "all" else planner
 
 
 def trial_bed(seed: int, settings: TrialSettings, history: int, record: bool = False) -> SimExecutor:
-    return SimExecutor(seed, flat_bed_config(settings.bed_settle, n_cubes=settings.cubes), history=history, record=record)
+    return SimExecutor(seed, settings.bed_config(), history=history, record=record)
 
 
 RECORD_SPLIT = "closed-loop"  # the split name of recorded trials' episodes
@@ -107,7 +112,7 @@ def start_recording(record: Path, tasks: list[str], planners: list[str], setting
             folder = recording_dir(record, task, planner)
             folder.mkdir(parents=True, exist_ok=True)
             write_json(folder / "dataset.json", {"format": FORMAT, "split": RECORD_SPLIT, "seed_offset": settings.seed,
-                                                 "config": flat_bed_config(settings.bed_settle, n_cubes=settings.cubes).to_dict(),
+                                                 "config": settings.bed_config().to_dict(),
                                                  "source": {"task": task, "planner": planner}})
 
 
